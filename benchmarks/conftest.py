@@ -1,3 +1,30 @@
+"""Benchmarks report ratios against a baseline measured in the same run.
+
+In every pytest-benchmark group, the test whose name contains ``baseline`` is the reference: after
+the run a table prints each benchmark's mean time divided by that baseline's mean.
+"""
+
 import torch
 
 torch.set_num_threads(1)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    session = getattr(config, "_benchmarksession", None)
+    if session is None or not session.benchmarks:
+        return
+    groups: dict[str, list] = {}
+    for bench in session.benchmarks:
+        groups.setdefault(bench.group or "", []).append(bench)
+    lines = []
+    for group, benches in sorted(groups.items()):
+        baselines = [b for b in benches if "baseline" in b.name]
+        if not baselines:
+            continue
+        base = baselines[0].stats.mean
+        for b in benches:
+            lines.append(f"{group:<32} {b.name:<56} {b.stats.mean * 1e3:10.3f} ms  {b.stats.mean / base:6.2f}x")
+    if lines:
+        terminalreporter.write_sep("-", "ratios against each group's baseline (same run)")
+        for line in lines:
+            terminalreporter.write_line(line)

@@ -1,0 +1,100 @@
+"""Block-GMOM cost on the PPO actor (issue targets: block gradients <= 1.5x one forward+backward,
+a full GMOM step <= 2.0x a plain Adam step). Run: pytest benchmarks/test_bench_gmom.py --benchmark-only
+"""
+
+import functools
+
+import pytest
+import torch
+from torch import nn
+
+from robustgrad import GMOMOptimizer
+from robustgrad.grad_sample import GroupGradients, SampleGroups
+
+BATCH, BLOCKS = 64, 8
+
+
+class Actor(nn.Module):
+    def __init__(self, hidden):
+        super().__init__()
+        self.mean = nn.Sequential(nn.Linear(17, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, 6))
+        self.logstd = nn.Parameter(torch.zeros(6))
+
+    def forward(self, obs, action):
+        return torch.distributions.Normal(self.mean(obs), self.logstd.exp()).log_prob(action).sum(-1)
+
+
+def make(hidden):
+    torch.manual_seed(0)
+    actor = Actor(hidden)
+    batch = torch.randn(BATCH, 17), torch.randn(BATCH, 6), torch.randn(BATCH) - 5, torch.randn(BATCH)
+
+    def loss():
+        obs, action, old_logp, adv = batch
+        return -(actor(obs, action) - old_logp).exp() * adv
+
+    return actor, list(actor.parameters()), loss
+
+
+@pytest.fixture(params=[64, 256], ids=["H64", "H256"])
+def hidden(request):
+    return request.param
+
+
+def test_block_grads_baseline_forward_backward(benchmark, hidden):
+    benchmark.group = f"block gradients H={hidden}"
+    _, params, loss = make(hidden)
+    benchmark(lambda: torch.autograd.grad(loss().mean(), params))
+
+
+def test_block_grads_robustgrad_engine(benchmark, hidden):
+    benchmark.group = f"block gradients H={hidden}"
+    _, params, loss = make(hidden)
+    engine, groups = GroupGradients(params), SampleGroups(BATCH, BLOCKS)
+    benchmark(lambda: engine.group_gradients(loss(), groups))
+
+
+def test_block_grads_anchor_batched_autograd(benchmark, hidden):
+    benchmark.group = f"block gradients H={hidden}"
+    _, params, loss = make(hidden)
+    engine, groups = GroupGradients(params, exact=True), SampleGroups(BATCH, BLOCKS)
+    benchmark(lambda: engine.group_gradients(loss(), groups))
+
+
+def test_block_grads_anchor_separate_backwards(benchmark, hidden):
+    benchmark.group = f"block gradients H={hidden}"
+    _, params, loss = make(hidden)
+    blocks = torch.arange(BATCH).tensor_split(BLOCKS)
+
+    def separate():
+        per_sample = loss()
+        return [torch.autograd.grad(per_sample[i].mean(), params, retain_graph=True) for i in blocks]
+
+    benchmark(separate)
+
+
+def test_step_baseline_adam(benchmark, hidden):
+    benchmark.group = f"optimizer step H={hidden}"
+    actor, _, loss = make(hidden)
+    adam = torch.optim.Adam(actor.parameters(), lr=8e-5)
+
+    def step():
+        adam.zero_grad()
+        loss().mean().backward()
+        adam.step()
+
+    benchmark(step)
+
+
+def test_step_gmom_sgd_inner(benchmark, hidden):
+    benchmark.group = f"optimizer step H={hidden}"
+    actor, _, loss = make(hidden)
+    opt = GMOMOptimizer(torch.optim.Adam(actor.parameters(), lr=8e-5), num_blocks=BLOCKS,
+                        inner=functools.partial(torch.optim.SGD, lr=1.0), max_iter=100)
+
+    def step():
+        opt.zero_grad()
+        opt.backward(loss())
+        opt.step()
+
+    benchmark(step)

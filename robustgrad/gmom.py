@@ -1,0 +1,447 @@
+"""GMOMOptimizer: Block-GMOM (Sec. 5, Alg. 1) as a wrapper of any torch optimizer."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Literal, Optional, Union
+
+import torch
+from torch import Tensor
+from torch.optim import Optimizer
+
+from robustgrad.grad_sample import GroupGradients, SampleGroups
+from robustgrad.median import geometric_median
+
+__all__ = ["GMOMOptimizer", "GMOMStepInfo"]
+
+InnerFactory = Callable[[list[dict[str, Any]]], Optimizer]
+Scope = Literal["group", "all", "tensor"]
+_SCOPES = ("group", "all", "tensor")
+_ON_NONFINITE = ("raise", "skip")
+
+
+@dataclass(frozen=True)
+class GMOMStepInfo:
+    """Diagnostics of one median (one per scope unit), exposed by ``GMOMOptimizer.last_step``.
+
+    Attributes:
+        block_grad_norms: ``[b]`` L2 norms of the block update directions (NaN for skipped blocks).
+        weights: ``[b]`` the median as a convex combination of the directions (0 for skipped blocks).
+        iterations: Weiszfeld iterations used.
+        converged: whether the step-size criterion was met before ``max_iter``.
+        mean_median_distance: ``|mean - median|`` of the directions, 0-dim tensor.
+    """
+
+    block_grad_norms: Tensor
+    weights: Tensor
+    iterations: int
+    converged: bool
+    mean_median_distance: Tensor
+
+
+class GMOMOptimizer(Optimizer):
+    r"""Block-GMOM around any optimizer (Garg et al. 2021, Sec. 5, Alg. 1).
+
+    Each step splits the per-sample loss of a batch into ``b`` contiguous blocks and, per block
+    :math:`B_i`, takes the gradient of the block-mean loss through that block's own inner optimizer
+    :math:`\mathcal{O}_B^{(i)}`; the geometric median of the ``b`` results (Weiszfeld, App. C) is
+    the gradient handed to the wrapped optimizer :math:`\mathcal{O}_G`:
+
+    .. math::
+        \hat\mu_i = \mathcal{O}_B^{(i)}\Big(\tfrac{1}{|B_i|}\sum_{x_j \in B_i} \nabla_\theta \ell(f_\theta, x_j)\Big),
+        \qquad \theta \leftarrow \mathcal{O}_G\big(\mathrm{Weiszfeld}(\hat\mu_1, \dots, \hat\mu_b)\big).
+
+    ``backward(per_sample_loss)`` runs the stage **block gradients** (one forward graph, the ``b``
+    block gradients from one backward, see :mod:`robustgrad.grad_sample`). ``step()`` runs
+    **inner updates** -> **geometric median** -> **write p.grad** -> **outer step**.
+
+    The wrapper is a genuine :class:`torch.optim.Optimizer`: ``param_groups``, ``state`` and
+    ``defaults`` are the wrapped optimizer's own objects, so lr schedulers and step hooks work on it.
+
+    Blocks: ``N`` samples split like :func:`torch.tensor_split` (the first ``N % b`` blocks hold
+    one sample more). Inner optimizers see zero-valued stand-ins for the parameters, so their
+    update (minus sign removed) is the block's direction and the model is never touched by them;
+    weight decay in an inner optimizer therefore has no effect. Plain SGD (no momentum, no weight
+    decay) only rescales, and the median commutes with scaling: that case skips the inner step.
+
+    ``state_dict()`` holds ``{"outer": ..., "inner": [per block], "num_blocks": b}``.
+
+    Args:
+        optimizer: the outer optimizer :math:`\mathcal{O}_G`, already built on the parameters.
+        num_blocks: ``b``, the number of blocks (paper: 8).
+        inner: class or factory of the per-block optimizer :math:`\mathcal{O}_B` (called with a
+            list of parameter-group dicts), e.g. ``functools.partial(torch.optim.SGD, lr=1.0)``;
+            ``None`` is the identity.
+        max_iter: Weiszfeld iterations at most (paper: 100).
+        tol: Weiszfeld stops when a step is below ``tol`` relative to the iterate;
+            ``None`` keeps :func:`~robustgrad.median.geometric_median`'s default.
+        scope: one geometric median per parameter ``"group"`` (default; the paper's actor and
+            critic as two groups or two wrappers), over ``"all"`` parameters, or per ``"tensor"``.
+        on_nonfinite: ``"raise"`` (default) stops before any parameter changes when the loss or a
+            block gradient holds NaN/Inf; ``"skip"`` drops those blocks from the median (and their
+            inner optimizers do not step), raising only when every block is bad.
+        exact: compute block gradients with batched autograd only (for models that mix samples).
+        diagnostics: record :class:`GMOMStepInfo` in ``last_step`` after each ``step()``.
+
+    Example:
+        >>> import functools
+        >>> model = torch.nn.Linear(4, 1)
+        >>> opt = GMOMOptimizer(torch.optim.Adam(model.parameters(), lr=1e-2), num_blocks=4,
+        ...                     inner=functools.partial(torch.optim.SGD, lr=1.0))
+        >>> x, y = torch.randn(32, 4), torch.randn(32, 1)
+        >>> opt.zero_grad()
+        >>> opt.backward((model(x) - y).pow(2).squeeze(1))
+        >>> opt.step()
+    """
+
+    def __init__(
+        self,
+        optimizer: Optimizer,
+        *,
+        num_blocks: int = 8,
+        inner: Optional[Union[type[Optimizer], InnerFactory]] = None,
+        max_iter: int = 100,
+        tol: Optional[float] = None,
+        scope: Scope = "group",
+        on_nonfinite: Literal["raise", "skip"] = "raise",
+        exact: bool = False,
+        diagnostics: bool = False,
+    ) -> None:
+        if not isinstance(optimizer, Optimizer) or isinstance(optimizer, GMOMOptimizer):
+            raise TypeError(
+                f"optimizer must be a torch.optim.Optimizer instance to wrap (not a GMOMOptimizer), "
+                f"got {type(optimizer).__name__}: build it first, e.g. torch.optim.Adam(model.parameters())"
+            )
+        if isinstance(num_blocks, bool) or not isinstance(num_blocks, int) or num_blocks < 1:
+            raise ValueError(f"num_blocks must be an integer >= 1, got {num_blocks!r}")
+        if inner is not None and not callable(inner):
+            raise TypeError(f"inner must be an optimizer class, a factory or None, got {inner!r}")
+        if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+            raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+        if tol is not None and not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol >= 0):
+            raise ValueError(f"tol must be a finite number >= 0 or None, got {tol!r}")
+        if scope not in _SCOPES:
+            raise ValueError(f"scope must be one of {_SCOPES}, got {scope!r}")
+        if on_nonfinite not in _ON_NONFINITE:
+            raise ValueError(f"on_nonfinite must be one of {_ON_NONFINITE}, got {on_nonfinite!r}")
+        self.optimizer = optimizer
+        self.num_blocks = num_blocks
+        self.inner = inner
+        self.max_iter = max_iter
+        self.tol = tol
+        self.scope = scope
+        self.on_nonfinite = on_nonfinite
+        self.diagnostics = diagnostics
+        self.last_step: Optional[list[GMOMStepInfo]] = None
+        self._inner_optimizers: list[Optimizer] = []
+        self._stand_ins: dict[Tensor, list[Tensor]] = {}
+        self._block_grads: Optional[dict[Tensor, Tensor]] = None
+        self._engine = GroupGradients(self._params(), exact=exact)
+        self._wrapping = True  # torch's own set-up below must not touch the wrapped optimizer
+        super().__init__(optimizer.param_groups, optimizer.defaults)
+        self._wrapping = False
+
+    # The wrapped optimizer's objects, aliased (schedulers read and write them through the wrapper).
+    @property
+    def param_groups(self) -> list[dict[str, Any]]:  # type: ignore[override]
+        return self.optimizer.param_groups
+
+    @param_groups.setter
+    def param_groups(self, value: list[dict[str, Any]]) -> None:
+        if not self._wrapping:
+            self.optimizer.param_groups = value
+
+    @property
+    def state(self) -> dict:  # type: ignore[override]
+        return self.optimizer.state
+
+    @state.setter
+    def state(self, value: dict) -> None:
+        if not self._wrapping:
+            self.optimizer.state = value
+
+    @property
+    def defaults(self) -> dict[str, Any]:  # type: ignore[override]
+        return self.optimizer.defaults
+
+    @defaults.setter
+    def defaults(self, value: dict[str, Any]) -> None:
+        if not self._wrapping:
+            self.optimizer.defaults = value
+
+    def __repr__(self) -> str:
+        inner = getattr(self.inner, "__name__", repr(self.inner))
+        return (
+            f"GMOMOptimizer(num_blocks={self.num_blocks}, inner={inner}, max_iter={self.max_iter}, "
+            f"scope={self.scope!r}, optimizer={self.optimizer!r})"
+        )
+
+    def _params(self) -> list[Tensor]:
+        return [p for group in self.optimizer.param_groups for p in group["params"]]
+
+    def add_param_group(self, param_group: dict[str, Any]) -> None:
+        """Add a parameter group to the wrapped optimizer (and to every inner optimizer)."""
+        if self._wrapping:
+            return
+        self.optimizer.add_param_group(param_group)
+        new = self.optimizer.param_groups[-1]["params"]
+        self._engine.track(new)
+        for i, inner in enumerate(self._inner_optimizers):
+            inner.add_param_group({"params": [self._stand_in(p, i) for p in new]})
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        """Clear the wrapped optimizer's gradients and any block gradients not yet used by ``step``."""
+        self.optimizer.zero_grad(set_to_none=set_to_none)
+        self._block_grads = None
+
+    # ------------------------------------------------------------------------------------------
+    # Stage 1: block gradients
+    # ------------------------------------------------------------------------------------------
+
+    def backward(self, per_sample_loss: Tensor) -> None:
+        """Block gradients of a per-sample loss ``[N]`` (Alg. 1, lines 1–2); accumulates like ``Tensor.backward``.
+
+        Raises:
+            TypeError: if the loss is not a tensor.
+            ValueError: if it is not 1-D, has fewer than ``num_blocks`` samples, is not attached to
+                the parameters, or (with ``on_nonfinite="raise"``) holds NaN/Inf or yields a
+                non-finite block gradient. Nothing is changed when it raises.
+        """
+        loss = self._check_loss(per_sample_loss)
+        grads = self._engine.group_gradients(loss, SampleGroups(loss.shape[0], self.num_blocks))
+        if self.on_nonfinite == "raise":
+            bad = self._nonfinite_blocks(grads)
+            if bad:
+                raise ValueError(
+                    f"block gradients of blocks {bad} hold NaN/Inf; nothing was changed. Fix the loss, "
+                    f"or pass on_nonfinite='skip' to leave such blocks out of the median"
+                )
+        if self._block_grads is None:
+            self._block_grads = grads
+        else:
+            for p, g in grads.items():
+                self._block_grads[p] = self._block_grads[p] + g if p in self._block_grads.keys() else g
+
+    def _check_loss(self, loss: Tensor) -> Tensor:
+        if not isinstance(loss, Tensor):
+            raise TypeError(f"per_sample_loss must be a torch.Tensor of shape [N], got {type(loss).__name__}")
+        if loss.dim() != 1:
+            raise ValueError(
+                f"per_sample_loss must be 1-D [N] (one loss per sample, not reduced), got shape "
+                f"{tuple(loss.shape)}: drop the .mean()/.sum(), or flatten extra dims"
+            )
+        if loss.shape[0] < self.num_blocks:
+            raise ValueError(
+                f"batch of {loss.shape[0]} samples is smaller than num_blocks={self.num_blocks}: "
+                f"use a larger batch or fewer blocks"
+            )
+        if not loss.requires_grad:
+            raise ValueError(
+                "per_sample_loss is not attached to the parameters (requires_grad=False): compute it "
+                "from the model's output with grad enabled"
+            )
+        if self.on_nonfinite == "raise" and not bool(torch.isfinite(loss).all()):
+            where = torch.nonzero(~torch.isfinite(loss)).flatten()[:10].tolist()
+            raise ValueError(
+                f"per_sample_loss holds NaN/Inf (first indices {where}); nothing was changed. Fix the "
+                f"loss, or pass on_nonfinite='skip' to leave the affected blocks out of the median"
+            )
+        return loss
+
+    @staticmethod
+    def _finite_blocks(grads: dict[Tensor, Tensor]) -> Tensor:
+        """``[b]`` bool: blocks whose gradient is finite in every parameter."""
+        return torch.stack([torch.isfinite(g.flatten(1)).all(1) for g in grads.values()]).all(0)
+
+    def _nonfinite_blocks(self, grads: dict[Tensor, Tensor]) -> list[int]:
+        return torch.nonzero(~self._finite_blocks(grads)).flatten().tolist()
+
+    # ------------------------------------------------------------------------------------------
+    # step: inner updates -> geometric median -> write p.grad -> outer step
+    # ------------------------------------------------------------------------------------------
+
+    def step(self, closure: Optional[Callable[[], Tensor]] = None) -> Optional[Tensor]:  # type: ignore[override]
+        """One Block-GMOM step (Alg. 1, lines 3–5).
+
+        Args:
+            closure: optional callable returning the per-sample loss ``[N]``; it is passed to
+                :meth:`backward` first.
+
+        Returns:
+            The closure's per-sample loss, or ``None``.
+        """
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+            self.backward(loss)
+        if self._block_grads is None:
+            raise RuntimeError(
+                "step() needs block gradients: call opt.backward(per_sample_loss) after zero_grad() "
+                "and before step() (or pass a closure that returns the per-sample loss)"
+            )
+        grads, self._block_grads = self._block_grads, None
+        with torch.no_grad():
+            keep = self._kept_blocks(grads)
+            directions = self._inner_updates(grads, keep)
+            medians = self._geometric_medians(directions, keep)
+            self._write_grads(medians)
+        self.optimizer.step()
+        return loss
+
+    def _kept_blocks(self, grads: dict[Tensor, Tensor]) -> Optional[Tensor]:
+        """Indices of the blocks entering the median; ``None`` means all (the common case)."""
+        if self.on_nonfinite == "raise":
+            return None
+        finite = self._finite_blocks(grads)
+        if bool(finite.all()):
+            return None
+        if not bool(finite.any()):
+            raise ValueError("every block gradient holds NaN/Inf; nothing was changed")
+        return torch.nonzero(finite).flatten()
+
+    def _stand_in(self, p: Tensor, block: int) -> Tensor:
+        """Zero-valued stand-in of ``p`` for block ``block``'s inner optimizer."""
+        stand_ins = self._stand_ins.setdefault(p, [])
+        while len(stand_ins) <= block:
+            stand_ins.append(torch.zeros_like(p, memory_format=torch.preserve_format))
+        return stand_ins[block]
+
+    def _build_inner(self) -> None:
+        if self.inner is None or self._inner_optimizers:
+            return
+        for i in range(self.num_blocks):
+            groups = [{"params": [self._stand_in(p, i) for p in g["params"]]} for g in self.optimizer.param_groups]
+            inner = self.inner(groups)
+            if not isinstance(inner, Optimizer):
+                raise TypeError(f"inner must build a torch.optim.Optimizer, got {type(inner).__name__}")
+            self._inner_optimizers.append(inner)
+
+    def _plain_sgd_lr(self) -> Optional[list[float]]:
+        """Per-group lr if every inner optimizer is momentum-free, decay-free SGD (a pure rescale)."""
+        lrs = None
+        for inner in self._inner_optimizers:
+            if type(inner) is not torch.optim.SGD:
+                return None
+            for g in inner.param_groups:
+                if g["momentum"] != 0 or g["weight_decay"] != 0 or g["maximize"]:
+                    return None
+            current = [float(g["lr"]) for g in inner.param_groups]
+            if lrs is not None and current != lrs:
+                return None
+            lrs = current
+        return lrs
+
+    def _inner_updates(self, grads: dict[Tensor, Tensor], keep: Optional[Tensor]) -> dict[Tensor, Tensor]:
+        """Alg. 1 line 3: block ``i``'s direction is ``O_B^(i)``'s update of its gradient."""
+        self._build_inner()
+        if not self._inner_optimizers:
+            return grads
+        lrs = self._plain_sgd_lr()
+        if lrs is not None:  # geometric median commutes with this rescaling
+            return {
+                p: g if lr == 1.0 else g * lr
+                for lr, group in zip(lrs, self.optimizer.param_groups)
+                for p in group["params"]
+                if (g := grads.get(p)) is not None
+            }
+        blocks = range(self.num_blocks) if keep is None else keep.tolist()
+        directions = {p: torch.zeros_like(g) for p, g in grads.items()}
+        for i in blocks:
+            for p, g in grads.items():
+                s = self._stand_in(p, i)
+                s.zero_()
+                s.grad = g[i]
+            for p in self._params():
+                if p not in grads.keys():
+                    self._stand_in(p, i).grad = None
+            self._inner_optimizers[i].step()
+            for p in grads:
+                directions[p][i] = self._stand_in(p, i).neg()
+        return directions
+
+    def _scope_units(self, present: Iterable[Tensor]) -> list[list[Tensor]]:
+        present = set(id(p) for p in present)
+        groups = [[p for p in g["params"] if id(p) in present] for g in self.optimizer.param_groups]
+        if self.scope == "all":
+            units = [[p for g in groups for p in g]]
+        elif self.scope == "tensor":
+            units = [[p] for g in groups for p in g]
+        else:
+            units = groups
+        return [u for u in units if u]
+
+    def _geometric_medians(self, directions: dict[Tensor, Tensor], keep: Optional[Tensor]) -> dict[Tensor, Tensor]:
+        """Alg. 1 line 5: Weiszfeld over the ``b`` directions, one median per scope unit."""
+        medians: dict[Tensor, Tensor] = {}
+        infos: list[GMOMStepInfo] = []
+        for unit in self._scope_units(directions.keys()):
+            points = torch.cat([directions[p].flatten(1) for p in unit], dim=1)
+            if keep is not None:
+                points = points[keep]
+            median, info = geometric_median(points, max_iter=self.max_iter, **self._tol(), return_info=True)
+            if self.diagnostics:
+                infos.append(self._info(points, median, info, keep))
+            for p, flat in zip(unit, median.split([p.numel() for p in unit])):
+                medians[p] = flat.view_as(p)
+        self.last_step = infos if self.diagnostics else None
+        return medians
+
+    def _tol(self) -> dict[str, float]:
+        return {} if self.tol is None else {"tol": self.tol}
+
+    def _info(self, points: Tensor, median: Tensor, info: Any, keep: Optional[Tensor]) -> GMOMStepInfo:
+        norms = points.norm(dim=1)
+        weights = info.weights.to(points.dtype)
+        if keep is not None:
+            full_norms = points.new_full((self.num_blocks,), float("nan"))
+            full_weights = points.new_zeros(self.num_blocks)
+            norms, weights = full_norms.index_copy(0, keep, norms), full_weights.index_copy(0, keep, weights)
+        return GMOMStepInfo(
+            block_grad_norms=norms,
+            weights=weights,
+            iterations=int(info.iterations),
+            converged=bool(info.converged),
+            mean_median_distance=(points.mean(0) - median).norm(),
+        )
+
+    def _write_grads(self, medians: dict[Tensor, Tensor]) -> None:
+        for p in self._params():
+            if p in medians.keys():
+                p.grad = medians[p].to(p.dtype)
+
+    # ------------------------------------------------------------------------------------------
+    # Checkpoints
+    # ------------------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:  # type: ignore[override]
+        """``{"outer": wrapped state_dict, "inner": [inner state_dict per block], "num_blocks": b}``."""
+        return {
+            "outer": self.optimizer.state_dict(),
+            "inner": [inner.state_dict() for inner in self._inner_optimizers],
+            "num_blocks": self.num_blocks,
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:  # type: ignore[override]
+        """Restore the outer and every inner optimizer from :meth:`state_dict`'s output."""
+        if not isinstance(state_dict, dict) or not {"outer", "inner", "num_blocks"} <= state_dict.keys():
+            raise ValueError(
+                "not a GMOMOptimizer state_dict (expected keys 'outer', 'inner', 'num_blocks'); to load a "
+                "plain optimizer's state use opt.optimizer.load_state_dict(...)"
+            )
+        if state_dict["num_blocks"] != self.num_blocks:
+            raise ValueError(
+                f"state_dict was saved with num_blocks={state_dict['num_blocks']}, this optimizer has "
+                f"num_blocks={self.num_blocks}"
+            )
+        inner_states = state_dict["inner"]
+        if inner_states:
+            if self.inner is None:
+                raise ValueError("state_dict holds inner optimizer state but this optimizer has inner=None")
+            self._build_inner()
+            if len(inner_states) != len(self._inner_optimizers):
+                raise ValueError(f"state_dict holds {len(inner_states)} inner states, expected {self.num_blocks}")
+        self.optimizer.load_state_dict(state_dict["outer"])
+        for inner, inner_state in zip(self._inner_optimizers, inner_states):
+            inner.load_state_dict(inner_state)

@@ -1,0 +1,521 @@
+"""GMOMOptimizer: a genuine torch optimizer doing Block-GMOM (Sec. 5, Alg. 1)."""
+
+import functools
+import io
+
+import pytest
+import torch
+from torch import nn
+
+from robustgrad import GMOMOptimizer, geometric_median
+from robustgrad.grad_sample import GroupGradients, SampleGroups
+
+
+class Actor(nn.Module):
+    """The PPO actor: tanh MLP mean and a bare log-std Parameter, Normal log-prob."""
+
+    def __init__(self, obs=17, act=6, hidden=64):
+        super().__init__()
+        self.mean = nn.Sequential(nn.Linear(obs, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, act))
+        self.logstd = nn.Parameter(torch.zeros(act))
+
+    def forward(self, obs, action):
+        return torch.distributions.Normal(self.mean(obs), self.logstd.exp()).log_prob(action).sum(-1)
+
+
+def ratio_loss(actor, batch):
+    obs, action, old_logp, adv = batch
+    return -(actor(obs, action) - old_logp).exp() * adv
+
+
+def make_batch(n=64, dtype=torch.float32):
+    g = torch.Generator().manual_seed(1)
+    return (
+        torch.randn(n, 17, generator=g, dtype=dtype),
+        torch.randn(n, 6, generator=g, dtype=dtype),
+        torch.randn(n, generator=g, dtype=dtype) - 5,
+        torch.randn(n, generator=g, dtype=dtype),
+    )
+
+
+def block_loop(loss_fn, params, n, b):
+    """Reference: one backward per block-mean loss."""
+    loss = loss_fn()
+    out = {p: [] for p in params}
+    for block in torch.arange(n).tensor_split(b):
+        grads = torch.autograd.grad(loss[block].mean(), params, retain_graph=True, allow_unused=True)
+        for p, g in zip(params, grads):
+            out[p].append(torch.zeros_like(p) if g is None else g)
+    return {p: torch.stack(v) for p, v in out.items()}
+
+
+class ConvNet(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.conv = nn.Conv2d(3, 4, 3, padding=1)
+        self.norm = nn.LayerNorm(4 * 6 * 6)
+        self.head = nn.Linear(4 * 6 * 6, 2)
+
+    def forward(self, x):
+        return self.head(self.norm(torch.relu(self.conv(x)).flatten(1)))
+
+
+@pytest.mark.parametrize("n,b", [(64, 8), (61, 8), (8, 8), (33, 5)])
+@pytest.mark.parametrize("exact", [False, True])
+def test_block_gradients_equal_loop_of_block_backwards(n, b, exact):
+    actor = Actor().double()
+    batch = make_batch(n, torch.float64)
+    params = list(actor.parameters())
+    engine = GroupGradients(params, exact=exact)
+    got = engine.group_gradients(ratio_loss(actor, batch), SampleGroups(n, b))
+    ref = block_loop(lambda: ratio_loss(actor, batch), params, n, b)
+    for p in params:
+        torch.testing.assert_close(got[p], ref[p], rtol=1e-6, atol=1e-10)
+
+
+def test_block_gradients_conv_layernorm_embedding():
+    net = ConvNet().double()
+    emb = nn.Embedding(10, 3).double()
+    x = torch.randn(20, 3, 6, 6, dtype=torch.float64)
+    ids = torch.randint(0, 10, (20, 4))
+    y = torch.randn(20, 2, dtype=torch.float64)
+    params = list(net.parameters()) + list(emb.parameters())
+
+    def loss():
+        return (net(x) - y).pow(2).sum(1) + emb(ids).pow(3).sum((1, 2))
+
+    got = GroupGradients(params).group_gradients(loss(), SampleGroups(20, 6))
+    ref = block_loop(loss, params, 20, 6)
+    for p in params:
+        torch.testing.assert_close(got[p], ref[p], rtol=1e-6, atol=1e-10)
+
+
+def test_weight_shared_module_and_in_place_output():
+    lin = nn.Linear(4, 4).double()
+    x = torch.randn(16, 4, dtype=torch.float64)
+
+    def loss():
+        h = lin(x)
+        h.tanh_()  # in place on the recorded output: that layer must take the exact path
+        return lin(h).pow(2).sum(1)
+
+    params = list(lin.parameters())
+    got = GroupGradients(params).group_gradients(loss(), SampleGroups(16, 4))
+    ref = block_loop(loss, params, 16, 4)
+    for p in params:
+        torch.testing.assert_close(got[p], ref[p])
+
+
+def test_batchnorm_in_training_switches_to_exact_path():
+    net = nn.Sequential(nn.Linear(3, 5), nn.BatchNorm1d(5), nn.Linear(5, 1)).double()
+    x = torch.randn(12, 3, dtype=torch.float64)
+    params = list(net.parameters())
+
+    def loss():
+        return net(x).squeeze(1).pow(2)
+
+    got = GroupGradients(params).group_gradients(loss(), SampleGroups(12, 3))
+    ref = block_loop(loss, params, 12, 3)
+    for p in params:
+        torch.testing.assert_close(got[p], ref[p])
+
+
+def test_is_a_torch_optimizer_with_aliased_state():
+    model = nn.Linear(3, 1)
+    adam = torch.optim.Adam(model.parameters(), lr=1e-3)
+    opt = GMOMOptimizer(adam, num_blocks=4)
+    assert isinstance(opt, torch.optim.Optimizer)
+    assert opt.param_groups is adam.param_groups
+    assert opt.state is adam.state
+    assert opt.defaults is adam.defaults
+    assert "GMOMOptimizer(num_blocks=4" in repr(opt)
+
+
+OPTIMIZERS = {
+    "adam": functools.partial(torch.optim.Adam, lr=1e-2),
+    "adamw": functools.partial(torch.optim.AdamW, lr=1e-2, weight_decay=0.1),
+    "sgd-momentum": functools.partial(torch.optim.SGD, lr=1e-2, momentum=0.9),
+    "sgd-nesterov": functools.partial(torch.optim.SGD, lr=1e-2, momentum=0.9, nesterov=True),
+    "rmsprop": functools.partial(torch.optim.RMSprop, lr=1e-3),
+    "adagrad": functools.partial(torch.optim.Adagrad, lr=1e-2),
+}
+
+
+@pytest.mark.parametrize("name", OPTIMIZERS)
+def test_one_block_identity_inner_is_the_wrapped_optimizer_on_the_mean_loss(name):
+    torch.manual_seed(0)
+    a, b = Actor(), Actor()
+    b.load_state_dict(a.state_dict())
+    opt_a = OPTIMIZERS[name](a.parameters())
+    opt_b = GMOMOptimizer(OPTIMIZERS[name](b.parameters()), num_blocks=1)
+    for step in range(3):
+        batch = make_batch(32)
+        opt_a.zero_grad()
+        ratio_loss(a, batch).mean().backward()
+        opt_a.step()
+        opt_b.zero_grad()
+        opt_b.backward(ratio_loss(b, batch))
+        opt_b.step()
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6)
+
+
+def test_identical_blocks_give_the_plain_step():
+    a, b = nn.Linear(5, 1), nn.Linear(5, 1)
+    b.load_state_dict(a.state_dict())
+    x = torch.randn(4, 5).repeat(8, 1)  # 8 blocks of the same 4 samples
+    y = torch.randn(4, 1).repeat(8, 1)
+    opt_a = torch.optim.Adam(a.parameters(), lr=0.1)
+    opt_b = GMOMOptimizer(torch.optim.Adam(b.parameters(), lr=0.1), num_blocks=8, inner=torch.optim.SGD)
+    opt_a.zero_grad()
+    (a(x) - y).pow(2).mean().backward()
+    opt_a.step()
+    opt_b.zero_grad()
+    opt_b.backward((b(x) - y).pow(2).squeeze(1))
+    opt_b.step()
+    # SGD's default lr rescales Adam's input only: Adam is scale-invariant (up to eps)
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(pa, pb, rtol=1e-4, atol=1e-5)
+
+
+def test_gradient_is_the_geometric_median_of_the_block_gradients():
+    actor = Actor().double()
+    batch = make_batch(64, torch.float64)
+    opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.0), num_blocks=8, scope="all")
+    params = list(actor.parameters())
+    ref = block_loop(lambda: ratio_loss(actor, batch), params, 64, 8)
+    opt.zero_grad()
+    opt.backward(ratio_loss(actor, batch))
+    opt.step()
+    expected = geometric_median(torch.cat([ref[p].flatten(1) for p in params], 1))
+    got = torch.cat([p.grad.flatten() for p in params])
+    torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
+
+
+def test_huge_outlier_sample_barely_moves_the_step():
+    torch.manual_seed(3)
+    w_true = torch.tensor([1.0, -2.0, 0.5])
+    x = torch.randn(64, 3)
+    y = x @ w_true
+    y_bad = y.clone()
+    y_bad[5] = 1e4  # one corrupted label
+    steps = {}
+    for name, labels in [("clean", y), ("outlier", y_bad)]:
+        for agg in ["mean", "gmom"]:
+            model = nn.Linear(3, 1, bias=False)
+            nn.init.zeros_(model.weight)
+            sgd = torch.optim.SGD(model.parameters(), lr=0.1)
+            loss = (model(x).squeeze(1) - labels).pow(2)
+            if agg == "mean":
+                loss.mean().backward()
+                sgd.step()
+            else:
+                opt = GMOMOptimizer(sgd, num_blocks=8)
+                opt.backward(loss)
+                opt.step()
+            steps[name, agg] = model.weight.detach().clone()
+    mean_shift = (steps["outlier", "mean"] - steps["clean", "mean"]).norm()
+    gmom_shift = (steps["outlier", "gmom"] - steps["clean", "gmom"]).norm()
+    assert mean_shift > 50 * steps["clean", "mean"].norm()  # measured: 33 vs a clean step of 0.43
+    assert gmom_shift < 0.2 * steps["clean", "gmom"].norm()  # measured: 0.055 vs 0.44
+    assert gmom_shift < mean_shift / 100
+
+
+SCHEDULERS = {
+    "step": lambda o: torch.optim.lr_scheduler.StepLR(o, step_size=1, gamma=0.5),
+    "onecycle": lambda o: torch.optim.lr_scheduler.OneCycleLR(o, max_lr=0.1, total_steps=10, cycle_momentum=True),
+    "cosine": lambda o: torch.optim.lr_scheduler.CosineAnnealingLR(o, T_max=4),
+    "plateau": lambda o: torch.optim.lr_scheduler.ReduceLROnPlateau(o, patience=0, factor=0.5),
+    "lambda": lambda o: torch.optim.lr_scheduler.LambdaLR(o, lambda epoch: 0.5**epoch),
+}
+
+
+@pytest.mark.parametrize("name", SCHEDULERS)
+def test_schedulers_change_the_lr_that_the_step_uses(name):
+    model = nn.Linear(2, 1, bias=False)
+    nn.init.ones_(model.weight)
+    opt = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1, momentum=0.9), num_blocks=2)
+    sched = SCHEDULERS[name](opt)
+    x = torch.ones(4, 2)
+    lrs, moves = [], []
+    for _ in range(3):
+        before = model.weight.detach().clone()
+        momentum_before = opt.optimizer.state.get(model.weight, {}).get("momentum_buffer")
+        momentum_before = None if momentum_before is None else momentum_before.clone()
+        lr = opt.param_groups[0]["lr"]
+        opt.zero_grad()
+        opt.backward(model(x).squeeze(1))  # gradient = ones(2) in every block
+        opt.step()
+        buf = opt.optimizer.state[model.weight]["momentum_buffer"]
+        moves.append((before - model.weight.detach()) / buf)
+        lrs.append(lr)
+        if name == "plateau":
+            sched.step(1.0)
+        else:
+            sched.step()
+    assert len(set(lrs)) > 1, lrs
+    for lr, move in zip(lrs, moves):
+        torch.testing.assert_close(move, torch.full_like(move, lr))
+
+
+def test_step_hooks_fire():
+    model = nn.Linear(2, 1)
+    opt = GMOMOptimizer(torch.optim.Adam(model.parameters()), num_blocks=2)
+    calls = []
+    opt.register_step_pre_hook(lambda o, a, k: calls.append("pre"))
+    opt.register_step_post_hook(lambda o, a, k: calls.append("post"))
+    opt.backward(model(torch.randn(4, 2)).squeeze(1))
+    opt.step()
+    assert calls == ["pre", "post"]
+
+
+def test_step_with_closure_returns_its_loss():
+    model = nn.Linear(2, 1)
+    opt = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), num_blocks=2)
+    x = torch.randn(6, 2)
+    before = model.weight.detach().clone()
+
+    def closure():
+        opt.zero_grad()
+        return model(x).squeeze(1).pow(2)
+
+    loss = opt.step(closure)
+    assert loss.shape == (6,)
+    assert not torch.equal(before, model.weight)
+
+
+def test_zero_grad_set_to_none_and_add_param_group():
+    a, b = nn.Linear(2, 1), nn.Linear(2, 1)
+    opt = GMOMOptimizer(torch.optim.Adam(a.parameters()), num_blocks=2, inner=torch.optim.Adam)
+    x = torch.randn(4, 2)
+    opt.backward(a(x).squeeze(1))
+    opt.step()
+    opt.zero_grad(set_to_none=False)
+    assert torch.count_nonzero(a.weight.grad) == 0
+    opt.zero_grad()
+    assert a.weight.grad is None
+    opt.add_param_group({"params": b.parameters(), "lr": 0.5})
+    assert len(opt.param_groups) == 2 and opt.param_groups is opt.optimizer.param_groups
+    before = b.weight.detach().clone()
+    opt.backward((a(x) + b(x)).squeeze(1))
+    opt.step()
+    assert not torch.equal(before, b.weight)
+    assert len(opt._inner_optimizers[0].param_groups) == 2
+
+
+def test_unused_parameters_keep_grad_none_and_do_not_move():
+    used, unused = nn.Linear(2, 1), nn.Linear(2, 1)
+    opt = GMOMOptimizer(torch.optim.Adam([*used.parameters(), *unused.parameters()], lr=0.1), num_blocks=2)
+    before = unused.weight.detach().clone()
+    opt.backward(used(torch.randn(4, 2)).squeeze(1))
+    opt.step()
+    assert unused.weight.grad is None
+    assert torch.equal(before, unused.weight)
+
+
+def run_training(steps, inner, checkpoint_at=None):
+    torch.manual_seed(0)
+    actor = Actor(hidden=16)
+    opt = GMOMOptimizer(torch.optim.Adam(actor.parameters(), lr=1e-2), num_blocks=4, inner=inner)
+    for step in range(steps):
+        if step == checkpoint_at:
+            buffer = io.BytesIO()
+            torch.save({"model": actor.state_dict(), "opt": opt.state_dict()}, buffer)
+            buffer.seek(0)
+            saved = torch.load(buffer, weights_only=True)
+            actor = Actor(hidden=16)
+            actor.load_state_dict(saved["model"])
+            opt = GMOMOptimizer(torch.optim.Adam(actor.parameters(), lr=1e-2), num_blocks=4, inner=inner)
+            opt.load_state_dict(saved["opt"])
+        g = torch.Generator().manual_seed(step)
+        batch = (torch.randn(32, 17, generator=g), torch.randn(32, 6, generator=g), torch.zeros(32), torch.randn(32, generator=g))
+        opt.zero_grad()
+        opt.backward(ratio_loss(actor, batch))
+        opt.step()
+    return actor
+
+
+@pytest.mark.parametrize(
+    "inner",
+    [functools.partial(torch.optim.Adam, lr=1.0), functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9)],
+    ids=["adam-inner", "momentum-inner"],
+)
+def test_state_dict_round_trip_continues_exactly(inner):
+    uninterrupted = run_training(6, inner)
+    restored = run_training(6, inner, checkpoint_at=3)
+    for p, q in zip(uninterrupted.parameters(), restored.parameters()):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+
+
+def test_inner_state_is_kept_per_block_and_changes_the_step():
+    actor = Actor(hidden=8)
+    opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.0), num_blocks=4, inner=functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9))
+    batch = make_batch(16)
+    for _ in range(2):
+        opt.zero_grad()
+        opt.backward(ratio_loss(actor, batch))
+        opt.step()
+    first_layer = [p is actor.mean[0].weight for p in actor.parameters()].index(True)
+    bufs = [inner.state[inner.param_groups[0]["params"][first_layer]]["momentum_buffer"] for inner in opt._inner_optimizers]
+    assert len({float(b.norm()) for b in bufs}) == 4  # each block its own momentum
+    # with a fixed batch and lr 0 the momentum buffers are 1.9 x the block gradient after two steps
+    ref = block_loop(lambda: ratio_loss(actor, batch), list(actor.parameters()), 16, 4)
+    w = actor.mean[0].weight
+    for i, b in enumerate(bufs):
+        torch.testing.assert_close(b, 1.9 * ref[w][i], rtol=1e-5, atol=1e-6)
+
+
+def test_inner_optimizer_does_not_touch_model_parameters():
+    model = nn.Linear(3, 1)
+    opt = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.0), num_blocks=2, inner=torch.optim.Adam)
+    before = [p.detach().clone() for p in model.parameters()]
+    opt.backward(model(torch.randn(4, 3)).squeeze(1))
+    opt.step()
+    for b, p in zip(before, model.parameters()):
+        assert torch.equal(b, p)
+
+
+def test_diagnostics():
+    actor = Actor(hidden=8)
+    opt = GMOMOptimizer(torch.optim.Adam(actor.parameters()), num_blocks=8, diagnostics=True)
+    batch = make_batch(64)
+    opt.backward(ratio_loss(actor, batch))
+    opt.step()
+    (info,) = opt.last_step
+    assert info.block_grad_norms.shape == (8,) and (info.block_grad_norms > 0).all()
+    torch.testing.assert_close(info.weights.sum(), torch.tensor(1.0))
+    assert 1 <= info.iterations <= 100
+    assert info.mean_median_distance >= 0
+
+
+def test_scopes():
+    actor = Actor(hidden=8)
+    batch = make_batch(32)
+    for scope, units in [("group", 1), ("all", 1), ("tensor", 7)]:
+        opt = GMOMOptimizer(torch.optim.Adam(actor.parameters()), num_blocks=4, scope=scope, diagnostics=True)
+        opt.backward(ratio_loss(actor, batch))
+        opt.step()
+        assert len(opt.last_step) == units
+
+
+def test_two_groups_take_separate_medians():
+    actor, critic = nn.Linear(3, 1), nn.Linear(3, 1)
+    opt = GMOMOptimizer(torch.optim.Adam([{"params": actor.parameters()}, {"params": critic.parameters()}]), num_blocks=4, diagnostics=True)
+    x = torch.randn(16, 3)
+    opt.backward((actor(x) + critic(x).pow(2)).squeeze(1))
+    opt.step()
+    assert len(opt.last_step) == 2
+
+
+# ------------------------------------------------------------------------------------------------
+# Bad input: a clear error, parameters never corrupted
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def setup():
+    model = nn.Linear(3, 1)
+    opt = GMOMOptimizer(torch.optim.Adam(model.parameters(), lr=0.1), num_blocks=4)
+    return model, opt, torch.randn(8, 3)
+
+
+def test_loss_not_1d(setup):
+    model, opt, x = setup
+    with pytest.raises(ValueError, match="1-D"):
+        opt.backward(model(x))
+    with pytest.raises(ValueError, match="1-D"):
+        opt.backward(model(x).mean())
+
+
+def test_loss_not_attached(setup):
+    model, opt, x = setup
+    with pytest.raises(ValueError, match="not attached"):
+        opt.backward(model(x).squeeze(1).detach())
+    other = nn.Linear(3, 1)
+    with pytest.raises(ValueError, match="does not depend"):
+        opt.backward(other(x).squeeze(1))
+
+
+def test_batch_smaller_than_blocks(setup):
+    model, opt, x = setup
+    with pytest.raises(ValueError, match="smaller than num_blocks=4"):
+        opt.backward(model(x[:3]).squeeze(1))
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"num_blocks": 0}, "num_blocks"),
+    ({"num_blocks": 2.5}, "num_blocks"),
+    ({"max_iter": 0}, "max_iter"),
+    ({"tol": -1.0}, "tol"),
+    ({"scope": "layer"}, "scope"),
+    ({"on_nonfinite": "ignore"}, "on_nonfinite"),
+    ({"inner": 3}, "inner"),
+])
+def test_bad_hyperparameters(kwargs, match):
+    model = nn.Linear(3, 1)
+    with pytest.raises((ValueError, TypeError), match=match):
+        GMOMOptimizer(torch.optim.Adam(model.parameters()), **kwargs)
+
+
+def test_not_an_optimizer():
+    with pytest.raises(TypeError, match="torch.optim.Optimizer"):
+        GMOMOptimizer(nn.Linear(2, 1).parameters())
+
+
+def test_step_without_backward(setup):
+    _, opt, _ = setup
+    with pytest.raises(RuntimeError, match="backward"):
+        opt.step()
+
+
+def test_nonfinite_loss_raises_before_any_change(setup):
+    model, opt, x = setup
+    before = [p.detach().clone() for p in model.parameters()]
+    loss = model(x).squeeze(1) * torch.tensor([1, 1, float("nan"), 1, 1, 1, 1, 1])
+    with pytest.raises(ValueError, match="NaN/Inf"):
+        opt.backward(loss)
+    with pytest.raises(RuntimeError):
+        opt.step()
+    for b, p in zip(before, model.parameters()):
+        assert torch.equal(b, p)
+
+
+def test_nonfinite_block_gradient_raises():
+    model = nn.Linear(3, 1)
+    opt = GMOMOptimizer(torch.optim.Adam(model.parameters(), lr=0.1), num_blocks=4)
+    out = model(torch.randn(8, 3)).squeeze(1)
+    kink = (out[:1] - out[:1].detach()).abs().sqrt()  # value 0, gradient NaN
+    loss = torch.cat([kink, out[1:]])
+    assert torch.isfinite(loss).all()
+    with pytest.raises(ValueError, match=r"blocks \[0\]"):
+        opt.backward(loss)
+
+
+def test_skip_mode_drops_bad_blocks():
+    torch.manual_seed(0)
+    a, b = nn.Linear(3, 1), nn.Linear(3, 1)
+    b.load_state_dict(a.state_dict())
+    x, y = torch.randn(8, 3), torch.randn(8)
+    scale = torch.ones(8)
+    scale[0] = float("nan")
+    opt_skip = GMOMOptimizer(torch.optim.SGD(a.parameters(), lr=0.1), num_blocks=4, on_nonfinite="skip")
+    opt_skip.backward((a(x).squeeze(1) - y).pow(2) * scale)
+    opt_skip.step()
+    for p in a.parameters():
+        assert torch.isfinite(p).all()
+    # equals GMOM over blocks 1..3 only
+    opt_ref = GMOMOptimizer(torch.optim.SGD(b.parameters(), lr=0.1), num_blocks=3)
+    opt_ref.backward((b(x[2:]).squeeze(1) - y[2:]).pow(2))
+    opt_ref.step()
+    for p, q in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(p, q)
+
+
+def test_load_state_dict_errors(setup):
+    _, opt, _ = setup
+    with pytest.raises(ValueError, match="not a GMOMOptimizer state_dict"):
+        opt.load_state_dict(opt.optimizer.state_dict())
+    state = opt.state_dict()
+    state["num_blocks"] = 3
+    with pytest.raises(ValueError, match="num_blocks=3"):
+        opt.load_state_dict(state)

@@ -1,0 +1,441 @@
+"""Geometric median of a few vectors: Weiszfeld's algorithm (Garg et al. 2021, App. C, Alg. 3).
+
+The geometric median is the aggregation step of GMOM (Sec. 5): the robust mean of ``b`` block means.
+Two functions compute it:
+
+* :func:`weiszfeld` is the textbook loop on the full ``D``-dimensional vectors, a fixed number of iterations.
+  It is the reference that the fast path is tested against, and the benchmark baseline.
+* :func:`geometric_median` runs the same iteration on the weights of a convex combination of the points, using
+  their ``b x b`` Gram matrix. After one ``O(b^2 D)`` pass, each iteration costs ``O(b^3)``, however large ``D`` is.
+  It stops when the step gets small. Medians at data points, and iterates that land on one, get the
+  optimality test and step of Vardi & Zhang (2000).
+
+Both functions are pure, and neither records autograd history.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from numbers import Integral, Real
+from typing import Literal, NamedTuple, overload
+
+import numpy as np
+import torch
+
+__all__ = ["GeometricMedianInfo", "geometric_median", "weiszfeld"]
+
+Points = torch.Tensor | Sequence[torch.Tensor]
+Weights = torch.Tensor | Sequence[float] | np.ndarray
+
+#: Relative step size at which :func:`geometric_median` stops: float32 resolution (its epsilon is 1.19e-7).
+DEFAULT_TOL = 1e-7
+#: Distances below ``eps * s`` count as zero, where ``s = max_i ||x_i - mean||`` is the spread of the points.
+DEFAULT_EPS = 1e-7
+
+
+class GeometricMedianInfo(NamedTuple):
+    """What :func:`geometric_median` returns next to the median when ``return_info=True``.
+
+    Attributes:
+        weights: ``(b,)`` float64 (float32 on MPS) on the points' device. The median is
+            ``sum_j weights[j] * points[j]`` (up to rounding); the weights are non-negative and sum to 1.
+            They show how much each point contributes (a far outlier gets a small weight).
+        iterations: Weiszfeld iterations run (0 when a data point is the median, or all points coincide).
+        converged: True if the median was found before ``max_iter`` ran out (step-size test or data point).
+    """
+
+    weights: torch.Tensor
+    iterations: int
+    converged: bool
+
+
+def weiszfeld(
+    points: Points,
+    *,
+    weights: Weights | None = None,
+    max_iter: int = 100,
+    eps: float = DEFAULT_EPS,
+) -> torch.Tensor:
+    r"""Weiszfeld's algorithm as printed: ``max_iter`` steps on the full vectors, with no early stop.
+
+    The reference implementation (and benchmark baseline) for :func:`geometric_median`. It starts at the
+    weighted mean and repeats
+
+    .. math::
+
+        d_j = \max(\lVert \mu - \mu_j \rVert_2,\ \epsilon s), \qquad
+        \mu \leftarrow \frac{\sum_{j=1}^b (w_j / d_j)\, \mu_j}{\sum_{j=1}^b w_j / d_j},
+
+    where :math:`\mu_j` are the ``points``, :math:`w_j` the ``weights`` and
+    :math:`s = \max_j \lVert \mu_j - \bar\mu \rVert_2` the spread around the weighted mean :math:`\bar\mu`.
+    Distances are floored at :math:`\epsilon s`, so an iterate on a data point gives no division by zero.
+    Near a point that is not the median, the floor slows the iteration down; :func:`geometric_median`
+    handles that case properly. Each iteration costs ``O(b D)`` and runs in the input dtype.
+
+    Args:
+        points: ``(b, D)`` tensor, or ``(b, *shape)``, or a list/tuple of ``b`` tensors of the same shape.
+        weights: Optional ``(b,)`` non-negative weights, not all zero. The default gives every point weight 1.
+        max_iter: Number of iterations (the paper uses 100).
+        eps: Relative distance floor, in (0, 1).
+
+    Returns:
+        The approximate geometric median, with the shape of one point and the input's dtype and device.
+
+    Examples:
+        >>> import torch
+        >>> from robustgrad.median import weiszfeld
+        >>> points = torch.tensor([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0], [100.0, 100.0]])
+        >>> weiszfeld(points)
+        tensor([1., 1.])
+
+    References:
+        Weiszfeld, `Sur le point pour lequel la somme des distances de n points donnés est minimum
+        <https://doi.org/10.2748/tmj/1178245046>`_, Tohoku Math. J., 1937.
+
+        Garg et al., `On Proximal Policy Optimization's Heavy-tailed Gradients
+        <https://arxiv.org/abs/2102.10264>`_, ICML 2021 (App. C, Alg. 3).
+    """
+    matrix, shape = _as_matrix(points)
+    _check_finite(matrix)
+    _check_max_iter(max_iter)
+    _check_eps(eps)
+    a = _normalised_weights(weights, len(matrix)).to(matrix.device, matrix.dtype)
+    with torch.no_grad():
+        # App. C, Alg. 3 (Weiszfeld): mu <- sum_j mu_j / ||mu - mu_j|| / sum_j 1 / ||mu - mu_j||
+        mu = a @ matrix
+        spread = torch.linalg.vector_norm(matrix - mu, dim=1).amax()
+        floor = (eps * spread).clamp_min(torch.finfo(matrix.dtype).tiny)
+        for _ in range(max_iter):
+            inverse_distance = a / torch.linalg.vector_norm(matrix - mu, dim=1).clamp_min(floor)
+            mu = (inverse_distance / inverse_distance.sum()) @ matrix
+    return mu.reshape(shape)
+
+
+@overload
+def geometric_median(
+    points: Points,
+    *,
+    weights: Weights | None = ...,
+    max_iter: int = ...,
+    tol: float = ...,
+    eps: float = ...,
+    return_info: Literal[False] = ...,
+) -> torch.Tensor: ...
+
+
+@overload
+def geometric_median(
+    points: Points,
+    *,
+    weights: Weights | None = ...,
+    max_iter: int = ...,
+    tol: float = ...,
+    eps: float = ...,
+    return_info: Literal[True],
+) -> tuple[torch.Tensor, GeometricMedianInfo]: ...
+
+
+def geometric_median(
+    points: Points,
+    *,
+    weights: Weights | None = None,
+    max_iter: int = 100,
+    tol: float = DEFAULT_TOL,
+    eps: float = DEFAULT_EPS,
+    return_info: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, GeometricMedianInfo]:
+    r"""Geometric median of ``b`` points: Weiszfeld's iteration on the Gram matrix, cost independent of ``D``.
+
+    Minimises the (weighted) sum of Euclidean distances
+
+    .. math::
+
+        \hat\mu = \operatorname*{arg\,min}_z \sum_{i=1}^b w_i \lVert z - x_i \rVert_2 .
+
+    Each Weiszfeld iterate is a convex combination :math:`z = \sum_j \lambda_j x_j` of the points
+    :math:`x_i` (rows of ``points``). So the iteration runs on the weights :math:`\lambda`, using the Gram
+    matrix :math:`G = C C^\top` of the centred points :math:`C = X - \bar x` (computed once, in float64):
+
+    .. math::
+
+        d_i^2 = \lVert z - x_i \rVert^2 = (e_i - \lambda)^\top G\, (e_i - \lambda), \qquad
+        \lambda_j \leftarrow \frac{w_j / d_j}{\sum_k w_k / d_k}.
+
+    The iteration starts at the weighted mean :math:`\bar x` (:math:`\lambda = w / \sum w`). It stops when
+    :math:`\lVert z_t - z_{t-1} \rVert \le \mathrm{tol} \cdot \lVert z_t \rVert`, or after ``max_iter``
+    iterations. Both norms come from :math:`G` as well.
+
+    **Medians at data points.** Weiszfeld creeps towards a median that is a data point, and divides by
+    zero on one. Both cases use the optimality test of Vardi & Zhang. Let :math:`y` be a data point,
+    with the points within :math:`\epsilon s` of it (total weight :math:`\eta`), where
+    :math:`s = \max_i \lVert x_i - \bar x \rVert` is the spread. Then :math:`y` is the median iff the pull
+    of the other points, :math:`r = \lVert \sum_j w_j (x_j - y) / \lVert x_j - y \rVert \rVert`, is at
+    most :math:`\eta`. All ``b`` points are tested first, in :math:`O(b^3)`; one that passes is returned
+    exactly, after 0 iterations. An iterate within :math:`\epsilon s` of a data point snaps onto it and
+    moves to :math:`y + (1 - \eta / r)(T - y)`, where :math:`T` is the Weiszfeld point of the others.
+    Every other step is exactly :func:`weiszfeld`'s.
+
+    **Cost and synchronisation.** The points are copied once to float64 on their device (``b x D``;
+    float64 inputs are also divided by their largest magnitude, so no square can overflow). One
+    ``O(b^2 D)`` pass computes :math:`G`, and the end forms :math:`z = \bar x + C^\top \lambda`.
+    Nothing else touches ``D``-sized data. The ``b x b`` loop runs **on the host** in NumPy float64, after
+    **one** device-to-host transfer of :math:`G`, :math:`C \bar x` and :math:`\lVert \bar x \rVert^2`.
+    The same transfer reveals NaN/Inf in the points. On CUDA this is the only host synchronisation (plus
+    one more if ``weights`` is a CUDA tensor: weights are validated on the host); the two small
+    host-to-device copies (weights, :math:`\lambda`) are non-blocking, and nothing syncs per iteration.
+    ``info.iterations`` and ``info.converged`` are then plain Python values, free to read.
+
+    Args:
+        points: ``(b, D)`` tensor, or ``(b, *shape)``, or a list/tuple of ``b`` tensors of the same shape.
+            Must be floating point, finite, with ``b >= 1`` and ``D >= 1``.
+        weights: Optional ``(b,)`` non-negative weights :math:`w`, not all zero (a tensor, sequence or
+            array). The default gives every point weight 1.
+        max_iter: Most Weiszfeld iterations (the paper uses 100). Must be at least 1.
+        tol: Relative step-size tolerance, at least 0. The default 1e-7 is float32 resolution: the answer
+            is then accurate to about 1e-7 relative on benign data (typically 6-20 iterations for ``b = 8``
+            in high dimension). For float64 inputs that need more, pass a smaller ``tol``, down to about
+            1e-13 (the float64 noise floor of the Gram iteration). ``tol=0`` stops only at an exact fixed
+            point. Weiszfeld converges linearly, and slowly when the objective is nearly flat in some
+            direction (e.g. four points in a plane) or the median is close to, but not at, a data point.
+            There 100 iterations can leave ~1e-3 relative error; ``info.converged`` tells.
+        eps: Relative distance (times the spread :math:`s`) below which the iterate counts as sitting on
+            a data point, in (0, 1). The default 1e-7 is float32 resolution. That is well above the noise
+            of distances computed from :math:`G` (about 1e-8 s), so a point under the iterate is always
+            recognised. A median within 1e-7 s of a data point may come back as that point.
+        return_info: Also return a :class:`GeometricMedianInfo`.
+
+    Returns:
+        The geometric median, with the shape of one point and the input's dtype and device. If
+        ``return_info`` is set, a tuple ``(median, info)``. The result is not differentiable.
+
+    Raises:
+        TypeError: ``points`` is not a floating-point tensor or a list/tuple of tensors, or the list mixes
+            dtypes or devices.
+        ValueError: Empty or 0-/1-D ``points``, mismatched shapes in a list, NaN/Inf values, bad
+            ``weights``, ``max_iter < 1``, ``tol < 0`` or ``eps`` outside (0, 1).
+
+    Examples:
+        >>> import torch
+        >>> from robustgrad import geometric_median
+        >>> points = torch.tensor([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0], [100.0, 100.0]])
+        >>> points.mean(0)  # dragged away by the outlier
+        tensor([25.5000, 25.5000])
+        >>> median, info = geometric_median(points, return_info=True)
+        >>> median
+        tensor([1., 1.])
+        >>> info.weights.argmin().item(), info.converged
+        (3, True)
+
+    References:
+        Weiszfeld, `Sur le point pour lequel la somme des distances de n points donnés est minimum
+        <https://doi.org/10.2748/tmj/1178245046>`_, Tohoku Math. J., 1937.
+
+        Vardi & Zhang, `The multivariate L1-median and associated data depth
+        <https://doi.org/10.1073/pnas.97.4.1423>`_, PNAS, 2000.
+
+        Minsker, `Geometric median and robust estimation in Banach spaces
+        <https://arxiv.org/abs/1308.1334>`_, Bernoulli, 2015.
+
+        Garg et al., `On Proximal Policy Optimization's Heavy-tailed Gradients
+        <https://arxiv.org/abs/2102.10264>`_, ICML 2021 (Sec. 5; App. C, Alg. 3).
+    """
+    matrix, shape = _as_matrix(points)
+    _check_max_iter(max_iter)
+    _check_eps(eps)
+    if not isinstance(tol, Real) or not math.isfinite(tol) or tol < 0:
+        raise ValueError(f"tol must be a finite number >= 0 (relative step size), got {tol!r}; e.g. tol=1e-7")
+    a = _normalised_weights(weights, len(matrix))
+    b = len(matrix)
+    # Sec. 5: mu_GMOM = argmin_mu sum_i ||mu - mu_i||, by App. C, Alg. 3 (Weiszfeld) on the Gram matrix.
+    # One pass over the data, on its device: weighted mean, centred Gram matrix (MPS has no float64).
+    work_dtype = torch.float32 if matrix.device.type == "mps" else torch.float64
+    with torch.no_grad():
+        x = torch.empty(b + 1, matrix.shape[1], dtype=work_dtype, device=matrix.device)
+        centred, mean = x[:b], x[b]
+        centred.copy_(matrix)
+        scale = None
+        if matrix.dtype == work_dtype:
+            # Only inputs of the working precision can overflow its Gram matrix: divide by max|x_ij| first.
+            scale = centred.abs().amax()
+            centred /= torch.where(scale > 0, scale, torch.ones_like(scale))
+        torch.mv(centred.T, a.to(x.device, work_dtype, non_blocking=True), out=mean)  # weighted mean
+        centred -= mean  # C
+        # [C; mean] [C; mean]^T holds G = C C^T, C mean and ||mean||^2.
+        summary = (x @ x.T).cpu().numpy().astype(np.float64)  # the one device-to-host transfer
+    if not np.isfinite(summary).all():
+        raise ValueError("points contain NaN or Inf; drop or repair those points (e.g. torch.nan_to_num) first")
+    gram, centred_dot_mean, mean_sq = summary[:b, :b], summary[:b, b], summary[b, b]
+
+    lam, iterations, converged, point = _weiszfeld_gram(
+        gram, centred_dot_mean, mean_sq, a.numpy(), max_iter, tol, eps
+    )
+
+    with torch.no_grad():
+        lam_device = torch.from_numpy(lam).to(x.device, work_dtype, non_blocking=True)
+        if point is not None:  # a data point is the median: return it exactly
+            median = matrix[point].clone()
+        else:
+            median = mean + lam_device @ centred  # z = mean + C^T lam
+            if scale is not None:
+                median *= scale
+        median = median.to(matrix.dtype).reshape(shape)
+    if return_info:
+        return median, GeometricMedianInfo(lam_device, iterations, converged)
+    return median
+
+
+def _weiszfeld_gram(
+    gram: np.ndarray,
+    centred_dot_mean: np.ndarray,
+    mean_sq: float,
+    a: np.ndarray,
+    max_iter: int,
+    tol: float,
+    eps: float,
+) -> tuple[np.ndarray, int, bool, int | None]:
+    """Weiszfeld with the Vardi–Zhang step, on the convex weights ``lam`` of ``z = mean + C^T lam``.
+
+    Inputs are float64 host arrays in one set of units: ``gram = C C^T`` (b, b), ``centred_dot_mean = C mean``
+    (b,), ``mean_sq = ||mean||^2`` and ``a``, the normalised point weights (b,). Returns
+    ``(lam, iterations, converged, point)``, where ``point`` is the index of a data point that is the
+    median (else None).
+    """
+    diagonal = np.maximum(np.diag(gram), 0.0)
+    spread_sq = diagonal.max()
+    if spread_sq == 0.0:  # all points coincide: the mean is the median
+        return a, 0, True, 0
+    threshold = eps * math.sqrt(spread_sq)
+    identity = np.eye(len(a))
+
+    def distances(lam: np.ndarray) -> np.ndarray:
+        offsets = identity - lam  # row i: e_i - lam, and x_i - z = C^T (e_i - lam)
+        return np.sqrt(np.maximum(((offsets @ gram) * offsets).sum(axis=1), 0.0))
+
+    # Vardi & Zhang (2000): the data point y = x_k, with the points within eps * s of it (weight eta_k),
+    # is the median iff the pull r_k = ||sum_j w_j (x_j - y) / ||x_j - y|| || of the others is <= eta_k.
+    # Test all b points at once; Weiszfeld would only creep towards such a median.
+    pairwise = np.sqrt(np.maximum(diagonal[:, None] + diagonal[None, :] - 2.0 * gram, 0.0))  # ||x_k - x_j||
+    positive = a > 0
+    coincide = (pairwise <= threshold) & positive  # row k: the points at x_k
+    eta = coincide @ a
+    vertices = coincide * a / np.where(eta > 0, eta, 1.0)[:, None]  # row k: weights of y = x_k
+    pull = np.where(coincide, 0.0, a / np.maximum(pairwise, threshold))
+    resultant = pull - pull.sum(axis=1, keepdims=True) * vertices  # row k: sum_j pull_kj (x_j - y)
+    r = np.sqrt(np.maximum(((resultant @ gram) * resultant).sum(axis=1), 0.0))
+    medians = np.flatnonzero((eta > 0) & (r <= eta))
+    if medians.size:
+        return vertices[medians[0]], 0, True, int(medians[0])
+
+    twice_centred_dot_mean = 2.0 * centred_dot_mean
+    lam = a
+    # The start z is the weighted mean, so d_i = ||c_i|| = sqrt(G_ii) exactly, with no cancellation
+    # even if the mean falls on a data point.
+    distance = np.sqrt(diagonal)
+    for iteration in range(1, max_iter + 1):
+        if iteration > 1:
+            distance = distances(lam)
+        near = (distance <= threshold) & positive
+        if not near.any():
+            # App. C, Alg. 3 (Weiszfeld): lam_j <- (w_j / d_j) / sum_k (w_k / d_k); the floor only meets w_j = 0.
+            pull = a / np.maximum(distance, threshold)
+            new = pull / pull.sum()
+        else:
+            # Vardi & Zhang (2000): z sits on the data point(s) `near`, of weight eta. Snap to them, then
+            # stay if the pull r of the others is at most eta, else step (1 - eta / r) towards their
+            # Weiszfeld point (the test above makes staying rare).
+            eta = a[near].sum()
+            vertex = np.where(near, a, 0.0) / eta
+            pull = np.where(near, 0.0, a / np.maximum(distances(vertex), threshold))
+            pull_sum = pull.sum()
+            towards = pull / pull_sum - vertex if pull_sum > 0 else np.zeros_like(vertex)
+            r = pull_sum * math.sqrt(max(towards @ gram @ towards, 0.0))
+            new = vertex + (1.0 - eta / r) * towards if r > eta else vertex
+        step = new - lam
+        lam = new
+        step_sq = max(step @ gram @ step, 0.0)
+        norm_sq = max(mean_sq + lam @ (gram @ lam + twice_centred_dot_mean), 0.0)  # ||mean + C^T lam||^2
+        if step_sq <= tol * tol * norm_sq:  # ||z_t - z_{t-1}|| <= tol * ||z_t||
+            return lam, iteration, True, None
+    return lam, max_iter, False, None
+
+
+def _as_matrix(points: Points) -> tuple[torch.Tensor, torch.Size]:
+    """Return the points as a ``(b, D)`` tensor, plus the shape of one point."""
+    if isinstance(points, torch.Tensor):
+        if points.dim() < 2:
+            raise ValueError(
+                f"points must be a (b, D) tensor of b points, got a {points.dim()}-D tensor of shape "
+                f"{tuple(points.shape)}; for a single point use points.unsqueeze(0), for b scalars "
+                "points.unsqueeze(1), or pass a list of tensors"
+            )
+        matrix, shape = points.detach().reshape(len(points), math.prod(points.shape[1:])), points.shape[1:]
+    elif isinstance(points, (list, tuple)):
+        if not all(isinstance(p, torch.Tensor) for p in points):
+            kinds = sorted({type(p).__name__ for p in points})
+            raise TypeError(
+                f"points as a list/tuple must hold torch.Tensors, got {kinds}; convert with torch.as_tensor"
+            )
+        if len(points) == 0:
+            raise ValueError("points is an empty list; pass at least one tensor")
+        shape = points[0].shape
+        for i, p in enumerate(points):
+            if p.shape != shape:
+                raise ValueError(
+                    f"points[{i}] has shape {tuple(p.shape)} but points[0] has shape {tuple(shape)}; "
+                    "all points must have the same shape (flatten or pad them first)"
+                )
+            if p.dtype != points[0].dtype or p.device != points[0].device:
+                raise TypeError(
+                    f"points[{i}] is {p.dtype} on {p.device} but points[0] is {points[0].dtype} on "
+                    f"{points[0].device}; move them to one dtype and device (e.g. p.to(points[0]))"
+                )
+        matrix = torch.stack([p.detach().reshape(-1) for p in points])
+    else:
+        raise TypeError(f"points must be a torch.Tensor or a list/tuple of tensors, got {type(points).__name__}")
+    if not matrix.is_floating_point():
+        raise TypeError(f"points must be floating point, got {matrix.dtype}; convert with .float() or .double()")
+    if matrix.shape[0] == 0 or matrix.shape[1] == 0:
+        raise ValueError(
+            f"points must hold b >= 1 points of dimension D >= 1, got b={matrix.shape[0]}, "
+            f"D={matrix.shape[1]} (point shape {tuple(shape)})"
+        )
+    return matrix, shape
+
+
+def _check_finite(matrix: torch.Tensor) -> None:
+    if not torch.isfinite(matrix).all():
+        raise ValueError("points contain NaN or Inf; drop or repair those points (e.g. torch.nan_to_num) first")
+
+
+def _check_max_iter(max_iter: int) -> None:
+    if isinstance(max_iter, bool) or not isinstance(max_iter, Integral) or max_iter < 1:
+        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}; the paper uses max_iter=100")
+
+
+def _check_eps(eps: float) -> None:
+    if not isinstance(eps, Real) or not 0 < eps < 1:
+        raise ValueError(
+            f"eps must be a number in (0, 1) (relative distance floor), got {eps!r}; the default is {DEFAULT_EPS}"
+        )
+
+
+def _normalised_weights(weights: Weights | None, b: int) -> torch.Tensor:
+    """Validate ``weights`` on the host; return them as a float64 CPU tensor summing to 1."""
+    if weights is None:
+        return torch.full((b,), 1.0 / b, dtype=torch.float64)
+    if isinstance(weights, torch.Tensor):
+        w = weights.detach().to("cpu", torch.float64)
+    else:
+        try:
+            w = torch.as_tensor(np.asarray(weights, dtype=np.float64))
+        except (TypeError, ValueError) as error:
+            raise TypeError(f"weights must be a tensor or a sequence of numbers, got {weights!r}") from error
+    if w.shape != (b,):
+        raise ValueError(f"weights must have shape ({b},), one per point, got shape {tuple(w.shape)}")
+    if not torch.isfinite(w).all() or (w < 0).any():
+        raise ValueError(f"weights must be finite and >= 0, got {w.tolist()}; clip or drop the bad entries")
+    total = w.sum()
+    if total <= 0:
+        raise ValueError("weights are all zero; give at least one point a positive weight")
+    return w / total

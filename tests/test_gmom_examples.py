@@ -1,0 +1,30 @@
+"""Smoke runs of the GMOM examples (they are what users copy)."""
+
+import importlib.util
+from pathlib import Path
+
+import torch
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def load(name):
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_gmom_regression_beats_the_mean_under_heavy_tailed_noise(tmp_path):
+    out = tmp_path / "regression.png"
+    curves = load("gmom_regression").main(["--steps", "400", "--seeds", "2", "--out", str(out)])
+    assert out.stat().st_size > 10_000
+    assert curves["GMOM(SGD)"][-1] < 0.6 * curves["SGD"][-1]
+
+
+def test_wrap_any_optimizer_checkpoints_and_learns(tmp_path):
+    ckpt = tmp_path / "ckpt.pt"
+    final = load("wrap_any_optimizer").main(["--steps", "120", "--checkpoint", str(ckpt)])
+    saved = torch.load(ckpt, weights_only=True)
+    assert set(saved) == {"model", "opt", "sched"} and len(saved["opt"]["inner"]) == 8
+    assert final < 0.1

@@ -18,8 +18,8 @@ advantages are left untouched.
 References:
     Schulman, Moritz, Levine, Jordan, Abbeel. High-dimensional continuous control using generalized
     advantage estimation. arXiv:1506.02438 (2015b).
-    Garg, Tang, Kahn, Levine, Finn. On proximal policy optimization's heavy-tailed gradients.
-    ICML 2021, arXiv:2102.10264.
+    Garg, Zhanson, Parisotto, Prasad, Kolter, Lipton, Balakrishnan, Salakhutdinov, Ravikumar. On proximal
+    policy optimization's heavy-tailed gradients. ICML 2021.
 """
 
 from __future__ import annotations

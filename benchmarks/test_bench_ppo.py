@@ -1,0 +1,49 @@
+"""Speed of the reference PPO on HalfCheetah-v5, 1 env, 1 torch thread (benchmarks, not timed tests).
+
+    MUJOCO_GL=disable .venv/bin/python -m pytest benchmarks/test_bench_ppo.py --benchmark-only -q -s
+
+- ``test_ppo_steps_per_second``: env steps/s of ``ppo`` over ITERATIONS iterations of 2048 steps
+  (rollout + 10 value epochs + 10 policy epochs of 32 minibatches each). ``extra_info["sps"]`` counts
+  the loop (sum of the iterations' wall_s); ``extra_info["sps_end_to_end"]`` includes start-up
+  (imports excluded), logging and checkpoints. Target ≥ 1300 (a well-known single-file PPO: ~850 here).
+- ``test_robust_vs_noclip_iteration_time``: median wall time per iteration of ``robust-ppo-noclip``
+  over ``ppo-noclip``, both measured in this run. Target ≤ 1.25.
+"""
+
+from __future__ import annotations
+
+import itertools
+import statistics
+from pathlib import Path
+
+from robustgrad.ppo import preset, rundir, train
+
+ENV = "HalfCheetah-v5"
+ITERATIONS = 5
+_runs = itertools.count()
+
+
+def _train(algo: str, root: Path) -> list[dict]:
+    run_dir = train(preset(algo, env=ENV, total_steps=ITERATIONS * 2048, run_dir=str(root / f"run{next(_runs)}")))
+    return rundir.read_jsonl(run_dir / rundir.METRICS)
+
+
+def test_ppo_steps_per_second(benchmark, tmp_path):
+    records = benchmark.pedantic(_train, args=("ppo", tmp_path), rounds=1, iterations=1)
+    steps = records[-1]["global_step"]
+    benchmark.extra_info["sps"] = steps / sum(record["wall_s"] for record in records)
+    benchmark.extra_info["sps_end_to_end"] = steps / benchmark.stats.stats.max
+    benchmark.extra_info["rollout_s_per_iteration"] = statistics.median(r["time/rollout_s"] for r in records)
+    benchmark.extra_info["update_s_per_iteration"] = statistics.median(r["time/update_s"] for r in records)
+    print(f"\nppo on {ENV}: {benchmark.extra_info}")
+
+
+def test_robust_vs_noclip_iteration_time(benchmark, tmp_path):
+    baseline = _train("ppo-noclip", tmp_path)
+    records = benchmark.pedantic(_train, args=("robust-ppo-noclip", tmp_path), rounds=1, iterations=1)
+    noclip = statistics.median(record["wall_s"] for record in baseline)
+    robust = statistics.median(record["wall_s"] for record in records)
+    benchmark.extra_info.update(noclip_wall_s=noclip, robust_wall_s=robust, ratio=robust / noclip,
+                                noclip_update_s=statistics.median(r["time/update_s"] for r in baseline),
+                                robust_update_s=statistics.median(r["time/update_s"] for r in records))
+    print(f"\nrobust-ppo-noclip / ppo-noclip wall time per iteration: {benchmark.extra_info}")

@@ -1,0 +1,111 @@
+"""Separate actor and critic networks, and the diagonal-Gaussian formulas the loop needs.
+
+Actor: obs → 64 → tanh → 64 → tanh → action mean, with a state-independent log-std parameter.
+Critic: obs → 64 → tanh → 64 → tanh → V(s). Orthogonal initialisation with gain √2 for hidden
+layers, 0.01 for the actor's head (near-zero initial means) and 1.0 for the critic's head.
+
+The Gaussian log-density, entropy and KL are written out instead of going through
+``torch.distributions.Normal``: it keeps the rollout's per-step work to one forward pass and
+avoids building distribution objects in the hot path.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+__all__ = ["Actor", "Critic", "gaussian_entropy", "gaussian_kl", "gaussian_log_prob", "layer_init"]
+
+HIDDEN_GAIN = math.sqrt(2.0)
+"""Orthogonal-init gain of the tanh hidden layers."""
+ACTOR_HEAD_GAIN = 0.01
+"""Orthogonal-init gain of the actor's output layer (initial means close to 0)."""
+CRITIC_HEAD_GAIN = 1.0
+"""Orthogonal-init gain of the critic's output layer."""
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def layer_init(layer: nn.Linear, gain: float = HIDDEN_GAIN) -> nn.Linear:
+    """Orthogonal weights with ``gain``, zero bias; returns the layer."""
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def _mlp(in_dim: int, out_dim: int, hidden: int, head_gain: float) -> nn.Sequential:
+    return nn.Sequential(
+        layer_init(nn.Linear(in_dim, hidden)),
+        nn.Tanh(),
+        layer_init(nn.Linear(hidden, hidden)),
+        nn.Tanh(),
+        layer_init(nn.Linear(hidden, out_dim), head_gain),
+    )
+
+
+class Actor(nn.Module):
+    """Gaussian policy π(a|s) = N(μ(s), diag(exp(log_std))²).
+
+    Args:
+        obs_dim: observation size.
+        act_dim: action size.
+        hidden: width of the two hidden layers.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 64) -> None:
+        super().__init__()
+        self.mean = _mlp(obs_dim, act_dim, hidden, ACTOR_HEAD_GAIN)
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Action means μ(s): ``[N, obs_dim] → [N, act_dim]``."""
+        return self.mean(obs)
+
+
+class Critic(nn.Module):
+    """State-value function V(s).
+
+    Args:
+        obs_dim: observation size.
+        hidden: width of the two hidden layers.
+    """
+
+    def __init__(self, obs_dim: int, hidden: int = 64) -> None:
+        super().__init__()
+        self.value = _mlp(obs_dim, 1, hidden, CRITIC_HEAD_GAIN)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Values: ``[N, obs_dim] → [N]``."""
+        return self.value(obs).squeeze(-1)
+
+
+def gaussian_log_prob(action: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    r"""Log-density of a diagonal Gaussian, summed over action dimensions: ``[N, A] → [N]``.
+
+    .. math:: \log \pi(a|s) = -\sum_j \Big[ \tfrac12 \big(\tfrac{a_j - \mu_j}{\sigma_j}\big)^2
+              + \log \sigma_j + \tfrac12 \log 2\pi \Big]
+    """
+    z = (action - mean) * torch.exp(-log_std)
+    return -(0.5 * z.square() + log_std + _LOG_SQRT_2PI).sum(-1)
+
+
+def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
+    r"""Entropy of a diagonal Gaussian with log-std ``[A]`` (the same for every state): a scalar.
+
+    .. math:: H = \sum_j \big(\log \sigma_j + \tfrac12 + \tfrac12 \log 2\pi\big)
+    """
+    return (log_std + 0.5 + _LOG_SQRT_2PI).sum()
+
+
+def gaussian_kl(
+    mean_p: torch.Tensor, log_std_p: torch.Tensor, mean_q: torch.Tensor, log_std_q: torch.Tensor
+) -> torch.Tensor:
+    r"""KL(p ‖ q) of two diagonal Gaussians per state: means ``[N, A]``, log-stds ``[A]`` → ``[N]``.
+
+    .. math:: \mathrm{KL}(p\|q) = \sum_j \Big[ \log\tfrac{\sigma_{q,j}}{\sigma_{p,j}}
+              + \frac{\sigma_{p,j}^2 + (\mu_{p,j} - \mu_{q,j})^2}{2\sigma_{q,j}^2} - \tfrac12 \Big]
+    """
+    var_p, var_q = torch.exp(2.0 * log_std_p), torch.exp(2.0 * log_std_q)
+    return (log_std_q - log_std_p + (var_p + (mean_p - mean_q).square()) / (2.0 * var_q) - 0.5).sum(-1)

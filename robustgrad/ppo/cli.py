@@ -1,0 +1,116 @@
+"""Console scripts: ``robustgrad-ppo`` (train), ``robustgrad-eval`` (evaluate a run), ``robustgrad-plot`` (figures).
+
+Bad input (unknown env id or algo, non-positive steps, a run directory that holds another run, a
+corrupt checkpoint, ...) ends with a one-line ``<prog>: error: ...`` on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from typing import Any, NoReturn, Optional
+
+import tyro
+
+from integrations import UnknownEnvError
+from robustgrad.ppo import rundir
+from robustgrad.ppo.config import ALGOS, Args, ConfigError, preset
+
+__all__ = ["eval_main", "parse_train_args", "plot_main", "train_main"]
+
+_USER_ERRORS = (ConfigError, UnknownEnvError, rundir.RunDirError, rundir.CheckpointError)
+
+
+def _fail(prog: str, exc: BaseException) -> NoReturn:
+    message = " ".join(str(exc).split())
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def parse_train_args(argv: list[str]) -> Args:
+    """Args from a command line: ``--algo`` picks the preset whose values are the defaults.
+
+    With ``--resume`` and a run directory that holds a run, the stored config is the default
+    instead, so ``--run-dir DIR --resume`` alone continues the run; a flag that contradicts the
+    stored config is reported by :func:`~robustgrad.ppo.rundir.prepare_run_dir`.
+    """
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--algo", default="ppo")
+    known, _ = pre.parse_known_args(argv)
+    if known.algo not in ALGOS:
+        raise ConfigError(f"unknown algo {known.algo!r}; choose one of {', '.join(ALGOS)}")
+    args = tyro.cli(Args, default=preset(known.algo), args=argv, prog="robustgrad-ppo")
+    run_dir = rundir.resolve_run_dir(args)
+    if args.resume and (run_dir / rundir.CONFIG).exists():
+        stored = rundir.config_from_dict(rundir.read_config(run_dir))
+        args = tyro.cli(Args, default=dataclasses.replace(stored, resume=True), args=argv, prog="robustgrad-ppo")
+    return args
+
+
+def _print_progress(total: int) -> Any:
+    def show(record: dict[str, Any]) -> None:
+        episodic_return = record["episodic_return"]
+        shown = "     n/a" if episodic_return is None else f"{episodic_return:8.1f}"
+        print(
+            f"[{record['iteration']:>{len(str(total))}}/{total}] step {record['global_step']:>9} | "
+            f"return {shown} | kl {record['approx_kl']:.4f} | {record['sps']:6.0f} sps",
+            flush=True,
+        )
+
+    return show
+
+
+def train_main(argv: Optional[list[str]] = None) -> None:
+    """``robustgrad-ppo``: train a preset (``--help`` lists every option; ``--list-envs`` the env ids)."""
+    argv = sys.argv[1:] if argv is None else argv
+    if "--list-envs" in argv:
+        from integrations import list_envs
+
+        print("\n".join(list_envs(dm_control=True)))
+        return
+    try:
+        args = parse_train_args(argv)
+        from robustgrad.ppo.train import train
+
+        run_dir = train(args, progress=_print_progress(args.total_steps // args.steps_per_iteration))
+    except _USER_ERRORS as exc:
+        _fail("robustgrad-ppo", exc)
+    print(f"run directory: {run_dir}", flush=True)
+
+
+def eval_main(argv: Optional[list[str]] = None) -> None:
+    """``robustgrad-eval RUN_DIR [--episodes N] [--seed S]``: prints one line per episode, then the JSON summary."""
+    parser = argparse.ArgumentParser(prog="robustgrad-eval", description=eval_main.__doc__)
+    parser.add_argument("run_dir", help="run directory written by robustgrad-ppo")
+    parser.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
+    parser.add_argument("--seed", type=int, default=None, help="evaluation env seed (default: the run's seed)")
+    options = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        from robustgrad.ppo.evaluate import evaluate
+
+        result = evaluate(
+            options.run_dir,
+            options.episodes,
+            seed=options.seed,
+            progress=lambda i, ret, length: print(f"episode {i + 1}: return {ret:.1f}, length {length}", flush=True),
+        )
+    except (*_USER_ERRORS, ValueError) as exc:
+        _fail("robustgrad-eval", exc)
+    print(json.dumps(result), flush=True)
+
+
+def plot_main(argv: Optional[list[str]] = None) -> None:
+    """``robustgrad-plot RUN_DIR... --out DIR``: reward, KL and kurtosis figures (PNG)."""
+    parser = argparse.ArgumentParser(prog="robustgrad-plot", description=plot_main.__doc__)
+    parser.add_argument("run_dirs", nargs="+", help="run directories written by robustgrad-ppo")
+    parser.add_argument("--out", required=True, help="directory for the PNG files")
+    options = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        from robustgrad.ppo.plot import plot_runs
+
+        paths = plot_runs(options.run_dirs, options.out)
+    except (*_USER_ERRORS, ValueError) as exc:
+        _fail("robustgrad-plot", exc)
+    print("\n".join(str(path) for path in paths), flush=True)

@@ -1,0 +1,399 @@
+"""The reference PPO loop (Garg et al. 2021, Sec. 2 and App. A, E), top to bottom.
+
+One iteration:
+
+1. **rollout** of ``steps_per_iteration`` steps with the sampling policy π₀ (Gymnasium 1.x vector
+   API, autoreset ``SAME_STEP``: an episode's final observation is in ``infos["final_obs"]``, so
+   every stored step is a real transition);
+2. **advantages**: V(s_t) for the whole batch in one critic pass, V(s_{t+1}) from the next stored
+   step, V(final obs) at truncations (termination is not bootstrapped), GAE(γ, λ), value targets
+   ``V_trg = Â + V``, optional advantage clipping (Sec. 4.1), batch normalisation of Â;
+3. **probe** (``--probe``, every ``probe_every`` iterations; App. E): tail reports on the first
+   minibatch with both networks frozen;
+4. **value phase**: ``value_epochs`` × ``num_minibatches`` critic steps (Eq. 3 or Eq. 4);
+5. **policy phase**: ``policy_epochs`` × ``num_minibatches`` actor steps (Eq. 1, Eq. 2 or A2C);
+6. **KL** between π₀ and the updated policy on the batch's states (App. F);
+7. **log and checkpoint**: metrics.jsonl, tails.jsonl, TensorBoard, checkpoint.pt (rundir.py).
+
+Each network has its own optimizer; each step turns a per-sample loss ``[64]`` into an update
+through :func:`update`: the mean (optionally with gradient-norm clipping) or Block-GMOM.
+"""
+
+from __future__ import annotations
+
+import functools
+import random
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterator, Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+
+import integrations
+from robustgrad.advantages import AdvantageClipping, gae
+from robustgrad.gmom import GMOMOptimizer
+from robustgrad.ppo import rundir
+from robustgrad.ppo.agent import Actor, Critic, gaussian_entropy, gaussian_kl, gaussian_log_prob
+from robustgrad.ppo.analysis import Prober
+from robustgrad.ppo.config import Args, ConfigError, validate
+from robustgrad.ppo.losses import policy_loss, value_loss
+
+__all__ = ["Rollout", "bootstrap_values", "collect_rollout", "minibatches", "resume_seed", "train"]
+
+ADV_NORM_EPS = 1e-8
+"""Added to the advantages' standard deviation when normalising them."""
+
+TIMING_KEYS = ("wall_s", "sps", "time/rollout_s", "time/update_s")
+"""Metrics that measure time, the only ones that differ between two runs with the same seed."""
+
+
+# ------------------------------------------------------------------------------------------------
+# Plumbing: environments, optimizers, checkpoint state
+# ------------------------------------------------------------------------------------------------
+
+
+def env_options(args: Args) -> dict[str, Any]:
+    """The options of :func:`integrations.make_env` that the run's config sets."""
+    return dict(
+        normalize_obs=args.normalize_obs,
+        normalize_reward=args.normalize_reward,
+        gamma=args.gamma,
+        obs_clip=args.obs_clip,
+        reward_clip=args.reward_clip,
+    )
+
+
+def make_optimizer(args: Args, params: list[torch.nn.Parameter]) -> torch.optim.Optimizer:
+    """Adam on ``params``; wrapped in Block-GMOM (SGD per block, Alg. 1) for ``--aggregator gmom``.
+
+    Adam is torch's fused CPU kernel: ~10% faster on these small networks than the per-tensor loop.
+    """
+    adam = torch.optim.Adam(params, lr=args.learning_rate, eps=args.adam_eps, fused=True)
+    if args.aggregator == "mean":
+        return adam
+    return GMOMOptimizer(
+        adam,
+        num_blocks=args.gmom_blocks,
+        inner=functools.partial(torch.optim.SGD, lr=args.gmom_inner_lr),
+        max_iter=args.gmom_max_iter,
+    )
+
+
+def update(
+    args: Args, optimizer: torch.optim.Optimizer, params: list[torch.nn.Parameter], per_sample_loss: torch.Tensor
+) -> None:
+    """One optimizer step on a per-sample loss ``[N]``: mean (+ grad-norm clip) or Block-GMOM."""
+    optimizer.zero_grad()
+    if args.aggregator == "gmom":
+        optimizer.backward(per_sample_loss)
+    else:
+        per_sample_loss.mean().backward()
+        if args.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+    optimizer.step()
+
+
+def minibatches(
+    permutation: torch.Tensor, num_minibatches: int, *tensors: torch.Tensor
+) -> Iterator[tuple[torch.Tensor, ...]]:
+    """One epoch: gather each tensor once in the order of ``permutation``, then yield contiguous slices."""
+    shuffled = [tensor[permutation] for tensor in tensors]
+    size = permutation.shape[0] // num_minibatches
+    for k in range(num_minibatches):
+        yield tuple(tensor[k * size:(k + 1) * size] for tensor in shuffled)
+
+
+def resume_seed(seed: int, iteration: int) -> int:
+    """Seed of the environments' reset when a run resumes after ``iteration``.
+
+    Environment state (MuJoCo's simulator, the time limit, in-flight episode statistics) is not in
+    the checkpoint, so a resumed run starts new episodes, from a seed derived from the run's seed and
+    the iteration: resuming is reproducible, though not identical to the uninterrupted run.
+    """
+    return int(np.random.SeedSequence((seed, iteration)).generate_state(1)[0])
+
+
+def rng_state() -> dict[str, Any]:
+    """torch, numpy and Python RNG states, as tensors and primitives."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "python": random.getstate(),
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore :func:`rng_state`'s output."""
+    torch.set_rng_state(state["torch"])
+    numpy_state = state["numpy"]
+    np.random.set_state((numpy_state["kind"], numpy_state["keys"].numpy().astype(np.uint32), numpy_state["pos"],
+                         numpy_state["has_gauss"], numpy_state["cached_gaussian"]))
+    random.setstate(state["python"])
+
+
+# ------------------------------------------------------------------------------------------------
+# Rollout storage
+# ------------------------------------------------------------------------------------------------
+
+
+class Rollout:
+    """Pre-allocated, time-major storage of one iteration: ``[T, E, ...]``.
+
+    ``final_obs`` lists ``(t, env, observation)`` for episodes truncated at step t (time limit):
+    their bootstrap value is V(final obs), not V of the next stored (reset) observation.
+    """
+
+    def __init__(self, num_steps: int, num_envs: int, obs_dim: int, act_dim: int) -> None:
+        self.obs = torch.zeros(num_steps, num_envs, obs_dim)
+        self.actions = torch.zeros(num_steps, num_envs, act_dim)
+        self.rewards = np.zeros((num_steps, num_envs), dtype=np.float32)
+        self.terminated = np.zeros((num_steps, num_envs), dtype=bool)
+        self.truncated = np.zeros((num_steps, num_envs), dtype=bool)
+        self.final_obs: list[tuple[int, int, np.ndarray]] = []
+        self.episode_returns: list[float] = []
+        self.episode_lengths: list[int] = []
+
+
+def collect_rollout(envs: gym.vector.VectorEnv, actor: Actor, obs: np.ndarray, buf: Rollout) -> np.ndarray:
+    """Fill ``buf`` with ``T`` steps of the sampling policy from observation ``obs``; return the next observation."""
+    buf.final_obs.clear()
+    buf.episode_returns.clear()
+    buf.episode_lengths.clear()
+    with torch.inference_mode():
+        std = torch.exp(actor.log_std)
+        for t in range(buf.obs.shape[0]):
+            obs_t = torch.from_numpy(obs)
+            mean = actor(obs_t)
+            action = mean + std * torch.randn_like(mean)
+            buf.obs[t] = obs_t
+            buf.actions[t] = action
+            obs, reward, terminated, truncated, infos = envs.step(action.numpy())
+            buf.rewards[t] = reward
+            buf.terminated[t] = terminated
+            buf.truncated[t] = truncated
+            if "final_obs" in infos:
+                episode = infos["final_info"]["episode"]
+                for i in np.flatnonzero(infos["_final_obs"]):
+                    if truncated[i] and not terminated[i]:
+                        buf.final_obs.append((t, int(i), infos["final_obs"][i]))
+                    buf.episode_returns.append(float(episode["r"][i]))
+                    buf.episode_lengths.append(int(episode["l"][i]))
+    return obs
+
+
+def bootstrap_values(
+    critic: Callable[[torch.Tensor], torch.Tensor], buf: Rollout, next_obs: np.ndarray
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """V(s_t) and V(s_{t+1}) ``[T, E]`` for GAE, from one critic pass over the batch.
+
+    V(s_{t+1}) is the next stored step's value, V(``next_obs``) after the last step, and
+    V(final obs) where the episode was truncated at step t; at terminations it is not used by GAE.
+    """
+    num_steps, num_envs, obs_dim = buf.obs.shape
+    values = critic(buf.obs.reshape(num_steps * num_envs, obs_dim)).reshape(num_steps, num_envs)
+    next_values = torch.empty_like(values)
+    next_values[:-1] = values[1:]
+    next_values[-1] = critic(torch.from_numpy(next_obs))
+    if buf.final_obs:
+        steps, env_ids, final_obs = zip(*buf.final_obs)
+        next_values[list(steps), list(env_ids)] = critic(torch.from_numpy(np.stack(final_obs)))
+    return values, next_values
+
+
+# ------------------------------------------------------------------------------------------------
+# Training
+# ------------------------------------------------------------------------------------------------
+
+
+def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = None) -> Path:
+    """Train ``args`` into its run directory and return that directory.
+
+    Args:
+        args: the configuration (a preset of :class:`~robustgrad.ppo.config.Args`).
+        progress: called with each iteration's metrics record (the CLI prints a line); the library
+            itself writes nothing to stdout.
+
+    Raises:
+        ConfigError: a configuration that cannot run. UnknownEnvError: an unknown env id.
+        RunDirError: a run directory that holds another run. CheckpointError: a corrupt checkpoint.
+        (All four are ``ValueError``s with a one-line message.)
+    """
+    validate(args)
+    env_id = integrations.resolve_env_id(args.env)
+    torch.set_num_threads(args.torch_threads)
+    run_dir = rundir.prepare_run_dir(args)
+    checkpoint = rundir.load_checkpoint(run_dir / rundir.CHECKPOINT)
+
+    # --- seeding, environments, networks, optimizers ---
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    envs = integrations.make_vector_env(env_id, args.num_envs, args.seed, **env_options(args))
+    if not isinstance(envs.single_action_space, gym.spaces.Box):
+        envs.close()
+        raise ConfigError(f"{args.env} has a {type(envs.single_action_space).__name__} action space; "
+                          "the Gaussian policy needs a continuous (Box) one")
+    obs_dim = envs.single_observation_space.shape[0]
+    act_dim = envs.single_action_space.shape[0]
+    actor, critic = Actor(obs_dim, act_dim), Critic(obs_dim)
+    actor_params, critic_params = list(actor.parameters()), list(critic.parameters())
+    actor_opt, critic_opt = make_optimizer(args, actor_params), make_optimizer(args, critic_params)
+    advantage_clipping = None
+    if args.adv_clip_lower is not None:
+        advantage_clipping = AdvantageClipping(gae, lower=args.adv_clip_lower)
+
+    # --- resume: networks, optimizers (GMOM inner state included), normalisation, RNG, progress ---
+    start_iteration, global_step = 0, 0
+    if checkpoint is not None:
+        actor.load_state_dict(checkpoint["actor"])
+        critic.load_state_dict(checkpoint["critic"])
+        actor_opt.load_state_dict(checkpoint["actor_optimizer"])
+        critic_opt.load_state_dict(checkpoint["critic_optimizer"])
+        for env, state in zip(envs.envs, checkpoint["normalization"]):
+            integrations.set_normalization(env, rundir.to_arrays(state))
+        set_rng_state(checkpoint["rng"])
+        start_iteration, global_step = checkpoint["iteration"], checkpoint["global_step"]
+    for log in (rundir.METRICS, rundir.TAILS):
+        rundir.truncate_jsonl(run_dir / log, start_iteration)
+    reset_seed = args.seed if checkpoint is None else resume_seed(args.seed, start_iteration)
+    next_obs, _ = envs.reset(seed=reset_seed)
+
+    writer = SummaryWriter(str(run_dir / rundir.TENSORBOARD), purge_step=global_step + 1 if checkpoint else None)
+    prober = Prober(args, actor, critic)
+    num_steps = args.steps_per_iteration // args.num_envs
+    batch_size = args.steps_per_iteration
+    minibatch_size = batch_size // args.num_minibatches
+    buf = Rollout(num_steps, args.num_envs, obs_dim, act_dim)
+    num_iterations = args.total_steps // args.steps_per_iteration
+
+    try:
+        for iteration in range(start_iteration + 1, num_iterations + 1):
+            start = time.perf_counter()
+
+            # ---- 1. rollout with the sampling policy π₀ ----
+            next_obs = collect_rollout(envs, actor, next_obs, buf)
+            global_step += batch_size
+            rollout_s = time.perf_counter() - start
+
+            # ---- 2. values, GAE advantages, value targets ----
+            old_log_std = actor.log_std.detach().clone()
+            b_obs = buf.obs.reshape(batch_size, obs_dim)
+            b_actions = buf.actions.reshape(batch_size, act_dim)
+            rewards = torch.from_numpy(buf.rewards)
+            terminated, truncated = torch.from_numpy(buf.terminated), torch.from_numpy(buf.truncated)
+            with torch.no_grad():
+                values, next_values = bootstrap_values(critic, buf, next_obs)
+                # π₀'s means again, batched like the training forwards: the first step's ratios are exactly 1.
+                b_means = actor(b_obs)
+                b_old_log_prob = gaussian_log_prob(b_actions, b_means, old_log_std)
+            advantages = gae(rewards, values, next_values, terminated, truncated,
+                             gamma=args.gamma, lam=args.gae_lambda)
+            b_returns = (advantages + values).reshape(batch_size)
+            if advantage_clipping is not None:
+                advantages = advantage_clipping(rewards, values, next_values, terminated, truncated,
+                                                gamma=args.gamma, lam=args.gae_lambda)
+            b_advantages = advantages.reshape(batch_size)
+            if args.norm_adv:
+                b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + ADV_NORM_EPS)
+            b_values = values.reshape(batch_size)
+
+            # ---- 3. probe, on-policy (App. E): first value minibatch, both networks still frozen ----
+            tails: list[dict[str, Any]] = []
+            probe_on_policy = args.probe and (iteration - 1) % args.probe_every == 0
+            probe_off_policy = iteration in args.probe_offpolicy_at
+
+            # ---- 4. value phase: Eq. 3 (or Eq. 4 with value clipping) ----
+            value_losses = []
+            for epoch in range(args.value_epochs):
+                permutation = torch.randperm(batch_size)
+                if epoch == 0 and probe_on_policy:
+                    first = permutation[:minibatch_size]
+                    tails += prober.on_policy(iteration, b_obs[first], b_actions[first], b_old_log_prob[first],
+                                              b_advantages[first], b_values[first], b_returns[first])
+                for k, (mb_obs, mb_values, mb_returns, mb_advantages) in enumerate(
+                    minibatches(permutation, args.num_minibatches, b_obs, b_values, b_returns, b_advantages)
+                ):
+                    if probe_off_policy:
+                        tails += prober.critic_step(iteration, epoch * args.num_minibatches + k,
+                                                    mb_obs, mb_advantages, mb_values, mb_returns)
+                    loss = value_loss(args, critic(mb_obs), mb_values, mb_returns)
+                    update(args, critic_opt, critic_params, loss)
+                    value_losses.append(loss.detach().mean())
+
+            # ---- 5. policy phase: Eq. 1, Eq. 2 or the A2C objective ----
+            policy_losses, clip_fractions = [], []
+            for epoch in range(args.policy_epochs):
+                permutation = torch.randperm(batch_size)
+                for k, (mb_obs, mb_actions, mb_old_log_prob, mb_advantages) in enumerate(
+                    minibatches(permutation, args.num_minibatches, b_obs, b_actions, b_old_log_prob, b_advantages)
+                ):
+                    if probe_off_policy:
+                        tails += prober.actor_step(iteration, epoch * args.num_minibatches + k,
+                                                   mb_obs, mb_actions, mb_old_log_prob, mb_advantages)
+                    log_prob = gaussian_log_prob(mb_actions, actor(mb_obs), actor.log_std)
+                    loss, ratio = policy_loss(args, log_prob, mb_old_log_prob, mb_advantages,
+                                              gaussian_entropy(actor.log_std))
+                    update(args, actor_opt, actor_params, loss)
+                    policy_losses.append(loss.detach().mean())
+                    if args.ratio_clip is not None:
+                        clip_fractions.append(((ratio.detach() - 1.0).abs() > args.ratio_clip).float().mean())
+            if probe_off_policy:
+                prober.release()
+            update_s = time.perf_counter() - start - rollout_s
+
+            # ---- 6. mean KL(π₀ ‖ π_new) on the batch's states (App. F) ----
+            with torch.no_grad():
+                approx_kl = gaussian_kl(b_means, old_log_std, actor(b_obs), actor.log_std).mean()
+                explained_variance = 1.0 - torch.var(b_returns - b_values) / torch.var(b_returns)
+
+            # ---- 7. log, checkpoint ----
+            wall_s = time.perf_counter() - start
+            record: dict[str, Any] = {
+                "iteration": iteration,
+                "global_step": global_step,
+                "episodic_return": float(np.mean(buf.episode_returns)) if buf.episode_returns else None,
+                "episodic_length": float(np.mean(buf.episode_lengths)) if buf.episode_lengths else None,
+                "episodes": len(buf.episode_returns),
+                "wall_s": wall_s,
+                "sps": batch_size / wall_s,
+                "approx_kl": float(approx_kl),
+                "clip_fraction": float(torch.stack(clip_fractions).mean()) if clip_fractions else None,
+                "losses/policy_loss": float(torch.stack(policy_losses).mean()),
+                "losses/value_loss": float(torch.stack(value_losses).mean()),
+                "losses/entropy": float(gaussian_entropy(actor.log_std.detach())),
+                "losses/explained_variance": float(explained_variance),
+                "policy/action_std": float(torch.exp(actor.log_std.detach()).mean()),
+                "time/rollout_s": rollout_s,
+                "time/update_s": update_s,
+            }
+            if advantage_clipping is not None:
+                record["advantages/clip_lower"] = advantage_clipping.last_lower
+                record["advantages/clip_fraction"] = advantage_clipping.last_clip_fraction
+            rundir.append_jsonl(run_dir / rundir.METRICS, [record])
+            rundir.append_jsonl(run_dir / rundir.TAILS, tails)
+            for key, value in record.items():
+                if value is not None and key != "iteration":
+                    writer.add_scalar(key if "/" in key else f"charts/{key}", value, global_step)
+            rundir.save_checkpoint(run_dir / rundir.CHECKPOINT, {
+                "format": rundir.CHECKPOINT_FORMAT,
+                "iteration": iteration,
+                "global_step": global_step,
+                "config": rundir.config_to_dict(args),
+                "actor": actor.state_dict(),
+                "critic": critic.state_dict(),
+                "actor_optimizer": actor_opt.state_dict(),
+                "critic_optimizer": critic_opt.state_dict(),
+                "normalization": [rundir.to_tensors(integrations.get_normalization(env)) for env in envs.envs],
+                "rng": rng_state(),
+            })
+            if progress is not None:
+                progress(record)
+    finally:
+        writer.close()
+        envs.close()
+    return run_dir

@@ -1,0 +1,109 @@
+"""GAE and bootstrapping through the PPO's own rollout code, on a scripted env with known rewards,
+terminations and truncations."""
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import integrations
+from robustgrad import gae
+from robustgrad.ppo.agent import Actor
+from robustgrad.ppo.train import Rollout, bootstrap_values, collect_rollout
+
+SCRIPTED_ID = "RobustgradTest/Scripted-v0"
+# (length, how it ends) of consecutive episodes; the last one is still running when the rollout stops.
+EPISODES = [(3, "terminated"), (2, "truncated"), (10, "running")]
+
+
+class ScriptedEnv(gym.Env):
+    """Observation [step in episode, episode index]; reward 1 + step + 10·episode; scripted endings."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.episode = 0 if seed is not None else self.episode + 1  # a seeded reset restarts the script
+        self.t = 0
+        return self._obs(), {}
+
+    def _obs(self):
+        return np.array([self.t, self.episode], dtype=np.float32)
+
+    def step(self, action):
+        reward = 1.0 + self.t + 10.0 * self.episode
+        self.t += 1
+        length, ending = EPISODES[self.episode]
+        done = self.t == length
+        return self._obs(), reward, done and ending == "terminated", done and ending == "truncated", {}
+
+
+gym.register(SCRIPTED_ID, entry_point=ScriptedEnv)
+
+
+def critic(obs: torch.Tensor) -> torch.Tensor:
+    """A known value function: V([t, e]) = t + 100·e."""
+    return obs[:, 0] + 100.0 * obs[:, 1]
+
+
+def _rollout(num_steps: int):
+    envs = integrations.make_vector_env(SCRIPTED_ID, 1, seed=0, normalize_obs=False, normalize_reward=False)
+    obs, _ = envs.reset(seed=0)
+    buf = Rollout(num_steps, 1, obs_dim=2, act_dim=1)
+    next_obs = collect_rollout(envs, Actor(2, 1), obs, buf)
+    return buf, next_obs
+
+
+def test_rollout_stores_real_transitions_and_episode_statistics():
+    buf, next_obs = _rollout(7)
+    # SAME_STEP autoreset: step 3 starts episode 1 straight away (no dummy step with reward 0).
+    np.testing.assert_array_equal(buf.obs[:, 0].numpy(), [[0, 0], [1, 0], [2, 0], [0, 1], [1, 1], [0, 2], [1, 2]])
+    np.testing.assert_array_equal(buf.rewards[:, 0], [1, 2, 3, 11, 12, 21, 22])
+    np.testing.assert_array_equal(buf.terminated[:, 0], [0, 0, 1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(buf.truncated[:, 0], [0, 0, 0, 0, 1, 0, 0])
+    np.testing.assert_array_equal(next_obs, [[2, 2]])
+    assert buf.episode_returns == [6.0, 23.0] and buf.episode_lengths == [3, 2]
+    # Only the truncated episode keeps its final observation: it is bootstrapped.
+    assert [(t, i) for t, i, _ in buf.final_obs] == [(4, 0)]
+    np.testing.assert_array_equal(buf.final_obs[0][2], [2, 1])
+
+
+def test_truncation_bootstraps_from_final_obs_and_termination_does_not():
+    buf, next_obs = _rollout(7)
+    values, next_values = bootstrap_values(critic, buf, next_obs)
+    np.testing.assert_array_equal(values[:, 0].numpy(), [0, 1, 2, 100, 101, 200, 201])
+    # t=2 terminated (its next value is the reset obs, never read); t=4 truncated → V(final obs [2, 1]) = 102;
+    # t=6 is the end of the rollout → V(next_obs [2, 2]) = 202.
+    expected_next = [1, 2, 100, 101, 102, 201, 202]
+    np.testing.assert_array_equal(next_values[:, 0].numpy(), expected_next)
+
+    gamma, lam = 0.9, 0.8
+    rewards = torch.from_numpy(buf.rewards)
+    advantages = gae(rewards, values, next_values, torch.from_numpy(buf.terminated),
+                     torch.from_numpy(buf.truncated), gamma=gamma, lam=lam)
+
+    # Hand computation: δ_t = r_t + γ·V_next·(1 − term) − V_t, Â_t = δ_t + γλ·Â_{t+1} within an episode.
+    r = [1, 2, 3, 11, 12, 21, 22]
+    v = [0, 1, 2, 100, 101, 200, 201]
+    delta = [r[t] + gamma * expected_next[t] * (t != 2) - v[t] for t in range(7)]
+    episode_end = {2, 4}
+    expected, running = [0.0] * 7, 0.0
+    for t in reversed(range(7)):
+        running = delta[t] + (0.0 if t in episode_end else gamma * lam * running)
+        expected[t] = running
+    np.testing.assert_allclose(advantages[:, 0].numpy(), expected, rtol=1e-5)
+    # The terminated step's advantage is its reward minus its value, nothing from the next episode.
+    assert advantages[2, 0].item() == 3 - 2
+    # The truncated step bootstraps V(final obs) = 102, not V(reset obs) = 200.
+    np.testing.assert_allclose(advantages[4, 0].item(), 12 + gamma * 102 - 101, rtol=1e-5)
+
+
+def test_vector_rollout_keeps_envs_apart():
+    envs = integrations.make_vector_env(SCRIPTED_ID, 2, seed=0, normalize_obs=False, normalize_reward=False)
+    obs, _ = envs.reset(seed=0)
+    buf = Rollout(5, 2, obs_dim=2, act_dim=1)
+    next_obs = collect_rollout(envs, Actor(2, 1), obs, buf)
+    assert [(t, i) for t, i, _ in buf.final_obs] == [(4, 0), (4, 1)]
+    values, next_values = bootstrap_values(critic, buf, next_obs)
+    np.testing.assert_array_equal(next_values[4].numpy(), [102, 102])
+    assert buf.episode_lengths == [3, 3, 2, 2]

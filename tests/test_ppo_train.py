@@ -1,0 +1,149 @@
+"""The PPO loop end to end: every preset, determinism, resume, checkpoints, evaluation, and one learning run."""
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from robustgrad.ppo import ALGOS, preset, train
+from robustgrad.ppo import rundir
+from robustgrad.ppo.cli import eval_main
+from robustgrad.ppo.evaluate import evaluate
+from robustgrad.ppo.train import TIMING_KEYS
+
+ENV = "InvertedPendulum-v5"
+REQUIRED = {"iteration", "global_step", "episodic_return", "episodic_length", "wall_s", "sps", "approx_kl",
+            "clip_fraction", "losses/policy_loss", "losses/value_loss"}
+
+
+def tiny(algo, run_dir, **overrides):
+    """Two iterations of 128 steps in 4 minibatches of 32 (GMOM: 8 blocks of 4)."""
+    values = dict(env=ENV, total_steps=256, steps_per_iteration=128, num_minibatches=4, run_dir=str(run_dir))
+    return preset(algo, **{**values, **overrides})
+
+
+def metrics(run_dir):
+    return rundir.read_jsonl(run_dir / rundir.METRICS)
+
+
+def without_timings(records):
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in records]
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_two_iteration_smoke_run_of_every_preset(algo, tmp_path):
+    run_dir = train(tiny(algo, tmp_path / algo, probe=True))
+    records = metrics(run_dir)
+    tails = rundir.read_jsonl(run_dir / rundir.TAILS)
+    assert [(r["iteration"], r["network"]) for r in tails] == [(1, "actor"), (1, "critic")]
+    assert [r["iteration"] for r in records] == [1, 2]
+    assert [r["global_step"] for r in records] == [128, 256]
+    assert REQUIRED <= set(records[0])
+    assert all(r["approx_kl"] >= 0 for r in records)
+    assert (records[0]["clip_fraction"] is None) == (preset(algo).ratio_clip is None)
+    checkpoint = torch.load(run_dir / rundir.CHECKPOINT, weights_only=True)
+    assert rundir.CHECKPOINT_KEYS <= set(checkpoint)
+    assert checkpoint["iteration"] == 2 and checkpoint["global_step"] == 256
+    assert set(checkpoint["normalization"][0]) == {"obs_rms", "return_rms", "discounted_reward"}
+    if preset(algo).aggregator == "gmom":
+        assert "inner" in checkpoint["actor_optimizer"] and "inner" in checkpoint["critic_optimizer"]
+    config = json.loads((run_dir / rundir.CONFIG).read_text())
+    assert config["algo"] == algo and config["env"] == ENV
+    assert any((run_dir / rundir.TENSORBOARD).iterdir())
+
+
+def test_advclip_logs_its_threshold(tmp_path):
+    record = metrics(train(tiny("ppo-advclip", tmp_path / "a")))[-1]
+    assert isinstance(record["advantages/clip_lower"], float)
+    assert 0.0 <= record["advantages/clip_fraction"] <= 1.0
+    fixed = metrics(train(tiny("ppo-advclip", tmp_path / "b", adv_clip_lower=-0.5)))[-1]
+    assert fixed["advantages/clip_lower"] == -0.5
+
+
+def test_same_seed_same_metrics(tmp_path):
+    first = metrics(train(tiny("ppo", tmp_path / "a", num_envs=2)))
+    second = metrics(train(tiny("ppo", tmp_path / "b", num_envs=2)))
+    assert without_timings(first) == without_timings(second)
+    other = metrics(train(tiny("ppo", tmp_path / "c", num_envs=2, seed=2)))
+    assert without_timings(first) != without_timings(other)
+
+
+class Stop(Exception):
+    pass
+
+
+def test_resume_after_an_interruption_continues_without_gap(tmp_path):
+    args = tiny("robust-ppo-noclip", tmp_path / "run", total_steps=4 * 128, probe=True, probe_every=1)
+
+    def stop_after_two(record):
+        if record["iteration"] == 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        train(args, progress=stop_after_two)
+    # Simulate a kill between the metrics line of iteration 3 and its checkpoint, with a torn 4th line.
+    with open(tmp_path / "run" / rundir.METRICS, "a") as file:
+        file.write(json.dumps({"iteration": 3}) + "\n" + '{"iteration": 4, "glob')
+    with pytest.raises(rundir.RunDirError, match="--resume"):
+        train(args)
+    with open(tmp_path / "run" / rundir.TAILS, "a") as file:
+        file.write(json.dumps({"iteration": 3, "network": "actor"}) + "\n")
+    train(dataclasses.replace(args, resume=True))
+    records = metrics(tmp_path / "run")
+    assert [r["iteration"] for r in records] == [1, 2, 3, 4]
+    tails = rundir.read_jsonl(tmp_path / "run" / rundir.TAILS)
+    expected = [(i, network) for i in (1, 2, 3, 4) for network in ("actor", "critic")]
+    assert [(r["iteration"], r["network"]) for r in tails] == expected
+    reference = metrics(train(dataclasses.replace(args, run_dir=str(tmp_path / "ref"))))
+    # Up to the checkpoint the resumed run is the uninterrupted one; afterwards it starts new episodes.
+    assert without_timings(records[:2]) == without_timings(reference[:2])
+
+
+def test_probe_records_the_app_e_protocol(tmp_path):
+    args = tiny("ppo-noclip", tmp_path / "noclip", probe=True, probe_every=1, probe_offpolicy_at=(2,),
+                value_epochs=2, policy_epochs=2)
+    tails = rundir.read_jsonl(train(args) / rundir.TAILS)
+    on_policy = [r for r in tails if r["phase"] == "on-policy"]
+    assert [(r["iteration"], r["network"], r["variant"]) for r in on_policy] == [
+        (1, "actor", "update"), (1, "critic", "update"), (2, "actor", "update"), (2, "critic", "update")]
+    actor = on_policy[0]
+    assert actor["n"] == 32 and actor["kurtosis"] > 0 and "advantage/neg/kurtosis" in actor
+    assert "ratio/kurtosis" not in actor  # the first step's ratios are exactly 1: no tail to measure
+    assert actor["ratio/pos/count"] == 32
+    off_policy = [r for r in tails if r["phase"] == "off-policy"]
+    for network, heuristic in (("actor", "ratio-clip"), ("critic", "value-clip")):
+        for variant in ("update", heuristic, f"{heuristic}+grad-clip"):
+            steps = [r["step"] for r in off_policy if r["network"] == network and r["variant"] == variant]
+            assert steps == list(range(8)), (network, variant)  # 2 epochs x 4 minibatches, every step
+    assert all(r["iteration"] == 2 for r in off_policy)
+    assert any("ratio/kurtosis" in r for r in off_policy if r["network"] == "actor" and r["step"] > 0)
+    # The analysis does not touch training: the same run without the probe logs the same metrics.
+    unprobed = dataclasses.replace(args, probe=False, probe_offpolicy_at=(), run_dir=str(tmp_path / "plain"))
+    assert without_timings(metrics(train(unprobed))) == without_timings(metrics(tmp_path / "noclip"))
+    # PPO's own runs have no progressive analysis (their losses are already clipped).
+    clipped = tiny("ppo", tmp_path / "ppo", probe_offpolicy_at=(1,), value_epochs=1, policy_epochs=1)
+    assert {r["variant"] for r in rundir.read_jsonl(train(clipped) / rundir.TAILS)} == {"update"}
+
+
+def test_resume_refuses_a_different_config(tmp_path):
+    train(tiny("ppo", tmp_path / "run"))
+    with pytest.raises(rundir.RunDirError, match="seed=1"):
+        train(tiny("ppo", tmp_path / "run", seed=5, resume=True))
+
+
+def test_evaluate_a_saved_run(tmp_path, capsys):
+    run_dir = train(tiny("ppo", tmp_path / "run"))
+    result = evaluate(run_dir, episodes=2)
+    assert result["episodes"] == 2 and len(result["returns"]) == 2
+    assert evaluate(run_dir, episodes=2) == result  # mean actions, frozen statistics: deterministic
+    eval_main([str(run_dir), "--episodes", "2"])
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert json.loads(last)["mean_return"] == pytest.approx(result["mean_return"])
+
+
+def test_ppo_learns_inverted_pendulum_within_40k_steps(tmp_path):
+    run_dir = train(preset("ppo", env=ENV, total_steps=40_000, seed=1, run_dir=str(tmp_path / "ip")))
+    returns = [r["episodic_return"] for r in metrics(run_dir) if r["episodic_return"] is not None]
+    assert metrics(run_dir)[-1]["global_step"] <= 40_000
+    assert max(returns) >= 500, returns

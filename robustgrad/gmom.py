@@ -210,7 +210,7 @@ class GMOMOptimizer(Optimizer):
         """
         loss = self._check_loss(per_sample_loss)
         grads = self._engine.group_gradients(loss, SampleGroups(loss.shape[0], self.num_blocks))
-        if self.on_nonfinite == "raise":
+        if self.on_nonfinite == "raise" and not self._all_finite(grads):
             bad = self._nonfinite_blocks(grads)
             if bad:
                 raise ValueError(
@@ -248,6 +248,11 @@ class GMOMOptimizer(Optimizer):
                 f"loss, or pass on_nonfinite='skip' to leave the affected blocks out of the median"
             )
         return loss
+
+    @staticmethod
+    def _all_finite(grads: dict[Tensor, Tensor]) -> bool:
+        """One cheap check: NaN/Inf anywhere make the total non-finite (an overflow only costs the detailed check)."""
+        return bool(torch.isfinite(torch.stack([g.sum() for g in grads.values()]).sum()))
 
     @staticmethod
     def _finite_blocks(grads: dict[Tensor, Tensor]) -> Tensor:
@@ -292,7 +297,7 @@ class GMOMOptimizer(Optimizer):
 
     def _kept_blocks(self, grads: dict[Tensor, Tensor]) -> Optional[Tensor]:
         """Indices of the blocks entering the median; ``None`` means all (the common case)."""
-        if self.on_nonfinite == "raise":
+        if self.on_nonfinite == "raise" or self._all_finite(grads):
             return None
         finite = self._finite_blocks(grads)
         if bool(finite.all()):

@@ -4,13 +4,17 @@ Block-GMOM (Sec. 5, Alg. 1) needs the gradient of every block-mean loss; the tai
 App. E) needs the gradient of every single sample. Both are "gradients of groups of samples":
 ``b`` contiguous blocks for GMOM, ``N`` groups of one for the probe.
 
-Fast path. A forward hook keeps each known layer's input ``a``; ONE backward of ``sum_n l_n``
-gives the layer's output gradients ``delta``. For a Linear layer the gradient of group ``g`` is
+Fast path. A hook on the output of each recorded call of a known layer keeps the layer's input
+``a``; ONE backward of ``sum_n l_n`` delivers the layer's output gradients ``delta`` to it. For a
+Linear layer the gradient of group ``g`` is
 
 .. math::  \\nabla_W \\frac{1}{|B_g|}\\sum_{n \\in B_g} \\ell_n = \\frac{1}{|B_g|}\\sum_{n \\in B_g} \\delta_n a_n^\\top ,
 
-one batched matmul over groups: the same FLOPs as the ordinary weight gradient, which the backward
-no longer computes. Per-sample squared norms even skip the matmul: ``|g_n|^2 = |a_n|^2 |delta_n|^2``.
+one batched matmul over groups: the same FLOPs as the ordinary weight gradient, which that
+backward does not compute (it asks only for each layer's smallest parameter, usually the bias).
+Per-sample squared norms even skip the matmul: ``|g_n|^2 = |a_n|^2 |delta_n|^2``. The records hang
+on the autograd graph and are freed with it; with ``retain_graph=True`` the same forward can be
+measured again and then backpropagated by its owner.
 
 Exact path. Parameters that no registered layer owns (a bare log-std ``nn.Parameter``, an unknown
 layer, weights used functionally) take batched autograd over their own part of the graph:
@@ -18,10 +22,13 @@ layer, weights used functionally) take batched autograd over their own part of t
 
 Assumption of the fast path, as for every per-sample gradient library: sample ``n``'s loss depends
 on sample ``n``'s activations only (no train-mode BatchNorm, no batch statistics inside the loss).
-Train-mode BatchNorm is detected and switches to the exact path; pass ``exact=True`` for any other
-batch-mixing model. Layers see the batch on dim 0.
+A train-mode BatchNorm between a parameter and the loss is detected (a hook on its output) and
+switches to the exact path; pass ``exact=True`` for any other batch-mixing model. Layers see the
+batch on dim 0.
 
-New layer types plug in with :func:`register_per_sample_grad`.
+New layer types plug in with :func:`register_per_sample_grad`; :func:`register_per_sample_sq_norm`
+and :func:`register_per_sample_gram` add shortcuts to their per-sample gradient norms and Gram
+matrices (used by the probe, :mod:`robustgrad.probe`) that need no per-sample tensor.
 """
 
 from __future__ import annotations
@@ -41,8 +48,10 @@ __all__ = [
     "GroupGradients",
     "register_per_sample_grad",
     "register_per_sample_sq_norm",
+    "register_per_sample_gram",
     "GRAD_SAMPLERS",
     "SQ_NORM_SAMPLERS",
+    "GRAM_SAMPLERS",
 ]
 
 # (layer, activations [N, ...], backprops [N, ...] already scaled by 1/|B_g|, groups) -> {param: [G, *param.shape]},
@@ -50,9 +59,12 @@ __all__ = [
 GradSampler = Callable[[nn.Module, Tensor, Tensor, "SampleGroups"], Optional[dict[nn.Parameter, Tensor]]]
 # (layer, activations, backprops) -> {param: [N]} squared norms of the per-sample gradients, or None.
 SqNormSampler = Callable[[nn.Module, Tensor, Tensor], Optional[dict[nn.Parameter, Tensor]]]
+# (layer, activations, backprops) -> {param: [N, N]} Gram matrices <g_n, g_m> of the per-sample gradients, or None.
+GramSampler = Callable[[nn.Module, Tensor, Tensor], Optional[dict[nn.Parameter, Tensor]]]
 
 GRAD_SAMPLERS: dict[type[nn.Module], GradSampler] = {}
 SQ_NORM_SAMPLERS: dict[type[nn.Module], SqNormSampler] = {}
+GRAM_SAMPLERS: dict[type[nn.Module], GramSampler] = {}
 
 
 def register_per_sample_grad(*layer_types: type[nn.Module]) -> Callable[[GradSampler], GradSampler]:
@@ -72,6 +84,17 @@ def register_per_sample_sq_norm(*layer_types: type[nn.Module]) -> Callable[[SqNo
     def decorator(fn: SqNormSampler) -> SqNormSampler:
         for layer_type in layer_types:
             SQ_NORM_SAMPLERS[layer_type] = fn
+        return fn
+
+    return decorator
+
+
+def register_per_sample_gram(*layer_types: type[nn.Module]) -> Callable[[GramSampler], GramSampler]:
+    """Register ``fn(layer, activations, backprops) -> {param: Gram matrix [N, N]}`` for layer types."""
+
+    def decorator(fn: GramSampler) -> GramSampler:
+        for layer_type in layer_types:
+            GRAM_SAMPLERS[layer_type] = fn
         return fn
 
     return decorator
@@ -138,29 +161,71 @@ def _sample_weights(n: int, g: int, dtype: torch.dtype, device: torch.device) ->
     return _mean_matrix(n, g, dtype, device).sum(0)
 
 
-@dataclass
-class _Capture:
+class _Inbox:
+    """Where output hooks deliver ``(record, delta)`` while a measurement runs (``pairs`` is ``None`` otherwise)."""
+
+    __slots__ = ("pairs", "mixing")
+
+    def __init__(self) -> None:
+        self.pairs: Optional[list[tuple[_Record, Tensor]]] = None
+        self.mixing = False
+
+
+@dataclass(eq=False)
+class _Record:
+    """One recorded call of a registered layer: its input, detached, and that input's version."""
+
     module: nn.Module
     activations: Tensor
-    output: Tensor
-    versions: tuple[int, int]
+    version: int
 
     def intact(self) -> bool:
-        """False when the input or output was modified in place after the forward."""
-        return (self.activations._version, self.output._version) == self.versions
+        """False when the input was modified in place after the forward."""
+        return self.activations._version == self.version
+
+
+def _deliver(inbox: _Inbox, record: _Record, delta: Tensor) -> None:
+    """Output hook of a recorded layer call: hand its output gradient to a running measurement."""
+    if inbox.pairs is not None:
+        inbox.pairs.append((record, delta))
+
+
+def _mark_mixing(inbox: _Inbox, grad: Tensor) -> None:
+    """Output hook of a train-mode BatchNorm: a measurement whose backward passes here mixes samples."""
+    if inbox.pairs is not None:
+        inbox.mixing = True
+
+
+class _WeakForwardHook:
+    """Global forward hook that does not keep its engine alive (so garbage collection removes it)."""
+
+    def __init__(self, engine: GroupGradients) -> None:
+        self._method = weakref.WeakMethod(engine._on_forward)
+
+    def __call__(self, module: nn.Module, inputs: tuple, output: object) -> None:
+        method = self._method()
+        if method is not None:
+            method(module, inputs, output)
 
 
 class GroupGradients:
     """Per-group gradients of a per-sample loss for a fixed set of parameters.
 
     Creating the engine installs a global module forward hook (removed by :meth:`close` or when the
-    engine is garbage collected) that records the input of every registered layer owning one of
-    ``params``, while grad mode is on. Records are consumed, and dropped, by the next
-    :meth:`group_gradients` or :meth:`per_sample_sq_norms` call.
+    engine is garbage collected). While grad mode is on and :attr:`recording` is true, each call of a
+    registered layer owning one of ``params`` gets a hook on its output that keeps the layer's input.
+    The record lives on the autograd graph, so it is freed with the graph: nothing accumulates across
+    training steps, and several measurements of one graph (e.g. two losses built from one forward) all
+    take the fast path. Calls recorded while :attr:`recording` was false, or never recorded, take the
+    exact path.
 
     Args:
         params: the parameters whose gradients are wanted.
         exact: skip the fast path and use batched autograd for every parameter.
+
+    Attributes:
+        recording: record layer calls in forwards (default ``True``); a caller that measures only some
+            steps turns it off in between to save the per-call hook.
 
     Example:
         >>> model = nn.Linear(3, 2)
@@ -174,16 +239,20 @@ class GroupGradients:
     def __init__(self, params: Iterable[Tensor], *, exact: bool = False) -> None:
         self.params: list[Tensor] = list(params)
         self.exact = exact
+        self.recording = True
         self._ids = {id(p) for p in self.params}
-        self._captures: list[_Capture] = []
-        self._batch_mixing = False
-        handle = nn.modules.module.register_module_forward_hook(self._on_forward)
+        self._inbox = _Inbox()
+        self._layers: dict[int, nn.Module] = {}  # registered layers seen owning a tracked parameter
+        self._others: weakref.WeakSet[nn.Module] = weakref.WeakSet()  # registered layers seen owning none
+        self._targets: Optional[list[list[Tensor]]] = None  # cache for _delta_targets()
+        handle = nn.modules.module.register_module_forward_hook(_WeakForwardHook(self))
         self._finalizer = weakref.finalize(self, handle.remove)
 
     def close(self) -> None:
-        """Remove the forward hook and drop the records."""
+        """Remove the forward hook; layer calls recorded so far are ignored from now on."""
         self._finalizer()
-        self._captures.clear()
+        self._layers.clear()
+        self._targets = None
 
     def track(self, params: Iterable[Tensor]) -> None:
         """Add parameters (e.g. a new optimizer parameter group)."""
@@ -191,54 +260,78 @@ class GroupGradients:
             if id(p) not in self._ids:
                 self.params.append(p)
                 self._ids.add(id(p))
+        self._others = weakref.WeakSet()
+        self._targets = None
 
     def _on_forward(self, module: nn.Module, inputs: tuple, output: object) -> None:
-        if self.exact or not torch.is_grad_enabled():
+        if self.exact or not self.recording or not torch.is_grad_enabled():
             return
-        if isinstance(module, nn.modules.batchnorm._BatchNorm) and module.training:
-            self._batch_mixing = True
+        registered = type(module) in GRAD_SAMPLERS
+        mixing = not registered and isinstance(module, nn.modules.batchnorm._BatchNorm) and module.training
+        if not (registered or mixing) or not isinstance(output, Tensor) or not output.requires_grad:
             return
-        if type(module) not in GRAD_SAMPLERS or not inputs or not isinstance(inputs[0], Tensor):
+        if mixing:
+            output.register_hook(functools.partial(_mark_mixing, self._inbox))
             return
-        if not isinstance(output, Tensor) or not output.requires_grad:
+        if not inputs or not isinstance(inputs[0], Tensor):
             return
-        if not any(id(p) in self._ids for p in module.parameters(recurse=False)):
-            return
+        if id(module) not in self._layers:
+            if module in self._others:
+                return
+            if not any(id(p) in self._ids for p in module.parameters(recurse=False)):
+                self._others.add(module)
+                return
+            self._layers[id(module)] = module
+            self._targets = None
         a = inputs[0].detach()
-        self._captures.append(_Capture(module, a, output, (a._version, output._version)))
+        # A hook registered before any in-place change of the output still receives the gradient of
+        # the layer's own result, which is the delta the layer rules need.
+        output.register_hook(functools.partial(_deliver, self._inbox, _Record(module, a, a._version)))
 
-    def _take_captures(self, n: int) -> list[_Capture]:
-        """Consume the records: those in a graph with the batch on dim 0, none if samples mix."""
-        captures, mixing = self._captures, self._batch_mixing
-        self._captures, self._batch_mixing = [], False
-        if self.exact or mixing:
-            return []
-        return [c for c in captures if c.output.grad_fn is not None and c.output.shape[:1] == (n,)]
+    def _delta_targets(self) -> list[Tensor]:
+        """Per recorded layer, its smallest trainable tracked parameter (usually the bias, a sum over the
+        batch): asking for these gradients runs the backward through every layer output, as cheaply as
+        possible."""
+        if self._targets is None:  # per layer, its tracked parameters from the smallest
+            self._targets = [
+                sorted((p for p in module.parameters(recurse=False) if id(p) in self._ids), key=Tensor.numel)
+                for module in self._layers.values()
+            ]
+        return [next(p for p in own if p.requires_grad) for own in self._targets if any(p.requires_grad for p in own)]
 
-    def _backprops(self, loss: Tensor, captures: list[_Capture]) -> list[tuple[_Capture, Tensor]]:
-        """One backward of ``sum_n l_n`` to every recorded layer output in the graph of ``loss``."""
-        if not captures:
+    def _backprops(self, loss: Tensor) -> list[tuple[_Record, Tensor]]:
+        """One backward of ``sum_n l_n``: the recorded layer calls in the graph of ``loss`` deliver their
+        output gradients; none when the graph holds a train-mode BatchNorm (samples mix)."""
+        targets = [] if self.exact else self._delta_targets()
+        if not targets:
             return []
-        deltas = torch.autograd.grad(
-            loss.sum(), [c.output for c in captures], allow_unused=True, retain_graph=True
-        )
-        return [(c, d) for c, d in zip(captures, deltas) if d is not None]
+        inbox = self._inbox
+        inbox.pairs, inbox.mixing = [], False
+        try:
+            torch.autograd.grad(loss.sum(), targets, allow_unused=True, retain_graph=True)
+            pairs, mixing = inbox.pairs, inbox.mixing
+        finally:
+            inbox.pairs, inbox.mixing = None, False
+        if mixing:
+            return []
+        n = loss.shape[0]
+        return [(r, d) for r, d in pairs if d.shape[:1] == (n,) and r.activations.shape[:1] == (n,)]
 
     def _layer_gradients(
-        self, pairs: list[tuple[_Capture, Tensor]], groups: SampleGroups, weights: Optional[Tensor] = None
+        self, pairs: list[tuple[_Record, Tensor]], groups: SampleGroups, weights: Optional[Tensor] = None
     ) -> dict[Tensor, Tensor]:
         """Fast-path gradients, summed over a layer's calls; a layer with any unusable record is left out."""
-        by_module: dict[int, list[tuple[_Capture, Tensor]]] = {}
-        for capture, delta in pairs:
-            by_module.setdefault(id(capture.module), []).append((capture, delta))
+        by_module: dict[int, list[tuple[_Record, Tensor]]] = {}
+        for record, delta in pairs:
+            by_module.setdefault(id(record.module), []).append((record, delta))
         result: dict[Tensor, Tensor] = {}
         for records in by_module.values():
             module = records[0][0].module
             summed: dict[Tensor, Tensor] = {}
-            for capture, delta in records:
+            for record, delta in records:
                 if weights is not None:
                     delta = delta * weights.view(-1, *([1] * (delta.dim() - 1)))
-                grads = GRAD_SAMPLERS[type(module)](module, capture.activations, delta, groups) if capture.intact() else None
+                grads = GRAD_SAMPLERS[type(module)](module, record.activations, delta, groups) if record.intact() else None
                 if grads is None:
                     summed = {}
                     break
@@ -247,24 +340,28 @@ class GroupGradients:
             result.update({p: g for p, g in summed.items() if id(p) in self._ids and p.requires_grad})
         return result
 
-    def _exact_gradients(self, loss: Tensor, params: list[Tensor], groups: SampleGroups) -> dict[Tensor, Optional[Tensor]]:
+    def _exact_gradients(
+        self, loss: Tensor, params: list[Tensor], groups: SampleGroups, retain_graph: bool
+    ) -> dict[Tensor, Optional[Tensor]]:
         """Batched autograd over the graph from ``loss`` to ``params``: rows of ``M @ l`` (see module doc)."""
         if not params:
             return {}
         grads = torch.autograd.grad(
-            loss, params, grad_outputs=groups.mean_matrix(loss), is_grads_batched=True, allow_unused=True
+            loss, params, grad_outputs=groups.mean_matrix(loss), is_grads_batched=True, allow_unused=True,
+            retain_graph=retain_graph,
         )
         return dict(zip(params, grads))
 
     def _remaining(self, done: dict[Tensor, Tensor]) -> list[Tensor]:
         return [p for p in self.params if p.requires_grad and p not in done.keys()]
 
-    def group_gradients(self, loss: Tensor, groups: SampleGroups) -> dict[Tensor, Tensor]:
+    def group_gradients(self, loss: Tensor, groups: SampleGroups, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
         """Gradients of the group-mean losses ``(1/|B_g|) sum_{n in B_g} l_n``.
 
         Args:
             loss: per-sample loss ``[N]`` attached to the parameters' graph.
             groups: how the ``N`` samples are grouped.
+            retain_graph: keep the graph of ``loss`` for a later backward (like ``Tensor.backward``).
 
         Returns:
             ``{param: [G, *param.shape]}`` for every tracked parameter that requires grad, in
@@ -274,42 +371,98 @@ class GroupGradients:
         Raises:
             ValueError: if the loss does not depend on any tracked parameter.
         """
-        pairs = self._backprops(loss, self._take_captures(loss.shape[0]))
+        if not loss.requires_grad:
+            raise ValueError(_NOT_ATTACHED)
+        pairs = self._backprops(loss)
         result = self._layer_gradients(pairs, groups, groups.sample_weights(loss))
-        exact = self._exact_gradients(loss, self._remaining(result), groups)
+        exact = self._exact_gradients(loss, self._remaining(result), groups, retain_graph)
         result.update({p: g for p, g in exact.items() if g is not None})
         if not result:
             raise ValueError(_NOT_ATTACHED)
         return {p: result[p] for p in self.params if p in result.keys()}
 
-    def per_sample_sq_norms(self, loss: Tensor) -> dict[Tensor, Tensor]:
+    def per_sample_sq_norms(self, loss: Tensor, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
         """Squared norms ``|nabla_p l_n|^2`` ``[N]`` per tracked parameter.
 
         Layers with a registered norm rule, called once in the graph, give the norms without any
         per-sample tensor; the others fall back to per-sample gradients (fast path, then exact).
+
+        Args:
+            loss: per-sample loss ``[N]`` attached to the parameters' graph.
+            retain_graph: keep the graph of ``loss`` for a later backward (like ``Tensor.backward``).
+
+        Returns:
+            ``{param: [N]}`` for every tracked parameter the loss reaches, in tracking order.
+
+        Raises:
+            ValueError: if the loss does not depend on any tracked parameter.
         """
+        return self._per_sample_reduced(loss, SQ_NORM_SAMPLERS, _sq_norms, retain_graph)
+
+    def per_sample_grams(self, loss: Tensor, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
+        """Gram matrices ``K[n, m] = <nabla_p l_n, nabla_p l_m>`` ``[N, N]`` per tracked parameter.
+
+        The sufficient statistic of random projections: for ``u ~ N(0, I)``, the projections
+        ``(g_n . u)_n`` of the per-sample gradients are ``N(0, K)``. A Linear layer gives
+        ``K = (Delta Delta^T) * (A A^T)`` from one backward, without per-sample tensors; other layers
+        fall back to per-sample gradients ``G`` (fast path, then exact) and ``G G^T``.
+
+        Args:
+            loss: per-sample loss ``[N]`` attached to the parameters' graph.
+            retain_graph: keep the graph of ``loss`` for a later backward (like ``Tensor.backward``).
+
+        Returns:
+            ``{param: [N, N]}`` for every tracked parameter the loss reaches, in tracking order.
+
+        Raises:
+            ValueError: if the loss does not depend on any tracked parameter.
+        """
+        return self._per_sample_reduced(loss, GRAM_SAMPLERS, _grams, retain_graph)
+
+    def _per_sample_reduced(
+        self,
+        loss: Tensor,
+        rules: dict[type[nn.Module], SqNormSampler],  # or GramSampler: the same signature
+        reduce: Callable[[Tensor], Tensor],
+        retain_graph: bool,
+    ) -> dict[Tensor, Tensor]:
+        """Per-parameter reductions of the per-sample gradients: a layer rule where one applies (a layer
+        called once in the graph, input intact), else ``reduce`` of the per-sample gradients."""
+        if not loss.requires_grad:
+            raise ValueError(_NOT_ATTACHED)
         n = loss.shape[0]
-        pairs = self._backprops(loss, self._take_captures(n))
+        pairs = self._backprops(loss)
         calls: dict[int, int] = {}
-        for capture, _ in pairs:
-            calls[id(capture.module)] = calls.get(id(capture.module), 0) + 1
-        norms: dict[Tensor, Tensor] = {}
-        pending: list[tuple[_Capture, Tensor]] = []
-        for capture, delta in pairs:
-            rule = SQ_NORM_SAMPLERS.get(type(capture.module))
-            single = calls[id(capture.module)] == 1 and capture.intact()
-            sq = rule(capture.module, capture.activations, delta) if (rule and single) else None
-            if sq is None:
-                pending.append((capture, delta))
+        for record, _ in pairs:
+            calls[id(record.module)] = calls.get(id(record.module), 0) + 1
+        reduced: dict[Tensor, Tensor] = {}
+        pending: list[tuple[_Record, Tensor]] = []
+        for record, delta in pairs:
+            rule = rules.get(type(record.module))
+            single = calls[id(record.module)] == 1 and record.intact()
+            out = rule(record.module, record.activations, delta) if (rule and single) else None
+            if out is None:
+                pending.append((record, delta))
             else:
-                norms.update({p: v for p, v in sq.items() if id(p) in self._ids and p.requires_grad})
+                reduced.update({p: v for p, v in out.items() if id(p) in self._ids and p.requires_grad})
         per_sample = SampleGroups(n, n)
         grads: dict[Tensor, Optional[Tensor]] = dict(self._layer_gradients(pending, per_sample))
-        grads.update(self._exact_gradients(loss, [p for p in self._remaining(norms) if p not in grads.keys()], per_sample))
-        norms.update({p: g.flatten(1).pow(2).sum(1) for p, g in grads.items() if g is not None})
-        if not norms:
+        rest = [p for p in self._remaining(reduced) if p not in grads.keys()]
+        grads.update(self._exact_gradients(loss, rest, per_sample, retain_graph))
+        reduced.update({p: reduce(g.flatten(1)) for p, g in grads.items() if g is not None})
+        if not reduced:
             raise ValueError(_NOT_ATTACHED)
-        return {p: norms[p] for p in self.params if p in norms.keys()}
+        return {p: reduced[p] for p in self.params if p in reduced.keys()}
+
+
+def _sq_norms(g: Tensor) -> Tensor:
+    """``[N, D] -> [N]``: squared row norms."""
+    return g.pow(2).sum(1)
+
+
+def _grams(g: Tensor) -> Tensor:
+    """``[N, D] -> [N, N]``: inner products of the rows."""
+    return g @ g.T
 
 
 _NOT_ATTACHED = (
@@ -341,18 +494,30 @@ def _linear_grads(layer: nn.Linear, a: Tensor, delta: Tensor, groups: SampleGrou
 
 @register_per_sample_sq_norm(nn.Linear)
 def _linear_sq_norms(layer: nn.Linear, a: Tensor, delta: Tensor) -> dict[nn.Parameter, Tensor]:
-    a3, d3 = _flat_batch(a, layer.in_features), _flat_batch(delta, layer.out_features)
-    if a3.shape[1] == 1:  # |delta_n a_n^T|_F^2 = |a_n|^2 |delta_n|^2 (DESIGN.md §4)
-        d_sq = d3.pow(2).sum((1, 2))
-        norms = {layer.weight: a3.pow(2).sum((1, 2)) * d_sq}
+    if a.dim() == 2:  # |delta_n a_n^T|_F^2 = |a_n|^2 |delta_n|^2 (DESIGN.md §4)
+        d_sq = torch.linalg.vecdot(delta, delta)
+        norms = {layer.weight: torch.linalg.vecdot(a, a) * d_sq}
         if layer.bias is not None:
             norms[layer.bias] = d_sq
         return norms
+    a3, d3 = _flat_batch(a, layer.in_features), _flat_batch(delta, layer.out_features)
     # sequences: |sum_t delta_t a_t^T|^2 = sum_{t,s} (delta_t . delta_s)(a_t . a_s)
     norms = {layer.weight: (d3 @ d3.transpose(1, 2) * (a3 @ a3.transpose(1, 2))).sum((1, 2))}
     if layer.bias is not None:
         norms[layer.bias] = d3.sum(1).pow(2).sum(1)
     return norms
+
+
+@register_per_sample_gram(nn.Linear)
+def _linear_grams(layer: nn.Linear, a: Tensor, delta: Tensor) -> Optional[dict[nn.Parameter, Tensor]]:
+    if a.dim() != 2:  # sequences: per-sample gradients are the cheaper way to the Gram matrix
+        return None
+    # <delta_n a_n^T, delta_m a_m^T>_F = (delta_n . delta_m)(a_n . a_m)
+    dd = delta @ delta.T
+    grams = {layer.weight: dd * (a @ a.T)}
+    if layer.bias is not None:
+        grams[layer.bias] = dd
+    return grams
 
 
 @register_per_sample_grad(nn.LayerNorm)

@@ -1,0 +1,146 @@
+"""Cost of the gradient-tail probe on the PPO actor (issue targets, H = 64, batch 64, one thread:
+norm statistics <= 2x one ordinary forward+backward of the mean loss, the full report with 100
+projections <= 4x). Every timed call includes the forward.
+
+Anchors for per-sample gradients alone: torch.func ``vmap(grad)`` (DESIGN.md §4 measured 5.0x at
+H = 64; BackPACK 4.6x and Opacus 6.8x there, neither installed here and neither handles the bare
+log-std), batched autograd over the whole graph (the probe's general path) and a loop of 64 backwards.
+
+Times are the CPU time of the benchmarking thread (``time.thread_time``): torch runs on that one
+thread, and on a shared machine this leaves out the time other processes hold the core.
+
+    pytest benchmarks/test_bench_probe.py --benchmark-only
+"""
+
+import time
+
+import pytest
+import torch
+from torch import nn
+from torch.func import functional_call, grad, vmap
+
+from robustgrad import GradientTailProbe
+
+BATCH = 64
+
+pytestmark = pytest.mark.benchmark(timer=time.thread_time)
+
+
+class Actor(nn.Module):
+    """The PPO actor of benchmarks/test_bench_gmom.py: tanh MLP mean, bare log-std, Normal log-prob."""
+
+    def __init__(self, hidden):
+        super().__init__()
+        self.mean = nn.Sequential(nn.Linear(17, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, 6))
+        self.logstd = nn.Parameter(torch.zeros(6))
+
+    def forward(self, obs, action):
+        return torch.distributions.Normal(self.mean(obs), self.logstd.exp()).log_prob(action).sum(-1)
+
+
+def make(hidden):
+    torch.manual_seed(0)
+    actor = Actor(hidden)
+    batch = torch.randn(BATCH, 17), torch.randn(BATCH, 6), torch.randn(BATCH) - 5, torch.randn(BATCH)
+
+    def loss():
+        """Per-sample PPO-NoClip actor loss and the likelihood ratios."""
+        obs, action, old_logp, adv = batch
+        ratio = (actor(obs, action) - old_logp).exp()
+        return -ratio * adv, ratio
+
+    return actor, batch, loss
+
+
+def _bench(benchmark, fn):
+    """Time ``fn`` after a few warm-up calls (the first batched-autograd and vmap calls import and compile
+    for about a second, which would otherwise shrink pytest-benchmark's number of rounds)."""
+    for _ in range(5):
+        fn()
+    return benchmark(fn)
+
+
+@pytest.fixture(params=[64, 256], ids=["H64", "H256"])
+def hidden(request):
+    return request.param
+
+
+def test_probe_baseline_forward_backward(benchmark, hidden):
+    benchmark.group = f"probe H={hidden}"
+    actor, _, loss = make(hidden)
+    params = list(actor.parameters())
+    _bench(benchmark, lambda: torch.autograd.grad(loss()[0].mean(), params))
+
+
+def _measure(benchmark, hidden, full, with_scalars, probed=None):
+    benchmark.group = f"probe H={hidden}"
+    actor, batch, loss = make(hidden)
+    probe = GradientTailProbe(actor if probed is None else probed(actor), full=full)
+    adv = batch[3]
+
+    def run():
+        per_sample, ratio = loss()
+        report = probe.measure(per_sample, scalars={"advantage": adv, "ratio": ratio.detach()} if with_scalars else None)
+        probe.history.clear()
+        return report
+
+    report = _bench(benchmark, run)
+    assert report.kurtosis is not None and (report.gaussian_fraction is not None) == full
+
+
+def test_probe_norm_statistics(benchmark, hidden):
+    _measure(benchmark, hidden, full=False, with_scalars=False)
+
+
+def test_probe_norm_statistics_with_advantage_and_ratio(benchmark, hidden):
+    _measure(benchmark, hidden, full=False, with_scalars=True)
+
+
+def test_probe_norm_statistics_of_the_linear_layers_only(benchmark, hidden):
+    """Without the bare log-std (whose per-sample gradients need batched autograd): the one-backward path."""
+    _measure(benchmark, hidden, full=False, with_scalars=False, probed=lambda actor: actor.mean)
+
+
+def test_probe_full_report_100_projections(benchmark, hidden):
+    _measure(benchmark, hidden, full=True, with_scalars=False)
+
+
+def test_probe_full_report_100_projections_with_advantage_and_ratio(benchmark, hidden):
+    _measure(benchmark, hidden, full=True, with_scalars=True)
+
+
+def test_probe_anchor_torch_func_vmap_grad(benchmark, hidden):
+    benchmark.group = f"probe H={hidden}"
+    actor, batch, _ = make(hidden)
+    params = {k: v.detach() for k, v in actor.named_parameters()}
+
+    def sample_loss(p, obs, action, old_logp, adv):
+        log_prob = functional_call(actor, p, (obs[None], action[None]))
+        return (-(log_prob - old_logp).exp() * adv).sum()
+
+    per_sample_grads = vmap(grad(sample_loss), in_dims=(None, 0, 0, 0, 0))
+    _bench(benchmark, lambda: per_sample_grads(params, *batch))
+
+
+def test_probe_anchor_general_path_batched_autograd(benchmark, hidden):
+    benchmark.group = f"probe H={hidden}"
+    actor, _, loss = make(hidden)
+    probe = GradientTailProbe(actor, exact=True, full=False)
+
+    def run():
+        probe.measure(loss()[0])
+        probe.history.clear()
+
+    _bench(benchmark, run)
+
+
+def test_probe_anchor_loop_of_per_sample_backwards(benchmark, hidden):
+    benchmark.group = f"probe H={hidden}"
+    actor, _, loss = make(hidden)
+    params = list(actor.parameters())
+
+    def run():
+        per_sample = loss()[0]
+        return [torch.autograd.grad(per_sample[i], params, retain_graph=True) for i in range(BATCH)]
+
+    _bench(benchmark, run)

@@ -1,0 +1,730 @@
+"""GradientTailProbe: per-sample gradients of any model and the heavy-tail statistics of the paper.
+
+Garg et al. (2021) study the distribution of per-sample gradients of PPO's actor and critic
+(Sec. 3; protocol in App. D, "Experimental setup for gradient distribution study"): the kurtosis of
+the gradient norms (Sec. 2.1), the alpha-index of the norms and the Gaussian fraction of random
+projections of the gradient noise (App. B), and decompositions by the scalars that multiply the
+gradient: advantages and likelihood ratios (Sec. 3.1, 3.2: "actor/Â", "critic/Â", "actor/ratios")
+and the advantages split by sign (App. F, "Trends with advantages").
+
+Appendix letters follow the paper's source order (A background, B estimators, C GMOM, D setup,
+E KL, F advantages, G other estimators).
+
+:class:`GradientTailProbe` measures a per-sample loss ``[N]`` of any model with the shared engine of
+:mod:`robustgrad.grad_sample` (one backward for the norms of Linear/Conv/LayerNorm/Embedding layers,
+batched autograd for everything else, e.g. a bare log-std ``nn.Parameter``) and returns a
+:class:`TailReport`. It never writes ``.grad``, parameters, optimizer state or the train/eval mode
+("both networks frozen", App. D), and leaves the graph intact for the caller's own backward.
+
+Hook style: :meth:`GradientTailProbe.attach` counts optimizer steps (or model forwards) and
+:meth:`GradientTailProbe.observe` measures every ``every``-th one, keeping :attr:`~GradientTailProbe.history`,
+JSON lines (:meth:`~GradientTailProbe.to_jsonl`) and TensorBoard scalars.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import operator
+import pathlib
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Optional, Union
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.optim import Optimizer
+
+from robustgrad import tails
+from robustgrad.grad_sample import GroupGradients
+
+__all__ = ["GradientTailProbe", "TailReport", "ProbeHandle", "MIN_SAMPLES"]
+
+MIN_SAMPLES = 4
+"""Smallest batch the probe accepts, and smallest sign group that gets statistics: the alpha-index
+needs N = K1·K2 with K1, K2 ≥ 2 (App. B)."""
+
+_MIN_GAUSSIAN_FRACTION = 8  # Anderson-Darling critical values are tabulated for n >= 8 (robustgrad.tails)
+_CLIP_EPS = 1e-6  # torch.nn.utils.clip_grad_norm_ divides by (norm + 1e-6)
+_SIGNS = ("neg", "pos")
+_RESERVED_TAGS = ("step", "group")
+
+ParamSource = Union[nn.Module, Tensor, Iterable[Tensor]]
+ModelSpec = Union[ParamSource, Mapping[str, ParamSource]]
+TagValue = Union[str, int, float, bool, None]
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# The report
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, repr=False)
+class TailReport:
+    r"""Tail statistics of the per-sample gradients of one parameter group on one batch.
+
+    Statistics that are undefined on this batch (a constant sample, a sign group with fewer than
+    :data:`MIN_SAMPLES` samples, a Gaussian fraction with N < 8 or not requested) are ``None`` and left
+    out of :meth:`to_dict`.
+
+    Attributes:
+        grad_norms: ``[N]`` L2 norms :math:`\|g_i\|` of the per-sample gradients (after per-sample
+            clipping when ``max_grad_norm`` was given).
+        kurtosis: :math:`\kappa^{1/4}` of ``grad_norms`` (Sec. 2.1: :math:`\kappa = m_4/m_2^2`;
+            Gaussian 1.316), :func:`robustgrad.tails.kurtosis`.
+        alpha: alpha-index of ``grad_norms`` (App. B, Mohammadi et al. 2015; Gaussian 2, Cauchy 1),
+            :func:`robustgrad.tails.alpha_index`. For a prime N the last sample is left out (the
+            estimator needs N = K1·K2).
+        gaussian_fraction: fraction of ``n_directions`` random projections of the gradient noise
+            :math:`g_i - \bar g` accepted as Gaussian by Anderson-Darling (App. B, Panigrahi et al.
+            2019): :func:`robustgrad.tails.gaussian_fraction_gram` of the per-sample gradients' Gram
+            matrix, the same test as :func:`robustgrad.tails.gaussian_fraction` on the gradients
+            themselves (see :class:`GradientTailProbe`); ``None`` for norm-only reports.
+        scalars: per named scalar :math:`c_i` (e.g. advantages :math:`\hat A_i`, ratios
+            :math:`\rho_i`): ``"kurtosis"`` (of :math:`c_i`), ``"grad_over_scalar_kurtosis"`` (of
+            :math:`\|g_i\|/|c_i|` over :math:`c_i \ne 0`: the paper's "actor/Â", "critic/Â",
+            "actor/ratios", Sec. 3), and ``"neg"`` / ``"pos"``: the samples with :math:`c_i < 0` /
+            :math:`c_i > 0` (App. F), each ``{"count", "kurtosis", "grad_kurtosis",
+            "grad_over_scalar_kurtosis"}`` (``grad_kurtosis``: of :math:`\|g_i\|` in that group).
+
+    Example:
+        >>> import torch
+        >>> from robustgrad import GradientTailProbe
+        >>> model = torch.nn.Linear(5, 1)
+        >>> x, y, adv = torch.randn(64, 5), torch.randn(64), torch.randn(64)
+        >>> report = GradientTailProbe(model).measure(adv * (model(x).squeeze(1) - y) ** 2,
+        ...                                           scalars={"advantage": adv})
+        >>> report.grad_norms.shape
+        torch.Size([64])
+        >>> sorted(report.scalars["advantage"])
+        ['grad_over_scalar_kurtosis', 'kurtosis', 'neg', 'pos']
+        >>> "advantage/neg/kurtosis" in report.to_dict()
+        True
+    """
+
+    grad_norms: Tensor
+    kurtosis: Optional[float]
+    alpha: Optional[float]
+    gaussian_fraction: Optional[float]
+    scalars: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def num_samples(self) -> int:
+        """N, the batch size."""
+        return self.grad_norms.shape[0]
+
+    def to_dict(self) -> dict[str, float]:
+        """Flat, JSON-able statistics: ``"n"``, ``"kurtosis"``, ``"alpha"``, ``"gaussian_fraction"``,
+        ``"<scalar>/kurtosis"``, ``"<scalar>/grad_over_scalar_kurtosis"``, ``"<scalar>/neg/count"``,
+        ``"<scalar>/neg/kurtosis"``, ... (``None`` statistics left out; counts are ints)."""
+        flat: dict[str, float] = {"n": self.num_samples}
+        for key in ("kurtosis", "alpha", "gaussian_fraction"):
+            value = getattr(self, key)
+            if value is not None:
+                flat[key] = value
+        for name, stats in self.scalars.items():
+            for key, value in stats.items():
+                if isinstance(value, dict):
+                    flat.update({f"{name}/{key}/{k}": v for k, v in value.items() if v is not None})
+                elif value is not None:
+                    flat[f"{name}/{key}"] = value
+        return flat
+
+    def __repr__(self) -> str:
+        def fmt(value: Optional[float]) -> str:
+            return "None" if value is None else f"{value:.3f}"
+
+        return (
+            f"TailReport(n={self.num_samples}, kurtosis={fmt(self.kurtosis)}, alpha={fmt(self.alpha)}, "
+            f"gaussian_fraction={fmt(self.gaussian_fraction)}, scalars={list(self.scalars)})"
+        )
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Statistics on the norms (pure functions of tensors; robustgrad.tails does the estimating)
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def _masked_kurtoses(x: Tensor, mask: Tensor) -> Tensor:
+    r""":math:`\kappa^{1/4}` (Sec. 2.1) of the masked entries of every column, in one vectorised pass.
+
+    Column ``k`` gives ``tails.kurtosis(x[mask[:, k], k])`` (biased moments, :math:`\kappa = m_4 /
+    m_2^2`, computed on values rescaled by their largest magnitude as there), or NaN where fewer than
+    :data:`MIN_SAMPLES` entries are selected or they are constant. One pass instead of one
+    :func:`tails.kurtosis` call per subset keeps the sign split (App. F) cheap.
+
+    Args:
+        x: ``[N, K]`` float64 samples; entries outside the mask may be anything, even infinite.
+        mask: ``[N, K]`` bool, the entries of each column that form its sample.
+
+    Returns:
+        ``[K]`` float64.
+    """
+    count = mask.sum(0)
+    u = torch.where(mask, x, 0.0)
+    u = u / u.abs().amax(0).clamp(min=torch.finfo(x.dtype).tiny)  # kappa is scale-free; avoids over/underflow
+    d2 = torch.where(mask, u - u.sum(0) / count, 0.0).square()
+    m2 = d2.sum(0) / count
+    kappa = d2.square().sum(0) / count / m2.square()  # 0/0 = NaN for empty or constant samples
+    return torch.where((count >= MIN_SAMPLES) & (m2 > 0), kappa.pow(0.25), float("nan"))
+
+
+def _nonfinite(x: Tensor) -> list[int]:
+    """The first (up to 10) indices of NaN/Inf entries of a 1-D tensor; one reduction when there are none."""
+    if math.isfinite(float(x.sum())):  # NaN and Inf propagate into the sum
+        return []
+    return torch.nonzero(~torch.isfinite(x)).flatten()[:10].tolist()
+
+
+def _is_prime(n: int) -> bool:
+    return n > 1 and all(n % d for d in range(2, math.isqrt(n) + 1))
+
+
+def _alpha(norms: Tensor) -> float:
+    """Alpha-index of non-constant norms (App. B); a prime N drops the last sample."""
+    return float(tails.alpha_index(norms[:-1] if _is_prime(norms.shape[0]) else norms))
+
+
+def _gaussian_fraction(gram: Optional[Tensor], n_directions: int, level: float,
+                       generator: Optional[torch.Generator]) -> Optional[float]:
+    """:func:`tails.gaussian_fraction_gram` of the ``[N, N]`` Gram matrix; ``None`` when not requested,
+    N < 8, or all per-sample gradients are identical (a constant Gram matrix)."""
+    if gram is None or gram.shape[0] < _MIN_GAUSSIAN_FRACTION:
+        return None
+    k = gram.detach().double()
+    low, high = torch.aminmax(k)
+    if not bool(high > low):
+        return None
+    return tails.gaussian_fraction_gram(k, n_directions, level, generator)
+
+
+def _optional(value: float) -> Optional[float]:
+    return None if math.isnan(value) else value
+
+
+_SCALAR_KEYS = ("kurtosis", "grad_over_scalar_kurtosis")
+_SIGN_KEYS = ("kurtosis", "grad_kurtosis", "grad_over_scalar_kurtosis")
+
+
+def _scalar_statistics(g: Tensor, scalars: dict[str, Tensor]) -> dict[str, dict[str, Any]]:
+    """Per scalar c: kurtosis of c and of g/|c|, and per sign group (App. F) of c, g and g/|c|; one pass for all."""
+    if not scalars:
+        return {}
+    c = torch.stack(list(scalars.values()), 1)  # [N, S]
+    grad = g[:, None].expand_as(c)
+    ratio = grad / c.abs()  # infinite where c == 0, masked out
+    neg, pos = c < 0, c > 0
+    # eight blocks of S columns: c, g/|c| | c, g, g/|c| on c < 0 | c, g, g/|c| on c > 0
+    samples = torch.cat([c, ratio, c, grad, ratio, c, grad, ratio], 1)
+    masks = torch.cat([torch.ones_like(neg), c != 0, neg, neg, neg, pos, pos, pos], 1)
+    values = _masked_kurtoses(samples, masks).view(8, -1).T.tolist()
+    counts = torch.stack([neg.sum(0), pos.sum(0)], 1).tolist()
+    out: dict[str, dict[str, Any]] = {}
+    for name, v, count in zip(scalars, values, counts):
+        v = [_optional(x) for x in v]
+        stats: dict[str, Any] = dict(zip(_SCALAR_KEYS, v[:2]))
+        for s, sign in enumerate(_SIGNS):
+            stats[sign] = {"count": count[s], **dict(zip(_SIGN_KEYS, v[2 + 3 * s : 5 + 3 * s]))}
+        out[name] = stats
+    return out
+
+
+def _statistics(norms: Tensor, scalars: dict[str, Tensor], gaussian_fraction: Optional[float]) -> TailReport:
+    """The :class:`TailReport` of one group from its norms ``[N]`` and scalars."""
+    g = norms.double()
+    low, high = torch.aminmax(g)
+    varying = bool(high > low)
+    return TailReport(
+        grad_norms=norms,
+        kurtosis=float(tails.kurtosis(g)) if varying else None,
+        alpha=_alpha(g) if varying else None,
+        gaussian_fraction=gaussian_fraction,
+        scalars=_scalar_statistics(g, scalars),
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Hook handle
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+class ProbeHandle:
+    """What :meth:`GradientTailProbe.attach` returns: ``remove()`` detaches; also a context manager.
+
+    Example:
+        >>> model = torch.nn.Linear(3, 1)
+        >>> opt = torch.optim.SGD(model.parameters(), lr=0.1)
+        >>> probe = GradientTailProbe(model)
+        >>> with probe.attach(opt, every=5):
+        ...     pass
+        >>> probe.attached
+        False
+    """
+
+    def __init__(self, probe: GradientTailProbe) -> None:
+        self._probe = probe
+
+    def remove(self) -> None:
+        """Detach the probe (same as :meth:`GradientTailProbe.detach`)."""
+        self._probe.detach()
+
+    def __enter__(self) -> ProbeHandle:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.remove()
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# The probe
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+class GradientTailProbe:
+    r"""Per-sample gradients of a model and their heavy-tail statistics (Garg et al. 2021, Sec. 3, App. B, D, F).
+
+    ``measure(per_sample_loss)`` takes the loss of each of N samples (not reduced) and computes the
+    per-sample gradients :math:`g_i = \nabla_\theta \ell_i` of every parameter of the model,
+    including bare ``nn.Parameter``\ s such as a state-independent log-std, then a
+    :class:`TailReport` per parameter group. Norms come from ONE backward for Linear layers
+    (:math:`\|g_i\|^2 = \|a_i\|^2\|\delta_i\|^2`, no per-sample tensors); the full report also
+    projects :math:`g_i - \bar g` on ``n_directions`` random Gaussian directions (App. D: 100) for
+    the Gaussian fraction.
+
+    Projections without directions: for :math:`u \sim \mathcal N(0, I_D)` the projections
+    :math:`(g_i \cdot u)_i` are :math:`\mathcal N(0, K)` with :math:`K = G G^\top` the ``[N, N]`` Gram
+    matrix of the per-sample gradients, so :func:`robustgrad.tails.gaussian_fraction_gram` draws M of
+    them exactly in distribution from K alone. For a Linear layer
+    :math:`K = (\Delta\Delta^\top) \odot (A A^\top)` comes from the same backward as the norms:
+    the full report costs :math:`O(N^2 (d_\mathrm{in} + d_\mathrm{out}))` per layer and
+    :math:`O(N^3 + N^2 M)` for the projections, not :math:`O(N D M)`, and never holds a per-sample
+    gradient of a Linear layer. Memory: :math:`O(N^2)` per parameter (plus the per-sample gradients
+    of parameters without a layer rule, e.g. a log-std). Fresh directions are drawn at every report
+    from the probe's generator (``seed``), so a probe's sequence of reports is reproducible.
+
+    Measuring changes nothing: no ``.grad``, parameter, optimizer state or train/eval mode is
+    touched (the paper's frozen networks, App. D) and the graph stays usable for the caller's own
+    backward. Models whose samples interact (train-mode BatchNorm is detected) take the exact path.
+    Layer types with a one-backward rule are those registered in :mod:`robustgrad.grad_sample`
+    (``GRAD_SAMPLERS``: Linear, LayerNorm, Embedding, Conv2d; add yours with
+    ``register_per_sample_grad``); every other parameter takes batched autograd.
+
+    Args:
+        model: an ``nn.Module``, parameters (a tensor or an iterable of tensors), or a mapping
+            ``name -> module / parameters`` for one report per group (e.g. ``{"actor": actor,
+            "critic": critic}``); parameters with ``requires_grad=False`` are left out.
+        n_directions: number of random directions M for the Gaussian fraction.
+        level: significance level of each Anderson-Darling test: 0.15, 0.10, 0.05, 0.025 or 0.01.
+        seed: seed of the probe's generator for the random directions; ``None`` uses torch's
+            global RNG.
+        full: default of :meth:`measure`'s ``full``: also the projections and Gaussian fraction
+            (``True``), or norm statistics only (``False``, cheaper).
+        exact: batched autograd for every parameter (the general path; for models that mix samples
+            in ways the engine cannot detect).
+        writer: a ``torch.utils.tensorboard.SummaryWriter`` (anything with ``add_scalar``); every
+            measurement is written as scalars ``"<tag_prefix>/<str tags>/<group>/<statistic>"``.
+        tag_prefix: first component of the TensorBoard tags.
+
+    Raises:
+        TypeError: ``model`` holds something that is not a module or tensor, or ``writer`` has no
+            ``add_scalar``.
+        ValueError: a group has no trainable parameter, a parameter is in two groups, or
+            ``n_directions`` / ``level`` is out of range.
+
+    Example:
+        >>> import torch
+        >>> from robustgrad import GradientTailProbe
+        >>> _ = torch.manual_seed(0)
+        >>> actor = torch.nn.Linear(4, 2)
+        >>> critic = torch.nn.Linear(4, 1)
+        >>> probe = GradientTailProbe({"actor": actor, "critic": critic})
+        >>> obs, adv = torch.randn(64, 4), torch.randn(64)
+        >>> loss = -actor(obs).sum(1) * adv + (critic(obs).squeeze(1) - adv) ** 2
+        >>> reports = probe.measure(loss, scalars={"advantage": adv}, tags={"phase": "on-policy"})
+        >>> sorted(reports)
+        ['actor', 'critic']
+        >>> 1.0 < reports["actor"].kurtosis < 2.9
+        True
+        >>> probe.history[0]["group"], probe.history[0]["phase"]
+        ('actor', 'on-policy')
+
+    References:
+        Garg, Zhanson, Parisotto, Prasad, Kolter, Lipton, Balakrishnan, Salakhutdinov and Ravikumar,
+        2021, On Proximal Policy Optimization's Heavy-tailed Gradients, ICML
+        (https://arxiv.org/abs/2102.10264).
+
+        Panigrahi, Somani, Goyal and Netrapalli, 2019, Non-Gaussianity of Stochastic Gradient Noise
+        (https://arxiv.org/abs/1910.09626).
+    """
+
+    def __init__(
+        self,
+        model: ModelSpec,
+        *,
+        n_directions: int = 100,
+        level: float = 0.05,
+        seed: Optional[int] = 0,
+        full: bool = True,
+        exact: bool = False,
+        writer: Optional[Any] = None,
+        tag_prefix: str = "tails",
+    ) -> None:
+        self.groups: dict[Optional[str], list[Tensor]] = self._parse_groups(model)
+        if isinstance(n_directions, bool) or not isinstance(n_directions, int) or n_directions < 1:
+            raise ValueError(f"n_directions must be an int >= 1 (App. D uses 100), got {n_directions!r}")
+        try:
+            tails.anderson_darling_critical(_MIN_GAUSSIAN_FRACTION, level)
+        except ValueError as err:
+            raise ValueError(f"level={level!r} is not a tabulated Anderson-Darling level ({err})") from None
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+            raise TypeError(f"seed must be an int or None, got {seed!r}")
+        if writer is not None and not callable(getattr(writer, "add_scalar", None)):
+            raise TypeError(
+                f"writer must have add_scalar(tag, value, step), e.g. a torch.utils.tensorboard.SummaryWriter; "
+                f"got {type(writer).__name__}"
+            )
+        self.n_directions = n_directions
+        self.level = level
+        self.seed = seed
+        self.full = full
+        self.writer = writer
+        self.tag_prefix = tag_prefix
+        self.history: list[dict[str, Any]] = []
+        self.every: Optional[int] = None
+        self.step = 0
+        self._engine = GroupGradients([p for params in self.groups.values() for p in params], exact=exact)
+        self._generator = None if seed is None else torch.Generator().manual_seed(seed)
+        self._hook: Optional[torch.utils.hooks.RemovableHandle] = None
+        self._forwards = 0
+        self._measurements = 0
+
+    # -- construction ---------------------------------------------------------------------------------------------------
+
+    @staticmethod
+    def _params_of(source: ParamSource, where: str) -> list[Tensor]:
+        if isinstance(source, nn.Module):
+            items: list[Any] = list(source.parameters())
+        elif isinstance(source, Tensor):
+            items = [source]
+        elif isinstance(source, Iterable) and not isinstance(source, (str, bytes, Mapping)):
+            items = list(source)
+        else:
+            raise TypeError(
+                f"{where} must be an nn.Module, a tensor or an iterable of tensors, got {type(source).__name__}"
+            )
+        params: list[Tensor] = []
+        seen: set[int] = set()
+        for item in items:
+            if not isinstance(item, Tensor):
+                raise TypeError(f"{where} holds a {type(item).__name__}, expected parameters (tensors)")
+            if item.requires_grad and id(item) not in seen:
+                seen.add(id(item))
+                params.append(item)
+        if not params:
+            raise ValueError(f"{where} has no parameter with requires_grad=True: nothing to measure")
+        return params
+
+    @classmethod
+    def _parse_groups(cls, model: ModelSpec) -> dict[Optional[str], list[Tensor]]:
+        if not isinstance(model, Mapping):
+            return {None: cls._params_of(model, "model")}
+        if not model:
+            raise ValueError("model is an empty mapping: pass name -> module (or parameters), e.g. {'actor': actor}")
+        groups: dict[Optional[str], list[Tensor]] = {}
+        owner: dict[int, str] = {}
+        for name, source in model.items():
+            if not isinstance(name, str) or not name or "/" in name:
+                raise ValueError(f"group names must be non-empty strings without '/', got {name!r}")
+            params = cls._params_of(source, f"model[{name!r}]")
+            for p in params:
+                if id(p) in owner:
+                    raise ValueError(
+                        f"a parameter of shape {tuple(p.shape)} is in groups {owner[id(p)]!r} and {name!r}: "
+                        "each parameter may belong to one group only"
+                    )
+                owner[id(p)] = name
+            groups[name] = params
+        return groups
+
+    # -- measuring ------------------------------------------------------------------------------------------------------
+
+    def measure(
+        self,
+        per_sample_loss: Tensor,
+        scalars: Optional[Mapping[str, Any]] = None,
+        *,
+        tags: Optional[Mapping[str, TagValue]] = None,
+        full: Optional[bool] = None,
+        max_grad_norm: Optional[float] = None,
+        step: Optional[int] = None,
+    ) -> Union[TailReport, dict[str, TailReport]]:
+        r"""Tail report of the per-sample gradients of ``per_sample_loss``, appended to :attr:`history`.
+
+        Args:
+            per_sample_loss: ``[N]``, one loss per sample (the mean of it is what training minimises),
+                N >= :data:`MIN_SAMPLES`, computed from the model with grad enabled.
+            scalars: ``name -> [N]`` values that multiply each sample's gradient, e.g.
+                ``{"advantage": adv, "ratio": ratio}`` (tensors, arrays or sequences of reals).
+            tags: JSON-able labels stored with the record, e.g. ``{"phase": "off-policy"}``; string
+                values also name the TensorBoard series.
+            full: override the probe's ``full`` for this call.
+            max_grad_norm: clip each sample's gradient to this L2 norm per group first (what a
+                per-sample loop with ``torch.nn.utils.clip_grad_norm_`` gives; Sec. 4.3's "-gradclip").
+            step: the record's step; default: optimizer steps (or forwards) counted by :meth:`attach`,
+                else the number of measurements so far.
+
+        Returns:
+            A :class:`TailReport`, or ``{group: TailReport}`` for a probe built on a mapping (groups the
+            loss does not reach are left out).
+
+        Raises:
+            RuntimeError: the loss's graph was already freed by a backward.
+            TypeError: ``per_sample_loss`` is not a tensor, or a scalar is not real-valued.
+            ValueError: the loss is not 1-D, has N < 4, does not depend on the model, or holds NaN/Inf;
+                a scalar has the wrong length or NaN/Inf; a per-sample gradient is not finite; a tag
+                is not JSON-able or clashes with a statistic.
+        """
+        loss = self._check_loss(per_sample_loss)
+        n = loss.shape[0]
+        values = {k: v.to(loss.device) for k, v in self._check_scalars(scalars, n).items()}
+        record_tags = self._check_tags(tags)
+        if max_grad_norm is not None and not (
+            isinstance(max_grad_norm, (int, float)) and not isinstance(max_grad_norm, bool)
+            and math.isfinite(max_grad_norm) and max_grad_norm > 0
+        ):
+            raise ValueError(f"max_grad_norm must be a finite number > 0 or None, got {max_grad_norm!r}")
+        full = self.full if full is None else full
+        reduce = self._engine.per_sample_grams if full else self._engine.per_sample_sq_norms
+        try:
+            per_param = reduce(loss, retain_graph=True)
+        except RuntimeError as err:
+            if "second time" not in str(err):
+                raise
+            raise RuntimeError(
+                "the graph of per_sample_loss was already freed by a backward: measure (or observe) before your "
+                "own loss.backward(), or call that backward with retain_graph=True"
+            ) from err
+
+        reports: dict[Optional[str], TailReport] = {}
+        for name, params in self.groups.items():
+            reached = [per_param[p] for p in params if p in per_param.keys()]
+            if not reached:
+                continue
+            total = torch.stack(reached).sum(0) if len(reached) > 1 else reached[0]
+            gram = total if full else None
+            norms = (total.diagonal() if full else total).clamp(min=0).sqrt()
+            self._check_finite_gradients(norms, name)
+            if max_grad_norm is not None:
+                coef = (max_grad_norm / (norms + _CLIP_EPS)).clamp(max=1.0)
+                norms = norms * coef
+                gram = None if gram is None else gram * coef[:, None] * coef[None, :]
+            fraction = _gaussian_fraction(gram, self.n_directions, self.level, self._generator)
+            reports[name] = _statistics(norms.detach(), values, fraction)
+        self._record(reports, record_tags, step)
+        if None in reports:
+            return reports[None]
+        return {name: report for name, report in reports.items() if name is not None}
+
+    def _check_loss(self, loss: Any) -> Tensor:
+        if not isinstance(loss, Tensor):
+            raise TypeError(f"per_sample_loss must be a torch.Tensor of shape [N], got {type(loss).__name__}")
+        if loss.dim() != 1:
+            raise ValueError(
+                f"per_sample_loss must be 1-D [N] (one loss per sample, not reduced), got shape "
+                f"{tuple(loss.shape)}: drop the .mean()/.sum(), or flatten extra dims"
+            )
+        if loss.shape[0] < MIN_SAMPLES:
+            raise ValueError(
+                f"per_sample_loss has N={loss.shape[0]} samples; the tail statistics need at least {MIN_SAMPLES} "
+                f"(the alpha-index splits N = K1*K2 with K1, K2 >= 2; the paper uses batches of 64)"
+            )
+        if not loss.requires_grad:
+            raise ValueError(
+                "per_sample_loss does not depend on the model (requires_grad=False): compute it from the "
+                "model's output with grad enabled, not under torch.no_grad() or from detached tensors"
+            )
+        where = _nonfinite(loss.detach())
+        if where:
+            raise ValueError(f"per_sample_loss holds NaN/Inf at samples {where}: fix the loss before measuring it")
+        return loss
+
+    @staticmethod
+    def _check_scalars(scalars: Optional[Mapping[str, Any]], n: int) -> dict[str, Tensor]:
+        if scalars is None:
+            return {}
+        if not isinstance(scalars, Mapping):
+            raise TypeError(f"scalars must be a mapping name -> [N] values, got {type(scalars).__name__}")
+        out: dict[str, Tensor] = {}
+        for name, value in scalars.items():
+            if not isinstance(name, str) or not name or "/" in name:
+                raise ValueError(f"scalar names must be non-empty strings without '/', got {name!r}")
+            c = value.detach() if isinstance(value, Tensor) else torch.as_tensor(np.asarray(value))
+            if c.dtype == torch.bool or c.is_complex():
+                raise TypeError(f"scalars[{name!r}] has dtype {c.dtype}; pass real values (e.g. a float tensor)")
+            if c.dim() != 1 or c.shape[0] != n:
+                raise ValueError(
+                    f"scalars[{name!r}] has shape {tuple(c.shape)}, expected [{n}]: one value per sample of "
+                    "per_sample_loss, in the same order"
+                )
+            c = c.double()
+            where = _nonfinite(c)
+            if where:
+                raise ValueError(f"scalars[{name!r}] holds NaN/Inf at samples {where}")
+            out[name] = c
+        return out
+
+    @staticmethod
+    def _check_tags(tags: Optional[Mapping[str, TagValue]]) -> dict[str, TagValue]:
+        if tags is None:
+            return {}
+        if not isinstance(tags, Mapping):
+            raise TypeError(f"tags must be a mapping name -> str/int/float/bool/None, got {type(tags).__name__}")
+        for key, value in tags.items():
+            if not isinstance(key, str) or key in _RESERVED_TAGS:
+                raise ValueError(f"tag names must be strings other than {_RESERVED_TAGS}, got {key!r}")
+            if value is not None and not isinstance(value, (str, int, float, bool)):
+                raise ValueError(f"tag {key!r} must be a str, int, float, bool or None (JSON), got {type(value).__name__}")
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"tag {key!r} is {value}: JSON has no NaN/Inf")
+        return dict(tags)
+
+    @staticmethod
+    def _check_finite_gradients(norms: Tensor, group: Optional[str]) -> None:
+        where = _nonfinite(norms)
+        if where:
+            which = "" if group is None else f" of group {group!r}"
+            raise ValueError(
+                f"the per-sample gradients{which} of samples {where} hold NaN/Inf although the loss is finite "
+                "(e.g. sqrt or log at 0 inside the loss): fix the loss before measuring it"
+            )
+
+    # -- history, JSON lines, TensorBoard -------------------------------------------------------------------------------
+
+    def _record(self, reports: dict[Optional[str], TailReport], tags: dict[str, TagValue], step: Optional[int]) -> None:
+        """Append one record per group to :attr:`history` and write it to TensorBoard."""
+        if step is None:
+            step = self.step if self.attached else self._measurements
+        else:
+            step = operator.index(step)
+        stats = {name: report.to_dict() for name, report in reports.items()}
+        clash = sorted({k for flat in stats.values() for k in tags if k in flat})
+        if clash:
+            raise ValueError(f"tags {clash} clash with statistics of the report: rename them")
+        self._measurements += 1
+        series = "/".join(v for v in tags.values() if isinstance(v, str))
+        for name, flat in stats.items():
+            record: dict[str, Any] = {"step": step, **tags}
+            if name is not None:
+                record["group"] = name
+            record.update(flat)
+            self.history.append(record)
+            if self.writer is not None:
+                path = "/".join(part for part in (self.tag_prefix, series, name) if part)
+                for key, value in flat.items():
+                    self.writer.add_scalar(f"{path}/{key}", value, step)
+
+    def to_jsonl(self, path: Union[str, pathlib.Path]) -> pathlib.Path:
+        """Write :attr:`history`, one JSON object per line (overwrites ``path``); returns the path."""
+        path = pathlib.Path(path)
+        with path.open("w") as f:
+            for record in self.history:
+                f.write(json.dumps(record, allow_nan=False) + "\n")
+        return path
+
+    # -- hook style -----------------------------------------------------------------------------------------------------
+
+    @property
+    def attached(self) -> bool:
+        """Whether :meth:`attach` is in effect."""
+        return self._hook is not None
+
+    @property
+    def due(self) -> bool:
+        """Whether :meth:`observe` measures now: always when detached, else every ``every``-th step."""
+        return self.every is None or self.step % self.every == 0
+
+    def attach(self, target: Union[Optimizer, nn.Module], every: int = 10) -> ProbeHandle:
+        """Count steps and let :meth:`observe` measure every ``every``-th one (App. D: every 10th iteration).
+
+        With an optimizer, a step is one ``optimizer.step()``; with a module, one forward of it in
+        grad mode. Steps count from 0 at ``attach`` and step 0 is measured. Between measured steps
+        the forwards are not recorded (no per-layer hook), so probing costs nothing there (a direct
+        :meth:`measure` on such a step still works, through batched autograd).
+
+        Typical loop (one extra line, ``observe``)::
+
+            probe.attach(optimizer, every=10)
+            for obs, target in loader:
+                per_sample = loss_fn(model(obs), target)       # [N]
+                probe.observe(per_sample)                      # measures on steps 0, 10, 20, ...
+                optimizer.zero_grad()
+                per_sample.mean().backward()
+                optimizer.step()
+
+        Args:
+            target: a ``torch.optim.Optimizer`` or an ``nn.Module``.
+            every: measure every ``every``-th step (>= 1).
+
+        Returns:
+            A :class:`ProbeHandle`; ``handle.remove()`` or :meth:`detach` stops counting.
+
+        Raises:
+            RuntimeError: already attached.
+            TypeError, ValueError: bad ``target`` or ``every``.
+        """
+        if self.attached:
+            raise RuntimeError("the probe is already attached: call probe.detach() (or handle.remove()) first")
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"every must be an int >= 1, got {every!r}")
+        if isinstance(target, Optimizer):
+            self._hook = target.register_step_post_hook(self._after_step)
+        elif isinstance(target, nn.Module):
+            self._hook = target.register_forward_pre_hook(self._before_forward)
+        else:
+            raise TypeError(f"attach needs a torch.optim.Optimizer or an nn.Module, got {type(target).__name__}")
+        self.every = every
+        self.step = 0
+        self._forwards = 0
+        self._engine.recording = True
+        return ProbeHandle(self)
+
+    def detach(self) -> None:
+        """Stop counting steps; :meth:`observe` then measures on every call. No-op if not attached."""
+        if self._hook is not None:
+            self._hook.remove()
+            self._hook = None
+        self.every = None
+        self._engine.recording = True
+
+    def _after_step(self, optimizer: Optimizer, args: tuple, kwargs: dict) -> None:
+        self.step += 1
+        self._engine.recording = self.due
+
+    def _before_forward(self, module: nn.Module, args: tuple) -> None:
+        if torch.is_grad_enabled():
+            self.step = self._forwards
+            self._forwards += 1
+            self._engine.recording = self.due
+
+    def observe(
+        self, per_sample_loss: Tensor, scalars: Optional[Mapping[str, Any]] = None, **options: Any
+    ) -> Optional[Union[TailReport, dict[str, TailReport]]]:
+        """:meth:`measure` if :attr:`due`, else nothing; the one line a training loop adds.
+
+        Args:
+            per_sample_loss: as in :meth:`measure`.
+            scalars: as in :meth:`measure`.
+            **options: ``tags``, ``full``, ``max_grad_norm``, ``step`` of :meth:`measure`.
+
+        Returns:
+            The report(s) when measured, else ``None``.
+        """
+        if not self.due:
+            return None
+        return self.measure(per_sample_loss, scalars, **options)
+
+    def close(self) -> None:
+        """Detach and remove the engine's forward hook; the probe cannot measure afterwards."""
+        self.detach()
+        self._engine.close()

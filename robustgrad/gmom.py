@@ -10,8 +10,8 @@ import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
-from robustgrad.grad_sample import GroupGradients, SampleGroups
-from robustgrad.median import geometric_median
+from robustgrad.grad_sample import GroupGradients, GroupGrams, SampleGroups
+from robustgrad.median import geometric_median, geometric_median_weights
 
 __all__ = ["GMOMOptimizer", "GMOMStepInfo"]
 
@@ -136,7 +136,7 @@ class GMOMOptimizer(Optimizer):
         self.last_step: Optional[list[GMOMStepInfo]] = None
         self._inner_optimizers: list[Optimizer] = []
         self._stand_ins: dict[Tensor, list[Tensor]] = {}
-        self._block_grads: Optional[dict[Tensor, Tensor]] = None
+        self._pending: Optional[Union[dict[Tensor, Tensor], GroupGrams]] = None
         self._engine = GroupGradients(self._params(), exact=exact)
         self._wrapping = True  # torch's own set-up below must not touch the wrapped optimizer
         super().__init__(optimizer.param_groups, optimizer.defaults)
@@ -193,7 +193,7 @@ class GMOMOptimizer(Optimizer):
     def zero_grad(self, set_to_none: bool = True) -> None:
         """Clear the wrapped optimizer's gradients and any block gradients not yet used by ``step``."""
         self.optimizer.zero_grad(set_to_none=set_to_none)
-        self._block_grads = None
+        self._pending = None
 
     # ------------------------------------------------------------------------------------------
     # Stage 1: block gradients
@@ -202,6 +202,10 @@ class GMOMOptimizer(Optimizer):
     def backward(self, per_sample_loss: Tensor) -> None:
         """Block gradients of a per-sample loss ``[N]`` (Alg. 1, lines 1–2); accumulates like ``Tensor.backward``.
 
+        With a rescaling inner step (identity, plain SGD) the block gradients are kept in factored form
+        (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`) and checked for NaN/Inf by
+        :meth:`step`, before any parameter changes; otherwise they are formed and checked here.
+
         Raises:
             TypeError: if the loss is not a tensor.
             ValueError: if it is not 1-D, has fewer than ``num_blocks`` samples, is not attached to
@@ -209,19 +213,31 @@ class GMOMOptimizer(Optimizer):
                 non-finite block gradient. Nothing is changed when it raises.
         """
         loss = self._check_loss(per_sample_loss)
-        grads = self._engine.group_gradients(loss, SampleGroups(loss.shape[0], self.num_blocks))
+        groups = SampleGroups(loss.shape[0], self.num_blocks)
+        self._build_inner()
+        if self._pending is None and self._rescales() is not None:
+            # a pure rescale per block (identity, plain SGD): the median needs only the blocks' Gram matrix
+            self._pending = self._engine.group_grams(loss, groups)  # block gradients checked in step()
+            return
+        grads = self._engine.group_gradients(loss, groups)
         if self.on_nonfinite == "raise" and not self._all_finite(grads):
-            bad = self._nonfinite_blocks(grads)
-            if bad:
-                raise ValueError(
-                    f"block gradients of blocks {bad} hold NaN/Inf; nothing was changed. Fix the loss, "
-                    f"or pass on_nonfinite='skip' to leave such blocks out of the median"
-                )
-        if self._block_grads is None:
-            self._block_grads = grads
+            self._raise_nonfinite(self._finite_blocks(grads))
+        if isinstance(self._pending, GroupGrams):
+            self._pending = self._pending.dense()
+        if self._pending is None:
+            self._pending = grads
         else:
             for p, g in grads.items():
-                self._block_grads[p] = self._block_grads[p] + g if p in self._block_grads.keys() else g
+                self._pending[p] = self._pending[p] + g if p in self._pending.keys() else g
+
+    @staticmethod
+    def _raise_nonfinite(finite: Tensor) -> None:
+        bad = torch.nonzero(~finite).flatten().tolist()
+        if bad:
+            raise ValueError(
+                f"block gradients of blocks {bad} hold NaN/Inf; nothing was changed. Fix the loss, "
+                f"or pass on_nonfinite='skip' to leave such blocks out of the median"
+            )
 
     def _check_loss(self, loss: Tensor) -> Tensor:
         if not isinstance(loss, Tensor):
@@ -250,17 +266,14 @@ class GMOMOptimizer(Optimizer):
         return loss
 
     @staticmethod
-    def _all_finite(grads: dict[Tensor, Tensor]) -> bool:
+    def _all_finite(tensors: dict[Tensor, Tensor]) -> bool:
         """One cheap check: NaN/Inf anywhere make the total non-finite (an overflow only costs the detailed check)."""
-        return bool(torch.isfinite(torch.stack([g.sum() for g in grads.values()]).sum()))
+        return bool(torch.isfinite(torch.stack([t.sum() for t in tensors.values()]).sum()))
 
     @staticmethod
     def _finite_blocks(grads: dict[Tensor, Tensor]) -> Tensor:
         """``[b]`` bool: blocks whose gradient is finite in every parameter."""
         return torch.stack([torch.isfinite(g.flatten(1)).all(1) for g in grads.values()]).all(0)
-
-    def _nonfinite_blocks(self, grads: dict[Tensor, Tensor]) -> list[int]:
-        return torch.nonzero(~self._finite_blocks(grads)).flatten().tolist()
 
     # ------------------------------------------------------------------------------------------
     # step: inner updates -> geometric median -> write p.grad -> outer step
@@ -281,25 +294,28 @@ class GMOMOptimizer(Optimizer):
             with torch.enable_grad():
                 loss = closure()
             self.backward(loss)
-        if self._block_grads is None:
+        if self._pending is None:
             raise RuntimeError(
                 "step() needs block gradients: call opt.backward(per_sample_loss) after zero_grad() "
                 "and before step() (or pass a closure that returns the per-sample loss)"
             )
-        grads, self._block_grads = self._block_grads, None
+        pending, self._pending = self._pending, None
         with torch.no_grad():
-            keep = self._kept_blocks(grads)
-            directions = self._inner_updates(grads, keep)
-            medians = self._geometric_medians(directions, keep)
+            if isinstance(pending, GroupGrams):
+                medians = self._gram_medians(pending)
+            else:
+                keep = self._kept_blocks(pending)
+                directions = self._inner_updates(pending, keep)
+                medians = self._geometric_medians(directions, keep)
             self._write_grads(medians)
         self.optimizer.step()
         return loss
 
-    def _kept_blocks(self, grads: dict[Tensor, Tensor]) -> Optional[Tensor]:
+    def _kept_blocks(self, grads: dict[Tensor, Tensor], finite: Optional[Tensor] = None) -> Optional[Tensor]:
         """Indices of the blocks entering the median; ``None`` means all (the common case)."""
         if self.on_nonfinite == "raise" or self._all_finite(grads):
             return None
-        finite = self._finite_blocks(grads)
+        finite = self._finite_blocks(grads) if finite is None else finite
         if bool(finite.all()):
             return None
         if not bool(finite.any()):
@@ -323,8 +339,11 @@ class GMOMOptimizer(Optimizer):
                 raise TypeError(f"inner must build a torch.optim.Optimizer, got {type(inner).__name__}")
             self._inner_optimizers.append(inner)
 
-    def _plain_sgd_lr(self) -> Optional[list[float]]:
-        """Per-group lr if every inner optimizer is momentum-free, decay-free SGD (a pure rescale)."""
+    def _rescales(self) -> Optional[list[float]]:
+        """Per-group factor if each block's inner step is a pure rescale (identity, or momentum-free,
+        decay-free SGD); ``None`` for stateful inner optimizers."""
+        if self.inner is None:
+            return [1.0] * len(self.optimizer.param_groups)
         lrs = None
         for inner in self._inner_optimizers:
             if type(inner) is not torch.optim.SGD:
@@ -340,10 +359,7 @@ class GMOMOptimizer(Optimizer):
 
     def _inner_updates(self, grads: dict[Tensor, Tensor], keep: Optional[Tensor]) -> dict[Tensor, Tensor]:
         """Alg. 1 line 3: block ``i``'s direction is ``O_B^(i)``'s update of its gradient."""
-        self._build_inner()
-        if not self._inner_optimizers:
-            return grads
-        lrs = self._plain_sgd_lr()
+        lrs = self._rescales()
         if lrs is not None:  # geometric median commutes with this rescaling
             return {
                 p: g if lr == 1.0 else g * lr
@@ -392,6 +408,41 @@ class GMOMOptimizer(Optimizer):
                 medians[p] = flat.view_as(p)
         self.last_step = infos if self.diagnostics else None
         return medians
+
+    def _gram_medians(self, grams: GroupGrams) -> dict[Tensor, Tensor]:
+        """Alg. 1 lines 3–5 for rescaling inner steps: Weiszfeld on the blocks' Gram matrix, then only
+        the median's combination of the block gradients is formed."""
+        scales = {p: lr for lr, g in zip(self._rescales(), self.optimizer.param_groups) for p in g["params"]}
+        units = self._scope_units(grams.params)
+        unit_grams = [grams.gram(unit, scales).cpu() for unit in units]
+        finite = torch.stack([torch.isfinite(k.diagonal()) for k in unit_grams]).all(0)
+        if self.on_nonfinite == "raise":
+            self._raise_nonfinite(finite)
+        keep = None if bool(finite.all()) else torch.nonzero(finite).flatten()
+        if keep is not None and keep.numel() == 0:
+            raise ValueError("every block gradient holds NaN/Inf; nothing was changed")
+        coefficients: dict[Tensor, Tensor] = {}
+        infos: list[GMOMStepInfo] = []
+        for unit, gram in zip(units, unit_grams):
+            kept = gram if keep is None else gram[keep][:, keep]
+            info = geometric_median_weights(kept, max_iter=self.max_iter, **self._tol())
+            lam = info.weights if keep is None else torch.zeros(self.num_blocks, dtype=torch.float64).index_copy(0, keep, info.weights)
+            shared: dict[float, Tensor] = {}
+            coefficients.update({p: shared.setdefault(scales[p], lam * scales[p]) for p in unit})
+            if self.diagnostics:
+                infos.append(self._gram_info(kept, info, keep))
+        self.last_step = infos if self.diagnostics else None
+        return grams.combine(coefficients)
+
+    def _gram_info(self, gram: Tensor, info: Any, keep: Optional[Tensor]) -> GMOMStepInfo:
+        lam = info.weights.to(gram.device)
+        offset = torch.full_like(lam, 1.0 / len(lam)) - lam  # mean minus median, as weights of the blocks
+        distance = (offset @ gram @ offset).clamp_min(0).sqrt()
+        norms, weights = gram.diagonal().clamp_min(0).sqrt(), lam
+        if keep is not None:
+            norms = torch.full((self.num_blocks,), float("nan"), dtype=gram.dtype, device=gram.device).index_copy(0, keep, norms)
+            weights = torch.zeros(self.num_blocks, dtype=gram.dtype, device=gram.device).index_copy(0, keep, weights)
+        return GMOMStepInfo(norms, weights, int(info.iterations), bool(info.converged), distance)
 
     def _tol(self) -> dict[str, float]:
         return {} if self.tol is None else {"tol": self.tol}

@@ -46,6 +46,7 @@ from torch import Tensor, nn
 __all__ = [
     "SampleGroups",
     "GroupGradients",
+    "GroupGrams",
     "register_per_sample_grad",
     "register_per_sample_sq_norm",
     "register_per_sample_gram",
@@ -144,6 +145,14 @@ class SampleGroups:
         """``[N]``: ``1 / |B_g|`` of each sample's group (the block-mean weights)."""
         return _sample_weights(self.num_samples, self.num_groups, like.dtype, like.device)
 
+    def group_weights(self, like: Tensor) -> Tensor:
+        """``[G]``: ``1 / |B_g|``."""
+        return _group_weights(self.num_samples, self.num_groups, like.dtype, like.device)
+
+    def group_index(self, like: Tensor) -> Tensor:
+        """``[N]``: the group of each sample."""
+        return _group_index(self.num_samples, self.num_groups, like.device)
+
     def mean_matrix(self, like: Tensor) -> Tensor:
         """``[G, N]`` with ``M[g, n] = 1/|B_g|`` for ``n`` in group ``g``: block means as ``M @ l``."""
         return _mean_matrix(self.num_samples, self.num_groups, like.dtype, like.device)
@@ -154,6 +163,16 @@ def _mean_matrix(n: int, g: int, dtype: torch.dtype, device: torch.device) -> Te
     sizes = torch.tensor(SampleGroups(n, g).sizes, device=device)
     group_of = torch.repeat_interleave(torch.arange(g, device=device), sizes)
     return F.one_hot(group_of, g).T.to(dtype) / sizes.to(dtype)[:, None]
+
+
+@functools.lru_cache(maxsize=64)
+def _group_weights(n: int, g: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    return torch.tensor(SampleGroups(n, g).sizes, dtype=dtype, device=device).reciprocal()
+
+
+@functools.lru_cache(maxsize=64)
+def _group_index(n: int, g: int, device: torch.device) -> Tensor:
+    return torch.repeat_interleave(torch.arange(g, device=device), torch.tensor(SampleGroups(n, g).sizes, device=device))
 
 
 @functools.lru_cache(maxsize=64)
@@ -381,6 +400,49 @@ class GroupGradients:
             raise ValueError(_NOT_ATTACHED)
         return {p: result[p] for p in self.params if p in result.keys()}
 
+    def group_grams(self, loss: Tensor, groups: SampleGroups) -> "GroupGrams":
+        """Gram matrices of the group-mean gradients, without forming those gradients where a layer rule applies.
+
+        For a Linear layer the per-sample Gram matrix is ``K^(n) = (Delta Delta^T) * (A A^T)`` from one
+        backward, and the group Gram matrix is ``M K^(n) M^T`` with ``M`` the block-mean matrix; other
+        parameters are formed as group gradients ``X`` (fast path, then exact) and give ``X X^T``.
+        :meth:`GroupGrams.combine` then forms only the weighted sum ``sum_g c_g grad_g`` that an
+        aggregator needs: one weighted weight-gradient per layer.
+
+        Args:
+            loss: per-sample loss ``[N]`` attached to the parameters' graph.
+            groups: how the ``N`` samples are grouped.
+
+        Raises:
+            ValueError: if the loss does not depend on any tracked parameter.
+        """
+        if not loss.requires_grad:
+            raise ValueError(_NOT_ATTACHED)
+        pairs = self._backprops(loss)
+        calls: dict[int, int] = {}
+        for record, _ in pairs:
+            calls[id(record.module)] = calls.get(id(record.module), 0) + 1
+        per_sample: dict[Tensor, Tensor] = {}
+        factored: list[tuple[_Record, Tensor, list[Tensor]]] = []
+        pending: list[tuple[_Record, Tensor]] = []
+        for record, delta in pairs:
+            rule = GRAM_SAMPLERS.get(type(record.module))
+            single = calls[id(record.module)] == 1 and record.intact()
+            out = rule(record.module, record.activations.double(), delta.double()) if (rule and single) else None
+            out = {p: k for p, k in (out or {}).items() if id(p) in self._ids and p.requires_grad}
+            if not out:
+                pending.append((record, delta))
+                continue
+            per_sample.update(out)
+            factored.append((record, delta, list(out)))
+        dense = self._layer_gradients(pending, groups, groups.sample_weights(loss))
+        rest = [p for p in self._remaining(per_sample) if p not in dense.keys()]
+        dense.update({p: g for p, g in self._exact_gradients(loss, rest, groups, False).items() if g is not None})
+        if not per_sample and not dense:
+            raise ValueError(_NOT_ATTACHED)
+        params = [p for p in self.params if p in per_sample.keys() or p in dense.keys()]
+        return GroupGrams(params, groups, per_sample, factored, dense)
+
     def per_sample_sq_norms(self, loss: Tensor, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
         """Squared norms ``|nabla_p l_n|^2`` ``[N]`` per tracked parameter.
 
@@ -453,6 +515,83 @@ class GroupGradients:
         if not reduced:
             raise ValueError(_NOT_ATTACHED)
         return {p: reduced[p] for p in self.params if p in reduced.keys()}
+
+
+class GroupGrams:
+    """What :meth:`GroupGradients.group_grams` returns: the group gradients, held in factored form.
+
+    Attributes:
+        params: the parameters the loss reaches, in tracking order.
+        groups: the grouping of the samples.
+    """
+
+    def __init__(
+        self,
+        params: list[Tensor],
+        groups: SampleGroups,
+        per_sample: dict[Tensor, Tensor],
+        factored: list[tuple[_Record, Tensor, list[Tensor]]],
+        dense: dict[Tensor, Tensor],
+    ) -> None:
+        self.params = params
+        self.groups = groups
+        self._per_sample = per_sample
+        self._factored = factored
+        self._dense = dense
+
+    def gram(self, params: Iterable[Tensor], scales: Optional[dict[Tensor, float]] = None) -> Tensor:
+        """``[G, G]`` float64 Gram matrix of the group gradients of ``params`` (concatenated), each
+        parameter's gradient multiplied by ``scales[p]`` if given."""
+        params = list(params)
+        scale = (lambda p: 1.0) if scales is None else scales.__getitem__
+        factored = [scale(p) ** 2 * self._per_sample[p] for p in params if p in self._per_sample.keys()]
+        total = _block_sums(torch.stack(factored).sum(0), self.groups) if factored else None
+        for p in params:
+            if p in self._dense.keys():
+                flat = self._dense[p].flatten(1).double() * scale(p)
+                total = flat @ flat.T if total is None else total + flat @ flat.T
+        return total
+
+    def combine(self, coefficients: dict[Tensor, Tensor]) -> dict[Tensor, Tensor]:
+        """``{param: sum_g c_g grad_g}`` for ``{param: c [G]}`` (parameters sharing one ``c`` tensor share
+        the work); the rows of groups with ``c_g = 0`` are ignored even if they hold NaN/Inf."""
+        result: dict[Tensor, Tensor] = {}
+        everything = SampleGroups(self.groups.num_samples, 1)
+        for record, delta, params in self._factored:
+            by_coefficients: dict[int, list[Tensor]] = {}
+            for p in params:
+                if p in coefficients.keys():
+                    by_coefficients.setdefault(id(coefficients[p]), []).append(p)
+            for same in by_coefficients.values():
+                c = coefficients[same[0]]
+                weights = (c.to(delta.device, delta.dtype) * self.groups.group_weights(delta))[self.groups.group_index(delta)]
+                weights = weights.view(-1, *([1] * (delta.dim() - 1)))
+                scaled = delta * weights
+                if bool((c == 0).any()):
+                    scaled = torch.where(weights != 0, scaled, 0.0)
+                grads = GRAD_SAMPLERS[type(record.module)](record.module, record.activations, scaled, everything)
+                result.update({p: grads[p][0] for p in same})
+        for p, g in self._dense.items():
+            if p in coefficients.keys():
+                c = coefficients[p]
+                kept = torch.nonzero(c).flatten().to(g.device)
+                result[p] = torch.tensordot(c.to(g.device, g.dtype)[kept], g[kept], dims=1)
+        return result
+
+    def dense(self) -> dict[Tensor, Tensor]:
+        """The group gradients themselves, ``{param: [G, *shape]}`` (for stateful aggregators)."""
+        eye = torch.eye(self.groups.num_groups, dtype=torch.float64)
+        rows = []
+        for g in range(self.groups.num_groups):
+            row = eye[g]
+            rows.append(self.combine({p: row for p in self.params}))
+        return {p: torch.stack([row[p] for row in rows]) for p in self.params}
+
+
+def _block_sums(k: Tensor, groups: SampleGroups) -> Tensor:
+    """``M K M^T`` for the block-mean matrix ``M``, as sums within blocks: NaN in one sample's row stays in its block."""
+    sums = groups.stack(groups.stack(k).sum(1).transpose(0, 1)).sum(1)  # [G, G]
+    return sums * groups.group_weights(k)[:, None] * groups.group_weights(k)[None, :]
 
 
 def _sq_norms(g: Tensor) -> Tensor:

@@ -23,7 +23,7 @@ from typing import Literal, NamedTuple, overload
 import numpy as np
 import torch
 
-__all__ = ["GeometricMedianInfo", "geometric_median", "weiszfeld"]
+__all__ = ["GeometricMedianInfo", "geometric_median", "geometric_median_weights", "weiszfeld"]
 
 Points = torch.Tensor | Sequence[torch.Tensor]
 Weights = torch.Tensor | Sequence[float] | np.ndarray
@@ -283,6 +283,65 @@ def geometric_median(
     if return_info:
         return median, GeometricMedianInfo(lam_device, iterations, converged)
     return median
+
+
+def geometric_median_weights(
+    gram: torch.Tensor | np.ndarray,
+    *,
+    weights: Weights | None = None,
+    max_iter: int = 100,
+    tol: float = DEFAULT_TOL,
+    eps: float = DEFAULT_EPS,
+) -> GeometricMedianInfo:
+    r"""Weiszfeld on a Gram matrix alone: the geometric median as convex weights of points never formed.
+
+    For callers that hold the ``b x b`` Gram matrix :math:`K_{ij} = \langle x_i, x_j\rangle` but not the
+    points (GMOMOptimizer gets the Gram matrix of block gradients from one backward, App. C, Alg. 3):
+    the same iteration and stopping rule as :func:`geometric_median`, on the weights
+    :math:`\lambda` of :math:`z = \sum_j \lambda_j x_j`. With :math:`\bar x = \sum_j w_j x_j`, the centred
+    quantities follow from :math:`K`: :math:`C C^\top = (I - \mathbf 1 w^\top) K (I - w \mathbf 1^\top)`,
+    :math:`C \bar x = (I - \mathbf 1 w^\top) K w`, :math:`\lVert \bar x\rVert^2 = w^\top K w`.
+
+    Args:
+        gram: ``(b, b)`` symmetric positive semi-definite Gram matrix (any device; read once on the host).
+        weights: Optional ``(b,)`` non-negative point weights, not all zero.
+        max_iter: Weiszfeld iterations at most.
+        tol: Stop when ``||z_t - z_{t-1}|| <= tol * ||z_t||``.
+        eps: Relative distance floor, in (0, 1).
+
+    Returns:
+        :class:`GeometricMedianInfo` with the ``(b,)`` float64 weights (on the host), iterations and
+        convergence.
+
+    Raises:
+        ValueError: ``gram`` is not square, is empty or holds NaN/Inf; bad ``weights``, ``max_iter``,
+            ``tol`` or ``eps``.
+
+    Examples:
+        >>> import torch
+        >>> points = torch.tensor([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0], [100.0, 100.0]], dtype=torch.float64)
+        >>> info = geometric_median_weights(points @ points.T)
+        >>> info.weights @ points
+        tensor([1., 1.], dtype=torch.float64)
+    """
+    k = gram.detach().to("cpu", torch.float64).numpy() if isinstance(gram, torch.Tensor) else np.asarray(gram, np.float64)
+    if k.ndim != 2 or k.shape[0] != k.shape[1] or k.shape[0] == 0:
+        raise ValueError(f"gram must be a non-empty square (b, b) matrix, got shape {k.shape}")
+    if not np.isfinite(k).all():
+        raise ValueError("gram contains NaN or Inf: some point (block gradient) is not finite")
+    _check_max_iter(max_iter)
+    _check_eps(eps)
+    if not isinstance(tol, Real) or not math.isfinite(tol) or tol < 0:
+        raise ValueError(f"tol must be a finite number >= 0 (relative step size), got {tol!r}; e.g. tol=1e-7")
+    b = k.shape[0]
+    a = _normalised_weights(weights, b).numpy()
+    k = 0.5 * (k + k.T)
+    ka = k @ a
+    mean_sq = float(a @ ka)
+    centred_dot_mean = ka - mean_sq  # (I - 1 a^T) K a
+    centred = k - ka[:, None] - ka[None, :] + mean_sq  # (I - 1 a^T) K (I - a 1^T)
+    lam, iterations, converged, _ = _weiszfeld_gram(centred, centred_dot_mean, mean_sq, a, max_iter, tol, eps)
+    return GeometricMedianInfo(torch.from_numpy(np.ascontiguousarray(lam, dtype=np.float64)), iterations, converged)
 
 
 def _weiszfeld_gram(

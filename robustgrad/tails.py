@@ -42,6 +42,7 @@ _MIN_N_KURTOSIS = 2
 _MIN_N_ALPHA_INDEX = 4
 _MIN_N_ANDERSON_DARLING = 8
 _MIN_N_HILL = 2
+_DIRECT_LOG_NDTR_MAX_N = 1000
 
 # Asymptotic upper-tail points of A^2 for the normal case with mean and variance estimated, used with the
 # finite-n correction 1 / (1 + 0.75/n + 2.25/n^2): Stephens (1986), Table 4.7 (the table scipy.stats.anderson uses).
@@ -335,8 +336,10 @@ def _anderson_darling(x: torch.Tensor, dim: int, fn: str) -> torch.Tensor:
     w = (ordered - ordered.mean(-1, keepdim=True)) / ordered.std(-1, correction=1, keepdim=True)
     weights = (2 * torch.arange(1, n + 1, dtype=torch.float64, device=x.device) - 1) / n
     # Anderson & Darling (1954), Stephens (1974): A^2 = -N - sum_i (2i-1)/N [log Phi(w_(i)) + log(1 - Phi(w_(N+1-i)))]
-    log_cdf = torch.special.log_ndtr(w)
-    log_sf_reversed = torch.special.log_ndtr(-w).flip(-1)
+    if n <= _DIRECT_LOG_NDTR_MAX_N:  # |w| <= (n-1)/sqrt(n) < 32: Phi(-|w|) > 1e-220, so log(Phi) is exact and 2x faster
+        log_cdf, log_sf_reversed = torch.special.ndtr(w).log(), torch.special.ndtr(-w).log().flip(-1)
+    else:
+        log_cdf, log_sf_reversed = torch.special.log_ndtr(w), torch.special.log_ndtr(-w).flip(-1)
     return -n - (weights * (log_cdf + log_sf_reversed)).sum(-1)
 
 
@@ -519,8 +522,8 @@ def gaussian_fraction_gram(
     r""":func:`gaussian_fraction` from the ``N x N`` Gram matrix of the samples, with no ``D``-sized draw.
 
     For a Gaussian direction :math:`u \sim \mathcal N(0, I_D)` the projections of the centred samples
-    :math:`C = G - ar G` are :math:`Cu \sim \mathcal N(0, CC^	op)`. So drawing
-    :math:`L z` with :math:`LL^	op = CC^	op = HKH` (:math:`K = GG^	op`, :math:`H = I - 	frac{1}{N}\mathbf 1\mathbf 1^	op`)
+    :math:`C = G - \bar G` are :math:`Cu \sim \mathcal N(0, CC^\top)`. So drawing
+    :math:`L z` with :math:`LL^\top = CC^\top = HKH` (:math:`K = GG^\top`, :math:`H = I - \tfrac{1}{N}\mathbf 1\mathbf 1^\top`)
     and :math:`z \sim \mathcal N(0, I_N)` gives projections with exactly the law of Panigrahi et al.'s
     test (App. B) — the same test, at ``O(N^3 + N^2 M)`` instead of ``O(NDM)`` once ``K`` is known.
     :class:`~robustgrad.GradientTailProbe` gets ``K`` of per-sample gradients layer by layer without
@@ -558,14 +561,19 @@ def gaussian_fraction_gram(
         raise TypeError(f"{fn}: generator must be a torch.Generator or None, got {type(generator).__name__}.")
     k = _unit_scale(0.5 * (k + k.T))
     centred = k - k.mean(0, keepdim=True) - k.mean(1, keepdim=True) + k.mean()  # H K H
-    eigenvalues, eigenvectors = torch.linalg.eigh(centred)
-    scale = eigenvalues.clamp_min(0).sqrt()
-    if not bool(scale.max() > 0):
+    if not bool(centred.diagonal().max() > 0):
         raise ValueError(f"{fn}: all {n} samples are identical, so every projection is constant and A^2 is undefined.")
     device = k.device if generator is None else generator.device
     z = torch.randn(n, n_directions, generator=generator, device=device).to(k.device, torch.float64)
-    projections = eigenvectors @ (scale[:, None] * z)  # [N, M] ~ N(0, C C^T), App. B test on each column
-    return float((_anderson_darling(projections, 0, fn) < critical).double().mean())
+    # A^2 ignores the common shift (mean G) u of all samples, so N(0, K) projections serve as well as N(0, HKH):
+    # factor K by Cholesky when it is positive definite, else HKH by its eigendecomposition.
+    factor, info = torch.linalg.cholesky_ex(k)
+    if int(info) == 0:
+        projections = factor @ z
+    else:
+        eigenvalues, eigenvectors = torch.linalg.eigh(centred)
+        projections = eigenvectors @ (eigenvalues.clamp_min(0).sqrt()[:, None] * z)
+    return float((_anderson_darling(projections, 0, fn) < critical).double().mean())  # App. B test per column
 
 
 def hill(x: ArrayLike, k: Optional[int] = None, dim: int = 0) -> torch.Tensor:

@@ -383,7 +383,7 @@ def test_diagnostics():
     opt.step()
     (info,) = opt.last_step
     assert info.block_grad_norms.shape == (8,) and (info.block_grad_norms > 0).all()
-    torch.testing.assert_close(info.weights.sum(), torch.tensor(1.0))
+    assert float(info.weights.sum()) == pytest.approx(1.0)
     assert 1 <= info.iterations <= 100
     assert info.mean_median_distance >= 0
 
@@ -487,6 +487,19 @@ def test_nonfinite_block_gradient_raises():
     kink = (out[:1] - out[:1].detach()).abs().sqrt()  # value 0, gradient NaN
     loss = torch.cat([kink, out[1:]])
     assert torch.isfinite(loss).all()
+    before = [q.detach().clone() for q in model.parameters()]
+    opt.backward(loss)
+    with pytest.raises(ValueError, match=r"blocks \[0\]"):
+        opt.step()
+    for b, q in zip(before, model.parameters()):
+        assert torch.equal(b, q)
+
+
+def test_nonfinite_block_gradient_raises_with_a_stateful_inner_optimizer():
+    model = nn.Linear(3, 1)
+    opt = GMOMOptimizer(torch.optim.Adam(model.parameters(), lr=0.1), num_blocks=4, inner=torch.optim.Adam)
+    out = model(torch.randn(8, 3)).squeeze(1)
+    loss = torch.cat([(out[:1] - out[:1].detach()).abs().sqrt(), out[1:]])
     with pytest.raises(ValueError, match=r"blocks \[0\]"):
         opt.backward(loss)
 
@@ -519,3 +532,44 @@ def test_load_state_dict_errors(setup):
     state["num_blocks"] = 3
     with pytest.raises(ValueError, match="num_blocks=3"):
         opt.load_state_dict(state)
+
+
+def test_group_grams_match_the_formed_block_gradients():
+    actor = Actor(hidden=16).double()
+    net = ConvNet().double()
+    batch = make_batch(37, torch.float64)
+    x = torch.randn(37, 3, 6, 6, dtype=torch.float64)
+    params = list(actor.parameters()) + list(net.parameters())
+    engine = GroupGradients(params)
+    groups = SampleGroups(37, 6)
+
+    def loss():
+        return ratio_loss(actor, batch) + net(x).pow(2).sum(1)
+
+    grams = engine.group_grams(loss(), groups)
+    ref = block_loop(loss, params, 37, 6)
+    flat = torch.cat([ref[p].flatten(1) for p in params], 1)
+    torch.testing.assert_close(grams.gram(params), flat @ flat.T)
+    w = actor.mean[2].weight
+    torch.testing.assert_close(grams.gram([w]), ref[w].flatten(1) @ ref[w].flatten(1).T)
+    c = torch.rand(6, dtype=torch.float64)
+    combined = grams.combine({p: c for p in params})
+    for p in params:
+        torch.testing.assert_close(combined[p], torch.tensordot(c, ref[p], dims=1))
+    dense = grams.dense()
+    for p in params:
+        torch.testing.assert_close(dense[p], ref[p])
+
+
+def test_geometric_median_weights_from_a_gram_matrix():
+    from robustgrad.median import geometric_median_weights
+
+    points = torch.randn(8, 300, dtype=torch.float64)
+    points[3] *= 100
+    info = geometric_median_weights(points @ points.T)
+    torch.testing.assert_close(info.weights @ points, geometric_median(points), rtol=1e-6, atol=1e-9)
+    assert info.weights[3] < 0.05 and info.converged
+    with pytest.raises(ValueError, match="square"):
+        geometric_median_weights(torch.ones(3, 4))
+    with pytest.raises(ValueError, match="NaN"):
+        geometric_median_weights(torch.full((3, 3), float("nan")))

@@ -63,12 +63,12 @@ def _print_progress(total: int) -> Any:
 
 
 def train_main(argv: Optional[list[str]] = None) -> None:
-    """``robustgrad-ppo``: train a preset (``--help`` lists every option; ``--list-envs`` the env ids)."""
+    """``robustgrad-ppo``: train a preset (``--help``: every option; ``--list-envs``: MuJoCo and dm-control tasks)."""
     argv = sys.argv[1:] if argv is None else argv
     if "--list-envs" in argv:
         from integrations import list_envs
 
-        print("\n".join(list_envs(dm_control=True)))
+        print("\n".join(list_envs()))
         return
     try:
         args = parse_train_args(argv)

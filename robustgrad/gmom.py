@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
-from robustgrad.grad_sample import GroupGradients, GroupGrams, SampleGroups
+from robustgrad.grad_sample import GroupGradients, GroupGrams, SampleGroups, check_per_sample_loss
 from robustgrad.median import geometric_median, geometric_median_weights
 
 __all__ = ["GMOMOptimizer", "GMOMStepInfo"]
@@ -240,23 +240,8 @@ class GMOMOptimizer(Optimizer):
             )
 
     def _check_loss(self, loss: Tensor) -> Tensor:
-        if not isinstance(loss, Tensor):
-            raise TypeError(f"per_sample_loss must be a torch.Tensor of shape [N], got {type(loss).__name__}")
-        if loss.dim() != 1:
-            raise ValueError(
-                f"per_sample_loss must be 1-D [N] (one loss per sample, not reduced), got shape "
-                f"{tuple(loss.shape)}: drop the .mean()/.sum(), or flatten extra dims"
-            )
-        if loss.shape[0] < self.num_blocks:
-            raise ValueError(
-                f"batch of {loss.shape[0]} samples is smaller than num_blocks={self.num_blocks}: "
-                f"use a larger batch or fewer blocks"
-            )
-        if not loss.requires_grad:
-            raise ValueError(
-                "per_sample_loss is not attached to the parameters (requires_grad=False): compute it "
-                "from the model's output with grad enabled"
-            )
+        why = f"one per block (num_blocks={self.num_blocks}): use a larger batch or fewer blocks"
+        loss = check_per_sample_loss(loss, min_samples=self.num_blocks, why=why)
         if self.on_nonfinite == "raise" and not bool(torch.isfinite(loss).all()):
             where = torch.nonzero(~torch.isfinite(loss)).flatten()[:10].tolist()
             raise ValueError(

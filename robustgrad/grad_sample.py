@@ -44,6 +44,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = [
+    "check_per_sample_loss",
     "SampleGroups",
     "GroupGradients",
     "GroupGrams",
@@ -608,6 +609,35 @@ _NOT_ATTACHED = (
     "the per-sample loss does not depend on any of the parameters: compute it from the model's "
     "output with grad enabled (not under torch.no_grad() or from detached tensors)"
 )
+
+
+def check_per_sample_loss(loss: object, *, min_samples: int, why: str) -> Tensor:
+    """Validate a per-sample loss ``[N]`` on a graph (GMOMOptimizer and GradientTailProbe take one).
+
+    Args:
+        loss: the candidate.
+        min_samples: the smallest N the caller can use.
+        why: what needs ``min_samples`` samples and what to do, for the error message.
+
+    Raises:
+        TypeError: not a tensor. ValueError: not 1-D, fewer than ``min_samples`` samples, or not
+        attached to a graph (``requires_grad=False``).
+    """
+    if not isinstance(loss, Tensor):
+        raise TypeError(f"per_sample_loss must be a torch.Tensor of shape [N], got {type(loss).__name__}")
+    if loss.dim() != 1:
+        raise ValueError(
+            f"per_sample_loss must be 1-D [N] (one loss per sample, not reduced), got shape "
+            f"{tuple(loss.shape)}: drop the .mean()/.sum(), or flatten extra dims"
+        )
+    if loss.shape[0] < min_samples:
+        raise ValueError(f"per_sample_loss has N={loss.shape[0]} samples, at least {min_samples} are needed: {why}")
+    if not loss.requires_grad:
+        raise ValueError(
+            "per_sample_loss does not depend on the model (requires_grad=False): compute it from the "
+            "model's output with grad enabled, not under torch.no_grad() or from detached tensors"
+        )
+    return loss
 
 
 def _flat_batch(x: Tensor, features: int) -> Tensor:

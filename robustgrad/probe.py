@@ -37,7 +37,7 @@ from torch import Tensor, nn
 from torch.optim import Optimizer
 
 from robustgrad import tails
-from robustgrad.grad_sample import GroupGradients
+from robustgrad.grad_sample import GroupGradients, check_per_sample_loss
 
 __all__ = ["GradientTailProbe", "TailReport", "ProbeHandle", "MIN_SAMPLES"]
 
@@ -527,23 +527,8 @@ class GradientTailProbe:
         return {name: report for name, report in reports.items() if name is not None}
 
     def _check_loss(self, loss: Any) -> Tensor:
-        if not isinstance(loss, Tensor):
-            raise TypeError(f"per_sample_loss must be a torch.Tensor of shape [N], got {type(loss).__name__}")
-        if loss.dim() != 1:
-            raise ValueError(
-                f"per_sample_loss must be 1-D [N] (one loss per sample, not reduced), got shape "
-                f"{tuple(loss.shape)}: drop the .mean()/.sum(), or flatten extra dims"
-            )
-        if loss.shape[0] < MIN_SAMPLES:
-            raise ValueError(
-                f"per_sample_loss has N={loss.shape[0]} samples; the tail statistics need at least {MIN_SAMPLES} "
-                f"(the alpha-index splits N = K1*K2 with K1, K2 >= 2; the paper uses batches of 64)"
-            )
-        if not loss.requires_grad:
-            raise ValueError(
-                "per_sample_loss does not depend on the model (requires_grad=False): compute it from the "
-                "model's output with grad enabled, not under torch.no_grad() or from detached tensors"
-            )
+        why = "the alpha-index splits N = K1*K2 with K1, K2 >= 2; the paper uses batches of 64"
+        loss = check_per_sample_loss(loss, min_samples=MIN_SAMPLES, why=why)
         where = _nonfinite(loss.detach())
         if where:
             raise ValueError(f"per_sample_loss holds NaN/Inf at samples {where}: fix the loss before measuring it")

@@ -429,7 +429,7 @@ def test_loss_not_1d(setup):
 
 def test_loss_not_attached(setup):
     model, opt, x = setup
-    with pytest.raises(ValueError, match="not attached"):
+    with pytest.raises(ValueError, match="does not depend on the model"):
         opt.backward(model(x).squeeze(1).detach())
     other = nn.Linear(3, 1)
     with pytest.raises(ValueError, match="does not depend"):
@@ -438,7 +438,7 @@ def test_loss_not_attached(setup):
 
 def test_batch_smaller_than_blocks(setup):
     model, opt, x = setup
-    with pytest.raises(ValueError, match="smaller than num_blocks=4"):
+    with pytest.raises(ValueError, match="at least 4 are needed: one per block"):
         opt.backward(model(x[:3]).squeeze(1))
 
 

@@ -47,7 +47,7 @@ class Args:
 
     # --- the run ---
     env: str = "HalfCheetah-v5"
-    """Gymnasium environment id (any registered id; `--list-envs` lists them)."""
+    """Environment id: a Gymnasium MuJoCo task, a dm-control suite task dm_control/<domain>-<task>-v0, or any registered Gymnasium id (`--list-envs` lists the first two)."""
     algo: Algo = "ppo"
     """Preset: ppo, ppo-noclip, robust-ppo-noclip, a2c or ppo-advclip (sets the defaults below)."""
     total_steps: int = 1_000_000

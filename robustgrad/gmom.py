@@ -62,8 +62,11 @@ class GMOMOptimizer(Optimizer):
     Blocks: ``N`` samples split like :func:`torch.tensor_split` (the first ``N % b`` blocks hold
     one sample more). Inner optimizers see zero-valued stand-ins for the parameters, so their
     update (minus sign removed) is the block's direction and the model is never touched by them;
-    weight decay in an inner optimizer therefore has no effect. Plain SGD (no momentum, no weight
-    decay) only rescales, and the median commutes with scaling: that case skips the inner step.
+    weight decay in an inner optimizer therefore has no effect. Identity and plain SGD (no momentum,
+    no weight decay) only rescale, and the median commutes with scaling: then no inner step runs and
+    the block gradients are never formed — Weiszfeld runs on their ``b x b`` Gram matrix, which one
+    backward gives layer by layer, and only the median's combination of the blocks is built
+    (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`).
 
     ``state_dict()`` holds ``{"outer": ..., "inner": [per block], "num_blocks": b}``.
 
@@ -296,11 +299,11 @@ class GMOMOptimizer(Optimizer):
         self.optimizer.step()
         return loss
 
-    def _kept_blocks(self, grads: dict[Tensor, Tensor], finite: Optional[Tensor] = None) -> Optional[Tensor]:
+    def _kept_blocks(self, grads: dict[Tensor, Tensor]) -> Optional[Tensor]:
         """Indices of the blocks entering the median; ``None`` means all (the common case)."""
         if self.on_nonfinite == "raise" or self._all_finite(grads):
             return None
-        finite = self._finite_blocks(grads) if finite is None else finite
+        finite = self._finite_blocks(grads)
         if bool(finite.all()):
             return None
         if not bool(finite.any()):

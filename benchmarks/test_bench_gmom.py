@@ -12,6 +12,14 @@ from robustgrad import GMOMOptimizer
 from robustgrad.grad_sample import GroupGradients, SampleGroups
 
 BATCH, BLOCKS = 64, 8
+WARMUP = 30
+
+
+def run(benchmark, fn):
+    """Warm up (first calls pay for lazy set-up, e.g. vmap's), then measure."""
+    for _ in range(WARMUP):
+        fn()
+    benchmark(fn)
 
 
 class Actor(nn.Module):
@@ -44,21 +52,21 @@ def hidden(request):
 def test_block_grads_baseline_forward_backward(benchmark, hidden):
     benchmark.group = f"block gradients H={hidden}"
     _, params, loss = make(hidden)
-    benchmark(lambda: torch.autograd.grad(loss().mean(), params))
+    run(benchmark, lambda: torch.autograd.grad(loss().mean(), params))
 
 
 def test_block_grads_robustgrad_engine(benchmark, hidden):
     benchmark.group = f"block gradients H={hidden}"
     _, params, loss = make(hidden)
     engine, groups = GroupGradients(params), SampleGroups(BATCH, BLOCKS)
-    benchmark(lambda: engine.group_gradients(loss(), groups))
+    run(benchmark, lambda: engine.group_gradients(loss(), groups))
 
 
 def test_block_grads_anchor_batched_autograd(benchmark, hidden):
     benchmark.group = f"block gradients H={hidden}"
     _, params, loss = make(hidden)
     engine, groups = GroupGradients(params, exact=True), SampleGroups(BATCH, BLOCKS)
-    benchmark(lambda: engine.group_gradients(loss(), groups))
+    run(benchmark, lambda: engine.group_gradients(loss(), groups))
 
 
 def test_block_grads_anchor_separate_backwards(benchmark, hidden):
@@ -70,7 +78,7 @@ def test_block_grads_anchor_separate_backwards(benchmark, hidden):
         per_sample = loss()
         return [torch.autograd.grad(per_sample[i].mean(), params, retain_graph=True) for i in blocks]
 
-    benchmark(separate)
+    run(benchmark, separate)
 
 
 def test_step_baseline_adam(benchmark, hidden):
@@ -83,7 +91,7 @@ def test_step_baseline_adam(benchmark, hidden):
         loss().mean().backward()
         adam.step()
 
-    benchmark(step)
+    run(benchmark, step)
 
 
 def test_step_gmom_sgd_inner(benchmark, hidden):
@@ -97,4 +105,4 @@ def test_step_gmom_sgd_inner(benchmark, hidden):
         opt.backward(loss())
         opt.step()
 
-    benchmark(step)
+    run(benchmark, step)

@@ -330,7 +330,11 @@ def _anderson_darling(x: torch.Tensor, dim: int, fn: str) -> torch.Tensor:
     dim = _normalize_dim(x, dim, fn)
     n = x.shape[dim]
     _check_sample_size(n, _MIN_N_ANDERSON_DARLING, fn, dim, "the finite-n critical values are tabulated for n >= 8")
-    ordered = x.movedim(dim, -1).sort(dim=-1).values
+    rows = x.movedim(dim, -1)
+    if rows.device.type == "cpu":  # numpy sorts many short rows ~3x faster than torch on the CPU
+        ordered = torch.from_numpy(np.sort(rows.numpy(), axis=-1))
+    else:
+        ordered = rows.sort(dim=-1).values
     _raise_if_constant(ordered[..., 0] == ordered[..., -1], dim, fn)
     ordered = _unit_scale(ordered, -1)  # A^2 is scale-free; this avoids overflow in the mean and variance
     w = (ordered - ordered.mean(-1, keepdim=True)) / ordered.std(-1, correction=1, keepdim=True)

@@ -43,7 +43,7 @@ from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Callable, Iterable, Optional, Sequence
+from typing import Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
@@ -73,6 +73,7 @@ _GRID_AXES = ("env", "algo", "seed")
 _RESERVED = ("run_dir", "resume")
 """Fields the sweep sets itself."""
 _UNSAFE = re.compile(r"[^A-Za-z0-9._+=-]+")
+_FIELDS = {f.name: f for f in dataclasses.fields(Args)}
 
 
 class SweepError(ValueError):
@@ -114,12 +115,10 @@ class GridPoint:
             argv += [_flag(name, tokens), *_values(name, tokens)]
         return argv
 
-    def label(self, include_seed: bool = False) -> str:
-        """``env algo field=value ...`` (the summary table's row key)."""
+    def label(self) -> str:
+        """``env algo field=value ...`` without the seed (the summary table's row key)."""
         parts = [self.env, self.algo]
         parts += [f"{name}={' '.join(tokens)}" for name, tokens in self.fields if name in self.swept]
-        if include_seed:
-            parts.append(f"seed={self.seed}")
         return " ".join(parts)
 
 
@@ -166,9 +165,6 @@ def _flag(name: str, tokens: tuple[str, ...]) -> str:
 
 def _values(name: str, tokens: tuple[str, ...]) -> tuple[str, ...]:
     return () if _is_bool(name) else tokens
-
-
-_FIELDS = {f.name: f for f in dataclasses.fields(Args)}
 
 
 def _is_bool(name: str) -> bool:
@@ -224,6 +220,11 @@ def expand_grid(envs: Sequence[str], algos: Sequence[str], seeds: Sequence[int],
                 fields: Optional[dict[str, list[tuple[str, ...]]]] = None) -> list[GridPoint]:
     """The product of the axes, env-major then algo, swept fields, seed (a stable order).
 
+    Example:
+        >>> points = expand_grid(["Hopper-v5"], ["ppo", "a2c"], [1, 2], {"learning_rate": [("8e-5",), ("1e-4",)]})
+        >>> len(points), points[0].name
+        (8, 'Hopper-v5__ppo__learning_rate=8e-5__s1')
+
     Raises:
         SweepError: an empty axis, an unknown algo, or a value given twice on one axis.
     """
@@ -250,6 +251,7 @@ def parse_sweep_args(argv: Sequence[str]) -> SweepSpec:
     """Parse a ``robustgrad-sweep`` command line (module docstring); :class:`SweepError` on bad input."""
     parser = argparse.ArgumentParser(
         prog="robustgrad-sweep",
+        allow_abbrev=False,
         description="Run a grid of robustgrad-ppo runs; any robustgrad-ppo option may be given as --<option> V1 V2 ...",
     )
     parser.add_argument("--envs", nargs="+", required=True, help="environment ids")
@@ -312,9 +314,7 @@ def run_point(point: GridPoint, out: str) -> RunResult:
             status = "finished"
         return RunResult(point.name, status, _checkpoint_iteration(run_dir), final_return(run_dir),
                          time.perf_counter() - start)
-    except BaseException as exc:  # isolate the run: SystemExit from the parser and KeyboardInterrupt too
-        if isinstance(exc, KeyboardInterrupt):
-            raise
+    except (Exception, SystemExit) as exc:  # isolate the run (SystemExit: tyro rejecting a value)
         last = traceback.format_exception_only(type(exc), exc)[-1].strip()
         return RunResult(point.name, "failed", 0, None, time.perf_counter() - start, " ".join(last.split()))
 

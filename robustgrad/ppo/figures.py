@@ -1,0 +1,469 @@
+"""The paper's figures, and the numbers behind docs/RESULTS.md, from run directories.
+
+Every figure function takes loaded runs (:func:`load_runs`) and returns a matplotlib ``Figure``;
+:func:`paper_figures` writes them all as ``fig_*.png``. Runs are grouped by their config: the algo
+preset, plus ``(N epochs)`` when the policy epochs differ from the preset's. Curves are the mean over
+the runs of a group (all envs given, as the paper aggregates over its 8 tasks) with a ±1 std band.
+
+=====================  ===========================================================================
+function               paper figure (records of tails.jsonl / metrics.jsonl it reads)
+=====================  ===========================================================================
+:func:`fig1_onpolicy`  Fig. 1: on-policy κ^¼ vs iteration; (a) A2C vs PPO gradients, (b) PPO actor,
+                       advantages, actor/Â, (c) PPO critic, advantages, critic/Â
+:func:`fig2_offpolicy` Fig. 2: off-policy κ^¼ vs step within an iteration, one panel per stage:
+                       actor, critic, ratios, actor/ratio (PPO-NoClip)
+:func:`fig3_ablations` Fig. 3: (a) advantage κ^¼, PPO vs PPO-AdvClip; (b) ratio κ^¼ vs fraction of
+                       off-policy steps for 10/20/30 epochs; (c) normalised final reward
+:func:`fig4_heuristics` Fig. 4: PPO-NoClip off-policy with PPO's heuristics added one at a time
+:func:`fig5_rewards`   Fig. 5: normalised reward (R − R_random)/(R_PPO,max − R_random) vs steps
+:func:`kl_curves`      App. E: mean KL(π₀ ‖ π) per iteration
+:func:`advantage_signs` App. F: κ^¼ of the advantages and of the gradient norms split by the sign of
+                       Â (the probe records sign-split statistics, not the raw advantages, so this
+                       replaces the paper's histograms of log|Â|)
+=====================  ===========================================================================
+
+:func:`fig1_onpolicy` and :func:`fig2_offpolicy` also take ``estimator="alpha"`` or
+``"gaussian_fraction"`` (App. G): the probe computes those on the gradients only, so those variants
+draw the gradient curves without the scalar decompositions. Reference lines: Gaussian κ^¼ = 3^¼ ≈
+1.316, α = 2, Gaussian fraction 0.95 (the Anderson-Darling test's 5% level).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Optional, Sequence
+
+import numpy as np
+
+from robustgrad.ppo import rundir
+from robustgrad.ppo.config import PRESETS
+from robustgrad.ppo.plot import GAUSSIAN_KURTOSIS
+
+__all__ = [
+    "ESTIMATORS",
+    "Run",
+    "advantage_signs",
+    "fig1_onpolicy",
+    "fig2_offpolicy",
+    "fig3_ablations",
+    "fig4_heuristics",
+    "fig5_rewards",
+    "kl_curves",
+    "load_runs",
+    "normalised_returns",
+    "paper_figures",
+    "random_returns",
+    "summarise",
+]
+
+ESTIMATORS: dict[str, tuple[str, float]] = {
+    "kurtosis": ("kurtosis κ^¼", GAUSSIAN_KURTOSIS),
+    "alpha": ("alpha-index α", 2.0),
+    "gaussian_fraction": ("Gaussian fraction", 0.95),
+}
+"""Estimator key of a tail record → (axis label, its value for Gaussian data)."""
+
+SMOOTH_STEPS = 32
+"""Off-policy curves are a moving average over this many optimizer steps (one epoch of 32 minibatches)."""
+
+
+@dataclass
+class Run:
+    """One run directory's config, metrics and tail records."""
+
+    dir: Path
+    config: dict[str, Any]
+    metrics: list[dict[str, Any]]
+    tails: list[dict[str, Any]]
+
+    @property
+    def env(self) -> str:
+        """The environment id."""
+        return self.config["env"]
+
+    @property
+    def group(self) -> str:
+        """``algo``, or ``algo (N epochs)`` when the policy epochs differ from the preset's."""
+        algo = self.config["algo"]
+        epochs = self.config["policy_epochs"]
+        return algo if epochs == PRESETS[algo].policy_epochs else f"{algo} ({epochs} epochs)"
+
+    def returns(self) -> np.ndarray:
+        """Episodic return per iteration, carried forward over iterations that finished no episode."""
+        out, last = np.full(len(self.metrics), np.nan), np.nan
+        for i, record in enumerate(self.metrics):
+            value = record.get("episodic_return")
+            last = last if value is None else float(value)
+            out[i] = last
+        return out
+
+
+def load_runs(run_dirs: Iterable[str | Path]) -> list[Run]:
+    """Read the run directories (:class:`~robustgrad.ppo.rundir.RunDirError` for one that holds no run)."""
+    runs = []
+    for run_dir in map(Path, run_dirs):
+        runs.append(Run(run_dir, rundir.read_config(run_dir), rundir.read_jsonl(run_dir / rundir.METRICS),
+                        rundir.read_jsonl(run_dir / rundir.TAILS)))
+    return runs
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _select(runs: Iterable[Run], group: Optional[str] = None, **where: Any) -> list[dict[str, Any]]:
+    """Tail records of the runs (of ``group``) whose fields equal ``where``, each tagged with its run index."""
+    records = []
+    for index, run in enumerate(runs):
+        if group is not None and run.group != group:
+            continue
+        for record in run.tails:
+            if all(record.get(key) == value for key, value in where.items()):
+                records.append({**record, "_run": index})
+    return records
+
+
+def _curve(records: Sequence[dict[str, Any]], x_key: str, key: str,
+           smooth: int = 1) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(x, mean, std) of ``key`` over the runs: each run's value per x, then mean and std across runs."""
+    per_run: dict[int, dict[int, float]] = defaultdict(dict)
+    for record in records:
+        value = record.get(key)
+        if isinstance(value, (int, float)) and np.isfinite(value):
+            per_run[record["_run"]][record[x_key]] = float(value)
+    if not per_run:
+        return None
+    xs = np.array(sorted({x for values in per_run.values() for x in values}))
+    table = np.full((len(per_run), len(xs)), np.nan)
+    for row, values in enumerate(per_run.values()):
+        for col, x in enumerate(xs):
+            table[row, col] = values.get(x, np.nan)
+    if smooth > 1:
+        kernel = np.ones(smooth) / smooth
+        table = np.stack([np.convolve(np.nan_to_num(r, nan=np.nanmean(r)), kernel, mode="valid") for r in table])
+        stride = max(1, smooth // 8)  # neighbours of a moving average are alike: keep every stride-th point
+        xs, table = xs[smooth - 1::stride], table[:, ::stride]
+    with np.errstate(all="ignore"):
+        return xs, np.nanmean(table, axis=0), np.nanstd(table, axis=0)
+
+
+def _draw(ax: Any, curve: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]], label: str,
+          xscale: float = 1.0, **style: Any) -> None:
+    if curve is None:
+        return
+    xs, mean, std = curve
+    line, = ax.plot(xs * xscale, mean, label=label, **style)
+    ax.fill_between(xs * xscale, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+
+
+def _finish(ax: Any, title: str, xlabel: str, estimator: str = "kurtosis") -> None:
+    ylabel, reference = ESTIMATORS[estimator]
+    ax.axhline(reference, linestyle=":", color="black", label=f"Gaussian ({reference:.3g})")
+    ax.set_title(title, fontsize="medium")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize="x-small")
+
+
+def _envs(runs: Sequence[Run]) -> str:
+    return ", ".join(sorted({run.env for run in runs}))
+
+
+def fig1_onpolicy(runs: Sequence[Run], estimator: str = "kurtosis") -> Any:
+    """Fig. 1: on-policy tail statistic vs iteration (module table)."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for algo, style in (("a2c", "--"), ("ppo", "-")):
+        for network in ("actor", "critic"):
+            records = _select(runs, algo, phase="on-policy", network=network, variant="update")
+            _draw(axes[0], _curve(records, "iteration", estimator), f"{algo.upper()} {network}", linestyle=style)
+    _finish(axes[0], "(a) A2C vs PPO", "iteration", estimator)
+    for ax, network, letter in ((axes[1], "actor", "b"), (axes[2], "critic", "c")):
+        records = _select(runs, "ppo", phase="on-policy", network=network, variant="update")
+        _draw(ax, _curve(records, "iteration", estimator), network)
+        if estimator == "kurtosis":
+            _draw(ax, _curve(records, "iteration", "advantage/kurtosis"), "advantages Â")
+            _draw(ax, _curve(records, "iteration", "advantage/grad_over_scalar_kurtosis"), f"{network}/Â")
+        _finish(ax, f"({letter}) PPO {network}", "iteration", estimator)
+    fig.suptitle(f"On-policy heavy-tailedness ({_envs(runs)})", fontsize="medium")
+    fig.tight_layout()
+    return fig
+
+
+def _stages(records: Iterable[dict[str, Any]]) -> list[int]:
+    return sorted({record["iteration"] for record in records})
+
+
+def fig2_offpolicy(runs: Sequence[Run], group: str = "ppo-noclip", estimator: str = "kurtosis") -> Any:
+    """Fig. 2: off-policy statistic vs step within an iteration, a panel per probed iteration (stage)."""
+    plt = _plt()
+    records = _select(runs, group, phase="off-policy", variant="update")
+    stages = _stages(records) or [0]
+    fig, axes = plt.subplots(1, len(stages), figsize=(4.4 * len(stages), 3.8), squeeze=False)
+    for ax, stage in zip(axes[0], stages):
+        actor = [r for r in records if r["iteration"] == stage and r["network"] == "actor"]
+        critic = [r for r in records if r["iteration"] == stage and r["network"] == "critic"]
+        _draw(ax, _curve(actor, "step", estimator, SMOOTH_STEPS), "actor")
+        _draw(ax, _curve(critic, "step", estimator, SMOOTH_STEPS), "critic")
+        if estimator == "kurtosis":
+            _draw(ax, _curve(actor, "step", "ratio/kurtosis", SMOOTH_STEPS), "ratios ρ")
+            _draw(ax, _curve(actor, "step", "ratio/grad_over_scalar_kurtosis", SMOOTH_STEPS), "actor/ratio")
+        _finish(ax, f"{group}, iteration {stage}", "off-policy step", estimator)
+    fig.suptitle(f"Off-policy heavy-tailedness ({_envs(runs)}; {SMOOTH_STEPS}-step moving average)",
+                 fontsize="medium")
+    fig.tight_layout()
+    return fig
+
+
+def normalised_returns(runs: Sequence[Run], random: dict[str, float]) -> dict[int, np.ndarray]:
+    """Per run index, (R − R_random)/(R_PPO,max − R_random) per iteration, with R_PPO,max the largest
+    seed-averaged per-iteration return of the env's ``ppo`` runs (runs of an env without PPO runs or
+    without a random return are left out)."""
+    ppo_max: dict[str, float] = {}
+    for env in {run.env for run in runs}:
+        curves = [run.returns() for run in runs if run.env == env and run.group == "ppo" and run.metrics]
+        if curves and env in random:
+            length = min(len(c) for c in curves)
+            with np.errstate(all="ignore"):
+                ppo_max[env] = float(np.nanmax(np.nanmean(np.stack([c[:length] for c in curves]), axis=0)))
+    return {i: (run.returns() - random[run.env]) / (ppo_max[run.env] - random[run.env])
+            for i, run in enumerate(runs) if run.env in ppo_max and run.metrics}
+
+
+def _final(values: np.ndarray, last: int = 10) -> float:
+    tail = values[-last:]
+    return float(np.nanmean(tail)) if np.isfinite(tail).any() else float("nan")
+
+
+def fig3_ablations(runs: Sequence[Run], random: dict[str, float]) -> Any:
+    """Fig. 3: (a) advantage κ^¼ with advantage clipping, (b) ratio κ^¼ vs off-policy epochs, (c) rewards."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for group in ("ppo", "ppo-advclip"):
+        records = _select(runs, group, phase="on-policy", network="actor", variant="update")
+        _draw(axes[0], _curve(records, "iteration", "advantage/kurtosis"), f"{group} advantages")
+    _finish(axes[0], "(a) advantage clipping", "iteration")
+    noclip = sorted({run.group for run in runs if run.config["algo"] == "ppo-noclip"},
+                    key=lambda g: (len(g), g))
+    for group in noclip:
+        records = _select(runs, group, phase="off-policy", network="actor", variant="update")
+        minibatches = next(run.config["num_minibatches"] for run in runs if run.group == group)
+        pooled = [{**r, "_run": (r["_run"], r["iteration"])} for r in records]  # stages averaged like runs
+        _draw(axes[1], _curve(pooled, "step", "ratio/kurtosis", SMOOTH_STEPS), group, xscale=1.0 / minibatches)
+    _finish(axes[1], "(b) PPO-NoClip ratios", "off-policy epochs (steps / minibatches per epoch)")
+    normalised = normalised_returns(runs, random)
+    groups = [g for g in ("ppo-advclip", *noclip) if any(run.group == g for run in runs)]
+    means, stds = [], []
+    for group in groups:
+        finals = [_final(normalised[i]) for i, run in enumerate(runs) if run.group == group and i in normalised]
+        means.append(np.nanmean(finals) if finals else np.nan)
+        stds.append(np.nanstd(finals) if finals else 0.0)
+    axes[2].bar(range(len(groups)), means, yerr=stds, color="tab:gray")
+    axes[2].set_xticks(range(len(groups)), groups, rotation=20, fontsize="x-small")
+    axes[2].set_ylabel("normalised final reward")
+    axes[2].set_xlabel("variant")
+    axes[2].set_title("(c) normalised reward (last 10 iterations)", fontsize="medium")
+    fig.suptitle(f"Ablations ({_envs(runs)})", fontsize="medium")
+    fig.tight_layout()
+    return fig
+
+
+def fig4_heuristics(runs: Sequence[Run], group: str = "ppo-noclip") -> Any:
+    """Fig. 4: off-policy κ^¼ of PPO-NoClip's gradients with PPO's heuristics added progressively."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, network, clip in ((axes[0], "actor", "ratio-clip"), (axes[1], "critic", "value-clip")):
+        for variant, label in (("update", group), (clip, f"{network}-clip"), (f"{clip}+grad-clip", f"{network}-gradclip")):
+            records = _select(runs, group, phase="off-policy", network=network, variant=variant)
+            pooled = [{**r, "_run": (r["_run"], r["iteration"])} for r in records]
+            _draw(ax, _curve(pooled, "step", "kurtosis", SMOOTH_STEPS), label)
+        _finish(ax, f"{network}: PPO heuristics added progressively", "off-policy step")
+    fig.suptitle(f"Progressive heuristics ({_envs(runs)}; stages pooled)", fontsize="medium")
+    fig.tight_layout()
+    return fig
+
+
+def fig5_rewards(runs: Sequence[Run], random: dict[str, float],
+                 groups: Sequence[str] = ("ppo", "ppo-noclip", "robust-ppo-noclip")) -> Any:
+    """Fig. 5: normalised reward vs environment steps, mean over runs (envs and seeds)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    normalised = normalised_returns(runs, random)
+    for group in groups:
+        members = [i for i, run in enumerate(runs) if run.group == group and i in normalised]
+        if not members:
+            continue
+        length = min(len(normalised[i]) for i in members)
+        steps = np.array([r["global_step"] for r in runs[members[0]].metrics[:length]], dtype=float)
+        stacked = np.stack([normalised[i][:length] for i in members])
+        with np.errstate(all="ignore"):
+            mean, std = np.nanmean(stacked, axis=0), np.nanstd(stacked, axis=0)
+        line, = ax.plot(steps, mean, label=f"{group} (n={len(members)})")
+        ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("(R − R_random) / (R_PPO,max − R_random)")
+    ax.set_title(f"Normalised rewards ({_envs(runs)})", fontsize="medium")
+    ax.legend(fontsize="x-small")
+    fig.tight_layout()
+    return fig
+
+
+def kl_curves(runs: Sequence[Run]) -> Any:
+    """App. E: mean KL(π₀ ‖ π_new) per iteration, one line per group."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for group in sorted({run.group for run in runs}):
+        records = [{"_run": i, **m} for i, run in enumerate(runs) if run.group == group for m in run.metrics]
+        _draw(ax, _curve(records, "iteration", "approx_kl"), group)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("mean KL(π₀ ‖ π)")
+    ax.set_title(f"KL between successive policies ({_envs(runs)})", fontsize="medium")
+    ax.legend(fontsize="x-small")
+    fig.tight_layout()
+    return fig
+
+
+def advantage_signs(runs: Sequence[Run], group: str = "ppo") -> Any:
+    """App. F: κ^¼ of negative vs positive advantages, and of the gradient norms in each sign group."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, network in zip(axes, ("actor", "critic")):
+        records = _select(runs, group, phase="on-policy", network=network, variant="update")
+        for sign, style in (("neg", "-"), ("pos", "--")):
+            _draw(ax, _curve(records, "iteration", f"advantage/{sign}/kurtosis"), f"Â {sign}", linestyle=style)
+            _draw(ax, _curve(records, "iteration", f"advantage/{sign}/grad_kurtosis"), f"{network} | Â {sign}",
+                  linestyle=style)
+        _finish(ax, f"{group} {network}: split by the sign of Â", "iteration")
+    fig.suptitle(f"Advantages by sign ({_envs(runs)})", fontsize="medium")
+    fig.tight_layout()
+    return fig
+
+
+def random_returns(env_id: str, episodes: int = 10, seed: int = 0) -> float:
+    """Mean undiscounted return of uniformly random actions over ``episodes`` episodes (raw rewards)."""
+    import integrations
+
+    env = integrations.make_env(integrations.resolve_env_id(env_id), seed=seed, normalize_obs=False,
+                                normalize_reward=False)
+    env.action_space.seed(seed)
+    totals = []
+    try:
+        for episode in range(episodes):
+            env.reset(seed=seed + episode)
+            total, done = 0.0, False
+            while not done:
+                _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+                total += float(reward)
+                done = terminated or truncated
+            totals.append(total)
+    finally:
+        env.close()
+    return float(np.mean(totals))
+
+
+def _window(values: Sequence[float], first: bool, size: int) -> float:
+    chosen = values[:size] if first else values[-size:]
+    return float(np.mean(chosen)) if len(chosen) else float("nan")
+
+
+def summarise(runs: Sequence[Run], random: dict[str, float]) -> dict[str, Any]:
+    """The numbers of docs/RESULTS.md per env and group: on-policy statistics at the first two and the last
+    two probed iterations; off-policy ratio/actor/actor-ratio κ^¼ over the first and the last 32 steps of each
+    probed iteration; heuristics' mean off-policy κ^¼; final and max return, normalised final return."""
+    normalised = normalised_returns(runs, random)
+    out: dict[str, Any] = {}
+    keyed: dict[tuple[str, str], list[int]] = defaultdict(list)
+    for i, run in enumerate(runs):
+        keyed[(run.env, run.group)].append(i)
+    for (env, group), members in sorted(keyed.items()):
+        subset = [runs[i] for i in members]
+        entry: dict[str, Any] = {"runs": len(members)}
+        finals = [_final(run.returns()) for run in subset]
+        entry["final_return"] = [float(np.nanmean(finals)), float(np.nanstd(finals))]
+        entry["max_return"] = float(np.nanmax([np.nanmax(run.returns()) for run in subset if run.metrics]))
+        norm = [_final(normalised[i]) for i in members if i in normalised]
+        if norm:
+            entry["normalised_final"] = [float(np.nanmean(norm)), float(np.nanstd(norm))]
+        for network in ("actor", "critic"):
+            records = _select(subset, phase="on-policy", network=network, variant="update")
+            for key in ("kurtosis", "alpha", "gaussian_fraction", "advantage/kurtosis",
+                        "advantage/grad_over_scalar_kurtosis", "advantage/neg/kurtosis", "advantage/pos/kurtosis",
+                        "advantage/neg/grad_kurtosis", "advantage/pos/grad_kurtosis"):
+                curve = _curve(records, "iteration", key)
+                if curve is not None:
+                    entry[f"on/{network}/{key}"] = [_window(curve[1], True, 2), _window(curve[1], False, 2)]
+        off = _select(subset, phase="off-policy")
+        for stage in _stages(off):
+            for network, key in (("actor", "kurtosis"), ("actor", "ratio/kurtosis"),
+                                 ("actor", "ratio/grad_over_scalar_kurtosis"), ("critic", "kurtosis")):
+                records = [r for r in off if r["iteration"] == stage and r["network"] == network
+                           and r["variant"] == "update"]
+                curve = _curve(records, "step", key)
+                if curve is not None:
+                    entry[f"off/it{stage}/{network}/{key}"] = [_window(curve[1], True, 32),
+                                                               _window(curve[1], False, 32)]
+        for variant in sorted({r["variant"] for r in off}):
+            for network in ("actor", "critic"):
+                values = [r["kurtosis"] for r in off if r["variant"] == variant and r["network"] == network
+                          and isinstance(r.get("kurtosis"), (int, float))]
+                if values:
+                    entry[f"heuristics/{network}/{variant}"] = float(np.mean(values))
+        kl = [m["approx_kl"] for run in subset for m in run.metrics if m.get("approx_kl") is not None]
+        entry["mean_kl"] = float(np.mean(kl)) if kl else None
+        out[f"{env} {group}"] = entry
+    return out
+
+
+def _save(fig: Any, path: Path, dpi: int) -> Path:
+    fig.savefig(path, dpi=dpi)
+    _plt().close(fig)
+    return path
+
+
+def paper_figures(run_dirs: Iterable[str | Path], out_dir: str | Path, random: Optional[dict[str, float]] = None,
+                  dpi: int = 80, aggregate: Optional[str] = None) -> list[Path]:
+    """Write every figure as ``fig_<name>_<env>.png`` for ``run_dirs`` into ``out_dir``; return the paths.
+
+    With ``aggregate``, one set of figures over all the runs instead (the paper's mean over tasks; each
+    run's reward normalised with its own task's PPO and random returns), named ``fig_<name>_<aggregate>.png``.
+
+    Fig. 3 and Fig. 5 need ``random`` (env id → random-agent return, :func:`random_returns`) and are left
+    out without it. Figures whose runs are missing (e.g. no A2C run for Fig. 1) draw the curves that exist.
+
+    Raises:
+        ValueError: no run directory given.
+    """
+    runs = load_runs(run_dirs)
+    if not runs:
+        raise ValueError("give at least one run directory")
+    random = random or {}
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures: list[tuple[str, Callable[[Sequence[Run]], Any]]] = [
+        ("fig1_onpolicy", fig1_onpolicy),
+        ("fig1_onpolicy_alpha", lambda r: fig1_onpolicy(r, "alpha")),
+        ("fig1_onpolicy_gaussian_fraction", lambda r: fig1_onpolicy(r, "gaussian_fraction")),
+        ("fig2_offpolicy", fig2_offpolicy),
+        ("fig2_offpolicy_alpha", lambda r: fig2_offpolicy(r, estimator="alpha")),
+        ("fig4_heuristics", fig4_heuristics),
+        ("fig_kl", kl_curves),
+        ("fig_advantage_signs", advantage_signs),
+    ]
+    if random:
+        figures += [("fig3_ablations", lambda r: fig3_ablations(r, random)),
+                    ("fig5_rewards", lambda r: fig5_rewards(r, random))]
+    sets = {aggregate: runs} if aggregate else {env: [run for run in runs if run.env == env]
+                                                   for env in sorted({run.env for run in runs})}
+    paths = []
+    for label, mine in sets.items():
+        for name, draw in figures:
+            paths.append(_save(draw(mine), out_dir / f"{name}_{label.replace('/', '-')}.png", dpi))
+    return paths

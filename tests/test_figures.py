@@ -1,0 +1,144 @@
+"""The paper's figures (robustgrad.ppo.figures) on synthetic run directories."""
+
+import json
+
+import matplotlib.image
+import numpy as np
+import pytest
+
+from robustgrad.ppo import figures, preset, rundir
+from robustgrad.ppo.cli import plot_main
+
+ITERATIONS = 12
+STEPS = 64  # off-policy steps per probed iteration in the synthetic runs
+
+
+def tail_record(rng, iteration, phase, step, network, variant):
+    record = {"iteration": iteration, "phase": phase, "step": step, "network": network, "variant": variant, "n": 64,
+              "kurtosis": 1.3 + 0.02 * iteration + 0.001 * step + 0.01 * rng.random(), "alpha": 1.8,
+              "gaussian_fraction": 0.9, "advantage/kurtosis": 1.4 + 0.03 * iteration,
+              "advantage/grad_over_scalar_kurtosis": 1.32, "advantage/neg/kurtosis": 1.6,
+              "advantage/pos/kurtosis": 1.2, "advantage/neg/grad_kurtosis": 1.7, "advantage/pos/grad_kurtosis": 1.3}
+    if network == "actor":
+        record.update({"ratio/kurtosis": 1.3 + 0.004 * step, "ratio/grad_over_scalar_kurtosis": 1.33})
+    return record
+
+
+def fake_run(root, env, algo, seed, **overrides):
+    run = preset(algo, env=env, seed=seed, **overrides)
+    path = root / f"{env.replace('/', '-')}__{algo}__{run.policy_epochs}__{seed}"
+    path.mkdir(parents=True)
+    (path / rundir.CONFIG).write_text(json.dumps(rundir.config_to_dict(run)))
+    rng = np.random.default_rng(seed)
+    metrics = [{"iteration": i, "global_step": 2048 * i, "approx_kl": float(rng.uniform(1e-3, 2e-2)),
+                "episodic_return": None if i == 2 else float(100 * i * (2 if algo == "ppo" else 1) + rng.normal())}
+               for i in range(1, ITERATIONS + 1)]
+    rundir.append_jsonl(path / rundir.METRICS, metrics)
+    records = [tail_record(rng, i, "on-policy", 0, network, "update")
+               for i in range(1, ITERATIONS + 1, 3) for network in ("actor", "critic")]
+    variants = {"actor": ["update"], "critic": ["update"]}
+    if algo == "ppo-noclip":
+        variants = {"actor": ["update", "ratio-clip", "ratio-clip+grad-clip"],
+                    "critic": ["update", "value-clip", "value-clip+grad-clip"]}
+    records += [tail_record(rng, i, "off-policy", k, network, variant) for i in (1, 10) for k in range(STEPS)
+                for network, names in variants.items() for variant in names]
+    rundir.append_jsonl(path / rundir.TAILS, records)
+    return path
+
+
+@pytest.fixture(scope="module")
+def run_dirs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    dirs = [fake_run(root, env, algo, seed) for env in ("Hopper-v5", "dm_control/cheetah-run-v0")
+            for algo in ("ppo", "ppo-noclip", "robust-ppo-noclip", "a2c", "ppo-advclip") for seed in (1, 2)]
+    dirs += [fake_run(root, "Hopper-v5", "ppo-noclip", 1, policy_epochs=epochs) for epochs in (20, 30)]
+    return dirs
+
+
+RANDOM = {"Hopper-v5": 20.0, "dm_control/cheetah-run-v0": 5.0}
+
+
+def labelled(fig):
+    axes = fig.get_axes()
+    assert axes
+    for ax in axes:
+        assert ax.get_xlabel() and ax.get_ylabel() and ax.get_title()
+        assert ax.lines or ax.patches
+    return axes
+
+
+@pytest.mark.parametrize("draw", [
+    figures.fig1_onpolicy,
+    lambda runs: figures.fig1_onpolicy(runs, "alpha"),
+    lambda runs: figures.fig1_onpolicy(runs, "gaussian_fraction"),
+    figures.fig2_offpolicy,
+    lambda runs: figures.fig2_offpolicy(runs, estimator="gaussian_fraction"),
+    lambda runs: figures.fig3_ablations(runs, RANDOM),
+    figures.fig4_heuristics,
+    lambda runs: figures.fig5_rewards(runs, RANDOM),
+    figures.kl_curves,
+    figures.advantage_signs,
+])
+def test_every_figure_has_labelled_axes_with_data(run_dirs, draw):
+    fig = draw(figures.load_runs(run_dirs))
+    labelled(fig)
+
+
+def test_kurtosis_figures_draw_the_gaussian_reference_and_the_decompositions(run_dirs):
+    runs = figures.load_runs(run_dirs)
+    axes = figures.fig1_onpolicy(runs).get_axes()
+    labels = [line.get_label() for line in axes[1].lines]
+    assert {"actor", "advantages Â", "actor/Â"} <= set(labels)
+    reference = [line for line in axes[1].lines if line.get_linestyle() == ":"]
+    assert reference and reference[0].get_ydata()[0] == pytest.approx(3 ** 0.25)
+    stages = figures.fig2_offpolicy(runs).get_axes()
+    assert [ax.get_title() for ax in stages] == ["ppo-noclip, iteration 1", "ppo-noclip, iteration 10"]
+    assert {"ratios ρ", "actor/ratio"} <= {line.get_label() for line in stages[0].lines}
+
+
+def test_normalised_returns_use_the_best_ppo_iteration_and_the_random_agent(run_dirs):
+    runs = figures.load_runs(run_dirs)
+    normalised = figures.normalised_returns(runs, RANDOM)
+    ppo = [normalised[i] for i, run in enumerate(runs) if run.group == "ppo" and run.env == "Hopper-v5"]
+    assert np.nanmax(np.nanmean(np.stack(ppo), axis=0)) == pytest.approx(1.0)
+    assert {run.group for run in runs} >= {"ppo-noclip (20 epochs)", "ppo-noclip (30 epochs)", "ppo-noclip"}
+
+
+def test_summary_holds_the_results_numbers(run_dirs):
+    summary = figures.summarise(figures.load_runs(run_dirs), RANDOM)
+    entry = summary["Hopper-v5 ppo"]
+    assert entry["runs"] == 2 and entry["normalised_final"][0] > 0
+    first, last = entry["on/actor/advantage/kurtosis"]
+    assert last > first
+    noclip = summary["Hopper-v5 ppo-noclip"]
+    assert noclip["off/it1/actor/ratio/kurtosis"][1] > noclip["off/it1/actor/ratio/kurtosis"][0]
+    assert "heuristics/actor/ratio-clip+grad-clip" in noclip
+
+
+def test_paper_command_writes_non_empty_pngs(run_dirs, tmp_path, capsys):
+    (tmp_path / "random.json").write_text(json.dumps(RANDOM))
+    out = tmp_path / "figs"
+    plot_main(["paper", *map(str, run_dirs), "--out", str(out), "--random-returns", str(tmp_path / "random.json"),
+               "--summary", str(tmp_path / "summary.json"), "--dpi", "40"])
+    pngs = sorted(out.glob("fig*.png"))
+    assert len(pngs) == 2 * 10
+    for png in pngs:
+        image = matplotlib.image.imread(png)
+        assert image.ndim == 3 and image.std() > 0
+    assert json.loads((tmp_path / "summary.json").read_text())["Hopper-v5 a2c"]["runs"] == 2
+    assert str(pngs[0]) in capsys.readouterr().out
+    plot_main(["paper", *map(str, run_dirs), "--out", str(tmp_path / "all"), "--aggregate", "mujoco", "--dpi", "30"])
+    assert len(list((tmp_path / "all").glob("fig*_mujoco.png"))) == 8  # without random returns: no Fig. 3, Fig. 5
+
+
+def test_random_returns_command(tmp_path):
+    out = tmp_path / "random.json"
+    plot_main(["random-returns", "--envs", "InvertedPendulum-v5", "--episodes", "2", "--out", str(out)])
+    value = json.loads(out.read_text())["InvertedPendulum-v5"]
+    assert 1 <= value < 100  # a random pendulum falls within a few steps
+
+
+def test_paper_command_reports_a_directory_without_a_run(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        plot_main(["paper", str(tmp_path), "--out", str(tmp_path / "figs")])
+    assert exc.value.code == 2 and "holds no run" in capsys.readouterr().err

@@ -26,3 +26,8 @@ ALGOS=(--algos ppo ppo-noclip robust-ppo-noclip a2c)
     --out docs --dpi 64 --aggregate mujoco --random-returns "$OUT/random_returns.json"
 .venv/bin/robustgrad-plot paper "$OUT"/main/dm_control-* --out docs --dpi 64 --aggregate dm_control \
     --random-returns "$OUT/random_returns.json"
+# App. G: PPO on HalfCheetah with the batch advantages of every probed iteration (advantages.jsonl): histograms of log|Â|
+.venv/bin/robustgrad-sweep --total-steps 150000 --probe --workers 1 --envs HalfCheetah-v5 --algos ppo --seeds 1 \
+    --out "$OUT/hist"
+.venv/bin/robustgrad-plot paper "$OUT"/hist/* --out "$OUT/hist_figures" --dpi 64
+cp "$OUT/hist_figures/fig_advantage_hist_HalfCheetah-v5.png" docs/fig_advantage_hist_halfcheetah.png

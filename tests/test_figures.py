@@ -43,6 +43,10 @@ def fake_run(root, env, algo, seed, **overrides):
     records += [tail_record(rng, i, "off-policy", k, network, variant) for i in (1, 10) for k in range(STEPS)
                 for network, names in variants.items() for variant in names]
     rundir.append_jsonl(path / rundir.TAILS, records)
+    if algo == "ppo" and env == "Hopper-v5":
+        rundir.append_jsonl(path / rundir.ADVANTAGES, [
+            {"iteration": i, "advantages": (rng.standard_t(3, 256) * (1 + 0.1 * i)).tolist()}
+            for i in range(1, ITERATIONS + 1, 3)])
     return path
 
 
@@ -78,6 +82,7 @@ def labelled(fig):
     lambda runs: figures.fig5_rewards(runs, RANDOM),
     figures.kl_curves,
     figures.advantage_signs,
+    figures.advantage_histograms,
 ])
 def test_every_figure_has_labelled_axes_with_data(run_dirs, draw):
     fig = draw(figures.load_runs(run_dirs))
@@ -121,14 +126,14 @@ def test_paper_command_writes_non_empty_pngs(run_dirs, tmp_path, capsys):
     plot_main(["paper", *map(str, run_dirs), "--out", str(out), "--random-returns", str(tmp_path / "random.json"),
                "--summary", str(tmp_path / "summary.json"), "--dpi", "40"])
     pngs = sorted(out.glob("fig*.png"))
-    assert len(pngs) == 2 * 10
+    assert len(pngs) == 2 * 10 + 1  # + the advantage histograms, from the Hopper PPO runs only
     for png in pngs:
         image = matplotlib.image.imread(png)
         assert image.ndim == 3 and image.std() > 0
     assert json.loads((tmp_path / "summary.json").read_text())["Hopper-v5 a2c"]["runs"] == 2
     assert str(pngs[0]) in capsys.readouterr().out
     plot_main(["paper", *map(str, run_dirs), "--out", str(tmp_path / "all"), "--aggregate", "mujoco", "--dpi", "30"])
-    assert len(list((tmp_path / "all").glob("fig*_mujoco.png"))) == 8  # without random returns: no Fig. 3, Fig. 5
+    assert len(list((tmp_path / "all").glob("fig*_mujoco.png"))) == 9  # without random returns: no Fig. 3, Fig. 5
 
 
 def test_random_returns_command(tmp_path):
@@ -142,3 +147,22 @@ def test_paper_command_reports_a_directory_without_a_run(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         plot_main(["paper", str(tmp_path), "--out", str(tmp_path / "figs")])
     assert exc.value.code == 2 and "holds no run" in capsys.readouterr().err
+
+
+def test_advantage_histograms_need_recorded_advantages(run_dirs):
+    runs = figures.load_runs(run_dirs)
+    with pytest.raises(ValueError, match="--probe"):
+        figures.advantage_histograms([run for run in runs if run.env != "Hopper-v5"])
+    fig = figures.advantage_histograms(runs)
+    assert len(fig.get_axes()) == 4 and fig.get_axes()[0].get_xlabel() == "log|Â|"
+
+
+def test_training_with_probe_records_the_batch_advantages(tmp_path):
+    from robustgrad.ppo import train
+
+    args = preset("ppo", env="InvertedPendulum-v5", total_steps=512, steps_per_iteration=256, num_minibatches=4,
+                  probe=True, probe_every=1, run_dir=str(tmp_path / "run"))
+    records = rundir.read_jsonl(train(args) / rundir.ADVANTAGES)
+    assert [r["iteration"] for r in records] == [1, 2]
+    adv = np.asarray(records[0]["advantages"])
+    assert adv.shape == (256,) and abs(adv.mean()) < 1e-3 and abs(adv.std() - 1) < 1e-2

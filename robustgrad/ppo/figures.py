@@ -17,9 +17,9 @@ function               paper figure (records of tails.jsonl / metrics.jsonl it r
 :func:`fig4_heuristics` Fig. 4: PPO-NoClip off-policy with PPO's heuristics added one at a time
 :func:`fig5_rewards`   Fig. 5: normalised reward (R − R_random)/(R_PPO,max − R_random) vs steps
 :func:`kl_curves`      App. E: mean KL(π₀ ‖ π) per iteration
-:func:`advantage_signs` App. F: κ^¼ of the advantages and of the gradient norms split by the sign of
-                       Â (the probe records sign-split statistics, not the raw advantages, so this
-                       replaces the paper's histograms of log|Â|)
+:func:`advantage_signs` App. F: κ^¼ of the advantages and of the gradient norms split by the sign of Â
+:func:`advantage_histograms` App. G: histograms of log|Â| by sign at iterations across training
+                       (advantages.jsonl: the batch's normalised advantages at each probed iteration)
 =====================  ===========================================================================
 
 :func:`fig1_onpolicy` and :func:`fig2_offpolicy` also take ``estimator="alpha"`` or
@@ -44,6 +44,7 @@ from robustgrad.ppo.plot import GAUSSIAN_KURTOSIS
 __all__ = [
     "ESTIMATORS",
     "Run",
+    "advantage_histograms",
     "advantage_signs",
     "fig1_onpolicy",
     "fig2_offpolicy",
@@ -77,6 +78,7 @@ class Run:
     config: dict[str, Any]
     metrics: list[dict[str, Any]]
     tails: list[dict[str, Any]]
+    advantages: list[dict[str, Any]]
 
     @property
     def env(self) -> str:
@@ -104,8 +106,10 @@ def load_runs(run_dirs: Iterable[str | Path]) -> list[Run]:
     """Read the run directories (:class:`~robustgrad.ppo.rundir.RunDirError` for one that holds no run)."""
     runs = []
     for run_dir in map(Path, run_dirs):
+        advantages = run_dir / rundir.ADVANTAGES
         runs.append(Run(run_dir, rundir.read_config(run_dir), rundir.read_jsonl(run_dir / rundir.METRICS),
-                        rundir.read_jsonl(run_dir / rundir.TAILS)))
+                        rundir.read_jsonl(run_dir / rundir.TAILS),
+                        rundir.read_jsonl(advantages) if advantages.exists() else []))
     return runs
 
 
@@ -347,6 +351,37 @@ def advantage_signs(runs: Sequence[Run], group: str = "ppo") -> Any:
     return fig
 
 
+def advantage_histograms(runs: Sequence[Run], group: str = "ppo", panels: int = 4) -> Any:
+    """App. G: histograms of log|Â| for negative and positive advantages at iterations across training.
+
+    Reads ``advantages.jsonl`` (the batch's normalised advantages at each probed iteration) of the
+    first run of ``group`` that has it.
+
+    Raises:
+        ValueError: no run of ``group`` recorded advantages (train with ``--probe``).
+    """
+    run = next((r for r in runs if r.group == group and r.advantages), None)
+    if run is None:
+        raise ValueError(f"no {group} run holds {rundir.ADVANTAGES}: train it with --probe")
+    records = run.advantages
+    chosen = [records[round(i * (len(records) - 1) / max(panels - 1, 1))] for i in range(min(panels, len(records)))]
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(chosen), figsize=(3.2 * len(chosen), 3.2), squeeze=False)
+    for ax, record in zip(axes[0], chosen):
+        adv = np.asarray(record["advantages"], dtype=np.float64)
+        adv = adv[adv != 0]
+        bins = np.linspace(np.log(np.abs(adv)).min(), np.log(np.abs(adv)).max(), 40)
+        for mask, label, color in ((adv < 0, "Â < 0", "tab:red"), (adv > 0, "Â > 0", "tab:blue")):
+            ax.hist(np.log(np.abs(adv[mask])), bins=bins, alpha=0.5, color=color, label=f"{label} ({mask.sum()})")
+        ax.set_xlabel("log|Â|")
+        ax.set_ylabel("count")
+        ax.set_title(f"iteration {record['iteration']}", fontsize="small")
+        ax.legend(fontsize="x-small")
+    fig.suptitle(f"Advantages by sign, {group} on {run.env}", fontsize="medium")
+    fig.tight_layout()
+    return fig
+
+
 def random_returns(env_id: str, episodes: int = 10, seed: int = 0) -> float:
     """Mean undiscounted return of uniformly random actions over ``episodes`` episodes (raw rewards)."""
     import integrations
@@ -464,6 +499,8 @@ def paper_figures(run_dirs: Iterable[str | Path], out_dir: str | Path, random: O
                                                    for env in sorted({run.env for run in runs})}
     paths = []
     for label, mine in sets.items():
-        for name, draw in figures:
+        histograms = [("fig_advantage_hist", advantage_histograms)] if any(
+            run.advantages for run in mine if run.group == "ppo") else []
+        for name, draw in figures + histograms:
             paths.append(_save(draw(mine), out_dir / f"{name}_{label.replace('/', '-')}.png", dpi))
     return paths

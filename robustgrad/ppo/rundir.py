@@ -35,6 +35,7 @@ from robustgrad.ppo.config import Args
 __all__ = [
     "CHECKPOINT",
     "CONFIG",
+    "ADVANTAGES",
     "METRICS",
     "TAILS",
     "CheckpointError",
@@ -56,6 +57,7 @@ __all__ = [
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
 TAILS = "tails.jsonl"
+ADVANTAGES = "advantages.jsonl"
 CHECKPOINT = "checkpoint.pt"
 TENSORBOARD = "tb"
 

@@ -13,7 +13,8 @@ One iteration:
 4. **value phase**: ``value_epochs`` × ``num_minibatches`` critic steps (Eq. 3 or Eq. 4);
 5. **policy phase**: ``policy_epochs`` × ``num_minibatches`` actor steps (Eq. 1, Eq. 2 or A2C);
 6. **KL** between π₀ and the updated policy on the batch's states (App. F);
-7. **log and checkpoint**: metrics.jsonl, tails.jsonl, TensorBoard, checkpoint.pt (rundir.py).
+7. **log and checkpoint**: metrics.jsonl, tails.jsonl (and, at probed iterations, the batch's
+   advantages in advantages.jsonl), TensorBoard, checkpoint.pt (rundir.py).
 
 Each network has its own optimizer; each step turns a per-sample loss ``[64]`` into an update
 through :func:`update`: the mean (optionally with gradient-norm clipping) or Block-GMOM.
@@ -258,7 +259,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
             integrations.set_normalization(env, rundir.to_arrays(state))
         set_rng_state(checkpoint["rng"])
         start_iteration, global_step = checkpoint["iteration"], checkpoint["global_step"]
-    for log in (rundir.METRICS, rundir.TAILS):
+    for log in (rundir.METRICS, rundir.TAILS, rundir.ADVANTAGES):
         rundir.truncate_jsonl(run_dir / log, start_iteration)
     reset_seed = args.seed if checkpoint is None else resume_seed(args.seed, start_iteration)
     next_obs, _ = envs.reset(seed=reset_seed)
@@ -376,6 +377,9 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
                 record["advantages/clip_fraction"] = advantage_clipping.last_clip_fraction
             rundir.append_jsonl(run_dir / rundir.METRICS, [record])
             rundir.append_jsonl(run_dir / rundir.TAILS, tails)
+            if probe_on_policy:  # App. G: the batch's (normalised) advantages, for histograms of log|Â| by sign
+                rundir.append_jsonl(run_dir / rundir.ADVANTAGES, [
+                    {"iteration": iteration, "advantages": [round(a, 4) for a in b_advantages.tolist()]}])
             for key, value in record.items():
                 if value is not None and key != "iteration":
                     writer.add_scalar(key if "/" in key else f"charts/{key}", value, global_step)

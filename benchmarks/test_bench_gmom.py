@@ -6,10 +6,10 @@ import functools
 
 import pytest
 import torch
-from torch import nn
 
 from robustgrad import GMOMOptimizer
 from robustgrad.grad_sample import GroupGradients, SampleGroups
+from ppo_actor import Actor
 
 BATCH, BLOCKS = 64, 8
 WARMUP = 30
@@ -20,16 +20,6 @@ def run(benchmark, fn):
     for _ in range(WARMUP):
         fn()
     benchmark(fn)
-
-
-class Actor(nn.Module):
-    def __init__(self, hidden):
-        super().__init__()
-        self.mean = nn.Sequential(nn.Linear(17, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, 6))
-        self.logstd = nn.Parameter(torch.zeros(6))
-
-    def forward(self, obs, action):
-        return torch.distributions.Normal(self.mean(obs), self.logstd.exp()).log_prob(action).sum(-1)
 
 
 def make(hidden):

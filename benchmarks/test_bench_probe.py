@@ -16,26 +16,14 @@ import time
 
 import pytest
 import torch
-from torch import nn
 from torch.func import functional_call, grad, vmap
 
 from robustgrad import GradientTailProbe
+from ppo_actor import Actor
 
 BATCH = 64
 
 pytestmark = pytest.mark.benchmark(timer=time.thread_time)
-
-
-class Actor(nn.Module):
-    """The PPO actor of benchmarks/test_bench_gmom.py: tanh MLP mean, bare log-std, Normal log-prob."""
-
-    def __init__(self, hidden):
-        super().__init__()
-        self.mean = nn.Sequential(nn.Linear(17, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, 6))
-        self.logstd = nn.Parameter(torch.zeros(6))
-
-    def forward(self, obs, action):
-        return torch.distributions.Normal(self.mean(obs), self.logstd.exp()).log_prob(action).sum(-1)
 
 
 def make(hidden):

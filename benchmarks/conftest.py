@@ -4,9 +4,16 @@ In every pytest-benchmark group, the test whose name contains ``baseline`` is th
 the run a table prints each benchmark's mean time divided by that baseline's mean.
 """
 
+import pytest
 import torch
 
 torch.set_num_threads(1)
+
+
+@pytest.fixture(params=[64, 256], ids=["H64", "H256"])
+def hidden(request):
+    """Hidden width of the PPO actor (the issues' targets are for 64; 256 is reported too)."""
+    return request.param
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):

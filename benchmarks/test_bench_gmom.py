@@ -4,24 +4,13 @@ a full GMOM step <= 2.0x a plain Adam step). Run: pytest benchmarks/test_bench_g
 
 import functools
 
-import pytest
 import torch
 
 from robustgrad import GMOMOptimizer
 from robustgrad.grad_sample import GroupGradients, SampleGroups
-from ppo_actor import Actor
+from common import Actor, warm_benchmark
 
 BATCH, BLOCKS = 64, 8
-WARMUP = 30
-
-
-def run(benchmark, fn):
-    """Warm up (first calls pay for lazy set-up, e.g. vmap's), then measure."""
-    for _ in range(WARMUP):
-        fn()
-    benchmark(fn)
-
-
 def make(hidden):
     torch.manual_seed(0)
     actor = Actor(hidden)
@@ -34,29 +23,24 @@ def make(hidden):
     return actor, list(actor.parameters()), loss
 
 
-@pytest.fixture(params=[64, 256], ids=["H64", "H256"])
-def hidden(request):
-    return request.param
-
-
 def test_block_grads_baseline_forward_backward(benchmark, hidden):
     benchmark.group = f"block gradients H={hidden}"
     _, params, loss = make(hidden)
-    run(benchmark, lambda: torch.autograd.grad(loss().mean(), params))
+    warm_benchmark(benchmark, lambda: torch.autograd.grad(loss().mean(), params))
 
 
 def test_block_grads_robustgrad_engine(benchmark, hidden):
     benchmark.group = f"block gradients H={hidden}"
     _, params, loss = make(hidden)
     engine, groups = GroupGradients(params), SampleGroups(BATCH, BLOCKS)
-    run(benchmark, lambda: engine.group_gradients(loss(), groups))
+    warm_benchmark(benchmark, lambda: engine.group_gradients(loss(), groups))
 
 
 def test_block_grads_anchor_batched_autograd(benchmark, hidden):
     benchmark.group = f"block gradients H={hidden}"
     _, params, loss = make(hidden)
     engine, groups = GroupGradients(params, exact=True), SampleGroups(BATCH, BLOCKS)
-    run(benchmark, lambda: engine.group_gradients(loss(), groups))
+    warm_benchmark(benchmark, lambda: engine.group_gradients(loss(), groups))
 
 
 def test_block_grads_anchor_separate_backwards(benchmark, hidden):
@@ -68,7 +52,7 @@ def test_block_grads_anchor_separate_backwards(benchmark, hidden):
         per_sample = loss()
         return [torch.autograd.grad(per_sample[i].mean(), params, retain_graph=True) for i in blocks]
 
-    run(benchmark, separate)
+    warm_benchmark(benchmark, separate)
 
 
 def test_step_baseline_adam(benchmark, hidden):
@@ -81,7 +65,7 @@ def test_step_baseline_adam(benchmark, hidden):
         loss().mean().backward()
         adam.step()
 
-    run(benchmark, step)
+    warm_benchmark(benchmark, step)
 
 
 def test_step_gmom_sgd_inner(benchmark, hidden):
@@ -95,4 +79,4 @@ def test_step_gmom_sgd_inner(benchmark, hidden):
         opt.backward(loss())
         opt.step()
 
-    run(benchmark, step)
+    warm_benchmark(benchmark, step)

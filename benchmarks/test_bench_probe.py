@@ -19,7 +19,7 @@ import torch
 from torch.func import functional_call, grad, vmap
 
 from robustgrad import GradientTailProbe
-from ppo_actor import Actor
+from common import Actor, warm_benchmark
 
 BATCH = 64
 
@@ -40,24 +40,11 @@ def make(hidden):
     return actor, batch, loss
 
 
-def _bench(benchmark, fn):
-    """Time ``fn`` after a few warm-up calls (the first batched-autograd and vmap calls import and compile
-    for about a second, which would otherwise shrink pytest-benchmark's number of rounds)."""
-    for _ in range(5):
-        fn()
-    return benchmark(fn)
-
-
-@pytest.fixture(params=[64, 256], ids=["H64", "H256"])
-def hidden(request):
-    return request.param
-
-
 def test_probe_baseline_forward_backward(benchmark, hidden):
     benchmark.group = f"probe H={hidden}"
     actor, _, loss = make(hidden)
     params = list(actor.parameters())
-    _bench(benchmark, lambda: torch.autograd.grad(loss()[0].mean(), params))
+    warm_benchmark(benchmark, lambda: torch.autograd.grad(loss()[0].mean(), params))
 
 
 def _measure(benchmark, hidden, full, with_scalars, probed=None):
@@ -72,7 +59,7 @@ def _measure(benchmark, hidden, full, with_scalars, probed=None):
         probe.history.clear()
         return report
 
-    report = _bench(benchmark, run)
+    report = warm_benchmark(benchmark, run)
     assert report.kurtosis is not None and (report.gaussian_fraction is not None) == full
 
 
@@ -107,7 +94,7 @@ def test_probe_anchor_torch_func_vmap_grad(benchmark, hidden):
         return (-(log_prob - old_logp).exp() * adv).sum()
 
     per_sample_grads = vmap(grad(sample_loss), in_dims=(None, 0, 0, 0, 0))
-    _bench(benchmark, lambda: per_sample_grads(params, *batch))
+    warm_benchmark(benchmark, lambda: per_sample_grads(params, *batch))
 
 
 def test_probe_anchor_general_path_batched_autograd(benchmark, hidden):
@@ -119,7 +106,7 @@ def test_probe_anchor_general_path_batched_autograd(benchmark, hidden):
         probe.measure(loss()[0])
         probe.history.clear()
 
-    _bench(benchmark, run)
+    warm_benchmark(benchmark, run)
 
 
 def test_probe_anchor_loop_of_per_sample_backwards(benchmark, hidden):
@@ -131,4 +118,4 @@ def test_probe_anchor_loop_of_per_sample_backwards(benchmark, hidden):
         per_sample = loss()[0]
         return [torch.autograd.grad(per_sample[i], params, retain_graph=True) for i in range(BATCH)]
 
-    _bench(benchmark, run)
+    warm_benchmark(benchmark, run)

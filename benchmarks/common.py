@@ -1,4 +1,4 @@
-"""The PPO actor the GMOM and probe benchmarks share (issue targets are stated for it)."""
+"""What the GMOM and probe benchmarks share: the PPO actor their targets are stated for, and a warm-up runner."""
 
 import torch
 from torch import nn
@@ -14,3 +14,11 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return torch.distributions.Normal(self.mean(obs), self.logstd.exp()).log_prob(action).sum(-1)
+
+
+def warm_benchmark(benchmark, fn, warmup: int = 30):
+    """Time ``fn`` after ``warmup`` calls (the first batched-autograd and vmap calls import and compile for
+    about a second, which would otherwise shrink pytest-benchmark's number of rounds)."""
+    for _ in range(warmup):
+        fn()
+    return benchmark(fn)

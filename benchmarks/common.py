@@ -5,7 +5,8 @@ from torch import nn
 
 
 class Actor(nn.Module):
-    """17 -> H -> H -> 6 tanh MLP mean, a bare log-std Parameter, Normal log-prob."""
+    """17 -> H -> H -> 6 tanh MLP mean, a bare log-std Parameter, Normal log-prob (written as CleanRL's
+    single-file PPO writes it: the log-std expanded to the batch, then exponentiated)."""
 
     def __init__(self, hidden: int) -> None:
         super().__init__()
@@ -13,7 +14,8 @@ class Actor(nn.Module):
         self.logstd = nn.Parameter(torch.zeros(6))
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return torch.distributions.Normal(self.mean(obs), self.logstd.exp()).log_prob(action).sum(-1)
+        mean = self.mean(obs)
+        return torch.distributions.Normal(mean, self.logstd.expand_as(mean).exp()).log_prob(action).sum(-1)
 
 
 def warm_benchmark(benchmark, fn, warmup: int = 30):

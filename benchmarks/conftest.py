@@ -1,7 +1,9 @@
 """Benchmarks report ratios against a baseline measured in the same run.
 
 In every pytest-benchmark group, the test whose name contains ``baseline`` is the reference: after
-the run a table prints each benchmark's mean time divided by that baseline's mean.
+the run a table prints each benchmark's median and minimum time divided by the baseline's. The
+median is the typical cost; the minimum is the least disturbed by other work on the machine (this
+2-core machine's speed drifts by tens of percent between tests), so both are shown.
 """
 
 import pytest
@@ -28,9 +30,12 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
         baselines = [b for b in benches if "baseline" in b.name]
         if not baselines:
             continue
-        base = baselines[0].stats.mean
+        base = baselines[0].stats
         for b in benches:
-            lines.append(f"{group:<32} {b.name:<56} {b.stats.mean * 1e3:10.3f} ms  {b.stats.mean / base:6.2f}x")
+            lines.append(
+                f"{group:<32} {b.name:<56} median {b.stats.median * 1e3:8.3f} ms {b.stats.median / base.median:6.2f}x"
+                f"   min {b.stats.min * 1e3:8.3f} ms {b.stats.min / base.min:6.2f}x"
+            )
     if lines:
         terminalreporter.write_sep("-", "ratios against each group's baseline (same run)")
         for line in lines:

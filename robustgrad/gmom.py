@@ -28,7 +28,7 @@ class GMOMStepInfo:
     Attributes:
         block_grad_norms: ``[b]`` L2 norms of the block update directions (NaN for skipped blocks).
         weights: ``[b]`` the median as a convex combination of the directions (0 for skipped blocks).
-        iterations: Weiszfeld iterations used.
+        iterations: geometric-median iterations used.
         converged: whether the step-size criterion was met before ``max_iter``.
         mean_median_distance: ``|mean - median|`` of the directions, 0-dim tensor.
     """
@@ -76,8 +76,8 @@ class GMOMOptimizer(Optimizer):
         inner: class or factory of the per-block optimizer :math:`\mathcal{O}_B` (called with a
             list of parameter-group dicts), e.g. ``functools.partial(torch.optim.SGD, lr=1.0)``;
             ``None`` is the identity.
-        max_iter: Weiszfeld iterations at most (paper: 100).
-        tol: Weiszfeld stops when a step is below ``tol`` relative to the iterate;
+        max_iter: geometric-median iterations at most (paper: 100 Weiszfeld iterations).
+        tol: the median iteration stops when a step is below ``tol`` relative to the iterate;
             ``None`` keeps :func:`~robustgrad.median.geometric_median`'s default.
         scope: one geometric median per parameter ``"group"`` (default; the paper's actor and
             critic as two groups or two wrappers), over ``"all"`` parameters, or per ``"tensor"``.
@@ -403,20 +403,22 @@ class GMOMOptimizer(Optimizer):
         scales = {p: lr for lr, g in zip(self._rescales(), self.optimizer.param_groups) for p in g["params"]}
         units = self._scope_units(grams.params)
         unit_grams = [grams.gram(unit, scales).cpu() for unit in units]
-        finite = torch.stack([torch.isfinite(k.diagonal()) for k in unit_grams]).all(0)
-        if self.on_nonfinite == "raise":
-            self._raise_nonfinite(finite)
-        keep = None if bool(finite.all()) else torch.nonzero(finite).flatten()
-        if keep is not None and keep.numel() == 0:
-            raise ValueError("every block gradient holds NaN/Inf; nothing was changed")
+        keep = None
+        if not all(bool(torch.isfinite(k.diagonal().sum())) for k in unit_grams):
+            finite = torch.stack([torch.isfinite(k.diagonal()) for k in unit_grams]).all(0)
+            if self.on_nonfinite == "raise":
+                self._raise_nonfinite(finite)
+            keep = torch.nonzero(finite).flatten()
+            if keep.numel() == 0:
+                raise ValueError("every block gradient holds NaN/Inf; nothing was changed")
         coefficients: dict[Tensor, Tensor] = {}
         infos: list[GMOMStepInfo] = []
         for unit, gram in zip(units, unit_grams):
             kept = gram if keep is None else gram[keep][:, keep]
             info = geometric_median_weights(kept, max_iter=self.max_iter, **self._tol())
             lam = info.weights if keep is None else torch.zeros(self.num_blocks, dtype=torch.float64).index_copy(0, keep, info.weights)
-            shared: dict[float, Tensor] = {}
-            coefficients.update({p: shared.setdefault(scales[p], lam * scales[p]) for p in unit})
+            scaled = {scale: lam if scale == 1.0 else lam * scale for scale in {scales[p] for p in unit}}
+            coefficients.update({p: scaled[scales[p]] for p in unit})
             if self.diagnostics:
                 infos.append(self._gram_info(kept, info, keep))
         self.last_step = infos if self.diagnostics else None

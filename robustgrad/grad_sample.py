@@ -16,8 +16,15 @@ Per-sample squared norms even skip the matmul: ``|g_n|^2 = |a_n|^2 |delta_n|^2``
 on the autograd graph and are freed with it; with ``retain_graph=True`` the same forward can be
 measured again and then backpropagated by its owner.
 
-Exact path. Parameters that no registered layer owns (a bare log-std ``nn.Parameter``, an unknown
-layer, weights used functionally) take batched autograd over their own part of the graph:
+Broadcast path. A parameter that no layer owns, such as a state-independent log-std, usually meets
+the batch through an ``expand`` (``log_std.expand_as(mean)``, or ``torch.distributions.Normal(mean,
+log_std.exp())``, which broadcasts its arguments). A walk of the graph finds such expands whose input
+is the parameter itself or an elementwise function ``h`` of it; the same backward delivers the
+gradient ``delta`` of the expanded tensor, and sample ``n``'s gradient is ``h'(p) * delta_n`` summed
+over the expanded dimensions. A parameter that also reaches the loss another way is not taken here.
+
+Exact path. The other parameters (a bare parameter used some other way, an unknown layer, weights
+used functionally) take batched autograd over their own part of the graph:
 ``autograd.grad(l, params, grad_outputs=M, is_grads_batched=True)`` with ``M[g, n] = 1/|B_g|``.
 
 Assumption of the fast path, as for every per-sample gradient library: sample ``n``'s loss depends
@@ -37,11 +44,12 @@ import functools
 import weakref
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Callable, Iterable, Optional
+from typing import Callable, Iterable, Optional, Union
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.autograd.graph import GradientEdge, Node, get_gradient_edge
 
 __all__ = [
     "check_per_sample_loss",
@@ -146,10 +154,6 @@ class SampleGroups:
         """``[N]``: ``1 / |B_g|`` of each sample's group (the block-mean weights)."""
         return _sample_weights(self.num_samples, self.num_groups, like.dtype, like.device)
 
-    def group_weights(self, like: Tensor) -> Tensor:
-        """``[G]``: ``1 / |B_g|``."""
-        return _group_weights(self.num_samples, self.num_groups, like.dtype, like.device)
-
     def group_index(self, like: Tensor) -> Tensor:
         """``[N]``: the group of each sample."""
         return _group_index(self.num_samples, self.num_groups, like.device)
@@ -167,11 +171,6 @@ def _mean_matrix(n: int, g: int, dtype: torch.dtype, device: torch.device) -> Te
 
 
 @functools.lru_cache(maxsize=64)
-def _group_weights(n: int, g: int, dtype: torch.dtype, device: torch.device) -> Tensor:
-    return torch.tensor(SampleGroups(n, g).sizes, dtype=dtype, device=device).reciprocal()
-
-
-@functools.lru_cache(maxsize=64)
 def _group_index(n: int, g: int, device: torch.device) -> Tensor:
     return torch.repeat_interleave(torch.arange(g, device=device), torch.tensor(SampleGroups(n, g).sizes, device=device))
 
@@ -182,12 +181,12 @@ def _sample_weights(n: int, g: int, dtype: torch.dtype, device: torch.device) ->
 
 
 class _Inbox:
-    """Where output hooks deliver ``(record, delta)`` while a measurement runs (``pairs`` is ``None`` otherwise)."""
+    """Where hooks deliver ``(record, delta)`` while a measurement runs (``pairs`` is ``None`` otherwise)."""
 
     __slots__ = ("pairs", "mixing")
 
     def __init__(self) -> None:
-        self.pairs: Optional[list[tuple[_Record, Tensor]]] = None
+        self.pairs: Optional[list[tuple[Union[_Record, _Broadcast], Tensor]]] = None
         self.mixing = False
 
 
@@ -204,10 +203,101 @@ class _Record:
         return self.activations._version == self.version
 
 
-def _deliver(inbox: _Inbox, record: _Record, delta: Tensor) -> None:
+# Autograd nodes of elementwise ops with one differentiable input: when the output has the input's
+# shape, their Jacobian is diagonal (a bare parameter may pass through them before its expand).
+_ELEMENTWISE = frozenset(
+    f"{name}Backward{k}"
+    for name in (
+        "Exp", "Exp2", "Expm1", "Log", "Log2", "Log10", "Log1p", "Sqrt", "Rsqrt", "Reciprocal", "Neg", "Abs",
+        "Tanh", "Sigmoid", "Softplus", "Elu", "Sin", "Cos", "Clamp", "ClampMin", "ClampMax",
+        "Mul", "Div", "Add", "Sub", "Rsub", "Pow", "Clone", "ToCopy",
+    )
+    for k in (0, 1)
+)
+
+
+@dataclass(eq=False)
+class _Broadcast:
+    """An ``expand`` through which a bare parameter ``p`` reaches the batch: its input is ``h(p)``, ``h``
+    elementwise; ``chain`` is the expand's input edge, ``None`` when ``h`` is the identity."""
+
+    param: Tensor
+    chain: Optional[GradientEdge]
+
+    def per_sample(self, delta: Tensor) -> Optional[Tensor]:
+        """``[N, *p.shape]``: the gradients w.r.t. ``h(p)`` of each sample, from the gradient ``delta`` of
+        the expand's output; ``None`` if that output's dim 0 is not a new (batch) dimension."""
+        shape, rest = tuple(self.param.shape), tuple(delta.shape[1:])
+        if len(shape) == len(rest) + 1 and shape[:1] == (1,):
+            shape = shape[1:]
+        elif len(shape) > len(rest):
+            return None
+        per_row = (1,) * (len(rest) - len(shape)) + shape
+        return delta.sum_to_size((delta.shape[0], *per_row)).reshape(delta.shape[0], *self.param.shape)
+
+    def derivative(self) -> Optional[Tensor]:
+        """``h'(p)``, the diagonal of the chain's Jacobian (``None`` for the identity); needs the graph."""
+        if self.chain is None:
+            return None
+        return torch.autograd.grad([self.chain], [self.param], [torch.ones_like(self.param)], retain_graph=True)[0]
+
+
+def _as_broadcast(expand: Node, bare: dict[Node, Tensor]) -> Optional[_Broadcast]:
+    """The :class:`_Broadcast` of an ``ExpandBackward0`` node, if its input is an elementwise function of one bare parameter."""
+    edge = expand.next_functions[0]
+    node = edge[0]
+    while node is not None and node not in bare:
+        inputs = [f for f, _ in node.next_functions if f is not None]
+        if node.name() not in _ELEMENTWISE or len(inputs) != 1:
+            return None
+        node = inputs[0]
+    if node is None:
+        return None
+    param = bare[node]
+    # elementwise ops only broadcast: an expand input of the parameter's shape means no constant enlarged it
+    if tuple(getattr(expand, "_saved_self_sym_sizes", ())) != tuple(param.shape) or param.dim() == 0:
+        return None
+    return _Broadcast(param, None if edge[0] is node else GradientEdge(*edge))
+
+
+@functools.cache
+def _expand_node_type() -> type:
+    """The class of autograd's ``ExpandBackward0`` nodes."""
+    return type(torch.zeros(1, requires_grad=True).expand(2).grad_fn)
+
+
+def _find_broadcasts(root: Node, bare: dict[Node, Tensor]) -> dict[Node, _Broadcast]:
+    """Walk the graph below ``root``: the broadcasts of the bare parameters that reach it through
+    broadcasts only (a parameter also reached another way is left to the exact path)."""
+    found: dict[Node, _Broadcast] = {}
+    direct: set[int] = set()
+    seen, stack = {root}, [root]
+    while stack:
+        for child, _ in stack.pop().next_functions:
+            if child is None or child in seen:
+                continue
+            seen.add(child)
+            if child in bare:
+                direct.add(id(bare[child]))
+                continue
+            broadcast = _as_broadcast(child, bare) if type(child) is _expand_node_type() else None
+            if broadcast is None:
+                stack.append(child)
+            else:
+                found[child] = broadcast
+    return {node: b for node, b in found.items() if id(b.param) not in direct}
+
+
+def _deliver(inbox: _Inbox, record: Union[_Record, _Broadcast], delta: Tensor) -> None:
     """Output hook of a recorded layer call: hand its output gradient to a running measurement."""
     if inbox.pairs is not None:
         inbox.pairs.append((record, delta))
+
+
+def _deliver_broadcast(inbox: _Inbox, broadcast: _Broadcast, grad_outputs: tuple[Tensor, ...]) -> None:
+    """Pre-hook of an expand node: hand the gradient of its output to a running measurement."""
+    if grad_outputs[0] is not None:
+        _deliver(inbox, broadcast, grad_outputs[0])
 
 
 def _mark_mixing(inbox: _Inbox, grad: Tensor) -> None:
@@ -216,23 +306,38 @@ def _mark_mixing(inbox: _Inbox, grad: Tensor) -> None:
         inbox.mixing = True
 
 
-class _WeakForwardHook:
-    """Global forward hook that does not keep its engine alive (so garbage collection removes it)."""
+# One global module forward hook serves every open engine: it is installed while any engine is open,
+# and a forward in no-grad mode (a rollout, an evaluation) costs one check per module call.
+_OPEN_ENGINES: "weakref.WeakSet[GroupGradients]" = weakref.WeakSet()
+_forward_hook: Optional[torch.utils.hooks.RemovableHandle] = None
 
-    def __init__(self, engine: GroupGradients) -> None:
-        self._method = weakref.WeakMethod(engine._on_forward)
 
-    def __call__(self, module: nn.Module, inputs: tuple, output: object) -> None:
-        method = self._method()
-        if method is not None:
-            method(module, inputs, output)
+def _record_forward(module: nn.Module, inputs: tuple, output: object) -> None:
+    if torch.is_grad_enabled():
+        for engine in _OPEN_ENGINES:
+            engine._on_forward(module, inputs, output)
+
+
+def _open(engine: GroupGradients) -> None:
+    global _forward_hook
+    _OPEN_ENGINES.add(engine)
+    if _forward_hook is None:
+        _forward_hook = nn.modules.module.register_module_forward_hook(_record_forward)
+
+
+def _release() -> None:
+    """Remove the global hook once no engine is open (iteration skips engines being collected)."""
+    global _forward_hook
+    if _forward_hook is not None and not any(True for _ in _OPEN_ENGINES):
+        _forward_hook.remove()
+        _forward_hook = None
 
 
 class GroupGradients:
     """Per-group gradients of a per-sample loss for a fixed set of parameters.
 
-    Creating the engine installs a global module forward hook (removed by :meth:`close` or when the
-    engine is garbage collected). While grad mode is on and :attr:`recording` is true, each call of a
+    Creating the engine opens it: a global module forward hook (shared by all open engines) sees the
+    layer calls until :meth:`close` or garbage collection. While grad mode is on and :attr:`recording` is true, each call of a
     registered layer owning one of ``params`` gets a hook on its output that keeps the layer's input.
     The record lives on the autograd graph, so it is freed with the graph: nothing accumulates across
     training steps, and several measurements of one graph (e.g. two losses built from one forward) all
@@ -264,15 +369,17 @@ class GroupGradients:
         self._inbox = _Inbox()
         self._layers: dict[int, nn.Module] = {}  # registered layers seen owning a tracked parameter
         self._others: weakref.WeakSet[nn.Module] = weakref.WeakSet()  # registered layers seen owning none
-        self._targets: Optional[list[list[Tensor]]] = None  # cache for _delta_targets()
-        handle = nn.modules.module.register_module_forward_hook(_WeakForwardHook(self))
-        self._finalizer = weakref.finalize(self, handle.remove)
+        self._targets: Optional[list[list[Tensor]]] = None  # cache for _delta_params()
+        self._owned: Optional[set[int]] = None  # cache for _bare()
+        _open(self)
+        weakref.finalize(self, _release)
 
     def close(self) -> None:
-        """Remove the forward hook; layer calls recorded so far are ignored from now on."""
-        self._finalizer()
+        """Stop seeing layer calls; those recorded so far are ignored from now on."""
+        _OPEN_ENGINES.discard(self)
+        _release()
         self._layers.clear()
-        self._targets = None
+        self._targets = self._owned = None
 
     def track(self, params: Iterable[Tensor]) -> None:
         """Add parameters (e.g. a new optimizer parameter group)."""
@@ -281,10 +388,10 @@ class GroupGradients:
                 self.params.append(p)
                 self._ids.add(id(p))
         self._others = weakref.WeakSet()
-        self._targets = None
+        self._targets = self._owned = None
 
     def _on_forward(self, module: nn.Module, inputs: tuple, output: object) -> None:
-        if self.exact or not self.recording or not torch.is_grad_enabled():
+        if self.exact or not self.recording:
             return
         registered = type(module) in GRAD_SAMPLERS
         mixing = not registered and isinstance(module, nn.modules.batchnorm._BatchNorm) and module.training
@@ -302,43 +409,88 @@ class GroupGradients:
                 self._others.add(module)
                 return
             self._layers[id(module)] = module
-            self._targets = None
+            self._targets = self._owned = None
         a = inputs[0].detach()
         # A hook registered before any in-place change of the output still receives the gradient of
         # the layer's own result, which is the delta the layer rules need.
         output.register_hook(functools.partial(_deliver, self._inbox, _Record(module, a, a._version)))
 
-    def _delta_targets(self) -> list[Tensor]:
-        """Per recorded layer, its smallest trainable tracked parameter (usually the bias, a sum over the
-        batch): asking for these gradients runs the backward through every layer output, as cheaply as
-        possible."""
-        if self._targets is None:  # per layer, its tracked parameters from the smallest
+    def _delta_params(self) -> list[list[Tensor]]:
+        """Per recorded layer, its tracked parameters from the smallest."""
+        if self._targets is None:
             self._targets = [
                 sorted((p for p in module.parameters(recurse=False) if id(p) in self._ids), key=Tensor.numel)
                 for module in self._layers.values()
             ]
-        return [next(p for p in own if p.requires_grad) for own in self._targets if any(p.requires_grad for p in own)]
+        return self._targets
 
-    def _backprops(self, loss: Tensor) -> list[tuple[_Record, Tensor]]:
-        """One backward of ``sum_n l_n``: the recorded layer calls in the graph of ``loss`` deliver their
-        output gradients; none when the graph holds a train-mode BatchNorm (samples mix)."""
-        targets = [] if self.exact else self._delta_targets()
+    def _delta_targets(self) -> list[Tensor]:
+        """Per recorded layer, its smallest trainable tracked parameter (usually the bias, a sum over the
+        batch): asking for these gradients runs the backward through every layer output, as cheaply as
+        possible."""
+        return [next(p for p in own if p.requires_grad) for own in self._delta_params() if any(p.requires_grad for p in own)]
+
+    def _bare(self) -> dict[Node, Tensor]:
+        """Gradient-accumulator nodes of the trainable tracked parameters that no recorded layer owns."""
+        if self._owned is None:
+            self._owned = {id(p) for own in self._delta_params() for p in own}
+        return {get_gradient_edge(p).node: p for p in self.params if p.requires_grad and id(p) not in self._owned}
+
+    def _backprops(
+        self, loss: Tensor, weights: Optional[Tensor] = None
+    ) -> tuple[list[tuple[_Record, Tensor]], list[tuple[_Broadcast, Tensor]]]:
+        """One backward of ``sum_n w_n l_n`` (``w = 1`` by default; the block means use ``1 / |B_g|``): the
+        recorded layer calls and the broadcasts of bare parameters in the graph of ``loss`` deliver their
+        output gradients, sample ``n``'s already times ``w_n``; none when the graph holds a train-mode
+        BatchNorm (samples mix)."""
+        if self.exact:
+            return [], []
+        bare = self._bare()
+        broadcasts = _find_broadcasts(loss.grad_fn, bare) if bare and loss.grad_fn is not None else {}
+        targets = self._delta_targets() + list({id(b.param): b.param for b in broadcasts.values()}.values())
         if not targets:
-            return []
+            return [], []
         inbox = self._inbox
         inbox.pairs, inbox.mixing = [], False
+        handles = [node.register_prehook(functools.partial(_deliver_broadcast, inbox, b)) for node, b in broadcasts.items()]
         try:
-            torch.autograd.grad(loss.sum(), targets, allow_unused=True, retain_graph=True)
+            if weights is None:
+                torch.autograd.grad(loss.sum(), targets, allow_unused=True, retain_graph=True)
+            else:
+                torch.autograd.grad(loss, targets, grad_outputs=weights, allow_unused=True, retain_graph=True)
             pairs, mixing = inbox.pairs, inbox.mixing
         finally:
             inbox.pairs, inbox.mixing = None, False
+            for handle in handles:
+                handle.remove()
         if mixing:
-            return []
+            return [], []
         n = loss.shape[0]
-        return [(r, d) for r, d in pairs if d.shape[:1] == (n,) and r.activations.shape[:1] == (n,)]
+        records = [(r, d) for r, d in pairs if isinstance(r, _Record) and d.shape[:1] == (n,) and r.activations.shape[:1] == (n,)]
+        return records, [(b, d) for b, d in pairs if isinstance(b, _Broadcast)]
+
+    def _broadcast_gradients(
+        self, broadcasts: list[tuple[_Broadcast, Tensor]], groups: SampleGroups
+    ) -> dict[Tensor, Tensor]:
+        """Broadcast-path gradients ``[G, *p.shape]``, summed over a parameter's expands; a parameter with an
+        expand that does not add the batch dimension is left out (to the exact path)."""
+        summed: dict[Tensor, Tensor] = {}
+        failed: set[int] = set()
+        for broadcast, delta in broadcasts:
+            p = broadcast.param
+            per_sample = broadcast.per_sample(delta) if delta.shape[:1] == (groups.num_samples,) else None
+            if per_sample is None:
+                failed.add(id(p))
+                continue
+            grads = per_sample if groups.num_groups == groups.num_samples else groups.stack(per_sample).sum(1)
+            derivative = broadcast.derivative()
+            if derivative is not None:
+                grads = grads * derivative
+            summed[p] = summed[p] + grads if p in summed.keys() else grads
+        return {p: g for p, g in summed.items() if id(p) not in failed}
 
     def _layer_gradients(
-        self, pairs: list[tuple[_Record, Tensor]], groups: SampleGroups, weights: Optional[Tensor] = None
+        self, pairs: list[tuple[_Record, Tensor]], groups: SampleGroups
     ) -> dict[Tensor, Tensor]:
         """Fast-path gradients, summed over a layer's calls; a layer with any unusable record is left out."""
         by_module: dict[int, list[tuple[_Record, Tensor]]] = {}
@@ -349,8 +501,6 @@ class GroupGradients:
             module = records[0][0].module
             summed: dict[Tensor, Tensor] = {}
             for record, delta in records:
-                if weights is not None:
-                    delta = delta * weights.view(-1, *([1] * (delta.dim() - 1)))
                 grads = GRAD_SAMPLERS[type(module)](module, record.activations, delta, groups) if record.intact() else None
                 if grads is None:
                     summed = {}
@@ -393,8 +543,9 @@ class GroupGradients:
         """
         if not loss.requires_grad:
             raise ValueError(_NOT_ATTACHED)
-        pairs = self._backprops(loss)
-        result = self._layer_gradients(pairs, groups, groups.sample_weights(loss))
+        pairs, broadcasts = self._backprops(loss, groups.sample_weights(loss))
+        result = self._layer_gradients(pairs, groups)
+        result.update(self._broadcast_gradients(broadcasts, groups))
         exact = self._exact_gradients(loss, self._remaining(result), groups, retain_graph)
         result.update({p: g for p, g in exact.items() if g is not None})
         if not result:
@@ -419,7 +570,7 @@ class GroupGradients:
         """
         if not loss.requires_grad:
             raise ValueError(_NOT_ATTACHED)
-        pairs = self._backprops(loss)
+        pairs, broadcasts = self._backprops(loss, groups.sample_weights(loss))  # deltas carry 1 / |B_g|
         calls: dict[int, int] = {}
         for record, _ in pairs:
             calls[id(record.module)] = calls.get(id(record.module), 0) + 1
@@ -436,7 +587,8 @@ class GroupGradients:
                 continue
             per_sample.update(out)
             factored.append((record, delta, list(out)))
-        dense = self._layer_gradients(pending, groups, groups.sample_weights(loss))
+        dense = self._layer_gradients(pending, groups)
+        dense.update(self._broadcast_gradients(broadcasts, groups))
         rest = [p for p in self._remaining(per_sample) if p not in dense.keys()]
         dense.update({p: g for p, g in self._exact_gradients(loss, rest, groups, False).items() if g is not None})
         if not per_sample and not dense:
@@ -494,7 +646,7 @@ class GroupGradients:
         if not loss.requires_grad:
             raise ValueError(_NOT_ATTACHED)
         n = loss.shape[0]
-        pairs = self._backprops(loss)
+        pairs, broadcasts = self._backprops(loss)
         calls: dict[int, int] = {}
         for record, _ in pairs:
             calls[id(record.module)] = calls.get(id(record.module), 0) + 1
@@ -510,6 +662,7 @@ class GroupGradients:
                 reduced.update({p: v for p, v in out.items() if id(p) in self._ids and p.requires_grad})
         per_sample = SampleGroups(n, n)
         grads: dict[Tensor, Optional[Tensor]] = dict(self._layer_gradients(pending, per_sample))
+        grads.update(self._broadcast_gradients(broadcasts, per_sample))
         rest = [p for p in self._remaining(reduced) if p not in grads.keys()]
         grads.update(self._exact_gradients(loss, rest, per_sample, retain_graph))
         reduced.update({p: reduce(g.flatten(1)) for p, g in grads.items() if g is not None})
@@ -545,11 +698,13 @@ class GroupGrams:
         parameter's gradient multiplied by ``scales[p]`` if given."""
         params = list(params)
         scale = (lambda p: 1.0) if scales is None else scales.__getitem__
-        factored = [scale(p) ** 2 * self._per_sample[p] for p in params if p in self._per_sample.keys()]
+        factored = [self._per_sample[p] if scale(p) == 1.0 else scale(p) ** 2 * self._per_sample[p]
+                    for p in params if p in self._per_sample.keys()]
         total = _block_sums(torch.stack(factored).sum(0), self.groups) if factored else None
         for p in params:
             if p in self._dense.keys():
-                flat = self._dense[p].flatten(1).double() * scale(p)
+                flat = self._dense[p].flatten(1).double()
+                flat = flat if scale(p) == 1.0 else flat * scale(p)
                 total = flat @ flat.T if total is None else total + flat @ flat.T
         return total
 
@@ -558,25 +713,32 @@ class GroupGrams:
         the work); the rows of groups with ``c_g = 0`` are ignored even if they hold NaN/Inf."""
         result: dict[Tensor, Tensor] = {}
         everything = SampleGroups(self.groups.num_samples, 1)
+        # sum_g c_g grad_g is the gradient of sum_n (c_g(n) / |B_g(n)|) l_n: each layer's rule on re-weighted deltas
+        sample_weights: dict[int, tuple[Tensor, bool]] = {}
         for record, delta, params in self._factored:
             by_coefficients: dict[int, list[Tensor]] = {}
             for p in params:
                 if p in coefficients.keys():
                     by_coefficients.setdefault(id(coefficients[p]), []).append(p)
-            for same in by_coefficients.values():
-                c = coefficients[same[0]]
-                weights = (c.to(delta.device, delta.dtype) * self.groups.group_weights(delta))[self.groups.group_index(delta)]
+            for key, same in by_coefficients.items():
+                if key not in sample_weights:
+                    c = coefficients[same[0]].to(delta.device, delta.dtype)
+                    weights = c[self.groups.group_index(delta)]  # the deltas already carry 1 / |B_g|
+                    sample_weights[key] = weights, bool((c == 0).any())
+                weights, skips = sample_weights[key]
                 weights = weights.view(-1, *([1] * (delta.dim() - 1)))
                 scaled = delta * weights
-                if bool((c == 0).any()):
+                if skips:
                     scaled = torch.where(weights != 0, scaled, 0.0)
                 grads = GRAD_SAMPLERS[type(record.module)](record.module, record.activations, scaled, everything)
                 result.update({p: grads[p][0] for p in same})
         for p, g in self._dense.items():
             if p in coefficients.keys():
-                c = coefficients[p]
-                kept = torch.nonzero(c).flatten().to(g.device)
-                result[p] = torch.tensordot(c.to(g.device, g.dtype)[kept], g[kept], dims=1)
+                c = coefficients[p].to(g.device, g.dtype)
+                if bool((c == 0).any()):
+                    kept = torch.nonzero(c).flatten()
+                    c, g = c[kept], g[kept]
+                result[p] = torch.tensordot(c, g, dims=1)
         return result
 
     def dense(self) -> dict[Tensor, Tensor]:
@@ -590,9 +752,12 @@ class GroupGrams:
 
 
 def _block_sums(k: Tensor, groups: SampleGroups) -> Tensor:
-    """``M K M^T`` for the block-mean matrix ``M``, as sums within blocks: NaN in one sample's row stays in its block."""
-    sums = groups.stack(groups.stack(k).sum(1).transpose(0, 1)).sum(1)  # [G, G]
-    return sums * groups.group_weights(k)[:, None] * groups.group_weights(k)[None, :]
+    """``[G, G]`` sums of ``K [N, N]`` within pairs of groups (``M K M^T`` of the groups' indicators): NaN in one
+    sample's row stays in its group."""
+    g, m = groups.num_groups, groups.max_size
+    if groups.num_samples == g * m:
+        return k.view(g, m, g, m).sum((1, 3))
+    return groups.stack(groups.stack(k).sum(1).transpose(0, 1)).sum(1)
 
 
 def _sq_norms(g: Tensor) -> Tensor:
@@ -652,9 +817,16 @@ def _flat_batch(x: Tensor, features: int) -> Tensor:
 
 @register_per_sample_grad(nn.Linear)
 def _linear_grads(layer: nn.Linear, a: Tensor, delta: Tensor, groups: SampleGroups) -> dict[nn.Parameter, Tensor]:
-    # grad_W(group g) = sum_{n in g} delta_n^T a_n: one bmm over groups
-    a_g = groups.stack(_flat_batch(a, layer.in_features)).flatten(1, 2)
-    d_g = groups.stack(_flat_batch(delta, layer.out_features)).flatten(1, 2)
+    # grad_W(group g) = sum_{n in g} delta_n^T a_n: one bmm over groups (one matmul for a single group)
+    if groups.num_groups == 1:
+        a_1, d_1 = a.reshape(-1, layer.in_features), delta.reshape(-1, layer.out_features)
+        grads = {layer.weight: (d_1.T @ a_1).unsqueeze(0)}
+        if layer.bias is not None:
+            grads[layer.bias] = d_1.sum(0, keepdim=True)
+        return grads
+    if a.dim() > 2:  # sequences: every position of a sample belongs to its group
+        a, delta = _flat_batch(a, layer.in_features), _flat_batch(delta, layer.out_features)
+    a_g, d_g = groups.stack(a).flatten(1, -2), groups.stack(delta).flatten(1, -2)
     grads = {layer.weight: torch.bmm(d_g.transpose(1, 2), a_g)}
     if layer.bias is not None:
         grads[layer.bias] = d_g.sum(1)

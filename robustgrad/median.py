@@ -5,10 +5,12 @@ Two functions compute it:
 
 * :func:`weiszfeld` is the textbook loop on the full ``D``-dimensional vectors, a fixed number of iterations.
   It is the reference that the fast path is tested against, and the benchmark baseline.
-* :func:`geometric_median` runs the same iteration on the weights of a convex combination of the points, using
-  their ``b x b`` Gram matrix. After one ``O(b^2 D)`` pass, each iteration costs ``O(b^3)``, however large ``D`` is.
-  It stops when the step gets small. Medians at data points, and iterates that land on one, get the
-  optimality test and step of Vardi & Zhang (2000).
+* :func:`geometric_median` iterates in the (at most ``b - 1``)-dimensional span of the centred points, whose
+  coordinates follow from their ``b x b`` Gram matrix. After one ``O(b^2 D)`` pass, each iteration costs
+  ``O(b^3)``, however large ``D`` is. Each iteration takes Newton's step on the objective when that lowers it,
+  else Weiszfeld's step, so it converges quadratically where Weiszfeld crawls; it stops when the step gets
+  small. Medians at data points, and iterates that land on one, get the optimality test and step of
+  Vardi & Zhang (2000).
 
 Both functions are pure, and neither records autograd history.
 """
@@ -22,6 +24,7 @@ from typing import Literal, NamedTuple, overload
 
 import numpy as np
 import torch
+from scipy.linalg import lapack
 
 __all__ = ["GeometricMedianInfo", "geometric_median", "geometric_median_weights", "weiszfeld"]
 
@@ -41,7 +44,7 @@ class GeometricMedianInfo(NamedTuple):
         weights: ``(b,)`` float64 (float32 on MPS) on the points' device. The median is
             ``sum_j weights[j] * points[j]`` (up to rounding); the weights are non-negative and sum to 1.
             They show how much each point contributes (a far outlier gets a small weight).
-        iterations: Weiszfeld iterations run (0 when a data point is the median, or all points coincide).
+        iterations: iterations run (0 when a data point is the median, or all points coincide).
         converged: True if the median was found before ``max_iter`` ran out (step-size test or data point).
     """
 
@@ -145,7 +148,8 @@ def geometric_median(
     eps: float = DEFAULT_EPS,
     return_info: bool = False,
 ) -> torch.Tensor | tuple[torch.Tensor, GeometricMedianInfo]:
-    r"""Geometric median of ``b`` points: Weiszfeld's iteration on the Gram matrix, cost independent of ``D``.
+    r"""Geometric median of ``b`` points: Weiszfeld's iteration with Newton steps, from the Gram matrix, cost
+    independent of ``D``.
 
     Minimises the (weighted) sum of Euclidean distances
 
@@ -153,18 +157,27 @@ def geometric_median(
 
         \hat\mu = \operatorname*{arg\,min}_z \sum_{i=1}^b w_i \lVert z - x_i \rVert_2 .
 
-    Each Weiszfeld iterate is a convex combination :math:`z = \sum_j \lambda_j x_j` of the points
-    :math:`x_i` (rows of ``points``). So the iteration runs on the weights :math:`\lambda`, using the Gram
-    matrix :math:`G = C C^\top` of the centred points :math:`C = X - \bar x` (computed once, in float64):
+    The median lies in the affine hull of the points. With the Gram matrix :math:`G = C C^\top` of the
+    centred points :math:`C = X - \bar x` (computed once, in float64) and its eigendecomposition
+    :math:`G = V S V^\top`, the rows of :math:`P = V S^{1/2}` are the centred points in an orthonormal
+    basis :math:`Q` of their span (directions narrower than :math:`\epsilon s` dropped), so the iterate is
+    :math:`z = \bar x + Q y` with :math:`y` in at most ``b - 1`` dimensions, and with
+    :math:`d_i = \lVert y - P_i \rVert`, :math:`\omega_i = w_i / d_i`, :math:`W = \sum_i \omega_i`:
 
     .. math::
 
-        d_i^2 = \lVert z - x_i \rVert^2 = (e_i - \lambda)^\top G\, (e_i - \lambda), \qquad
-        \lambda_j \leftarrow \frac{w_j / d_j}{\sum_k w_k / d_k}.
+        y_{\mathrm{W}} = \frac{\sum_i \omega_i P_i}{W}, \qquad
+        y_{\mathrm{N}} = y - H^{-1} W (y - y_{\mathrm{W}}), \quad
+        H = \sum_i \omega_i \Big(I - \frac{(y - P_i)(y - P_i)^\top}{d_i^2}\Big).
 
-    The iteration starts at the weighted mean :math:`\bar x` (:math:`\lambda = w / \sum w`). It stops when
+    :math:`y_{\mathrm{W}}` is Weiszfeld's step (App. C, Alg. 3), which never increases the objective;
+    :math:`y_{\mathrm{N}}` is Newton's, taken whenever it lowers the objective. Weiszfeld converges
+    linearly, and slowly when the median is close to, but not at, a data point (there 100 iterations can
+    leave ~1e-3 relative error); with the Newton steps the convergence is quadratic near the median. The
+    iteration starts at the weighted mean :math:`\bar x` and stops when
     :math:`\lVert z_t - z_{t-1} \rVert \le \mathrm{tol} \cdot \lVert z_t \rVert`, or after ``max_iter``
-    iterations. Both norms come from :math:`G` as well.
+    iterations. The result is returned as the convex combination :math:`\sum_j \lambda_j x_j` of one more
+    Weiszfeld step, :math:`\lambda = \omega / W` (its fixed point is the median).
 
     **Medians at data points.** Weiszfeld creeps towards a median that is a data point, and divides by
     zero on one. Both cases use the optimality test of Vardi & Zhang. Let :math:`y` be a data point,
@@ -174,7 +187,6 @@ def geometric_median(
     most :math:`\eta`. All ``b`` points are tested first, in :math:`O(b^3)`; one that passes is returned
     exactly, after 0 iterations. An iterate within :math:`\epsilon s` of a data point snaps onto it and
     moves to :math:`y + (1 - \eta / r)(T - y)`, where :math:`T` is the Weiszfeld point of the others.
-    Every other step is exactly :func:`weiszfeld`'s.
 
     **Cost and synchronisation.** The points are copied once to float64 on their device (``b x D``;
     float64 inputs are also divided by their largest magnitude, so no square can overflow). One
@@ -191,14 +203,12 @@ def geometric_median(
             Must be floating point, finite, with ``b >= 1`` and ``D >= 1``.
         weights: Optional ``(b,)`` non-negative weights :math:`w`, not all zero (a tensor, sequence or
             array). The default gives every point weight 1.
-        max_iter: Most Weiszfeld iterations (the paper uses 100). Must be at least 1.
+        max_iter: Most iterations (the paper runs 100 Weiszfeld iterations). Must be at least 1.
         tol: Relative step-size tolerance, at least 0. The default 1e-7 is float32 resolution: the answer
-            is then accurate to about 1e-7 relative on benign data (typically 6-20 iterations for ``b = 8``
-            in high dimension). For float64 inputs that need more, pass a smaller ``tol``, down to about
-            1e-13 (the float64 noise floor of the Gram iteration). ``tol=0`` stops only at an exact fixed
-            point. Weiszfeld converges linearly, and slowly when the objective is nearly flat in some
-            direction (e.g. four points in a plane) or the median is close to, but not at, a data point.
-            There 100 iterations can leave ~1e-3 relative error; ``info.converged`` tells.
+            is then accurate to about 1e-7 relative (typically 3-8 iterations for ``b = 8``). For float64
+            inputs that need more, pass a smaller ``tol``, down to about 1e-13 (the float64 noise floor of
+            the Gram iteration). ``tol=0`` stops only at an exact fixed point; ``info.converged`` tells
+            whether the tolerance was met.
         eps: Relative distance (times the spread :math:`s`) below which the iterate counts as sitting on
             a data point, in (0, 1). The default 1e-7 is float32 resolution. That is well above the noise
             of distances computed from :math:`G` (about 1e-8 s), so a point under the iterate is always
@@ -305,7 +315,7 @@ def geometric_median_weights(
     Args:
         gram: ``(b, b)`` symmetric positive semi-definite Gram matrix (any device; read once on the host).
         weights: Optional ``(b,)`` non-negative point weights, not all zero.
-        max_iter: Weiszfeld iterations at most.
+        max_iter: iterations at most.
         tol: Stop when ``||z_t - z_{t-1}|| <= tol * ||z_t||``.
         eps: Relative distance floor, in (0, 1).
 
@@ -334,7 +344,7 @@ def geometric_median_weights(
     if not isinstance(tol, Real) or not math.isfinite(tol) or tol < 0:
         raise ValueError(f"tol must be a finite number >= 0 (relative step size), got {tol!r}; e.g. tol=1e-7")
     b = k.shape[0]
-    a = _normalised_weights(weights, b).numpy()
+    a = np.full(b, 1.0 / b) if weights is None else _normalised_weights(weights, b).numpy()
     k = 0.5 * (k + k.T)
     ka = k @ a
     mean_sq = float(a @ ka)
@@ -353,70 +363,102 @@ def _weiszfeld_gram(
     tol: float,
     eps: float,
 ) -> tuple[np.ndarray, int, bool, int | None]:
-    """Weiszfeld with the Vardi–Zhang step, on the convex weights ``lam`` of ``z = mean + C^T lam``.
+    """The geometric median from the Gram matrix: Weiszfeld's iteration with Newton steps and Vardi–Zhang's test.
 
     Inputs are float64 host arrays in one set of units: ``gram = C C^T`` (b, b), ``centred_dot_mean = C mean``
     (b,), ``mean_sq = ||mean||^2`` and ``a``, the normalised point weights (b,). Returns
-    ``(lam, iterations, converged, point)``, where ``point`` is the index of a data point that is the
-    median (else None).
+    ``(lam, iterations, converged, point)``: the median is ``sum_j lam_j x_j`` with convex ``lam``, and
+    ``point`` is the index of a data point that is the median (else None).
     """
     diagonal = np.maximum(np.diag(gram), 0.0)
     spread_sq = diagonal.max()
     if spread_sq == 0.0:  # all points coincide: the mean is the median
         return a, 0, True, 0
     threshold = eps * math.sqrt(spread_sq)
-    identity = np.eye(len(a))
-
-    def distances(lam: np.ndarray) -> np.ndarray:
-        offsets = identity - lam  # row i: e_i - lam, and x_i - z = C^T (e_i - lam)
-        return np.sqrt(np.maximum(((offsets @ gram) * offsets).sum(axis=1), 0.0))
-
-    # Vardi & Zhang (2000): the data point y = x_k, with the points within eps * s of it (weight eta_k),
-    # is the median iff the pull r_k = ||sum_j w_j (x_j - y) / ||x_j - y|| || of the others is <= eta_k.
-    # Test all b points at once; Weiszfeld would only creep towards such a median.
-    pairwise = np.sqrt(np.maximum(diagonal[:, None] + diagonal[None, :] - 2.0 * gram, 0.0))  # ||x_k - x_j||
     positive = a > 0
-    coincide = (pairwise <= threshold) & positive  # row k: the points at x_k
-    eta = coincide @ a
-    vertices = coincide * a / np.where(eta > 0, eta, 1.0)[:, None]  # row k: weights of y = x_k
-    pull = np.where(coincide, 0.0, a / np.maximum(pairwise, threshold))
-    resultant = pull - pull.sum(axis=1, keepdims=True) * vertices  # row k: sum_j pull_kj (x_j - y)
-    r = np.sqrt(np.maximum(((resultant @ gram) * resultant).sum(axis=1), 0.0))
-    medians = np.flatnonzero((eta > 0) & (r <= eta))
-    if medians.size:
-        return vertices[medians[0]], 0, True, int(medians[0])
+    # Explicit coordinates: the rows of P (b, r), P P^T = gram, are the centred points in an orthonormal
+    # basis Q of their span (directions narrower than eps * s dropped); the iterate is z = mean + Q y.
+    values, vectors, _ = lapack.dsyevd(gram)
+    keep = values > threshold * threshold
+    root = np.sqrt(values[keep])
+    points = vectors[:, keep] * root
+    mean_along = (centred_dot_mean @ vectors[:, keep]) / root  # Q^T mean, for ||z||^2
+    identity = np.eye(points.shape[1])
 
-    twice_centred_dot_mean = 2.0 * centred_dot_mean
-    lam = a
-    # The start z is the weighted mean, so d_i = ||c_i|| = sqrt(G_ii) exactly, with no cancellation
-    # even if the mean falls on a data point.
-    distance = np.sqrt(diagonal)
+    def around(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        offsets = y - points
+        return offsets, np.sqrt((offsets * offsets).sum(axis=1))
+
+    # Vardi & Zhang (2000): the data point y = x_k, with the points within eps * s of it (weight eta), is
+    # the median iff the pull r = ||sum_j w_j (x_j - y) / ||x_j - y|| || of the others is <= eta. Only the
+    # data point with the smallest objective can be the median; if it is not, the step
+    # y + (1 - eta / r)(T - y) away from it (T: the others' Weiszfeld point) may be a better start than the mean.
+    pairwise = np.sqrt(np.maximum(diagonal[:, None] + diagonal[None, :] - 2.0 * gram, 0.0))  # ||x_k - x_j||
+    k = int(np.argmin(np.where(positive, pairwise @ a, np.inf)))
+    candidate = _vardi_zhang_step(points, a, (pairwise[k] <= threshold) & positive, threshold)
+    if candidate is None:
+        coincide = (pairwise[k] <= threshold) & positive
+        return np.where(coincide, a, 0.0) / a[coincide].sum(), 0, True, k
+    y, (offsets, distance) = np.zeros(points.shape[1]), (-points, np.sqrt(diagonal))  # the weighted mean
+    objective = a @ distance
+    candidate_offsets, candidate_distance = around(candidate)
+    if a @ candidate_distance < objective:
+        y, offsets, distance, objective = candidate, candidate_offsets, candidate_distance, a @ candidate_distance
+
+    converged = False
+    iteration = 0
     for iteration in range(1, max_iter + 1):
-        if iteration > 1:
-            distance = distances(lam)
         near = (distance <= threshold) & positive
-        if not near.any():
-            # App. C, Alg. 3 (Weiszfeld): lam_j <- (w_j / d_j) / sum_k (w_k / d_k); the floor only meets w_j = 0.
-            pull = a / np.maximum(distance, threshold)
-            new = pull / pull.sum()
+        if near.any():
+            new = _vardi_zhang_step(points, a, near, threshold)
+            new = (a[near] @ points[near]) / a[near].sum() if new is None else new
+            new_offsets, new_distance = around(new)
         else:
-            # Vardi & Zhang (2000): z sits on the data point(s) `near`, of weight eta. Snap to them, then
-            # stay if the pull r of the others is at most eta, else step (1 - eta / r) towards their
-            # Weiszfeld point (the test above makes staying rare).
-            eta = a[near].sum()
-            vertex = np.where(near, a, 0.0) / eta
-            pull = np.where(near, 0.0, a / np.maximum(distances(vertex), threshold))
-            pull_sum = pull.sum()
-            towards = pull / pull_sum - vertex if pull_sum > 0 else np.zeros_like(vertex)
-            r = pull_sum * math.sqrt(max(towards @ gram @ towards, 0.0))
-            new = vertex + (1.0 - eta / r) * towards if r > eta else vertex
-        step = new - lam
-        lam = new
-        step_sq = max(step @ gram @ step, 0.0)
-        norm_sq = max(mean_sq + lam @ (gram @ lam + twice_centred_dot_mean), 0.0)  # ||mean + C^T lam||^2
-        if step_sq <= tol * tol * norm_sq:  # ||z_t - z_{t-1}|| <= tol * ||z_t||
-            return lam, iteration, True, None
-    return lam, max_iter, False, None
+            # App. C, Alg. 3 (Weiszfeld): z <- sum_j (w_j / d_j) x_j / sum_k (w_k / d_k), i.e. y - gradient / W,
+            # a step that never increases f(z) = sum_j w_j ||z - x_j||. Newton's step on f (Hessian
+            # sum_j (w_j / d_j)(I - u_j u_j^T)) replaces it when it lowers f: quadratic convergence near the median.
+            pull = a / np.maximum(distance, threshold)
+            total = pull.sum()
+            gradient = pull @ offsets
+            hessian = total * identity - (offsets * (pull / (distance * distance))[:, None]).T @ offsets
+            _, newton, failed = lapack.dposv(hessian, gradient)  # failed > 0: not positive definite (collinear points)
+            new = y - newton
+            new_offsets, new_distance = around(new)
+            if failed or not a @ new_distance < objective:
+                new = y - gradient / total
+                new_offsets, new_distance = around(new)
+        step = new - y
+        y, offsets, distance = new, new_offsets, new_distance
+        objective = a @ distance
+        norm_sq = max(mean_sq + 2.0 * (mean_along @ y) + y @ y, 0.0)  # ||mean + Q y||^2
+        if step @ step <= tol * tol * norm_sq:  # ||z_t - z_{t-1}|| <= tol * ||z_t||
+            converged = True
+            break
+    near = (distance <= threshold) & positive
+    if near.any():
+        return np.where(near, a, 0.0) / a[near].sum(), iteration, converged, None
+    # The weights of z as a convex combination: those of one more Weiszfeld step (its fixed point is the
+    # median), with the distances from the Gram matrix itself (the coordinates lose accuracy when the
+    # points' scales differ by many orders of magnitude).
+    pull = a / distance
+    lam = pull / pull.sum()
+    offsets = np.eye(len(a)) - lam  # row i: e_i - lam, and x_i - z = C^T (e_i - lam)
+    pull = a / np.maximum(np.sqrt(np.maximum(((offsets @ gram) * offsets).sum(axis=1), 0.0)), threshold)
+    return pull / pull.sum(), iteration, converged, None
+
+
+def _vardi_zhang_step(points: np.ndarray, a: np.ndarray, near: np.ndarray, threshold: float) -> np.ndarray | None:
+    """Vardi & Zhang (2000) from the data point(s) ``near`` (weight eta): ``None`` if they are the median (the
+    pull r of the others is at most eta), else the step ``y + (1 - eta / r)(T - y)`` towards the others'
+    Weiszfeld point T."""
+    eta = a[near].sum()
+    vertex = a[near] @ points[near] / eta
+    offsets = points - vertex
+    pull = np.where(near, 0.0, a / np.maximum(np.sqrt((offsets * offsets).sum(axis=1)), threshold))
+    pull_sum = pull.sum()
+    towards = pull @ points / pull_sum - vertex if pull_sum > 0 else np.zeros_like(vertex)
+    r = pull_sum * math.sqrt(towards @ towards)
+    return vertex + (1.0 - eta / r) * towards if r > eta else None
 
 
 def _as_matrix(points: Points) -> tuple[torch.Tensor, torch.Size]:

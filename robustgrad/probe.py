@@ -181,9 +181,15 @@ def _is_prime(n: int) -> bool:
     return n > 1 and all(n % d for d in range(2, math.isqrt(n) + 1))
 
 
-def _alpha(norms: Tensor) -> float:
-    """Alpha-index of non-constant norms (App. B); a prime N drops the last sample."""
-    return float(tails.alpha_index(norms[:-1] if _is_prime(norms.shape[0]) else norms))
+def _alpha(norms: Tensor) -> Optional[float]:
+    """Alpha-index (App. B) of finite, non-constant float64 norms; a prime N drops the last sample."""
+    g = norms
+    if _is_prime(norms.shape[0]):
+        g = norms[:-1]
+        if not bool(g.amax() > g.amin()):
+            return None
+    alpha = tails._alpha_index(g, tails._largest_divisor_up_to_sqrt(g.shape[0]), 0, "median")
+    return None if alpha is None else float(alpha)
 
 
 def _gaussian_fraction(gram: Optional[Tensor], n_directions: int, level: float,
@@ -237,7 +243,7 @@ def _statistics(norms: Tensor, scalars: dict[str, Tensor], gaussian_fraction: Op
     varying = bool(high > low)
     return TailReport(
         grad_norms=norms,
-        kurtosis=float(tails.kurtosis(g)) if varying else None,
+        kurtosis=float(tails._kurtosis(g, 0, True)) if varying else None,
         alpha=_alpha(g) if varying else None,
         gaussian_fraction=gaussian_fraction,
         scalars=_scalar_statistics(g, scalars),

@@ -188,12 +188,17 @@ def kurtosis(x: ArrayLike, dim: int = 0, root: bool = True) -> torch.Tensor:
     dim = _normalize_dim(x, dim, fn)
     _check_sample_size(x.shape[dim], _MIN_N_KURTOSIS, fn, dim, "one value has no spread")
     _check_not_constant(x, dim, fn)
+    return _kurtosis(x, dim, root)
+
+
+def _kurtosis(x: torch.Tensor, dim: int, root: bool) -> torch.Tensor:
+    """:func:`kurtosis` of a sample already validated (float64, finite, N >= 2 and not constant along ``dim``)."""
     # Sec. 2.1 / App. B (kurtosis): kappa = m4 / m2^2, on rescaled values (kappa is scale-free), so that 4th powers
     # neither overflow (huge values) nor underflow (tiny ones).
     u = _unit_scale(x, dim)
-    centred = u - u.mean(dim, keepdim=True)
-    m2 = centred.square().mean(dim)
-    m4 = centred.square().square().mean(dim)
+    squares = (u - u.mean(dim, keepdim=True)).square()
+    m2 = squares.mean(dim)
+    m4 = squares.square().mean(dim)
     kappa = m4 / m2.square()
     return kappa.pow(0.25) if root else kappa
 
@@ -212,7 +217,7 @@ def _mean_log_abs(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     a = v.abs()
     nonzero = a > 0
     count = nonzero.sum(-1)
-    total = torch.where(nonzero, a.log(), torch.zeros_like(a)).sum(-1)
+    total = torch.where(nonzero, a.log(), 0.0).sum(-1)
     return total / count, count
 
 
@@ -304,19 +309,28 @@ def alpha_index(
     if center not in _CENTERS:
         raise ValueError(f"{fn}: center={center!r} is not one of {_CENTERS}.")
     _check_not_constant(x, dim, fn)
+    alpha = _alpha_index(x, k1, dim, center)
+    if alpha is None:
+        raise ValueError(f"{fn}: every block sum of {k1} consecutive samples is exactly zero; try another k1.")
+    return alpha
 
+
+def _alpha_index(x: torch.Tensor, k1: int, dim: int, center: Literal["median", "mean", None]) -> Optional[torch.Tensor]:
+    """:func:`alpha_index` of a sample already validated (float64, finite, not constant, ``k1`` divides N);
+    ``None`` when every block sum is exactly zero."""
+    n = x.shape[dim]
     samples = _unit_scale(x.movedim(dim, -1), -1)  # the estimate is scale-free; this avoids overflow in the sums
     if center == "median":
-        ordered = samples.sort(dim=-1).values
-        samples = samples - (ordered[..., (n - 1) // 2] + ordered[..., n // 2]).unsqueeze(-1) / 2
+        middle = samples.sort(dim=-1).values[..., (n - 1) // 2 : n // 2 + 1]  # one or two middle values
+        samples = samples - middle.mean(-1, keepdim=True)
     elif center == "mean":
         samples = samples - samples.mean(-1, keepdim=True)
     block_sums = samples.reshape(*samples.shape[:-1], n // k1, k1).sum(-1)
     # App. B: 1/alpha = (mean log|Y_i| - mean log|X_j|) / log K1.
     mean_log_y, count_y = _mean_log_abs(block_sums)
     mean_log_x, _ = _mean_log_abs(samples)
-    if bool((count_y == 0).any()):
-        raise ValueError(f"{fn}: every block sum of {k1} consecutive samples is exactly zero; try another k1.")
+    if not bool(count_y.all()):
+        return None
     return math.log(k1) / (mean_log_y - mean_log_x)
 
 

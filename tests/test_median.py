@@ -229,19 +229,47 @@ def test_weighted_vertex_and_zero_weights():
     assert torch.allclose(a, geometric_median(points, weights=np.arange(1.0, 6.0)), rtol=1e-12)
 
 
-# --- the Gram path is the plain loop ---------------------------------------------------------------
+# --- the Gram path: Weiszfeld's descent with Newton steps ------------------------------------------
 
 
-@pytest.mark.parametrize("iterations", [1, 2, 5, 20])
+def _near_vertex_triangle(angle_degrees: float, dim: int = 30) -> torch.Tensor:
+    """Three points whose triangle has one angle just under 120 degrees, embedded in ``dim`` dimensions:
+    the Fermat point is close to, but not at, that vertex, where Weiszfeld converges slowly."""
+    half = math.radians(angle_degrees) / 2
+    plane = torch.tensor([[0.0, 0.0], [math.cos(half), math.sin(half)], [math.cos(half), -math.sin(half)]], dtype=torch.float64)
+    basis, _ = torch.linalg.qr(torch.randn(dim, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64))
+    return 5.0 + plane @ basis.T
+
+
 @pytest.mark.parametrize("weighted", [False, True])
-def test_gram_path_equals_plain_loop(iterations, weighted):
+def test_objective_never_increases_with_more_iterations(weighted):
     points = random_points(8, 300, seed=50)
-    weights = torch.linspace(0.5, 2.0, 8, dtype=torch.float64) if weighted else None
-    fast, info = geometric_median(points, weights=weights, max_iter=iterations, tol=0.0, return_info=True)
-    plain = weiszfeld(points, weights=weights, max_iter=iterations)
-    assert info.iterations == iterations and not info.converged
-    torch.testing.assert_close(fast, plain, rtol=1e-10, atol=0)
-    torch.testing.assert_close(info.weights @ points, plain, rtol=1e-10, atol=0)
+    weights = np.linspace(0.5, 2.0, 8) if weighted else np.ones(8)
+    values = [
+        objective(geometric_median(points, weights=weights, max_iter=k, tol=0.0).numpy(), points.numpy(), weights)
+        for k in range(1, 7)
+    ]
+    assert all(later <= earlier * (1 + 1e-12) for earlier, later in zip(values, values[1:]))
+    assert values[-1] <= objective(weiszfeld(points, weights=weights, max_iter=6).numpy(), points.numpy(), weights)
+
+
+def test_newton_steps_converge_where_weiszfeld_crawls():
+    points = _near_vertex_triangle(119.0)
+    exact = reference_median(points)
+    assert np.linalg.norm(exact - points[0].numpy()) > 1e-4  # not at the vertex
+    median, info = geometric_median(points, tol=1e-12, return_info=True)
+    assert info.converged and info.iterations <= 15
+    assert relative_error(median, exact) <= 1e-9
+    assert relative_error(weiszfeld(points, max_iter=100), exact) > 1e-6  # what the printed loop leaves
+
+
+@pytest.mark.parametrize("iterations", [1, 2, 5])
+def test_weights_are_convex_at_any_iteration(iterations):
+    points = random_points(8, 300, seed=50)
+    median, info = geometric_median(points, max_iter=iterations, tol=0.0, return_info=True)
+    assert info.iterations <= iterations and bool((info.weights >= 0).all())
+    torch.testing.assert_close(info.weights.sum(), torch.tensor(1.0, dtype=torch.float64))
+    torch.testing.assert_close(info.weights @ points, median, rtol=1e-10, atol=0)
 
 
 def test_plain_loop_converges_to_the_same_median():

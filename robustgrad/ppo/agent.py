@@ -87,12 +87,13 @@ def gaussian_log_prob(action: torch.Tensor, mean: torch.Tensor, log_std: torch.T
     .. math:: \log \pi(a|s) = -\sum_j \Big[ \tfrac12 \big(\tfrac{a_j - \mu_j}{\sigma_j}\big)^2
               + \log \sigma_j + \tfrac12 \log 2\pi \Big]
     """
+    log_std = log_std.expand_as(mean)  # one expand: per-sample log-std gradients from one backward (grad_sample)
     z = (action - mean) * torch.exp(-log_std)
     return -(0.5 * z.square() + log_std + _LOG_SQRT_2PI).sum(-1)
 
 
 def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
-    r"""Entropy of a diagonal Gaussian with log-std ``[A]`` (the same for every state): a scalar.
+    r"""Entropy of a diagonal Gaussian: log-std ``[A]`` → a scalar, or ``[N, A]`` → ``[N]`` (per state).
 
     .. math:: H = \sum_j \big(\log \sigma_j + \tfrac12 + \tfrac12 \log 2\pi\big)
     """

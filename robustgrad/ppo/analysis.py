@@ -102,8 +102,10 @@ class Prober:
             return gaussian_log_prob(actions, self.actor(obs), self.actor.log_std)
 
         def update_loss() -> torch.Tensor:
-            entropy = gaussian_entropy(self.actor.log_std)
-            return policy_loss(self.args, log_prob(), old_log_prob, advantages, entropy)[0]
+            means = self.actor(obs)
+            entropy = gaussian_entropy(self.actor.log_std.expand_as(means))
+            return policy_loss(self.args, gaussian_log_prob(actions, means, self.actor.log_std), old_log_prob,
+                               advantages, entropy)[0]
 
         def ratio_clipped_loss() -> torch.Tensor:  # Eq. 2
             ratio = torch.exp(log_prob() - old_log_prob)

@@ -77,7 +77,8 @@ def policy_loss(
     """The configured actor loss per sample, and the likelihood ratios ρ.
 
     ``args.policy_objective`` picks Eq. 1/2 (``"ratio"``; Eq. 2 when ``args.ratio_clip`` is set) or
-    the A2C objective (``"log-prob"``); the entropy bonus ``args.ent_coef · H`` is subtracted.
+    the A2C objective (``"log-prob"``); the entropy bonus ``args.ent_coef · H`` is subtracted
+    (``entropy``: a scalar, or ``[N]`` per state).
     """
     ratio = torch.exp(log_prob - old_log_prob)
     if args.policy_objective == "log-prob":

@@ -336,9 +336,10 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
                     if probe_off_policy:
                         tails += prober.actor_step(iteration, epoch * args.num_minibatches + k,
                                                    mb_obs, mb_actions, mb_old_log_prob, mb_advantages)
-                    log_prob = gaussian_log_prob(mb_actions, actor(mb_obs), actor.log_std)
+                    means = actor(mb_obs)
+                    log_prob = gaussian_log_prob(mb_actions, means, actor.log_std)
                     loss, ratio = policy_loss(args, log_prob, mb_old_log_prob, mb_advantages,
-                                              gaussian_entropy(actor.log_std))
+                                              gaussian_entropy(actor.log_std.expand_as(means)))
                     update(args, actor_opt, actor_params, loss)
                     policy_losses.append(loss.detach().mean())
                     if args.ratio_clip is not None:

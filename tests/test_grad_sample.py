@@ -1,0 +1,152 @@
+"""The broadcast path of the gradient engine: bare parameters that reach the batch through one expand.
+
+Each case is checked against a loop of per-block (and per-sample) backwards, and for whether it took
+the broadcast path or, as it must when the parameter also reaches the loss another way, the exact one.
+"""
+
+import gc
+
+import pytest
+import torch
+from torch import nn
+
+from robustgrad import grad_sample
+from robustgrad.grad_sample import GroupGradients, SampleGroups
+
+N, BLOCKS = 12, 4
+
+
+def block_loop(loss, params, groups):
+    """Reference: one backward per group-mean loss."""
+    out = {p: [] for p in params}
+    for group in torch.arange(groups.num_samples).tensor_split(groups.num_groups):
+        grads = torch.autograd.grad(loss[group].mean(), params, retain_graph=True, allow_unused=True)
+        for p, g in zip(params, grads):
+            out[p].append(torch.zeros_like(p) if g is None else g)
+    return {p: torch.stack(v) for p, v in out.items()}
+
+
+class Model(nn.Module):
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.mean = nn.Linear(5, 3).double()
+        self.log_std = nn.Parameter(0.3 * torch.randn(3, dtype=torch.float64))
+        self.row = nn.Parameter(0.3 * torch.randn(1, 3, dtype=torch.float64))  # CleanRL's [1, A] log-std
+        g = torch.Generator().manual_seed(1)
+        self.x = torch.randn(N, 5, generator=g, dtype=torch.float64)
+        self.a = torch.randn(N, 3, generator=g, dtype=torch.float64)
+
+
+def normal_of_exp(m):  # torch.distributions broadcasts its arguments: one expand of exp(log_std)
+    return torch.distributions.Normal(m.mean(m.x), m.log_std.exp()).log_prob(m.a).sum(-1)
+
+
+def cleanrl(m):  # expand first, then exp
+    mean = m.mean(m.x)
+    return torch.distributions.Normal(mean, m.row.expand_as(mean).exp()).log_prob(m.a).sum(-1)
+
+
+def softplus_chain(m):  # several elementwise ops before the expand
+    scale = nn.functional.softplus(2.0 * m.log_std) + 1e-3
+    return torch.distributions.Normal(m.mean(m.x), scale).log_prob(m.a).sum(-1)
+
+
+def sequence(m):  # the expand adds the batch dim and one more
+    return (m.mean(m.x)[:, None, :] * m.log_std.expand(N, 4, 3)).tanh().square().sum((1, 2))
+
+
+def implicit_broadcast(m):  # no expand: broadcasting inside a division
+    return ((m.a - m.mean(m.x)) / m.log_std.exp()).square().sum(-1)
+
+
+def also_used_directly(m):  # the expand, and a second path to the same parameter
+    return normal_of_exp(m) + m.log_std.square().sum()
+
+
+def expand_of_a_batch_tensor(m):  # the expand's input already holds the batch: per-sample rows differ
+    return (m.mean(m.x)[:, :, None] * m.log_std).expand(N, 3, 3).sum((1, 2))
+
+
+FAST = [normal_of_exp, cleanrl, softplus_chain, sequence]
+EXACT = [implicit_broadcast, also_used_directly, expand_of_a_batch_tensor]
+
+
+def _exact_calls(monkeypatch):
+    calls = []
+    original = GroupGradients._exact_gradients
+
+    def spy(self, loss, params, groups, retain_graph):
+        grads = original(self, loss, params, groups, retain_graph)
+        calls.extend(p for p, g in grads.items() if g is not None)  # the parameters the loss reaches
+        return grads
+
+    monkeypatch.setattr(GroupGradients, "_exact_gradients", spy)
+    return calls
+
+
+@pytest.mark.parametrize("loss_fn", FAST + EXACT, ids=lambda f: f.__name__)
+@pytest.mark.parametrize("groups", [SampleGroups(N, BLOCKS), SampleGroups(N, 5), SampleGroups(N, N)], ids=str)
+def test_group_gradients_equal_loop_of_backwards(loss_fn, groups, monkeypatch):
+    m = Model()
+    params = list(m.parameters())
+    calls = _exact_calls(monkeypatch)
+    got = GroupGradients(params).group_gradients(loss_fn(m), groups)
+    ref = block_loop(loss_fn(m), params, groups)
+    for p in got:
+        torch.testing.assert_close(got[p], ref[p], rtol=1e-10, atol=1e-12)
+    bare = {id(m.log_std), id(m.row)}
+    assert (not any(id(p) in bare for p in calls)) == (loss_fn in FAST)
+
+
+@pytest.mark.parametrize("loss_fn", FAST + EXACT, ids=lambda f: f.__name__)
+def test_norms_and_grams_equal_per_sample_reference(loss_fn):
+    m = Model()
+    params = list(m.parameters())
+    engine = GroupGradients(params)
+    ref = block_loop(loss_fn(m), params, SampleGroups(N, N))
+    norms = engine.per_sample_sq_norms(loss_fn(m))
+    grams = engine.per_sample_grams(loss_fn(m))
+    for p in norms:
+        flat = ref[p].flatten(1)
+        torch.testing.assert_close(norms[p], flat.square().sum(1), rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(grams[p], flat @ flat.T, rtol=1e-10, atol=1e-12)
+    groups = SampleGroups(N, BLOCKS)
+    blocks = block_loop(loss_fn(m), params, groups)
+    flat = torch.cat([blocks[p].flatten(1) for p in params], 1)
+    torch.testing.assert_close(engine.group_grams(loss_fn(m), groups).gram(params), flat @ flat.T, rtol=1e-10, atol=1e-12)
+
+
+def test_a_measured_graph_can_be_measured_again_and_backpropagated():
+    m = Model()
+    params = list(m.parameters())
+    engine = GroupGradients(params)
+    loss = normal_of_exp(m)
+    first = engine.group_gradients(loss, SampleGroups(N, BLOCKS), retain_graph=True)
+    second = engine.group_gradients(loss, SampleGroups(N, BLOCKS), retain_graph=True)  # the expand's hook is gone: no double delivery
+    for p in first:
+        torch.testing.assert_close(first[p], second[p], rtol=0, atol=0)
+    loss.mean().backward()
+    torch.testing.assert_close(m.log_std.grad, first[m.log_std].mean(0), rtol=1e-10, atol=1e-12)
+
+
+def test_engines_share_one_global_hook_removed_with_the_last():
+    gc.collect()
+    assert not any(True for _ in grad_sample._OPEN_ENGINES)  # no engine of another test is still open
+    hooks = torch.nn.modules.module._global_forward_hooks
+
+    def ours():
+        return sum(hook is grad_sample._record_forward for hook in hooks.values())
+
+    layer = nn.Linear(3, 2)
+    first, second = GroupGradients(layer.parameters()), GroupGradients(layer.parameters())
+    assert ours() == 1
+    x = torch.randn(4, 3)
+    for engine in (first, second):  # each engine records the layer's calls
+        grads = engine.group_gradients(layer(x).square().sum(1), SampleGroups(4, 2))
+        assert engine._layers and grads[layer.weight].shape == (2, 2, 3)
+    del first
+    gc.collect()
+    assert ours() == 1
+    second.close()
+    assert ours() == 0

@@ -1,9 +1,18 @@
 """Block-GMOM cost on the PPO actor (issue targets: block gradients <= 1.5x one forward+backward,
 a full GMOM step <= 2.0x a plain Adam step). Run: pytest benchmarks/test_bench_gmom.py --benchmark-only
+
+The step benchmarks run the PPO policy phase's pattern: 32 minibatches of 64 in turn, and every 320
+steps (10 epochs) the actor's parameters go back to their initial values, so that every round sees the
+same kind of data as a PPO update (a fixed batch stepped on thousands of times would drive the actor,
+and the geometric median's work, somewhere no training goes). Times are the benchmarking thread's CPU
+time (``time.thread_time``), as in the probe benchmarks.
 """
 
 import functools
+import itertools
+import time
 
+import pytest
 import torch
 
 from robustgrad import GMOMOptimizer
@@ -11,13 +20,26 @@ from robustgrad.grad_sample import GroupGradients, SampleGroups
 from common import Actor, warm_benchmark
 
 BATCH, BLOCKS = 64, 8
+MINIBATCHES, PHASE_STEPS = 32, 320
+
+pytestmark = pytest.mark.benchmark(timer=time.thread_time)
+
+
 def make(hidden):
     torch.manual_seed(0)
     actor = Actor(hidden)
-    batch = torch.randn(BATCH, 17), torch.randn(BATCH, 6), torch.randn(BATCH) - 5, torch.randn(BATCH)
+    initial = [p.detach().clone() for p in actor.parameters()]
+    pool = [(torch.randn(BATCH, 17), torch.randn(BATCH, 6), torch.randn(BATCH) - 5, torch.randn(BATCH))
+            for _ in range(MINIBATCHES)]
+    calls = itertools.count()
 
     def loss():
-        obs, action, old_logp, adv = batch
+        k = next(calls)
+        if k % PHASE_STEPS == PHASE_STEPS - 1:  # a new policy phase: back to the initial actor
+            with torch.no_grad():
+                for p, p0 in zip(actor.parameters(), initial):
+                    p.copy_(p0)
+        obs, action, old_logp, adv = pool[k % MINIBATCHES]
         return -(actor(obs, action) - old_logp).exp() * adv
 
     return actor, list(actor.parameters()), loss

@@ -72,7 +72,7 @@ def test_probe_norm_statistics_with_advantage_and_ratio(benchmark, hidden):
 
 
 def test_probe_norm_statistics_of_the_linear_layers_only(benchmark, hidden):
-    """Without the bare log-std (whose per-sample gradients need batched autograd): the one-backward path."""
+    """Without the bare log-std: Linear layers only."""
     _measure(benchmark, hidden, full=False, with_scalars=False, probed=lambda actor: actor.mean)
 
 

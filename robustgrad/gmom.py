@@ -64,7 +64,7 @@ class GMOMOptimizer(Optimizer):
     update (minus sign removed) is the block's direction and the model is never touched by them;
     weight decay in an inner optimizer therefore has no effect. Identity and plain SGD (no momentum,
     no weight decay) only rescale, and the median commutes with scaling: then no inner step runs and
-    the block gradients are never formed — Weiszfeld runs on their ``b x b`` Gram matrix, which one
+    the block gradients are never formed — the median iteration runs on their ``b x b`` Gram matrix, which one
     backward gives layer by layer, and only the median's combination of the blocks is built
     (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`).
 

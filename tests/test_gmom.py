@@ -9,6 +9,7 @@ from torch import nn
 
 from robustgrad import GMOMOptimizer, geometric_median
 from robustgrad.grad_sample import GroupGradients, SampleGroups
+from reference import block_loop
 
 
 class Actor(nn.Module):
@@ -36,17 +37,6 @@ def make_batch(n=64, dtype=torch.float32):
         torch.randn(n, generator=g, dtype=dtype) - 5,
         torch.randn(n, generator=g, dtype=dtype),
     )
-
-
-def block_loop(loss_fn, params, n, b):
-    """Reference: one backward per block-mean loss."""
-    loss = loss_fn()
-    out = {p: [] for p in params}
-    for block in torch.arange(n).tensor_split(b):
-        grads = torch.autograd.grad(loss[block].mean(), params, retain_graph=True, allow_unused=True)
-        for p, g in zip(params, grads):
-            out[p].append(torch.zeros_like(p) if g is None else g)
-    return {p: torch.stack(v) for p, v in out.items()}
 
 
 class ConvNet(nn.Module):

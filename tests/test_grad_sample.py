@@ -12,18 +12,9 @@ from torch import nn
 
 from robustgrad import grad_sample
 from robustgrad.grad_sample import GroupGradients, SampleGroups
+from reference import block_loop
 
 N, BLOCKS = 12, 4
-
-
-def block_loop(loss, params, groups):
-    """Reference: one backward per group-mean loss."""
-    out = {p: [] for p in params}
-    for group in torch.arange(groups.num_samples).tensor_split(groups.num_groups):
-        grads = torch.autograd.grad(loss[group].mean(), params, retain_graph=True, allow_unused=True)
-        for p, g in zip(params, grads):
-            out[p].append(torch.zeros_like(p) if g is None else g)
-    return {p: torch.stack(v) for p, v in out.items()}
 
 
 class Model(nn.Module):
@@ -92,7 +83,7 @@ def test_group_gradients_equal_loop_of_backwards(loss_fn, groups, monkeypatch):
     params = list(m.parameters())
     calls = _exact_calls(monkeypatch)
     got = GroupGradients(params).group_gradients(loss_fn(m), groups)
-    ref = block_loop(loss_fn(m), params, groups)
+    ref = block_loop(lambda: loss_fn(m), params, groups.num_samples, groups.num_groups)
     for p in got:
         torch.testing.assert_close(got[p], ref[p], rtol=1e-10, atol=1e-12)
     bare = {id(m.log_std), id(m.row)}
@@ -104,7 +95,7 @@ def test_norms_and_grams_equal_per_sample_reference(loss_fn):
     m = Model()
     params = list(m.parameters())
     engine = GroupGradients(params)
-    ref = block_loop(loss_fn(m), params, SampleGroups(N, N))
+    ref = block_loop(lambda: loss_fn(m), params, N, N)
     norms = engine.per_sample_sq_norms(loss_fn(m))
     grams = engine.per_sample_grams(loss_fn(m))
     for p in norms:
@@ -112,7 +103,7 @@ def test_norms_and_grams_equal_per_sample_reference(loss_fn):
         torch.testing.assert_close(norms[p], flat.square().sum(1), rtol=1e-10, atol=1e-12)
         torch.testing.assert_close(grams[p], flat @ flat.T, rtol=1e-10, atol=1e-12)
     groups = SampleGroups(N, BLOCKS)
-    blocks = block_loop(loss_fn(m), params, groups)
+    blocks = block_loop(lambda: loss_fn(m), params, groups.num_samples, groups.num_groups)
     flat = torch.cat([blocks[p].flatten(1) for p in params], 1)
     torch.testing.assert_close(engine.group_grams(loss_fn(m), groups).gram(params), flat @ flat.T, rtol=1e-10, atol=1e-12)
 

@@ -556,10 +556,11 @@ class GroupGradients:
         """Gram matrices of the group-mean gradients, without forming those gradients where a layer rule applies.
 
         For a Linear layer the per-sample Gram matrix is ``K^(n) = (Delta Delta^T) * (A A^T)`` from one
-        backward, and the group Gram matrix is ``M K^(n) M^T`` with ``M`` the block-mean matrix; other
-        parameters are formed as group gradients ``X`` (fast path, then exact) and give ``X X^T``.
-        :meth:`GroupGrams.combine` then forms only the weighted sum ``sum_g c_g grad_g`` that an
-        aggregator needs: one weighted weight-gradient per layer.
+        backward, and the group Gram matrix is ``M K^(n) M^T`` with ``M`` the block-mean matrix; this
+        factored route is taken where it needs fewer multiplications than forming the layer's group
+        gradients (wide layers). The other parameters are formed as group gradients ``X`` (fast path,
+        then exact) and give ``X X^T``. :meth:`GroupGrams.combine` then forms only the weighted sum
+        ``sum_g c_g grad_g`` that an aggregator needs: one weighted weight-gradient per factored layer.
 
         Args:
             loss: per-sample loss ``[N]`` attached to the parameters' graph.
@@ -580,7 +581,8 @@ class GroupGradients:
         for record, delta in pairs:
             rule = GRAM_SAMPLERS.get(type(record.module))
             single = calls[id(record.module)] == 1 and record.intact()
-            out = rule(record.module, record.activations.double(), delta.double()) if (rule and single) else None
+            cheaper = single and _factoring_is_cheaper(record.activations, delta, groups)
+            out = rule(record.module, record.activations.double(), delta.double()) if (rule and cheaper) else None
             out = {p: k for p, k in (out or {}).items() if id(p) in self._ids and p.requires_grad}
             if not out:
                 pending.append((record, delta))
@@ -672,7 +674,8 @@ class GroupGradients:
 
 
 class GroupGrams:
-    """What :meth:`GroupGradients.group_grams` returns: the group gradients, held in factored form.
+    """What :meth:`GroupGradients.group_grams` returns: the group gradients, held as per-sample Gram factors
+    (wide layers) or formed.
 
     Attributes:
         params: the parameters the loss reaches, in tracking order.
@@ -701,11 +704,11 @@ class GroupGrams:
         factored = [self._per_sample[p] if scale(p) == 1.0 else scale(p) ** 2 * self._per_sample[p]
                     for p in params if p in self._per_sample.keys()]
         total = _block_sums(torch.stack(factored).sum(0), self.groups) if factored else None
-        for p in params:
-            if p in self._dense.keys():
-                flat = self._dense[p].flatten(1).double()
-                flat = flat if scale(p) == 1.0 else flat * scale(p)
-                total = flat @ flat.T if total is None else total + flat @ flat.T
+        dense = [p for p in params if p in self._dense.keys()]
+        if dense:
+            flat = torch.cat([self._dense[p].flatten(1) * (1.0 if scale(p) == 1.0 else scale(p)) for p in dense], 1)
+            flat = flat.double()
+            total = flat @ flat.T if total is None else total + flat @ flat.T
         return total
 
     def combine(self, coefficients: dict[Tensor, Tensor]) -> dict[Tensor, Tensor]:
@@ -732,13 +735,17 @@ class GroupGrams:
                     scaled = torch.where(weights != 0, scaled, 0.0)
                 grads = GRAD_SAMPLERS[type(record.module)](record.module, record.activations, scaled, everything)
                 result.update({p: grads[p][0] for p in same})
-        for p, g in self._dense.items():
+        by_coefficients = {}
+        for p in self._dense.keys():
             if p in coefficients.keys():
-                c = coefficients[p].to(g.device, g.dtype)
-                if bool((c == 0).any()):
-                    kept = torch.nonzero(c).flatten()
-                    c, g = c[kept], g[kept]
-                result[p] = torch.tensordot(c, g, dims=1)
+                by_coefficients.setdefault(id(coefficients[p]), []).append(p)
+        for same in by_coefficients.values():  # the formed group gradients: one product per coefficient vector
+            flat = torch.cat([self._dense[p].flatten(1) for p in same], 1)
+            c = coefficients[same[0]].to(flat.device, flat.dtype)
+            if bool((c == 0).any()):
+                kept = torch.nonzero(c).flatten()
+                c, flat = c[kept], flat[kept]
+            result.update({p: g.view_as(p) for p, g in zip(same, (c @ flat).split([p.numel() for p in same]))})
         return result
 
     def dense(self) -> dict[Tensor, Tensor]:
@@ -749,6 +756,14 @@ class GroupGrams:
             row = eye[g]
             rows.append(self.combine({p: row for p in self.params}))
         return {p: torch.stack([row[p] for row in rows]) for p in self.params}
+
+
+def _factoring_is_cheaper(a: Tensor, delta: Tensor, groups: SampleGroups) -> bool:
+    """Whether a layer's group Gram matrix costs fewer multiplications from its two ``N x N`` per-sample
+    factors, ``N^2 (d_in + d_out)``, than from its ``G`` group gradients, ``(N + G^2) d_in d_out`` (at
+    ``N = 64, G = 8``: wide layers take the factors, 64-wide ones the group gradients)."""
+    n, d_in, d_out = a.shape[0], a[0].numel(), delta[0].numel()
+    return n * n * (d_in + d_out) < (n + groups.num_groups**2) * d_in * d_out
 
 
 def _block_sums(k: Tensor, groups: SampleGroups) -> Tensor:

@@ -141,3 +141,21 @@ def test_engines_share_one_global_hook_removed_with_the_last():
     assert ours() == 1
     second.close()
     assert ours() == 0
+
+
+@pytest.mark.parametrize("width", [4, 256], ids=["narrow: formed", "wide: factored"])
+def test_group_grams_and_combine_equal_loop_of_backwards(width):
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(32, width), nn.Tanh(), nn.Linear(width, 32)).double()
+    x = torch.randn(16, 32, dtype=torch.float64)
+    params = list(model.parameters())
+    groups = SampleGroups(16, 4)
+    grams = GroupGradients(params).group_grams(model(x).square().sum(1), groups)
+    assert bool(grams._factored) == (width == 256)  # the cheaper route per layer: per-sample factors or group gradients
+    ref = block_loop(lambda: model(x).square().sum(1), params, 16, 4)
+    flat = torch.cat([ref[p].flatten(1) for p in params], 1)
+    torch.testing.assert_close(grams.gram(params), flat @ flat.T, rtol=1e-10, atol=1e-12)
+    c = torch.tensor([0.1, 0.0, 0.6, 0.3], dtype=torch.float64)
+    combined = grams.combine({p: c for p in params})
+    for p in params:
+        torch.testing.assert_close(combined[p], torch.tensordot(c, ref[p], dims=1), rtol=1e-10, atol=1e-12)

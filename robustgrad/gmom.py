@@ -63,10 +63,10 @@ class GMOMOptimizer(Optimizer):
     one sample more). Inner optimizers see zero-valued stand-ins for the parameters, so their
     update (minus sign removed) is the block's direction and the model is never touched by them;
     weight decay in an inner optimizer therefore has no effect. Identity and plain SGD (no momentum,
-    no weight decay) only rescale, and the median commutes with scaling: then no inner step runs and
-    the block gradients are never formed — the median iteration runs on their ``b x b`` Gram matrix, which one
-    backward gives layer by layer, and only the median's combination of the blocks is built
-    (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`).
+    no weight decay) only rescale, and the median commutes with scaling: then no inner step runs, the
+    median iteration runs on the blocks' ``b x b`` Gram matrix, which one backward gives layer by layer
+    (from per-sample factors for wide layers, whose block gradients are never formed), and only the
+    median's combination of the blocks is built (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`).
 
     ``state_dict()`` holds ``{"outer": ..., "inner": [per block], "num_blocks": b}``.
 

@@ -182,14 +182,10 @@ def _is_prime(n: int) -> bool:
 
 
 def _alpha(norms: Tensor) -> Optional[float]:
-    """Alpha-index (App. B) of finite, non-constant float64 norms; a prime N drops the last sample."""
-    g = norms
-    if _is_prime(norms.shape[0]):
-        g = norms[:-1]
-        if not bool(g.amax() > g.amin()):
-            return None
-    alpha = tails._alpha_index(g, tails._largest_divisor_up_to_sqrt(g.shape[0]), 0, "median")
-    return None if alpha is None else float(alpha)
+    """Alpha-index (App. B) of finite float64 norms, ``None`` if they are constant; a prime N drops the last sample."""
+    g = norms[:-1] if _is_prime(norms.shape[0]) else norms
+    alpha = tails._alpha_index(g, tails._largest_divisor_up_to_sqrt(g.shape[0]), 0, "median")  # None: constant
+    return None if alpha is None else _optional(float(alpha))
 
 
 def _gaussian_fraction(gram: Optional[Tensor], n_directions: int, level: float,
@@ -239,12 +235,10 @@ def _scalar_statistics(g: Tensor, scalars: dict[str, Tensor]) -> dict[str, dict[
 def _statistics(norms: Tensor, scalars: dict[str, Tensor], gaussian_fraction: Optional[float]) -> TailReport:
     """The :class:`TailReport` of one group from its norms ``[N]`` and scalars."""
     g = norms.double()
-    low, high = torch.aminmax(g)
-    varying = bool(high > low)
     return TailReport(
         grad_norms=norms,
-        kurtosis=float(tails._kurtosis(g, 0, True)) if varying else None,
-        alpha=_alpha(g) if varying else None,
+        kurtosis=_optional(float(tails._kurtosis(g, 0, True))),  # NaN (0/0) when the norms are constant
+        alpha=_alpha(g),
         gaussian_fraction=gaussian_fraction,
         scalars=_scalar_statistics(g, scalars),
     )

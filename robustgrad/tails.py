@@ -215,9 +215,8 @@ def _largest_divisor_up_to_sqrt(n: int) -> int:
 def _mean_log_abs(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean of log|v| over the last dimension, leaving out exact zeros; also returns the count used."""
     a = v.abs()
-    nonzero = a > 0
-    count = nonzero.sum(-1)
-    total = torch.where(nonzero, a.log(), 0.0).sum(-1)
+    count = (a > 0).sum(-1)
+    total = a.log().nan_to_num_(neginf=0.0).sum(-1)  # log 0 = -inf, left out (finite v: no NaN, no +inf)
     return total / count, count
 
 

@@ -75,7 +75,8 @@ class TailReport:
             Gaussian 1.316), :func:`robustgrad.tails.kurtosis`.
         alpha: alpha-index of ``grad_norms`` (App. B, Mohammadi et al. 2015; Gaussian 2, Cauchy 1),
             :func:`robustgrad.tails.alpha_index`. For a prime N the last sample is left out (the
-            estimator needs N = K1·K2).
+            estimator needs N = K1·K2). ``None`` (like every statistic) when undefined, e.g.
+            constant norms, or infinite (norms that are almost all equal).
         gaussian_fraction: fraction of ``n_directions`` random projections of the gradient noise
             :math:`g_i - \bar g` accepted as Gaussian by Anderson-Darling (App. B, Panigrahi et al.
             2019): :func:`robustgrad.tails.gaussian_fraction_gram` of the per-sample gradients' Gram
@@ -202,7 +203,8 @@ def _gaussian_fraction(gram: Optional[Tensor], n_directions: int, level: float,
 
 
 def _optional(value: float) -> Optional[float]:
-    return None if math.isnan(value) else value
+    """``None`` for an undefined (NaN) or infinite statistic: reports stay JSON-able."""
+    return value if math.isfinite(value) else None
 
 
 _SCALAR_KEYS = ("kurtosis", "grad_over_scalar_kurtosis")

@@ -653,3 +653,15 @@ def test_example_runs(capsys, monkeypatch):
     runpy.run_path(str(EXAMPLE), run_name="__main__")
     out = capsys.readouterr().out
     assert "actor" in out and "critic" in out and "kurtosis" in out
+
+
+def test_degenerate_norms_give_none_statistics_and_a_json_record(tmp_path):
+    # all but one sample with a zero gradient: the median-centred alpha-index is infinite
+    model = nn.Linear(3, 1, bias=False)
+    x = torch.zeros(64, 3)
+    x[0] = 1.0
+    probe = GradientTailProbe(model, full=False)
+    report = probe.measure(model(x).squeeze(1) + 1.0)
+    assert report.alpha is None and report.kurtosis is not None
+    probe.to_jsonl(tmp_path / "tails.jsonl")
+    assert "alpha" not in (tmp_path / "tails.jsonl").read_text()

@@ -2,7 +2,7 @@
 
 - **On-policy** (``--probe``): every ``probe_every``-th iteration, before any update, on the first
   minibatch (64 samples) with both networks frozen: a tail report of the actor's per-sample loss
-  (scalars: advantage, ratio) and of the critic's (scalar: advantage). The probe splits each
+  (scalars: advantage, ratio) and of the critic's (scalar: the raw advantage R̂ - V). The probe splits each
   scalar by sign, which gives the paper's negative vs positive advantages.
 - **Off-policy** (``--probe-offpolicy-at I1,I2,...``): at those iterations, a report before every
   one of the ``epochs × minibatches`` (320) critic steps and actor steps, on that step's minibatch.
@@ -116,8 +116,10 @@ class Prober:
             scalars = {"advantage": advantages, "ratio": torch.exp(log_prob() - old_log_prob)}
         return self._reports(actor_probe, "actor", where, update_loss, heuristic, scalars)
 
-    def _critic_reports(self, where: tuple[int, str, int], obs: torch.Tensor, advantages: torch.Tensor,
-                        old_values: torch.Tensor, returns: torch.Tensor) -> list[dict[str, Any]]:
+    def _critic_reports(self, where: tuple[int, str, int], obs: torch.Tensor, old_values: torch.Tensor,
+                        returns: torch.Tensor) -> list[dict[str, Any]]:
+        """The critic's scalar is the raw advantage R̂ - V_old (GAE, not normalised): its per-sample gradient
+        is 2c (V - R̂) ∇V, which on-policy is -2c Â ∇V, so critic/Â is the norm of ∇V (Sec. 3)."""
         _, critic_probe = self._probes()
 
         def update_loss() -> torch.Tensor:
@@ -128,14 +130,14 @@ class Prober:
             return self.args.value_coef * clipped_value_loss(values, old_values, returns, self.heuristics.value_clip)
 
         heuristic = ("value-clip", value_clipped_loss) if self.progressive and where[1] == "off-policy" else None
-        return self._reports(critic_probe, "critic", where, update_loss, heuristic, {"advantage": advantages})
+        return self._reports(critic_probe, "critic", where, update_loss, heuristic, {"advantage": returns - old_values})
 
     def on_policy(self, iteration: int, obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor,
                   advantages: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor) -> list[dict[str, Any]]:
         """Actor and critic reports on one minibatch before the iteration's first update (then :meth:`release`)."""
         where = (iteration, "on-policy", 0)
         records = (self._actor_reports(where, obs, actions, old_log_prob, advantages)
-                   + self._critic_reports(where, obs, advantages, old_values, returns))
+                   + self._critic_reports(where, obs, old_values, returns))
         self.release()
         return records
 
@@ -144,7 +146,7 @@ class Prober:
         """Actor reports before policy-phase step ``step`` (off-policy; :meth:`release` after the iteration)."""
         return self._actor_reports((iteration, "off-policy", step), obs, actions, old_log_prob, advantages)
 
-    def critic_step(self, iteration: int, step: int, obs: torch.Tensor, advantages: torch.Tensor,
-                    old_values: torch.Tensor, returns: torch.Tensor) -> list[dict[str, Any]]:
+    def critic_step(self, iteration: int, step: int, obs: torch.Tensor, old_values: torch.Tensor,
+                    returns: torch.Tensor) -> list[dict[str, Any]]:
         """Critic reports before value-phase step ``step`` (off-policy; :meth:`release` after the iteration)."""
-        return self._critic_reports((iteration, "off-policy", step), obs, advantages, old_values, returns)
+        return self._critic_reports((iteration, "off-policy", step), obs, old_values, returns)

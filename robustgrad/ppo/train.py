@@ -316,12 +316,12 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
                     first = permutation[:minibatch_size]
                     tails += prober.on_policy(iteration, b_obs[first], b_actions[first], b_old_log_prob[first],
                                               b_advantages[first], b_values[first], b_returns[first])
-                for k, (mb_obs, mb_values, mb_returns, mb_advantages) in enumerate(
-                    minibatches(permutation, args.num_minibatches, b_obs, b_values, b_returns, b_advantages)
+                for k, (mb_obs, mb_values, mb_returns) in enumerate(
+                    minibatches(permutation, args.num_minibatches, b_obs, b_values, b_returns)
                 ):
                     if probe_off_policy:
                         tails += prober.critic_step(iteration, epoch * args.num_minibatches + k,
-                                                    mb_obs, mb_advantages, mb_values, mb_returns)
+                                                    mb_obs, mb_values, mb_returns)
                     loss = value_loss(args, critic(mb_obs), mb_values, mb_returns)
                     update(args, critic_opt, critic_params, loss)
                     value_losses.append(loss.detach().mean())

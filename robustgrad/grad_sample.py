@@ -337,8 +337,9 @@ class GroupGradients:
     """Per-group gradients of a per-sample loss for a fixed set of parameters.
 
     Creating the engine opens it: a global module forward hook (shared by all open engines) sees the
-    layer calls until :meth:`close` or garbage collection. While grad mode is on and :attr:`recording` is true, each call of a
-    registered layer owning one of ``params`` gets a hook on its output that keeps the layer's input.
+    layer calls until :meth:`close` or garbage collection. While grad mode is on and :attr:`recording`
+    is true, each call of a registered layer owning one of ``params`` gets a hook on its output that
+    keeps the layer's input.
     The record lives on the autograd graph, so it is freed with the graph: nothing accumulates across
     training steps, and several measurements of one graph (e.g. two losses built from one forward) all
     take the fast path. Calls recorded while :attr:`recording` was false, or never recorded, take the

@@ -192,7 +192,7 @@ def kurtosis(x: ArrayLike, dim: int = 0, root: bool = True) -> torch.Tensor:
 
 
 def _kurtosis(x: torch.Tensor, dim: int, root: bool) -> torch.Tensor:
-    """:func:`kurtosis` of a sample already validated (float64, finite, N >= 2 and not constant along ``dim``)."""
+    """:func:`kurtosis` of a sample already validated (float64, finite, N >= 2); NaN where it is constant."""
     # Sec. 2.1 / App. B (kurtosis): kappa = m4 / m2^2, on rescaled values (kappa is scale-free), so that 4th powers
     # neither overflow (huge values) nor underflow (tiny ones).
     u = _unit_scale(x, dim)
@@ -315,8 +315,8 @@ def alpha_index(
 
 
 def _alpha_index(x: torch.Tensor, k1: int, dim: int, center: Literal["median", "mean", None]) -> Optional[torch.Tensor]:
-    """:func:`alpha_index` of a sample already validated (float64, finite, not constant, ``k1`` divides N);
-    ``None`` when every block sum is exactly zero."""
+    """:func:`alpha_index` of a sample already validated (float64, finite, ``k1`` divides N); ``None`` when
+    every block sum is exactly zero (as for a constant sample)."""
     n = x.shape[dim]
     samples = _unit_scale(x.movedim(dim, -1), -1)  # the estimate is scale-free; this avoids overflow in the sums
     if center == "median":

@@ -399,7 +399,8 @@ def _weiszfeld_gram(
     if candidate is None:
         coincide = (pairwise[k] <= threshold) & positive
         return np.where(coincide, a, 0.0) / a[coincide].sum(), 0, True, k
-    y, (offsets, distance) = np.zeros(points.shape[1]), (-points, np.sqrt(diagonal))  # the weighted mean
+    y = np.zeros(points.shape[1])  # the weighted mean
+    offsets, distance = around(y)
     objective = a @ distance
     candidate_offsets, candidate_distance = around(candidate)
     if a @ candidate_distance < objective:
@@ -440,7 +441,7 @@ def _weiszfeld_gram(
     # The weights of z as a convex combination: those of one more Weiszfeld step (its fixed point is the
     # median), with the distances from the Gram matrix itself (the coordinates lose accuracy when the
     # points' scales differ by many orders of magnitude).
-    pull = a / distance
+    pull = a / np.maximum(distance, threshold)
     lam = pull / pull.sum()
     offsets = np.eye(len(a)) - lam  # row i: e_i - lam, and x_i - z = C^T (e_i - lam)
     pull = a / np.maximum(np.sqrt(np.maximum(((offsets @ gram) * offsets).sum(axis=1), 0.0)), threshold)

@@ -6,10 +6,19 @@ median is the typical cost; the minimum is the least disturbed by other work on 
 2-core machine's speed drifts by tens of percent between tests), so both are shown.
 """
 
+import gc
+
 import pytest
 import torch
 
 torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def _collect_garbage():
+    """Collect the previous tests' objects first: an engine left open (GMOMOptimizer, probe) keeps the global
+    module forward hook installed, which would slow every later test's forward, baselines included."""
+    gc.collect()
 
 
 @pytest.fixture(params=[64, 256], ids=["H64", "H256"])

@@ -333,11 +333,29 @@ def _release() -> None:
         _forward_hook = None
 
 
+class _LayerHook:
+    """Forward hook on one layer of a given model, which does not keep its engine alive."""
+
+    def __init__(self, engine: GroupGradients) -> None:
+        self._engine = weakref.ref(engine)
+
+    def __call__(self, module: nn.Module, inputs: tuple, output: object) -> None:
+        engine = self._engine()
+        if engine is not None and torch.is_grad_enabled():
+            engine._on_forward(module, inputs, output)
+
+
+def _remove_all(handles: list[torch.utils.hooks.RemovableHandle]) -> None:
+    for handle in handles:
+        handle.remove()
+
+
 class GroupGradients:
     """Per-group gradients of a per-sample loss for a fixed set of parameters.
 
     Creating the engine opens it: a global module forward hook (shared by all open engines) sees the
-    layer calls until :meth:`close` or garbage collection. While grad mode is on and :attr:`recording`
+    layer calls until :meth:`close` or garbage collection; given ``modules``, hooks on their layers
+    alone do (other modules' calls then cost nothing). While grad mode is on and :attr:`recording`
     is true, each call of a registered layer owning one of ``params`` gets a hook on its output that
     keeps the layer's input.
     The record lives on the autograd graph, so it is freed with the graph: nothing accumulates across
@@ -348,6 +366,8 @@ class GroupGradients:
     Args:
         params: the parameters whose gradients are wanted.
         exact: skip the fast path and use batched autograd for every parameter.
+        modules: the model(s) holding ``params``, if known: only their layers of registered types (and
+            BatchNorms) are watched; layers outside them, or registered later, take the exact path.
 
     Attributes:
         recording: record layer calls in forwards (default ``True``); a caller that measures only some
@@ -362,7 +382,9 @@ class GroupGradients:
         torch.Size([4, 2, 3])
     """
 
-    def __init__(self, params: Iterable[Tensor], *, exact: bool = False) -> None:
+    def __init__(
+        self, params: Iterable[Tensor], *, exact: bool = False, modules: Optional[Iterable[nn.Module]] = None
+    ) -> None:
         self.params: list[Tensor] = list(params)
         self.exact = exact
         self.recording = True
@@ -372,13 +394,22 @@ class GroupGradients:
         self._others: weakref.WeakSet[nn.Module] = weakref.WeakSet()  # registered layers seen owning none
         self._targets: Optional[list[list[Tensor]]] = None  # cache for _delta_params()
         self._owned: Optional[set[int]] = None  # cache for _bare()
-        _open(self)
-        weakref.finalize(self, _release)
+        self._handles: list[torch.utils.hooks.RemovableHandle] = []
+        if modules is None:
+            _open(self)
+            weakref.finalize(self, _release)
+        else:
+            hook = _LayerHook(self)
+            layers = {id(m): m for root in modules for m in root.modules()
+                      if type(m) in GRAD_SAMPLERS or isinstance(m, nn.modules.batchnorm._BatchNorm)}
+            self._handles = [m.register_forward_hook(hook) for m in layers.values()]
+            weakref.finalize(self, _remove_all, self._handles)
 
     def close(self) -> None:
         """Stop seeing layer calls; those recorded so far are ignored from now on."""
         _OPEN_ENGINES.discard(self)
         _release()
+        _remove_all(self._handles)
         self._layers.clear()
         self._targets = self._owned = None
 

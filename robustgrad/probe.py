@@ -11,8 +11,8 @@ Appendix letters follow the paper's source order (A background, B estimators, C 
 E KL, F advantages, G other estimators).
 
 :class:`GradientTailProbe` measures a per-sample loss ``[N]`` of any model with the shared engine of
-:mod:`robustgrad.grad_sample` (one backward for the norms of Linear/Conv/LayerNorm/Embedding layers,
-batched autograd for everything else, e.g. a bare log-std ``nn.Parameter``) and returns a
+:mod:`robustgrad.grad_sample` (one backward for the norms of Linear/Conv/LayerNorm/Embedding layers and of
+a bare log-std ``nn.Parameter`` broadcast by an expand, batched autograd for everything else) and returns a
 :class:`TailReport`. It never writes ``.grad``, parameters, optimizer state or the train/eval mode
 ("both networks frozen", App. D), and leaves the graph intact for the caller's own backward.
 
@@ -310,7 +310,10 @@ class GradientTailProbe:
     backward. Models whose samples interact (train-mode BatchNorm is detected) take the exact path.
     Layer types with a one-backward rule are those registered in :mod:`robustgrad.grad_sample`
     (``GRAD_SAMPLERS``: Linear, LayerNorm, Embedding, Conv2d; add yours with
-    ``register_per_sample_grad``); every other parameter takes batched autograd.
+    ``register_per_sample_grad``); a bare parameter broadcast to the batch by an ``expand`` (a log-std in
+    CleanRL's ``expand_as``, or in ``torch.distributions.Normal``) takes the same backward; every other
+    parameter takes batched autograd. A probe built on modules watches only their layers' calls; one
+    built on parameters watches every module call through a global forward hook.
 
     Args:
         model: an ``nn.Module``, parameters (a tensor or an iterable of tensors), or a mapping
@@ -395,7 +398,10 @@ class GradientTailProbe:
         self.history: list[dict[str, Any]] = []
         self.every: Optional[int] = None
         self.step = 0
-        self._engine = GroupGradients([p for params in self.groups.values() for p in params], exact=exact)
+        sources = list(model.values()) if isinstance(model, Mapping) else [model]
+        modules = sources if all(isinstance(m, nn.Module) for m in sources) else None  # else a global hook
+        self._engine = GroupGradients([p for params in self.groups.values() for p in params], exact=exact,
+                                      modules=modules)
         self._generator = None if seed is None else torch.Generator().manual_seed(seed)
         self._hook: Optional[torch.utils.hooks.RemovableHandle] = None
         self._forwards = 0

@@ -159,3 +159,23 @@ def test_group_grams_and_combine_equal_loop_of_backwards(width):
     combined = grams.combine({p: c for p in params})
     for p in params:
         torch.testing.assert_close(combined[p], torch.tensordot(c, ref[p], dims=1), rtol=1e-10, atol=1e-12)
+
+
+def test_an_engine_given_its_modules_hooks_only_their_layers():
+    hooks = torch.nn.modules.module._global_forward_hooks
+    model = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 1))
+    engine = GroupGradients(model.parameters(), modules=[model])
+    assert not any(hook is grad_sample._record_forward for hook in hooks.values())
+    assert [len(m._forward_hooks) for m in model] == [1, 0, 1]
+    x = torch.randn(8, 3)
+    grads = engine.group_gradients(model(x).squeeze(1).square(), SampleGroups(8, 2))
+    ref = block_loop(lambda: model(x).squeeze(1).square(), list(model.parameters()), 8, 2)
+    for p in model.parameters():
+        torch.testing.assert_close(grads[p], ref[p])
+    assert len(engine._layers) == 2  # both layers recorded: the fast path
+    engine.close()
+    assert [len(m._forward_hooks) for m in model] == [0, 0, 0]
+    collected = GroupGradients(model.parameters(), modules=[model])  # the hooks do not keep it alive
+    del collected
+    gc.collect()
+    assert [len(m._forward_hooks) for m in model] == [0, 0, 0]

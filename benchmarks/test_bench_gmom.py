@@ -52,6 +52,15 @@ def test_block_grads_baseline_forward_backward(benchmark, hidden):
 
 
 def test_block_grads_robustgrad_engine(benchmark, hidden):
+    """The engine as GMOMOptimizer(..., modules=actor) uses it: hooks on the actor's layers."""
+    benchmark.group = f"block gradients H={hidden}"
+    actor, params, loss = make(hidden)
+    engine, groups = GroupGradients(params, modules=actor), SampleGroups(BATCH, BLOCKS)
+    warm_benchmark(benchmark, lambda: engine.group_gradients(loss(), groups))
+
+
+def test_block_grads_robustgrad_engine_global_hook(benchmark, hidden):
+    """Without ``modules``: one global module forward hook watches every module call."""
     benchmark.group = f"block gradients H={hidden}"
     _, params, loss = make(hidden)
     engine, groups = GroupGradients(params), SampleGroups(BATCH, BLOCKS)
@@ -94,7 +103,7 @@ def test_step_gmom_sgd_inner(benchmark, hidden):
     benchmark.group = f"optimizer step H={hidden}"
     actor, _, loss = make(hidden)
     opt = GMOMOptimizer(torch.optim.Adam(actor.parameters(), lr=8e-5), num_blocks=BLOCKS,
-                        inner=functools.partial(torch.optim.SGD, lr=1.0), max_iter=100)
+                        inner=functools.partial(torch.optim.SGD, lr=1.0), max_iter=100, modules=actor)
 
     def step():
         opt.zero_grad()

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Literal, Optional, Union
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from torch.optim import Optimizer
 
 from robustgrad.grad_sample import GroupGradients, GroupGrams, SampleGroups, check_per_sample_loss
@@ -86,6 +86,9 @@ class GMOMOptimizer(Optimizer):
             inner optimizers do not step), raising only when every block is bad.
         exact: compute block gradients with batched autograd only (for models that mix samples).
         diagnostics: record :class:`GMOMStepInfo` in ``last_step`` after each ``step()``.
+        modules: the model (or models) whose parameters the optimizer holds. Given, only their layers
+            are watched in forwards; by default one global module forward hook watches every module
+            call in the process (also in no-grad rollouts, where it costs ~2 µs per call).
 
     Example:
         >>> import functools
@@ -110,6 +113,7 @@ class GMOMOptimizer(Optimizer):
         on_nonfinite: Literal["raise", "skip"] = "raise",
         exact: bool = False,
         diagnostics: bool = False,
+        modules: Optional[Union[nn.Module, Iterable[nn.Module]]] = None,
     ) -> None:
         if not isinstance(optimizer, Optimizer) or isinstance(optimizer, GMOMOptimizer):
             raise TypeError(
@@ -140,7 +144,7 @@ class GMOMOptimizer(Optimizer):
         self._inner_optimizers: list[Optimizer] = []
         self._stand_ins: dict[Tensor, list[Tensor]] = {}
         self._pending: Optional[Union[dict[Tensor, Tensor], GroupGrams]] = None
-        self._engine = GroupGradients(self._params(), exact=exact)
+        self._engine = GroupGradients(self._params(), exact=exact, modules=modules)
         self._wrapping = True  # torch's own set-up below must not touch the wrapped optimizer
         super().__init__(optimizer.param_groups, optimizer.defaults)
         self._wrapping = False

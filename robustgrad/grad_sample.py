@@ -366,8 +366,9 @@ class GroupGradients:
     Args:
         params: the parameters whose gradients are wanted.
         exact: skip the fast path and use batched autograd for every parameter.
-        modules: the model(s) holding ``params``, if known: only their layers of registered types (and
-            BatchNorms) are watched; layers outside them, or registered later, take the exact path.
+        modules: the model (or models) holding ``params``, if known: only their layers of registered
+            types (and BatchNorms) are watched; layers outside them, or registered later, take the exact
+            path.
 
     Attributes:
         recording: record layer calls in forwards (default ``True``); a caller that measures only some
@@ -383,7 +384,11 @@ class GroupGradients:
     """
 
     def __init__(
-        self, params: Iterable[Tensor], *, exact: bool = False, modules: Optional[Iterable[nn.Module]] = None
+        self,
+        params: Iterable[Tensor],
+        *,
+        exact: bool = False,
+        modules: Optional[Union[nn.Module, Iterable[nn.Module]]] = None,
     ) -> None:
         self.params: list[Tensor] = list(params)
         self.exact = exact
@@ -400,7 +405,8 @@ class GroupGradients:
             weakref.finalize(self, _release)
         else:
             hook = _LayerHook(self)
-            layers = {id(m): m for root in modules for m in root.modules()
+            roots = [modules] if isinstance(modules, nn.Module) else list(modules)
+            layers = {id(m): m for root in roots for m in root.modules()
                       if type(m) in GRAD_SAMPLERS or isinstance(m, nn.modules.batchnorm._BatchNorm)}
             self._handles = [m.register_forward_hook(hook) for m in layers.values()]
             weakref.finalize(self, _remove_all, self._handles)

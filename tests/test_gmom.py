@@ -563,3 +563,21 @@ def test_geometric_median_weights_from_a_gram_matrix():
         geometric_median_weights(torch.ones(3, 4))
     with pytest.raises(ValueError, match="NaN"):
         geometric_median_weights(torch.full((3, 3), float("nan")))
+
+
+def test_modules_argument_hooks_only_the_model_and_gives_the_same_step():
+    batch = make_batch(16, torch.float64)
+    steps = []
+    for modules in (None, "model"):
+        torch.manual_seed(0)
+        actor = Actor(hidden=8).double()
+        opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.1), num_blocks=4,
+                            modules=actor if modules else None)
+        hooked = sum(len(m._forward_hooks) for m in actor.modules())
+        assert hooked == (3 if modules else 0)  # the three Linear layers
+        opt.zero_grad()
+        opt.backward(ratio_loss(actor, batch))
+        opt.step()
+        steps.append([p.detach().clone() for p in actor.parameters()])
+    for a, b in zip(*steps):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)

@@ -67,12 +67,13 @@ def env_options(args: Args) -> dict[str, Any]:
     )
 
 
-def make_optimizer(args: Args, params: list[torch.nn.Parameter]) -> torch.optim.Optimizer:
-    """Adam on ``params``; wrapped in Block-GMOM (SGD per block, Alg. 1) for ``--aggregator gmom``.
+def make_optimizer(args: Args, network: torch.nn.Module) -> torch.optim.Optimizer:
+    """Adam on ``network``'s parameters; wrapped in Block-GMOM (SGD per block, Alg. 1) for ``--aggregator gmom``,
+    which then watches that network's layers only.
 
     Adam is torch's fused CPU kernel: ~10% faster on these small networks than the per-tensor loop.
     """
-    adam = torch.optim.Adam(params, lr=args.learning_rate, eps=args.adam_eps, fused=True)
+    adam = torch.optim.Adam(network.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)
     if args.aggregator == "mean":
         return adam
     return GMOMOptimizer(
@@ -80,6 +81,7 @@ def make_optimizer(args: Args, params: list[torch.nn.Parameter]) -> torch.optim.
         num_blocks=args.gmom_blocks,
         inner=functools.partial(torch.optim.SGD, lr=args.gmom_inner_lr),
         max_iter=args.gmom_max_iter,
+        modules=network,
     )
 
 
@@ -243,7 +245,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
     act_dim = envs.single_action_space.shape[0]
     actor, critic = Actor(obs_dim, act_dim), Critic(obs_dim)
     actor_params, critic_params = list(actor.parameters()), list(critic.parameters())
-    actor_opt, critic_opt = make_optimizer(args, actor_params), make_optimizer(args, critic_params)
+    actor_opt, critic_opt = make_optimizer(args, actor), make_optimizer(args, critic)
     advantage_clipping = None
     if args.adv_clip_lower is not None:
         advantage_clipping = AdvantageClipping(gae, lower=args.adv_clip_lower)

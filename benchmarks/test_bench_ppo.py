@@ -19,7 +19,7 @@ from pathlib import Path
 from robustgrad.ppo import preset, rundir, train
 
 ENV = "HalfCheetah-v5"
-ITERATIONS = 5
+ITERATIONS = 10
 _runs = itertools.count()
 
 

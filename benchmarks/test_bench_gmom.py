@@ -51,27 +51,26 @@ def test_block_grads_baseline_forward_backward(benchmark, hidden):
     warm_benchmark(benchmark, lambda: torch.autograd.grad(loss().mean(), params))
 
 
-def test_block_grads_robustgrad_engine(benchmark, hidden):
-    """The engine as GMOMOptimizer(..., modules=actor) uses it: hooks on the actor's layers."""
+def _engine(benchmark, hidden, with_modules=False, **options):
     benchmark.group = f"block gradients H={hidden}"
     actor, params, loss = make(hidden)
-    engine, groups = GroupGradients(params, modules=actor), SampleGroups(BATCH, BLOCKS)
+    engine = GroupGradients(params, modules=actor if with_modules else None, **options)
+    groups = SampleGroups(BATCH, BLOCKS)
     warm_benchmark(benchmark, lambda: engine.group_gradients(loss(), groups))
+
+
+def test_block_grads_robustgrad_engine(benchmark, hidden):
+    """The engine as GMOMOptimizer(..., modules=actor) uses it: hooks on the actor's layers."""
+    _engine(benchmark, hidden, with_modules=True)
 
 
 def test_block_grads_robustgrad_engine_global_hook(benchmark, hidden):
     """Without ``modules``: one global module forward hook watches every module call."""
-    benchmark.group = f"block gradients H={hidden}"
-    _, params, loss = make(hidden)
-    engine, groups = GroupGradients(params), SampleGroups(BATCH, BLOCKS)
-    warm_benchmark(benchmark, lambda: engine.group_gradients(loss(), groups))
+    _engine(benchmark, hidden)
 
 
 def test_block_grads_anchor_batched_autograd(benchmark, hidden):
-    benchmark.group = f"block gradients H={hidden}"
-    _, params, loss = make(hidden)
-    engine, groups = GroupGradients(params, exact=True), SampleGroups(BATCH, BLOCKS)
-    warm_benchmark(benchmark, lambda: engine.group_gradients(loss(), groups))
+    _engine(benchmark, hidden, exact=True)
 
 
 def test_block_grads_anchor_separate_backwards(benchmark, hidden):

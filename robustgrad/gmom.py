@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Literal, Optional, Union
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.optim import Optimizer
@@ -144,6 +145,7 @@ class GMOMOptimizer(Optimizer):
         self._inner_optimizers: list[Optimizer] = []
         self._stand_ins: dict[Tensor, list[Tensor]] = {}
         self._pending: Optional[Union[dict[Tensor, Tensor], GroupGrams]] = None
+        self._pending_scales: list[float] = []  # the inner steps' rescaling per group, with GroupGrams pending
         self._engine = GroupGradients(self._params(), exact=exact, modules=modules)
         self._wrapping = True  # torch's own set-up below must not touch the wrapped optimizer
         super().__init__(optimizer.param_groups, optimizer.defaults)
@@ -222,9 +224,10 @@ class GMOMOptimizer(Optimizer):
         loss = self._check_loss(per_sample_loss)
         groups = SampleGroups(loss.shape[0], self.num_blocks)
         self._build_inner()
-        if self._pending is None and self._rescales() is not None:
+        if self._pending is None and (scales := self._rescales()) is not None:
             # a pure rescale per block (identity, plain SGD): the median needs only the blocks' Gram matrix
             self._pending = self._engine.group_grams(loss, groups)  # block gradients checked in step()
+            self._pending_scales = scales
             return
         grads = self._engine.group_gradients(loss, groups)
         if self.on_nonfinite == "raise" and not self._all_finite(grads):
@@ -249,7 +252,7 @@ class GMOMOptimizer(Optimizer):
     def _check_loss(self, loss: Tensor) -> Tensor:
         why = f"one per block (num_blocks={self.num_blocks}): use a larger batch or fewer blocks"
         loss = check_per_sample_loss(loss, min_samples=self.num_blocks, why=why)
-        if self.on_nonfinite == "raise" and not bool(torch.isfinite(loss).all()):
+        if self.on_nonfinite == "raise" and not math.isfinite(loss.detach().sum().item()) and not bool(torch.isfinite(loss).all()):
             where = torch.nonzero(~torch.isfinite(loss)).flatten()[:10].tolist()
             raise ValueError(
                 f"per_sample_loss holds NaN/Inf (first indices {where}); nothing was changed. Fix the "
@@ -404,27 +407,27 @@ class GMOMOptimizer(Optimizer):
     def _gram_medians(self, grams: GroupGrams) -> dict[Tensor, Tensor]:
         """Alg. 1 lines 3–5 for rescaling inner steps: Weiszfeld on the blocks' Gram matrix, then only
         the median's combination of the block gradients is formed."""
-        scales = {p: lr for lr, g in zip(self._rescales(), self.optimizer.param_groups) for p in g["params"]}
+        scales = {p: lr for lr, g in zip(self._pending_scales, self.optimizer.param_groups) for p in g["params"]}
         units = self._scope_units(grams.params)
-        unit_grams = [grams.gram(unit, scales).cpu() for unit in units]
+        unit_grams = [grams.gram(unit, scales).cpu().numpy() for unit in units]  # read on the host by the median
         keep = None
-        if not all(bool(torch.isfinite(k.diagonal().sum())) for k in unit_grams):
-            finite = torch.stack([torch.isfinite(k.diagonal()) for k in unit_grams]).all(0)
+        if not math.isfinite(sum(float(k.trace()) for k in unit_grams)):  # NaN/Inf in a block shows on the diagonal
+            finite = np.logical_and.reduce([np.isfinite(k.diagonal()) for k in unit_grams])
             if self.on_nonfinite == "raise":
-                self._raise_nonfinite(finite)
-            keep = torch.nonzero(finite).flatten()
-            if keep.numel() == 0:
+                self._raise_nonfinite(torch.from_numpy(finite))
+            if not finite.any():
                 raise ValueError("every block gradient holds NaN/Inf; nothing was changed")
+            keep = torch.from_numpy(np.flatnonzero(finite))
         coefficients: dict[Tensor, Tensor] = {}
         infos: list[GMOMStepInfo] = []
         for unit, gram in zip(units, unit_grams):
-            kept = gram if keep is None else gram[keep][:, keep]
+            kept = gram if keep is None else gram[np.ix_(keep.numpy(), keep.numpy())]
             info = geometric_median_weights(kept, max_iter=self.max_iter, **self._tol())
             lam = info.weights if keep is None else torch.zeros(self.num_blocks, dtype=torch.float64).index_copy(0, keep, info.weights)
             scaled = {scale: lam if scale == 1.0 else lam * scale for scale in {scales[p] for p in unit}}
             coefficients.update({p: scaled[scales[p]] for p in unit})
             if self.diagnostics:
-                infos.append(self._gram_info(kept, info, keep))
+                infos.append(self._gram_info(torch.from_numpy(kept), info, keep))
         self.last_step = infos if self.diagnostics else None
         return grams.combine(coefficients)
 
@@ -458,8 +461,9 @@ class GMOMOptimizer(Optimizer):
 
     def _write_grads(self, medians: dict[Tensor, Tensor]) -> None:
         for p in self._params():
-            if p in medians.keys():
-                p.grad = medians[p].to(p.dtype)
+            median = medians.get(p)
+            if median is not None:
+                p.grad = median if median.dtype == p.dtype else median.to(p.dtype)
 
     # ------------------------------------------------------------------------------------------
     # Checkpoints

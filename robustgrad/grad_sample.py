@@ -4,22 +4,23 @@ Block-GMOM (Sec. 5, Alg. 1) needs the gradient of every block-mean loss; the tai
 App. E) needs the gradient of every single sample. Both are "gradients of groups of samples":
 ``b`` contiguous blocks for GMOM, ``N`` groups of one for the probe.
 
-Fast path. A hook on the output of each recorded call of a known layer keeps the layer's input
-``a``; ONE backward of ``sum_n l_n`` delivers the layer's output gradients ``delta`` to it. For a
+Fast path. A forward hook leaves the input ``a`` of each call of a known layer on the autograd
+node of its output; a walk of the loss's graph finds these records, and ONE backward of
+``sum_n l_n`` with the layers' outputs as its inputs returns their gradients ``delta``. For a
 Linear layer the gradient of group ``g`` is
 
 .. math::  \\nabla_W \\frac{1}{|B_g|}\\sum_{n \\in B_g} \\ell_n = \\frac{1}{|B_g|}\\sum_{n \\in B_g} \\delta_n a_n^\\top ,
 
 one batched matmul over groups: the same FLOPs as the ordinary weight gradient, which that
-backward does not compute (it asks only for each layer's smallest parameter, usually the bias).
+backward does not compute (it asks for the layers' outputs, not their parameters).
 Per-sample squared norms even skip the matmul: ``|g_n|^2 = |a_n|^2 |delta_n|^2``. The records hang
 on the autograd graph and are freed with it; with ``retain_graph=True`` the same forward can be
 measured again and then backpropagated by its owner.
 
 Broadcast path. A parameter that no layer owns, such as a state-independent log-std, usually meets
 the batch through an ``expand`` (``log_std.expand_as(mean)``, or ``torch.distributions.Normal(mean,
-log_std.exp())``, which broadcasts its arguments). A walk of the graph finds such expands whose input
-is the parameter itself or an elementwise function ``h`` of it; the same backward delivers the
+log_std.exp())``, which broadcasts its arguments). The same walk finds such expands whose input
+is the parameter itself or an elementwise function ``h`` of it; the same backward returns the
 gradient ``delta`` of the expanded tensor, and sample ``n``'s gradient is ``h'(p) * delta_n`` summed
 over the expanded dimensions. A parameter that also reaches the loss another way is not taken here.
 
@@ -29,7 +30,7 @@ used functionally) take batched autograd over their own part of the graph:
 
 Assumption of the fast path, as for every per-sample gradient library: sample ``n``'s loss depends
 on sample ``n``'s activations only (no train-mode BatchNorm, no batch statistics inside the loss).
-A train-mode BatchNorm between a parameter and the loss is detected (a hook on its output) and
+A train-mode BatchNorm in the loss's graph is detected (its forward marks its output's node) and
 switches to the exact path; pass ``exact=True`` for any other batch-mixing model. Layers see the
 batch on dim 0.
 
@@ -48,8 +49,9 @@ from typing import Callable, Iterable, Optional, Union
 
 import torch
 import torch.nn.functional as F
+from scipy.linalg import blas
 from torch import Tensor, nn
-from torch.autograd.graph import GradientEdge, Node, get_gradient_edge
+from torch.autograd.graph import GradientEdge, Node
 
 __all__ = [
     "check_per_sample_loss",
@@ -180,14 +182,10 @@ def _sample_weights(n: int, g: int, dtype: torch.dtype, device: torch.device) ->
     return _mean_matrix(n, g, dtype, device).sum(0)
 
 
-class _Inbox:
-    """Where hooks deliver ``(record, delta)`` while a measurement runs (``pairs`` is ``None`` otherwise)."""
-
-    __slots__ = ("pairs", "mixing")
-
-    def __init__(self) -> None:
-        self.pairs: Optional[list[tuple[Union[_Record, _Broadcast], Tensor]]] = None
-        self.mixing = False
+_RECORDS = "robustgrad.layer_calls"
+"""Key, in the metadata of a layer output's autograd node, of that call's records (by output number)."""
+_MIXES = "robustgrad.mixes_samples"
+"""Key, in the metadata of a train-mode BatchNorm output's node: samples mix below it."""
 
 
 @dataclass(eq=False)
@@ -201,6 +199,28 @@ class _Record:
     def intact(self) -> bool:
         """False when the input was modified in place after the forward."""
         return self.activations._version == self.version
+
+
+def _record_call(module: nn.Module, inputs: tuple, output: object) -> None:
+    """Forward hook body: keep a registered layer's input on the autograd node of its output (or mark a
+    train-mode BatchNorm's), where a walk of the loss's graph finds it; the record is freed with the graph.
+
+    The node is the layer's own result even if the output is later modified in place, so the gradient
+    flowing into it is the ``delta`` the layer rules need."""
+    if not isinstance(output, Tensor) or output.grad_fn is None:  # no graph: no-grad mode, or no parameter
+        return
+    if type(module) not in GRAD_SAMPLERS:
+        if module.training:
+            output.grad_fn.metadata[_MIXES] = True
+        return
+    if inputs and isinstance(inputs[0], Tensor):
+        a = inputs[0].detach()
+        output.grad_fn.metadata.setdefault(_RECORDS, {})[output.output_nr] = _Record(module, a, a._version)
+
+
+def _watched(module: nn.Module) -> bool:
+    """Layers whose calls are recorded: registered types, and BatchNorms (which may mix samples)."""
+    return type(module) in GRAD_SAMPLERS or isinstance(module, nn.modules.batchnorm._BatchNorm)
 
 
 # Autograd nodes of elementwise ops with one differentiable input: when the output has the input's
@@ -218,8 +238,8 @@ _ELEMENTWISE = frozenset(
 
 @dataclass(eq=False)
 class _Broadcast:
-    """An ``expand`` through which a bare parameter ``p`` reaches the batch: its input is ``h(p)``, ``h``
-    elementwise; ``chain`` is the expand's input edge, ``None`` when ``h`` is the identity."""
+    """An ``expand`` through which a leaf ``p`` reaches the batch: its input is ``h(p)``, ``h`` elementwise;
+    ``chain`` is the expand's input edge, ``None`` when ``h`` is the identity."""
 
     param: Tensor
     chain: Optional[GradientEdge]
@@ -242,80 +262,78 @@ class _Broadcast:
         return torch.autograd.grad([self.chain], [self.param], [torch.ones_like(self.param)], retain_graph=True)[0]
 
 
-def _as_broadcast(expand: Node, bare: dict[Node, Tensor]) -> Optional[_Broadcast]:
-    """The :class:`_Broadcast` of an ``ExpandBackward0`` node, if its input is an elementwise function of one bare parameter."""
+@functools.cache
+def _node_types() -> tuple[type, type]:
+    """The classes of autograd's ``ExpandBackward0`` and ``AccumulateGrad`` (leaf) nodes."""
+    leaf = torch.zeros(1, requires_grad=True)
+    expand = leaf.expand(2).grad_fn
+    return type(expand), type(expand.next_functions[0][0])
+
+
+def _as_broadcast(expand: Node) -> Optional[_Broadcast]:
+    """The :class:`_Broadcast` of an ``ExpandBackward0`` node, if its input is an elementwise function of one leaf."""
     edge = expand.next_functions[0]
     node = edge[0]
-    while node is not None and node not in bare:
+    leaf_type = _node_types()[1]
+    while node is not None and type(node) is not leaf_type:
         inputs = [f for f, _ in node.next_functions if f is not None]
         if node.name() not in _ELEMENTWISE or len(inputs) != 1:
             return None
         node = inputs[0]
     if node is None:
         return None
-    param = bare[node]
+    param = node.variable
     # elementwise ops only broadcast: an expand input of the parameter's shape means no constant enlarged it
     if tuple(getattr(expand, "_saved_self_sym_sizes", ())) != tuple(param.shape) or param.dim() == 0:
         return None
     return _Broadcast(param, None if edge[0] is node else GradientEdge(*edge))
 
 
-@functools.cache
-def _expand_node_type() -> type:
-    """The class of autograd's ``ExpandBackward0`` nodes."""
-    return type(torch.zeros(1, requires_grad=True).expand(2).grad_fn)
+@dataclass
+class _Graph:
+    """What one walk of a loss's autograd graph finds."""
+
+    calls: list[tuple[GradientEdge, _Record]]  # recorded layer calls: their output edge and record
+    broadcasts: list[tuple[GradientEdge, _Broadcast]]  # expands of an elementwise function of a leaf
+    direct: set[int]  # ids of the leaves reached some other way than through those expands
+    mixes: bool  # a train-mode BatchNorm lies in the graph
 
 
-def _find_broadcasts(root: Node, bare: dict[Node, Tensor]) -> dict[Node, _Broadcast]:
-    """Walk the graph below ``root``: the broadcasts of the bare parameters that reach it through
-    broadcasts only (a parameter also reached another way is left to the exact path)."""
-    found: dict[Node, _Broadcast] = {}
-    direct: set[int] = set()
+def _walk(root: Node) -> _Graph:
+    """Every node below ``root`` once: layer records, broadcasts of leaves, other uses of leaves."""
+    expand_type, leaf_type = _node_types()
+    graph = _Graph([], [], set(), False)
     seen, stack = {root}, [root]
     while stack:
-        for child, _ in stack.pop().next_functions:
+        node = stack.pop()
+        metadata = node.metadata
+        if metadata:
+            graph.mixes |= _MIXES in metadata
+            graph.calls += [(GradientEdge(node, nr), r) for nr, r in metadata.get(_RECORDS, {}).items()]
+        for child, _ in node.next_functions:
             if child is None or child in seen:
                 continue
             seen.add(child)
-            if child in bare:
-                direct.add(id(bare[child]))
+            if type(child) is leaf_type:
+                graph.direct.add(id(child.variable))
                 continue
-            broadcast = _as_broadcast(child, bare) if type(child) is _expand_node_type() else None
+            broadcast = _as_broadcast(child) if type(child) is expand_type else None
             if broadcast is None:
                 stack.append(child)
             else:
-                found[child] = broadcast
-    return {node: b for node, b in found.items() if id(b.param) not in direct}
+                graph.broadcasts.append((GradientEdge(child, 0), broadcast))
+    return graph
 
 
-def _deliver(inbox: _Inbox, record: Union[_Record, _Broadcast], delta: Tensor) -> None:
-    """Output hook of a recorded layer call: hand its output gradient to a running measurement."""
-    if inbox.pairs is not None:
-        inbox.pairs.append((record, delta))
-
-
-def _deliver_broadcast(inbox: _Inbox, broadcast: _Broadcast, grad_outputs: tuple[Tensor, ...]) -> None:
-    """Pre-hook of an expand node: hand the gradient of its output to a running measurement."""
-    if grad_outputs[0] is not None:
-        _deliver(inbox, broadcast, grad_outputs[0])
-
-
-def _mark_mixing(inbox: _Inbox, grad: Tensor) -> None:
-    """Output hook of a train-mode BatchNorm: a measurement whose backward passes here mixes samples."""
-    if inbox.pairs is not None:
-        inbox.mixing = True
-
-
-# One global module forward hook serves every open engine: it is installed while any engine is open,
-# and a forward in no-grad mode (a rollout, an evaluation) costs one check per module call.
+# One global module forward hook serves every open engine without modules: it is installed while any
+# such engine is open, and a forward in no-grad mode (a rollout, an evaluation) costs one check per module call.
 _OPEN_ENGINES: "weakref.WeakSet[GroupGradients]" = weakref.WeakSet()
 _forward_hook: Optional[torch.utils.hooks.RemovableHandle] = None
 
 
 def _record_forward(module: nn.Module, inputs: tuple, output: object) -> None:
-    if torch.is_grad_enabled():
-        for engine in _OPEN_ENGINES:
-            engine._on_forward(module, inputs, output)
+    if _watched(module) and any(engine.recording for engine in _OPEN_ENGINES):
+        _record_call(module, inputs, output)
 
 
 def _open(engine: GroupGradients) -> None:
@@ -341,8 +359,8 @@ class _LayerHook:
 
     def __call__(self, module: nn.Module, inputs: tuple, output: object) -> None:
         engine = self._engine()
-        if engine is not None and torch.is_grad_enabled():
-            engine._on_forward(module, inputs, output)
+        if engine is not None and engine.recording:
+            _record_call(module, inputs, output)
 
 
 def _remove_all(handles: list[torch.utils.hooks.RemovableHandle]) -> None:
@@ -356,12 +374,13 @@ class GroupGradients:
     Creating the engine opens it: a global module forward hook (shared by all open engines) sees the
     layer calls until :meth:`close` or garbage collection; given ``modules``, hooks on their layers
     alone do (other modules' calls then cost nothing). While grad mode is on and :attr:`recording`
-    is true, each call of a registered layer owning one of ``params`` gets a hook on its output that
-    keeps the layer's input.
-    The record lives on the autograd graph, so it is freed with the graph: nothing accumulates across
+    is true, each call of a registered layer leaves its input on the autograd node of its output.
+    The record lives on the graph, so it is freed with the graph: nothing accumulates across
     training steps, and several measurements of one graph (e.g. two losses built from one forward) all
-    take the fast path. Calls recorded while :attr:`recording` was false, or never recorded, take the
-    exact path.
+    take the fast path. A measurement walks the loss's graph once, collecting the records of layers
+    owning tracked parameters and the broadcasts of the other tracked parameters, then takes ONE
+    backward with those layers' outputs and broadcasts as its inputs. Layer calls not recorded take
+    the exact path.
 
     Args:
         params: the parameters whose gradients are wanted.
@@ -394,30 +413,27 @@ class GroupGradients:
         self.exact = exact
         self.recording = True
         self._ids = {id(p) for p in self.params}
-        self._inbox = _Inbox()
-        self._layers: dict[int, nn.Module] = {}  # registered layers seen owning a tracked parameter
-        self._others: weakref.WeakSet[nn.Module] = weakref.WeakSet()  # registered layers seen owning none
-        self._targets: Optional[list[list[Tensor]]] = None  # cache for _delta_params()
-        self._owned: Optional[set[int]] = None  # cache for _bare()
+        self._closed = False
+        self._owns: weakref.WeakKeyDictionary[nn.Module, tuple[Tensor, ...]] = weakref.WeakKeyDictionary()
         self._handles: list[torch.utils.hooks.RemovableHandle] = []
+        if exact:
+            return
         if modules is None:
             _open(self)
             weakref.finalize(self, _release)
         else:
             hook = _LayerHook(self)
             roots = [modules] if isinstance(modules, nn.Module) else list(modules)
-            layers = {id(m): m for root in roots for m in root.modules()
-                      if type(m) in GRAD_SAMPLERS or isinstance(m, nn.modules.batchnorm._BatchNorm)}
+            layers = {id(m): m for root in roots for m in root.modules() if _watched(m)}
             self._handles = [m.register_forward_hook(hook) for m in layers.values()]
             weakref.finalize(self, _remove_all, self._handles)
 
     def close(self) -> None:
-        """Stop seeing layer calls; those recorded so far are ignored from now on."""
+        """Stop seeing layer calls; those recorded so far are ignored from now on (the exact path)."""
+        self._closed = True
         _OPEN_ENGINES.discard(self)
         _release()
         _remove_all(self._handles)
-        self._layers.clear()
-        self._targets = self._owned = None
 
     def track(self, params: Iterable[Tensor]) -> None:
         """Add parameters (e.g. a new optimizer parameter group)."""
@@ -425,87 +441,44 @@ class GroupGradients:
             if id(p) not in self._ids:
                 self.params.append(p)
                 self._ids.add(id(p))
-        self._others = weakref.WeakSet()
-        self._targets = self._owned = None
+        self._owns = weakref.WeakKeyDictionary()
 
-    def _on_forward(self, module: nn.Module, inputs: tuple, output: object) -> None:
-        if self.exact or not self.recording:
-            return
-        registered = type(module) in GRAD_SAMPLERS
-        mixing = not registered and isinstance(module, nn.modules.batchnorm._BatchNorm) and module.training
-        if not (registered or mixing) or not isinstance(output, Tensor) or not output.requires_grad:
-            return
-        if mixing:
-            output.register_hook(functools.partial(_mark_mixing, self._inbox))
-            return
-        if not inputs or not isinstance(inputs[0], Tensor):
-            return
-        if id(module) not in self._layers:
-            if module in self._others:
-                return
-            if not any(id(p) in self._ids for p in module.parameters(recurse=False)):
-                self._others.add(module)
-                return
-            self._layers[id(module)] = module
-            self._targets = self._owned = None
-        a = inputs[0].detach()
-        # A hook registered before any in-place change of the output still receives the gradient of
-        # the layer's own result, which is the delta the layer rules need.
-        output.register_hook(functools.partial(_deliver, self._inbox, _Record(module, a, a._version)))
-
-    def _delta_params(self) -> list[list[Tensor]]:
-        """Per recorded layer, its tracked parameters from the smallest."""
-        if self._targets is None:
-            self._targets = [
-                sorted((p for p in module.parameters(recurse=False) if id(p) in self._ids), key=Tensor.numel)
-                for module in self._layers.values()
-            ]
-        return self._targets
-
-    def _delta_targets(self) -> list[Tensor]:
-        """Per recorded layer, its smallest trainable tracked parameter (usually the bias, a sum over the
-        batch): asking for these gradients runs the backward through every layer output, as cheaply as
-        possible."""
-        return [next(p for p in own if p.requires_grad) for own in self._delta_params() if any(p.requires_grad for p in own)]
-
-    def _bare(self) -> dict[Node, Tensor]:
-        """Gradient-accumulator nodes of the trainable tracked parameters that no recorded layer owns."""
-        if self._owned is None:
-            self._owned = {id(p) for own in self._delta_params() for p in own}
-        return {get_gradient_edge(p).node: p for p in self.params if p.requires_grad and id(p) not in self._owned}
+    def _owned_by(self, module: nn.Module) -> tuple[Tensor, ...]:
+        """The tracked parameters a layer holds itself."""
+        owned = self._owns.get(module)
+        if owned is None:
+            owned = self._owns[module] = tuple(p for p in module.parameters(recurse=False) if id(p) in self._ids)
+        return owned
 
     def _backprops(
         self, loss: Tensor, weights: Optional[Tensor] = None
     ) -> tuple[list[tuple[_Record, Tensor]], list[tuple[_Broadcast, Tensor]]]:
-        """One backward of ``sum_n w_n l_n`` (``w = 1`` by default; the block means use ``1 / |B_g|``): the
-        recorded layer calls and the broadcasts of bare parameters in the graph of ``loss`` deliver their
-        output gradients, sample ``n``'s already times ``w_n``; none when the graph holds a train-mode
-        BatchNorm (samples mix)."""
-        if self.exact:
+        """One backward of ``sum_n w_n l_n`` (``w = 1`` by default; the block means use ``1 / |B_g|``) to the
+        outputs of the recorded calls of layers owning tracked parameters and to the broadcasts of the
+        other tracked parameters: their gradients, sample ``n``'s already times ``w_n``. None when the graph
+        holds a train-mode BatchNorm (samples mix)."""
+        if self.exact or self._closed or loss.grad_fn is None:
             return [], []
-        bare = self._bare()
-        broadcasts = _find_broadcasts(loss.grad_fn, bare) if bare and loss.grad_fn is not None else {}
-        targets = self._delta_targets() + list({id(b.param): b.param for b in broadcasts.values()}.values())
-        if not targets:
-            return [], []
-        inbox = self._inbox
-        inbox.pairs, inbox.mixing = [], False
-        handles = [node.register_prehook(functools.partial(_deliver_broadcast, inbox, b)) for node, b in broadcasts.items()]
-        try:
-            if weights is None:
-                torch.autograd.grad(loss.sum(), targets, allow_unused=True, retain_graph=True)
-            else:
-                torch.autograd.grad(loss, targets, grad_outputs=weights, allow_unused=True, retain_graph=True)
-            pairs, mixing = inbox.pairs, inbox.mixing
-        finally:
-            inbox.pairs, inbox.mixing = None, False
-            for handle in handles:
-                handle.remove()
-        if mixing:
+        graph = _walk(loss.grad_fn)
+        if graph.mixes:
             return [], []
         n = loss.shape[0]
-        records = [(r, d) for r, d in pairs if isinstance(r, _Record) and d.shape[:1] == (n,) and r.activations.shape[:1] == (n,)]
-        return records, [(b, d) for b, d in pairs if isinstance(b, _Broadcast)]
+        calls = [(edge, r) for edge, r in graph.calls if r.activations.shape[:1] == (n,) and self._owned_by(r.module)]
+        owned = {id(p) for _, r in calls for p in self._owned_by(r.module)}
+        broadcasts = [
+            (edge, b) for edge, b in graph.broadcasts
+            if id(b.param) in self._ids and id(b.param) not in owned and id(b.param) not in graph.direct
+            and b.param.requires_grad
+        ]
+        edges = [edge for edge, _ in calls] + [edge for edge, _ in broadcasts]
+        if not edges:
+            return [], []
+        deltas = torch.autograd.grad(
+            loss, edges, grad_outputs=torch.ones_like(loss) if weights is None else weights, allow_unused=True,
+            retain_graph=True,
+        )
+        records = [(r, d) for (_, r), d in zip(calls, deltas) if d is not None and d.shape[:1] == (n,)]
+        return records, [(b, d) for (_, b), d in zip(broadcasts, deltas[len(calls):]) if d is not None]
 
     def _broadcast_gradients(
         self, broadcasts: list[tuple[_Broadcast, Tensor]], groups: SampleGroups
@@ -713,7 +686,7 @@ class GroupGradients:
 
 class GroupGrams:
     """What :meth:`GroupGradients.group_grams` returns: the group gradients, held as per-sample Gram factors
-    (wide layers) or formed.
+    (wide layers) or formed, side by side in one ``[G, D]`` matrix.
 
     Attributes:
         params: the parameters the loss reaches, in tracking order.
@@ -732,7 +705,26 @@ class GroupGrams:
         self.groups = groups
         self._per_sample = per_sample
         self._factored = factored
-        self._dense = dense
+        formed = [p for p in params if p in dense.keys()]
+        self._flat = torch.cat([dense[p].flatten(1) for p in formed], 1) if formed else None
+        self._columns: dict[int, tuple[int, int]] = {}
+        start = 0
+        for p in formed:
+            self._columns[id(p)] = (start, start + p.numel())
+            start += p.numel()
+
+    def _runs(self, params: Iterable[Tensor], key: Callable[[Tensor], object]) -> list[tuple[int, int, list[Tensor]]]:
+        """The formed ``params`` as runs ``(start, stop, params)`` of adjacent columns with equal ``key``."""
+        runs: list[tuple[int, int, list[Tensor]]] = []
+        for p in params:
+            columns = self._columns.get(id(p))
+            if columns is None:
+                continue
+            if runs and runs[-1][1] == columns[0] and key(runs[-1][2][0]) == key(p):
+                runs[-1] = (runs[-1][0], columns[1], runs[-1][2] + [p])
+            else:
+                runs.append((*columns, [p]))
+        return runs
 
     def gram(self, params: Iterable[Tensor], scales: Optional[dict[Tensor, float]] = None) -> Tensor:
         """``[G, G]`` float64 Gram matrix of the group gradients of ``params`` (concatenated), each
@@ -742,11 +734,10 @@ class GroupGrams:
         factored = [self._per_sample[p] if scale(p) == 1.0 else scale(p) ** 2 * self._per_sample[p]
                     for p in params if p in self._per_sample.keys()]
         total = _block_sums(torch.stack(factored).sum(0), self.groups) if factored else None
-        dense = [p for p in params if p in self._dense.keys()]
-        if dense:
-            flat = torch.cat([self._dense[p].flatten(1) * (1.0 if scale(p) == 1.0 else scale(p)) for p in dense], 1)
-            flat = flat.double()
-            total = flat @ flat.T if total is None else total + flat @ flat.T
+        for start, stop, run in self._runs(params, scale):
+            k = _row_gram(self._flat[:, start:stop])
+            k = k if scale(run[0]) == 1.0 else scale(run[0]) ** 2 * k
+            total = k if total is None else total + k
         return total
 
     def combine(self, coefficients: dict[Tensor, Tensor]) -> dict[Tensor, Tensor]:
@@ -773,27 +764,31 @@ class GroupGrams:
                     scaled = torch.where(weights != 0, scaled, 0.0)
                 grads = GRAD_SAMPLERS[type(record.module)](record.module, record.activations, scaled, everything)
                 result.update({p: grads[p][0] for p in same})
-        by_coefficients = {}
-        for p in self._dense.keys():
-            if p in coefficients.keys():
-                by_coefficients.setdefault(id(coefficients[p]), []).append(p)
-        for same in by_coefficients.values():  # the formed group gradients: one product per coefficient vector
-            flat = torch.cat([self._dense[p].flatten(1) for p in same], 1)
-            c = coefficients[same[0]].to(flat.device, flat.dtype)
-            if bool((c == 0).any()):
+        wanted = [p for p in self.params if p in coefficients.keys()]
+        for start, stop, run in self._runs(wanted, lambda p: id(coefficients[p])):  # one product per run
+            flat = self._flat[:, start:stop]
+            c = coefficients[run[0]]
+            if 0.0 in (c.tolist() if c.device.type == "cpu" else [float(c.all())]):  # weight 0: the row may be NaN/Inf
                 kept = torch.nonzero(c).flatten()
                 c, flat = c[kept], flat[kept]
-            result.update({p: g.view_as(p) for p, g in zip(same, (c @ flat).split([p.numel() for p in same]))})
+            combined = c.to(flat.device, flat.dtype) @ flat
+            chunks = combined.split_with_sizes([p.numel() for p in run])
+            result.update({p: g.view_as(p) for p, g in zip(run, chunks)})
         return result
 
     def dense(self) -> dict[Tensor, Tensor]:
         """The group gradients themselves, ``{param: [G, *shape]}`` (for stateful aggregators)."""
-        eye = torch.eye(self.groups.num_groups, dtype=torch.float64)
-        rows = []
-        for g in range(self.groups.num_groups):
-            row = eye[g]
-            rows.append(self.combine({p: row for p in self.params}))
-        return {p: torch.stack([row[p] for row in rows]) for p in self.params}
+        g = self.groups.num_groups
+        eye = torch.eye(g, dtype=torch.float64)
+        rows = [self.combine({p: eye[i] for p in self.params if p in self._per_sample.keys()}) for i in range(g)]
+        result = {}
+        for p in self.params:
+            if id(p) in self._columns:
+                start, stop = self._columns[id(p)]
+                result[p] = self._flat[:, start:stop].reshape(g, *p.shape)
+            else:
+                result[p] = torch.stack([row[p] for row in rows])
+        return result
 
 
 def _factoring_is_cheaper(a: Tensor, delta: Tensor, groups: SampleGroups) -> bool:
@@ -802,6 +797,16 @@ def _factoring_is_cheaper(a: Tensor, delta: Tensor, groups: SampleGroups) -> boo
     ``N = 64, G = 8``: wide layers take the factors, 64-wide ones the group gradients)."""
     n, d_in, d_out = a.shape[0], a[0].numel(), delta[0].numel()
     return n * n * (d_in + d_out) < (n + groups.num_groups**2) * d_in * d_out
+
+
+def _row_gram(x: Tensor) -> Tensor:
+    """``x x^T`` in float64. On the CPU through BLAS's ``gemm`` of the column-major transpose: for a few long
+    rows (8 x 5,700 here) 3x faster than ``x @ x.T``, which BLAS runs as ``syrk``."""
+    x = x.detach().double()
+    if x.device.type != "cpu":
+        return x @ x.T
+    rows = x.numpy()
+    return torch.from_numpy(blas.dgemm(1.0, rows.T, rows.T, trans_a=1))
 
 
 def _block_sums(k: Tensor, groups: SampleGroups) -> Tensor:
@@ -878,9 +883,11 @@ def _linear_grads(layer: nn.Linear, a: Tensor, delta: Tensor, groups: SampleGrou
             grads[layer.bias] = d_1.sum(0, keepdim=True)
         return grads
     if a.dim() > 2:  # sequences: every position of a sample belongs to its group
-        a, delta = _flat_batch(a, layer.in_features), _flat_batch(delta, layer.out_features)
-    a_g, d_g = groups.stack(a).flatten(1, -2), groups.stack(delta).flatten(1, -2)
-    grads = {layer.weight: torch.bmm(d_g.transpose(1, 2), a_g)}
+        a_g = groups.stack(_flat_batch(a, layer.in_features)).flatten(1, -2)
+        d_g = groups.stack(_flat_batch(delta, layer.out_features)).flatten(1, -2)
+    else:
+        a_g, d_g = groups.stack(a), groups.stack(delta)
+    grads = {layer.weight: torch.bmm(d_g.mT, a_g)}
     if layer.bias is not None:
         grads[layer.bias] = d_g.sum(1)
     return grads

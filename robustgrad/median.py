@@ -9,8 +9,8 @@ Two functions compute it:
   coordinates follow from their ``b x b`` Gram matrix. After one ``O(b^2 D)`` pass, each iteration costs
   ``O(b^3)``, however large ``D`` is. Each iteration takes Newton's step on the objective when that lowers it,
   else Weiszfeld's step, so it converges quadratically where Weiszfeld crawls; it stops when the step gets
-  small. Medians at data points, and iterates that land on one, get the optimality test and step of
-  Vardi & Zhang (2000).
+  small. Medians at data points get the optimality test of Vardi & Zhang (2000), first at the most
+  central data point, later wherever Newton's step fails or an iterate lands on one: they come back exactly.
 
 Both functions are pure, and neither records autograd history.
 """
@@ -174,9 +174,11 @@ def geometric_median(
     :math:`y_{\mathrm{N}}` is Newton's, taken whenever it lowers the objective. Weiszfeld converges
     linearly, and slowly when the median is close to, but not at, a data point (there 100 iterations can
     leave ~1e-3 relative error); with the Newton steps the convergence is quadratic near the median. The
-    iteration starts at the weighted mean :math:`\bar x` and stops when
-    :math:`\lVert z_t - z_{t-1} \rVert \le \mathrm{tol} \cdot \lVert z_t \rVert`, or after ``max_iter``
-    iterations. The result is returned as the convex combination :math:`\sum_j \lambda_j x_j` of one more
+    iteration starts at the weighted mean :math:`\bar x` or a better point (below) and stops when
+    :math:`s_t = \lVert z_t - z_{t-1} \rVert \le \mathrm{tol} \cdot \lVert z_t \rVert`; after two Newton
+    steps in a row it also stops when the next step that quadratic convergence predicts,
+    :math:`s_t^3 / s_{t-1}^2`, is that small (saving the step that would only confirm it); else after
+    ``max_iter`` iterations. The result is returned as the convex combination :math:`\sum_j \lambda_j x_j` of one more
     Weiszfeld step, :math:`\lambda = \omega / W` (its fixed point is the median).
 
     **Medians at data points.** Weiszfeld creeps towards a median that is a data point, and divides by
@@ -184,9 +186,12 @@ def geometric_median(
     with the points within :math:`\epsilon s` of it (total weight :math:`\eta`), where
     :math:`s = \max_i \lVert x_i - \bar x \rVert` is the spread. Then :math:`y` is the median iff the pull
     of the other points, :math:`r = \lVert \sum_j w_j (x_j - y) / \lVert x_j - y \rVert \rVert`, is at
-    most :math:`\eta`. All ``b`` points are tested first, in :math:`O(b^3)`; one that passes is returned
-    exactly, after 0 iterations. An iterate within :math:`\epsilon s` of a data point snaps onto it and
-    moves to :math:`y + (1 - \eta / r)(T - y)`, where :math:`T` is the Weiszfeld point of the others.
+    most :math:`\eta`. Only the data point with the smallest objective can be the median: it is tested
+    first, and when it fails, its step :math:`y + (1 - \eta / r)(T - y)` towards the Weiszfeld point
+    :math:`T` of the others starts the iteration if it beats the mean. Later, the data point nearest the
+    iterate is tested whenever Newton's step fails (next to a kink of the objective) and whenever the
+    iterate comes within :math:`\epsilon s` of it (which then takes that step). A data point that passes
+    is returned exactly.
 
     **Cost and synchronisation.** The points are copied once to float64 on their device (``b x D``;
     float64 inputs are also divided by their largest magnitude, so no square can overflow). One
@@ -205,7 +210,7 @@ def geometric_median(
             array). The default gives every point weight 1.
         max_iter: Most iterations (the paper runs 100 Weiszfeld iterations). Must be at least 1.
         tol: Relative step-size tolerance, at least 0. The default 1e-7 is float32 resolution: the answer
-            is then accurate to about 1e-7 relative (typically 3-8 iterations for ``b = 8``). For float64
+            is then accurate to about 1e-7 relative (typically 2-6 iterations for ``b = 8``). For float64
             inputs that need more, pass a smaller ``tol``, down to about 1e-13 (the float64 noise floor of
             the Gram iteration). ``tol=0`` stops only at an exact fixed point; ``info.converged`` tells
             whether the tolerance was met.
@@ -316,7 +321,7 @@ def geometric_median_weights(
         gram: ``(b, b)`` symmetric positive semi-definite Gram matrix (any device; read once on the host).
         weights: Optional ``(b,)`` non-negative point weights, not all zero.
         max_iter: iterations at most.
-        tol: Stop when ``||z_t - z_{t-1}|| <= tol * ||z_t||``.
+        tol: Relative step-size tolerance (the stopping rule of :func:`geometric_median`).
         eps: Relative distance floor, in (0, 1).
 
     Returns:
@@ -345,9 +350,8 @@ def geometric_median_weights(
         raise ValueError(f"tol must be a finite number >= 0 (relative step size), got {tol!r}; e.g. tol=1e-7")
     b = k.shape[0]
     a = np.full(b, 1.0 / b) if weights is None else _normalised_weights(weights, b).numpy()
-    k = 0.5 * (k + k.T)
-    ka = k @ a
-    mean_sq = float(a @ ka)
+    ka = k.dot(a)  # (dsyevd below reads one triangle: the rounding asymmetry of a computed K does not matter)
+    mean_sq = float(a.dot(ka))
     centred_dot_mean = ka - mean_sq  # (I - 1 a^T) K a
     centred = k - ka[:, None] - ka[None, :] + mean_sq  # (I - 1 a^T) K (I - a 1^T)
     lam, iterations, converged, _ = _weiszfeld_gram(centred, centred_dot_mean, mean_sq, a, max_iter, tol, eps)
@@ -369,97 +373,138 @@ def _weiszfeld_gram(
     (b,), ``mean_sq = ||mean||^2`` and ``a``, the normalised point weights (b,). Returns
     ``(lam, iterations, converged, point)``: the median is ``sum_j lam_j x_j`` with convex ``lam``, and
     ``point`` is the index of a data point that is the median (else None).
+
+    The arrays are tiny: the cost is the number of NumPy calls (hence ``dot``, ``argmin``, ``tolist`` sums).
     """
-    diagonal = np.maximum(np.diag(gram), 0.0)
-    spread_sq = diagonal.max()
-    if spread_sq == 0.0:  # all points coincide: the mean is the median
+    if 0.0 in a.tolist():  # points of weight zero do not count
+        kept = np.flatnonzero(a)
+        lam, iterations, converged, point = _weiszfeld_gram(
+            gram[np.ix_(kept, kept)], centred_dot_mean[kept], mean_sq, a[kept], max_iter, tol, eps
+        )
+        full = np.zeros(len(a))
+        full[kept] = lam
+        return full, iterations, converged, None if point is None else int(kept[point])
+    diagonal = gram.diagonal()
+    spread_sq = max(diagonal.tolist())
+    if spread_sq <= 0.0:  # all points coincide: the mean is the median
         return a, 0, True, 0
     threshold = eps * math.sqrt(spread_sq)
-    positive = a > 0
     # Explicit coordinates: the rows of P (b, r), P P^T = gram, are the centred points in an orthonormal
     # basis Q of their span (directions narrower than eps * s dropped); the iterate is z = mean + Q y.
-    values, vectors, _ = lapack.dsyevd(gram)
-    keep = values > threshold * threshold
-    root = np.sqrt(values[keep])
-    points = vectors[:, keep] * root
-    mean_along = (centred_dot_mean @ vectors[:, keep]) / root  # Q^T mean, for ||z||^2
-    identity = np.eye(points.shape[1])
+    values, vectors, _ = lapack.dsyevd(gram)  # ascending eigenvalues
+    first = int(np.searchsorted(values, threshold * threshold, side="right"))
+    root = np.sqrt(values[first:])
+    basis = vectors[:, first:]
+    points = basis * root
+    mean_along = centred_dot_mean.dot(basis) / root  # Q^T mean, for ||z||^2
+    identity = np.eye(len(root))
 
-    def around(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        offsets = y - points
-        return offsets, np.sqrt((offsets * offsets).sum(axis=1))
-
-    # Vardi & Zhang (2000): the data point y = x_k, with the points within eps * s of it (weight eta), is
-    # the median iff the pull r = ||sum_j w_j (x_j - y) / ||x_j - y|| || of the others is <= eta. Only the
-    # data point with the smallest objective can be the median; if it is not, the step
-    # y + (1 - eta / r)(T - y) away from it (T: the others' Weiszfeld point) may be a better start than the mean.
-    pairwise = np.sqrt(np.maximum(diagonal[:, None] + diagonal[None, :] - 2.0 * gram, 0.0))  # ||x_k - x_j||
-    k = int(np.argmin(np.where(positive, pairwise @ a, np.inf)))
-    candidate = _vardi_zhang_step(points, a, (pairwise[k] <= threshold) & positive, threshold)
-    if candidate is None:
-        coincide = (pairwise[k] <= threshold) & positive
-        return np.where(coincide, a, 0.0) / a[coincide].sum(), 0, True, k
-    y = np.zeros(points.shape[1])  # the weighted mean
-    offsets, distance = around(y)
-    objective = a @ distance
-    candidate_offsets, candidate_distance = around(candidate)
-    if a @ candidate_distance < objective:
-        y, offsets, distance, objective = candidate, candidate_offsets, candidate_distance, a @ candidate_distance
+    # Start: Vardi & Zhang (2000) at the data point with the smallest objective, the only one that can be the
+    # median; if it is not, its step away from that point, or the weighted mean (y = 0) if that is lower.
+    pairwise = np.sqrt(np.maximum(diagonal[:, None] + diagonal - 2.0 * gram, 0.0))  # ||x_k - x_j||
+    best = int(pairwise.dot(a).argmin())
+    y = _vardi_zhang_step(points, a, best, threshold, pairwise[best])
+    if y is None:
+        return _vertex_weights(a, pairwise[best], threshold), 0, True, best
+    offsets = y - points
+    distance = _row_norms(offsets)
+    objective = a.dot(distance)
+    from_mean = np.sqrt(diagonal)  # ||x_j - mean||
+    if a.dot(from_mean) < objective:
+        y, offsets, distance, objective = np.zeros(len(root)), -points, from_mean, a.dot(from_mean)
 
     converged = False
     iteration = 0
+    newton_step_sq = 0.0  # the previous step's squared size if it was a Newton step, else 0
     for iteration in range(1, max_iter + 1):
-        near = (distance <= threshold) & positive
-        if near.any():
-            new = _vardi_zhang_step(points, a, near, threshold)
-            new = (a[near] @ points[near]) / a[near].sum() if new is None else new
-            new_offsets, new_distance = around(new)
+        nearest = int(distance.argmin())
+        newton_taken = False
+        if distance[nearest] <= threshold:  # on a data point: the median, or Vardi & Zhang's step away from it
+            to_nearest = _row_norms(points - points[nearest])
+            new = _vardi_zhang_step(points, a, nearest, threshold, to_nearest)
+            if new is None:
+                return _vertex_weights(a, to_nearest, threshold), iteration - 1, True, nearest
+            offsets = new - points
+            distance = _row_norms(offsets)
+            objective = a.dot(distance)
         else:
             # App. C, Alg. 3 (Weiszfeld): z <- sum_j (w_j / d_j) x_j / sum_k (w_k / d_k), i.e. y - gradient / W,
             # a step that never increases f(z) = sum_j w_j ||z - x_j||. Newton's step on f (Hessian
             # sum_j (w_j / d_j)(I - u_j u_j^T)) replaces it when it lowers f: quadratic convergence near the median.
-            pull = a / np.maximum(distance, threshold)
-            total = pull.sum()
-            gradient = pull @ offsets
-            hessian = total * identity - (offsets * (pull / (distance * distance))[:, None]).T @ offsets
+            pull = a / distance
+            total = sum(pull.tolist())
+            gradient = pull.dot(offsets)
+            hessian = total * identity - (offsets.T * (pull / (distance * distance))).dot(offsets)
             _, newton, failed = lapack.dposv(hessian, gradient)  # failed > 0: not positive definite (collinear points)
             new = y - newton
-            new_offsets, new_distance = around(new)
-            if failed or not a @ new_distance < objective:
+            new_offsets = new - points
+            new_distance = _row_norms(new_offsets)
+            new_objective = a.dot(new_distance)
+            if failed or not new_objective < objective:
+                # Newton fails next to a kink of f: the data point there may be the median (Vardi & Zhang)
+                to_nearest = _row_norms(points - points[nearest])
+                if _vardi_zhang_step(points, a, nearest, threshold, to_nearest) is None:
+                    return _vertex_weights(a, to_nearest, threshold), iteration - 1, True, nearest
                 new = y - gradient / total
-                new_offsets, new_distance = around(new)
+                new_offsets = new - points
+                new_distance = _row_norms(new_offsets)
+                new_objective = a.dot(new_distance)
+            else:
+                newton_taken = True
+            offsets, distance, objective = new_offsets, new_distance, new_objective
         step = new - y
-        y, offsets, distance = new, new_offsets, new_distance
-        objective = a @ distance
-        norm_sq = max(mean_sq + 2.0 * (mean_along @ y) + y @ y, 0.0)  # ||mean + Q y||^2
-        if step @ step <= tol * tol * norm_sq:  # ||z_t - z_{t-1}|| <= tol * ||z_t||
+        y = new
+        step_sq, limit_sq = step.dot(step), tol * tol * max(mean_sq + 2.0 * mean_along.dot(y) + y.dot(y), 0.0)
+        # Stop when ||z_t - z_{t-1}|| <= tol * ||z_t||, or when two Newton steps in a row converge quadratically
+        # (s_{t+1} ~ s_t^3 / s_{t-1}^2) and the next step would be that small.
+        if step_sq <= limit_sq or (newton_taken and step_sq**3 <= limit_sq * newton_step_sq**2):
             converged = True
             break
-    near = (distance <= threshold) & positive
+        newton_step_sq = step_sq if newton_taken else 0.0
+    near = distance <= threshold
     if near.any():
         return np.where(near, a, 0.0) / a[near].sum(), iteration, converged, None
     # The weights of z as a convex combination: those of one more Weiszfeld step (its fixed point is the
-    # median), with the distances from the Gram matrix itself (the coordinates lose accuracy when the
-    # points' scales differ by many orders of magnitude).
+    # median), with the distances ||x_i - z||^2 = K_ii - 2 (K lam)_i + lam^T K lam from the Gram matrix itself
+    # (the coordinates lose accuracy when the points' scales differ by many orders of magnitude).
+    pull = a / distance
+    lam = pull / sum(pull.tolist())
+    gram_lam = gram.dot(lam)
+    distance = np.sqrt(np.maximum(diagonal - 2.0 * gram_lam + lam.dot(gram_lam), 0.0))
     pull = a / np.maximum(distance, threshold)
-    lam = pull / pull.sum()
-    offsets = np.eye(len(a)) - lam  # row i: e_i - lam, and x_i - z = C^T (e_i - lam)
-    pull = a / np.maximum(np.sqrt(np.maximum(((offsets @ gram) * offsets).sum(axis=1), 0.0)), threshold)
-    return pull / pull.sum(), iteration, converged, None
+    return pull / sum(pull.tolist()), iteration, converged, None
 
 
-def _vardi_zhang_step(points: np.ndarray, a: np.ndarray, near: np.ndarray, threshold: float) -> np.ndarray | None:
-    """Vardi & Zhang (2000) from the data point(s) ``near`` (weight eta): ``None`` if they are the median (the
-    pull r of the others is at most eta), else the step ``y + (1 - eta / r)(T - y)`` towards the others'
-    Weiszfeld point T."""
-    eta = a[near].sum()
-    vertex = a[near] @ points[near] / eta
-    offsets = points - vertex
-    pull = np.where(near, 0.0, a / np.maximum(np.sqrt((offsets * offsets).sum(axis=1)), threshold))
-    pull_sum = pull.sum()
-    towards = pull @ points / pull_sum - vertex if pull_sum > 0 else np.zeros_like(vertex)
-    r = pull_sum * math.sqrt(towards @ towards)
+def _row_norms(offsets: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("ij,ij->i", offsets, offsets))
+
+
+def _vardi_zhang_step(
+    points: np.ndarray, a: np.ndarray, k: int, threshold: float, distance: np.ndarray
+) -> np.ndarray | None:
+    """Vardi & Zhang (2000) at data point ``k`` (``distance``: of every point from it), with the points within
+    ``threshold`` of it (weight eta): ``None`` if they are the median (the pull r = ||sum_j w_j (x_j - y) /
+    ||x_j - y|| || of the others is at most eta), else the step ``y + (1 - eta / r)(T - y)`` towards the
+    others' Weiszfeld point T."""
+    near = distance <= threshold
+    pull = a / np.maximum(distance, threshold)
+    pull[near] = 0.0
+    if np.count_nonzero(near) == 1:
+        eta, vertex = a[k], points[k]
+    else:
+        eta = a[near].sum()
+        vertex = a[near].dot(points[near]) / eta
+    pull_sum = sum(pull.tolist())
+    towards = pull.dot(points) / pull_sum - vertex if pull_sum > 0 else np.zeros_like(vertex)
+    r = pull_sum * math.sqrt(towards.dot(towards))
     return vertex + (1.0 - eta / r) * towards if r > eta else None
+
+
+def _vertex_weights(a: np.ndarray, distance: np.ndarray, threshold: float) -> np.ndarray:
+    """Convex weights of a data point as the median (``distance``: of every point from it): the points
+    within ``threshold`` of it, by weight."""
+    near = distance <= threshold
+    return np.where(near, a, 0.0) / a[near].sum()
 
 
 def _as_matrix(points: Points) -> tuple[torch.Tensor, torch.Size]:

@@ -121,7 +121,8 @@ def test_a_measured_graph_can_be_measured_again_and_backpropagated():
     torch.testing.assert_close(m.log_std.grad, first[m.log_std].mean(0), rtol=1e-10, atol=1e-12)
 
 
-def test_engines_share_one_global_hook_removed_with_the_last():
+def test_engines_share_one_global_hook_removed_with_the_last(monkeypatch):
+    calls = _exact_calls(monkeypatch)
     gc.collect()
     assert not any(True for _ in grad_sample._OPEN_ENGINES)  # no engine of another test is still open
     hooks = torch.nn.modules.module._global_forward_hooks
@@ -133,9 +134,9 @@ def test_engines_share_one_global_hook_removed_with_the_last():
     first, second = GroupGradients(layer.parameters()), GroupGradients(layer.parameters())
     assert ours() == 1
     x = torch.randn(4, 3)
-    for engine in (first, second):  # each engine records the layer's calls
+    for engine in (first, second):  # each engine sees the layer's calls: the fast path
         grads = engine.group_gradients(layer(x).square().sum(1), SampleGroups(4, 2))
-        assert engine._layers and grads[layer.weight].shape == (2, 2, 3)
+        assert not calls and grads[layer.weight].shape == (2, 2, 3)
     del first
     gc.collect()
     assert ours() == 1
@@ -161,7 +162,8 @@ def test_group_grams_and_combine_equal_loop_of_backwards(width):
         torch.testing.assert_close(combined[p], torch.tensordot(c, ref[p], dims=1), rtol=1e-10, atol=1e-12)
 
 
-def test_an_engine_given_its_modules_hooks_only_their_layers():
+def test_an_engine_given_its_modules_hooks_only_their_layers(monkeypatch):
+    calls = _exact_calls(monkeypatch)
     hooks = torch.nn.modules.module._global_forward_hooks
     model = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 1))
     engine = GroupGradients(model.parameters(), modules=[model])
@@ -172,7 +174,7 @@ def test_an_engine_given_its_modules_hooks_only_their_layers():
     ref = block_loop(lambda: model(x).squeeze(1).square(), list(model.parameters()), 8, 2)
     for p in model.parameters():
         torch.testing.assert_close(grads[p], ref[p])
-    assert len(engine._layers) == 2  # both layers recorded: the fast path
+    assert not calls  # both layers recorded: the fast path
     engine.close()
     assert [len(m._forward_hooks) for m in model] == [0, 0, 0]
     collected = GroupGradients(model.parameters(), modules=[model])  # the hooks do not keep it alive

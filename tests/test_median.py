@@ -277,6 +277,17 @@ def test_plain_loop_converges_to_the_same_median():
     torch.testing.assert_close(weiszfeld(points, max_iter=200), geometric_median(points, tol=1e-12), rtol=1e-9, atol=0)
 
 
+def test_default_tolerance_holds_for_heavy_tailed_blocks():
+    # Block means of Student-t gradients (df = 1.5), as GMOM sees them: the stop (a small step, or a small
+    # predicted next step after two Newton steps) leaves at most tol = 1e-7 relative error.
+    rng = np.random.default_rng(53)
+    for _ in range(50):
+        points = torch.from_numpy(rng.standard_t(1.5, size=(64, 300)).reshape(8, 8, 300).mean(1) + 0.3)
+        median, info = geometric_median(points, return_info=True)
+        assert info.converged and info.iterations <= 8
+        assert relative_error(median, geometric_median(points, tol=1e-14, max_iter=200).numpy()) <= 1e-7
+
+
 def test_default_tolerance_stops_early_at_float32_precision():
     points = random_points(8, 10_000, seed=52, dtype=torch.float32)
     median, info = geometric_median(points, return_info=True)

@@ -115,6 +115,7 @@ def test_gaussian_formulas_match_torch_distributions():
     q = torch.distributions.Normal(mean_q, log_std_q.exp())
     torch.testing.assert_close(gaussian_log_prob(action, mean, log_std), p.log_prob(action).sum(-1))
     torch.testing.assert_close(gaussian_entropy(log_std).expand(7), p.entropy().sum(-1))
+    torch.testing.assert_close(gaussian_entropy(log_std.expand(7, 3)), p.entropy().sum(-1))  # per state: [N]
     torch.testing.assert_close(gaussian_kl(mean, log_std, mean_q, log_std_q),
                                torch.distributions.kl_divergence(p, q).sum(-1))
 

@@ -97,7 +97,7 @@ def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
 
     .. math:: H = \sum_j \big(\log \sigma_j + \tfrac12 + \tfrac12 \log 2\pi\big)
     """
-    return (log_std + 0.5 + _LOG_SQRT_2PI).sum()
+    return (log_std + 0.5 + _LOG_SQRT_2PI).sum(-1)
 
 
 def gaussian_kl(

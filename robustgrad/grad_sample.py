@@ -795,7 +795,8 @@ def _factoring_is_cheaper(a: Tensor, delta: Tensor, groups: SampleGroups) -> boo
     """Whether a layer's group Gram matrix costs fewer multiplications from its two ``N x N`` per-sample
     factors, ``N^2 (d_in + d_out)``, than from its ``G`` group gradients, ``(N + G^2) d_in d_out`` (at
     ``N = 64, G = 8``: wide layers take the factors, 64-wide ones the group gradients)."""
-    n, d_in, d_out = a.shape[0], a[0].numel(), delta[0].numel()
+    n = a.shape[0]
+    d_in, d_out = a.numel() // n, delta.numel() // n
     return n * n * (d_in + d_out) < (n + groups.num_groups**2) * d_in * d_out
 
 

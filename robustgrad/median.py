@@ -176,9 +176,9 @@ def geometric_median(
     leave ~1e-3 relative error); with the Newton steps the convergence is quadratic near the median. The
     iteration starts at the weighted mean :math:`\bar x` or a better point (below) and stops when
     :math:`s_t = \lVert z_t - z_{t-1} \rVert \le \mathrm{tol} \cdot \lVert z_t \rVert`; after two Newton
-    steps in a row it also stops when the next step that quadratic convergence predicts,
-    :math:`s_t^3 / s_{t-1}^2`, is that small (saving the step that would only confirm it); else after
-    ``max_iter`` iterations. The result is returned as the convex combination :math:`\sum_j \lambda_j x_j` of one more
+    steps in a row, the first within :math:`0.1 \lVert z_t \rVert`, it also stops when the next step that
+    quadratic convergence predicts, :math:`s_t^3 / s_{t-1}^2`, is that small (saving the step that would
+    only confirm it); else after ``max_iter`` iterations. The result is returned as the convex combination :math:`\sum_j \lambda_j x_j` of one more
     Weiszfeld step, :math:`\lambda = \omega / W` (its fixed point is the median).
 
     **Medians at data points.** Weiszfeld creeps towards a median that is a data point, and divides by
@@ -454,10 +454,11 @@ def _weiszfeld_gram(
             offsets, distance, objective = new_offsets, new_distance, new_objective
         step = new - y
         y = new
-        step_sq, limit_sq = step.dot(step), tol * tol * max(mean_sq + 2.0 * mean_along.dot(y) + y.dot(y), 0.0)
-        # Stop when ||z_t - z_{t-1}|| <= tol * ||z_t||, or when two Newton steps in a row converge quadratically
-        # (s_{t+1} ~ s_t^3 / s_{t-1}^2) and the next step would be that small.
-        if step_sq <= limit_sq or (newton_taken and step_sq**3 <= limit_sq * newton_step_sq**2):
+        step_sq, norm_sq = step.dot(step), max(mean_sq + 2.0 * mean_along.dot(y) + y.dot(y), 0.0)  # ||z_t||^2
+        # Stop when ||z_t - z_{t-1}|| <= tol * ||z_t||, or when two Newton steps in a row, the first already
+        # within 0.1 ||z_t||, converge quadratically (s_{t+1} ~ s_t^3 / s_{t-1}^2) and the next would be that small.
+        quadratic = newton_taken and newton_step_sq <= 0.01 * norm_sq
+        if step_sq <= tol * tol * norm_sq or (quadratic and step_sq**3 <= tol * tol * norm_sq * newton_step_sq**2):
             converged = True
             break
         newton_step_sq = step_sq if newton_taken else 0.0

@@ -397,7 +397,6 @@ def _weiszfeld_gram(
     basis = vectors[:, first:]
     points = basis * root
     mean_along = centred_dot_mean.dot(basis) / root  # Q^T mean, for ||z||^2
-    identity = np.eye(len(root))
 
     # Start: Vardi & Zhang (2000) at the data point with the smallest objective, the only one that can be the
     # median; if it is not, its step away from that point, or the weighted mean (y = 0) if that is lower.
@@ -406,9 +405,7 @@ def _weiszfeld_gram(
     y = _vardi_zhang_step(points, a, best, threshold, pairwise[best])
     if y is None:
         return _vertex_weights(a, pairwise[best], threshold), 0, True, best
-    offsets = y - points
-    distance = _row_norms(offsets)
-    objective = a.dot(distance)
+    offsets, distance, objective = _seen_from(y, points, a)
     from_mean = np.sqrt(diagonal)  # ||x_j - mean||
     if a.dot(from_mean) < objective:
         y, offsets, distance, objective = np.zeros(len(root)), -points, from_mean, a.dot(from_mean)
@@ -424,34 +421,13 @@ def _weiszfeld_gram(
             new = _vardi_zhang_step(points, a, nearest, threshold, to_nearest)
             if new is None:
                 return _vertex_weights(a, to_nearest, threshold), iteration - 1, True, nearest
-            offsets = new - points
-            distance = _row_norms(offsets)
-            objective = a.dot(distance)
+            offsets, distance, objective = _seen_from(new, points, a)
         else:
-            # App. C, Alg. 3 (Weiszfeld): z <- sum_j (w_j / d_j) x_j / sum_k (w_k / d_k), i.e. y - gradient / W,
-            # a step that never increases f(z) = sum_j w_j ||z - x_j||. Newton's step on f (Hessian
-            # sum_j (w_j / d_j)(I - u_j u_j^T)) replaces it when it lowers f: quadratic convergence near the median.
-            pull = a / distance
-            total = sum(pull.tolist())
-            gradient = pull.dot(offsets)
-            hessian = total * identity - (offsets.T * (pull / (distance * distance))).dot(offsets)
-            _, newton, failed = lapack.dposv(hessian, gradient)  # failed > 0: not positive definite (collinear points)
-            new = y - newton
-            new_offsets = new - points
-            new_distance = _row_norms(new_offsets)
-            new_objective = a.dot(new_distance)
-            if failed or not new_objective < objective:
-                # Newton fails next to a kink of f: the data point there may be the median (Vardi & Zhang)
+            new, offsets, distance, objective, newton_taken = _descent_step(points, a, y, offsets, distance, objective)
+            if not newton_taken:  # Newton fails next to a kink of f: the data point there may be the median
                 to_nearest = _row_norms(points - points[nearest])
                 if _vardi_zhang_step(points, a, nearest, threshold, to_nearest) is None:
                     return _vertex_weights(a, to_nearest, threshold), iteration - 1, True, nearest
-                new = y - gradient / total
-                new_offsets = new - points
-                new_distance = _row_norms(new_offsets)
-                new_objective = a.dot(new_distance)
-            else:
-                newton_taken = True
-            offsets, distance, objective = new_offsets, new_distance, new_objective
         step = new - y
         y = new
         step_sq, norm_sq = step.dot(step), max(mean_sq + 2.0 * mean_along.dot(y) + y.dot(y), 0.0)  # ||z_t||^2
@@ -474,6 +450,36 @@ def _weiszfeld_gram(
     distance = np.sqrt(np.maximum(diagonal - 2.0 * gram_lam + lam.dot(gram_lam), 0.0))
     pull = a / np.maximum(distance, threshold)
     return pull / sum(pull.tolist()), iteration, converged, None
+
+
+def _descent_step(
+    points: np.ndarray, a: np.ndarray, y: np.ndarray, offsets: np.ndarray, distance: np.ndarray, objective: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, bool]:
+    """One step on f(y) = sum_j w_j ||y - P_j|| from ``y`` (off the data points): Newton's if it lowers f, else
+    Weiszfeld's. Returns the new point, its offsets ``y - P``, distances and objective, and whether Newton's was taken.
+
+    App. C, Alg. 3 (Weiszfeld): y <- sum_j (w_j / d_j) P_j / sum_k (w_k / d_k), i.e. y - gradient / W, a step that
+    never increases f. Newton's step (Hessian sum_j (w_j / d_j)(I - u_j u_j^T)) converges quadratically near the median.
+    """
+    pull = a / distance
+    total = sum(pull.tolist())
+    gradient = pull.dot(offsets)
+    hessian = total * np.eye(len(y)) - (offsets.T * (pull / (distance * distance))).dot(offsets)
+    _, newton, failed = lapack.dposv(hessian, gradient)  # failed > 0: not positive definite (collinear points)
+    if not failed:
+        new = y - newton
+        new_offsets, new_distance, new_objective = _seen_from(new, points, a)
+        if new_objective < objective:
+            return new, new_offsets, new_distance, new_objective, True
+    new = y - gradient / total
+    return new, *_seen_from(new, points, a), False
+
+
+def _seen_from(y: np.ndarray, points: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Offsets ``y - P_j``, distances ``||y - P_j||`` and objective ``sum_j w_j ||y - P_j||`` at ``y``."""
+    offsets = y - points
+    distance = _row_norms(offsets)
+    return offsets, distance, a.dot(distance)
 
 
 def _row_norms(offsets: np.ndarray) -> np.ndarray:

@@ -1,4 +1,9 @@
-"""What the GMOM and probe benchmarks share: the PPO actor their targets are stated for, and a warm-up runner."""
+"""What the GMOM and probe benchmarks share: the PPO actor their targets are stated for, a warm-up runner and
+an interleaved comparison."""
+
+import statistics
+import time
+from typing import Callable
 
 import torch
 from torch import nn
@@ -24,3 +29,20 @@ def warm_benchmark(benchmark, fn, warmup: int = 30):
     for _ in range(warmup):
         fn()
     return benchmark(fn)
+
+
+def interleaved_ratios(candidate: Callable[[], object], baseline: Callable[[], object], *, blocks: int = 20,
+                       calls: int = 50, skip: int = 5) -> dict[str, float]:
+    """Candidate / baseline per-call thread CPU time, timed in alternating blocks of ``calls`` calls, the first
+    ``skip`` of each block dropped (the switch leaves caches cold): a drift of the machine's speed hits both alike."""
+    times: dict[str, list[float]] = {"candidate": [], "baseline": []}
+    for _ in range(blocks):
+        for name, fn in (("baseline", baseline), ("candidate", candidate)):
+            for k in range(calls):
+                start = time.thread_time()
+                fn()
+                if k >= skip:
+                    times[name].append(time.thread_time() - start)
+    c, b = times["candidate"], times["baseline"]
+    return {"ratio_median": statistics.median(c) / statistics.median(b), "ratio_min": min(c) / min(b),
+            "candidate_median_ms": statistics.median(c) * 1e3, "baseline_median_ms": statistics.median(b) * 1e3}

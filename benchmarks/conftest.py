@@ -1,9 +1,10 @@
 """Benchmarks report ratios against a baseline measured in the same run.
 
 In every pytest-benchmark group, the test whose name contains ``baseline`` is the reference: after
-the run a table prints each benchmark's median and minimum time divided by the baseline's. The
-median is the typical cost; the minimum is the least disturbed by other work on the machine (this
-2-core machine's speed drifts by tens of percent between tests), so both are shown.
+the run a table prints each benchmark's median and minimum time divided by the baseline's, and the
+ratios that interleaved comparisons measured inside one test. The median is the typical cost; the
+minimum is the least disturbed by other work on the machine (this 2-core machine's speed drifts by
+tens of percent between tests), so both are shown.
 """
 
 import gc
@@ -36,6 +37,10 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
         groups.setdefault(bench.group or "", []).append(bench)
     lines = []
     for group, benches in sorted(groups.items()):
+        for b in benches:  # comparisons timed inside one test (interleaved_ratios)
+            if "ratio_median" in b.extra_info:
+                lines.append(f"{group:<32} {b.name:<56} median {b.extra_info['ratio_median']:6.2f}x"
+                             f"   min {b.extra_info['ratio_min']:6.2f}x")
         baselines = [b for b in benches if "baseline" in b.name]
         if not baselines:
             continue

@@ -17,7 +17,7 @@ import torch
 
 from robustgrad import GMOMOptimizer
 from robustgrad.grad_sample import GroupGradients, SampleGroups
-from common import Actor, warm_benchmark
+from common import Actor, interleaved_ratios, warm_benchmark
 
 BATCH, BLOCKS = 64, 8
 MINIBATCHES, PHASE_STEPS = 32, 320
@@ -85,8 +85,7 @@ def test_block_grads_anchor_separate_backwards(benchmark, hidden):
     warm_benchmark(benchmark, separate)
 
 
-def test_step_baseline_adam(benchmark, hidden):
-    benchmark.group = f"optimizer step H={hidden}"
+def _adam_step(hidden):
     actor, _, loss = make(hidden)
     adam = torch.optim.Adam(actor.parameters(), lr=8e-5)
 
@@ -95,11 +94,10 @@ def test_step_baseline_adam(benchmark, hidden):
         loss().mean().backward()
         adam.step()
 
-    warm_benchmark(benchmark, step)
+    return step
 
 
-def test_step_gmom_sgd_inner(benchmark, hidden):
-    benchmark.group = f"optimizer step H={hidden}"
+def _gmom_step(hidden):
     actor, _, loss = make(hidden)
     opt = GMOMOptimizer(torch.optim.Adam(actor.parameters(), lr=8e-5), num_blocks=BLOCKS,
                         inner=functools.partial(torch.optim.SGD, lr=1.0), max_iter=100, modules=actor)
@@ -109,4 +107,25 @@ def test_step_gmom_sgd_inner(benchmark, hidden):
         opt.backward(loss())
         opt.step()
 
-    warm_benchmark(benchmark, step)
+    return step
+
+
+def test_step_baseline_adam(benchmark, hidden):
+    benchmark.group = f"optimizer step H={hidden}"
+    warm_benchmark(benchmark, _adam_step(hidden))
+
+
+def test_step_gmom_sgd_inner(benchmark, hidden):
+    benchmark.group = f"optimizer step H={hidden}"
+    warm_benchmark(benchmark, _gmom_step(hidden))
+
+
+def test_step_gmom_vs_adam_interleaved(benchmark, hidden):
+    """The same comparison, both steps timed in alternating blocks of 50 (robust to the machine's drift)."""
+    benchmark.group = f"optimizer step H={hidden}, interleaved"
+    gmom, adam = _gmom_step(hidden), _adam_step(hidden)
+    for _ in range(30):
+        gmom(), adam()
+    ratios = benchmark.pedantic(interleaved_ratios, args=(gmom, adam), rounds=1, iterations=1)
+    benchmark.extra_info.update(ratios)
+    print(f"\nfull GMOM step / Adam step, H={hidden}, interleaved: {ratios}")

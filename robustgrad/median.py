@@ -392,7 +392,7 @@ def _weiszfeld_gram(
     # Explicit coordinates: the rows of P (b, r), P P^T = gram, are the centred points in an orthonormal
     # basis Q of their span (directions narrower than eps * s dropped); the iterate is z = mean + Q y.
     values, vectors, _ = lapack.dsyevd(gram)  # ascending eigenvalues
-    first = int(np.searchsorted(values, threshold * threshold, side="right"))
+    first = int((values <= threshold * threshold).sum())
     root = np.sqrt(values[first:])
     basis = vectors[:, first:]
     points = basis * root
@@ -483,7 +483,7 @@ def _seen_from(y: np.ndarray, points: np.ndarray, a: np.ndarray) -> tuple[np.nda
 
 
 def _row_norms(offsets: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.einsum("ij,ij->i", offsets, offsets))
+    return np.sqrt((offsets * offsets).sum(axis=1))
 
 
 def _vardi_zhang_step(
@@ -496,7 +496,7 @@ def _vardi_zhang_step(
     near = distance <= threshold
     pull = a / np.maximum(distance, threshold)
     pull[near] = 0.0
-    if np.count_nonzero(near) == 1:
+    if near.sum() == 1:
         eta, vertex = a[k], points[k]
     else:
         eta = a[near].sum()

@@ -407,7 +407,8 @@ class GMOMOptimizer(Optimizer):
     def _gram_medians(self, grams: GroupGrams) -> dict[Tensor, Tensor]:
         """Alg. 1 lines 3–5 for rescaling inner steps: Weiszfeld on the blocks' Gram matrix, then only
         the median's combination of the block gradients is formed."""
-        scales = {p: lr for lr, g in zip(self._pending_scales, self.optimizer.param_groups) for p in g["params"]}
+        scale_of = {id(p): lr for lr, g in zip(self._pending_scales, self.optimizer.param_groups) for p in g["params"]}
+        scales = {p: scale_of[id(p)] for p in grams.params}
         units = self._scope_units(grams.params)
         unit_grams = [grams.gram(unit, scales).cpu().numpy() for unit in units]  # read on the host by the median
         keep = None
@@ -424,8 +425,8 @@ class GMOMOptimizer(Optimizer):
             kept = gram if keep is None else gram[np.ix_(keep.numpy(), keep.numpy())]
             info = geometric_median_weights(kept, max_iter=self.max_iter, **self._tol())
             lam = info.weights if keep is None else torch.zeros(self.num_blocks, dtype=torch.float64).index_copy(0, keep, info.weights)
-            scaled = {scale: lam if scale == 1.0 else lam * scale for scale in {scales[p] for p in unit}}
-            coefficients.update({p: scaled[scales[p]] for p in unit})
+            scaled = {scale: lam if scale == 1.0 else lam * scale for scale in {scale_of[id(p)] for p in unit}}
+            coefficients.update({p: scaled[scale_of[id(p)]] for p in unit})
             if self.diagnostics:
                 infos.append(self._gram_info(torch.from_numpy(kept), info, keep))
         self.last_step = infos if self.diagnostics else None
@@ -460,10 +461,8 @@ class GMOMOptimizer(Optimizer):
         )
 
     def _write_grads(self, medians: dict[Tensor, Tensor]) -> None:
-        for p in self._params():
-            median = medians.get(p)
-            if median is not None:
-                p.grad = median if median.dtype == p.dtype else median.to(p.dtype)
+        for p, median in medians.items():
+            p.grad = median if median.dtype == p.dtype else median.to(p.dtype)
 
     # ------------------------------------------------------------------------------------------
     # Checkpoints

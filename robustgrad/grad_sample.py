@@ -510,15 +510,13 @@ class GroupGradients:
         result: dict[Tensor, Tensor] = {}
         for records in by_module.values():
             module = records[0][0].module
-            summed: dict[Tensor, Tensor] = {}
-            for record, delta in records:
-                grads = GRAD_SAMPLERS[type(module)](module, record.activations, delta, groups) if record.intact() else None
-                if grads is None:
-                    summed = {}
-                    break
-                for p, g in grads.items():
-                    summed[p] = summed[p] + g if p in summed.keys() else g
-            result.update({p: g for p, g in summed.items() if id(p) in self._ids and p.requires_grad})
+            rule = GRAD_SAMPLERS[type(module)]
+            calls = [rule(module, record.activations, delta, groups) if record.intact() else None for record, delta in records]
+            if any(grads is None for grads in calls):
+                continue
+            for p, g in calls[0].items():
+                if id(p) in self._ids and p.requires_grad:
+                    result[p] = g if len(calls) == 1 else sum(grads[p] for grads in calls)
         return result
 
     def _exact_gradients(
@@ -533,8 +531,10 @@ class GroupGradients:
         )
         return dict(zip(params, grads))
 
-    def _remaining(self, done: dict[Tensor, Tensor]) -> list[Tensor]:
-        return [p for p in self.params if p.requires_grad and p not in done.keys()]
+    def _remaining(self, *done: dict[Tensor, Tensor]) -> list[Tensor]:
+        """The trainable tracked parameters in none of ``done`` (by identity: tensors hash in Python)."""
+        ids = {id(p) for d in done for p in d}
+        return [p for p in self.params if p.requires_grad and id(p) not in ids]
 
     def group_gradients(self, loss: Tensor, groups: SampleGroups, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
         """Gradients of the group-mean losses ``(1/|B_g|) sum_{n in B_g} l_n``.
@@ -602,11 +602,12 @@ class GroupGradients:
             factored.append((record, delta, list(out)))
         dense = self._layer_gradients(pending, groups)
         dense.update(self._broadcast_gradients(broadcasts, groups))
-        rest = [p for p in self._remaining(per_sample) if p not in dense.keys()]
+        rest = self._remaining(per_sample, dense)
         dense.update({p: g for p, g in self._exact_gradients(loss, rest, groups, False).items() if g is not None})
         if not per_sample and not dense:
             raise ValueError(_NOT_ATTACHED)
-        params = [p for p in self.params if p in per_sample.keys() or p in dense.keys()]
+        reached = {id(p) for d in (per_sample, dense) for p in d}
+        params = [p for p in self.params if id(p) in reached]
         return GroupGrams(params, groups, per_sample, factored, dense)
 
     def per_sample_sq_norms(self, loss: Tensor, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
@@ -676,7 +677,7 @@ class GroupGradients:
         per_sample = SampleGroups(n, n)
         grads: dict[Tensor, Optional[Tensor]] = dict(self._layer_gradients(pending, per_sample))
         grads.update(self._broadcast_gradients(broadcasts, per_sample))
-        rest = [p for p in self._remaining(reduced) if p not in grads.keys()]
+        rest = self._remaining(reduced, grads)
         grads.update(self._exact_gradients(loss, rest, per_sample, retain_graph))
         reduced.update({p: reduce(g.flatten(1)) for p, g in grads.items() if g is not None})
         if not reduced:
@@ -703,10 +704,11 @@ class GroupGrams:
     ) -> None:
         self.params = params
         self.groups = groups
-        self._per_sample = per_sample
+        self._per_sample = {id(p): k for p, k in per_sample.items()}  # internal maps by identity: tensors hash in Python
         self._factored = factored
-        formed = [p for p in params if p in dense.keys()]
-        self._flat = torch.cat([dense[p].flatten(1) for p in formed], 1) if formed else None
+        by_id = {id(p): g for p, g in dense.items()}
+        formed = [p for p in params if id(p) in by_id]
+        self._flat = torch.cat([by_id[id(p)].flatten(1) for p in formed], 1) if formed else None
         self._columns: dict[int, tuple[int, int]] = {}
         start = 0
         for p in formed:
@@ -730,9 +732,13 @@ class GroupGrams:
         """``[G, G]`` float64 Gram matrix of the group gradients of ``params`` (concatenated), each
         parameter's gradient multiplied by ``scales[p]`` if given."""
         params = list(params)
-        scale = (lambda p: 1.0) if scales is None else scales.__getitem__
-        factored = [self._per_sample[p] if scale(p) == 1.0 else scale(p) ** 2 * self._per_sample[p]
-                    for p in params if p in self._per_sample.keys()]
+        scale_of = None if scales is None else {id(p): s for p, s in scales.items()}
+
+        def scale(p: Tensor) -> float:
+            return 1.0 if scale_of is None else scale_of[id(p)]
+
+        factored = [self._per_sample[id(p)] if scale(p) == 1.0 else scale(p) ** 2 * self._per_sample[id(p)]
+                    for p in params if id(p) in self._per_sample]
         total = _block_sums(torch.stack(factored).sum(0), self.groups) if factored else None
         for start, stop, run in self._runs(params, scale):
             k = _row_gram(self._flat[:, start:stop])
@@ -745,16 +751,17 @@ class GroupGrams:
         the work); the rows of groups with ``c_g = 0`` are ignored even if they hold NaN/Inf."""
         result: dict[Tensor, Tensor] = {}
         everything = SampleGroups(self.groups.num_samples, 1)
+        coefficient_of = {id(p): c for p, c in coefficients.items()}
         # sum_g c_g grad_g is the gradient of sum_n (c_g(n) / |B_g(n)|) l_n: each layer's rule on re-weighted deltas
         sample_weights: dict[int, tuple[Tensor, bool]] = {}
         for record, delta, params in self._factored:
             by_coefficients: dict[int, list[Tensor]] = {}
             for p in params:
-                if p in coefficients.keys():
-                    by_coefficients.setdefault(id(coefficients[p]), []).append(p)
+                if id(p) in coefficient_of:
+                    by_coefficients.setdefault(id(coefficient_of[id(p)]), []).append(p)
             for key, same in by_coefficients.items():
                 if key not in sample_weights:
-                    c = coefficients[same[0]].to(delta.device, delta.dtype)
+                    c = coefficient_of[id(same[0])].to(delta.device, delta.dtype)
                     weights = c[self.groups.group_index(delta)]  # the deltas already carry 1 / |B_g|
                     sample_weights[key] = weights, bool((c == 0).any())
                 weights, skips = sample_weights[key]
@@ -764,10 +771,10 @@ class GroupGrams:
                     scaled = torch.where(weights != 0, scaled, 0.0)
                 grads = GRAD_SAMPLERS[type(record.module)](record.module, record.activations, scaled, everything)
                 result.update({p: grads[p][0] for p in same})
-        wanted = [p for p in self.params if p in coefficients.keys()]
-        for start, stop, run in self._runs(wanted, lambda p: id(coefficients[p])):  # one product per run
+        wanted = [p for p in self.params if id(p) in coefficient_of]
+        for start, stop, run in self._runs(wanted, lambda p: id(coefficient_of[id(p)])):  # one product per run
             flat = self._flat[:, start:stop]
-            c = coefficients[run[0]]
+            c = coefficient_of[id(run[0])]
             if 0.0 in (c.tolist() if c.device.type == "cpu" else [float(c.all())]):  # weight 0: the row may be NaN/Inf
                 kept = torch.nonzero(c).flatten()
                 c, flat = c[kept], flat[kept]
@@ -780,7 +787,7 @@ class GroupGrams:
         """The group gradients themselves, ``{param: [G, *shape]}`` (for stateful aggregators)."""
         g = self.groups.num_groups
         eye = torch.eye(g, dtype=torch.float64)
-        rows = [self.combine({p: eye[i] for p in self.params if p in self._per_sample.keys()}) for i in range(g)]
+        rows = [self.combine({p: eye[i] for p in self.params if id(p) in self._per_sample}) for i in range(g)]
         result = {}
         for p in self.params:
             if id(p) in self._columns:

@@ -252,7 +252,8 @@ class GMOMOptimizer(Optimizer):
     def _check_loss(self, loss: Tensor) -> Tensor:
         why = f"one per block (num_blocks={self.num_blocks}): use a larger batch or fewer blocks"
         loss = check_per_sample_loss(loss, min_samples=self.num_blocks, why=why)
-        if self.on_nonfinite == "raise" and not math.isfinite(loss.detach().sum().item()) and not bool(torch.isfinite(loss).all()):
+        finite = math.isfinite(loss.detach().sum().item()) or bool(torch.isfinite(loss).all())  # the sum first: cheap
+        if self.on_nonfinite == "raise" and not finite:
             where = torch.nonzero(~torch.isfinite(loss)).flatten()[:10].tolist()
             raise ValueError(
                 f"per_sample_loss holds NaN/Inf (first indices {where}); nothing was changed. Fix the "

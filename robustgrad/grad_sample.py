@@ -511,7 +511,7 @@ class GroupGradients:
         for records in by_module.values():
             module = records[0][0].module
             rule = GRAD_SAMPLERS[type(module)]
-            calls = [rule(module, record.activations, delta, groups) if record.intact() else None for record, delta in records]
+            calls = [rule(module, r.activations, delta, groups) if r.intact() else None for r, delta in records]
             if any(grads is None for grads in calls):
                 continue
             for p, g in calls[0].items():
@@ -704,7 +704,7 @@ class GroupGrams:
     ) -> None:
         self.params = params
         self.groups = groups
-        self._per_sample = {id(p): k for p, k in per_sample.items()}  # internal maps by identity: tensors hash in Python
+        self._per_sample = {id(p): k for p, k in per_sample.items()}  # maps by identity: tensors hash in Python
         self._factored = factored
         by_id = {id(p): g for p, g in dense.items()}
         formed = [p for p in params if id(p) in by_id]

@@ -178,8 +178,9 @@ def geometric_median(
     :math:`s_t = \lVert z_t - z_{t-1} \rVert \le \mathrm{tol} \cdot \lVert z_t \rVert`; after two Newton
     steps in a row, the first within :math:`0.1 \lVert z_t \rVert`, it also stops when the next step that
     quadratic convergence predicts, :math:`s_t^3 / s_{t-1}^2`, is that small (saving the step that would
-    only confirm it); else after ``max_iter`` iterations. The result is returned as the convex combination :math:`\sum_j \lambda_j x_j` of one more
-    Weiszfeld step, :math:`\lambda = \omega / W` (its fixed point is the median).
+    only confirm it); else after ``max_iter`` iterations. The result is returned as the convex
+    combination :math:`\sum_j \lambda_j x_j` of one more Weiszfeld step, :math:`\lambda = \omega / W`
+    (its fixed point is the median).
 
     **Medians at data points.** Weiszfeld creeps towards a median that is a data point, and divides by
     zero on one. Both cases use the optimality test of Vardi & Zhang. Let :math:`y` be a data point,

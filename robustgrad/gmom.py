@@ -252,14 +252,18 @@ class GMOMOptimizer(Optimizer):
     def _check_loss(self, loss: Tensor) -> Tensor:
         why = f"one per block (num_blocks={self.num_blocks}): use a larger batch or fewer blocks"
         loss = check_per_sample_loss(loss, min_samples=self.num_blocks, why=why)
-        finite = math.isfinite(loss.detach().sum().item()) or bool(torch.isfinite(loss).all())  # the sum first: cheap
-        if self.on_nonfinite == "raise" and not finite:
+        if self.on_nonfinite == "raise" and not self._finite(loss):
             where = torch.nonzero(~torch.isfinite(loss)).flatten()[:10].tolist()
             raise ValueError(
                 f"per_sample_loss holds NaN/Inf (first indices {where}); nothing was changed. Fix the "
                 f"loss, or pass on_nonfinite='skip' to leave the affected blocks out of the median"
             )
         return loss
+
+    @staticmethod
+    def _finite(loss: Tensor) -> bool:
+        """No NaN/Inf in the loss: its sum first (one cheap op), element by element only if that overflows or is NaN."""
+        return math.isfinite(loss.detach().sum().item()) or bool(torch.isfinite(loss).all())
 
     @staticmethod
     def _all_finite(tensors: dict[Tensor, Tensor]) -> bool:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Literal, Optional, Union
@@ -10,9 +13,18 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.optim import Optimizer
+from torch.optim.optimizer import _global_optimizer_post_hooks, _global_optimizer_pre_hooks
 
+from robustgrad._block_median import block_median
+from robustgrad._weiszfeld import NOT_FINITE
 from robustgrad.grad_sample import GroupGradients, GroupGrams, SampleGroups, check_per_sample_loss
-from robustgrad.median import geometric_median, geometric_median_weights
+from robustgrad.median import (
+    DEFAULT_EPS,
+    DEFAULT_TOL,
+    GeometricMedianInfo,
+    geometric_median,
+    geometric_median_weights,
+)
 
 __all__ = ["GMOMOptimizer", "GMOMStepInfo"]
 
@@ -20,6 +32,32 @@ InnerFactory = Callable[[list[dict[str, Any]]], Optimizer]
 Scope = Literal["group", "all", "tensor"]
 _SCOPES = ("group", "all", "tensor")
 _ON_NONFINITE = ("raise", "skip")
+
+
+def _hooked_step(step: Callable[..., Any]) -> Callable[..., Any]:
+    """``step`` with the step hooks (global and registered) run as torch's own wrapper of ``Optimizer.step`` runs
+    them, and its profiler range only while a profiler records: that range costs ~40 µs per step otherwise, and the
+    wrapped optimizer's step opens its own. Marked ``hooked``, so torch does not wrap it again."""
+
+    @functools.wraps(step)
+    def wrapper(self: "GMOMOptimizer", *args: Any, **kwargs: Any) -> Any:
+        args = (self, *args)
+        profiled = torch.autograd._profiler_enabled()
+        with torch.autograd.profiler.record_function("Optimizer.step#GMOMOptimizer.step") if profiled else contextlib.nullcontext():
+            for pre_hook in itertools.chain(_global_optimizer_pre_hooks.values(), self._optimizer_step_pre_hooks.values()):
+                result = pre_hook(self, args, kwargs)
+                if result is not None:
+                    if not (isinstance(result, tuple) and len(result) == 2):
+                        raise RuntimeError(f"{step} must return None or a tuple of (new_args, new_kwargs), but got {result}.")
+                    args, kwargs = result
+            out = step(*args, **kwargs)
+            self._optimizer_step_code()
+            for post_hook in itertools.chain(self._optimizer_step_post_hooks.values(), _global_optimizer_post_hooks.values()):
+                post_hook(self, args, kwargs)
+        return out
+
+    wrapper.hooked = True  # type: ignore[attr-defined]
+    return wrapper
 
 
 @dataclass(frozen=True)
@@ -68,6 +106,9 @@ class GMOMOptimizer(Optimizer):
     median iteration runs on the blocks' ``b x b`` Gram matrix, which one backward gives layer by layer
     (from per-sample factors for wide layers, whose block gradients are never formed), and only the
     median's combination of the blocks is built (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`).
+    On the CPU, when the loss reaches only Linear layers and broadcast parameters (an MLP policy and its
+    log-std), block gradients, Gram matrix, median and combination run in one compiled call
+    (:mod:`robustgrad._block_median`; numba compiles it once per installation, ~20 s, then loads it in ~1 s).
 
     ``state_dict()`` holds ``{"outer": ..., "inner": [per block], "num_blocks": b}``.
 
@@ -146,6 +187,7 @@ class GMOMOptimizer(Optimizer):
         self._stand_ins: dict[Tensor, list[Tensor]] = {}
         self._pending: Optional[Union[dict[Tensor, Tensor], GroupGrams]] = None
         self._pending_scales: list[float] = []  # the inner steps' rescaling per group, with GroupGrams pending
+        self._blocks: Optional[np.ndarray] = None  # the compiled path's workspace for the block gradients
         self._engine = GroupGradients(self._params(), exact=exact, modules=modules)
         self._wrapping = True  # torch's own set-up below must not touch the wrapped optimizer
         super().__init__(optimizer.param_groups, optimizer.defaults)
@@ -279,6 +321,7 @@ class GMOMOptimizer(Optimizer):
     # step: inner updates -> geometric median -> write p.grad -> outer step
     # ------------------------------------------------------------------------------------------
 
+    @_hooked_step
     def step(self, closure: Optional[Callable[[], Tensor]] = None) -> Optional[Tensor]:  # type: ignore[override]
         """One Block-GMOM step (Alg. 1, lines 3–5).
 
@@ -413,8 +456,12 @@ class GMOMOptimizer(Optimizer):
         """Alg. 1 lines 3–5 for rescaling inner steps: Weiszfeld on the blocks' Gram matrix, then only
         the median's combination of the block gradients is formed."""
         scale_of = {id(p): lr for lr, g in zip(self._pending_scales, self.optimizer.param_groups) for p in g["params"]}
-        scales = {p: scale_of[id(p)] for p in grams.params}
         units = self._scope_units(grams.params)
+        if grams.packed is not None and len(units) == 1 and len(unit_scales := {scale_of[id(p)] for p in units[0]}) == 1:
+            medians = self._compiled_median(grams, unit_scales.pop())
+            if medians is not None:
+                return medians
+        scales = {p: scale_of[id(p)] for p in grams.params}
         unit_grams = [grams.gram(unit, scales).cpu().numpy() for unit in units]  # read on the host by the median
         keep = None
         if not math.isfinite(sum(float(k.trace()) for k in unit_grams)):  # NaN/Inf in a block shows on the diagonal
@@ -436,6 +483,29 @@ class GMOMOptimizer(Optimizer):
                 infos.append(self._gram_info(torch.from_numpy(kept), info, keep))
         self.last_step = infos if self.diagnostics else None
         return grams.combine(coefficients)
+
+    def _compiled_median(self, grams: GroupGrams, scale: float) -> Optional[dict[Tensor, Tensor]]:
+        """Alg. 1 lines 2–5 for Linear layers and broadcasts on the CPU, one median of every parameter: block
+        gradients, Gram matrix, Weiszfeld and the combination in one compiled call (:mod:`robustgrad._block_median`).
+        None, with nothing changed, if a block gradient holds NaN/Inf (the general path then deals with it)."""
+        factors, groups = grams.packed, grams.groups
+        dtype = factors.deltas.dtype
+        if self._blocks is None or self._blocks.shape != (groups.num_groups, factors.width) or self._blocks.dtype != dtype:
+            self._blocks = np.empty((groups.num_groups, factors.width), dtype)  # reused: never seen outside
+        out = np.empty(factors.width, dtype)
+        lam, iterations, converged, point, gram = block_median(
+            factors.acts, factors.deltas, factors.layers, groups.bounds(), np.full(groups.num_groups, 1.0 / groups.num_groups),
+            self.max_iter, DEFAULT_TOL if self.tol is None else self.tol, DEFAULT_EPS, self._blocks, out,
+        )
+        if point == NOT_FINITE:
+            return None
+        if scale != 1.0:  # the median commutes with the inner step's rescaling
+            out *= scale
+        self.last_step = None
+        if self.diagnostics:
+            info = GeometricMedianInfo(torch.from_numpy(lam), iterations, converged)
+            self.last_step = [self._gram_info(torch.from_numpy(gram * scale**2), info, None)]
+        return factors.split(out)
 
     def _gram_info(self, gram: Tensor, info: Any, keep: Optional[Tensor]) -> GMOMStepInfo:
         lam = info.weights.to(gram.device)

@@ -47,6 +47,7 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import Callable, Iterable, Optional, Union
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy.linalg import blas
@@ -58,6 +59,7 @@ __all__ = [
     "SampleGroups",
     "GroupGradients",
     "GroupGrams",
+    "LinearFactors",
     "register_per_sample_grad",
     "register_per_sample_sq_norm",
     "register_per_sample_gram",
@@ -152,6 +154,10 @@ class SampleGroups:
         tail = torch.cat([tail, x.new_zeros(g - big, 1, *x.shape[1:])], dim=1)
         return torch.cat([head, tail], dim=0)
 
+    def bounds(self) -> np.ndarray:
+        """``(G + 1,)`` int64, read-only: group ``g`` is samples ``bounds[g]:bounds[g + 1]``."""
+        return _bounds(self.num_samples, self.num_groups)
+
     def sample_weights(self, like: Tensor) -> Tensor:
         """``[N]``: ``1 / |B_g|`` of each sample's group (the block-mean weights)."""
         return _sample_weights(self.num_samples, self.num_groups, like.dtype, like.device)
@@ -163,6 +169,13 @@ class SampleGroups:
     def mean_matrix(self, like: Tensor) -> Tensor:
         """``[G, N]`` with ``M[g, n] = 1/|B_g|`` for ``n`` in group ``g``: block means as ``M @ l``."""
         return _mean_matrix(self.num_samples, self.num_groups, like.dtype, like.device)
+
+
+@functools.lru_cache(maxsize=64)
+def _bounds(n: int, g: int) -> np.ndarray:
+    bounds = np.cumsum((0, *SampleGroups(n, g).sizes), dtype=np.int64)
+    bounds.flags.writeable = False
+    return bounds
 
 
 @functools.lru_cache(maxsize=64)
@@ -252,6 +265,8 @@ class _Broadcast:
             shape = shape[1:]
         elif len(shape) > len(rest):
             return None
+        if rest == shape:  # one copy of p per sample: nothing to sum
+            return delta if shape == tuple(self.param.shape) else delta.view(delta.shape[0], *self.param.shape)
         per_row = (1,) * (len(rest) - len(shape)) + shape
         return delta.sum_to_size((delta.shape[0], *per_row)).reshape(delta.shape[0], *self.param.shape)
 
@@ -366,6 +381,35 @@ class _LayerHook:
 def _remove_all(handles: list[torch.utils.hooks.RemovableHandle]) -> None:
     for handle in handles:
         handle.remove()
+    handles.clear()
+
+
+class _Watch:
+    """The forward hooks on the watched layers of given models, attached only while those models run with grad
+    enabled and the engine records: a forward pre-hook on each model switches them. A no-grad forward (a rollout,
+    an evaluation) then costs one check per model call, not a hook call per layer. Holds its engine weakly."""
+
+    def __init__(self, engine: GroupGradients, roots: list[nn.Module]) -> None:
+        self._engine = weakref.ref(engine)
+        self._hook = _LayerHook(engine)
+        self._layers = list({id(m): m for root in roots for m in root.modules() if _watched(m)}.values())
+        self._attached: list[torch.utils.hooks.RemovableHandle] = []
+        self._switches = [root.register_forward_pre_hook(self._switch) for root in roots]
+        self._attach(True)
+
+    def _switch(self, module: nn.Module, inputs: tuple) -> None:
+        engine = self._engine()
+        self._attach(engine is not None and engine.recording and torch.is_grad_enabled())
+
+    def _attach(self, on: bool) -> None:
+        if on and not self._attached:
+            self._attached += [m.register_forward_hook(self._hook) for m in self._layers]
+        elif not on and self._attached:
+            _remove_all(self._attached)
+
+    def remove(self) -> None:
+        _remove_all(self._switches)
+        _remove_all(self._attached)
 
 
 class GroupGradients:
@@ -386,8 +430,9 @@ class GroupGradients:
         params: the parameters whose gradients are wanted.
         exact: skip the fast path and use batched autograd for every parameter.
         modules: the model (or models) holding ``params``, if known: only their layers of registered
-            types (and BatchNorms) are watched; layers outside them, or registered later, take the exact
-            path.
+            types (and BatchNorms) are watched, through hooks that a call of the model attaches when grad
+            is enabled and detaches when not (no-grad forwards of the model then cost ~1 µs, not a hook
+            call per layer); layers outside them, or registered later, take the exact path.
 
     Attributes:
         recording: record layer calls in forwards (default ``True``); a caller that measures only some
@@ -415,25 +460,24 @@ class GroupGradients:
         self._ids = {id(p) for p in self.params}
         self._closed = False
         self._owns: weakref.WeakKeyDictionary[nn.Module, tuple[Tensor, ...]] = weakref.WeakKeyDictionary()
-        self._handles: list[torch.utils.hooks.RemovableHandle] = []
+        self._linears: weakref.WeakKeyDictionary[nn.Module, Optional[tuple[Tensor, ...]]] = weakref.WeakKeyDictionary()
+        self._watch: Optional[_Watch] = None
         if exact:
             return
         if modules is None:
             _open(self)
             weakref.finalize(self, _release)
         else:
-            hook = _LayerHook(self)
-            roots = [modules] if isinstance(modules, nn.Module) else list(modules)
-            layers = {id(m): m for root in roots for m in root.modules() if _watched(m)}
-            self._handles = [m.register_forward_hook(hook) for m in layers.values()]
-            weakref.finalize(self, _remove_all, self._handles)
+            self._watch = _Watch(self, [modules] if isinstance(modules, nn.Module) else list(modules))
+            weakref.finalize(self, self._watch.remove)
 
     def close(self) -> None:
         """Stop seeing layer calls; those recorded so far are ignored from now on (the exact path)."""
         self._closed = True
         _OPEN_ENGINES.discard(self)
         _release()
-        _remove_all(self._handles)
+        if self._watch is not None:
+            self._watch.remove()
 
     def track(self, params: Iterable[Tensor]) -> None:
         """Add parameters (e.g. a new optimizer parameter group)."""
@@ -442,6 +486,7 @@ class GroupGradients:
                 self.params.append(p)
                 self._ids.add(id(p))
         self._owns = weakref.WeakKeyDictionary()
+        self._linears = weakref.WeakKeyDictionary()
 
     def _owned_by(self, module: nn.Module) -> tuple[Tensor, ...]:
         """The tracked parameters a layer holds itself."""
@@ -449,6 +494,15 @@ class GroupGradients:
         if owned is None:
             owned = self._owns[module] = tuple(p for p in module.parameters(recurse=False) if id(p) in self._ids)
         return owned
+
+    def _linear_params(self, module: nn.Module) -> Optional[tuple[Tensor, ...]]:
+        """``(weight, bias)`` or ``(weight,)`` of an ``nn.Linear`` whose parameters are all tracked, else None."""
+        params = self._linears.get(module, False)
+        if params is False:
+            owned = self._owned_by(module)
+            params = owned if type(module) is nn.Linear and len(owned) == sum(1 for _ in module.parameters(recurse=False)) else None
+            self._linears[module] = params
+        return params
 
     def _backprops(
         self, loss: Tensor, weights: Optional[Tensor] = None
@@ -566,12 +620,16 @@ class GroupGradients:
     def group_grams(self, loss: Tensor, groups: SampleGroups) -> "GroupGrams":
         """Gram matrices of the group-mean gradients, without forming those gradients where a layer rule applies.
 
-        For a Linear layer the per-sample Gram matrix is ``K^(n) = (Delta Delta^T) * (A A^T)`` from one
-        backward, and the group Gram matrix is ``M K^(n) M^T`` with ``M`` the block-mean matrix; this
-        factored route is taken where it needs fewer multiplications than forming the layer's group
-        gradients (wide layers). The other parameters are formed as group gradients ``X`` (fast path,
-        then exact) and give ``X X^T``. :meth:`GroupGrams.combine` then forms only the weighted sum
-        ``sum_g c_g grad_g`` that an aggregator needs: one weighted weight-gradient per factored layer.
+        On the CPU, when the loss reaches only Linear layers (each called once on ``[N, in]`` inputs) and
+        broadcast parameters, nothing is formed: the result holds their per-sample factors
+        (:attr:`GroupGrams.packed`, for GMOM's compiled path), unless a layer is so wide that the factored route
+        below is twice cheaper. Otherwise: for a Linear layer the per-sample Gram matrix is
+        ``K^(n) = (Delta Delta^T) * (A A^T)`` from one backward, and the group Gram matrix is ``M K^(n) M^T``
+        with ``M`` the block-mean matrix; this factored route is taken where it needs fewer multiplications
+        than forming the layer's group gradients (wide layers). The other parameters are formed as group
+        gradients ``X`` (fast path, then exact) and give ``X X^T``. :meth:`GroupGrams.combine` then forms only
+        the weighted sum ``sum_g c_g grad_g`` that an aggregator needs: one weighted weight-gradient per
+        factored layer.
 
         Args:
             loss: per-sample loss ``[N]`` attached to the parameters' graph.
@@ -586,6 +644,12 @@ class GroupGradients:
         calls: dict[int, int] = {}
         for record, _ in pairs:
             calls[id(record.module)] = calls.get(id(record.module), 0) + 1
+        if not any(_factoring_is_cheaper(record.activations, delta, groups, by=2.0) for record, delta in pairs):
+            packed = self._linear_factors(pairs, broadcasts, calls, loss.shape[0])
+            if packed is not None:  # group gradients formed only if asked for (GMOM's compiled path needs none)
+                reached = {id(p) for p, _ in packed.columns}
+                params = [p for p in self.params if id(p) in reached]
+                return GroupGrams(params, groups, {}, [], lambda: self._formed(pairs, broadcasts, groups), packed)
         per_sample: dict[Tensor, Tensor] = {}
         factored: list[tuple[_Record, Tensor, list[Tensor]]] = []
         pending: list[tuple[_Record, Tensor]] = []
@@ -600,8 +664,7 @@ class GroupGradients:
                 continue
             per_sample.update(out)
             factored.append((record, delta, list(out)))
-        dense = self._layer_gradients(pending, groups)
-        dense.update(self._broadcast_gradients(broadcasts, groups))
+        dense = self._formed(pending, broadcasts, groups)
         rest = self._remaining(per_sample, dense)
         dense.update({p: g for p, g in self._exact_gradients(loss, rest, groups, False).items() if g is not None})
         if not per_sample and not dense:
@@ -609,6 +672,67 @@ class GroupGradients:
         reached = {id(p) for d in (per_sample, dense) for p in d}
         params = [p for p in self.params if id(p) in reached]
         return GroupGrams(params, groups, per_sample, factored, dense)
+
+    def _formed(
+        self, pairs: list[tuple[_Record, Tensor]], broadcasts: list[tuple[_Broadcast, Tensor]], groups: SampleGroups
+    ) -> dict[Tensor, Tensor]:
+        """Group gradients by the layer rules and the broadcast path."""
+        dense = self._layer_gradients(pairs, groups)
+        dense.update(self._broadcast_gradients(broadcasts, groups))
+        return dense
+
+    def _linear_factors(
+        self,
+        pairs: list[tuple[_Record, Tensor]],
+        broadcasts: list[tuple[_Broadcast, Tensor]],
+        calls: dict[int, int],
+        n: int,
+    ) -> Optional["LinearFactors"]:
+        """``pairs`` and ``broadcasts`` side by side on the CPU, if they are all there is: single calls of Linear
+        layers on ``[N, in]`` inputs, with every parameter tracked, and broadcast parameters; else None."""
+        acts: list[np.ndarray] = []
+        deltas: list[np.ndarray] = []
+        rows: list[tuple[int, int, int, int, bool, int]] = []
+        columns: list[tuple[Tensor, int]] = []
+        width = acts_size = deltas_size = 0
+        dtype = pairs[0][1].dtype if pairs else broadcasts[0][1].dtype if broadcasts else None
+        if dtype not in (torch.float32, torch.float64):
+            return None
+        for record, delta in pairs:
+            layer, a = record.module, record.activations
+            params = self._linear_params(layer)
+            if params is None or a.dim() != 2 or calls[id(layer)] != 1 or not record.intact():
+                return None
+            weight, *bias = params
+            if not (weight.requires_grad and all(b.requires_grad for b in bias)) or not _on_cpu(dtype, a, delta):
+                return None
+            n_in, n_out = a.shape[1], delta.shape[1]
+            acts.append(a.numpy().ravel())
+            deltas.append(delta.numpy().ravel())
+            rows.append((acts_size, n_in, deltas_size, n_out, bool(bias), width))
+            columns.append((weight, width))
+            if bias:
+                columns.append((bias[0], width + n_out * n_in))
+            acts_size, deltas_size, width = acts_size + n * n_in, deltas_size + n * n_out, width + n_out * (n_in + len(bias))
+        summed: dict[int, tuple[Tensor, Tensor]] = {}  # a parameter's per-sample gradients over its expands
+        for broadcast, delta in broadcasts:
+            per_sample = broadcast.per_sample(delta) if delta.shape[:1] == (n,) else None
+            if per_sample is None or not _on_cpu(dtype, per_sample):
+                return None
+            derivative = broadcast.derivative()
+            per_sample = (per_sample if derivative is None else per_sample * derivative).reshape(n, -1)
+            p = broadcast.param
+            summed[id(p)] = (p, per_sample + summed[id(p)][1] if id(p) in summed else per_sample)
+        for p, per_sample in summed.values():  # a bias alone: no inputs
+            deltas.append(per_sample.numpy().ravel())
+            rows.append((acts_size, 0, deltas_size, per_sample.shape[1], True, width))
+            columns.append((p, width))
+            deltas_size, width = deltas_size + per_sample.numel(), width + p.numel()
+        covered = {id(p) for p, _ in columns}
+        if not columns or any(p.requires_grad and id(p) not in covered for p in self.params):
+            return None
+        flat_acts = np.concatenate(acts) if acts else np.empty(0, deltas[0].dtype)
+        return LinearFactors(flat_acts, np.concatenate(deltas), np.array(rows, dtype=np.int64), columns, width)
 
     def per_sample_sq_norms(self, loss: Tensor, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
         """Squared norms ``|nabla_p l_n|^2`` ``[N]`` per tracked parameter.
@@ -687,11 +811,13 @@ class GroupGradients:
 
 class GroupGrams:
     """What :meth:`GroupGradients.group_grams` returns: the group gradients, held as per-sample Gram factors
-    (wide layers) or formed, side by side in one ``[G, D]`` matrix.
+    (wide layers) or formed, side by side in one ``[G, D]`` matrix; or, when Linear layers and broadcasts are all
+    the loss reaches on the CPU, as their per-sample factors (``packed``), formed only if a method needs them.
 
     Attributes:
         params: the parameters the loss reaches, in tracking order.
         groups: the grouping of the samples.
+        packed: the :class:`LinearFactors`, or None.
     """
 
     def __init__(
@@ -700,20 +826,37 @@ class GroupGrams:
         groups: SampleGroups,
         per_sample: dict[Tensor, Tensor],
         factored: list[tuple[_Record, Tensor, list[Tensor]]],
-        dense: dict[Tensor, Tensor],
+        dense: Union[dict[Tensor, Tensor], Callable[[], dict[Tensor, Tensor]]],
+        packed: Optional["LinearFactors"] = None,
     ) -> None:
         self.params = params
         self.groups = groups
+        self.packed = packed
         self._per_sample = {id(p): k for p, k in per_sample.items()}  # maps by identity: tensors hash in Python
         self._factored = factored
+        self._dense = dense
+
+    @cached_property
+    def _formed(self) -> tuple[Optional[Tensor], dict[int, tuple[int, int]]]:
+        """The formed group gradients side by side, ``[G, D]``, and each parameter's columns (built on first use)."""
+        dense = self._dense() if callable(self._dense) else self._dense
         by_id = {id(p): g for p, g in dense.items()}
-        formed = [p for p in params if id(p) in by_id]
-        self._flat = torch.cat([by_id[id(p)].flatten(1) for p in formed], 1) if formed else None
-        self._columns: dict[int, tuple[int, int]] = {}
+        formed = [p for p in self.params if id(p) in by_id]
+        flat = torch.cat([by_id[id(p)].flatten(1) for p in formed], 1) if formed else None
+        columns: dict[int, tuple[int, int]] = {}
         start = 0
         for p in formed:
-            self._columns[id(p)] = (start, start + p.numel())
+            columns[id(p)] = (start, start + p.numel())
             start += p.numel()
+        return flat, columns
+
+    @property
+    def _flat(self) -> Optional[Tensor]:
+        return self._formed[0]
+
+    @property
+    def _columns(self) -> dict[int, tuple[int, int]]:
+        return self._formed[1]
 
     def _runs(self, params: Iterable[Tensor], key: Callable[[Tensor], object]) -> list[tuple[int, int, list[Tensor]]]:
         """The formed ``params`` as runs ``(start, stop, params)`` of adjacent columns with equal ``key``."""
@@ -798,13 +941,44 @@ class GroupGrams:
         return result
 
 
-def _factoring_is_cheaper(a: Tensor, delta: Tensor, groups: SampleGroups) -> bool:
-    """Whether a layer's group Gram matrix costs fewer multiplications from its two ``N x N`` per-sample
-    factors, ``N^2 (d_in + d_out)``, than from its ``G`` group gradients, ``(N + G^2) d_in d_out`` (at
-    ``N = 64, G = 8``: wide layers take the factors, 64-wide ones the group gradients)."""
+@dataclass(eq=False)
+class LinearFactors:
+    """The per-sample factors of the group gradients of Linear layers and broadcast parameters, side by side: the
+    input of :func:`robustgrad._block_median.block_median`, which forms those gradients itself.
+
+    Attributes:
+        acts: the layers' ``(N, inputs)`` inputs, flattened one after the other (float32 or float64).
+        deltas: the layers' ``(N, outputs)`` output gradients (times ``1 / |B_g|``), then the broadcast parameters'
+            ``(N, numel)`` per-sample gradients, flattened one after the other.
+        layers: ``(L, 6)`` int64 table of the layers (:data:`robustgrad._block_median.LAYER_COLUMNS`).
+        columns: ``(param, start)``: each parameter's first column in the group-gradient layout.
+        width: that layout's length, ``D``.
+    """
+
+    acts: np.ndarray
+    deltas: np.ndarray
+    layers: np.ndarray
+    columns: list[tuple[Tensor, int]]
+    width: int
+
+    def split(self, flat: np.ndarray) -> dict[Tensor, Tensor]:
+        """A ``(D,)`` array in the group-gradient layout as ``{param: tensor of its part, shaped like param}``
+        (sharing ``flat``'s memory)."""
+        return {p: torch.from_numpy(flat[start:start + p.numel()].reshape(p.shape)) for p, start in self.columns}
+
+
+def _on_cpu(dtype: torch.dtype, *tensors: Tensor) -> bool:
+    return all(t.is_cpu and t.dtype == dtype for t in tensors)
+
+
+def _factoring_is_cheaper(a: Tensor, delta: Tensor, groups: SampleGroups, by: float = 1.0) -> bool:
+    """Whether a layer's group Gram matrix costs ``by`` times fewer multiplications from its two ``N x N``
+    per-sample factors, ``N^2 (d_in + d_out)``, than from its ``G`` group gradients, ``(N + G^2) d_in d_out`` (at
+    ``N = 64, G = 8``: wide layers take the factors, 64-wide ones the group gradients; the compiled path, which
+    forms them all, is taken unless some layer's factors are twice cheaper)."""
     n = a.shape[0]
     d_in, d_out = a.numel() // n, delta.numel() // n
-    return n * n * (d_in + d_out) < (n + groups.num_groups**2) * d_in * d_out
+    return by * n * n * (d_in + d_out) < (n + groups.num_groups**2) * d_in * d_out
 
 
 def _row_gram(x: Tensor) -> Tensor:

@@ -11,6 +11,7 @@ Two functions compute it:
   else Weiszfeld's step, so it converges quadratically where Weiszfeld crawls; it stops when the step gets
   small. Medians at data points get the optimality test of Vardi & Zhang (2000), first at the most
   central data point, later wherever Newton's step fails or an iterate lands on one: they come back exactly.
+  The ``b x b`` loop itself is compiled (:mod:`robustgrad._weiszfeld`).
 
 Both functions are pure, and neither records autograd history.
 """
@@ -24,7 +25,8 @@ from typing import Literal, NamedTuple, overload
 
 import numpy as np
 import torch
-from scipy.linalg import lapack
+
+from robustgrad import _weiszfeld
 
 __all__ = ["GeometricMedianInfo", "geometric_median", "geometric_median_weights", "weiszfeld"]
 
@@ -197,7 +199,7 @@ def geometric_median(
     **Cost and synchronisation.** The points are copied once to float64 on their device (``b x D``;
     float64 inputs are also divided by their largest magnitude, so no square can overflow). One
     ``O(b^2 D)`` pass computes :math:`G`, and the end forms :math:`z = \bar x + C^\top \lambda`.
-    Nothing else touches ``D``-sized data. The ``b x b`` loop runs **on the host** in NumPy float64, after
+    Nothing else touches ``D``-sized data. The ``b x b`` loop runs **on the host** in float64 (compiled), after
     **one** device-to-host transfer of :math:`G`, :math:`C \bar x` and :math:`\lVert \bar x \rVert^2`.
     The same transfer reveals NaN/Inf in the points. On CUDA this is the only host synchronisation (plus
     one more if ``weights`` is a CUDA tensor: weights are validated on the host); the two small
@@ -283,13 +285,13 @@ def geometric_median(
         raise ValueError("points contain NaN or Inf; drop or repair those points (e.g. torch.nan_to_num) first")
     gram, centred_dot_mean, mean_sq = summary[:b, :b], summary[:b, b], summary[b, b]
 
-    lam, iterations, converged, point = _weiszfeld_gram(
-        gram, centred_dot_mean, mean_sq, a.numpy(), max_iter, tol, eps
+    lam, iterations, converged, point = _weiszfeld.centred_median(
+        np.ascontiguousarray(gram), np.ascontiguousarray(centred_dot_mean), float(mean_sq), a.numpy(), max_iter, float(tol), float(eps)
     )
 
     with torch.no_grad():
         lam_device = torch.from_numpy(lam).to(x.device, work_dtype, non_blocking=True)
-        if point is not None:  # a data point is the median: return it exactly
+        if point >= 0:  # a data point is the median: return it exactly
             median = matrix[point].clone()
         else:
             median = mean + lam_device @ centred  # z = mean + C^T lam
@@ -343,176 +345,16 @@ def geometric_median_weights(
     k = gram.detach().to("cpu", torch.float64).numpy() if isinstance(gram, torch.Tensor) else np.asarray(gram, np.float64)
     if k.ndim != 2 or k.shape[0] != k.shape[1] or k.shape[0] == 0:
         raise ValueError(f"gram must be a non-empty square (b, b) matrix, got shape {k.shape}")
-    if not np.isfinite(k).all():
-        raise ValueError("gram contains NaN or Inf: some point (block gradient) is not finite")
     _check_max_iter(max_iter)
     _check_eps(eps)
     if not isinstance(tol, Real) or not math.isfinite(tol) or tol < 0:
         raise ValueError(f"tol must be a finite number >= 0 (relative step size), got {tol!r}; e.g. tol=1e-7")
     b = k.shape[0]
     a = np.full(b, 1.0 / b) if weights is None else _normalised_weights(weights, b).numpy()
-    ka = k.dot(a)  # (dsyevd below reads one triangle: the rounding asymmetry of a computed K does not matter)
-    mean_sq = float(a.dot(ka))
-    centred_dot_mean = ka - mean_sq  # (I - 1 a^T) K a
-    centred = k - ka[:, None] - ka[None, :] + mean_sq  # (I - 1 a^T) K (I - a 1^T)
-    lam, iterations, converged, _ = _weiszfeld_gram(centred, centred_dot_mean, mean_sq, a, max_iter, tol, eps)
-    return GeometricMedianInfo(torch.from_numpy(np.ascontiguousarray(lam, dtype=np.float64)), iterations, converged)
-
-
-def _weiszfeld_gram(
-    gram: np.ndarray,
-    centred_dot_mean: np.ndarray,
-    mean_sq: float,
-    a: np.ndarray,
-    max_iter: int,
-    tol: float,
-    eps: float,
-) -> tuple[np.ndarray, int, bool, int | None]:
-    """The geometric median from the Gram matrix: Weiszfeld's iteration with Newton steps and Vardi–Zhang's test.
-
-    Inputs are float64 host arrays in one set of units: ``gram = C C^T`` (b, b), ``centred_dot_mean = C mean``
-    (b,), ``mean_sq = ||mean||^2`` and ``a``, the normalised point weights (b,). Returns
-    ``(lam, iterations, converged, point)``: the median is ``sum_j lam_j x_j`` with convex ``lam``, and
-    ``point`` is the index of a data point that is the median (else None).
-
-    The arrays are tiny: the cost is the number of NumPy calls (hence ``dot``, ``argmin``, ``tolist`` sums).
-    """
-    if 0.0 in a.tolist():  # points of weight zero do not count
-        kept = np.flatnonzero(a)
-        lam, iterations, converged, point = _weiszfeld_gram(
-            gram[np.ix_(kept, kept)], centred_dot_mean[kept], mean_sq, a[kept], max_iter, tol, eps
-        )
-        full = np.zeros(len(a))
-        full[kept] = lam
-        return full, iterations, converged, None if point is None else int(kept[point])
-    diagonal = gram.diagonal()
-    spread_sq = max(diagonal.tolist())
-    if spread_sq <= 0.0:  # all points coincide: the mean is the median
-        return a, 0, True, 0
-    threshold = eps * math.sqrt(spread_sq)
-    # Explicit coordinates: the rows of P (b, r), P P^T = gram, are the centred points in an orthonormal
-    # basis Q of their span (directions narrower than eps * s dropped); the iterate is z = mean + Q y.
-    values, vectors, _ = lapack.dsyevd(gram)  # ascending eigenvalues
-    first = int((values <= threshold * threshold).sum())
-    root = np.sqrt(values[first:])
-    basis = vectors[:, first:]
-    points = basis * root
-    mean_along = centred_dot_mean.dot(basis) / root  # Q^T mean, for ||z||^2
-
-    # Start: Vardi & Zhang (2000) at the data point with the smallest objective, the only one that can be the
-    # median; if it is not, its step away from that point, or the weighted mean (y = 0) if that is lower.
-    pairwise = np.sqrt(np.maximum(diagonal[:, None] + diagonal - 2.0 * gram, 0.0))  # ||x_k - x_j||
-    best = int(pairwise.dot(a).argmin())
-    y = _vardi_zhang_step(points, a, best, threshold, pairwise[best])
-    if y is None:
-        return _vertex_weights(a, pairwise[best], threshold), 0, True, best
-    offsets, distance, objective = _seen_from(y, points, a)
-    from_mean = np.sqrt(diagonal)  # ||x_j - mean||
-    if a.dot(from_mean) < objective:
-        y, offsets, distance, objective = np.zeros(len(root)), -points, from_mean, a.dot(from_mean)
-
-    converged = False
-    iteration = 0
-    newton_step_sq = 0.0  # the previous step's squared size if it was a Newton step, else 0
-    for iteration in range(1, max_iter + 1):
-        nearest = int(distance.argmin())
-        newton_taken = False
-        if distance[nearest] <= threshold:  # on a data point: the median, or Vardi & Zhang's step away from it
-            to_nearest = _row_norms(points - points[nearest])
-            new = _vardi_zhang_step(points, a, nearest, threshold, to_nearest)
-            if new is None:
-                return _vertex_weights(a, to_nearest, threshold), iteration - 1, True, nearest
-            offsets, distance, objective = _seen_from(new, points, a)
-        else:
-            new, offsets, distance, objective, newton_taken = _descent_step(points, a, y, offsets, distance, objective)
-            if not newton_taken:  # Newton fails next to a kink of f: the data point there may be the median
-                to_nearest = _row_norms(points - points[nearest])
-                if _vardi_zhang_step(points, a, nearest, threshold, to_nearest) is None:
-                    return _vertex_weights(a, to_nearest, threshold), iteration - 1, True, nearest
-        step = new - y
-        y = new
-        step_sq, norm_sq = step.dot(step), max(mean_sq + 2.0 * mean_along.dot(y) + y.dot(y), 0.0)  # ||z_t||^2
-        # Stop when ||z_t - z_{t-1}|| <= tol * ||z_t||, or when two Newton steps in a row, the first already
-        # within 0.1 ||z_t||, converge quadratically (s_{t+1} ~ s_t^3 / s_{t-1}^2) and the next would be that small.
-        quadratic = newton_taken and newton_step_sq <= 0.01 * norm_sq
-        if step_sq <= tol * tol * norm_sq or (quadratic and step_sq**3 <= tol * tol * norm_sq * newton_step_sq**2):
-            converged = True
-            break
-        newton_step_sq = step_sq if newton_taken else 0.0
-    near = distance <= threshold
-    if near.any():
-        return np.where(near, a, 0.0) / a[near].sum(), iteration, converged, None
-    # The weights of z as a convex combination: those of one more Weiszfeld step (its fixed point is the
-    # median), with the distances ||x_i - z||^2 = K_ii - 2 (K lam)_i + lam^T K lam from the Gram matrix itself
-    # (the coordinates lose accuracy when the points' scales differ by many orders of magnitude).
-    pull = a / distance
-    lam = pull / sum(pull.tolist())
-    gram_lam = gram.dot(lam)
-    distance = np.sqrt(np.maximum(diagonal - 2.0 * gram_lam + lam.dot(gram_lam), 0.0))
-    pull = a / np.maximum(distance, threshold)
-    return pull / sum(pull.tolist()), iteration, converged, None
-
-
-def _descent_step(
-    points: np.ndarray, a: np.ndarray, y: np.ndarray, offsets: np.ndarray, distance: np.ndarray, objective: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, bool]:
-    """One step on f(y) = sum_j w_j ||y - P_j|| from ``y`` (off the data points): Newton's if it lowers f, else
-    Weiszfeld's. Returns the new point, its offsets ``y - P``, distances and objective, and whether Newton's was taken.
-
-    App. C, Alg. 3 (Weiszfeld): y <- sum_j (w_j / d_j) P_j / sum_k (w_k / d_k), i.e. y - gradient / W, a step that
-    never increases f. Newton's step (Hessian sum_j (w_j / d_j)(I - u_j u_j^T)) converges quadratically near the median.
-    """
-    pull = a / distance
-    total = sum(pull.tolist())
-    gradient = pull.dot(offsets)
-    hessian = total * np.eye(len(y)) - (offsets.T * (pull / (distance * distance))).dot(offsets)
-    _, newton, failed = lapack.dposv(hessian, gradient)  # failed > 0: not positive definite (collinear points)
-    if not failed:
-        new = y - newton
-        new_offsets, new_distance, new_objective = _seen_from(new, points, a)
-        if new_objective < objective:
-            return new, new_offsets, new_distance, new_objective, True
-    new = y - gradient / total
-    return new, *_seen_from(new, points, a), False
-
-
-def _seen_from(y: np.ndarray, points: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Offsets ``y - P_j``, distances ``||y - P_j||`` and objective ``sum_j w_j ||y - P_j||`` at ``y``."""
-    offsets = y - points
-    distance = _row_norms(offsets)
-    return offsets, distance, a.dot(distance)
-
-
-def _row_norms(offsets: np.ndarray) -> np.ndarray:
-    return np.sqrt((offsets * offsets).sum(axis=1))
-
-
-def _vardi_zhang_step(
-    points: np.ndarray, a: np.ndarray, k: int, threshold: float, distance: np.ndarray
-) -> np.ndarray | None:
-    """Vardi & Zhang (2000) at data point ``k`` (``distance``: of every point from it), with the points within
-    ``threshold`` of it (weight eta): ``None`` if they are the median (the pull r = ||sum_j w_j (x_j - y) /
-    ||x_j - y|| || of the others is at most eta), else the step ``y + (1 - eta / r)(T - y)`` towards the
-    others' Weiszfeld point T."""
-    near = distance <= threshold
-    pull = a / np.maximum(distance, threshold)
-    pull[near] = 0.0
-    if near.sum() == 1:
-        eta, vertex = a[k], points[k]
-    else:
-        eta = a[near].sum()
-        vertex = a[near].dot(points[near]) / eta
-    pull_sum = sum(pull.tolist())
-    towards = pull.dot(points) / pull_sum - vertex if pull_sum > 0 else np.zeros_like(vertex)
-    r = pull_sum * math.sqrt(towards.dot(towards))
-    return vertex + (1.0 - eta / r) * towards if r > eta else None
-
-
-def _vertex_weights(a: np.ndarray, distance: np.ndarray, threshold: float) -> np.ndarray:
-    """Convex weights of a data point as the median (``distance``: of every point from it): the points
-    within ``threshold`` of it, by weight."""
-    near = distance <= threshold
-    return np.where(near, a, 0.0) / a[near].sum()
+    lam, iterations, converged, point = _weiszfeld.gram_median(np.ascontiguousarray(k), a, max_iter, float(tol), float(eps))
+    if point == _weiszfeld.NOT_FINITE:
+        raise ValueError("gram contains NaN or Inf: some point (block gradient) is not finite")
+    return GeometricMedianInfo(torch.from_numpy(lam), iterations, converged)
 
 
 def _as_matrix(points: Points) -> tuple[torch.Tensor, torch.Size]:

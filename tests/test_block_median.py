@@ -1,0 +1,173 @@
+"""The compiled CPU aggregation of Linear layers (robustgrad/_block_median.py) and the engine's switch into it."""
+
+import functools
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+from torch.optim.optimizer import register_optimizer_step_post_hook, register_optimizer_step_pre_hook
+
+from robustgrad import GMOMOptimizer, geometric_median
+from robustgrad._block_median import block_median
+from robustgrad._weiszfeld import NOT_FINITE
+from robustgrad.grad_sample import GroupGradients, SampleGroups
+from reference import block_loop
+from test_gmom import Actor, make_batch, ratio_loss
+
+
+def test_kernel_forms_blocks_gram_and_median_of_a_hand_built_layer_table():
+    rng = np.random.default_rng(0)
+    n, bounds = 13, np.array([0, 3, 6, 9, 11, 13])  # uneven blocks, like tensor_split(13, 5)
+    a1, d1 = rng.standard_normal((n, 4)), rng.standard_normal((n, 3))  # Linear 4 -> 3 with bias
+    d2 = rng.standard_normal((n, 2))  # a broadcast parameter of 2 entries: a bias alone
+    acts, deltas = a1.ravel(), np.concatenate([d1.ravel(), d2.ravel()])
+    layers = np.array([(0, 4, 0, 3, 1, 0), (4 * n, 0, 3 * n, 2, 1, 15)], dtype=np.int64)
+    blocks, out = np.empty((5, 17)), np.empty(17)
+    a = np.full(5, 0.2)
+    lam, iterations, converged, point, gram = block_median(acts, deltas, layers, bounds, a, 100, 1e-12, 1e-7, blocks, out)
+    expected = np.stack([
+        np.concatenate([(d1[lo:hi].T @ a1[lo:hi]).ravel(), d1[lo:hi].sum(0), d2[lo:hi].sum(0)])
+        for lo, hi in zip(bounds[:-1], bounds[1:])
+    ])
+    np.testing.assert_allclose(blocks, expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(gram, expected @ expected.T, rtol=1e-12, atol=1e-12)
+    median = geometric_median(torch.from_numpy(expected), tol=1e-12).numpy()
+    np.testing.assert_allclose(out, median, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(lam @ expected, out, rtol=1e-12, atol=1e-12)
+    assert converged and point == -1 and iterations >= 1 and lam.min() >= 0 and abs(lam.sum() - 1) < 1e-12
+
+
+def test_kernel_reports_a_nonfinite_block_and_writes_nothing():
+    acts, deltas = np.ones(8), np.ones(8)
+    deltas[5] = np.nan
+    layers = np.array([(0, 1, 0, 1, 0, 0)], dtype=np.int64)
+    out = np.full(1, 7.0)
+    *_, point, _ = block_median(acts, deltas, layers, np.arange(0, 9, 2), np.full(4, 0.25), 100, 1e-7, 1e-7,
+                                np.empty((4, 1)), out)
+    assert point == NOT_FINITE and out[0] == 7.0
+
+
+def _step(dtype, *, compiled, monkeypatch, inner_lr=1.0, diagnostics=False):
+    torch.manual_seed(0)
+    actor = Actor().to(dtype)
+    batch = make_batch(61, dtype)
+    opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.0), num_blocks=8, diagnostics=diagnostics,
+                        inner=functools.partial(torch.optim.SGD, lr=inner_lr), modules=actor)
+    with monkeypatch.context() as patch:
+        if not compiled:
+            patch.setattr(GroupGradients, "_linear_factors", lambda self, *args: None)
+        opt.zero_grad()
+        opt.backward(ratio_loss(actor, batch))
+        assert (opt._pending.packed is not None) == compiled
+        opt.step()
+    return actor, batch, opt
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_step_equals_the_general_path_and_the_median_of_block_backwards(dtype, monkeypatch):
+    actor, batch, opt = _step(dtype, compiled=True, monkeypatch=monkeypatch, inner_lr=0.5, diagnostics=True)
+    general_actor, _, general = _step(dtype, compiled=False, monkeypatch=monkeypatch, inner_lr=0.5, diagnostics=True)
+    tol = dict(rtol=1e-5, atol=1e-7) if dtype == torch.float32 else dict(rtol=1e-9, atol=1e-12)
+    for p, q in zip(actor.parameters(), general_actor.parameters()):
+        assert p.grad.dtype == dtype and p.grad.shape == p.shape
+        torch.testing.assert_close(p.grad, q.grad, **tol)
+    params = list(actor.parameters())
+    ref = block_loop(lambda: ratio_loss(actor, batch), params, 61, 8)
+    expected = 0.5 * geometric_median(torch.cat([ref[p].double().flatten(1) for p in params], 1), tol=1e-12)
+    got = torch.cat([p.grad.double().flatten() for p in params])
+    assert (got - expected).norm() <= 1e-6 * expected.norm()  # the median's tolerance: 1e-7 relative to its norm
+    (info,), (general_info,) = opt.last_step, general.last_step
+    torch.testing.assert_close(info.block_grad_norms, general_info.block_grad_norms, **tol)
+    torch.testing.assert_close(info.weights, general_info.weights, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(info.mean_median_distance, general_info.mean_median_distance, **tol)
+
+
+def test_the_general_path_takes_over_a_nonfinite_block(monkeypatch):
+    actor = Actor()
+    obs, action, old_logp, adv = make_batch(64)
+    obs[9, 0] = float("inf")  # sample 9 (block 1): NaN gradients, finite loss
+    opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.1), num_blocks=8, modules=actor)
+    before = [p.detach().clone() for p in actor.parameters()]
+    loss = ratio_loss(actor, (obs, action, old_logp, adv)).nan_to_num(0.0)
+    opt.backward(loss)
+    assert opt._pending.packed is not None
+    with pytest.raises(ValueError, match=r"blocks \[1\]"):
+        opt.step()
+    for b, p in zip(before, actor.parameters()):
+        assert torch.equal(b, p)
+
+
+def _packed(model, loss):
+    engine = GroupGradients(list(model.parameters()))
+    return engine.group_grams(loss(model), SampleGroups(16, 4)).packed
+
+
+def test_only_linear_layers_and_broadcasts_are_packed():
+    x = torch.randn(16, 5)
+    mlp = nn.Sequential(nn.Linear(5, 4), nn.Tanh(), nn.Linear(4, 1, bias=False))
+    assert _packed(mlp, lambda m: m(x).squeeze(1)) is not None
+    shared = nn.Linear(5, 5)
+    assert _packed(shared, lambda m: m(m(x)).sum(1)) is None  # called twice: the layer rules sum the calls
+    assert _packed(nn.Sequential(nn.Linear(5, 4), nn.LayerNorm(4)), lambda m: m(x).sum(1)) is None
+    assert _packed(nn.Linear(5, 2), lambda m: m(x.view(16, 1, 5).expand(16, 3, 5)).sum((1, 2))) is None  # 3-D input
+    frozen = nn.Linear(5, 2)
+    frozen.bias.requires_grad_(False)
+    assert _packed(frozen, lambda m: m(x).sum(1)) is None
+    assert _packed(nn.Linear(5, 2).double(), lambda m: m(x.double()).sum(1)) is not None
+    assert _packed(nn.Linear(5, 2).half(), lambda m: m(x.half()).float().sum(1)) is None
+
+
+def test_hooks_on_the_layers_come_off_in_no_grad_forwards_and_back_with_grad(monkeypatch):
+    exact = []
+    monkeypatch.setattr(GroupGradients, "_exact_gradients",
+                        lambda self, loss, params, groups, retain: exact.extend(params) or {})
+    model = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 1))
+    engine = GroupGradients(model.parameters(), modules=model)
+    hooked = lambda: [len(m._forward_hooks) for m in model]  # noqa: E731
+    assert hooked() == [1, 0, 1]
+    x = torch.randn(8, 3)
+    with torch.no_grad():
+        model(x)
+    assert hooked() == [0, 0, 0]
+    with torch.inference_mode():
+        model(x)
+    assert hooked() == [0, 0, 0]
+    grads = engine.group_gradients(model(x).squeeze(1), SampleGroups(8, 2))  # a grad-mode call puts them back
+    assert hooked() == [1, 0, 1] and not exact
+    ref = block_loop(lambda: model(x).squeeze(1), list(model.parameters()), 8, 2)
+    for p in model.parameters():
+        torch.testing.assert_close(grads[p], ref[p])
+    engine.recording = False
+    model(x)
+    assert hooked() == [0, 0, 0]
+    engine.close()
+    assert not model._forward_pre_hooks and hooked() == [0, 0, 0]
+
+
+def test_step_hooks_run_like_torchs_own_and_the_profiler_sees_the_step():
+    model = nn.Linear(2, 1)
+    opt = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), num_blocks=2)
+    seen = []
+    handles = [
+        register_optimizer_step_pre_hook(lambda o, a, k: seen.append(("global pre", type(o).__name__))),
+        register_optimizer_step_post_hook(lambda o, a, k: seen.append(("global post", type(o).__name__))),
+    ]
+    x = torch.randn(4, 2)
+    closures = []
+
+    def closure():
+        closures.append("replaced")
+        opt.zero_grad()
+        return model(x).squeeze(1)
+
+    opt.register_step_pre_hook(lambda o, args, kwargs: ((o, closure), kwargs))  # hand step() another closure
+    try:
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+            loss = opt.step(lambda: pytest.fail("the pre-hook's closure runs instead"))
+    finally:
+        for handle in handles:
+            handle.remove()
+    assert closures == ["replaced"] and loss.shape == (4,)
+    assert seen == [("global pre", "GMOMOptimizer"), ("global pre", "SGD"), ("global post", "SGD"), ("global post", "GMOMOptimizer")]
+    assert any(e.name == "Optimizer.step#GMOMOptimizer.step" for e in prof.events())

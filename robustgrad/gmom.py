@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import itertools
 import math
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Literal, Optional, Union
@@ -43,16 +42,20 @@ def _hooked_step(step: Callable[..., Any]) -> Callable[..., Any]:
     def wrapper(self: "GMOMOptimizer", *args: Any, **kwargs: Any) -> Any:
         args = (self, *args)
         profiled = torch.autograd._profiler_enabled()
-        with torch.autograd.profiler.record_function("Optimizer.step#GMOMOptimizer.step") if profiled else contextlib.nullcontext():
-            for pre_hook in itertools.chain(_global_optimizer_pre_hooks.values(), self._optimizer_step_pre_hooks.values()):
+        name = "Optimizer.step#GMOMOptimizer.step"
+        with torch.autograd.profiler.record_function(name) if profiled else contextlib.nullcontext():
+            pre_hooks = (*_global_optimizer_pre_hooks.values(), *self._optimizer_step_pre_hooks.values())
+            for pre_hook in pre_hooks:
                 result = pre_hook(self, args, kwargs)
                 if result is not None:
                     if not (isinstance(result, tuple) and len(result) == 2):
-                        raise RuntimeError(f"{step} must return None or a tuple of (new_args, new_kwargs), but got {result}.")
+                        raise RuntimeError(
+                            f"{step} must return None or a tuple of (new_args, new_kwargs), but got {result}."
+                        )
                     args, kwargs = result
             out = step(*args, **kwargs)
             self._optimizer_step_code()
-            for post_hook in itertools.chain(self._optimizer_step_post_hooks.values(), _global_optimizer_post_hooks.values()):
+            for post_hook in (*self._optimizer_step_post_hooks.values(), *_global_optimizer_post_hooks.values()):
                 post_hook(self, args, kwargs)
         return out
 
@@ -457,7 +460,8 @@ class GMOMOptimizer(Optimizer):
         the median's combination of the block gradients is formed."""
         scale_of = {id(p): lr for lr, g in zip(self._pending_scales, self.optimizer.param_groups) for p in g["params"]}
         units = self._scope_units(grams.params)
-        if grams.packed is not None and len(units) == 1 and len(unit_scales := {scale_of[id(p)] for p in units[0]}) == 1:
+        unit_scales = {scale_of[id(p)] for p in units[0]} if len(units) == 1 else set()
+        if grams.packed is not None and len(unit_scales) == 1:  # one median, one scale: the compiled path
             medians = self._compiled_median(grams, unit_scales.pop())
             if medians is not None:
                 return medians
@@ -489,13 +493,15 @@ class GMOMOptimizer(Optimizer):
         gradients, Gram matrix, Weiszfeld and the combination in one compiled call (:mod:`robustgrad._block_median`).
         None, with nothing changed, if a block gradient holds NaN/Inf (the general path then deals with it)."""
         factors, groups = grams.packed, grams.groups
-        dtype = factors.deltas.dtype
-        if self._blocks is None or self._blocks.shape != (groups.num_groups, factors.width) or self._blocks.dtype != dtype:
-            self._blocks = np.empty((groups.num_groups, factors.width), dtype)  # reused: never seen outside
+        shape, dtype = (groups.num_groups, factors.width), factors.deltas.dtype
+        if self._blocks is None or self._blocks.shape != shape or self._blocks.dtype != dtype:
+            self._blocks = np.empty(shape, dtype)  # reused from step to step: never seen outside
         out = np.empty(factors.width, dtype)
+        uniform = np.full(groups.num_groups, 1.0 / groups.num_groups)
+        tol = DEFAULT_TOL if self.tol is None else self.tol
         lam, iterations, converged, point, gram = block_median(
-            factors.acts, factors.deltas, factors.layers, groups.bounds(), np.full(groups.num_groups, 1.0 / groups.num_groups),
-            self.max_iter, DEFAULT_TOL if self.tol is None else self.tol, DEFAULT_EPS, self._blocks, out,
+            factors.acts, factors.deltas, factors.layers, groups.bounds(), uniform, self.max_iter, tol, DEFAULT_EPS,
+            self._blocks, out,
         )
         if point == NOT_FINITE:
             return None

@@ -500,8 +500,8 @@ class GroupGradients:
         params = self._linears.get(module, False)
         if params is False:
             owned = self._owned_by(module)
-            params = owned if type(module) is nn.Linear and len(owned) == sum(1 for _ in module.parameters(recurse=False)) else None
-            self._linears[module] = params
+            linear = type(module) is nn.Linear and len(owned) == len(list(module.parameters(recurse=False)))
+            params = self._linears[module] = owned if linear else None
         return params
 
     def _backprops(
@@ -713,7 +713,8 @@ class GroupGradients:
             columns.append((weight, width))
             if bias:
                 columns.append((bias[0], width + n_out * n_in))
-            acts_size, deltas_size, width = acts_size + n * n_in, deltas_size + n * n_out, width + n_out * (n_in + len(bias))
+            acts_size, deltas_size = acts_size + n * n_in, deltas_size + n * n_out
+            width += n_out * (n_in + len(bias))
         summed: dict[int, tuple[Tensor, Tensor]] = {}  # a parameter's per-sample gradients over its expands
         for broadcast, delta in broadcasts:
             per_sample = broadcast.per_sample(delta) if delta.shape[:1] == (n,) else None

@@ -286,7 +286,8 @@ def geometric_median(
     gram, centred_dot_mean, mean_sq = summary[:b, :b], summary[:b, b], summary[b, b]
 
     lam, iterations, converged, point = _weiszfeld.centred_median(
-        np.ascontiguousarray(gram), np.ascontiguousarray(centred_dot_mean), float(mean_sq), a.numpy(), max_iter, float(tol), float(eps)
+        np.ascontiguousarray(gram), np.ascontiguousarray(centred_dot_mean), float(mean_sq), a.numpy(), max_iter,
+        float(tol), float(eps),
     )
 
     with torch.no_grad():
@@ -351,7 +352,8 @@ def geometric_median_weights(
         raise ValueError(f"tol must be a finite number >= 0 (relative step size), got {tol!r}; e.g. tol=1e-7")
     b = k.shape[0]
     a = np.full(b, 1.0 / b) if weights is None else _normalised_weights(weights, b).numpy()
-    lam, iterations, converged, point = _weiszfeld.gram_median(np.ascontiguousarray(k), a, max_iter, float(tol), float(eps))
+    k = np.ascontiguousarray(k)
+    lam, iterations, converged, point = _weiszfeld.gram_median(k, a, max_iter, float(tol), float(eps))
     if point == _weiszfeld.NOT_FINITE:
         raise ValueError("gram contains NaN or Inf: some point (block gradient) is not finite")
     return GeometricMedianInfo(torch.from_numpy(lam), iterations, converged)

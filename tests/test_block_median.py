@@ -25,7 +25,8 @@ def test_kernel_forms_blocks_gram_and_median_of_a_hand_built_layer_table():
     layers = np.array([(0, 4, 0, 3, 1, 0), (4 * n, 0, 3 * n, 2, 1, 15)], dtype=np.int64)
     blocks, out = np.empty((5, 17)), np.empty(17)
     a = np.full(5, 0.2)
-    lam, iterations, converged, point, gram = block_median(acts, deltas, layers, bounds, a, 100, 1e-12, 1e-7, blocks, out)
+    result = block_median(acts, deltas, layers, bounds, a, 100, 1e-12, 1e-7, blocks, out)
+    lam, iterations, converged, point, gram = result
     expected = np.stack([
         np.concatenate([(d1[lo:hi].T @ a1[lo:hi]).ravel(), d1[lo:hi].sum(0), d2[lo:hi].sum(0)])
         for lo, hi in zip(bounds[:-1], bounds[1:])
@@ -169,5 +170,23 @@ def test_step_hooks_run_like_torchs_own_and_the_profiler_sees_the_step():
         for handle in handles:
             handle.remove()
     assert closures == ["replaced"] and loss.shape == (4,)
-    assert seen == [("global pre", "GMOMOptimizer"), ("global pre", "SGD"), ("global post", "SGD"), ("global post", "GMOMOptimizer")]
+    assert seen == [("global pre", "GMOMOptimizer"), ("global pre", "SGD"),  # the wrapper's, then the wrapped one's
+                    ("global post", "SGD"), ("global post", "GMOMOptimizer")]
     assert any(e.name == "Optimizer.step#GMOMOptimizer.step" for e in prof.events())
+
+
+def test_two_backwards_before_a_step_add_up_their_block_gradients():
+    actor = Actor().double()
+    first, second = make_batch(64, torch.float64), make_batch(64, torch.float64)
+    second = (second[0] + 1.0, *second[1:])
+    opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.0), num_blocks=8, scope="all", modules=actor)
+    opt.zero_grad()
+    opt.backward(ratio_loss(actor, first))  # the packed factors, formed when the second backward adds to them
+    opt.backward(ratio_loss(actor, second))
+    opt.step()
+    params = list(actor.parameters())
+    blocks = [block_loop(lambda: ratio_loss(actor, batch), params, 64, 8) for batch in (first, second)]
+    summed = torch.cat([(blocks[0][p] + blocks[1][p]).flatten(1) for p in params], 1)
+    got = torch.cat([p.grad.flatten() for p in params])
+    expected = geometric_median(summed, tol=1e-12)
+    assert (got - expected).norm() <= 1e-6 * expected.norm()

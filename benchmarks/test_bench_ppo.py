@@ -6,8 +6,8 @@
   (rollout + 10 value epochs + 10 policy epochs of 32 minibatches each). ``extra_info["sps"]`` counts
   the loop (sum of the iterations' wall_s); ``extra_info["sps_end_to_end"]`` includes start-up
   (imports excluded), logging and checkpoints. Target ≥ 1300 (a well-known single-file PPO: ~850 here).
-- ``test_robust_vs_noclip_iteration_time``: median wall time per iteration of ``robust-ppo-noclip``
-  over ``ppo-noclip`` (run before and after it), all measured in this run. Target ≤ 1.25.
+- ``test_robust_vs_noclip_iteration_time``: median wall time per iteration of ``robust-ppo-noclip`` (two runs)
+  over ``ppo-noclip`` (three runs, before, between and after), all measured in this run. Target ≤ 1.25.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from robustgrad.ppo import preset, rundir, train
 
 ENV = "HalfCheetah-v5"
 ITERATIONS = 10
+ROBUST_RUNS = 2
 _runs = itertools.count()
 
 
@@ -39,10 +40,14 @@ def test_ppo_steps_per_second(benchmark, tmp_path):
 
 
 def test_robust_vs_noclip_iteration_time(benchmark, tmp_path):
-    # ppo-noclip before and after: this machine's speed drifts between minutes, the sandwich evens it out
+    # this machine's speed drifts between minutes: ppo-noclip, robust, ppo-noclip, robust, ppo-noclip, each
+    # preset's iterations pooled
     baseline = _train("ppo-noclip", tmp_path)
-    records = benchmark.pedantic(_train, args=("robust-ppo-noclip", tmp_path), rounds=1, iterations=1)
-    baseline += _train("ppo-noclip", tmp_path)
+    records = []
+    for _ in range(ROBUST_RUNS):
+        records += _train("robust-ppo-noclip", tmp_path)
+        baseline += _train("ppo-noclip", tmp_path)
+    benchmark.pedantic(lambda: None, rounds=1, iterations=1)
     noclip = statistics.median(record["wall_s"] for record in baseline)
     robust = statistics.median(record["wall_s"] for record in records)
     benchmark.extra_info.update(noclip_wall_s=noclip, robust_wall_s=robust, ratio=robust / noclip,

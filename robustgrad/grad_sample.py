@@ -387,15 +387,17 @@ def _remove_all(handles: list[torch.utils.hooks.RemovableHandle]) -> None:
 class _Watch:
     """The forward hooks on the watched layers of given models, attached only while those models run with grad
     enabled and the engine records: a forward pre-hook on each model switches them. A no-grad forward (a rollout,
-    an evaluation) then costs one check per model call, not a hook call per layer. Holds its engine weakly."""
+    an evaluation) then costs one check per model call, not a hook call per layer; paused, nothing at all. Holds
+    its engine weakly."""
 
     def __init__(self, engine: GroupGradients, roots: list[nn.Module]) -> None:
         self._engine = weakref.ref(engine)
         self._hook = _LayerHook(engine)
+        self._roots = roots
         self._layers = list({id(m): m for root in roots for m in root.modules() if _watched(m)}.values())
         self._attached: list[torch.utils.hooks.RemovableHandle] = []
-        self._switches = [root.register_forward_pre_hook(self._switch) for root in roots]
-        self._attach(True)
+        self._switches: list[torch.utils.hooks.RemovableHandle] = []
+        self.resume()
 
     def _switch(self, module: nn.Module, inputs: tuple) -> None:
         engine = self._engine()
@@ -407,7 +409,14 @@ class _Watch:
         elif not on and self._attached:
             _remove_all(self._attached)
 
-    def remove(self) -> None:
+    def resume(self) -> None:
+        """Switches on the models, the layer hooks attached."""
+        if not self._switches:
+            self._switches += [root.register_forward_pre_hook(self._switch) for root in self._roots]
+        self._attach(True)
+
+    def pause(self) -> None:
+        """No hook left on the models."""
         _remove_all(self._switches)
         _remove_all(self._attached)
 
@@ -436,7 +445,8 @@ class GroupGradients:
 
     Attributes:
         recording: record layer calls in forwards (default ``True``); a caller that measures only some
-            steps turns it off in between to save the per-call hook.
+            steps, or runs forwards that no measurement uses, turns it off in between: given ``modules``, those
+            then carry no hook at all.
 
     Example:
         >>> model = nn.Linear(3, 2)
@@ -456,7 +466,7 @@ class GroupGradients:
     ) -> None:
         self.params: list[Tensor] = list(params)
         self.exact = exact
-        self.recording = True
+        self._recording = True
         self._ids = {id(p) for p in self.params}
         self._closed = False
         self._owns: weakref.WeakKeyDictionary[nn.Module, tuple[Tensor, ...]] = weakref.WeakKeyDictionary()
@@ -469,7 +479,20 @@ class GroupGradients:
             weakref.finalize(self, _release)
         else:
             self._watch = _Watch(self, [modules] if isinstance(modules, nn.Module) else list(modules))
-            weakref.finalize(self, self._watch.remove)
+            weakref.finalize(self, self._watch.pause)
+
+    @property
+    def recording(self) -> bool:
+        return self._recording
+
+    @recording.setter
+    def recording(self, on: bool) -> None:
+        self._recording = bool(on)
+        if self._watch is not None and not self._closed:
+            if on:
+                self._watch.resume()
+            else:
+                self._watch.pause()
 
     def close(self) -> None:
         """Stop seeing layer calls; those recorded so far are ignored from now on (the exact path)."""
@@ -477,7 +500,7 @@ class GroupGradients:
         _OPEN_ENGINES.discard(self)
         _release()
         if self._watch is not None:
-            self._watch.remove()
+            self._watch.pause()
 
     def track(self, params: Iterable[Tensor]) -> None:
         """Add parameters (e.g. a new optimizer parameter group)."""

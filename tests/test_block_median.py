@@ -139,9 +139,10 @@ def test_hooks_on_the_layers_come_off_in_no_grad_forwards_and_back_with_grad(mon
     ref = block_loop(lambda: model(x).squeeze(1), list(model.parameters()), 8, 2)
     for p in model.parameters():
         torch.testing.assert_close(grads[p], ref[p])
-    engine.recording = False
-    model(x)
-    assert hooked() == [0, 0, 0]
+    engine.recording = False  # paused: not even the switch is left on the model
+    assert hooked() == [0, 0, 0] and not model._forward_pre_hooks
+    engine.recording = True
+    assert hooked() == [1, 0, 1] and len(model._forward_pre_hooks) == 1
     engine.close()
     assert not model._forward_pre_hooks and hooked() == [0, 0, 0]
 

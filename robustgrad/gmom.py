@@ -508,7 +508,7 @@ class GMOMOptimizer(Optimizer):
             self._blocks = np.empty(shape, dtype)  # reused from step to step: never seen outside
         out = np.empty(factors.width, dtype)
         uniform = np.full(groups.num_groups, 1.0 / groups.num_groups)
-        tol = DEFAULT_TOL if self.tol is None else self.tol
+        tol = DEFAULT_TOL if self.tol is None else float(self.tol)
         lam, iterations, converged, point, gram = block_median(
             factors.acts, factors.deltas, factors.layers, groups.bounds(), uniform, self.max_iter, tol, DEFAULT_EPS,
             self._blocks, out,

@@ -224,16 +224,6 @@ class GMOMOptimizer(Optimizer):
         if not self._wrapping:
             self.optimizer.defaults = value
 
-    @property
-    def recording(self) -> bool:
-        """Whether forwards are watched for block gradients (default ``True``). Turn it off around forwards that
-        no step uses (a rollout, an evaluation): with ``modules`` given, the model then carries no hook at all."""
-        return self._engine.recording
-
-    @recording.setter
-    def recording(self, on: bool) -> None:
-        self._engine.recording = on
-
     def __repr__(self) -> str:
         inner = getattr(self.inner, "__name__", repr(self.inner))
         return (

@@ -285,6 +285,39 @@ def _node_types() -> tuple[type, type]:
     return type(expand), type(expand.next_functions[0][0])
 
 
+@functools.cache
+def _linear_node_types() -> tuple[type, type]:
+    """The classes of autograd's ``AddmmBackward0`` and ``MmBackward0``: ``F.linear`` on a 2-D input, with and
+    without bias."""
+    x, w, b = torch.zeros(1, 1), torch.zeros(1, 1, requires_grad=True), torch.zeros(1, requires_grad=True)
+    return type(F.linear(x, w, b).grad_fn), type(F.linear(x, w).grad_fn)
+
+
+def _linear_call(node: Node, linears: dict[int, nn.Linear]) -> Union[_Record, nn.Linear, None]:
+    """The record of a watched ``nn.Linear``'s call on a 2-D input, read off its ``addmm``/``mm`` node: the input
+    that the node saved for the weight's gradient (no forward hook needed). The layer itself if the node uses its
+    weight some other way (then none of its calls can be trusted); None for a node of no watched layer."""
+    addmm, _ = _linear_node_types()
+    transpose = node.next_functions[-1][0]
+    if transpose is None or transpose.name() != "TBackward0":
+        return None
+    layer = linears.get(id(getattr(transpose.next_functions[0][0], "variable", None)))
+    if layer is None:
+        return None
+    if type(node) is addmm:
+        bias = node.next_functions[0][0]
+        plain = node._saved_alpha == 1 and node._saved_beta == 1
+        if not plain or layer.bias is None or getattr(bias, "variable", None) is not layer.bias:
+            return layer
+        a = node._saved_mat1
+    elif layer.bias is None:
+        a = node._saved_self
+    else:
+        return layer
+    a = a.detach()
+    return _Record(layer, a, a._version)
+
+
 def _as_broadcast(expand: Node) -> Optional[_Broadcast]:
     """The :class:`_Broadcast` of an ``ExpandBackward0`` node, if its input is an elementwise function of one leaf."""
     edge = expand.next_functions[0]
@@ -314,17 +347,27 @@ class _Graph:
     mixes: bool  # a train-mode BatchNorm lies in the graph
 
 
-def _walk(root: Node) -> _Graph:
-    """Every node below ``root`` once: layer records, broadcasts of leaves, other uses of leaves."""
+def _walk(root: Node, linears: Optional[dict[int, nn.Linear]] = None) -> _Graph:
+    """Every node below ``root`` once: layer records (of ``linears``, the watched Linear layers by weight, from
+    their nodes), broadcasts of leaves, other uses of leaves."""
     expand_type, leaf_type = _node_types()
+    linear_types = _linear_node_types() if linears else ()
     graph = _Graph([], [], set(), False)
+    untrusted: set[int] = set()
     seen, stack = {root}, [root]
     while stack:
         node = stack.pop()
         metadata = node.metadata
+        records = metadata.get(_RECORDS) if metadata else None
         if metadata:
             graph.mixes |= _MIXES in metadata
-            graph.calls += [(GradientEdge(node, nr), r) for nr, r in metadata.get(_RECORDS, {}).items()]
+            graph.calls += [(GradientEdge(node, nr), r) for nr, r in (records or {}).items()]
+        if not records and type(node) in linear_types:  # a call that a hook recorded is not read twice
+            call = _linear_call(node, linears)
+            if isinstance(call, _Record):
+                graph.calls.append((GradientEdge(node, 0), call))
+            elif call is not None:
+                untrusted.add(id(call))
         for child, _ in node.next_functions:
             if child is None or child in seen:
                 continue
@@ -337,6 +380,8 @@ def _walk(root: Node) -> _Graph:
                 stack.append(child)
             else:
                 graph.broadcasts.append((GradientEdge(child, 0), broadcast))
+    if untrusted:
+        graph.calls = [(edge, r) for edge, r in graph.calls if id(r.module) not in untrusted]
     return graph
 
 
@@ -393,8 +438,10 @@ class _Watch:
     def __init__(self, engine: GroupGradients, roots: list[nn.Module]) -> None:
         self._engine = weakref.ref(engine)
         self._hook = _LayerHook(engine)
-        self._roots = roots
-        self._layers = list({id(m): m for root in roots for m in root.modules() if _watched(m)}.values())
+        watched = {id(m): m for root in roots for m in root.modules() if _watched(m)}.values()
+        self.linears = {id(m.weight): m for m in watched if type(m) is nn.Linear}  # their calls: in the graph
+        self._layers = [m for m in watched if type(m) is not nn.Linear]
+        self._roots = roots if self._layers else []
         self._attached: list[torch.utils.hooks.RemovableHandle] = []
         self._switches: list[torch.utils.hooks.RemovableHandle] = []
         self.resume()
@@ -536,7 +583,7 @@ class GroupGradients:
         holds a train-mode BatchNorm (samples mix)."""
         if self.exact or self._closed or loss.grad_fn is None:
             return [], []
-        graph = _walk(loss.grad_fn)
+        graph = _walk(loss.grad_fn, None if self._watch is None else self._watch.linears)
         if graph.mixes:
             return [], []
         n = loss.shape[0]

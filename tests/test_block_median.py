@@ -119,32 +119,51 @@ def test_only_linear_layers_and_broadcasts_are_packed():
     assert _packed(nn.Linear(5, 2).half(), lambda m: m(x.half()).float().sum(1)) is None
 
 
-def test_hooks_on_the_layers_come_off_in_no_grad_forwards_and_back_with_grad(monkeypatch):
+def test_linear_calls_come_from_the_graph_and_other_layers_hooks_only_in_grad_mode(monkeypatch):
     exact = []
     monkeypatch.setattr(GroupGradients, "_exact_gradients",
                         lambda self, loss, params, groups, retain: exact.extend(params) or {})
-    model = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 1))
+    model = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.LayerNorm(4), nn.Linear(4, 1))
     engine = GroupGradients(model.parameters(), modules=model)
     hooked = lambda: [len(m._forward_hooks) for m in model]  # noqa: E731
-    assert hooked() == [1, 0, 1]
+    assert hooked() == [0, 0, 1, 0] and len(model._forward_pre_hooks) == 1  # the LayerNorm, and the switch
     x = torch.randn(8, 3)
     with torch.no_grad():
         model(x)
-    assert hooked() == [0, 0, 0]
+    assert hooked() == [0, 0, 0, 0]
     with torch.inference_mode():
         model(x)
-    assert hooked() == [0, 0, 0]
-    grads = engine.group_gradients(model(x).squeeze(1), SampleGroups(8, 2))  # a grad-mode call puts them back
-    assert hooked() == [1, 0, 1] and not exact
+    assert hooked() == [0, 0, 0, 0]
+    grads = engine.group_gradients(model(x).squeeze(1), SampleGroups(8, 2))  # a grad-mode call puts it back
+    assert hooked() == [0, 0, 1, 0] and not exact
     ref = block_loop(lambda: model(x).squeeze(1), list(model.parameters()), 8, 2)
     for p in model.parameters():
         torch.testing.assert_close(grads[p], ref[p])
     engine.recording = False  # paused: not even the switch is left on the model
-    assert hooked() == [0, 0, 0] and not model._forward_pre_hooks
+    assert hooked() == [0, 0, 0, 0] and not model._forward_pre_hooks
     engine.recording = True
-    assert hooked() == [1, 0, 1] and len(model._forward_pre_hooks) == 1
+    assert hooked() == [0, 0, 1, 0] and len(model._forward_pre_hooks) == 1
     engine.close()
-    assert not model._forward_pre_hooks and hooked() == [0, 0, 0]
+    assert not model._forward_pre_hooks and hooked() == [0, 0, 0, 0]
+
+
+def test_a_linear_weight_used_another_way_sends_its_layer_to_the_exact_path(monkeypatch):
+    exact = []
+    original = GroupGradients._exact_gradients
+    monkeypatch.setattr(GroupGradients, "_exact_gradients",
+                        lambda self, loss, params, groups, retain: exact.extend(params) or original(self, loss, params, groups, retain))
+    layer = nn.Linear(3, 2)
+    engine = GroupGradients(layer.parameters(), modules=layer)
+    x = torch.randn(8, 3)
+
+    def loss():
+        return layer(x).square().sum(1) + nn.functional.linear(x, layer.weight).sum(1)  # the weight alone, no bias
+
+    grads = engine.group_gradients(loss(), SampleGroups(8, 4))
+    assert {id(p) for p in exact} == {id(layer.weight), id(layer.bias)}
+    ref = block_loop(loss, list(layer.parameters()), 8, 4)
+    for p in layer.parameters():
+        torch.testing.assert_close(grads[p], ref[p])
 
 
 def test_step_hooks_run_like_torchs_own_and_the_profiler_sees_the_step():

@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from robustgrad import GMOMOptimizer, geometric_median
+from robustgrad import grad_sample
 from robustgrad.grad_sample import GroupGradients, SampleGroups
 from reference import block_loop
 
@@ -565,7 +566,7 @@ def test_geometric_median_weights_from_a_gram_matrix():
         geometric_median_weights(torch.full((3, 3), float("nan")))
 
 
-def test_modules_argument_hooks_only_the_model_and_gives_the_same_step():
+def test_modules_argument_hooks_no_layer_of_an_mlp_and_gives_the_same_step():
     batch = make_batch(16, torch.float64)
     steps = []
     for modules in (None, "model"):
@@ -573,8 +574,9 @@ def test_modules_argument_hooks_only_the_model_and_gives_the_same_step():
         actor = Actor(hidden=8).double()
         opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.1), num_blocks=4,
                             modules=actor if modules else None)
-        hooked = sum(len(m._forward_hooks) for m in actor.modules())
-        assert hooked == (3 if modules else 0)  # the three Linear layers
+        global_hook = any(h is grad_sample._record_forward for h in nn.modules.module._global_forward_hooks.values())
+        assert global_hook == (modules is None)
+        assert not any(m._forward_hooks or m._forward_pre_hooks for m in actor.modules())  # Linear calls: in the graph
         opt.zero_grad()
         opt.backward(ratio_loss(actor, batch))
         opt.step()

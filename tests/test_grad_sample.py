@@ -165,19 +165,19 @@ def test_group_grams_and_combine_equal_loop_of_backwards(width):
 def test_an_engine_given_its_modules_hooks_only_their_layers(monkeypatch):
     calls = _exact_calls(monkeypatch)
     hooks = torch.nn.modules.module._global_forward_hooks
-    model = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 1))
+    model = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.LayerNorm(4), nn.Linear(4, 1))
     engine = GroupGradients(model.parameters(), modules=[model])
     assert not any(hook is grad_sample._record_forward for hook in hooks.values())
-    assert [len(m._forward_hooks) for m in model] == [1, 0, 1]
+    assert [len(m._forward_hooks) for m in model] == [0, 0, 1, 0]  # Linear calls are read off the graph
     x = torch.randn(8, 3)
     grads = engine.group_gradients(model(x).squeeze(1).square(), SampleGroups(8, 2))
     ref = block_loop(lambda: model(x).squeeze(1).square(), list(model.parameters()), 8, 2)
     for p in model.parameters():
         torch.testing.assert_close(grads[p], ref[p])
-    assert not calls  # both layers recorded: the fast path
+    assert not calls  # every layer recorded: the fast path
     engine.close()
-    assert [len(m._forward_hooks) for m in model] == [0, 0, 0]
+    assert [len(m._forward_hooks) for m in model] == [0, 0, 0, 0] and not model._forward_pre_hooks
     collected = GroupGradients(model.parameters(), modules=[model])  # the hooks do not keep it alive
     del collected
     gc.collect()
-    assert [len(m._forward_hooks) for m in model] == [0, 0, 0]
+    assert [len(m._forward_hooks) for m in model] == [0, 0, 0, 0] and not model._forward_pre_hooks

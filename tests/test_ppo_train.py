@@ -10,8 +10,7 @@ from robustgrad.ppo import ALGOS, preset, train
 from robustgrad.ppo import rundir
 from robustgrad.ppo.cli import eval_main
 from robustgrad.ppo.evaluate import evaluate
-from robustgrad.ppo.train import TIMING_KEYS, make_optimizer, unwatched
-from robustgrad.ppo.agent import Actor
+from robustgrad.ppo.train import TIMING_KEYS
 
 ENV = "InvertedPendulum-v5"
 REQUIRED = {"iteration", "global_step", "episodic_return", "episodic_length", "wall_s", "sps", "approx_kl",
@@ -148,17 +147,3 @@ def test_ppo_learns_inverted_pendulum_within_40k_steps(tmp_path):
     returns = [r["episodic_return"] for r in metrics(run_dir) if r["episodic_return"] is not None]
     assert metrics(run_dir)[-1]["global_step"] <= 40_000
     assert max(returns) >= 500, returns
-
-
-@pytest.mark.parametrize("algo", ["robust-ppo-noclip", "ppo-noclip"])
-def test_the_rollout_leaves_no_hook_on_the_actor(algo):
-    actor = Actor(3, 2)
-    opt = make_optimizer(preset(algo, env="HalfCheetah-v5"), actor)
-    hooked = lambda: sum(len(m._forward_hooks) + len(m._forward_pre_hooks) for m in actor.modules())  # noqa: E731
-    watched = hooked()
-    assert watched == (4 if algo == "robust-ppo-noclip" else 0)  # three Linear layers and the switch on the actor
-    with unwatched(opt), torch.inference_mode():
-        assert hooked() == 0
-        actor(torch.zeros(1, 3))
-    assert hooked() == watched
-

@@ -22,7 +22,6 @@ through :func:`update`: the mean (optionally with gradient-norm clipping) or Blo
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import random
 import time
@@ -43,7 +42,7 @@ from robustgrad.ppo.analysis import Prober
 from robustgrad.ppo.config import Args, ConfigError, validate
 from robustgrad.ppo.losses import policy_loss, value_loss
 
-__all__ = ["Rollout", "bootstrap_values", "collect_rollout", "minibatches", "resume_seed", "train", "unwatched"]
+__all__ = ["Rollout", "bootstrap_values", "collect_rollout", "minibatches", "resume_seed", "train"]
 
 ADV_NORM_EPS = 1e-8
 """Added to the advantages' standard deviation when normalising them."""
@@ -98,19 +97,6 @@ def update(
         if args.max_grad_norm is not None:
             torch.nn.utils.clip_grad_norm_(params, args.max_grad_norm)
     optimizer.step()
-
-
-@contextlib.contextmanager
-def unwatched(optimizer: torch.optim.Optimizer) -> Iterator[None]:
-    """Block-GMOM's watch of its network off for forwards that no step uses (the rollout): no hook on the network."""
-    if not isinstance(optimizer, GMOMOptimizer):
-        yield
-        return
-    optimizer.recording = False
-    try:
-        yield
-    finally:
-        optimizer.recording = True
 
 
 def minibatches(
@@ -293,8 +279,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
             start = time.perf_counter()
 
             # ---- 1. rollout with the sampling policy π₀ ----
-            with unwatched(actor_opt):
-                next_obs = collect_rollout(envs, actor, next_obs, buf)
+            next_obs = collect_rollout(envs, actor, next_obs, buf)
             global_step += batch_size
             rollout_s = time.perf_counter() - start
 

@@ -5,7 +5,8 @@ App. E) needs the gradient of every single sample. Both are "gradients of groups
 ``b`` contiguous blocks for GMOM, ``N`` groups of one for the probe.
 
 Fast path. A forward hook leaves the input ``a`` of each call of a known layer on the autograd
-node of its output; a walk of the loss's graph finds these records, and ONE backward of
+node of its output (an ``nn.Linear`` of a model given as ``modules`` needs no hook: its ``addmm`` node
+already saved ``a`` for the weight gradient); a walk of the loss's graph finds these records, and ONE backward of
 ``sum_n l_n`` with the layers' outputs as its inputs returns their gradients ``delta``. For a
 Linear layer the gradient of group ``g`` is
 
@@ -430,10 +431,11 @@ def _remove_all(handles: list[torch.utils.hooks.RemovableHandle]) -> None:
 
 
 class _Watch:
-    """The forward hooks on the watched layers of given models, attached only while those models run with grad
-    enabled and the engine records: a forward pre-hook on each model switches them. A no-grad forward (a rollout,
-    an evaluation) then costs one check per model call, not a hook call per layer; paused, nothing at all. Holds
-    its engine weakly."""
+    """What watches given models: their ``nn.Linear`` layers by weight (their calls are read off the graph, no
+    hook), and forward hooks on the other watched layers, attached only while the models run with grad enabled
+    and the engine records: a forward pre-hook on each model (if it has such layers) switches them. A no-grad
+    forward (a rollout, an evaluation) then costs one check per model call; paused, nothing. Holds its engine
+    weakly."""
 
     def __init__(self, engine: GroupGradients, roots: list[nn.Module]) -> None:
         self._engine = weakref.ref(engine)
@@ -472,9 +474,10 @@ class GroupGradients:
     """Per-group gradients of a per-sample loss for a fixed set of parameters.
 
     Creating the engine opens it: a global module forward hook (shared by all open engines) sees the
-    layer calls until :meth:`close` or garbage collection; given ``modules``, hooks on their layers
-    alone do (other modules' calls then cost nothing). While grad mode is on and :attr:`recording`
-    is true, each call of a registered layer leaves its input on the autograd node of its output.
+    layer calls until :meth:`close` or garbage collection; given ``modules``, their layers alone are watched
+    (other modules' calls then cost nothing), their Linear layers through the graph itself, without a hook.
+    While grad mode is on and :attr:`recording` is true, each call of a hooked layer leaves its input on the
+    autograd node of its output.
     The record lives on the graph, so it is freed with the graph: nothing accumulates across
     training steps, and several measurements of one graph (e.g. two losses built from one forward) all
     take the fast path. A measurement walks the loss's graph once, collecting the records of layers

@@ -489,9 +489,10 @@ class GroupGradients:
         params: the parameters whose gradients are wanted.
         exact: skip the fast path and use batched autograd for every parameter.
         modules: the model (or models) holding ``params``, if known: only their layers of registered
-            types (and BatchNorms) are watched, through hooks that a call of the model attaches when grad
-            is enabled and detaches when not (no-grad forwards of the model then cost ~1 µs, not a hook
-            call per layer); layers outside them, or registered later, take the exact path.
+            types (and BatchNorms) are watched: Linear layers through the graph (no hook), the others through
+            hooks that a call of the model attaches when grad is enabled and detaches when not (no-grad
+            forwards then cost ~1 µs, not a hook call per layer); layers outside them, or registered later,
+            take the exact path.
 
     Attributes:
         recording: record layer calls in forwards (default ``True``); a caller that measures only some
@@ -612,20 +613,12 @@ class GroupGradients:
     ) -> dict[Tensor, Tensor]:
         """Broadcast-path gradients ``[G, *p.shape]``, summed over a parameter's expands; a parameter with an
         expand that does not add the batch dimension is left out (to the exact path)."""
-        summed: dict[Tensor, Tensor] = {}
-        failed: set[int] = set()
-        for broadcast, delta in broadcasts:
-            p = broadcast.param
-            per_sample = broadcast.per_sample(delta) if delta.shape[:1] == (groups.num_samples,) else None
-            if per_sample is None:
-                failed.add(id(p))
-                continue
-            grads = per_sample if groups.num_groups == groups.num_samples else groups.stack(per_sample).sum(1)
-            derivative = broadcast.derivative()
-            if derivative is not None:
-                grads = grads * derivative
-            summed[p] = summed[p] + grads if p in summed.keys() else grads
-        return {p: g for p, g in summed.items() if id(p) not in failed}
+        summed, failed = _broadcast_per_sample(broadcasts, groups.num_samples)
+        return {
+            p: per_sample if groups.num_groups == groups.num_samples else groups.stack(per_sample).sum(1)
+            for key, (p, per_sample) in summed.items()
+            if key not in failed
+        }
 
     def _layer_gradients(
         self, pairs: list[tuple[_Record, Tensor]], groups: SampleGroups
@@ -788,16 +781,11 @@ class GroupGradients:
                 columns.append((bias[0], width + n_out * n_in))
             acts_size, deltas_size = acts_size + n * n_in, deltas_size + n * n_out
             width += n_out * (n_in + len(bias))
-        summed: dict[int, tuple[Tensor, Tensor]] = {}  # a parameter's per-sample gradients over its expands
-        for broadcast, delta in broadcasts:
-            per_sample = broadcast.per_sample(delta) if delta.shape[:1] == (n,) else None
-            if per_sample is None or not _on_cpu(dtype, per_sample):
-                return None
-            derivative = broadcast.derivative()
-            per_sample = (per_sample if derivative is None else per_sample * derivative).reshape(n, -1)
-            p = broadcast.param
-            summed[id(p)] = (p, per_sample + summed[id(p)][1] if id(p) in summed else per_sample)
+        summed, failed = _broadcast_per_sample(broadcasts, n)
+        if failed or not _on_cpu(dtype, *(per_sample for _, per_sample in summed.values())):
+            return None
         for p, per_sample in summed.values():  # a bias alone: no inputs
+            per_sample = per_sample.reshape(n, -1)
             deltas.append(per_sample.numpy().ravel())
             rows.append((acts_size, 0, deltas_size, per_sample.shape[1], True, width))
             columns.append((p, width))
@@ -1039,6 +1027,26 @@ class LinearFactors:
         """A ``(D,)`` array in the group-gradient layout as ``{param: tensor of its part, shaped like param}``
         (sharing ``flat``'s memory)."""
         return {p: torch.from_numpy(flat[start:start + p.numel()].reshape(p.shape)) for p, start in self.columns}
+
+
+def _broadcast_per_sample(
+    broadcasts: list[tuple[_Broadcast, Tensor]], n: int
+) -> tuple[dict[int, tuple[Tensor, Tensor]], set[int]]:
+    """``{id(p): (p, [N, *p.shape])}``: each broadcast parameter's per-sample gradients, summed over its expands;
+    and the ids of the parameters with an expand that does not add the batch dimension."""
+    summed: dict[int, tuple[Tensor, Tensor]] = {}
+    failed: set[int] = set()
+    for broadcast, delta in broadcasts:
+        p = broadcast.param
+        per_sample = broadcast.per_sample(delta) if delta.shape[:1] == (n,) else None
+        if per_sample is None:
+            failed.add(id(p))
+            continue
+        derivative = broadcast.derivative()
+        if derivative is not None:
+            per_sample = per_sample * derivative
+        summed[id(p)] = (p, per_sample + summed[id(p)][1] if id(p) in summed else per_sample)
+    return summed, failed
 
 
 def _on_cpu(dtype: torch.dtype, *tensors: Tensor) -> bool:

@@ -63,6 +63,14 @@ def _hooked_step(step: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+@functools.lru_cache(maxsize=16)
+def _uniform(b: int) -> np.ndarray:
+    """``(b,)`` float64 weights ``1 / b``, read-only."""
+    weights = np.full(b, 1.0 / b)
+    weights.flags.writeable = False
+    return weights
+
+
 @dataclass(frozen=True)
 class GMOMStepInfo:
     """Diagnostics of one median (one per scope unit), exposed by ``GMOMOptimizer.last_step``.
@@ -458,13 +466,14 @@ class GMOMOptimizer(Optimizer):
     def _gram_medians(self, grams: GroupGrams) -> dict[Tensor, Tensor]:
         """Alg. 1 lines 3–5 for rescaling inner steps: Weiszfeld on the blocks' Gram matrix, then only
         the median's combination of the block gradients is formed."""
-        scale_of = {id(p): lr for lr, g in zip(self._pending_scales, self.optimizer.param_groups) for p in g["params"]}
-        units = self._scope_units(grams.params)
-        unit_scales = {scale_of[id(p)] for p in units[0]} if len(units) == 1 else set()
-        if grams.packed is not None and len(unit_scales) == 1:  # one median, one scale: the compiled path
-            medians = self._compiled_median(grams, unit_scales.pop())
+        scales = self._pending_scales
+        one_median = self.scope == "all" or (self.scope == "group" and len(scales) == 1)
+        if grams.packed is not None and one_median and scales.count(scales[0]) == len(scales):  # the compiled path
+            medians = self._compiled_median(grams, scales[0])
             if medians is not None:
                 return medians
+        scale_of = {id(p): lr for lr, g in zip(scales, self.optimizer.param_groups) for p in g["params"]}
+        units = self._scope_units(grams.params)
         scales = {p: scale_of[id(p)] for p in grams.params}
         unit_grams = [grams.gram(unit, scales).cpu().numpy() for unit in units]  # read on the host by the median
         keep = None
@@ -497,11 +506,10 @@ class GMOMOptimizer(Optimizer):
         if self._blocks is None or self._blocks.shape != shape or self._blocks.dtype != dtype:
             self._blocks = np.empty(shape, dtype)  # reused from step to step: never seen outside
         out = np.empty(factors.width, dtype)
-        uniform = np.full(groups.num_groups, 1.0 / groups.num_groups)
         tol = DEFAULT_TOL if self.tol is None else float(self.tol)
         lam, iterations, converged, point, gram = block_median(
-            factors.acts, factors.deltas, factors.layers, groups.bounds(), uniform, self.max_iter, tol, DEFAULT_EPS,
-            self._blocks, out,
+            factors.acts, factors.deltas, factors.layers, groups.bounds(), _uniform(groups.num_groups), self.max_iter,
+            tol, DEFAULT_EPS, self._blocks, out,
         )
         if point == NOT_FINITE:
             return None

@@ -53,7 +53,7 @@ import torch
 import torch.nn.functional as F
 from scipy.linalg import blas
 from torch import Tensor, nn
-from torch.autograd.graph import GradientEdge, Node
+from torch.autograd.graph import GradientEdge, Node, _engine_run_backward
 
 __all__ = [
     "check_per_sample_loss",
@@ -287,26 +287,29 @@ def _node_types() -> tuple[type, type]:
 
 
 @functools.cache
-def _linear_node_types() -> tuple[type, type]:
-    """The classes of autograd's ``AddmmBackward0`` and ``MmBackward0``: ``F.linear`` on a 2-D input, with and
-    without bias."""
+def _linear_node_types() -> tuple[type, type, type]:
+    """The classes of autograd's ``AddmmBackward0`` and ``MmBackward0`` (``F.linear`` on a 2-D input, with and
+    without bias) and of the ``TBackward0`` of the weight's transpose."""
     x, w, b = torch.zeros(1, 1), torch.zeros(1, 1, requires_grad=True), torch.zeros(1, requires_grad=True)
-    return type(F.linear(x, w, b).grad_fn), type(F.linear(x, w).grad_fn)
+    return type(F.linear(x, w, b).grad_fn), type(F.linear(x, w).grad_fn), type(w.t().grad_fn)
 
 
-def _linear_call(node: Node, linears: dict[int, nn.Linear]) -> Union[_Record, nn.Linear, None]:
-    """The record of a watched ``nn.Linear``'s call on a 2-D input, read off its ``addmm``/``mm`` node: the input
-    that the node saved for the weight's gradient (no forward hook needed). The layer itself if the node uses its
-    weight some other way (then none of its calls can be trusted); None for a node of no watched layer."""
-    addmm, _ = _linear_node_types()
-    transpose = node.next_functions[-1][0]
-    if transpose is None or transpose.name() != "TBackward0":
+def _linear_call(
+    node: Node, children: tuple[tuple[Optional[Node], int], ...], linears: dict[int, nn.Linear]
+) -> Union[_Record, nn.Linear, None]:
+    """The record of a watched ``nn.Linear``'s call on a 2-D input, read off its ``addmm``/``mm`` node (whose
+    ``next_functions`` are ``children``): the input that the node saved for the weight's gradient (no forward hook
+    needed). The layer itself if the node uses its weight some other way (then none of its calls can be trusted);
+    None for a node of no watched layer."""
+    addmm, _, transpose_type = _linear_node_types()
+    transpose = children[-1][0]
+    if type(transpose) is not transpose_type:
         return None
     layer = linears.get(id(getattr(transpose.next_functions[0][0], "variable", None)))
     if layer is None:
         return None
     if type(node) is addmm:
-        bias = node.next_functions[0][0]
+        bias = children[0][0]
         plain = node._saved_alpha == 1 and node._saved_beta == 1
         if not plain or layer.bias is None or getattr(bias, "variable", None) is not layer.bias:
             return layer
@@ -348,28 +351,30 @@ class _Graph:
     mixes: bool  # a train-mode BatchNorm lies in the graph
 
 
-def _walk(root: Node, linears: Optional[dict[int, nn.Linear]] = None) -> _Graph:
+def _walk(root: Node, linears: Optional[dict[int, nn.Linear]] = None, hooked: bool = True) -> _Graph:
     """Every node below ``root`` once: layer records (of ``linears``, the watched Linear layers by weight, from
-    their nodes), broadcasts of leaves, other uses of leaves."""
+    their nodes; and, if ``hooked``, those that forward hooks left in the nodes' metadata), broadcasts of leaves,
+    other uses of leaves. Unhooked, no metadata is read: reading it creates a dict on each node."""
     expand_type, leaf_type = _node_types()
-    linear_types = _linear_node_types() if linears else ()
+    linear_types = _linear_node_types()[:2] if linears else ()
     graph = _Graph([], [], set(), False)
     untrusted: set[int] = set()
     seen, stack = {root}, [root]
     while stack:
         node = stack.pop()
-        metadata = node.metadata
-        records = metadata.get(_RECORDS) if metadata else None
-        if metadata:
+        children = node.next_functions
+        records = None
+        if hooked and (metadata := node.metadata):
+            records = metadata.get(_RECORDS)
             graph.mixes |= _MIXES in metadata
             graph.calls += [(GradientEdge(node, nr), r) for nr, r in (records or {}).items()]
         if not records and type(node) in linear_types:  # a call that a hook recorded is not read twice
-            call = _linear_call(node, linears)
+            call = _linear_call(node, children, linears)
             if isinstance(call, _Record):
                 graph.calls.append((GradientEdge(node, 0), call))
             elif call is not None:
                 untrusted.add(id(call))
-        for child, _ in node.next_functions:
+        for child, _ in children:
             if child is None or child in seen:
                 continue
             seen.add(child)
@@ -443,6 +448,7 @@ class _Watch:
         watched = {id(m): m for root in roots for m in root.modules() if _watched(m)}.values()
         self.linears = {id(m.weight): m for m in watched if type(m) is nn.Linear}  # their calls: in the graph
         self._layers = [m for m in watched if type(m) is not nn.Linear]
+        self.hooks_layers = bool(self._layers)  # else no call is recorded in the nodes' metadata
         self._roots = roots if self._layers else []
         self._attached: list[torch.utils.hooks.RemovableHandle] = []
         self._switches: list[torch.utils.hooks.RemovableHandle] = []
@@ -523,6 +529,7 @@ class GroupGradients:
         self._owns: weakref.WeakKeyDictionary[nn.Module, tuple[Tensor, ...]] = weakref.WeakKeyDictionary()
         self._linears: weakref.WeakKeyDictionary[nn.Module, Optional[tuple[Tensor, ...]]] = weakref.WeakKeyDictionary()
         self._watch: Optional[_Watch] = None
+        self._layout: Optional[_FactorLayout] = None  # of the last LinearFactors
         if exact:
             return
         if modules is None:
@@ -561,6 +568,7 @@ class GroupGradients:
                 self._ids.add(id(p))
         self._owns = weakref.WeakKeyDictionary()
         self._linears = weakref.WeakKeyDictionary()
+        self._layout = None
 
     def _owned_by(self, module: nn.Module) -> tuple[Tensor, ...]:
         """The tracked parameters a layer holds itself."""
@@ -587,12 +595,18 @@ class GroupGradients:
         holds a train-mode BatchNorm (samples mix)."""
         if self.exact or self._closed or loss.grad_fn is None:
             return [], []
-        graph = _walk(loss.grad_fn, None if self._watch is None else self._watch.linears)
+        watch = self._watch
+        hooked = watch is None or watch.hooks_layers or _forward_hook is not None
+        graph = _walk(loss.grad_fn, None if watch is None else watch.linears, hooked)
         if graph.mixes:
             return [], []
         n = loss.shape[0]
-        calls = [(edge, r) for edge, r in graph.calls if r.activations.shape[:1] == (n,) and self._owned_by(r.module)]
-        owned = {id(p) for _, r in calls for p in self._owned_by(r.module)}
+        calls, owned = [], set()
+        for edge, r in graph.calls:
+            params = self._owned_by(r.module)
+            if params and r.activations.shape[:1] == (n,):
+                calls.append((edge, r))
+                owned.update(id(p) for p in params)
         broadcasts = [
             (edge, b) for edge, b in graph.broadcasts
             if id(b.param) in self._ids and id(b.param) not in owned and id(b.param) not in graph.direct
@@ -601,10 +615,7 @@ class GroupGradients:
         edges = [edge for edge, _ in calls] + [edge for edge, _ in broadcasts]
         if not edges:
             return [], []
-        deltas = torch.autograd.grad(
-            loss, edges, grad_outputs=torch.ones_like(loss) if weights is None else weights, allow_unused=True,
-            retain_graph=True,
-        )
+        deltas = _grad_to(loss, torch.ones_like(loss) if weights is None else weights, edges)
         records = [(r, d) for (_, r), d in zip(calls, deltas) if d is not None and d.shape[:1] == (n,)]
         return records, [(b, d) for (_, b), d in zip(broadcasts, deltas[len(calls):]) if d is not None]
 
@@ -713,8 +724,7 @@ class GroupGradients:
         if not any(_factoring_is_cheaper(record.activations, delta, groups, by=2.0) for record, delta in pairs):
             packed = self._linear_factors(pairs, broadcasts, calls, loss.shape[0])
             if packed is not None:  # group gradients formed only if asked for (GMOM's compiled path needs none)
-                reached = {id(p) for p, _ in packed.columns}
-                params = [p for p in self.params if id(p) in reached]
+                params = [p for p in self.params if id(p) in packed._layout.covered]
                 return GroupGrams(params, groups, {}, [], lambda: self._formed(pairs, broadcasts, groups), packed)
         per_sample: dict[Tensor, Tensor] = {}
         factored: list[tuple[_Record, Tensor, list[Tensor]]] = []
@@ -756,45 +766,38 @@ class GroupGradients:
     ) -> Optional["LinearFactors"]:
         """``pairs`` and ``broadcasts`` side by side on the CPU, if they are all there is: single calls of Linear
         layers on ``[N, in]`` inputs, with every parameter tracked, and broadcast parameters; else None."""
-        acts: list[np.ndarray] = []
-        deltas: list[np.ndarray] = []
-        rows: list[tuple[int, int, int, int, bool, int]] = []
-        columns: list[tuple[Tensor, int]] = []
-        width = acts_size = deltas_size = 0
         dtype = pairs[0][1].dtype if pairs else broadcasts[0][1].dtype if broadcasts else None
         if dtype not in (torch.float32, torch.float64):
             return None
+        acts: list[np.ndarray] = []
+        deltas: list[np.ndarray] = []
+        key: list[int] = [n]
         for record, delta in pairs:
             layer, a = record.module, record.activations
             params = self._linear_params(layer)
             if params is None or a.dim() != 2 or calls[id(layer)] != 1 or not record.intact():
                 return None
-            weight, *bias = params
-            if not (weight.requires_grad and all(b.requires_grad for b in bias)) or not _on_cpu(dtype, a, delta):
+            if not all(p.requires_grad for p in params) or not _on_cpu(dtype, a, delta):
                 return None
-            n_in, n_out = a.shape[1], delta.shape[1]
             acts.append(a.numpy().ravel())
             deltas.append(delta.numpy().ravel())
-            rows.append((acts_size, n_in, deltas_size, n_out, bool(bias), width))
-            columns.append((weight, width))
-            if bias:
-                columns.append((bias[0], width + n_out * n_in))
-            acts_size, deltas_size = acts_size + n * n_in, deltas_size + n * n_out
-            width += n_out * (n_in + len(bias))
+            key += [id(p) for p in params] + [-1]
         summed, failed = _broadcast_per_sample(broadcasts, n)
-        if failed or not _on_cpu(dtype, *(per_sample for _, per_sample in summed.values())):
+        if failed:
             return None
-        for p, per_sample in summed.values():  # a bias alone: no inputs
-            per_sample = per_sample.reshape(n, -1)
+        for p, per_sample in summed.values():
+            if not _on_cpu(dtype, per_sample):
+                return None
             deltas.append(per_sample.numpy().ravel())
-            rows.append((acts_size, 0, deltas_size, per_sample.shape[1], True, width))
-            columns.append((p, width))
-            deltas_size, width = deltas_size + per_sample.numel(), width + p.numel()
-        covered = {id(p) for p, _ in columns}
-        if not columns or any(p.requires_grad and id(p) not in covered for p in self.params):
+            key.append(id(p))
+        layout = self._layout
+        if layout is None or layout.key != key:
+            linears = [self._linear_params(record.module) for record, _ in pairs]
+            layout = self._layout = _FactorLayout.of(key, linears, [p for p, _ in summed.values()], n)
+        if not layout.columns or any(p.requires_grad and id(p) not in layout.covered for p in self.params):
             return None
         flat_acts = np.concatenate(acts) if acts else np.empty(0, deltas[0].dtype)
-        return LinearFactors(flat_acts, np.concatenate(deltas), np.array(rows, dtype=np.int64), columns, width)
+        return LinearFactors(flat_acts, np.concatenate(deltas), layout)
 
     def per_sample_sq_norms(self, loss: Tensor, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
         """Squared norms ``|nabla_p l_n|^2`` ``[N]`` per tracked parameter.
@@ -1003,6 +1006,41 @@ class GroupGrams:
         return result
 
 
+@dataclass(frozen=True, eq=False)
+class _FactorLayout:
+    """Where the factors of a sequence of Linear layers and broadcast parameters go in :class:`LinearFactors`, and
+    their parameters in the group-gradient layout; built once per sequence (``key``: ``N``, then the parameters'
+    ids, ``-1`` after each layer; the parameters are held in ``columns``, so no id in it can be reused)."""
+
+    key: list[int]
+    layers: np.ndarray
+    columns: tuple[tuple[Tensor, int, int, tuple[int, ...]], ...]  # (param, start, stop, shape)
+    covered: frozenset[int]
+    width: int
+
+    @staticmethod
+    def of(key: list[int], linears: list[tuple[Tensor, ...]], broadcast: list[Tensor], n: int) -> "_FactorLayout":
+        """The layout of Linear layers ``(weight, bias)`` or ``(weight,)`` then broadcast parameters (a bias alone:
+        no inputs), for ``n`` samples."""
+        rows: list[tuple[int, int, int, int, bool, int]] = []
+        columns: list[tuple[Tensor, int, int, tuple[int, ...]]] = []
+        width = acts_size = deltas_size = 0
+        for weight, *bias in linears:
+            n_out, n_in = weight.shape
+            rows.append((acts_size, n_in, deltas_size, n_out, bool(bias), width))
+            for p in (weight, *bias):
+                columns.append((p, width, width + p.numel(), tuple(p.shape)))
+                width += p.numel()
+            acts_size, deltas_size = acts_size + n * n_in, deltas_size + n * n_out
+        for p in broadcast:
+            rows.append((acts_size, 0, deltas_size, p.numel(), True, width))
+            columns.append((p, width, width + p.numel(), tuple(p.shape)))
+            deltas_size, width = deltas_size + n * p.numel(), width + p.numel()
+        layers = np.array(rows, dtype=np.int64).reshape(len(rows), 6)
+        layers.flags.writeable = False
+        return _FactorLayout(key, layers, tuple(columns), frozenset(id(c[0]) for c in columns), width)
+
+
 @dataclass(eq=False)
 class LinearFactors:
     """The per-sample factors of the group gradients of Linear layers and broadcast parameters, side by side: the
@@ -1012,21 +1050,31 @@ class LinearFactors:
         acts: the layers' ``(N, inputs)`` inputs, flattened one after the other (float32 or float64).
         deltas: the layers' ``(N, outputs)`` output gradients (times ``1 / |B_g|``), then the broadcast parameters'
             ``(N, numel)`` per-sample gradients, flattened one after the other.
-        layers: ``(L, 6)`` int64 table of the layers (:data:`robustgrad._block_median.LAYER_COLUMNS`).
-        columns: ``(param, start)``: each parameter's first column in the group-gradient layout.
-        width: that layout's length, ``D``.
     """
 
     acts: np.ndarray
     deltas: np.ndarray
-    layers: np.ndarray
-    columns: list[tuple[Tensor, int]]
-    width: int
+    _layout: _FactorLayout
+
+    @property
+    def layers(self) -> np.ndarray:
+        """``(L, 6)`` int64 table of the layers (:data:`robustgrad._block_median.LAYER_COLUMNS`), read-only."""
+        return self._layout.layers
+
+    @property
+    def width(self) -> int:
+        """The length ``D`` of the group-gradient layout."""
+        return self._layout.width
+
+    @property
+    def params(self) -> list[Tensor]:
+        """The parameters, in layout order."""
+        return [column[0] for column in self._layout.columns]
 
     def split(self, flat: np.ndarray) -> dict[Tensor, Tensor]:
         """A ``(D,)`` array in the group-gradient layout as ``{param: tensor of its part, shaped like param}``
         (sharing ``flat``'s memory)."""
-        return {p: torch.from_numpy(flat[start:start + p.numel()].reshape(p.shape)) for p, start in self.columns}
+        return {p: torch.from_numpy(flat[start:stop].reshape(shape)) for p, start, stop, shape in self._layout.columns}
 
 
 def _broadcast_per_sample(
@@ -1049,8 +1097,15 @@ def _broadcast_per_sample(
     return summed, failed
 
 
-def _on_cpu(dtype: torch.dtype, *tensors: Tensor) -> bool:
-    return all(t.is_cpu and t.dtype == dtype for t in tensors)
+def _grad_to(loss: Tensor, weights: Tensor, edges: list[GradientEdge]) -> tuple[Optional[Tensor], ...]:
+    """``torch.autograd.grad(loss, edges, weights, retain_graph=True, allow_unused=True)`` through the engine call
+    that it wraps: its argument checks (``weights`` has ``loss``'s shape here by construction) cost ~25 µs a call, a
+    fifth of GMOM's backward on the PPO networks."""
+    return _engine_run_backward((loss,), (weights,), True, False, tuple(edges), True, False)
+
+
+def _on_cpu(dtype: torch.dtype, a: Tensor, b: Optional[Tensor] = None) -> bool:
+    return a.is_cpu and a.dtype == dtype and (b is None or (b.is_cpu and b.dtype == dtype))
 
 
 def _factoring_is_cheaper(a: Tensor, delta: Tensor, groups: SampleGroups, by: float = 1.0) -> bool:

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from robustgrad import GradientTailProbe, TailReport
-from robustgrad import tails
+from robustgrad import grad_sample, tails
 from robustgrad.grad_sample import GroupGradients
 
 EXAMPLE = pathlib.Path(__file__).resolve().parents[1] / "examples" / "probe_any_model.py"
@@ -172,17 +172,20 @@ def test_mlp_takes_the_one_backward_path(monkeypatch):
     spec, loss_fn = make_case("mlp", torch.float64)
     probe = GradientTailProbe(spec)
     loss = loss_fn()
-    batched = []
-    real_grad = torch.autograd.grad
+    plain, other = [], []
+    real_plain, real_grad = grad_sample._grad_to, torch.autograd.grad
 
-    def spy(*args, **kwargs):
-        batched.append(kwargs.get("is_grads_batched", False))
-        return real_grad(*args, **kwargs)
+    def spy(target, calls):
+        def call(*args, **kwargs):
+            calls.append(kwargs.get("is_grads_batched", False))
+            return target(*args, **kwargs)
+        return call
 
-    monkeypatch.setattr(torch.autograd, "grad", spy)
+    monkeypatch.setattr(grad_sample, "_grad_to", spy(real_plain, plain))
+    monkeypatch.setattr(torch.autograd, "grad", spy(real_grad, other))
     probe.measure(loss)
     probe.measure(loss, full=False)
-    assert batched == [False, False]  # one plain backward per report, no batched autograd
+    assert plain == [False, False] and other == []  # one plain backward per report, no batched autograd
 
 
 @pytest.mark.parametrize("case", CASES)

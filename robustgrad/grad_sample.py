@@ -53,7 +53,7 @@ import torch
 import torch.nn.functional as F
 from scipy.linalg import blas
 from torch import Tensor, nn
-from torch.autograd.graph import GradientEdge, Node, _engine_run_backward
+from torch.autograd.graph import GradientEdge, Node, _engine_run_backward, get_gradient_edge
 
 __all__ = [
     "check_per_sample_loss",
@@ -204,11 +204,13 @@ _MIXES = "robustgrad.mixes_samples"
 
 @dataclass(eq=False)
 class _Record:
-    """One recorded call of a registered layer: its input, detached, and that input's version."""
+    """One recorded call of a registered layer: its input, detached, that input's version, and the autograd nodes of
+    its tensor inputs that need a gradient (where a walk of the graph goes on below the layer)."""
 
     module: nn.Module
     activations: Tensor
     version: int
+    sources: tuple[Optional[Node], ...]
 
     def intact(self) -> bool:
         """False when the input was modified in place after the forward."""
@@ -228,8 +230,9 @@ def _record_call(module: nn.Module, inputs: tuple, output: object) -> None:
             output.grad_fn.metadata[_MIXES] = True
         return
     if inputs and isinstance(inputs[0], Tensor):
+        sources = tuple(get_gradient_edge(x).node for x in inputs if isinstance(x, Tensor) and x.requires_grad)
         a = inputs[0].detach()
-        output.grad_fn.metadata.setdefault(_RECORDS, {})[output.output_nr] = _Record(module, a, a._version)
+        output.grad_fn.metadata.setdefault(_RECORDS, {})[output.output_nr] = _Record(module, a, a._version, sources)
 
 
 def _watched(module: nn.Module) -> bool:
@@ -296,11 +299,11 @@ def _linear_node_types() -> tuple[type, type, type]:
 
 def _linear_call(
     node: Node, children: tuple[tuple[Optional[Node], int], ...], linears: dict[int, nn.Linear]
-) -> Union[_Record, nn.Linear, None]:
+) -> Optional[_Record]:
     """The record of a watched ``nn.Linear``'s call on a 2-D input, read off its ``addmm``/``mm`` node (whose
     ``next_functions`` are ``children``): the input that the node saved for the weight's gradient (no forward hook
-    needed). The layer itself if the node uses its weight some other way (then none of its calls can be trusted);
-    None for a node of no watched layer."""
+    needed). None if the node is no such call (a walk then goes through it: a weight used some other way is a use
+    outside its layer)."""
     addmm, _, transpose_type = _linear_node_types()
     transpose = children[-1][0]
     if type(transpose) is not transpose_type:
@@ -312,14 +315,14 @@ def _linear_call(
         bias = children[0][0]
         plain = node._saved_alpha == 1 and node._saved_beta == 1
         if not plain or layer.bias is None or getattr(bias, "variable", None) is not layer.bias:
-            return layer
+            return None
         a = node._saved_mat1
     elif layer.bias is None:
         a = node._saved_self
     else:
-        return layer
+        return None
     a = a.detach()
-    return _Record(layer, a, a._version)
+    return _Record(layer, a, a._version, (children[-2][0],))
 
 
 def _as_broadcast(expand: Node) -> Optional[_Broadcast]:
@@ -347,47 +350,49 @@ class _Graph:
 
     calls: list[tuple[GradientEdge, _Record]]  # recorded layer calls: their output edge and record
     broadcasts: list[tuple[GradientEdge, _Broadcast]]  # expands of an elementwise function of a leaf
-    direct: set[int]  # ids of the leaves reached some other way than through those expands
+    direct: set[int]  # ids of the leaves reached some other way than inside those calls and through those expands
     mixes: bool  # a train-mode BatchNorm lies in the graph
 
 
 def _walk(root: Node, linears: Optional[dict[int, nn.Linear]] = None, hooked: bool = True) -> _Graph:
-    """Every node below ``root`` once: layer records (of ``linears``, the watched Linear layers by weight, from
+    """Every node below ``root`` once: layer calls (of ``linears``, the watched Linear layers by weight, read off
     their nodes; and, if ``hooked``, those that forward hooks left in the nodes' metadata), broadcasts of leaves,
-    other uses of leaves. Unhooked, no metadata is read: reading it creates a dict on each node."""
+    other uses of leaves. Below a call the walk goes on from the layer's input: the nodes in between are the layer's
+    own, and a parameter of it met anywhere else is another use. Unhooked, no metadata is read: reading it creates a
+    dict on each node."""
     expand_type, leaf_type = _node_types()
     linear_types = _linear_node_types()[:2] if linears else ()
     graph = _Graph([], [], set(), False)
-    untrusted: set[int] = set()
     seen, stack = {root}, [root]
     while stack:
         node = stack.pop()
-        children = node.next_functions
         records = None
         if hooked and (metadata := node.metadata):
             records = metadata.get(_RECORDS)
             graph.mixes |= _MIXES in metadata
-            graph.calls += [(GradientEdge(node, nr), r) for nr, r in (records or {}).items()]
-        if not records and type(node) in linear_types:  # a call that a hook recorded is not read twice
-            call = _linear_call(node, children, linears)
-            if isinstance(call, _Record):
+        if records:
+            graph.calls += [(GradientEdge(node, nr), r) for nr, r in records.items()]
+            children = [(source, 0) for r in records.values() for source in r.sources]
+        else:
+            children = node.next_functions
+            call = _linear_call(node, children, linears) if type(node) in linear_types else None
+            if call is not None:
                 graph.calls.append((GradientEdge(node, 0), call))
-            elif call is not None:
-                untrusted.add(id(call))
+                children = [(source, 0) for source in call.sources]
         for child, _ in children:
-            if child is None or child in seen:
+            if child is None:
                 continue
-            seen.add(child)
             if type(child) is leaf_type:
                 graph.direct.add(id(child.variable))
                 continue
+            if child in seen:
+                continue
+            seen.add(child)
             broadcast = _as_broadcast(child) if type(child) is expand_type else None
             if broadcast is None:
                 stack.append(child)
             else:
                 graph.broadcasts.append((GradientEdge(child, 0), broadcast))
-    if untrusted:
-        graph.calls = [(edge, r) for edge, r in graph.calls if id(r.module) not in untrusted]
     return graph
 
 
@@ -601,15 +606,16 @@ class GroupGradients:
         if graph.mixes:
             return [], []
         n = loss.shape[0]
-        calls, owned = [], set()
-        for edge, r in graph.calls:
-            params = self._owned_by(r.module)
-            if params and r.activations.shape[:1] == (n,):
+        broadcast = {id(b.param) for _, b in graph.broadcasts}
+        calls, called = [], set()
+        for edge, r in graph.calls:  # a layer whose parameter is also used outside its calls: exact path
+            params = [id(p) for p in self._owned_by(r.module)]
+            called.update(params)
+            if params and r.activations.shape[:1] == (n,) and graph.direct.isdisjoint(params) and broadcast.isdisjoint(params):
                 calls.append((edge, r))
-                owned.update(id(p) for p in params)
         broadcasts = [
             (edge, b) for edge, b in graph.broadcasts
-            if id(b.param) in self._ids and id(b.param) not in owned and id(b.param) not in graph.direct
+            if id(b.param) in self._ids and id(b.param) not in called and id(b.param) not in graph.direct
             and b.param.requires_grad
         ]
         edges = [edge for edge, _ in calls] + [edge for edge, _ in broadcasts]

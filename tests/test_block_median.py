@@ -166,6 +166,67 @@ def test_a_linear_weight_used_another_way_sends_its_layer_to_the_exact_path(monk
         torch.testing.assert_close(grads[p], ref[p])
 
 
+class Tied(nn.Module):  # an embedding whose weight is also the output layer's (weight tying)
+    def __init__(self):
+        super().__init__()
+        self.embed, self.hidden = nn.Embedding(7, 4), nn.Linear(4, 4)
+
+    def forward(self, tokens):
+        return nn.functional.linear(torch.tanh(self.hidden(self.embed(tokens))), self.embed.weight)
+
+
+def _penalised(m, x):  # a weight decay term inside each sample's loss
+    return m.hidden(x).square().sum(1) + m.hidden.weight.square().sum()
+
+
+def _bias_broadcast(m, x):  # the bias also meets the batch through an expand of its own
+    out = m.hidden(x)
+    return (out * m.hidden.bias.expand_as(out)).sum(1)
+
+
+def _tied(m, x):
+    return m(torch.arange(8) % 7).log_softmax(1)[:, 0]
+
+
+@pytest.mark.parametrize("watched", [False, True], ids=["global hook", "modules"])
+@pytest.mark.parametrize("loss_fn", [_penalised, _bias_broadcast, _tied], ids=lambda f: f.__name__)
+def test_a_layer_parameter_used_outside_its_calls_gets_its_whole_gradient(loss_fn, watched, monkeypatch):
+    exact = []
+    original = GroupGradients._exact_gradients
+    monkeypatch.setattr(GroupGradients, "_exact_gradients",
+                        lambda self, loss, params, groups, retain: exact.extend(params) or original(self, loss, params, groups, retain))
+    torch.manual_seed(0)
+    model, x = Tied(), torch.randn(8, 4)
+    engine = GroupGradients(model.parameters(), modules=model if watched else None)
+    params = list(model.parameters())
+    grads = engine.group_gradients(loss_fn(model, x), SampleGroups(8, 4))
+    reused = model.embed if loss_fn is _tied else model.hidden
+    assert {id(p) for p in reused.parameters()} <= {id(p) for p in exact}
+    ref = block_loop(lambda: loss_fn(model, x), params, 8, 4)
+    for p in params:
+        if p in grads.keys():
+            torch.testing.assert_close(grads[p], ref[p])
+    engine.close()
+
+
+def test_gmom_with_a_weight_decay_term_in_the_loss_takes_the_general_path():
+    torch.manual_seed(0)
+    model, x = nn.Sequential(nn.Linear(4, 8), nn.Tanh(), nn.Linear(8, 1)), torch.randn(16, 4)
+
+    def loss():
+        return model(x).squeeze(1).square() + 0.1 * model[0].weight.square().sum()
+
+    opt = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=1.0), num_blocks=4, modules=model)
+    opt.zero_grad()
+    opt.backward(loss())
+    assert opt._pending.packed is None  # the first layer's weight is not only the layer's: no compiled path
+    ref = block_loop(loss, list(model.parameters()), 16, 4)
+    median = geometric_median(torch.cat([ref[p].flatten(1) for p in model.parameters()], 1))
+    opt.step()
+    torch.testing.assert_close(torch.cat([p.grad.flatten() for p in model.parameters()]), median,
+                               rtol=1e-4, atol=1e-6)
+
+
 def test_step_hooks_run_like_torchs_own_and_the_profiler_sees_the_step():
     model = nn.Linear(2, 1)
     opt = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), num_blocks=2)

@@ -611,7 +611,8 @@ class GroupGradients:
         for edge, r in graph.calls:  # a layer whose parameter is also used outside its calls: exact path
             params = [id(p) for p in self._owned_by(r.module)]
             called.update(params)
-            if params and r.activations.shape[:1] == (n,) and graph.direct.isdisjoint(params) and broadcast.isdisjoint(params):
+            alone = graph.direct.isdisjoint(params) and broadcast.isdisjoint(params)
+            if params and alone and r.activations.shape[:1] == (n,):
                 calls.append((edge, r))
         broadcasts = [
             (edge, b) for edge, b in graph.broadcasts
@@ -724,21 +725,21 @@ class GroupGradients:
         if not loss.requires_grad:
             raise ValueError(_NOT_ATTACHED)
         pairs, broadcasts = self._backprops(loss, groups.sample_weights(loss))  # deltas carry 1 / |B_g|
+        packed = self._linear_factors(pairs, broadcasts, groups)
+        if packed is not None:  # group gradients formed only if asked for (GMOM's compiled path needs none)
+            params = [p for p in self.params if id(p) in packed._layout.covered]
+            return GroupGrams(params, groups, {}, [], lambda: self._formed(pairs, broadcasts, groups), packed)
         calls: dict[int, int] = {}
         for record, _ in pairs:
             calls[id(record.module)] = calls.get(id(record.module), 0) + 1
-        if not any(_factoring_is_cheaper(record.activations, delta, groups, by=2.0) for record, delta in pairs):
-            packed = self._linear_factors(pairs, broadcasts, calls, loss.shape[0])
-            if packed is not None:  # group gradients formed only if asked for (GMOM's compiled path needs none)
-                params = [p for p in self.params if id(p) in packed._layout.covered]
-                return GroupGrams(params, groups, {}, [], lambda: self._formed(pairs, broadcasts, groups), packed)
         per_sample: dict[Tensor, Tensor] = {}
         factored: list[tuple[_Record, Tensor, list[Tensor]]] = []
         pending: list[tuple[_Record, Tensor]] = []
         for record, delta in pairs:
             rule = GRAM_SAMPLERS.get(type(record.module))
             single = calls[id(record.module)] == 1 and record.intact()
-            cheaper = single and _factoring_is_cheaper(record.activations, delta, groups)
+            n = record.activations.shape[0]
+            cheaper = single and _factoring_is_cheaper(n, record.activations.numel() // n, delta.numel() // n, groups)
             out = rule(record.module, record.activations.double(), delta.double()) if (rule and cheaper) else None
             out = {p: k for p, k in (out or {}).items() if id(p) in self._ids and p.requires_grad}
             if not out:
@@ -764,44 +765,34 @@ class GroupGradients:
         return dense
 
     def _linear_factors(
-        self,
-        pairs: list[tuple[_Record, Tensor]],
-        broadcasts: list[tuple[_Broadcast, Tensor]],
-        calls: dict[int, int],
-        n: int,
+        self, pairs: list[tuple[_Record, Tensor]], broadcasts: list[tuple[_Broadcast, Tensor]], groups: SampleGroups
     ) -> Optional["LinearFactors"]:
         """``pairs`` and ``broadcasts`` side by side on the CPU, if they are all there is: single calls of Linear
-        layers on ``[N, in]`` inputs, with every parameter tracked, and broadcast parameters; else None."""
+        layers on ``[N, in]`` inputs, with every parameter tracked, and broadcast parameters; else None. None too
+        when some layer is so wide that its factored Gram matrix is twice cheaper (:func:`_factoring_is_cheaper`)."""
         dtype = pairs[0][1].dtype if pairs else broadcasts[0][1].dtype if broadcasts else None
         if dtype not in (torch.float32, torch.float64):
             return None
-        acts: list[np.ndarray] = []
-        deltas: list[np.ndarray] = []
-        key: list[int] = [n]
+        key: list[int] = [groups.num_samples, groups.num_groups]
         for record, delta in pairs:
-            layer, a = record.module, record.activations
-            params = self._linear_params(layer)
-            if params is None or a.dim() != 2 or calls[id(layer)] != 1 or not record.intact():
+            params = self._linear_params(record.module)
+            if params is None or record.activations.dim() != 2 or not record.intact():
                 return None
-            if not all(p.requires_grad for p in params) or not _on_cpu(dtype, a, delta):
+            if not all(p.requires_grad for p in params) or not _on_cpu(dtype, record.activations, delta):
                 return None
-            acts.append(a.numpy().ravel())
-            deltas.append(delta.numpy().ravel())
             key += [id(p) for p in params] + [-1]
-        summed, failed = _broadcast_per_sample(broadcasts, n)
-        if failed:
+        summed, failed = _broadcast_per_sample(broadcasts, groups.num_samples)
+        if failed or not all(_on_cpu(dtype, per_sample) for _, per_sample in summed.values()):
             return None
-        for p, per_sample in summed.values():
-            if not _on_cpu(dtype, per_sample):
-                return None
-            deltas.append(per_sample.numpy().ravel())
-            key.append(id(p))
+        key += [id(p) for p, _ in summed.values()]
         layout = self._layout
         if layout is None or layout.key != key:
             linears = [self._linear_params(record.module) for record, _ in pairs]
-            layout = self._layout = _FactorLayout.of(key, linears, [p for p, _ in summed.values()], n)
-        if not layout.columns or any(p.requires_grad and id(p) not in layout.covered for p in self.params):
+            layout = self._layout = _FactorLayout.of(key, linears, [p for p, _ in summed.values()], groups)
+        if not layout.packable or any(p.requires_grad and id(p) not in layout.covered for p in self.params):
             return None
+        acts = [record.activations.numpy().ravel() for record, _ in pairs]
+        deltas = [delta.numpy().ravel() for _, delta in pairs] + [d.numpy().ravel() for _, d in summed.values()]
         flat_acts = np.concatenate(acts) if acts else np.empty(0, deltas[0].dtype)
         return LinearFactors(flat_acts, np.concatenate(deltas), layout)
 
@@ -1023,11 +1014,15 @@ class _FactorLayout:
     columns: tuple[tuple[Tensor, int, int, tuple[int, ...]], ...]  # (param, start, stop, shape)
     covered: frozenset[int]
     width: int
+    packable: bool  # each layer called once, none so wide that its factored Gram matrix is twice cheaper
 
     @staticmethod
-    def of(key: list[int], linears: list[tuple[Tensor, ...]], broadcast: list[Tensor], n: int) -> "_FactorLayout":
+    def of(
+        key: list[int], linears: list[tuple[Tensor, ...]], broadcast: list[Tensor], groups: SampleGroups
+    ) -> "_FactorLayout":
         """The layout of Linear layers ``(weight, bias)`` or ``(weight,)`` then broadcast parameters (a bias alone:
-        no inputs), for ``n`` samples."""
+        no inputs)."""
+        n = groups.num_samples
         rows: list[tuple[int, int, int, int, bool, int]] = []
         columns: list[tuple[Tensor, int, int, tuple[int, ...]]] = []
         width = acts_size = deltas_size = 0
@@ -1044,7 +1039,10 @@ class _FactorLayout:
             deltas_size, width = deltas_size + n * p.numel(), width + p.numel()
         layers = np.array(rows, dtype=np.int64).reshape(len(rows), 6)
         layers.flags.writeable = False
-        return _FactorLayout(key, layers, tuple(columns), frozenset(id(c[0]) for c in columns), width)
+        covered = frozenset(id(c[0]) for c in columns)
+        wide = any(_factoring_is_cheaper(n, w.shape[1], w.shape[0], groups, by=2.0) for w, *_ in linears)
+        packable = len(covered) == len(columns) and not wide
+        return _FactorLayout(key, layers, tuple(columns), covered, width, packable)
 
 
 @dataclass(eq=False)
@@ -1114,13 +1112,11 @@ def _on_cpu(dtype: torch.dtype, a: Tensor, b: Optional[Tensor] = None) -> bool:
     return a.is_cpu and a.dtype == dtype and (b is None or (b.is_cpu and b.dtype == dtype))
 
 
-def _factoring_is_cheaper(a: Tensor, delta: Tensor, groups: SampleGroups, by: float = 1.0) -> bool:
+def _factoring_is_cheaper(n: int, d_in: int, d_out: int, groups: SampleGroups, by: float = 1.0) -> bool:
     """Whether a layer's group Gram matrix costs ``by`` times fewer multiplications from its two ``N x N``
     per-sample factors, ``N^2 (d_in + d_out)``, than from its ``G`` group gradients, ``(N + G^2) d_in d_out`` (at
     ``N = 64, G = 8``: wide layers take the factors, 64-wide ones the group gradients; the compiled path, which
     forms them all, is taken unless some layer's factors are twice cheaper)."""
-    n = a.shape[0]
-    d_in, d_out = a.numel() // n, delta.numel() // n
     return by * n * n * (d_in + d_out) < (n + groups.num_groups**2) * d_in * d_out
 
 

@@ -147,11 +147,21 @@ def test_linear_calls_come_from_the_graph_and_other_layers_hooks_only_in_grad_mo
     assert not model._forward_pre_hooks and hooked() == [0, 0, 0, 0]
 
 
-def test_a_linear_weight_used_another_way_sends_its_layer_to_the_exact_path(monkeypatch):
+def _spy_exact(monkeypatch):
+    """The parameters sent to the exact path, which still runs."""
     exact = []
     original = GroupGradients._exact_gradients
-    monkeypatch.setattr(GroupGradients, "_exact_gradients",
-                        lambda self, loss, params, groups, retain: exact.extend(params) or original(self, loss, params, groups, retain))
+
+    def spy(self, loss, params, groups, retain):
+        exact.extend(params)
+        return original(self, loss, params, groups, retain)
+
+    monkeypatch.setattr(GroupGradients, "_exact_gradients", spy)
+    return exact
+
+
+def test_a_linear_weight_used_another_way_sends_its_layer_to_the_exact_path(monkeypatch):
+    exact = _spy_exact(monkeypatch)
     layer = nn.Linear(3, 2)
     engine = GroupGradients(layer.parameters(), modules=layer)
     x = torch.randn(8, 3)
@@ -191,10 +201,7 @@ def _tied(m, x):
 @pytest.mark.parametrize("watched", [False, True], ids=["global hook", "modules"])
 @pytest.mark.parametrize("loss_fn", [_penalised, _bias_broadcast, _tied], ids=lambda f: f.__name__)
 def test_a_layer_parameter_used_outside_its_calls_gets_its_whole_gradient(loss_fn, watched, monkeypatch):
-    exact = []
-    original = GroupGradients._exact_gradients
-    monkeypatch.setattr(GroupGradients, "_exact_gradients",
-                        lambda self, loss, params, groups, retain: exact.extend(params) or original(self, loss, params, groups, retain))
+    exact = _spy_exact(monkeypatch)
     torch.manual_seed(0)
     model, x = Tied(), torch.randn(8, 4)
     engine = GroupGradients(model.parameters(), modules=model if watched else None)

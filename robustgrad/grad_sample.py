@@ -202,7 +202,7 @@ _MIXES = "robustgrad.mixes_samples"
 """Key, in the metadata of a train-mode BatchNorm output's node: samples mix below it."""
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, slots=True)
 class _Record:
     """One recorded call of a registered layer: its input, detached, that input's version, and the autograd nodes of
     its tensor inputs that need a gradient (where a walk of the graph goes on below the layer)."""
@@ -298,7 +298,7 @@ def _linear_node_types() -> tuple[type, type, type]:
 
 
 def _linear_call(
-    node: Node, children: tuple[tuple[Optional[Node], int], ...], linears: dict[int, nn.Linear]
+    node: Node, children: tuple[tuple[Optional[Node], int], ...], linears: dict[int, tuple[nn.Linear, Optional[Tensor]]]
 ) -> Optional[_Record]:
     """The record of a watched ``nn.Linear``'s call on a 2-D input, read off its ``addmm``/``mm`` node (whose
     ``next_functions`` are ``children``): the input that the node saved for the weight's gradient (no forward hook
@@ -308,16 +308,16 @@ def _linear_call(
     transpose = children[-1][0]
     if type(transpose) is not transpose_type:
         return None
-    layer = linears.get(id(getattr(transpose.next_functions[0][0], "variable", None)))
-    if layer is None:
+    watched = linears.get(id(getattr(transpose.next_functions[0][0], "variable", None)))
+    if watched is None:
         return None
+    layer, bias = watched
     if type(node) is addmm:
-        bias = children[0][0]
         plain = node._saved_alpha == 1 and node._saved_beta == 1
-        if not plain or layer.bias is None or getattr(bias, "variable", None) is not layer.bias:
+        if not plain or bias is None or getattr(children[0][0], "variable", None) is not bias:
             return None
         a = node._saved_mat1
-    elif layer.bias is None:
+    elif bias is None:
         a = node._saved_self
     else:
         return None
@@ -354,12 +354,14 @@ class _Graph:
     mixes: bool  # a train-mode BatchNorm lies in the graph
 
 
-def _walk(root: Node, linears: Optional[dict[int, nn.Linear]] = None, hooked: bool = True) -> _Graph:
-    """Every node below ``root`` once: layer calls (of ``linears``, the watched Linear layers by weight, read off
-    their nodes; and, if ``hooked``, those that forward hooks left in the nodes' metadata), broadcasts of leaves,
-    other uses of leaves. Below a call the walk goes on from the layer's input: the nodes in between are the layer's
-    own, and a parameter of it met anywhere else is another use. Unhooked, no metadata is read: reading it creates a
-    dict on each node."""
+def _walk(
+    root: Node, linears: Optional[dict[int, tuple[nn.Linear, Optional[Tensor]]]] = None, hooked: bool = True
+) -> _Graph:
+    """Every node below ``root`` once: layer calls (of ``linears``, the watched Linear layers and their biases by
+    weight, read off their nodes; and, if ``hooked``, those that forward hooks left in the nodes' metadata),
+    broadcasts of leaves, other uses of leaves. Below a call the walk goes on from the layer's input: the nodes in
+    between are the layer's own, and a parameter of it met anywhere else is another use. Unhooked, no metadata is
+    read: reading it creates a dict on each node."""
     expand_type, leaf_type = _node_types()
     linear_types = _linear_node_types()[:2] if linears else ()
     graph = _Graph([], [], set(), False)
@@ -451,7 +453,8 @@ class _Watch:
         self._engine = weakref.ref(engine)
         self._hook = _LayerHook(engine)
         watched = {id(m): m for root in roots for m in root.modules() if _watched(m)}.values()
-        self.linears = {id(m.weight): m for m in watched if type(m) is nn.Linear}  # their calls: in the graph
+        # their calls are read off the graph; a weight or bias replaced later is not found there: the exact path
+        self.linears = {id(m.weight): (m, m.bias) for m in watched if type(m) is nn.Linear}
         self._layers = [m for m in watched if type(m) is not nn.Linear]
         self.hooks_layers = bool(self._layers)  # else no call is recorded in the nodes' metadata
         self._roots = roots if self._layers else []

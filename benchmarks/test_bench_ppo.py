@@ -6,8 +6,9 @@
   (rollout + 10 value epochs + 10 policy epochs of 32 minibatches each). ``extra_info["sps"]`` counts
   the loop (sum of the iterations' wall_s); ``extra_info["sps_end_to_end"]`` includes start-up
   (imports excluded), logging and checkpoints. Target ≥ 1300 (a well-known single-file PPO: ~850 here).
-- ``test_robust_vs_noclip_iteration_time``: median wall time per iteration of ``robust-ppo-noclip`` (two runs)
-  over ``ppo-noclip`` (three runs, before, between and after), all measured in this run. Target ≤ 1.25.
+- ``test_robust_vs_noclip_iteration_time``: median wall time per iteration of ``robust-ppo-noclip`` over
+  ``ppo-noclip``, all measured in this run: ROBUST_RUNS robust runs, each between two ppo-noclip runs; the median
+  of their ratios (``extra_info["ratio"]``) and the pooled ratio. Target ≤ 1.25.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from robustgrad.ppo import preset, rundir, train
 
 ENV = "HalfCheetah-v5"
 ITERATIONS = 10
-ROBUST_RUNS = 2
+ROBUST_RUNS = 5
 _runs = itertools.count()
 
 
@@ -39,18 +40,27 @@ def test_ppo_steps_per_second(benchmark, tmp_path):
     print(f"\nppo on {ENV}: {benchmark.extra_info}")
 
 
+def _median_wall(records: list[dict]) -> float:
+    return statistics.median(record["wall_s"] for record in records)
+
+
 def test_robust_vs_noclip_iteration_time(benchmark, tmp_path):
-    # this machine's speed drifts between minutes: ppo-noclip, robust, ppo-noclip, robust, ppo-noclip, each
-    # preset's iterations pooled
-    baseline = _train("ppo-noclip", tmp_path)
-    records = []
+    # this machine's speed drifts between minutes: ppo-noclip and robust runs alternate, each robust run is compared
+    # with the mean of the ppo-noclip runs before and after it, and the median of those ratios is reported (a slow
+    # minute during one run moves one ratio); the pooled ratio over all iterations is reported too
+    baseline = [_train("ppo-noclip", tmp_path)]
+    robust = []
     for _ in range(ROBUST_RUNS):
-        records += _train("robust-ppo-noclip", tmp_path)
-        baseline += _train("ppo-noclip", tmp_path)
+        robust.append(_train("robust-ppo-noclip", tmp_path))
+        baseline.append(_train("ppo-noclip", tmp_path))
     benchmark.pedantic(lambda: None, rounds=1, iterations=1)
-    noclip = statistics.median(record["wall_s"] for record in baseline)
-    robust = statistics.median(record["wall_s"] for record in records)
-    benchmark.extra_info.update(noclip_wall_s=noclip, robust_wall_s=robust, ratio=robust / noclip,
-                                noclip_update_s=statistics.median(r["time/update_s"] for r in baseline),
-                                robust_update_s=statistics.median(r["time/update_s"] for r in records))
+    ratios = [_median_wall(run) / statistics.fmean([_median_wall(before), _median_wall(after)])
+              for run, before, after in zip(robust, baseline, baseline[1:])]
+    pooled_noclip, pooled_robust = (_median_wall([r for run in runs for r in run]) for runs in (baseline, robust))
+    benchmark.extra_info.update(
+        ratio=statistics.median(ratios), ratios=ratios, pooled_ratio=pooled_robust / pooled_noclip,
+        noclip_wall_s=pooled_noclip, robust_wall_s=pooled_robust,
+        noclip_update_s=statistics.median(r["time/update_s"] for run in baseline for r in run),
+        robust_update_s=statistics.median(r["time/update_s"] for run in robust for r in run),
+    )
     print(f"\nrobust-ppo-noclip / ppo-noclip wall time per iteration: {benchmark.extra_info}")

@@ -1009,8 +1009,8 @@ class GroupGrams:
 @dataclass(frozen=True, eq=False)
 class _FactorLayout:
     """Where the factors of a sequence of Linear layers and broadcast parameters go in :class:`LinearFactors`, and
-    their parameters in the group-gradient layout; built once per sequence (``key``: ``N``, then the parameters'
-    ids, ``-1`` after each layer; the parameters are held in ``columns``, so no id in it can be reused)."""
+    their parameters in the group-gradient layout; built once per sequence (``key``: ``N`` and ``G``, then the
+    parameters' ids, ``-1`` after each layer's; the parameters are held in ``columns``, so no id in it is reused)."""
 
     key: list[int]
     layers: np.ndarray
@@ -1073,11 +1073,6 @@ class LinearFactors:
         """The length ``D`` of the group-gradient layout."""
         return self._layout.width
 
-    @property
-    def params(self) -> list[Tensor]:
-        """The parameters, in layout order."""
-        return [column[0] for column in self._layout.columns]
-
     def split(self, flat: np.ndarray) -> dict[Tensor, Tensor]:
         """A ``(D,)`` array in the group-gradient layout as ``{param: tensor of its part, shaped like param}``
         (sharing ``flat``'s memory)."""
@@ -1112,6 +1107,7 @@ def _grad_to(loss: Tensor, weights: Tensor, edges: list[GradientEdge]) -> tuple[
 
 
 def _on_cpu(dtype: torch.dtype, a: Tensor, b: Optional[Tensor] = None) -> bool:
+    """``a`` (and ``b``) are CPU tensors of ``dtype``."""
     return a.is_cpu and a.dtype == dtype and (b is None or (b.is_cpu and b.dtype == dtype))
 
 

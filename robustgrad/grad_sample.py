@@ -26,7 +26,8 @@ gradient ``delta`` of the expanded tensor, and sample ``n``'s gradient is ``h'(p
 over the expanded dimensions. A parameter that also reaches the loss another way is not taken here.
 
 Exact path. The other parameters (a bare parameter used some other way, an unknown layer, weights
-used functionally) take batched autograd over their own part of the graph:
+used functionally, a layer's parameter that also meets the loss outside the layer's calls: tied weights, a
+decay term inside the per-sample loss) take batched autograd over their own part of the graph:
 ``autograd.grad(l, params, grad_outputs=M, is_grads_batched=True)`` with ``M[g, n] = 1/|B_g|``.
 
 Assumption of the fast path, as for every per-sample gradient library: sample ``n``'s loss depends

@@ -466,13 +466,14 @@ class GMOMOptimizer(Optimizer):
     def _gram_medians(self, grams: GroupGrams) -> dict[Tensor, Tensor]:
         """Alg. 1 lines 3–5 for rescaling inner steps: Weiszfeld on the blocks' Gram matrix, then only
         the median's combination of the block gradients is formed."""
-        scales = self._pending_scales
-        one_median = self.scope == "all" or (self.scope == "group" and len(scales) == 1)
-        if grams.packed is not None and one_median and scales.count(scales[0]) == len(scales):  # the compiled path
-            medians = self._compiled_median(grams, scales[0])
+        group_scales = self._pending_scales
+        one_median = self.scope == "all" or (self.scope == "group" and len(group_scales) == 1)
+        one_scale = group_scales.count(group_scales[0]) == len(group_scales)
+        if grams.packed is not None and one_median and one_scale:  # the compiled path
+            medians = self._compiled_median(grams, group_scales[0])
             if medians is not None:
                 return medians
-        scale_of = {id(p): lr for lr, g in zip(scales, self.optimizer.param_groups) for p in g["params"]}
+        scale_of = {id(p): lr for lr, g in zip(group_scales, self.optimizer.param_groups) for p in g["params"]}
         units = self._scope_units(grams.params)
         scales = {p: scale_of[id(p)] for p in grams.params}
         unit_grams = [grams.gram(unit, scales).cpu().numpy() for unit in units]  # read on the host by the median

@@ -1,6 +1,7 @@
 """GMOMOptimizer: a genuine torch optimizer doing Block-GMOM (Sec. 5, Alg. 1)."""
 
 import functools
+import gc
 import io
 
 import pytest
@@ -567,6 +568,7 @@ def test_geometric_median_weights_from_a_gram_matrix():
 
 
 def test_modules_argument_hooks_no_layer_of_an_mlp_and_gives_the_same_step():
+    gc.collect()  # engines of earlier tests left in reference cycles would keep the global hook installed
     batch = make_batch(16, torch.float64)
     steps = []
     for modules in (None, "model"):

@@ -457,11 +457,15 @@ class _Watch:
         # their calls are read off the graph; a weight or bias replaced later is not found there: the exact path
         self.linears = {id(m.weight): (m, m.bias) for m in watched if type(m) is nn.Linear}
         self._layers = [m for m in watched if type(m) is not nn.Linear]
-        self.hooks_layers = bool(self._layers)  # else no call is recorded in the nodes' metadata
         self._roots = roots if self._layers else []
         self._attached: list[torch.utils.hooks.RemovableHandle] = []
         self._switches: list[torch.utils.hooks.RemovableHandle] = []
         self.resume()
+
+    @property
+    def hooks_layers(self) -> bool:
+        """Whether some watched layer is hooked (else no call is recorded in the nodes' metadata)."""
+        return bool(self._layers)
 
     def _switch(self, module: nn.Module, inputs: tuple) -> None:
         engine = self._engine()

@@ -19,6 +19,12 @@ characters replaced by ``-``. The same command therefore always maps a point to 
 - any other run is started, or continued from its checkpoint with the PPO's ``--resume``;
 - a run that fails is reported with its error; the other runs go on, and the exit status is 1.
 
+With ``--store DIR`` (the results store, :mod:`robustgrad.ppo.store`), a point whose record is in DIR
+is skipped without looking at its run directory, and a run that finishes is turned into a record there:
+first, if it kept snapshots (``--snapshot-every``), the off-policy protocol at the stages chosen from
+its returns (:func:`robustgrad.ppo.offpolicy.probe_stages`), then :func:`robustgrad.ppo.store.export_run`.
+A store committed as runs finish lets another machine continue the sweep without repeating one.
+
 Backends: ``local`` (a process pool of ``--workers`` processes, default the number of cores, one
 torch thread per run) and ``ray`` (one Ray task per run, ``num_cpus=1``; ``--address`` connects to a
 running cluster, otherwise Ray starts a local one; needs the ``robustgrad[ray]`` extra). On a
@@ -153,6 +159,7 @@ class SweepSpec:
     workers: int = field(default_factory=lambda: os.cpu_count() or 1)
     address: Optional[str] = None
     dry_run: bool = False
+    store: Optional[Path] = None
 
 
 def _flag(name: str, tokens: tuple[str, ...]) -> str:
@@ -239,12 +246,9 @@ def expand_grid(envs: Sequence[str], algos: Sequence[str], seeds: Sequence[int],
         raise SweepError(f"unknown algo {unknown[0]!r}; choose from {', '.join(ALGOS)}")
     swept = tuple(name for name, values in fields.items() if len(values) > 1)
     names = list(fields)
-    points = []
-    for env, algo in itertools.product(envs, algos):
-        for combo in itertools.product(*(fields[name] for name in names)):
-            for seed in seeds:
-                points.append(GridPoint(env, algo, int(seed), tuple(zip(names, combo)), swept))
-    return points
+    combos = list(itertools.product(*(fields[name] for name in names)))
+    return [GridPoint(env, algo, int(seed), tuple(zip(names, combo)), swept)
+            for seed, env, algo, combo in itertools.product(seeds, envs, algos, combos)]
 
 
 def parse_sweep_args(argv: Sequence[str]) -> SweepSpec:
@@ -263,11 +267,14 @@ def parse_sweep_args(argv: Sequence[str]) -> SweepSpec:
                         help="local backend: parallel runs (default: the number of cores)")
     parser.add_argument("--address", default=None, help="ray backend: address of a running cluster (default: start one)")
     parser.add_argument("--dry-run", action="store_true", help="list the grid points and their directories, run nothing")
+    parser.add_argument("--store", default=None,
+                        help="results store: skip points recorded there, record each run that finishes")
     known, rest = parser.parse_known_args(list(argv))
     if known.workers < 1:
         raise SweepError(f"--workers must be positive, got {known.workers}")
     points = expand_grid(known.envs, known.algos, known.seeds, _split_fields(rest))
-    return SweepSpec(points, Path(known.out), known.backend, known.workers, known.address, known.dry_run)
+    store = None if known.store is None else Path(known.store)
+    return SweepSpec(points, Path(known.out), known.backend, known.workers, known.address, known.dry_run, store)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -296,22 +303,30 @@ def final_return(run_dir: Path, last: int = FINAL_ITERATIONS) -> Optional[float]
     return float(np.mean(returns[-last:])) if returns else None
 
 
-def run_point(point: GridPoint, out: str) -> RunResult:
-    """Run (or resume, or skip) one grid point under ``out``; never raises: a failure is a ``"failed"`` result."""
+def run_point(point: GridPoint, out: str, store: Optional[str] = None) -> RunResult:
+    """Run (or resume, or skip) one grid point under ``out``, and record it in ``store`` if given (module
+    docstring); never raises: a failure is a ``"failed"`` result."""
     start = time.perf_counter()
     run_dir = Path(out) / point.name
     try:
         import torch
 
+        from robustgrad.ppo import offpolicy, store as results
         from robustgrad.ppo.cli import parse_train_args
         from robustgrad.ppo.train import train
 
+        if store is not None and results.record_path(store, point.name).exists():
+            return RunResult(point.name, "skipped", wall_s=time.perf_counter() - start)
         torch.set_num_threads(1)
         args = parse_train_args(point.argv(run_dir))
         status = "skipped"
         if not is_finished(run_dir, args):
             train(dataclasses.replace(args, torch_threads=1))
             status = "finished"
+        if store is not None:
+            if args.snapshot_every:
+                offpolicy.probe_stages(run_dir)
+            results.export_run(run_dir, results.record_path(store, point.name))
         return RunResult(point.name, status, _checkpoint_iteration(run_dir), final_return(run_dir),
                          time.perf_counter() - start)
     except (Exception, SystemExit) as exc:  # isolate the run (SystemExit: tyro rejecting a value)
@@ -338,12 +353,12 @@ def _check_points(points: Iterable[GridPoint], out: Path) -> None:
 # ------------------------------------------------------------------------------------------------
 
 
-def _local(points: list[GridPoint], out: Path, workers: int,
+def _local(points: list[GridPoint], out: Path, store: Optional[str], workers: int,
            on_result: Callable[[GridPoint, RunResult], None]) -> list[RunResult]:
     results: dict[int, RunResult] = {}
     context = get_context("spawn")  # a fresh interpreter per worker: no inherited torch threads or env state
     with ProcessPoolExecutor(max_workers=min(workers, len(points)), mp_context=context) as pool:
-        futures: dict[Future, int] = {pool.submit(run_point, point, str(out)): i for i, point in enumerate(points)}
+        futures: dict[Future, int] = {pool.submit(run_point, point, str(out), store): i for i, point in enumerate(points)}
         for future in as_completed(futures):
             i = futures[future]
             try:
@@ -354,7 +369,7 @@ def _local(points: list[GridPoint], out: Path, workers: int,
     return [results[i] for i in range(len(points))]
 
 
-def _ray(points: list[GridPoint], out: Path, address: Optional[str],
+def _ray(points: list[GridPoint], out: Path, store: Optional[str], address: Optional[str],
          on_result: Callable[[GridPoint, RunResult], None]) -> list[RunResult]:
     try:
         import ray
@@ -365,7 +380,7 @@ def _ray(points: list[GridPoint], out: Path, address: Optional[str],
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(run_point)
-        refs = {task.remote(point, str(out.resolve())): i for i, point in enumerate(points)}
+        refs = {task.remote(point, str(out.resolve()), store): i for i, point in enumerate(points)}
         results: dict[int, RunResult] = {}
         pending = list(refs)
         while pending:
@@ -383,7 +398,7 @@ def _ray(points: list[GridPoint], out: Path, address: Optional[str],
 
 
 def run_sweep(points: list[GridPoint], out: str | Path, *, backend: str = "local", workers: int = 1,
-              address: Optional[str] = None,
+              address: Optional[str] = None, store: Optional[str | Path] = None,
               on_result: Optional[Callable[[GridPoint, RunResult], None]] = None) -> list[RunResult]:
     """Run every point (module docstring) and return their results in grid order.
 
@@ -395,10 +410,11 @@ def run_sweep(points: list[GridPoint], out: str | Path, *, backend: str = "local
     _check_points(points, out)
     out.mkdir(parents=True, exist_ok=True)
     callback = on_result or (lambda point, result: None)
+    store = None if store is None else str(Path(store).resolve())
     if backend == "local":
-        return _local(points, out, workers, callback)
+        return _local(points, out, store, workers, callback)
     if backend == "ray":
-        return _ray(points, out, address, callback)
+        return _ray(points, out, store, address, callback)
     raise SweepError(f"unknown backend {backend!r}; choose local or ray")
 
 
@@ -440,7 +456,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
                   f"({result.wall_s:.0f} s) {detail}", flush=True)
 
         results = run_sweep(spec.points, spec.out, backend=spec.backend, workers=spec.workers,
-                            address=spec.address, on_result=report)
+                            address=spec.address, store=spec.store, on_result=report)
     except SweepError as exc:
         print(f"robustgrad-sweep: error: {exc}", file=sys.stderr)
         sys.exit(2)

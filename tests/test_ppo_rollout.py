@@ -3,11 +3,12 @@ terminations and truncations."""
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch
 
 import integrations
 from robustgrad import gae
-from robustgrad.ppo.agent import Actor
+from robustgrad.ppo.agent import Actor, numpy_mean
 from robustgrad.ppo.train import Rollout, bootstrap_values, collect_rollout
 
 SCRIPTED_ID = "RobustgradTest/Scripted-v0"
@@ -107,3 +108,43 @@ def test_vector_rollout_keeps_envs_apart():
     values, next_values = bootstrap_values(critic, buf, next_obs)
     np.testing.assert_array_equal(next_values[4].numpy(), [102, 102])
     assert buf.episode_lengths == [3, 3, 2, 2]
+
+
+def test_numpy_mean_equals_the_torch_actor_and_ignores_later_updates():
+    torch.manual_seed(0)
+    actor = Actor(17, 6)
+    for layer in actor.mean[::2]:  # away from the near-zero initial head
+        torch.nn.init.normal_(layer.weight)
+        torch.nn.init.normal_(layer.bias)
+    obs = np.random.default_rng(0).normal(size=(5, 17)).astype(np.float32)
+    mean = numpy_mean(actor)
+    expected = actor(torch.from_numpy(obs)).detach().numpy()
+    got = mean(obs)
+    assert got.dtype == np.float32 and got.shape == (5, 6)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():
+        actor.mean[0].weight.add_(1.0)
+    np.testing.assert_array_equal(mean(obs), got)  # the weights were copied: π₀ stays frozen
+
+
+def test_numpy_mean_rejects_another_architecture():
+    actor = Actor(3, 2)
+    actor.mean[1] = torch.nn.ReLU()
+    with pytest.raises(TypeError, match="Tanh"):
+        numpy_mean(actor)
+
+
+def test_rollout_samples_mean_plus_std_times_one_draw_of_torch_noise():
+    envs = integrations.make_vector_env(SCRIPTED_ID, 2, seed=0, normalize_obs=False, normalize_reward=False)
+    obs, _ = envs.reset(seed=0)
+    actor = Actor(2, 1)
+    with torch.no_grad():
+        actor.log_std.fill_(-0.5)
+    buf = Rollout(5, 2, obs_dim=2, act_dim=1)
+    torch.manual_seed(3)
+    collect_rollout(envs, actor, obs, buf)
+    torch.manual_seed(3)
+    noise = torch.randn(5, 2, 1)
+    with torch.no_grad():
+        expected = actor(buf.obs) + np.exp(-0.5) * noise
+    torch.testing.assert_close(buf.actions, expected, rtol=1e-5, atol=1e-6)

@@ -7,16 +7,21 @@ layers, 0.01 for the actor's head (near-zero initial means) and 1.0 for the crit
 The Gaussian log-density, entropy and KL are written out instead of going through
 ``torch.distributions.Normal``: it keeps the rollout's per-step work to one forward pass and
 avoids building distribution objects in the hot path.
+
+The rollout reads the frozen policy through :func:`numpy_mean`: μ(s) in NumPy on a copy of the
+weights taken once per iteration, a fifth of the cost of a torch forward for one observation.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Callable
 
+import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["Actor", "Critic", "gaussian_entropy", "gaussian_kl", "gaussian_log_prob", "layer_init"]
+__all__ = ["Actor", "Critic", "gaussian_entropy", "gaussian_kl", "gaussian_log_prob", "layer_init", "numpy_mean"]
 
 HIDDEN_GAIN = math.sqrt(2.0)
 """Orthogonal-init gain of the tanh hidden layers."""
@@ -43,6 +48,30 @@ def _mlp(in_dim: int, out_dim: int, hidden: int, head_gain: float) -> nn.Sequent
         nn.Tanh(),
         layer_init(nn.Linear(hidden, out_dim), head_gain),
     )
+
+
+def _linear_layers(mlp: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``(Wᵀ, b)`` copies of the Linear layers of an :func:`_mlp` (its other layers are its tanh)."""
+    kinds = [type(layer) for layer in mlp]
+    if kinds[1::2] != [nn.Tanh] * (len(mlp) // 2) or any(kind is not nn.Linear for kind in kinds[::2]):
+        raise TypeError(f"expected Linear layers with Tanh between them, got {[kind.__name__ for kind in kinds]}")
+    return [(layer.weight.detach().numpy().T.copy(), layer.bias.detach().numpy().copy()) for layer in mlp[::2]]
+
+
+def numpy_mean(actor: "Actor") -> Callable[[np.ndarray], np.ndarray]:
+    """μ(s) of the actor's current weights as a NumPy function ``[E, obs_dim] → [E, act_dim]``.
+
+    The weights are copied now: later updates of the actor do not reach the function (the rollout's
+    sampling policy π₀ is frozen). float32 in, float32 out; equal to ``actor(obs)`` up to rounding.
+    """
+    *hidden, (w_out, b_out) = _linear_layers(actor.mean)
+
+    def mean(obs: np.ndarray) -> np.ndarray:
+        for w, b in hidden:
+            obs = np.tanh(obs @ w + b)
+        return obs @ w_out + b_out
+
+    return mean
 
 
 class Actor(nn.Module):

@@ -1,4 +1,5 @@
-"""Console scripts: ``robustgrad-ppo`` (train), ``robustgrad-eval`` (evaluate a run), ``robustgrad-plot`` (figures).
+"""Console scripts: ``robustgrad-ppo`` (train), ``robustgrad-eval`` (evaluate a run), ``robustgrad-plot`` (figures),
+``robustgrad-probe`` (the off-policy protocol from a run's snapshots).
 
 Bad input (unknown env id or algo, non-positive steps, a run directory that holds another run, a
 corrupt checkpoint, ...) ends with a one-line ``<prog>: error: ...`` on stderr and exit status 2.
@@ -10,6 +11,7 @@ import argparse
 import dataclasses
 import json
 import sys
+from pathlib import Path
 from typing import Any, NoReturn, Optional
 
 import tyro
@@ -18,7 +20,7 @@ from integrations import UnknownEnvError
 from robustgrad.ppo import rundir
 from robustgrad.ppo.config import ALGOS, Args, ConfigError, preset
 
-__all__ = ["eval_main", "parse_train_args", "plot_main", "train_main"]
+__all__ = ["eval_main", "parse_train_args", "plot_main", "probe_main", "train_main"]
 
 _USER_ERRORS = (ConfigError, UnknownEnvError, rundir.RunDirError, rundir.CheckpointError)
 
@@ -99,6 +101,31 @@ def eval_main(argv: Optional[list[str]] = None) -> None:
     except (*_USER_ERRORS, ValueError) as exc:
         _fail("robustgrad-eval", exc)
     print(json.dumps(result), flush=True)
+
+
+def probe_main(argv: Optional[list[str]] = None) -> None:
+    """``robustgrad-probe RUN_DIR [--iteration K ...]``: the off-policy protocol (App. E) replayed from the run's
+    snapshots, at the stages chosen from its returns (init, ~50 % and max return) or at the given iterations,
+    written to RUN_DIR/offpolicy.jsonl; prints the stages."""
+    parser = argparse.ArgumentParser(prog="robustgrad-probe", description=probe_main.__doc__)
+    parser.add_argument("run_dir", help="run directory trained with --snapshot-every P")
+    parser.add_argument("--iteration", type=int, nargs="+", default=None,
+                        help="probe these snapshot iterations instead of the stages")
+    options = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        import torch
+
+        from robustgrad.ppo import offpolicy, snapshots
+
+        config = rundir.config_from_dict(rundir.read_config(Path(options.run_dir)))
+        torch.set_num_threads(config.torch_threads)
+        chosen = None if options.iteration is None else {f"iteration-{k}": k for k in options.iteration}
+        chosen = offpolicy.probe_stages(options.run_dir, chosen)
+    except (*_USER_ERRORS, snapshots.SnapshotError) as exc:
+        _fail("robustgrad-probe", exc)
+    for name, iteration in chosen.items():
+        print(f"{name}: iteration {iteration}", flush=True)
+    print(f"records: {Path(options.run_dir) / offpolicy.OFFPOLICY}", flush=True)
 
 
 def _paper_main(argv: list[str]) -> None:

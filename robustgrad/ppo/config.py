@@ -68,6 +68,8 @@ class Args:
     """On-policy probe period in iterations (App. E: every 10th iteration)."""
     probe_offpolicy_at: Annotated[tuple[int, ...], _ITERATION_LIST] = ()
     """Iterations at which every value and policy step records a tail report (App. E off-policy protocol)."""
+    snapshot_every: int = 0
+    """Keep the state at the start of the update of iterations 1, 1 + snapshot-every, ... (networks, optimizers, RNG, batch) in snapshots/, so that robustgrad-probe can run the off-policy protocol on stages chosen after the run (0: none)."""
 
     # --- rollout ---
     num_envs: int = 1
@@ -117,6 +119,8 @@ class Args:
     """Epochs of the value phase (critic steps) per iteration."""
     policy_epochs: int = 10
     """Epochs of the policy phase (actor steps) per iteration; 20 or 30 for the off-policy ablation (Sec. 4.2)."""
+    anneal_lr: bool = False
+    """Anneal the learning rate linearly to 0 over the run, lr·(1 − (iteration − 1)/iterations), as the paper's code base does (Table 1 does not: off)."""
     max_grad_norm: Optional[float] = 0.5
     """Clip each network's gradient to this global L2 norm (None: no clipping)."""
     aggregator: Literal["mean", "gmom"] = "mean"
@@ -205,5 +209,7 @@ def validate(args: Args) -> None:
         minibatch = args.steps_per_iteration // args.num_minibatches
         if minibatch < args.gmom_blocks:
             raise ConfigError(f"--gmom-blocks ({args.gmom_blocks}) exceeds the minibatch size ({minibatch})")
+    if args.snapshot_every < 0:
+        raise ConfigError(f"--snapshot-every must be 0 (no snapshots) or positive, got {args.snapshot_every}")
     if any(iteration < 1 for iteration in args.probe_offpolicy_at):
         raise ConfigError(f"--probe-offpolicy-at iterations count from 1, got {list(args.probe_offpolicy_at)}")

@@ -52,6 +52,7 @@ __all__ = [
     "to_arrays",
     "to_tensors",
     "truncate_jsonl",
+    "write_jsonl",
 ]
 
 CONFIG = "config.json"
@@ -196,13 +197,16 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
     return records
 
 
+def write_jsonl(path: Path, records: list[dict[str, Any]]) -> None:
+    """Replace ``path`` with one JSON line per record (atomically: the old file or the new one, never half)."""
+    text = "".join(json.dumps(record) + "\n" for record in records)
+    _atomic_write(path, lambda file: file.write(text.encode()))
+
+
 def truncate_jsonl(path: Path, last_iteration: int) -> None:
     """Keep only the records with ``iteration ≤ last_iteration`` (atomic rewrite; no-op if absent)."""
-    if not path.exists():
-        return
-    kept = [record for record in read_jsonl(path) if record.get("iteration", 0) <= last_iteration]
-    text = "".join(json.dumps(record) + "\n" for record in kept)
-    _atomic_write(path, lambda file: file.write(text.encode()))
+    if path.exists():
+        write_jsonl(path, [record for record in read_jsonl(path) if record.get("iteration", 0) <= last_iteration])
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:

@@ -4,10 +4,11 @@ One iteration:
 
 1. **rollout** of ``steps_per_iteration`` steps with the sampling policy π₀ (Gymnasium 1.x vector
    API, autoreset ``SAME_STEP``: an episode's final observation is in ``infos["final_obs"]``, so
-   every stored step is a real transition);
+   every stored step is a real transition), after the learning rate's annealing (``--anneal-lr``);
 2. **advantages**: V(s_t) for the whole batch in one critic pass, V(s_{t+1}) from the next stored
    step, V(final obs) at truncations (termination is not bootstrapped), GAE(γ, λ), value targets
-   ``V_trg = Â + V``, optional advantage clipping (Sec. 4.1), batch normalisation of Â;
+   ``V_trg = Â + V``, optional advantage clipping (Sec. 4.1), batch normalisation of Â; at
+   ``--snapshot-every`` iterations, a snapshot of the state the update starts from (snapshots.py);
 3. **probe** (``--probe``, every ``probe_every`` iterations; App. E): tail reports on the first
    minibatch with both networks frozen;
 4. **value phase**: ``value_epochs`` × ``num_minibatches`` critic steps (Eq. 3 or Eq. 4);
@@ -25,8 +26,9 @@ from __future__ import annotations
 import functools
 import random
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import Any, Callable, Iterable, Iterator, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -36,13 +38,16 @@ from torch.utils.tensorboard import SummaryWriter
 import integrations
 from robustgrad.advantages import AdvantageClipping, gae
 from robustgrad.gmom import GMOMOptimizer
-from robustgrad.ppo import rundir
-from robustgrad.ppo.agent import Actor, Critic, gaussian_entropy, gaussian_kl, gaussian_log_prob
+from robustgrad.ppo import rundir, snapshots
+from robustgrad.ppo.agent import Actor, Critic, gaussian_entropy, gaussian_kl, gaussian_log_prob, numpy_mean
 from robustgrad.ppo.analysis import Prober
 from robustgrad.ppo.config import Args, ConfigError, validate
 from robustgrad.ppo.losses import policy_loss, value_loss
 
-__all__ = ["Rollout", "bootstrap_values", "collect_rollout", "minibatches", "resume_seed", "train"]
+__all__ = [
+    "Batch", "Rollout", "anneal_learning_rate", "bootstrap_values", "collect_rollout", "make_batch", "minibatches",
+    "policy_phase", "resume_seed", "train", "value_phase",
+]
 
 ADV_NORM_EPS = 1e-8
 """Added to the advantages' standard deviation when normalising them."""
@@ -163,29 +168,35 @@ class Rollout:
 
 
 def collect_rollout(envs: gym.vector.VectorEnv, actor: Actor, obs: np.ndarray, buf: Rollout) -> np.ndarray:
-    """Fill ``buf`` with ``T`` steps of the sampling policy from observation ``obs``; return the next observation."""
+    """Fill ``buf`` with ``T`` steps of the sampling policy from observation ``obs``; return the next observation.
+
+    π₀ is frozen for the whole rollout, so it runs without torch: the means come from
+    :func:`~robustgrad.ppo.agent.numpy_mean` (weights copied once), and the Gaussian noise of all T
+    steps is one ``torch.randn`` draw at the start (torch's RNG, so the run stays reproducible from its
+    seed and checkpoint). The log-probabilities of the actions are computed afterwards on the whole
+    batch, by the torch actor.
+    """
     buf.final_obs.clear()
     buf.episode_returns.clear()
     buf.episode_lengths.clear()
-    with torch.inference_mode():
-        std = torch.exp(actor.log_std)
-        for t in range(buf.obs.shape[0]):
-            obs_t = torch.from_numpy(obs)
-            mean = actor(obs_t)
-            action = mean + std * torch.randn_like(mean)
-            buf.obs[t] = obs_t
-            buf.actions[t] = action
-            obs, reward, terminated, truncated, infos = envs.step(action.numpy())
-            buf.rewards[t] = reward
-            buf.terminated[t] = terminated
-            buf.truncated[t] = truncated
-            if "final_obs" in infos:
-                episode = infos["final_info"]["episode"]
-                for i in np.flatnonzero(infos["_final_obs"]):
-                    if truncated[i] and not terminated[i]:
-                        buf.final_obs.append((t, int(i), infos["final_obs"][i]))
-                    buf.episode_returns.append(float(episode["r"][i]))
-                    buf.episode_lengths.append(int(episode["l"][i]))
+    mean = numpy_mean(actor)
+    noise = (torch.randn(buf.actions.shape) * torch.exp(actor.log_std.detach())).numpy()
+    observations, actions = buf.obs.numpy(), buf.actions.numpy()
+    for t in range(observations.shape[0]):
+        action = mean(obs) + noise[t]
+        observations[t] = obs
+        actions[t] = action
+        obs, reward, terminated, truncated, infos = envs.step(action)
+        buf.rewards[t] = reward
+        buf.terminated[t] = terminated
+        buf.truncated[t] = truncated
+        if "final_obs" in infos:
+            episode = infos["final_info"]["episode"]
+            for i in np.flatnonzero(infos["_final_obs"]):
+                if truncated[i] and not terminated[i]:
+                    buf.final_obs.append((t, int(i), infos["final_obs"][i]))
+                buf.episode_returns.append(float(episode["r"][i]))
+                buf.episode_lengths.append(int(episode["l"][i]))
     return obs
 
 
@@ -206,6 +217,125 @@ def bootstrap_values(
         steps, env_ids, final_obs = zip(*buf.final_obs)
         next_values[list(steps), list(env_ids)] = critic(torch.from_numpy(np.stack(final_obs)))
     return values, next_values
+
+
+@dataclass
+class Batch:
+    """One iteration's training data (step 2), flat over time and envs: N = steps_per_iteration.
+
+    Attributes:
+        obs: ``[N, obs_dim]`` states s.
+        actions: ``[N, act_dim]`` actions a ~ π₀(·|s).
+        old_log_prob: ``[N]`` log π₀(a|s).
+        advantages: ``[N]`` Â (GAE; clipped and normalised as configured).
+        values: ``[N]`` V_old(s), the critic's values at sampling time.
+        returns: ``[N]`` value targets V_trg = A + V_old (unclipped advantages).
+    """
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    old_log_prob: torch.Tensor
+    advantages: torch.Tensor
+    values: torch.Tensor
+    returns: torch.Tensor
+
+
+def make_batch(args: Args, actor: Actor, critic: Critic, buf: Rollout, next_obs: np.ndarray,
+               advantage_clipping: Optional[AdvantageClipping]) -> tuple[Batch, torch.Tensor]:
+    """Step 2: values, GAE advantages (optionally clipped, Sec. 4.1), value targets and log π₀ of the rollout;
+    returns the batch and π₀'s means ``[N, act_dim]`` (for the KL of step 6)."""
+    num_steps, num_envs, obs_dim = buf.obs.shape
+    batch_size = num_steps * num_envs
+    b_obs = buf.obs.reshape(batch_size, obs_dim)
+    b_actions = buf.actions.reshape(batch_size, -1)
+    rewards = torch.from_numpy(buf.rewards)
+    terminated, truncated = torch.from_numpy(buf.terminated), torch.from_numpy(buf.truncated)
+    with torch.no_grad():
+        values, next_values = bootstrap_values(critic, buf, next_obs)
+        # π₀'s means again, batched like the training forwards: the first step's ratios are exactly 1.
+        b_means = actor(b_obs)
+        b_old_log_prob = gaussian_log_prob(b_actions, b_means, actor.log_std)
+    advantages = gae(rewards, values, next_values, terminated, truncated, gamma=args.gamma, lam=args.gae_lambda)
+    b_returns = (advantages + values).reshape(batch_size)
+    if advantage_clipping is not None:
+        advantages = advantage_clipping(rewards, values, next_values, terminated, truncated,
+                                        gamma=args.gamma, lam=args.gae_lambda)
+    b_advantages = advantages.reshape(batch_size)
+    if args.norm_adv:
+        b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + ADV_NORM_EPS)
+    batch = Batch(b_obs, b_actions, b_old_log_prob, b_advantages, values.reshape(batch_size), b_returns)
+    return batch, b_means
+
+
+def anneal_learning_rate(args: Args, optimizers: Iterable[torch.optim.Optimizer], iteration: int,
+                         num_iterations: int) -> None:
+    """``--anneal-lr``: lr·(1 − (iteration − 1)/iterations) in every parameter group, set before the rollout."""
+    lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
+    for optimizer in optimizers:
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+
+
+def value_phase(args: Args, critic: Critic, optimizer: torch.optim.Optimizer, batch: Batch, prober: Prober,
+                iteration: int, *, on_policy_probe: bool = False,
+                off_policy_probe: bool = False) -> tuple[list[torch.Tensor], list[dict[str, Any]]]:
+    """Steps 3 and 4: ``value_epochs × num_minibatches`` critic steps, Eq. 3 (or Eq. 4 with value clipping).
+
+    With ``on_policy_probe``, the on-policy probe (App. E) first measures the first minibatch of epoch 0,
+    both networks still frozen; with ``off_policy_probe``, a report before every step. Returns the
+    steps' mean losses and the tail records.
+    """
+    params = list(critic.parameters())
+    size = batch.obs.shape[0] // args.num_minibatches
+    losses: list[torch.Tensor] = []
+    tails: list[dict[str, Any]] = []
+    for epoch in range(args.value_epochs):
+        permutation = torch.randperm(batch.obs.shape[0])
+        if epoch == 0 and on_policy_probe:
+            first = permutation[:size]
+            tails += prober.on_policy(iteration, batch.obs[first], batch.actions[first], batch.old_log_prob[first],
+                                      batch.advantages[first], batch.values[first], batch.returns[first])
+        for k, (mb_obs, mb_values, mb_returns) in enumerate(
+            minibatches(permutation, args.num_minibatches, batch.obs, batch.values, batch.returns)
+        ):
+            if off_policy_probe:
+                tails += prober.critic_step(iteration, epoch * args.num_minibatches + k, mb_obs, mb_values, mb_returns)
+            loss = value_loss(args, critic(mb_obs), mb_values, mb_returns)
+            update(args, optimizer, params, loss)
+            losses.append(loss.detach().mean())
+    return losses, tails
+
+
+def policy_phase(args: Args, actor: Actor, optimizer: torch.optim.Optimizer, batch: Batch, prober: Prober,
+                 iteration: int, *, off_policy_probe: bool = False
+                 ) -> tuple[list[torch.Tensor], list[torch.Tensor], list[dict[str, Any]]]:
+    """Step 5: ``policy_epochs × num_minibatches`` actor steps, Eq. 1, Eq. 2 or the A2C objective.
+
+    With ``off_policy_probe``, a report before every step (App. E). Returns the steps' mean losses,
+    their ratio-clip fractions (PPO only) and the tail records.
+    """
+    params = list(actor.parameters())
+    losses: list[torch.Tensor] = []
+    clip_fractions: list[torch.Tensor] = []
+    tails: list[dict[str, Any]] = []
+    for epoch in range(args.policy_epochs):
+        permutation = torch.randperm(batch.obs.shape[0])
+        for k, (mb_obs, mb_actions, mb_old_log_prob, mb_advantages) in enumerate(
+            minibatches(permutation, args.num_minibatches, batch.obs, batch.actions, batch.old_log_prob,
+                        batch.advantages)
+        ):
+            if off_policy_probe:
+                tails += prober.actor_step(iteration, epoch * args.num_minibatches + k,
+                                           mb_obs, mb_actions, mb_old_log_prob, mb_advantages)
+            means = actor(mb_obs)
+            log_prob = gaussian_log_prob(mb_actions, means, actor.log_std)
+            loss, ratio = policy_loss(args, log_prob, mb_old_log_prob, mb_advantages,
+                                      gaussian_entropy(actor.log_std.expand_as(means)))
+            update(args, optimizer, params, loss)
+            losses.append(loss.detach().mean())
+            if args.ratio_clip is not None:
+                clip_fractions.append(((ratio.detach() - 1.0).abs() > args.ratio_clip).float().mean())
+    return losses, clip_fractions, tails
 
 
 # ------------------------------------------------------------------------------------------------
@@ -244,7 +374,6 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
     actor, critic = Actor(obs_dim, act_dim), Critic(obs_dim)
-    actor_params, critic_params = list(actor.parameters()), list(critic.parameters())
     actor_opt, critic_opt = make_optimizer(args, actor), make_optimizer(args, critic)
     advantage_clipping = None
     if args.adv_clip_lower is not None:
@@ -270,13 +399,14 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
     prober = Prober(args, actor, critic)
     num_steps = args.steps_per_iteration // args.num_envs
     batch_size = args.steps_per_iteration
-    minibatch_size = batch_size // args.num_minibatches
     buf = Rollout(num_steps, args.num_envs, obs_dim, act_dim)
     num_iterations = args.total_steps // args.steps_per_iteration
 
     try:
         for iteration in range(start_iteration + 1, num_iterations + 1):
             start = time.perf_counter()
+            if args.anneal_lr:
+                anneal_learning_rate(args, (actor_opt, critic_opt), iteration, num_iterations)
 
             # ---- 1. rollout with the sampling policy π₀ ----
             next_obs = collect_rollout(envs, actor, next_obs, buf)
@@ -285,75 +415,26 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
 
             # ---- 2. values, GAE advantages, value targets ----
             old_log_std = actor.log_std.detach().clone()
-            b_obs = buf.obs.reshape(batch_size, obs_dim)
-            b_actions = buf.actions.reshape(batch_size, act_dim)
-            rewards = torch.from_numpy(buf.rewards)
-            terminated, truncated = torch.from_numpy(buf.terminated), torch.from_numpy(buf.truncated)
-            with torch.no_grad():
-                values, next_values = bootstrap_values(critic, buf, next_obs)
-                # π₀'s means again, batched like the training forwards: the first step's ratios are exactly 1.
-                b_means = actor(b_obs)
-                b_old_log_prob = gaussian_log_prob(b_actions, b_means, old_log_std)
-            advantages = gae(rewards, values, next_values, terminated, truncated,
-                             gamma=args.gamma, lam=args.gae_lambda)
-            b_returns = (advantages + values).reshape(batch_size)
-            if advantage_clipping is not None:
-                advantages = advantage_clipping(rewards, values, next_values, terminated, truncated,
-                                                gamma=args.gamma, lam=args.gae_lambda)
-            b_advantages = advantages.reshape(batch_size)
-            if args.norm_adv:
-                b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + ADV_NORM_EPS)
-            b_values = values.reshape(batch_size)
+            batch, b_means = make_batch(args, actor, critic, buf, next_obs, advantage_clipping)
+            if args.snapshot_every and (iteration - 1) % args.snapshot_every == 0:
+                snapshots.save(run_dir, iteration, args, actor, critic, actor_opt, critic_opt, batch)
 
-            # ---- 3. probe, on-policy (App. E): first value minibatch, both networks still frozen ----
-            tails: list[dict[str, Any]] = []
+            # ---- 3. probe on-policy, 4. value phase, 5. policy phase ----
             probe_on_policy = args.probe and (iteration - 1) % args.probe_every == 0
             probe_off_policy = iteration in args.probe_offpolicy_at
-
-            # ---- 4. value phase: Eq. 3 (or Eq. 4 with value clipping) ----
-            value_losses = []
-            for epoch in range(args.value_epochs):
-                permutation = torch.randperm(batch_size)
-                if epoch == 0 and probe_on_policy:
-                    first = permutation[:minibatch_size]
-                    tails += prober.on_policy(iteration, b_obs[first], b_actions[first], b_old_log_prob[first],
-                                              b_advantages[first], b_values[first], b_returns[first])
-                for k, (mb_obs, mb_values, mb_returns) in enumerate(
-                    minibatches(permutation, args.num_minibatches, b_obs, b_values, b_returns)
-                ):
-                    if probe_off_policy:
-                        tails += prober.critic_step(iteration, epoch * args.num_minibatches + k,
-                                                    mb_obs, mb_values, mb_returns)
-                    loss = value_loss(args, critic(mb_obs), mb_values, mb_returns)
-                    update(args, critic_opt, critic_params, loss)
-                    value_losses.append(loss.detach().mean())
-
-            # ---- 5. policy phase: Eq. 1, Eq. 2 or the A2C objective ----
-            policy_losses, clip_fractions = [], []
-            for epoch in range(args.policy_epochs):
-                permutation = torch.randperm(batch_size)
-                for k, (mb_obs, mb_actions, mb_old_log_prob, mb_advantages) in enumerate(
-                    minibatches(permutation, args.num_minibatches, b_obs, b_actions, b_old_log_prob, b_advantages)
-                ):
-                    if probe_off_policy:
-                        tails += prober.actor_step(iteration, epoch * args.num_minibatches + k,
-                                                   mb_obs, mb_actions, mb_old_log_prob, mb_advantages)
-                    means = actor(mb_obs)
-                    log_prob = gaussian_log_prob(mb_actions, means, actor.log_std)
-                    loss, ratio = policy_loss(args, log_prob, mb_old_log_prob, mb_advantages,
-                                              gaussian_entropy(actor.log_std.expand_as(means)))
-                    update(args, actor_opt, actor_params, loss)
-                    policy_losses.append(loss.detach().mean())
-                    if args.ratio_clip is not None:
-                        clip_fractions.append(((ratio.detach() - 1.0).abs() > args.ratio_clip).float().mean())
+            value_losses, tails = value_phase(args, critic, critic_opt, batch, prober, iteration,
+                                              on_policy_probe=probe_on_policy, off_policy_probe=probe_off_policy)
+            policy_losses, clip_fractions, policy_tails = policy_phase(args, actor, actor_opt, batch, prober,
+                                                                       iteration, off_policy_probe=probe_off_policy)
+            tails += policy_tails
             if probe_off_policy:
                 prober.release()
             update_s = time.perf_counter() - start - rollout_s
 
             # ---- 6. mean KL(π₀ ‖ π_new) on the batch's states (App. F) ----
             with torch.no_grad():
-                approx_kl = gaussian_kl(b_means, old_log_std, actor(b_obs), actor.log_std).mean()
-                explained_variance = 1.0 - torch.var(b_returns - b_values) / torch.var(b_returns)
+                approx_kl = gaussian_kl(b_means, old_log_std, actor(batch.obs), actor.log_std).mean()
+                explained_variance = 1.0 - torch.var(batch.returns - batch.values) / torch.var(batch.returns)
 
             # ---- 7. log, checkpoint ----
             wall_s = time.perf_counter() - start
@@ -382,7 +463,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
             rundir.append_jsonl(run_dir / rundir.TAILS, tails)
             if probe_on_policy:  # App. G: the batch's (normalised) advantages, for histograms of log|Â| by sign
                 rundir.append_jsonl(run_dir / rundir.ADVANTAGES, [
-                    {"iteration": iteration, "advantages": [round(a, 4) for a in b_advantages.tolist()]}])
+                    {"iteration": iteration, "advantages": [round(a, 4) for a in batch.advantages.tolist()]}])
             for key, value in record.items():
                 if value is not None and key != "iteration":
                     writer.add_scalar(key if "/" in key else f"charts/{key}", value, global_step)

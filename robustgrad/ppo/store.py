@@ -1,0 +1,156 @@
+"""The results store: one compact record per finished run, kept in the repository (``docs/results/``).
+
+Run directories are large (checkpoints, snapshots, TensorBoard) and live on one machine; a record holds
+what the figures, tables and docs/RESULTS.md are made of, in ~0.1–0.3 MB of gzipped JSON::
+
+    {"format": 1, "name": ..., "config": {Args},
+     "code": {"commit", "torch", "gymnasium", "mujoco", "dm_control", "python"},
+     "metrics": {key: [value per iteration]},                 every metrics.jsonl field, columnar
+     "tails": {key: [value per record]},                      on-policy reports (every field)
+     "offpolicy": {key: [value per record]},                  the stages' reports (OFFPOLICY_KEYS)
+     "stages": {"init": 1, "half": K, "max": K'},
+     "advantage_histograms": {"edges": [...], "iterations": [...], "neg": [[...]], "pos": [[...]]}}
+
+Floats keep :data:`DIGITS` significant digits. :func:`export_run` writes a record from a run directory,
+:func:`read_record` reads one back as rows, as the run directory's files hold them.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import math
+import os
+import platform
+import subprocess
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Iterable, Optional
+
+import numpy as np
+
+from robustgrad.ppo import rundir
+from robustgrad.ppo.offpolicy import OFFPOLICY, STAGES
+
+__all__ = [
+    "DIGITS", "HISTOGRAM_EDGES", "OFFPOLICY_KEYS", "RECORD_FORMAT", "StoreError", "advantage_histograms",
+    "export_run", "read_record", "record_path",
+]
+
+RECORD_FORMAT = 1
+DIGITS = 5
+"""Significant digits kept of every float."""
+OFFPOLICY_KEYS = (
+    "stage", "iteration", "phase", "step", "network", "variant", "n", "kurtosis", "alpha", "gaussian_fraction",
+    "ratio/kurtosis", "ratio/grad_over_scalar_kurtosis", "advantage/kurtosis", "advantage/grad_over_scalar_kurtosis",
+)
+"""The fields of the off-policy reports a record keeps (the figures' and tables'); on-policy ones keep all."""
+HISTOGRAM_EDGES = np.linspace(-12.0, 4.0, 65)
+"""Bin edges of log|Â| for the advantage histograms (App. G); values outside fall in the end bins."""
+_PACKAGES = ("torch", "gymnasium", "mujoco", "dm-control")
+
+
+class StoreError(ValueError):
+    """A record that cannot be written or read (the message names the file)."""
+
+
+def record_path(store: str | Path, name: str) -> Path:
+    """The record of run ``name`` in ``store``."""
+    return Path(store) / f"{name}.json.gz"
+
+
+def _compact(value: Any) -> Any:
+    if isinstance(value, float) and math.isfinite(value) and value != 0.0:
+        return float(f"{value:.{DIGITS}g}")
+    return value
+
+
+def _columns(records: list[dict[str, Any]], keys: Optional[Iterable[str]] = None) -> dict[str, list[Any]]:
+    """Rows → ``{key: [value per row]}`` (None where a row lacks the key), floats compacted."""
+    names = list(keys) if keys is not None else sorted({key for record in records for key in record})
+    return {name: [_compact(record.get(name)) for record in records] for name in names}
+
+
+def _rows(columns: dict[str, list[Any]]) -> list[dict[str, Any]]:
+    """The inverse of :func:`_columns`: rows without the keys that were None."""
+    count = len(next(iter(columns.values()), []))
+    return [{key: values[i] for key, values in columns.items() if values[i] is not None} for i in range(count)]
+
+
+def advantage_histograms(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Counts of log|Â| by sign over :data:`HISTOGRAM_EDGES`, per record of advantages.jsonl (App. G)."""
+    neg, pos = [], []
+    for record in records:
+        adv = np.asarray(record["advantages"], dtype=np.float64)
+        for sign, out in ((adv < 0, neg), (adv > 0, pos)):
+            logs = np.clip(np.log(np.abs(adv[sign])), HISTOGRAM_EDGES[0], HISTOGRAM_EDGES[-1])
+            out.append(np.histogram(logs, HISTOGRAM_EDGES)[0].tolist())
+    return {"edges": HISTOGRAM_EDGES.tolist(), "iterations": [record["iteration"] for record in records],
+            "neg": neg, "pos": pos}
+
+
+def _code() -> dict[str, Any]:
+    """The commit of this checkout (None outside git) and the versions that ran."""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+                                text=True, timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    versions = {}
+    for package in _PACKAGES:
+        try:
+            versions[package.replace("-", "_")] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package.replace("-", "_")] = None
+    return {"commit": commit, "python": platform.python_version(), **versions}
+
+
+def export_run(run_dir: str | Path, target: str | Path) -> Path:
+    """Write the record of the run in ``run_dir`` to ``target`` (atomically); returns ``target``.
+
+    Raises:
+        RunDirError: no run in ``run_dir``. StoreError: the run has no finished iteration.
+    """
+    run_dir, target = Path(run_dir), Path(target)
+    metrics = rundir.read_jsonl(run_dir / rundir.METRICS)
+    if not metrics:
+        raise StoreError(f"{run_dir} has no finished iteration to store")
+    offpolicy = rundir.read_jsonl(run_dir / OFFPOLICY)
+    chosen = {name: record["iteration"] for record in offpolicy for name in record["stage"].split("+")}
+    record = {
+        "format": RECORD_FORMAT,
+        "name": target.name.removesuffix(".json.gz"),
+        "config": rundir.read_config(run_dir),
+        "code": _code(),
+        "metrics": _columns(metrics),
+        "tails": _columns([r for r in rundir.read_jsonl(run_dir / rundir.TAILS) if r["phase"] == "on-policy"]),
+        "offpolicy": _columns(offpolicy, OFFPOLICY_KEYS),
+        "stages": {name: chosen[name] for name in STAGES if name in chosen},
+        "advantage_histograms": advantage_histograms(rundir.read_jsonl(run_dir / rundir.ADVANTAGES)),
+    }
+    data = gzip.compress(json.dumps(record, separators=(",", ":")).encode(), mtime=0)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, target)
+    return target
+
+
+def read_record(path: str | Path) -> dict[str, Any]:
+    """A record with its columns turned back into rows: ``metrics``, ``tails`` and ``offpolicy`` are lists of dicts.
+
+    Raises:
+        StoreError: the file is missing, not a gzipped JSON record, or of another format.
+    """
+    path = Path(path)
+    try:
+        record = json.loads(gzip.decompress(path.read_bytes()))
+    except FileNotFoundError:
+        raise StoreError(f"no record {path}") from None
+    except (OSError, EOFError, ValueError) as exc:
+        raise StoreError(f"cannot read record {path}: {type(exc).__name__}") from None
+    if not isinstance(record, dict) or record.get("format") != RECORD_FORMAT:
+        raise StoreError(f"{path} is not a results record of format {RECORD_FORMAT}")
+    for key in ("metrics", "tails", "offpolicy"):
+        record[key] = _rows(record[key])
+    return record

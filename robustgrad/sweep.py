@@ -358,7 +358,8 @@ def _local(points: list[GridPoint], out: Path, store: Optional[str], workers: in
     results: dict[int, RunResult] = {}
     context = get_context("spawn")  # a fresh interpreter per worker: no inherited torch threads or env state
     with ProcessPoolExecutor(max_workers=min(workers, len(points)), mp_context=context) as pool:
-        futures: dict[Future, int] = {pool.submit(run_point, point, str(out), store): i for i, point in enumerate(points)}
+        futures: dict[Future, int] = {pool.submit(run_point, point, str(out), store): i
+                                      for i, point in enumerate(points)}
         for future in as_completed(futures):
             i = futures[future]
             try:

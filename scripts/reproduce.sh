@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Regenerate docs/RESULTS.md: the sweeps (resumable: finished runs are skipped), random-agent returns,
-# the figures (docs/fig_*.png) and the numbers (runs/results/summary.json). ~40 min on 2 cores.
+# The first, reduced-scale reproduction (150k steps; docs/early/README.md): the sweeps (resumable: finished runs are
+# skipped), random-agent returns, the figures (docs/early/fig_*.png) and the numbers (runs/results/summary.json).
+# ~40 min on 2 cores. The 1M-step evidence of docs/RESULTS.md is scripts/evidence.sh's.
 # WORKERS=N sets the process pool (default 2), OUT=DIR the run directories (default runs/results).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,13 +22,13 @@ ALGOS=(--algos ppo ppo-noclip robust-ppo-noclip a2c)
     --episodes 10 --out "$OUT/random_returns.json"
 .venv/bin/robustgrad-plot paper "$OUT"/main/* "$OUT"/epochs/* "$OUT"/advclip/* --out "$OUT/figures" \
     --random-returns "$OUT/random_returns.json" --summary "$OUT/summary.json"
-# docs/: MuJoCo (Hopper + HalfCheetah, with the ablations) and dm-control, each as the mean over its tasks
+# docs/early/: MuJoCo (Hopper + HalfCheetah, with the ablations) and dm-control, each as the mean over its tasks
 .venv/bin/robustgrad-plot paper "$OUT"/main/Hopper* "$OUT"/main/HalfCheetah* "$OUT"/epochs/* "$OUT"/advclip/* \
-    --out docs --dpi 64 --aggregate mujoco --random-returns "$OUT/random_returns.json"
-.venv/bin/robustgrad-plot paper "$OUT"/main/dm_control-* --out docs --dpi 64 --aggregate dm_control \
+    --out docs/early --dpi 64 --aggregate mujoco --random-returns "$OUT/random_returns.json"
+.venv/bin/robustgrad-plot paper "$OUT"/main/dm_control-* --out docs/early --dpi 64 --aggregate dm_control \
     --random-returns "$OUT/random_returns.json"
 # App. G: PPO on HalfCheetah with the batch advantages of every probed iteration (advantages.jsonl): histograms of log|Â|
 .venv/bin/robustgrad-sweep --total-steps 150000 --probe --workers 1 --envs HalfCheetah-v5 --algos ppo --seeds 1 \
     --out "$OUT/hist"
 .venv/bin/robustgrad-plot paper "$OUT"/hist/* --out "$OUT/hist_figures" --dpi 64
-cp "$OUT/hist_figures/fig_advantage_hist_HalfCheetah-v5.png" docs/fig_advantage_hist_halfcheetah.png
+cp "$OUT/hist_figures/fig_advantage_hist_HalfCheetah-v5.png" docs/early/fig_advantage_hist_halfcheetah.png

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# Create .venv (if needed) and install robustgrad with its dev extra; torch is pinned first (constraints.txt).
+# Create .venv (if needed) and install robustgrad with its dev, ray and analysis extras; torch is pinned first (constraints.txt).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -c constraints.txt torch==2.13.0
-.venv/bin/python -m pip install -q -c constraints.txt -e ".[dev,ray]"
+.venv/bin/python -m pip install -q -c constraints.txt -e ".[dev,ray,analysis]"

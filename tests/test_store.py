@@ -43,7 +43,10 @@ def test_a_record_round_trips_the_run(probed_run, tmp_path):
         assert set(mine) == {k for k, v in theirs.items() if v is not None}
         assert all(close(theirs[key], value) for key, value in mine.items())
     onpolicy = [r for r in rundir.read_jsonl(probed_run / rundir.TAILS) if r["phase"] == "on-policy"]
-    assert [(r["iteration"], r["network"]) for r in record["tails"]] == [(r["iteration"], r["network"]) for r in onpolicy]
+    def where(records):
+        return [(r["iteration"], r["network"]) for r in records]
+
+    assert where(record["tails"]) == where(onpolicy)
     assert all(close(theirs[k], v) for mine, theirs in zip(record["tails"], onpolicy) for k, v in mine.items())
     full = rundir.read_jsonl(probed_run / offpolicy.OFFPOLICY)
     assert len(record["offpolicy"]) == len(full)

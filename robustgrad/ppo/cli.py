@@ -152,6 +152,22 @@ def _paper_main(argv: list[str]) -> None:
     print("\n".join(str(path) for path in paths), flush=True)
 
 
+def _results_main(argv: list[str]) -> None:
+    """``robustgrad-plot results STORE --out DIR [--results FILE]``: docs/RESULTS.md's figures and tables from the
+    results store alone (robustgrad.ppo.report)."""
+    parser = argparse.ArgumentParser(prog="robustgrad-plot results", description=_results_main.__doc__)
+    parser.add_argument("store", help="results store (docs/results): *.json.gz records and random_returns.json")
+    parser.add_argument("--out", required=True, help="directory for the PNG files")
+    parser.add_argument("--results", default=None,
+                        help="Markdown file whose <!-- begin NAME --> ... <!-- end NAME --> tables are rewritten")
+    parser.add_argument("--dpi", type=int, default=110, help="PNG resolution (default 110)")
+    options = parser.parse_args(argv)
+    from robustgrad.ppo import report
+
+    paths = report.build(options.store, options.out, options.results, dpi=options.dpi)
+    print("\n".join(str(path) for path in paths), flush=True)
+
+
 def _random_returns_main(argv: list[str]) -> None:
     """``robustgrad-plot random-returns --envs ENV... --out FILE``: random-agent returns for normalised rewards."""
     parser = argparse.ArgumentParser(prog="robustgrad-plot random-returns", description=_random_returns_main.__doc__)
@@ -173,11 +189,13 @@ def _random_returns_main(argv: list[str]) -> None:
 def plot_main(argv: Optional[list[str]] = None) -> None:
     """``robustgrad-plot RUN_DIR... --out DIR``: reward, KL and kurtosis figures (PNG).
 
-    Sub-commands: ``robustgrad-plot paper RUN_DIR... --out DIR`` (the paper's figures) and
+    Sub-commands: ``robustgrad-plot paper RUN_DIR... --out DIR`` (the paper's figures),
+    ``robustgrad-plot results STORE --out DIR --results FILE`` (docs/RESULTS.md from the results store) and
     ``robustgrad-plot random-returns --envs ENV... --out FILE`` (random-agent returns).
     """
     argv = sys.argv[1:] if argv is None else argv
     commands = {"paper": ("robustgrad-plot paper", _paper_main),
+                "results": ("robustgrad-plot results", _results_main),
                 "random-returns": ("robustgrad-plot random-returns", _random_returns_main)}
     if argv and argv[0] in commands:
         prog, command = commands[argv[0]]

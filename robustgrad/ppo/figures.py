@@ -1,9 +1,12 @@
-"""The paper's figures, and the numbers behind docs/RESULTS.md, from run directories.
+"""The paper's figures, and the numbers behind docs/RESULTS.md, from run directories or store records.
 
-Every figure function takes loaded runs (:func:`load_runs`) and returns a matplotlib ``Figure``;
-:func:`paper_figures` writes them all as ``fig_*.png``. Runs are grouped by their config: the algo
-preset, plus ``(N epochs)`` when the policy epochs differ from the preset's. Curves are the mean over
+Every figure function takes loaded runs (:func:`load_runs` for run directories, :func:`load_records`
+for the results store) and returns a matplotlib ``Figure``; :func:`paper_figures` writes them all as
+``fig_*.png``. Runs are grouped by their config: the algo preset, plus ``(N epochs)`` when the policy
+epochs differ from the preset's and ``(annealed lr)`` with ``--anneal-lr``. Curves are the mean over
 the runs of a group (all envs given, as the paper aggregates over its 8 tasks) with a ±1 std band.
+Off-policy records are grouped by their stage (``init``, ``half``, ``max``: the off-policy protocol
+run after training, offpolicy.py) or, for ``--probe-offpolicy-at`` records, by their iteration.
 
 =====================  ===========================================================================
 function               paper figure (records of tails.jsonl / metrics.jsonl it reads)
@@ -19,7 +22,7 @@ function               paper figure (records of tails.jsonl / metrics.jsonl it r
 :func:`kl_curves`      App. E: mean KL(π₀ ‖ π) per iteration
 :func:`advantage_signs` App. F: κ^¼ of the advantages and of the gradient norms split by the sign of Â
 :func:`advantage_histograms` App. G: histograms of log|Â| by sign at iterations across training
-                       (advantages.jsonl: the batch's normalised advantages at each probed iteration)
+                       (advantages.jsonl's batch advantages at each probed iteration, binned)
 =====================  ===========================================================================
 
 :func:`fig1_onpolicy` and :func:`fig2_offpolicy` also take ``estimator="alpha"`` or
@@ -37,8 +40,9 @@ from typing import Any, Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
-from robustgrad.ppo import rundir
+from robustgrad.ppo import rundir, store
 from robustgrad.ppo.config import PRESETS
+from robustgrad.ppo.offpolicy import OFFPOLICY
 from robustgrad.ppo.plot import GAUSSIAN_KURTOSIS
 
 __all__ = [
@@ -52,11 +56,16 @@ __all__ = [
     "fig4_heuristics",
     "fig5_rewards",
     "kl_curves",
+    "load_records",
     "load_runs",
     "normalised_returns",
     "paper_figures",
+    "mean_curve",
     "random_returns",
+    "save",
+    "select",
     "summarise",
+    "write_figures",
 ]
 
 ESTIMATORS: dict[str, tuple[str, float]] = {
@@ -72,13 +81,19 @@ SMOOTH_STEPS = 32
 
 @dataclass
 class Run:
-    """One run directory's config, metrics and tail records."""
+    """One run's config, metrics, tail records (on- and off-policy) and advantage histograms.
 
-    dir: Path
+    Attributes:
+        source: the run directory or the store record it was read from.
+        advantages: :func:`robustgrad.ppo.store.advantage_histograms` of its probed iterations (empty
+            ``iterations`` when it recorded none).
+    """
+
+    source: Path
     config: dict[str, Any]
     metrics: list[dict[str, Any]]
     tails: list[dict[str, Any]]
-    advantages: list[dict[str, Any]]
+    advantages: dict[str, Any]
 
     @property
     def env(self) -> str:
@@ -87,10 +102,11 @@ class Run:
 
     @property
     def group(self) -> str:
-        """``algo``, or ``algo (N epochs)`` when the policy epochs differ from the preset's."""
+        """``algo``, with ``(N epochs)`` when the policy epochs differ from the preset's and ``(annealed lr)``."""
         algo = self.config["algo"]
         epochs = self.config["policy_epochs"]
-        return algo if epochs == PRESETS[algo].policy_epochs else f"{algo} ({epochs} epochs)"
+        group = algo if epochs == PRESETS[algo].policy_epochs else f"{algo} ({epochs} epochs)"
+        return f"{group} (annealed lr)" if self.config.get("anneal_lr") else group
 
     def returns(self) -> np.ndarray:
         """Episodic return per iteration, carried forward over iterations that finished no episode."""
@@ -102,14 +118,29 @@ class Run:
         return out
 
 
+def _by_stage(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One record per stage: a record that serves several (``"half+max"``) is repeated for each."""
+    return [{**record, "stage": stage} if "stage" in record else record
+            for record in records for stage in record.get("stage", "").split("+")]
+
+
 def load_runs(run_dirs: Iterable[str | Path]) -> list[Run]:
     """Read the run directories (:class:`~robustgrad.ppo.rundir.RunDirError` for one that holds no run)."""
     runs = []
     for run_dir in map(Path, run_dirs):
-        advantages = run_dir / rundir.ADVANTAGES
-        runs.append(Run(run_dir, rundir.read_config(run_dir), rundir.read_jsonl(run_dir / rundir.METRICS),
-                        rundir.read_jsonl(run_dir / rundir.TAILS),
-                        rundir.read_jsonl(advantages) if advantages.exists() else []))
+        tails = rundir.read_jsonl(run_dir / rundir.TAILS) + _by_stage(rundir.read_jsonl(run_dir / OFFPOLICY))
+        runs.append(Run(run_dir, rundir.read_config(run_dir), rundir.read_jsonl(run_dir / rundir.METRICS), tails,
+                        store.advantage_histograms(rundir.read_jsonl(run_dir / rundir.ADVANTAGES))))
+    return runs
+
+
+def load_records(paths: Iterable[str | Path]) -> list[Run]:
+    """Read results-store records (:class:`~robustgrad.ppo.store.StoreError` for one that is not a record)."""
+    runs = []
+    for path in map(Path, paths):
+        record = store.read_record(path)
+        runs.append(Run(path, record["config"], record["metrics"], record["tails"] + _by_stage(record["offpolicy"]),
+                        record["advantage_histograms"]))
     return runs
 
 
@@ -122,7 +153,7 @@ def _plt() -> Any:
     return plt
 
 
-def _select(runs: Iterable[Run], group: Optional[str] = None, **where: Any) -> list[dict[str, Any]]:
+def select(runs: Iterable[Run], group: Optional[str] = None, **where: Any) -> list[dict[str, Any]]:
     """Tail records of the runs (of ``group``) whose fields equal ``where``, each tagged with its run index."""
     records = []
     for index, run in enumerate(runs):
@@ -134,7 +165,7 @@ def _select(runs: Iterable[Run], group: Optional[str] = None, **where: Any) -> l
     return records
 
 
-def _curve(records: Sequence[dict[str, Any]], x_key: str, key: str,
+def mean_curve(records: Sequence[dict[str, Any]], x_key: str, key: str,
            smooth: int = 1) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(x, mean, std) of ``key`` over the runs: each run's value per x, then mean and std across runs."""
     per_run: dict[int, dict[int, float]] = defaultdict(dict)
@@ -186,40 +217,51 @@ def fig1_onpolicy(runs: Sequence[Run], estimator: str = "kurtosis") -> Any:
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for algo, style in (("a2c", "--"), ("ppo", "-")):
         for network in ("actor", "critic"):
-            records = _select(runs, algo, phase="on-policy", network=network, variant="update")
-            _draw(axes[0], _curve(records, "iteration", estimator), f"{algo.upper()} {network}", linestyle=style)
+            records = select(runs, algo, phase="on-policy", network=network, variant="update")
+            _draw(axes[0], mean_curve(records, "iteration", estimator), f"{algo.upper()} {network}", linestyle=style)
     _finish(axes[0], "(a) A2C vs PPO", "iteration", estimator)
     for ax, network, letter in ((axes[1], "actor", "b"), (axes[2], "critic", "c")):
-        records = _select(runs, "ppo", phase="on-policy", network=network, variant="update")
-        _draw(ax, _curve(records, "iteration", estimator), network)
+        records = select(runs, "ppo", phase="on-policy", network=network, variant="update")
+        _draw(ax, mean_curve(records, "iteration", estimator), network)
         if estimator == "kurtosis":
-            _draw(ax, _curve(records, "iteration", "advantage/kurtosis"), "advantages Â")
-            _draw(ax, _curve(records, "iteration", "advantage/grad_over_scalar_kurtosis"), f"{network}/Â")
+            _draw(ax, mean_curve(records, "iteration", "advantage/kurtosis"), "advantages Â")
+            _draw(ax, mean_curve(records, "iteration", "advantage/grad_over_scalar_kurtosis"), f"{network}/Â")
         _finish(ax, f"({letter}) PPO {network}", "iteration", estimator)
     fig.suptitle(f"On-policy heavy-tailedness ({_envs(runs)})", fontsize="medium")
     fig.tight_layout()
     return fig
 
 
-def _stages(records: Iterable[dict[str, Any]]) -> list[int]:
-    return sorted({record["iteration"] for record in records})
+_STAGE_ORDER = {"init": 0, "half": 1, "max": 2}
+
+
+def _stage(record: dict[str, Any]) -> str:
+    """An off-policy record's stage: its ``stage`` name, or ``iteration K`` for an in-run probe."""
+    return record.get("stage") or f"iteration {record['iteration']}"
+
+
+def _stages(records: Iterable[dict[str, Any]]) -> list[str]:
+    """The stages present: init, half, max first, then probed iterations in order."""
+    found = {(_STAGE_ORDER.get(r.get("stage"), 3), r["iteration"] if "stage" not in r else 0, _stage(r))
+             for r in records}
+    return list(dict.fromkeys(name for *_, name in sorted(found)))
 
 
 def fig2_offpolicy(runs: Sequence[Run], group: str = "ppo-noclip", estimator: str = "kurtosis") -> Any:
-    """Fig. 2: off-policy statistic vs step within an iteration, a panel per probed iteration (stage)."""
+    """Fig. 2: off-policy statistic vs step within an iteration, a panel per stage (or probed iteration)."""
     plt = _plt()
-    records = _select(runs, group, phase="off-policy", variant="update")
-    stages = _stages(records) or [0]
+    records = select(runs, group, phase="off-policy", variant="update")
+    stages = _stages(records) or ["none"]
     fig, axes = plt.subplots(1, len(stages), figsize=(4.4 * len(stages), 3.8), squeeze=False)
     for ax, stage in zip(axes[0], stages):
-        actor = [r for r in records if r["iteration"] == stage and r["network"] == "actor"]
-        critic = [r for r in records if r["iteration"] == stage and r["network"] == "critic"]
-        _draw(ax, _curve(actor, "step", estimator, SMOOTH_STEPS), "actor")
-        _draw(ax, _curve(critic, "step", estimator, SMOOTH_STEPS), "critic")
+        actor = [r for r in records if _stage(r) == stage and r["network"] == "actor"]
+        critic = [r for r in records if _stage(r) == stage and r["network"] == "critic"]
+        _draw(ax, mean_curve(actor, "step", estimator, SMOOTH_STEPS), "actor")
+        _draw(ax, mean_curve(critic, "step", estimator, SMOOTH_STEPS), "critic")
         if estimator == "kurtosis":
-            _draw(ax, _curve(actor, "step", "ratio/kurtosis", SMOOTH_STEPS), "ratios ρ")
-            _draw(ax, _curve(actor, "step", "ratio/grad_over_scalar_kurtosis", SMOOTH_STEPS), "actor/ratio")
-        _finish(ax, f"{group}, iteration {stage}", "off-policy step", estimator)
+            _draw(ax, mean_curve(actor, "step", "ratio/kurtosis", SMOOTH_STEPS), "ratios ρ")
+            _draw(ax, mean_curve(actor, "step", "ratio/grad_over_scalar_kurtosis", SMOOTH_STEPS), "actor/ratio")
+        _finish(ax, f"{group}, {stage}", "off-policy step", estimator)
     fig.suptitle(f"Off-policy heavy-tailedness ({_envs(runs)}; {SMOOTH_STEPS}-step moving average)",
                  fontsize="medium")
     fig.tight_layout()
@@ -251,16 +293,16 @@ def fig3_ablations(runs: Sequence[Run], random: dict[str, float]) -> Any:
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for group in ("ppo", "ppo-advclip"):
-        records = _select(runs, group, phase="on-policy", network="actor", variant="update")
-        _draw(axes[0], _curve(records, "iteration", "advantage/kurtosis"), f"{group} advantages")
+        records = select(runs, group, phase="on-policy", network="actor", variant="update")
+        _draw(axes[0], mean_curve(records, "iteration", "advantage/kurtosis"), f"{group} advantages")
     _finish(axes[0], "(a) advantage clipping", "iteration")
     noclip = sorted({run.group for run in runs if run.config["algo"] == "ppo-noclip"},
                     key=lambda g: (len(g), g))
     for group in noclip:
-        records = _select(runs, group, phase="off-policy", network="actor", variant="update")
+        records = select(runs, group, phase="off-policy", network="actor", variant="update")
         minibatches = next(run.config["num_minibatches"] for run in runs if run.group == group)
-        pooled = [{**r, "_run": (r["_run"], r["iteration"])} for r in records]  # stages averaged like runs
-        _draw(axes[1], _curve(pooled, "step", "ratio/kurtosis", SMOOTH_STEPS), group, xscale=1.0 / minibatches)
+        pooled = [{**r, "_run": (r["_run"], _stage(r))} for r in records]  # stages averaged like runs
+        _draw(axes[1], mean_curve(pooled, "step", "ratio/kurtosis", SMOOTH_STEPS), group, xscale=1.0 / minibatches)
     _finish(axes[1], "(b) PPO-NoClip ratios", "off-policy epochs (steps / minibatches per epoch)")
     normalised = normalised_returns(runs, random)
     groups = [g for g in ("ppo-advclip", *noclip) if any(run.group == g for run in runs)]
@@ -285,9 +327,9 @@ def fig4_heuristics(runs: Sequence[Run], group: str = "ppo-noclip") -> Any:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for ax, network, clip in ((axes[0], "actor", "ratio-clip"), (axes[1], "critic", "value-clip")):
         for variant, label in (("update", group), (clip, f"{network}-clip"), (f"{clip}+grad-clip", f"{network}-gradclip")):
-            records = _select(runs, group, phase="off-policy", network=network, variant=variant)
-            pooled = [{**r, "_run": (r["_run"], r["iteration"])} for r in records]
-            _draw(ax, _curve(pooled, "step", "kurtosis", SMOOTH_STEPS), label)
+            records = select(runs, group, phase="off-policy", network=network, variant=variant)
+            pooled = [{**r, "_run": (r["_run"], _stage(r))} for r in records]
+            _draw(ax, mean_curve(pooled, "step", "kurtosis", SMOOTH_STEPS), label)
         _finish(ax, f"{network}: PPO heuristics added progressively", "off-policy step")
     fig.suptitle(f"Progressive heuristics ({_envs(runs)}; stages pooled)", fontsize="medium")
     fig.tight_layout()
@@ -325,7 +367,7 @@ def kl_curves(runs: Sequence[Run]) -> Any:
     fig, ax = plt.subplots(figsize=(6, 4))
     for group in sorted({run.group for run in runs}):
         records = [{"_run": i, **m} for i, run in enumerate(runs) if run.group == group for m in run.metrics]
-        _draw(ax, _curve(records, "iteration", "approx_kl"), group)
+        _draw(ax, mean_curve(records, "iteration", "approx_kl"), group)
     ax.set_yscale("log")
     ax.set_xlabel("iteration")
     ax.set_ylabel("mean KL(π₀ ‖ π)")
@@ -340,10 +382,10 @@ def advantage_signs(runs: Sequence[Run], group: str = "ppo") -> Any:
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for ax, network in zip(axes, ("actor", "critic")):
-        records = _select(runs, group, phase="on-policy", network=network, variant="update")
+        records = select(runs, group, phase="on-policy", network=network, variant="update")
         for sign, style in (("neg", "-"), ("pos", "--")):
-            _draw(ax, _curve(records, "iteration", f"advantage/{sign}/kurtosis"), f"Â {sign}", linestyle=style)
-            _draw(ax, _curve(records, "iteration", f"advantage/{sign}/grad_kurtosis"), f"{network} | Â {sign}",
+            _draw(ax, mean_curve(records, "iteration", f"advantage/{sign}/kurtosis"), f"Â {sign}", linestyle=style)
+            _draw(ax, mean_curve(records, "iteration", f"advantage/{sign}/grad_kurtosis"), f"{network} | Â {sign}",
                   linestyle=style)
         _finish(ax, f"{group} {network}: split by the sign of Â", "iteration")
     fig.suptitle(f"Advantages by sign ({_envs(runs)})", fontsize="medium")
@@ -354,28 +396,31 @@ def advantage_signs(runs: Sequence[Run], group: str = "ppo") -> Any:
 def advantage_histograms(runs: Sequence[Run], group: str = "ppo", panels: int = 4) -> Any:
     """App. G: histograms of log|Â| for negative and positive advantages at iterations across training.
 
-    Reads ``advantages.jsonl`` (the batch's normalised advantages at each probed iteration) of the
-    first run of ``group`` that has it.
+    Draws the binned advantages (:func:`robustgrad.ppo.store.advantage_histograms`) of the first run of
+    ``group`` that recorded them, at ``panels`` probed iterations spread over the run.
 
     Raises:
         ValueError: no run of ``group`` recorded advantages (train with ``--probe``).
     """
-    run = next((r for r in runs if r.group == group and r.advantages), None)
+    run = next((r for r in runs if r.group == group and r.advantages["iterations"]), None)
     if run is None:
         raise ValueError(f"no {group} run holds {rundir.ADVANTAGES}: train it with --probe")
-    records = run.advantages
-    chosen = [records[round(i * (len(records) - 1) / max(panels - 1, 1))] for i in range(min(panels, len(records)))]
+    histograms = run.advantages
+    count = len(histograms["iterations"])
+    chosen = [round(i * (count - 1) / max(panels - 1, 1)) for i in range(min(panels, count))]
+    edges = np.asarray(histograms["edges"])
     plt = _plt()
     fig, axes = plt.subplots(1, len(chosen), figsize=(3.2 * len(chosen), 3.2), squeeze=False)
-    for ax, record in zip(axes[0], chosen):
-        adv = np.asarray(record["advantages"], dtype=np.float64)
-        adv = adv[adv != 0]
-        bins = np.linspace(np.log(np.abs(adv)).min(), np.log(np.abs(adv)).max(), 40)
-        for mask, label, color in ((adv < 0, "Â < 0", "tab:red"), (adv > 0, "Â > 0", "tab:blue")):
-            ax.hist(np.log(np.abs(adv[mask])), bins=bins, alpha=0.5, color=color, label=f"{label} ({mask.sum()})")
+    for ax, index in zip(axes[0], chosen):
+        for sign, label, color in (("neg", "Â < 0", "tab:red"), ("pos", "Â > 0", "tab:blue")):
+            counts = np.asarray(histograms[sign][index])
+            ax.stairs(counts, edges, fill=True, alpha=0.5, color=color, label=f"{label} ({counts.sum()})")
+        occupied = np.flatnonzero(np.asarray(histograms["neg"][index]) + np.asarray(histograms["pos"][index]))
+        if len(occupied):
+            ax.set_xlim(edges[occupied[0]], edges[occupied[-1] + 1])
         ax.set_xlabel("log|Â|")
         ax.set_ylabel("count")
-        ax.set_title(f"iteration {record['iteration']}", fontsize="small")
+        ax.set_title(f"iteration {histograms['iterations'][index]}", fontsize="small")
         ax.legend(fontsize="x-small")
     fig.suptitle(f"Advantages by sign, {group} on {run.env}", fontsize="medium")
     fig.tight_layout()
@@ -428,23 +473,23 @@ def summarise(runs: Sequence[Run], random: dict[str, float]) -> dict[str, Any]:
         if norm:
             entry["normalised_final"] = [float(np.nanmean(norm)), float(np.nanstd(norm))]
         for network in ("actor", "critic"):
-            records = _select(subset, phase="on-policy", network=network, variant="update")
+            records = select(subset, phase="on-policy", network=network, variant="update")
             for key in ("kurtosis", "alpha", "gaussian_fraction", "advantage/kurtosis",
                         "advantage/grad_over_scalar_kurtosis", "advantage/neg/kurtosis", "advantage/pos/kurtosis",
                         "advantage/neg/grad_kurtosis", "advantage/pos/grad_kurtosis"):
-                curve = _curve(records, "iteration", key)
+                curve = mean_curve(records, "iteration", key)
                 if curve is not None:
                     entry[f"on/{network}/{key}"] = [_window(curve[1], True, 2), _window(curve[1], False, 2)]
-        off = _select(subset, phase="off-policy")
+        off = select(subset, phase="off-policy")
         for stage in _stages(off):
             for network, key in (("actor", "kurtosis"), ("actor", "ratio/kurtosis"),
                                  ("actor", "ratio/grad_over_scalar_kurtosis"), ("critic", "kurtosis")):
-                records = [r for r in off if r["iteration"] == stage and r["network"] == network
+                records = [r for r in off if _stage(r) == stage and r["network"] == network
                            and r["variant"] == "update"]
-                curve = _curve(records, "step", key)
+                curve = mean_curve(records, "step", key)
                 if curve is not None:
-                    entry[f"off/it{stage}/{network}/{key}"] = [_window(curve[1], True, 32),
-                                                               _window(curve[1], False, 32)]
+                    entry[f"off/{stage}/{network}/{key}"] = [_window(curve[1], True, 32),
+                                                             _window(curve[1], False, 32)]
         for variant in sorted({r["variant"] for r in off}):
             for network in ("actor", "critic"):
                 values = [r["kurtosis"] for r in off if r["variant"] == variant and r["network"] == network
@@ -457,15 +502,16 @@ def summarise(runs: Sequence[Run], random: dict[str, float]) -> dict[str, Any]:
     return out
 
 
-def _save(fig: Any, path: Path, dpi: int) -> Path:
+def save(fig: Any, path: Path, dpi: int) -> Path:
+    """Write ``fig`` as PNG at ``dpi`` and close it; returns ``path``."""
     fig.savefig(path, dpi=dpi)
     _plt().close(fig)
     return path
 
 
-def paper_figures(run_dirs: Iterable[str | Path], out_dir: str | Path, random: Optional[dict[str, float]] = None,
+def write_figures(runs: Sequence[Run], out_dir: str | Path, random: Optional[dict[str, float]] = None,
                   dpi: int = 80, aggregate: Optional[str] = None) -> list[Path]:
-    """Write every figure as ``fig_<name>_<env>.png`` for ``run_dirs`` into ``out_dir``; return the paths.
+    """Write every figure as ``fig_<name>_<env>.png`` for ``runs`` into ``out_dir``; return the paths.
 
     With ``aggregate``, one set of figures over all the runs instead (the paper's mean over tasks; each
     run's reward normalised with its own task's PPO and random returns), named ``fig_<name>_<aggregate>.png``.
@@ -474,11 +520,10 @@ def paper_figures(run_dirs: Iterable[str | Path], out_dir: str | Path, random: O
     out without it. Figures whose runs are missing (e.g. no A2C run for Fig. 1) draw the curves that exist.
 
     Raises:
-        ValueError: no run directory given.
+        ValueError: no run given.
     """
-    runs = load_runs(run_dirs)
     if not runs:
-        raise ValueError("give at least one run directory")
+        raise ValueError("give at least one run")
     random = random or {}
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -495,12 +540,25 @@ def paper_figures(run_dirs: Iterable[str | Path], out_dir: str | Path, random: O
     if random:
         figures += [("fig3_ablations", lambda r: fig3_ablations(r, random)),
                     ("fig5_rewards", lambda r: fig5_rewards(r, random))]
-    sets = {aggregate: runs} if aggregate else {env: [run for run in runs if run.env == env]
-                                                   for env in sorted({run.env for run in runs})}
+    sets = {aggregate: list(runs)} if aggregate else {env: [run for run in runs if run.env == env]
+                                                      for env in sorted({run.env for run in runs})}
     paths = []
     for label, mine in sets.items():
         histograms = [("fig_advantage_hist", advantage_histograms)] if any(
-            run.advantages for run in mine if run.group == "ppo") else []
+            run.advantages["iterations"] for run in mine if run.group == "ppo") else []
         for name, draw in figures + histograms:
-            paths.append(_save(draw(mine), out_dir / f"{name}_{label.replace('/', '-')}.png", dpi))
+            paths.append(save(draw(mine), out_dir / f"{name}_{label.replace('/', '-')}.png", dpi))
     return paths
+
+
+def paper_figures(run_dirs: Iterable[str | Path], out_dir: str | Path, random: Optional[dict[str, float]] = None,
+                  dpi: int = 80, aggregate: Optional[str] = None) -> list[Path]:
+    """:func:`write_figures` of the runs in ``run_dirs``.
+
+    Raises:
+        ValueError: no run directory given.
+    """
+    runs = load_runs(run_dirs)
+    if not runs:
+        raise ValueError("give at least one run directory")
+    return write_figures(runs, out_dir, random, dpi=dpi, aggregate=aggregate)

@@ -1,0 +1,119 @@
+"""Statistics over runs, as Agarwal et al. (NeurIPS 2021, "Deep RL at the Edge of the Statistical Precipice")
+recommend for a handful of seeds, computed with their package rliable (extra ``robustgrad[analysis]``).
+
+- **Per task**: the mean of the runs' scores with a 95 % percentile-bootstrap confidence interval over
+  runs (:func:`task_mean`).
+- **Across tasks**, on normalised scores ``[runs, tasks]``: the interquartile mean (the mean of the middle
+  50 % of all run-task scores, :func:`iqm`) with a stratified-bootstrap CI (runs resampled within each
+  task), and the probability of improvement P(X > Y) (:func:`probability_of_improvement`): for each task
+  the probability that a run of X scores above a run of Y (ties count ½, the Mann-Whitney U statistic
+  over m·n), averaged over tasks, with its CI (X's and Y's runs resampled independently).
+
+With 2–3 runs a task, a bootstrap CI is wide and coarse (it can take only a few distinct values): read
+it as the uncertainty these runs leave, not as a property of the algorithm.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+
+__all__ = ["CONFIDENCE", "REPS", "Estimate", "improvement", "iqm", "probability_of_improvement", "task_mean"]
+
+REPS = 10_000
+"""Bootstrap replications when a call gives none (rliable's default is 50,000; its examples use 2,000 for the
+probability of improvement)."""
+CONFIDENCE = 0.95
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A point estimate with its confidence interval."""
+
+    value: float
+    low: float
+    high: float
+
+    def __str__(self) -> str:
+        return f"{self.value:.2f} [{self.low:.2f}, {self.high:.2f}]"
+
+
+def _rliable() -> tuple[Any, Any]:
+    try:
+        from rliable import library, metrics
+    except ImportError as exc:
+        raise ImportError(f"the run statistics need rliable ({exc}): pip install 'robustgrad[analysis]'") from None
+    return library, metrics
+
+
+def _matrix(scores: Any, name: str) -> np.ndarray:
+    array = np.asarray(scores, dtype=np.float64)
+    if array.ndim != 2 or min(array.shape) < 1:
+        raise ValueError(f"{name} must be a [runs, tasks] matrix with at least one of each, got shape {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} holds NaN or infinite scores; drop the runs that have none")
+    return array
+
+
+def _estimate(data: Any, func: Callable[..., float], reps: Optional[int], seed: int) -> Estimate:
+    """rliable's stratified bootstrap of ``func``. Its stratified resampling draws from NumPy's global RNG
+    (``np.random.choice``) whatever ``random_state`` says, so the global RNG is seeded for the call and
+    restored after it: the same seed gives the same interval, and the caller's stream is untouched."""
+    library, _ = _rliable()
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():  # arch >= 7 deprecates the random_state keyword that rliable passes
+            warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+            points, intervals = library.get_interval_estimates(
+                {"x": data}, lambda *s: np.array([func(*s)]), reps=reps or REPS, confidence_interval_size=CONFIDENCE,
+                random_state=np.random.RandomState(seed))
+    finally:
+        np.random.set_state(state)
+    return Estimate(float(points["x"][0]), float(intervals["x"][0, 0]), float(intervals["x"][1, 0]))
+
+
+def task_mean(scores: Sequence[float], *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
+    """Mean of one task's run scores with a 95 % percentile-bootstrap CI.
+
+    Example:
+        >>> print(task_mean([1.0, 2.0, 3.0, 6.0]))
+        3.00 [1.50, 5.00]
+    """
+    column = _matrix(np.asarray(scores, dtype=np.float64).reshape(-1, 1), "scores")
+    return _estimate(column, np.mean, reps, seed)
+
+
+def iqm(scores: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
+    """Interquartile mean of normalised scores ``[runs, tasks]`` with a stratified-bootstrap 95 % CI.
+
+    Example:
+        >>> iqm([[1.0], [2.0], [3.0], [4.0], [5.0], [6.0], [7.0], [8.0]]).value  # mean of 3, 4, 5, 6
+        4.5
+    """
+    _, metrics = _rliable()
+    return _estimate(_matrix(scores, "scores"), metrics.aggregate_iqm, reps, seed)
+
+
+def probability_of_improvement(scores_x: Any, scores_y: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
+    """P(X > Y) averaged over tasks, for scores ``[runs_x, tasks]`` and ``[runs_y, tasks]``, with a 95 % CI.
+
+    Example:
+        >>> probability_of_improvement([[3.0], [4.0]], [[1.0], [3.5]]).value  # 3 of the 4 pairs
+        0.75
+    """
+    x, y = _matrix(scores_x, "scores_x"), _matrix(scores_y, "scores_y")
+    if x.shape[1] != y.shape[1]:
+        raise ValueError(f"scores_x and scores_y must cover the same tasks, got {x.shape[1]} and {y.shape[1]} columns")
+    return _estimate([x, y], improvement, reps, seed)
+
+
+def improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
+    """P(X > Y) + ½ P(X = Y) over all run pairs of each task, averaged over tasks: rliable's
+    ``metrics.probability_of_improvement`` (U / m·n per task) in one vectorised comparison instead of a
+    Mann-Whitney call per task, which makes its bootstrap ~100× faster."""
+    x, y = scores_x[:, None, :], scores_y[None, :, :]
+    return float(np.mean((x > y).mean(axis=(0, 1)) + 0.5 * (x == y).mean(axis=(0, 1))))

@@ -1,0 +1,71 @@
+"""Run statistics against hand-computed values, rliable's own metric and scipy's bootstrap."""
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from robustgrad.ppo import aggregate
+
+pytest.importorskip("rliable")
+
+
+def test_iqm_is_the_mean_of_the_middle_half_of_all_scores():
+    # 2 runs x 4 tasks = 8 scores; the middle half of 1..8 is 3, 4, 5, 6
+    scores = [[8.0, 1.0, 3.0, 6.0], [2.0, 7.0, 5.0, 4.0]]
+    estimate = aggregate.iqm(scores, reps=200)
+    assert estimate.value == pytest.approx(4.5)
+    assert estimate.low <= estimate.value <= estimate.high
+
+
+def test_probability_of_improvement_by_hand():
+    # task 0: x (3, 4) vs y (1, 3.5): 3 of 4 pairs; task 1: x (7, 5) vs y (5, 6): 7>5, 7>6, 5=5 (½) → 2.5 of 4
+    x = [[3.0, 7.0], [4.0, 5.0]]
+    y = [[1.0, 5.0], [3.5, 6.0]]
+    assert aggregate.improvement(np.array(x), np.array(y)) == pytest.approx((0.75 + 0.625) / 2)
+    assert aggregate.probability_of_improvement(x, y, reps=200).value == pytest.approx(0.6875)
+    # symmetric: P(X > Y) + P(Y > X) = 1
+    assert aggregate.improvement(np.array(y), np.array(x)) == pytest.approx(1 - 0.6875)
+
+
+def test_improvement_equals_rliables_mann_whitney_metric():
+    from rliable import metrics
+
+    rng = np.random.default_rng(0)
+    for runs_x, runs_y in ((3, 3), (2, 5)):
+        x = rng.integers(0, 4, size=(runs_x, 6)).astype(float)  # small integers: many ties
+        y = rng.integers(0, 4, size=(runs_y, 6)).astype(float)
+        assert aggregate.improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
+    same = rng.normal(size=(3, 2))
+    assert aggregate.improvement(same, same) == pytest.approx(0.5)
+
+
+def test_task_mean_interval_matches_scipys_percentile_bootstrap():
+    scores = np.random.default_rng(1).lognormal(size=12)
+    ours = aggregate.task_mean(scores)
+    theirs = scipy.stats.bootstrap((scores,), np.mean, confidence_level=0.95, method="percentile",
+                                   n_resamples=10_000, random_state=0).confidence_interval
+    assert ours.value == pytest.approx(scores.mean())
+    spread = theirs.high - theirs.low
+    assert abs(ours.low - theirs.low) < 0.05 * spread and abs(ours.high - theirs.high) < 0.05 * spread
+
+
+def test_constant_scores_have_a_zero_width_interval_and_seeds_repeat():
+    estimate = aggregate.task_mean([2.0, 2.0, 2.0], reps=100)
+    assert (estimate.value, estimate.low, estimate.high) == (2.0, 2.0, 2.0)
+    scores = [[0.1, 0.9], [0.5, 0.2], [0.7, 0.4]]
+    assert aggregate.iqm(scores, reps=300, seed=4) == aggregate.iqm(scores, reps=300, seed=4)
+    np.random.seed(7)
+    expected = np.random.rand()
+    np.random.seed(7)
+    aggregate.iqm(scores, reps=50)  # rliable resamples from the global RNG: seeded and restored around the call
+    assert np.random.rand() == expected
+    assert str(aggregate.Estimate(1.0, 0.5, 1.25)) == "1.00 [0.50, 1.25]"
+
+
+def test_bad_scores_are_refused_with_their_shape():
+    with pytest.raises(ValueError, match=r"\[runs, tasks\].*shape \(3,\)"):
+        aggregate.iqm([1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="NaN"):
+        aggregate.task_mean([1.0, float("nan")])
+    with pytest.raises(ValueError, match="same tasks"):
+        aggregate.probability_of_improvement([[1.0, 2.0]], [[1.0]])

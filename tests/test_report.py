@@ -1,0 +1,105 @@
+"""RESULTS.md rebuilt from a synthetic results store: figures per family, tables in their blocks, prose kept."""
+
+import json
+
+import matplotlib.image
+import numpy as np
+import pytest
+
+from robustgrad.ppo import aggregate, report, store
+from robustgrad.ppo.cli import plot_main
+from synthetic import ITERATIONS, fake_run
+
+pytest.importorskip("rliable")
+
+ENVS = ("Hopper-v5", "dm_control/cheetah-run-v0")
+RANDOM = {"Hopper-v5": 20.0, "dm_control/cheetah-run-v0": 5.0}
+RESULTS = """# Results
+
+Some prose that stays.
+
+<!-- begin final-returns -->
+old table
+<!-- end final-returns -->
+
+More prose.
+
+<!-- begin c7 -->
+<!-- end c7 -->
+"""
+
+
+@pytest.fixture(scope="module", autouse=True)
+def few_reps():
+    """200 bootstrap replications: the tables' numbers, not their intervals' precision, are under test."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(aggregate, "REPS", 200)
+        yield
+
+
+@pytest.fixture(scope="module")
+def results_store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report")
+    for env in ENVS:
+        for algo in ("ppo", "ppo-noclip", "robust-ppo-noclip", "a2c"):
+            for seed in (1, 2):
+                run = fake_run(root / "runs", env, algo, seed, stages=True)
+                store.export_run(run, store.record_path(root / "store" / "main", f"{run.name}"))
+    for algo in ("ppo-noclip", "robust-ppo-noclip"):
+        run = fake_run(root / "runs", "Hopper-v5", algo, 1, stages=True, anneal_lr=True)
+        store.export_run(run, store.record_path(root / "store" / "anneal", run.name))
+    (root / "store" / "random_returns.json").write_text(json.dumps(RANDOM))
+    return root / "store"
+
+
+def test_the_results_command_rebuilds_figures_and_tables_from_the_store(results_store, tmp_path, capsys):
+    results = tmp_path / "RESULTS.md"
+    results.write_text(RESULTS)
+    plot_main(["results", str(results_store), "--out", str(tmp_path / "docs"), "--results", str(results),
+               "--dpi", "40"])
+    pngs = sorted((tmp_path / "docs").glob("*.png"))
+    names = {png.name for png in pngs}
+    assert {"fig1_onpolicy_mujoco.png", "fig2_offpolicy_dm_control.png", "fig5_rewards_mujoco.png",
+            "fig_advantage_hist_mujoco.png", "fig_kl_annealed_lr.png"} <= names
+    for png in pngs:
+        assert matplotlib.image.imread(png).std() > 0
+    text = results.read_text()
+    assert "Some prose that stays." in text and "More prose." in text and "old table" not in text
+    assert "| Hopper-v5 |" in text and "robust-ppo-noclip (annealed lr)" in text
+    assert str(results) in capsys.readouterr().out
+
+
+def test_final_returns_and_compute_follow_the_records(results_store):
+    runs = report.load_store(results_store)
+    assert len(runs) == 2 * 4 * 2 + 2
+    tables = report.tables(runs, RANDOM)
+    # synthetic PPO returns are 200·i + N(0, 1): the last 10 of 12 iterations average 200 · 7.5 = 1500
+    row = next(line for line in tables["final-returns"].splitlines() if line.startswith("| Hopper-v5 |"))
+    ppo_cell = row.split("|")[2]
+    assert float(ppo_cell.split()[0]) == pytest.approx(1500, abs=2) and ppo_cell.strip().endswith("(2)")
+    # every synthetic iteration took 2 s: 18 runs × 12 iterations × 2 s
+    assert f"**{18 * ITERATIONS * 2 / 3600:.1f}**" in tables["compute"]
+    assert "P(robust-ppo-noclip > ppo)" in tables["improvement"]
+    stages = next(line for line in tables["stages"].splitlines() if "Hopper-v5 | ppo-noclip |" in line)
+    assert "s1: 10 / 10" in stages  # half and max share iteration 10 in the synthetic records
+    c4 = next(line for line in tables["c4"].splitlines() if "| Hopper-v5 | half |" in line)
+    first, last = c4.split("|")[3].split("→")  # ratio κ rises with the step in the synthetic records
+    assert float(last) > float(first)
+
+
+def test_normalised_iqm_uses_each_tasks_ppo_reference(results_store):
+    data = report._Runs(report.load_store(results_store), RANDOM)
+    matrix = data.matrix("mujoco", "ppo")
+    assert matrix.shape == (2, 1)
+    # PPO's best seed-averaged iteration is its reference: final scores below 1, near (1500 - 20)/(2400 - 20)
+    assert np.all(matrix < 1) and matrix.mean() == pytest.approx((1500 - 20) / (2400 - 20), abs=0.01)
+    assert data.matrix("mujoco", "no-such-algo") is None
+
+
+def test_an_unknown_block_is_refused(results_store, tmp_path):
+    results = tmp_path / "RESULTS.md"
+    results.write_text("<!-- begin nonsense -->\n<!-- end nonsense -->\n")
+    with pytest.raises(ValueError, match="nonsense"):
+        report.update_results(results, {"c1": "x"})
+    with pytest.raises(ValueError, match="no results record"):
+        report.build(tmp_path / "empty", tmp_path / "out")

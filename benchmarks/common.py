@@ -1,12 +1,29 @@
-"""What the GMOM and probe benchmarks share: the PPO actor their targets are stated for, a warm-up runner and
-an interleaved comparison."""
+"""What the benchmarks share: the PPO actor their targets are stated for, a warm-up runner, an interleaved
+comparison, and the smoke mode.
+
+Smoke mode (``--benchmark-disable``, as CI runs the benchmarks): every benchmark runs once at a tiny size
+(:func:`size`), so that a broken benchmark fails CI; nothing is timed and no figure is reported."""
 
 import statistics
 import time
-from typing import Callable
+from typing import Callable, Optional
 
 import torch
 from torch import nn
+
+
+SMOKE = False
+"""Set by the conftest when pytest-benchmark is disabled."""
+
+
+def size(full: int, smoke: int) -> int:
+    """``full``, or ``smoke`` in smoke mode."""
+    return smoke if SMOKE else full
+
+
+def mean_seconds(benchmark) -> Optional[float]:
+    """The benchmark's mean time, None when it was not timed (smoke mode)."""
+    return None if benchmark.stats is None else benchmark.stats.stats.mean
 
 
 class Actor(nn.Module):
@@ -26,7 +43,7 @@ class Actor(nn.Module):
 def warm_benchmark(benchmark, fn, warmup: int = 30):
     """Time ``fn`` after ``warmup`` calls (the first batched-autograd and vmap calls import and compile for
     about a second, which would otherwise shrink pytest-benchmark's number of rounds)."""
-    for _ in range(warmup):
+    for _ in range(size(warmup, 1)):
         fn()
     return benchmark(fn)
 
@@ -35,6 +52,7 @@ def interleaved_ratios(candidate: Callable[[], object], baseline: Callable[[], o
                        calls: int = 50, skip: int = 5) -> dict[str, float]:
     """Candidate / baseline per-call thread CPU time, timed in alternating blocks of ``calls`` calls, the first
     ``skip`` of each block dropped (the switch leaves caches cold): a drift of the machine's speed hits both alike."""
+    blocks, calls, skip = size(blocks, 1), size(calls, 2), size(skip, 1)
     times: dict[str, list[float]] = {"candidate": [], "baseline": []}
     for _ in range(blocks):
         for name, fn in (("baseline", baseline), ("candidate", candidate)):

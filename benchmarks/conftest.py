@@ -12,7 +12,14 @@ import gc
 import pytest
 import torch
 
+import common
+
 torch.set_num_threads(1)
+
+
+def pytest_configure(config):
+    """``--benchmark-disable`` (CI) runs every benchmark once at a tiny size: see ``common.size``."""
+    common.SMOKE = bool(config.getoption("benchmark_disable", False))
 
 
 @pytest.fixture(autouse=True)
@@ -30,7 +37,7 @@ def hidden(request):
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
     session = getattr(config, "_benchmarksession", None)
-    if session is None or not session.benchmarks:
+    if session is None or not session.benchmarks or common.SMOKE:
         return
     groups: dict[str, list] = {}
     for bench in session.benchmarks:

@@ -27,10 +27,11 @@ import numpy as np
 import pytest
 
 import integrations
+from common import mean_seconds, size
 from robustgrad.ppo import preset, rundir, train
 
-STEPS = 2000
-ITERATIONS = 3
+STEPS = size(2000, 50)
+ITERATIONS = size(3, 1)
 _runs = itertools.count()
 
 
@@ -71,7 +72,8 @@ def _native_dm_control_stepper(domain: str, task: str) -> Callable[[], None]:
 def _measure(benchmark, group: str, run: Callable[[], None]) -> None:
     benchmark.group = group
     benchmark.pedantic(run, rounds=10, iterations=1, warmup_rounds=1)
-    benchmark.extra_info["steps_per_s"] = STEPS / benchmark.stats.stats.mean
+    if mean_seconds(benchmark) is not None:
+        benchmark.extra_info["steps_per_s"] = STEPS / mean_seconds(benchmark)
 
 
 @pytest.mark.parametrize("env_id", ["HalfCheetah-v5", "dm_control/cheetah-run-v0"])

@@ -17,7 +17,7 @@ import torch
 
 from robustgrad import GMOMOptimizer
 from robustgrad.grad_sample import GroupGradients, SampleGroups
-from common import Actor, interleaved_ratios, warm_benchmark
+from common import Actor, interleaved_ratios, size, warm_benchmark
 
 BATCH, BLOCKS = 64, 8
 MINIBATCHES, PHASE_STEPS = 32, 320
@@ -124,7 +124,7 @@ def test_step_gmom_vs_adam_interleaved(benchmark, hidden):
     """The same comparison, both steps timed in alternating blocks of 50 (robust to the machine's drift)."""
     benchmark.group = f"optimizer step H={hidden}, interleaved"
     gmom, adam = _gmom_step(hidden), _adam_step(hidden)
-    for _ in range(30):
+    for _ in range(size(30, 1)):
         gmom(), adam()
     ratios = benchmark.pedantic(interleaved_ratios, args=(gmom, adam), rounds=1, iterations=1)
     benchmark.extra_info.update(ratios)

@@ -17,11 +17,12 @@ import itertools
 import statistics
 from pathlib import Path
 
+from common import size
 from robustgrad.ppo import preset, rundir, train
 
 ENV = "HalfCheetah-v5"
-ITERATIONS = 10
-ROBUST_RUNS = 5
+ITERATIONS = size(10, 1)
+ROBUST_RUNS = size(5, 1)
 _runs = itertools.count()
 
 
@@ -34,7 +35,8 @@ def test_ppo_steps_per_second(benchmark, tmp_path):
     records = benchmark.pedantic(_train, args=("ppo", tmp_path), rounds=1, iterations=1)
     steps = records[-1]["global_step"]
     benchmark.extra_info["sps"] = steps / sum(record["wall_s"] for record in records)
-    benchmark.extra_info["sps_end_to_end"] = steps / benchmark.stats.stats.max
+    if benchmark.stats is not None:
+        benchmark.extra_info["sps_end_to_end"] = steps / benchmark.stats.stats.max
     benchmark.extra_info["rollout_s_per_iteration"] = statistics.median(r["time/rollout_s"] for r in records)
     benchmark.extra_info["update_s_per_iteration"] = statistics.median(r["time/update_s"] for r in records)
     print(f"\nppo on {ENV}: {benchmark.extra_info}")

@@ -16,6 +16,7 @@ import pytest
 import torch
 
 import integrations
+from common import mean_seconds
 from robustgrad.ppo import preset
 from robustgrad.ppo.agent import Actor
 from robustgrad.ppo.train import Rollout, collect_rollout, env_options
@@ -44,7 +45,8 @@ def test_rollout_baseline_env_alone(benchmark, env_id):
 
     benchmark.group = f"rollout {env_id}"
     benchmark.pedantic(run, rounds=ROUNDS, iterations=1, warmup_rounds=1)
-    benchmark.extra_info["us_per_step"] = 1e6 * benchmark.stats.stats.mean / args.steps_per_iteration
+    if mean_seconds(benchmark) is not None:
+        benchmark.extra_info["us_per_step"] = 1e6 * mean_seconds(benchmark) / args.steps_per_iteration
     envs.close()
 
 
@@ -62,5 +64,6 @@ def test_rollout_collect_rollout(benchmark, env_id):
 
     benchmark.group = f"rollout {env_id}"
     benchmark.pedantic(run, rounds=ROUNDS, iterations=1, warmup_rounds=1)
-    benchmark.extra_info["us_per_step"] = 1e6 * benchmark.stats.stats.mean / args.steps_per_iteration
+    if mean_seconds(benchmark) is not None:
+        benchmark.extra_info["us_per_step"] = 1e6 * mean_seconds(benchmark) / args.steps_per_iteration
     envs.close()

@@ -1,7 +1,14 @@
 #!/usr/bin/env bash
-# The README's test command: set-up, then the default test suite (pytest exit 5, "no tests ran", fails too).
+# The README's test command: set-up, then the default suite, the slow learning runs (-m slow) and every benchmark
+# once at a tiny size (--benchmark-disable: a benchmark that breaks fails here; nothing is timed). With arguments,
+# set-up and then pytest with exactly those arguments. pytest's exit 5 ("no tests ran") fails like any other.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export MUJOCO_GL=${MUJOCO_GL:-disable}
-.venv/bin/python -m pytest "$@"
+if [ "$#" -gt 0 ]; then
+  exec .venv/bin/python -m pytest "$@"
+fi
+.venv/bin/python -m pytest -q
+.venv/bin/python -m pytest -q -m slow
+.venv/bin/python -m pytest -q benchmarks --benchmark-disable

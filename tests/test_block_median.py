@@ -8,11 +8,11 @@ import torch
 from torch import nn
 from torch.optim.optimizer import register_optimizer_step_post_hook, register_optimizer_step_pre_hook
 
-from robustgrad import GMOMOptimizer, geometric_median
+from robustgrad import GMOMOptimizer
 from robustgrad._block_median import block_median
 from robustgrad._weiszfeld import NOT_FINITE
 from robustgrad.grad_sample import GroupGradients, SampleGroups
-from reference import block_loop
+from reference import block_loop, median_residual, weiszfeld
 from test_gmom import Actor, make_batch, ratio_loss
 
 
@@ -33,7 +33,7 @@ def test_kernel_forms_blocks_gram_and_median_of_a_hand_built_layer_table():
     ])
     np.testing.assert_allclose(blocks, expected, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(gram, expected @ expected.T, rtol=1e-12, atol=1e-12)
-    median = geometric_median(torch.from_numpy(expected), tol=1e-12).numpy()
+    median = weiszfeld(torch.from_numpy(expected)).numpy()
     np.testing.assert_allclose(out, median, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(lam @ expected, out, rtol=1e-12, atol=1e-12)
     assert converged and point == -1 and iterations >= 1 and lam.min() >= 0 and abs(lam.sum() - 1) < 1e-12
@@ -75,7 +75,7 @@ def test_compiled_step_equals_the_general_path_and_the_median_of_block_backwards
         torch.testing.assert_close(p.grad, q.grad, **tol)
     params = list(actor.parameters())
     ref = block_loop(lambda: ratio_loss(actor, batch), params, 61, 8)
-    expected = 0.5 * geometric_median(torch.cat([ref[p].double().flatten(1) for p in params], 1), tol=1e-12)
+    expected = 0.5 * weiszfeld(torch.cat([ref[p].double().flatten(1) for p in params], 1))
     got = torch.cat([p.grad.double().flatten() for p in params])
     assert (got - expected).norm() <= 1e-6 * expected.norm()  # the median's tolerance: 1e-7 relative to its norm
     (info,), (general_info,) = opt.last_step, general.last_step
@@ -228,7 +228,7 @@ def test_gmom_with_a_weight_decay_term_in_the_loss_takes_the_general_path():
     opt.backward(loss())
     assert opt._pending.packed is None  # the first layer's weight is not only the layer's: no compiled path
     ref = block_loop(loss, list(model.parameters()), 16, 4)
-    median = geometric_median(torch.cat([ref[p].flatten(1) for p in model.parameters()], 1))
+    median = weiszfeld(torch.cat([ref[p].flatten(1) for p in model.parameters()], 1))
     opt.step()
     torch.testing.assert_close(torch.cat([p.grad.flatten() for p in model.parameters()]), median,
                                rtol=1e-4, atol=1e-6)
@@ -276,5 +276,5 @@ def test_two_backwards_before_a_step_add_up_their_block_gradients():
     blocks = [block_loop(lambda: ratio_loss(actor, batch), params, 64, 8) for batch in (first, second)]
     summed = torch.cat([(blocks[0][p] + blocks[1][p]).flatten(1) for p in params], 1)
     got = torch.cat([p.grad.flatten() for p in params])
-    expected = geometric_median(summed, tol=1e-12)
+    expected = weiszfeld(summed)
     assert (got - expected).norm() <= 1e-6 * expected.norm()

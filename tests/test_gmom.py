@@ -8,10 +8,10 @@ import pytest
 import torch
 from torch import nn
 
-from robustgrad import GMOMOptimizer, geometric_median
+from robustgrad import GMOMOptimizer
 from robustgrad import grad_sample
 from robustgrad.grad_sample import GroupGradients, SampleGroups
-from reference import block_loop
+from reference import block_loop, median_residual, weiszfeld
 
 
 class Actor(nn.Module):
@@ -179,7 +179,7 @@ def test_gradient_is_the_geometric_median_of_the_block_gradients():
     opt.zero_grad()
     opt.backward(ratio_loss(actor, batch))
     opt.step()
-    expected = geometric_median(torch.cat([ref[p].flatten(1) for p in params], 1))
+    expected = weiszfeld(torch.cat([ref[p].flatten(1) for p in params], 1))
     got = torch.cat([p.grad.flatten() for p in params])
     torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
 
@@ -367,36 +367,102 @@ def test_inner_optimizer_does_not_touch_model_parameters():
         assert torch.equal(b, p)
 
 
-def test_diagnostics():
+class TwoNetworks(nn.Module):
+    """An actor and a critic as two parameter groups, one per-sample loss over both."""
+
+    def __init__(self):
+        super().__init__()
+        self.actor = nn.Sequential(nn.Linear(5, 8), nn.Tanh(), nn.Linear(8, 2))
+        self.critic = nn.Sequential(nn.Linear(5, 8), nn.Tanh(), nn.Linear(8, 1))
+
+    def groups(self):
+        return [{"params": list(self.actor.parameters())}, {"params": list(self.critic.parameters())}]
+
+
+def heavy_loss(model, n=63, dtype=torch.float64):
+    """Per-sample losses weighted by Pareto(1.5) draws: heavy-tailed block means, whose median is far from their mean.
+    Random per-sample output weights keep every tensor's block gradients in general position, and 63 samples in
+    7 blocks give the critic's one-element bias an odd count: each median is unique."""
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(n, 5, generator=g, dtype=dtype)
+    weight = (torch.rand(n, generator=g, dtype=dtype).pow(-1 / 1.5) - 1) * torch.randn(n, generator=g, dtype=dtype).sign()
+    outputs = torch.randn(n, 2, generator=g, dtype=dtype)
+    return lambda: weight * ((model.actor(x) * outputs).sum(1) + model.critic(x).squeeze(1).pow(2))
+
+
+def scope_units(model, scope):
+    params = list(model.parameters())
+    if scope == "all":
+        return [params]
+    if scope == "group":
+        return [list(model.actor.parameters()), list(model.critic.parameters())]
+    return [[p] for p in params]
+
+
+@pytest.mark.parametrize("dtype,rtol", [(torch.float64, 1e-6), (torch.float32, 2e-4)])
+@pytest.mark.parametrize("scope", ["all", "group", "tensor"])
+@pytest.mark.parametrize("inner_lr", [1.0, 0.5])
+def test_each_scope_takes_the_median_of_its_own_blocks_value_by_value(scope, inner_lr, dtype, rtol):
+    torch.manual_seed(0)
+    model = TwoNetworks().to(dtype)
+    loss = heavy_loss(model, dtype=dtype)
+    opt = GMOMOptimizer(torch.optim.SGD(model.groups(), lr=0.0), num_blocks=7, scope=scope, diagnostics=True,
+                        inner=functools.partial(torch.optim.SGD, lr=inner_lr))
+    ref = block_loop(loss, list(model.parameters()), 63, 7)
+    opt.zero_grad()
+    opt.backward(loss())
+    opt.step()
+    units = scope_units(model, scope)
+    assert len(opt.last_step) == len(units)
+    for unit, info in zip(units, opt.last_step):
+        points = inner_lr * torch.cat([ref[p].double().flatten(1) for p in unit], 1)  # the inner SGD's directions
+        expected = weiszfeld(points)
+        got = torch.cat([p.grad.double().flatten() for p in unit])
+        torch.testing.assert_close(got, expected, rtol=rtol, atol=rtol * expected.abs().max().item())
+        objective = (points - got).norm(dim=1).sum()  # the definition: nothing has a smaller sum of distances
+        assert objective <= (points - expected).norm(dim=1).sum() * (1 + rtol)
+        # a mean in place of the median would fail the comparison above by far: the blocks are skewed
+        assert (points.mean(0) - expected).abs().max() > 100 * rtol * expected.abs().max()
+        # diagnostics, by hand
+        torch.testing.assert_close(info.block_grad_norms.double(), points.norm(dim=1), rtol=rtol, atol=0.0)
+        torch.testing.assert_close(info.weights.double() @ points, expected, rtol=10 * rtol,
+                                   atol=10 * rtol * expected.abs().max().item())
+        assert float(info.weights.sum()) == pytest.approx(1.0) and (info.weights >= 0).all()
+        assert float(info.mean_median_distance) == pytest.approx(float((points.mean(0) - expected).norm()),
+                                                                 rel=10 * rtol)
+        assert info.converged and 0 <= info.iterations <= 100  # 0: the median is one of the points (1-D units)
+
+
+def test_the_three_scopes_give_different_steps_on_these_blocks():
+    """Guard for the test above: a scope that ignored its units would give another scope's numbers."""
+    torch.manual_seed(0)
+    model = TwoNetworks().double()
+    loss = heavy_loss(model)
+    params = list(model.parameters())
+    ref = block_loop(loss, params, 63, 7)
+    steps = {}
+    for scope in ("all", "group", "tensor"):
+        steps[scope] = torch.cat([weiszfeld(torch.cat([ref[p].flatten(1) for p in unit], 1))
+                                  for unit in scope_units(model, scope)])
+    for a, b in (("all", "group"), ("group", "tensor"), ("all", "tensor")):
+        assert (steps[a] - steps[b]).norm() > 0.05 * steps[a].norm()
+
+
+def test_diagnostics_of_the_compiled_path_equal_the_blocks_by_hand():
     actor = Actor(hidden=8)
-    opt = GMOMOptimizer(torch.optim.Adam(actor.parameters()), num_blocks=8, diagnostics=True)
+    opt = GMOMOptimizer(torch.optim.Adam(actor.parameters()), num_blocks=8, diagnostics=True, scope="all",
+                        modules=actor)
     batch = make_batch(64)
+    params = list(actor.parameters())
+    ref = block_loop(lambda: ratio_loss(actor, batch), params, 64, 8)
     opt.backward(ratio_loss(actor, batch))
     opt.step()
     (info,) = opt.last_step
-    assert info.block_grad_norms.shape == (8,) and (info.block_grad_norms > 0).all()
-    assert float(info.weights.sum()) == pytest.approx(1.0)
-    assert 1 <= info.iterations <= 100
-    assert info.mean_median_distance >= 0
-
-
-def test_scopes():
-    actor = Actor(hidden=8)
-    batch = make_batch(32)
-    for scope, units in [("group", 1), ("all", 1), ("tensor", 7)]:
-        opt = GMOMOptimizer(torch.optim.Adam(actor.parameters()), num_blocks=4, scope=scope, diagnostics=True)
-        opt.backward(ratio_loss(actor, batch))
-        opt.step()
-        assert len(opt.last_step) == units
-
-
-def test_two_groups_take_separate_medians():
-    actor, critic = nn.Linear(3, 1), nn.Linear(3, 1)
-    opt = GMOMOptimizer(torch.optim.Adam([{"params": actor.parameters()}, {"params": critic.parameters()}]), num_blocks=4, diagnostics=True)
-    x = torch.randn(16, 3)
-    opt.backward((actor(x) + critic(x).pow(2)).squeeze(1))
-    opt.step()
-    assert len(opt.last_step) == 2
+    points = torch.cat([ref[p].double().flatten(1) for p in params], 1)
+    median = weiszfeld(points)
+    torch.testing.assert_close(info.block_grad_norms.double(), points.norm(dim=1), rtol=1e-4, atol=0.0)
+    torch.testing.assert_close(info.weights.double() @ points, median, rtol=1e-3, atol=1e-3 * median.abs().max().item())
+    assert float(info.mean_median_distance) == pytest.approx(float((points.mean(0) - median).norm()), rel=1e-3)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -559,7 +625,7 @@ def test_geometric_median_weights_from_a_gram_matrix():
     points = torch.randn(8, 300, dtype=torch.float64)
     points[3] *= 100
     info = geometric_median_weights(points @ points.T)
-    torch.testing.assert_close(info.weights @ points, geometric_median(points), rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(info.weights @ points, weiszfeld(points), rtol=1e-6, atol=1e-9)
     assert info.weights[3] < 0.05 and info.converged
     with pytest.raises(ValueError, match="square"):
         geometric_median_weights(torch.ones(3, 4))

@@ -2,12 +2,13 @@
 
 import dataclasses
 import json
+import shutil
 
 import pytest
 import torch
 
 from robustgrad.ppo import ALGOS, preset, train
-from robustgrad.ppo import rundir
+from robustgrad.ppo import rundir, snapshots
 from robustgrad.ppo.cli import eval_main
 from robustgrad.ppo.evaluate import evaluate
 from robustgrad.ppo.train import TIMING_KEYS
@@ -100,6 +101,65 @@ def test_resume_after_an_interruption_continues_without_gap(tmp_path):
     assert without_timings(records[:2]) == without_timings(reference[:2])
 
 
+def interrupted(args, after):
+    """Train ``args`` until iteration ``after`` is checkpointed, then stop as a kill would."""
+
+    def stop(record):
+        if record["iteration"] == after:
+            raise Stop
+
+    with pytest.raises(Stop):
+        train(args, progress=stop)
+
+
+def test_resuming_the_same_checkpoint_twice_gives_the_same_run(tmp_path):
+    args = tiny("robust-ppo-noclip", tmp_path / "a", total_steps=4 * 128, probe=True, probe_every=1)
+    interrupted(args, after=2)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    for name in ("a", "b"):
+        train(dataclasses.replace(args, run_dir=str(tmp_path / name), resume=True))
+    first, second = metrics(tmp_path / "a"), metrics(tmp_path / "b")
+    assert [r["iteration"] for r in first] == [1, 2, 3, 4]
+    assert without_timings(first) == without_timings(second)
+    assert rundir.read_jsonl(tmp_path / "a" / rundir.TAILS) == rundir.read_jsonl(tmp_path / "b" / rundir.TAILS)
+
+
+def equal_states(a, b):
+    """Nested state dicts (tensors, lists, numbers) equal to the bit."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(equal_states(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(equal_states(x, y) for x, y in zip(a, b))
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
+    return a == b
+
+
+@pytest.mark.parametrize("algo", ["ppo", "robust-ppo-noclip"])
+def test_a_resumed_run_starts_from_the_checkpoints_state(algo, tmp_path):
+    args = tiny(algo, tmp_path / "run", total_steps=3 * 128, snapshot_every=1)
+    interrupted(args, after=2)
+    checkpoint = torch.load(tmp_path / "run" / rundir.CHECKPOINT, weights_only=True)
+    train(dataclasses.replace(args, resume=True))
+    # the snapshot of iteration 3 is the state its update starts from: the restored one, after the rollout
+    start = snapshots.load(tmp_path / "run", 3)
+    for key in ("actor", "critic", "actor_optimizer", "critic_optimizer"):
+        assert equal_states(start[key], checkpoint[key]), key
+    if algo == "robust-ppo-noclip":
+        assert "inner" in start["actor_optimizer"] and len(start["actor_optimizer"]["inner"]) == args.gmom_blocks
+    # torch's RNG: the checkpoint's state, then the rollout's one noise draw of [T, E, A]
+    torch.set_rng_state(checkpoint["rng"]["torch"])
+    torch.randn(128, 1, 1)
+    assert torch.equal(torch.get_rng_state(), start["torch_rng"])
+    # normalisation statistics: the checkpoint's, plus iteration 3's 128 steps and its resets (and the resume's)
+    after = torch.load(tmp_path / "run" / rundir.CHECKPOINT, weights_only=True)["normalization"][0]
+    before = checkpoint["normalization"][0]
+    resets = metrics(tmp_path / "run")[2]["episodes"] + 1
+    for stats in ("obs_rms", "return_rms"):
+        added = float(after[stats]["count"]) - float(before[stats]["count"])
+        assert 128 <= added <= 128 + resets, (stats, added)
+
+
 def test_probe_records_the_app_e_protocol(tmp_path):
     args = tiny("ppo-noclip", tmp_path / "noclip", probe=True, probe_every=1, probe_offpolicy_at=(2,),
                 value_epochs=2, policy_epochs=2)
@@ -142,8 +202,37 @@ def test_evaluate_a_saved_run(tmp_path, capsys):
     assert json.loads(last)["mean_return"] == pytest.approx(result["mean_return"])
 
 
-def test_ppo_learns_inverted_pendulum_within_40k_steps(tmp_path):
-    run_dir = train(preset("ppo", env=ENV, total_steps=40_000, seed=1, run_dir=str(tmp_path / "ip")))
-    returns = [r["episodic_return"] for r in metrics(run_dir) if r["episodic_return"] is not None]
-    assert metrics(run_dir)[-1]["global_step"] <= 40_000
-    assert max(returns) >= 500, returns
+LEARNED = 900
+"""Final performance (mean return of the last 3 iterations) that a learned InvertedPendulum-v5 policy reaches within
+30k steps. Measured (40k steps, this machine): ppo seeds 1 and 2, robust-ppo-noclip seeds 1 and 2, ppo-advclip
+seed 1 all reach the maximum 1000 by iteration 9–11 and hold it to iteration 19; the margin allows one short
+episode among the last iterations' dozens. A policy that collapses after a peak, or never learns, is far below."""
+
+
+def final_performance(run_dir, last=3):
+    returns = [r["episodic_return"] for r in metrics(run_dir)]
+    assert all(value is not None for value in returns[-last:])
+    return sum(returns[-last:]) / last
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo,seed", [("ppo", 2), ("robust-ppo-noclip", 1), ("robust-ppo-noclip", 2),
+                                       ("ppo-advclip", 1)])
+def test_final_performance_on_inverted_pendulum(algo, seed, tmp_path):
+    run_dir = train(preset(algo, env=ENV, total_steps=30_000, seed=seed, run_dir=str(tmp_path / "ip")))
+    assert metrics(run_dir)[-1]["global_step"] <= 30_000
+    assert final_performance(run_dir) >= LEARNED, [r["episodic_return"] for r in metrics(run_dir)]
+
+
+def test_ppo_resumed_after_it_learned_goes_on_where_it_stopped(tmp_path):
+    """ppo, seed 1, killed after iteration 12 (a learned policy by then) and resumed: the first iteration after the
+    resume performs like the last one before it (a fresh policy returns ~10), and the run ends learned. In the
+    default suite (~30 s): a PPO that learns and then collapses fails it."""
+    args = preset("ppo", env=ENV, total_steps=30_000, seed=1, run_dir=str(tmp_path / "ip"))
+    interrupted(args, after=12)
+    before = metrics(tmp_path / "ip")[-1]["episodic_return"]
+    assert before >= LEARNED
+    train(dataclasses.replace(args, resume=True))
+    records = metrics(tmp_path / "ip")
+    assert records[12]["iteration"] == 13 and records[12]["episodic_return"] >= 0.5 * before
+    assert final_performance(tmp_path / "ip") >= LEARNED

@@ -562,24 +562,62 @@ def test_nonfinite_block_gradient_raises_with_a_stateful_inner_optimizer():
         opt.backward(loss)
 
 
-def test_skip_mode_drops_bad_blocks():
+@pytest.mark.parametrize("inner", [None, functools.partial(torch.optim.SGD, lr=0.5, momentum=0.9)])
+def test_skip_mode_takes_the_median_of_the_finite_blocks_only(inner):
     torch.manual_seed(0)
-    a, b = nn.Linear(3, 1), nn.Linear(3, 1)
-    b.load_state_dict(a.state_dict())
-    x, y = torch.randn(8, 3), torch.randn(8)
-    scale = torch.ones(8)
-    scale[0] = float("nan")
-    opt_skip = GMOMOptimizer(torch.optim.SGD(a.parameters(), lr=0.1), num_blocks=4, on_nonfinite="skip")
-    opt_skip.backward((a(x).squeeze(1) - y).pow(2) * scale)
-    opt_skip.step()
-    for p in a.parameters():
-        assert torch.isfinite(p).all()
-    # equals GMOM over blocks 1..3 only
-    opt_ref = GMOMOptimizer(torch.optim.SGD(b.parameters(), lr=0.1), num_blocks=3)
-    opt_ref.backward((b(x[2:]).squeeze(1) - y[2:]).pow(2))
-    opt_ref.step()
-    for p, q in zip(a.parameters(), b.parameters()):
-        torch.testing.assert_close(p, q)
+    model = nn.Linear(3, 2).double()
+    x, y = torch.randn(8, 3, dtype=torch.float64), torch.randn(8, dtype=torch.float64)
+    scale = torch.ones(8, dtype=torch.float64)
+    scale[0] = float("nan")  # block 0 of 4
+
+    def loss(rows=slice(None)):
+        return (model(x[rows]).sum(1) - y[rows]).pow(2) * scale[rows]
+
+    opt = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.0), num_blocks=4, on_nonfinite="skip",
+                        inner=inner, diagnostics=True, scope="all")
+    params = list(model.parameters())
+    opt.backward(loss())
+    opt.step()
+    lr = 1.0 if inner is None else 0.5
+    # blocks 1..3 by separate forwards and backwards (one backward of the whole loss would spread block 0's NaN)
+    blocks = [torch.cat([g.flatten() for g in torch.autograd.grad(loss(slice(k, k + 2)).mean(), params)])
+              for k in (2, 4, 6)]
+    points = lr * torch.stack(blocks)
+    expected = weiszfeld(points)
+    torch.testing.assert_close(torch.cat([p.grad.flatten() for p in params]), expected, rtol=1e-6, atol=1e-9)
+    (info,) = opt.last_step
+    assert torch.isnan(info.block_grad_norms[0]) and info.weights[0] == 0.0
+    torch.testing.assert_close(info.block_grad_norms[1:], points.norm(dim=1), rtol=1e-9, atol=0.0)
+    torch.testing.assert_close(info.weights[1:] @ points, expected, rtol=1e-6, atol=1e-9)
+    assert float(info.mean_median_distance) == pytest.approx(float((points.mean(0) - expected).norm()), rel=1e-6)
+    if inner is not None:  # the bad block's inner optimizer did not step: no momentum buffer
+        assert not opt._inner_optimizers[0].state and opt._inner_optimizers[1].state
+
+
+@pytest.mark.parametrize("scope", ["all", "group", "tensor"])
+def test_a_stateful_inner_optimizer_carries_each_blocks_momentum(scope):
+    """SGD with momentum per block (the general path): the second step's direction of block k is
+    lr·(μ·g_k¹ + g_k²), and the step is the median of those, per scope unit."""
+    torch.manual_seed(0)
+    model = TwoNetworks().double()
+    lr, momentum = 0.5, 0.9
+    opt = GMOMOptimizer(torch.optim.SGD(model.groups(), lr=0.0), num_blocks=7, scope=scope, diagnostics=True,
+                        inner=functools.partial(torch.optim.SGD, lr=lr, momentum=momentum))
+    params = list(model.parameters())
+    first, second = heavy_loss(model), heavy_loss(model, n=63 + 7)
+    refs = [block_loop(first, params, 63, 7), block_loop(lambda: second()[7:], params, 63, 7)]
+    for loss in (first, lambda: second()[7:]):
+        opt.zero_grad()
+        opt.backward(loss())
+        opt.step()
+    for unit, info in zip(scope_units(model, scope), opt.last_step):
+        g1, g2 = (torch.cat([ref[p].flatten(1) for p in unit], 1) for ref in refs)
+        points = lr * (momentum * g1 + g2)
+        expected = weiszfeld(points)
+        got = torch.cat([p.grad.flatten() for p in unit])
+        torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-6 * expected.abs().max().item())
+        torch.testing.assert_close(info.block_grad_norms, points.norm(dim=1), rtol=1e-9, atol=0.0)
+        torch.testing.assert_close(info.weights @ points, expected, rtol=1e-5, atol=1e-5 * expected.abs().max().item())
 
 
 def test_load_state_dict_errors(setup):
@@ -651,3 +689,13 @@ def test_modules_argument_hooks_no_layer_of_an_mlp_and_gives_the_same_step():
         steps.append([p.detach().clone() for p in actor.parameters()])
     for a, b in zip(*steps):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
+
+
+def test_repr_names_the_inner_optimizer_and_the_settings():
+    model = nn.Linear(2, 1)
+    plain = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), num_blocks=3, inner=torch.optim.SGD,
+                          max_iter=7, scope="tensor")
+    assert repr(plain).startswith("GMOMOptimizer(num_blocks=3, inner=SGD, max_iter=7, scope='tensor', optimizer=SGD (")
+    partial = functools.partial(torch.optim.SGD, lr=1.0)
+    assert f"inner={partial!r}," in repr(GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), inner=partial))
+    assert "inner=None," in repr(GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1)))

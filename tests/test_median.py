@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import inspect
 import math
 from pathlib import Path
 
@@ -411,27 +412,33 @@ def test_public_reexport():
 _good = torch.randn(4, 3)
 
 
+NAN_MESSAGE = r"^points contain NaN or Inf; drop or repair those points \(e\.g\. torch\.nan_to_num\) first$"
+
+
 @pytest.mark.parametrize(
     "kwargs, error, match",
     [
-        ({"points": torch.randn(5)}, ValueError, r"1-D tensor of shape \(5,\).*unsqueeze"),
+        ({"points": torch.randn(5)}, ValueError,
+         r"1-D tensor of shape \(5,\).*unsqueeze.*points.unsqueeze\(1\), or pass a list of tensors$"),
         ({"points": torch.tensor(1.0)}, ValueError, r"0-D tensor.*unsqueeze"),
         ({"points": torch.empty(0, 3)}, ValueError, r"b=0"),
         ({"points": torch.empty(3, 0)}, ValueError, r"D=0"),
-        ({"points": []}, ValueError, r"empty list"),
-        ({"points": [torch.randn(3), torch.randn(4)]}, ValueError, r"points\[1\] has shape \(4,\).*\(3,\)"),
-        ({"points": [torch.randn(3), torch.randn(3).double()]}, TypeError, r"points\[1\] is torch.float64"),
+        ({"points": []}, ValueError, r"^points is an empty list; pass at least one tensor$"),
+        ({"points": [torch.randn(3), torch.randn(4)]}, ValueError,
+         r"points\[1\] has shape \(4,\).*\(3,\); all points must have the same shape \(flatten or pad them first\)$"),
+        ({"points": [torch.randn(3), torch.randn(3).double()]}, TypeError,
+         r"points\[1\] is torch.float64 on cpu but points\[0\] is torch.float32 on cpu"),
         ({"points": [torch.randn(3), [1.0, 2.0, 3.0]]}, TypeError, r"torch.Tensors, got \['Tensor', 'list'\]"),
         ({"points": np.ones((3, 2))}, TypeError, r"got ndarray"),
         ({"points": torch.ones(3, 2, dtype=torch.int64)}, TypeError, r"floating point, got torch.int64.*\.float\(\)"),
-        ({"points": torch.tensor([[0.0, 1.0], [float("nan"), 0.0]])}, ValueError, r"NaN or Inf"),
-        ({"points": torch.tensor([[0.0, 1.0], [float("inf"), 0.0]])}, ValueError, r"NaN or Inf"),
-        ({"points": torch.tensor([[0.0, 1.0], [float("inf"), 0.0]], dtype=torch.float64)}, ValueError, r"NaN or Inf"),
+        ({"points": torch.tensor([[0.0, 1.0], [float("nan"), 0.0]])}, ValueError, NAN_MESSAGE),
+        ({"points": torch.tensor([[0.0, 1.0], [float("inf"), 0.0]])}, ValueError, NAN_MESSAGE),
+        ({"points": torch.tensor([[0.0, 1.0], [float("inf"), 0.0]], dtype=torch.float64)}, ValueError, NAN_MESSAGE),
         ({"weights": [1.0, 2.0]}, ValueError, r"weights must have shape \(4,\).*got shape \(2,\)"),
         ({"weights": torch.ones(4, 1)}, ValueError, r"weights must have shape \(4,\)"),
         ({"weights": [1.0, -1.0, 1.0, 1.0]}, ValueError, r"finite and >= 0, got \[1.0, -1.0, 1.0, 1.0\]"),
         ({"weights": [1.0, float("nan"), 1.0, 1.0]}, ValueError, r"finite and >= 0"),
-        ({"weights": [0.0, 0.0, 0.0, 0.0]}, ValueError, r"all zero"),
+        ({"weights": [0.0, 0.0, 0.0, 0.0]}, ValueError, r"^weights are all zero; give at least one point a positive weight$"),
         ({"weights": ["a", "b", "c", "d"]}, TypeError, r"weights must be a tensor or a sequence of numbers"),
         ({"max_iter": 0}, ValueError, r"max_iter must be an integer >= 1, got 0"),
         ({"max_iter": 2.5}, ValueError, r"max_iter must be an integer >= 1, got 2.5"),
@@ -474,3 +481,53 @@ def test_minsker_example_gmom_beats_the_mean_in_the_tail(capsys):
     example = _load_example()
     quantiles = example.main(["--trials", "400", "--dim", "50", "--n", "64", "--blocks", "8"])
     assert quantiles["gmom"][2] < 0.9 * quantiles["mean"][2]  # 95th percentile
+
+
+# ------------------------------------------------------------------------------------------------
+# Behaviours that mutation testing found untested (README, "Mutation testing")
+# ------------------------------------------------------------------------------------------------
+
+# the weighted mean of these points is the first one, so Weiszfeld's first iterate sits on a data point
+ON_A_POINT = torch.tensor([[0.0, 0.0], [3.0, 0.0], [-1.0, 1.0], [-1.0, -1.0], [-1.0, 0.0]], dtype=torch.float64) + \
+    torch.tensor([1.0, 2.0], dtype=torch.float64)
+
+
+def test_weiszfeld_floors_the_distance_to_a_point_it_sits_on_at_eps_times_the_spread():
+    eps = 1e-3
+    spread = 3.0  # the largest distance from the mean, the first point
+    distance = (ON_A_POINT - ON_A_POINT[0]).norm(dim=1).clamp_min(eps * spread)
+    expected = (1 / distance) @ ON_A_POINT / (1 / distance).sum()
+    torch.testing.assert_close(weiszfeld(ON_A_POINT, max_iter=1, eps=eps), expected, rtol=1e-14, atol=0.0)
+
+
+def test_the_default_iteration_budget_is_the_papers_100():
+    # the floor slows the loop down near the point it starts on: every iteration still moves the iterate
+    assert torch.equal(weiszfeld(ON_A_POINT), weiszfeld(ON_A_POINT, max_iter=100))
+    assert not torch.equal(weiszfeld(ON_A_POINT), weiszfeld(ON_A_POINT, max_iter=101))
+    from robustgrad.median import geometric_median_weights
+
+    for function in (weiszfeld, geometric_median, geometric_median_weights):
+        assert inspect.signature(function).parameters["max_iter"].default == 100
+
+
+def test_integer_weights_are_the_same_weights_as_floats():
+    points = torch.randn(3, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    for function in (weiszfeld, geometric_median):
+        assert torch.equal(function(points, weights=[1, 1, 1]), function(points, weights=[1.0, 1.0, 1.0]))
+
+
+def test_gram_weights_accept_a_float32_array_and_a_gram_that_requires_grad():
+    from robustgrad.median import geometric_median_weights
+
+    points = torch.randn(6, 5, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    gram = (points @ points.T).float()  # float32 values, the same numbers in every form below
+    reference = geometric_median_weights(gram.double().numpy()).weights
+    assert torch.equal(geometric_median_weights(gram.numpy()).weights, reference)
+    assert torch.equal(geometric_median_weights(gram.double().requires_grad_()).weights, reference)
+
+
+def test_a_median_on_a_data_point_has_one_hot_weights_that_sum_to_one():
+    points = torch.tensor([[0.0], [1.0], [10.0]], dtype=torch.float64)  # the 1-D median: the middle point
+    median, info = geometric_median(points, return_info=True)
+    assert median.item() == 1.0 and info.iterations == 0 and info.converged
+    assert info.weights.tolist() == [0.0, 1.0, 0.0]

@@ -531,3 +531,42 @@ def test_a_median_on_a_data_point_has_one_hot_weights_that_sum_to_one():
     median, info = geometric_median(points, return_info=True)
     assert median.item() == 1.0 and info.iterations == 0 and info.converged
     assert info.weights.tolist() == [0.0, 1.0, 0.0]
+
+
+def test_gram_weights_with_point_weights_equal_the_weighted_median():
+    from robustgrad.median import geometric_median_weights
+
+    points = torch.randn(5, 7, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    weights = [3.0, 1.0, 0.5, 2.0, 1.0]
+    info = geometric_median_weights(points @ points.T, weights=weights)
+    expected = geometric_median(points, weights=weights, tol=1e-12)
+    torch.testing.assert_close(info.weights @ points, expected, rtol=1e-6, atol=1e-9)
+    assert not torch.allclose(info.weights @ points, geometric_median(points), rtol=1e-3)  # the weights matter
+    assert float(info.weights.sum()) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"gram": torch.ones(2, 3)}, r"^gram must be a non-empty square \(b, b\) matrix, got shape \(2, 3\)$"),
+    ({"gram": torch.ones(3)}, r"^gram must be a non-empty square \(b, b\) matrix, got shape \(3,\)$"),
+    ({"gram": torch.ones(0, 0)}, r"^gram must be a non-empty square \(b, b\) matrix, got shape \(0, 0\)$"),
+    ({"gram": torch.full((2, 2), float("nan"))}, r"^gram contains NaN or Inf: some point \(block gradient\) is not finite$"),
+    ({"tol": -1e-3}, r"^tol must be a finite number >= 0 \(relative step size\), got -0.001; e.g. tol=1e-7$"),
+    ({"tol": float("inf")}, r"^tol must be a finite number >= 0"),
+    ({"tol": "1e-7"}, r"^tol must be a finite number >= 0"),
+    ({"eps": 1.0}, r"^eps must be a number in \(0, 1\)"),
+])
+def test_gram_weights_refuse_bad_arguments(kwargs, match):
+    from robustgrad.median import geometric_median_weights
+
+    kwargs = {"gram": torch.eye(3, dtype=torch.float64), **kwargs}
+    with pytest.raises(ValueError, match=match):
+        geometric_median_weights(**kwargs)
+
+
+def test_gram_weights_accept_the_boundary_arguments():
+    from robustgrad.median import geometric_median_weights
+
+    assert geometric_median_weights(torch.ones(1, 1)).weights.tolist() == [1.0]  # one point: its own median
+    points = torch.randn(4, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    exact = geometric_median_weights(points @ points.T, tol=0.0)  # tol 0: run until the step vanishes
+    torch.testing.assert_close(exact.weights @ points, geometric_median(points, tol=1e-12), rtol=1e-9, atol=1e-12)

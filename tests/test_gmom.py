@@ -401,7 +401,7 @@ def scope_units(model, scope):
 
 @pytest.mark.parametrize("dtype,rtol", [(torch.float64, 1e-6), (torch.float32, 2e-4)])
 @pytest.mark.parametrize("scope", ["all", "group", "tensor"])
-@pytest.mark.parametrize("inner_lr", [1.0, 0.5])
+@pytest.mark.parametrize("inner_lr", [1.0, 0.5, 2.0])
 def test_each_scope_takes_the_median_of_its_own_blocks_value_by_value(scope, inner_lr, dtype, rtol):
     torch.manual_seed(0)
     model = TwoNetworks().to(dtype)
@@ -417,6 +417,7 @@ def test_each_scope_takes_the_median_of_its_own_blocks_value_by_value(scope, inn
     for unit, info in zip(units, opt.last_step):
         points = inner_lr * torch.cat([ref[p].double().flatten(1) for p in unit], 1)  # the inner SGD's directions
         expected = weiszfeld(points)
+        assert all(p.grad.dtype == dtype for p in unit)
         got = torch.cat([p.grad.double().flatten() for p in unit])
         torch.testing.assert_close(got, expected, rtol=rtol, atol=rtol * expected.abs().max().item())
         objective = (points - got).norm(dim=1).sum()  # the definition: nothing has a smaller sum of distances
@@ -562,7 +563,8 @@ def test_nonfinite_block_gradient_raises_with_a_stateful_inner_optimizer():
         opt.backward(loss)
 
 
-@pytest.mark.parametrize("inner", [None, functools.partial(torch.optim.SGD, lr=0.5, momentum=0.9)])
+@pytest.mark.parametrize("inner", [None, functools.partial(torch.optim.SGD, lr=0.5),
+                                   functools.partial(torch.optim.SGD, lr=0.5, momentum=0.9)])
 def test_skip_mode_takes_the_median_of_the_finite_blocks_only(inner):
     torch.manual_seed(0)
     model = nn.Linear(3, 2).double()
@@ -590,7 +592,7 @@ def test_skip_mode_takes_the_median_of_the_finite_blocks_only(inner):
     torch.testing.assert_close(info.block_grad_norms[1:], points.norm(dim=1), rtol=1e-9, atol=0.0)
     torch.testing.assert_close(info.weights[1:] @ points, expected, rtol=1e-6, atol=1e-9)
     assert float(info.mean_median_distance) == pytest.approx(float((points.mean(0) - expected).norm()), rel=1e-6)
-    if inner is not None:  # the bad block's inner optimizer did not step: no momentum buffer
+    if inner is not None and "momentum" in inner.keywords:  # the bad block's inner optimizer did not step
         assert not opt._inner_optimizers[0].state and opt._inner_optimizers[1].state
 
 
@@ -699,3 +701,54 @@ def test_repr_names_the_inner_optimizer_and_the_settings():
     partial = functools.partial(torch.optim.SGD, lr=1.0)
     assert f"inner={partial!r}," in repr(GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), inner=partial))
     assert "inner=None," in repr(GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1)))
+
+
+@pytest.mark.parametrize("scope", ["all", "group"])  # the compiled path and the Gram path
+def test_tol_and_diagnostics_reach_the_median(scope):
+    torch.manual_seed(0)
+    model = TwoNetworks().double()
+    loss = heavy_loss(model)
+    params = list(model.parameters())
+    steps = {}
+    for tol in (None, 0.3):
+        opt = GMOMOptimizer(torch.optim.SGD(model.groups(), lr=0.0), num_blocks=7, scope=scope, tol=tol,
+                            diagnostics=True, modules=model)
+        opt.zero_grad()
+        opt.backward(loss())
+        opt.step()
+        steps[tol] = (torch.cat([p.grad.flatten() for p in params]), opt.last_step[0].iterations)
+        quiet = GMOMOptimizer(torch.optim.SGD(model.groups(), lr=0.0), num_blocks=7, scope=scope, tol=tol)
+        quiet.backward(loss())
+        quiet.step()
+        assert quiet.last_step is None  # diagnostics off: nothing recorded
+    assert steps[0.3][1] < steps[None][1]  # a loose tolerance stops the median iteration earlier
+    assert not torch.allclose(steps[0.3][0], steps[None][0], rtol=1e-6, atol=0.0)
+
+
+def test_the_compiled_path_follows_a_change_of_batch_size():
+    actor = Actor(hidden=8)
+    opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.0), num_blocks=8, scope="all", modules=actor)
+    params = list(actor.parameters())
+    for n in (64, 32, 64):
+        batch = make_batch(n)
+        ref = block_loop(lambda: ratio_loss(actor, batch), params, n, 8)
+        opt.zero_grad()
+        opt.backward(ratio_loss(actor, batch))
+        opt.step()
+        expected = weiszfeld(torch.cat([ref[p].double().flatten(1) for p in params], 1))
+        got = torch.cat([p.grad.double().flatten() for p in params])
+        torch.testing.assert_close(got, expected, rtol=2e-4, atol=2e-4 * expected.abs().max().item())
+
+
+def test_defaults_are_the_papers_and_boundary_settings_are_accepted():
+    model = nn.Linear(3, 2)
+    x = torch.randn(16, 3)
+    opt = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.0), diagnostics=True)
+    opt.backward(model(x).pow(2).sum(1))
+    opt.step()
+    assert opt.last_step[0].block_grad_norms.shape == (8,)  # b = 8 blocks by default (Table 1)
+    for kwargs in ({"max_iter": 1}, {"tol": 0.0}, {"tol": 0.5}):
+        bounded = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.0), num_blocks=4, diagnostics=True, **kwargs)
+        bounded.backward(model(x).pow(2).sum(1))
+        bounded.step()
+        assert bounded.last_step[0].iterations <= kwargs.get("max_iter", 100)

@@ -42,13 +42,17 @@ STAGES = ("init", "half", "max")
 
 
 def _smoothed(returns: Sequence[Optional[float]]) -> np.ndarray:
-    """Carry the last return forward over None, then a centred moving mean (shorter at the ends)."""
+    """Carry the last return forward over None (the first one back), then a centred moving mean (shorter at the
+    ends)."""
     carried, last = np.empty(len(returns)), np.nan
     for i, value in enumerate(returns):
         last = last if value is None else float(value)
         carried[i] = last
-    first = np.flatnonzero(np.isfinite(carried))
-    carried[: first[0] if len(first) else len(carried)] = carried[first[0]] if len(first) else 0.0
+    finite = np.flatnonzero(np.isfinite(carried))
+    if len(finite):  # before the first finished episode: that episode's return
+        carried[: finite[0]] = carried[finite[0]]
+    else:  # no episode finished at all: a flat curve
+        carried[:] = 0.0
     kernel = np.ones(SMOOTH)
     return np.convolve(carried, kernel, "same") / np.convolve(np.ones(len(carried)), kernel, "same")
 

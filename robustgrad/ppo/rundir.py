@@ -41,6 +41,7 @@ __all__ = [
     "CheckpointError",
     "RunDirError",
     "append_jsonl",
+    "atomic_write",
     "config_from_dict",
     "config_to_dict",
     "load_checkpoint",
@@ -112,7 +113,7 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _atomic_write(path: Path, write: Any) -> None:
+def atomic_write(path: Path, write: Any) -> None:
     """Call ``write(file)`` on a temporary file beside ``path``, fsync it, then ``os.replace`` it."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -168,7 +169,7 @@ def prepare_run_dir(args: Args) -> Path:
         raise RunDirError(f"{run_dir} exists and holds no run (no {CONFIG}); choose another --run-dir")
     run_dir.mkdir(parents=True, exist_ok=True)
     text = json.dumps(config, indent=2, sort_keys=True) + "\n"
-    _atomic_write(run_dir / CONFIG, lambda file: file.write(text.encode()))
+    atomic_write(run_dir / CONFIG, lambda file: file.write(text.encode()))
     return run_dir
 
 
@@ -200,7 +201,7 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
 def write_jsonl(path: Path, records: list[dict[str, Any]]) -> None:
     """Replace ``path`` with one JSON line per record (atomically: the old file or the new one, never half)."""
     text = "".join(json.dumps(record) + "\n" for record in records)
-    _atomic_write(path, lambda file: file.write(text.encode()))
+    atomic_write(path, lambda file: file.write(text.encode()))
 
 
 def truncate_jsonl(path: Path, last_iteration: int) -> None:
@@ -211,7 +212,7 @@ def truncate_jsonl(path: Path, last_iteration: int) -> None:
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     """``torch.save`` to a temporary file, fsync, ``os.replace``: the old or the new file, never half of one."""
-    _atomic_write(path, lambda file: torch.save(state, file))
+    atomic_write(path, lambda file: torch.save(state, file))
 
 
 def load_checkpoint(path: Path) -> dict[str, Any] | None:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import gzip
 import json
 import math
-import os
 import platform
 import subprocess
 from importlib import metadata
@@ -130,9 +129,7 @@ def export_run(run_dir: str | Path, target: str | Path) -> Path:
     }
     data = gzip.compress(json.dumps(record, separators=(",", ":")).encode(), mtime=0)
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".{target.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, target)
+    rundir.atomic_write(target, lambda file: file.write(data))
     return target
 
 

@@ -2,8 +2,8 @@
 norm statistics <= 2x one ordinary forward+backward of the mean loss, the full report with 100
 projections <= 4x). Every timed call includes the forward.
 
-Anchors for per-sample gradients alone: torch.func ``vmap(grad)`` (DESIGN.md §4 measured 5.0x at
-H = 64; BackPACK 4.6x and Opacus 6.8x there, neither installed here and neither handles the bare
+Anchors for per-sample gradients alone: torch.func ``vmap(grad)`` (5.0x at H = 64 when the
+project was designed, on this machine kind; BackPACK 4.6x and Opacus 6.8x there, neither installed here and neither handles the bare
 log-std), batched autograd over the whole graph (the probe's general path) and a loop of 64 backwards.
 
 Times are the CPU time of the benchmarking thread (``time.thread_time``): torch runs on that one

@@ -433,13 +433,8 @@ class AdvantageClipping:
             )
         _check_advantages(adv)
         clipped, lo, hi = _clip(adv, self.lower, self.upper)
-        outside = torch.zeros_like(adv, dtype=torch.bool)
-        if lo is not None:
-            outside |= adv < lo
-        if hi is not None:
-            outside |= adv > hi
         self.last_lower, self.last_upper = lo, hi
-        self.last_clip_fraction = int(outside.sum()) / outside.numel()
+        self.last_clip_fraction = int((clipped != adv).sum()) / adv.numel()  # those strictly outside the bounds
         return clipped
 
     def __repr__(self) -> str:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
 from dataclasses import dataclass
@@ -12,10 +11,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.optim import Optimizer
-from torch.optim.optimizer import _global_optimizer_post_hooks, _global_optimizer_pre_hooks
 
-from robustgrad._block_median import block_median
-from robustgrad._weiszfeld import NOT_FINITE
+from robustgrad._kernels import NOT_FINITE, block_median
+from robustgrad._compat import hooked_step
 from robustgrad.grad_sample import GroupGradients, GroupGrams, SampleGroups, check_per_sample_loss
 from robustgrad.median import (
     DEFAULT_EPS,
@@ -29,38 +27,9 @@ __all__ = ["GMOMOptimizer", "GMOMStepInfo"]
 
 InnerFactory = Callable[[list[dict[str, Any]]], Optimizer]
 Scope = Literal["group", "all", "tensor"]
+Path = Literal["compiled", "gram", "dense"]
 _SCOPES = ("group", "all", "tensor")
 _ON_NONFINITE = ("raise", "skip")
-
-
-def _hooked_step(step: Callable[..., Any]) -> Callable[..., Any]:
-    """``step`` with the step hooks (global and registered) run as torch's own wrapper of ``Optimizer.step`` runs
-    them, and its profiler range only while a profiler records: that range costs ~40 µs per step otherwise, and the
-    wrapped optimizer's step opens its own. Marked ``hooked``, so torch does not wrap it again."""
-
-    @functools.wraps(step)
-    def wrapper(self: "GMOMOptimizer", *args: Any, **kwargs: Any) -> Any:
-        args = (self, *args)
-        profiled = torch.autograd._profiler_enabled()
-        name = "Optimizer.step#GMOMOptimizer.step"
-        with torch.autograd.profiler.record_function(name) if profiled else contextlib.nullcontext():
-            pre_hooks = (*_global_optimizer_pre_hooks.values(), *self._optimizer_step_pre_hooks.values())
-            for pre_hook in pre_hooks:
-                result = pre_hook(self, args, kwargs)
-                if result is not None:
-                    if not (isinstance(result, tuple) and len(result) == 2):
-                        raise RuntimeError(
-                            f"{step} must return None or a tuple of (new_args, new_kwargs), but got {result}."
-                        )
-                    args, kwargs = result
-            out = step(*args, **kwargs)
-            self._optimizer_step_code()
-            for post_hook in (*self._optimizer_step_post_hooks.values(), *_global_optimizer_post_hooks.values()):
-                post_hook(self, args, kwargs)
-        return out
-
-    wrapper.hooked = True  # type: ignore[attr-defined]
-    return wrapper
 
 
 @functools.lru_cache(maxsize=16)
@@ -81,6 +50,10 @@ class GMOMStepInfo:
         iterations: geometric-median iterations used.
         converged: whether the step-size criterion was met before ``max_iter``.
         mean_median_distance: ``|mean - median|`` of the directions, 0-dim tensor.
+        path: how the step aggregated: ``"compiled"`` (block gradients, Gram matrix, median and combination in one
+            compiled call), ``"gram"`` (the median on the blocks' Gram matrix, only its combination formed) or
+            ``"dense"`` (block directions formed: a stateful inner optimizer, or blocks dropped by
+            ``on_nonfinite="skip"``).
     """
 
     block_grad_norms: Tensor
@@ -88,6 +61,7 @@ class GMOMStepInfo:
     iterations: int
     converged: bool
     mean_median_distance: Tensor
+    path: Path
 
 
 class GMOMOptimizer(Optimizer):
@@ -119,9 +93,13 @@ class GMOMOptimizer(Optimizer):
     median's combination of the blocks is built (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`).
     On the CPU, when the loss reaches only Linear layers and broadcast parameters (an MLP policy and its
     log-std), block gradients, Gram matrix, median and combination run in one compiled call
-    (:mod:`robustgrad._block_median`; numba compiles it once per installation, ~20 s, then loads it in ~1 s).
+    (:mod:`robustgrad._kernels`; numba compiles it once per installation, ~20 s, then loads it in ~1 s).
 
-    ``state_dict()`` holds ``{"outer": ..., "inner": [per block], "num_blocks": b}``.
+    Gradients accumulate as with ``Tensor.backward``: ``step()`` *adds* the median to whatever ``p.grad`` holds (an
+    L2 term or an auxiliary loss backpropagated before or after ``backward``), so call ``zero_grad()`` before each
+    ``backward`` as usual. ``state_dict()`` holds ``{"outer": ..., "inner": [per block], "num_blocks": b}``;
+    ``copy.deepcopy`` and ``pickle`` work as for the wrapped optimizer (between ``backward`` and ``step`` they
+    raise: the pending block gradients are not copied).
 
     Args:
         optimizer: the outer optimizer :math:`\mathcal{O}_G`, already built on the parameters.
@@ -197,8 +175,11 @@ class GMOMOptimizer(Optimizer):
         self._inner_optimizers: list[Optimizer] = []
         self._stand_ins: dict[Tensor, list[Tensor]] = {}
         self._pending: Optional[Union[dict[Tensor, Tensor], GroupGrams]] = None
+        self._path: Path = "dense"  # of the pending block gradients, decided by backward()
         self._pending_scales: list[float] = []  # the inner steps' rescaling per group, with GroupGrams pending
         self._blocks: Optional[np.ndarray] = None  # the compiled path's workspace for the block gradients
+        self._exact = exact
+        self._modules = modules
         self._engine = GroupGradients(self._params(), exact=exact, modules=modules)
         self._wrapping = True  # torch's own set-up below must not touch the wrapped optimizer
         super().__init__(optimizer.param_groups, optimizer.defaults)
@@ -279,12 +260,16 @@ class GMOMOptimizer(Optimizer):
         self._build_inner()
         if self._pending is None and (scales := self._rescales()) is not None:
             # a pure rescale per block (identity, plain SGD): the median needs only the blocks' Gram matrix
-            self._pending = self._engine.group_grams(loss, groups)  # block gradients checked in step()
-            self._pending_scales = scales
+            grams = self._engine.group_grams(loss, groups)  # block gradients checked in step()
+            self._pending, self._pending_scales = grams, scales
+            one_median = self.scope == "all" or (self.scope == "group" and len(scales) == 1)
+            compiled = grams.packed is not None and one_median and scales.count(scales[0]) == len(scales)
+            self._path = "compiled" if compiled else "gram"
             return
         grads = self._engine.group_gradients(loss, groups)
         if self.on_nonfinite == "raise" and not self._all_finite(grads):
             self._raise_nonfinite(self._finite_blocks(grads))
+        self._path = "dense"
         if isinstance(self._pending, GroupGrams):
             self._pending = self._pending.dense()
         if self._pending is None:
@@ -332,7 +317,7 @@ class GMOMOptimizer(Optimizer):
     # step: inner updates -> geometric median -> write p.grad -> outer step
     # ------------------------------------------------------------------------------------------
 
-    @_hooked_step
+    @hooked_step
     def step(self, closure: Optional[Callable[[], Tensor]] = None) -> Optional[Tensor]:  # type: ignore[override]
         """One Block-GMOM step (Alg. 1, lines 3–5).
 
@@ -355,9 +340,10 @@ class GMOMOptimizer(Optimizer):
             )
         pending, self._pending = self._pending, None
         with torch.no_grad():
-            if isinstance(pending, GroupGrams):
+            medians = self._compiled_median(pending, self._pending_scales[0]) if self._path == "compiled" else None
+            if medians is None and isinstance(pending, GroupGrams):
                 medians = self._gram_medians(pending)
-            else:
+            elif medians is None:
                 keep = self._kept_blocks(pending)
                 directions = self._inner_updates(pending, keep)
                 medians = self._geometric_medians(directions, keep)
@@ -467,12 +453,6 @@ class GMOMOptimizer(Optimizer):
         """Alg. 1 lines 3–5 for rescaling inner steps: Weiszfeld on the blocks' Gram matrix, then only
         the median's combination of the block gradients is formed."""
         group_scales = self._pending_scales
-        one_median = self.scope == "all" or (self.scope == "group" and len(group_scales) == 1)
-        one_scale = group_scales.count(group_scales[0]) == len(group_scales)
-        if grams.packed is not None and one_median and one_scale:  # the compiled path
-            medians = self._compiled_median(grams, group_scales[0])
-            if medians is not None:
-                return medians
         scale_of = {id(p): lr for lr, g in zip(group_scales, self.optimizer.param_groups) for p in g["params"]}
         units = self._scope_units(grams.params)
         scales = {p: scale_of[id(p)] for p in grams.params}
@@ -494,14 +474,14 @@ class GMOMOptimizer(Optimizer):
             scaled = {scale: lam if scale == 1.0 else lam * scale for scale in {scale_of[id(p)] for p in unit}}
             coefficients.update({p: scaled[scale_of[id(p)]] for p in unit})
             if self.diagnostics:
-                infos.append(self._gram_info(torch.from_numpy(kept), info, keep))
+                infos.append(self._gram_info(torch.from_numpy(kept), info, keep, "gram"))
         self.last_step = infos if self.diagnostics else None
         return grams.combine(coefficients)
 
     def _compiled_median(self, grams: GroupGrams, scale: float) -> Optional[dict[Tensor, Tensor]]:
         """Alg. 1 lines 2–5 for Linear layers and broadcasts on the CPU, one median of every parameter: block
-        gradients, Gram matrix, Weiszfeld and the combination in one compiled call (:mod:`robustgrad._block_median`).
-        None, with nothing changed, if a block gradient holds NaN/Inf (the general path then deals with it)."""
+        gradients, Gram matrix, Weiszfeld and the combination in one compiled call (:mod:`robustgrad._kernels`).
+        None, with nothing changed, if a block gradient holds NaN/Inf (the Gram path then deals with it)."""
         factors, groups = grams.packed, grams.groups
         shape, dtype = (groups.num_groups, factors.width), factors.deltas.dtype
         if self._blocks is None or self._blocks.shape != shape or self._blocks.dtype != dtype:
@@ -519,10 +499,10 @@ class GMOMOptimizer(Optimizer):
         self.last_step = None
         if self.diagnostics:
             info = GeometricMedianInfo(torch.from_numpy(lam), iterations, converged)
-            self.last_step = [self._gram_info(torch.from_numpy(gram * scale**2), info, None)]
+            self.last_step = [self._gram_info(torch.from_numpy(gram * scale**2), info, None, "compiled")]
         return factors.split(out)
 
-    def _gram_info(self, gram: Tensor, info: Any, keep: Optional[Tensor]) -> GMOMStepInfo:
+    def _gram_info(self, gram: Tensor, info: Any, keep: Optional[Tensor], path: Path) -> GMOMStepInfo:
         lam = info.weights.to(gram.device)
         offset = torch.full_like(lam, 1.0 / len(lam)) - lam  # mean minus median, as weights of the blocks
         distance = (offset @ gram @ offset).clamp_min(0).sqrt()
@@ -530,7 +510,7 @@ class GMOMOptimizer(Optimizer):
         if keep is not None:
             norms = torch.full((self.num_blocks,), float("nan"), dtype=gram.dtype, device=gram.device).index_copy(0, keep, norms)
             weights = torch.zeros(self.num_blocks, dtype=gram.dtype, device=gram.device).index_copy(0, keep, weights)
-        return GMOMStepInfo(norms, weights, int(info.iterations), bool(info.converged), distance)
+        return GMOMStepInfo(norms, weights, int(info.iterations), bool(info.converged), distance, path)
 
     def _tol(self) -> dict[str, float]:
         return {} if self.tol is None else {"tol": self.tol}
@@ -548,15 +528,38 @@ class GMOMOptimizer(Optimizer):
             iterations=int(info.iterations),
             converged=bool(info.converged),
             mean_median_distance=(points.mean(0) - median).norm(),
+            path="dense",
         )
 
     def _write_grads(self, medians: dict[Tensor, Tensor]) -> None:
+        """Alg. 1 line 5's median into ``p.grad``, added to what it holds (as ``Tensor.backward`` accumulates)."""
         for p, median in medians.items():
-            p.grad = median if median.dtype == p.dtype else median.to(p.dtype)
+            median = median if median.dtype == p.dtype else median.to(p.dtype)
+            if p.grad is None:
+                p.grad = median
+            else:
+                p.grad.add_(median)
 
     # ------------------------------------------------------------------------------------------
-    # Checkpoints
+    # Checkpoints and copies
     # ------------------------------------------------------------------------------------------
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Everything but the engine (hooks and weak references: rebuilt by ``__setstate__``) and the compiled
+        path's workspace; for ``copy.deepcopy`` and ``pickle``."""
+        if self._pending is not None:
+            raise RuntimeError(
+                "cannot copy or pickle a GMOMOptimizer between backward() and step(): its block gradients are "
+                "not copied. Call step() (or zero_grad()) first"
+            )
+        state = self.__dict__.copy()
+        del state["_engine"]
+        state["_blocks"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._engine = GroupGradients(self._params(), exact=self._exact, modules=self._modules)
 
     def state_dict(self) -> dict[str, Any]:  # type: ignore[override]
         """``{"outer": wrapped state_dict, "inner": [inner state_dict per block], "num_blocks": b}``."""

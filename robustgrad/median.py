@@ -11,7 +11,7 @@ Two functions compute it:
   else Weiszfeld's step, so it converges quadratically where Weiszfeld crawls; it stops when the step gets
   small. Medians at data points get the optimality test of Vardi & Zhang (2000), first at the most
   central data point, later wherever Newton's step fails or an iterate lands on one: they come back exactly.
-  The ``b x b`` loop itself is compiled (:mod:`robustgrad._weiszfeld`).
+  The ``b x b`` loop itself is compiled (:mod:`robustgrad._kernels`).
 
 Both functions are pure, and neither records autograd history.
 """
@@ -26,7 +26,7 @@ from typing import Literal, NamedTuple, overload
 import numpy as np
 import torch
 
-from robustgrad import _weiszfeld
+from robustgrad import _kernels
 
 __all__ = ["GeometricMedianInfo", "geometric_median", "geometric_median_weights", "weiszfeld"]
 
@@ -285,7 +285,7 @@ def geometric_median(
         raise ValueError("points contain NaN or Inf; drop or repair those points (e.g. torch.nan_to_num) first")
     gram, centred_dot_mean, mean_sq = summary[:b, :b], summary[:b, b], summary[b, b]
 
-    lam, iterations, converged, point = _weiszfeld.centred_median(
+    lam, iterations, converged, point = _kernels.centred_median(
         np.ascontiguousarray(gram), np.ascontiguousarray(centred_dot_mean), float(mean_sq), a.numpy(), max_iter,
         float(tol), float(eps),
     )
@@ -353,8 +353,8 @@ def geometric_median_weights(
     b = k.shape[0]
     a = np.full(b, 1.0 / b) if weights is None else _normalised_weights(weights, b).numpy()
     k = np.ascontiguousarray(k)
-    lam, iterations, converged, point = _weiszfeld.gram_median(k, a, max_iter, float(tol), float(eps))
-    if point == _weiszfeld.NOT_FINITE:
+    lam, iterations, converged, point = _kernels.gram_median(k, a, max_iter, float(tol), float(eps))
+    if point == _kernels.NOT_FINITE:
         raise ValueError("gram contains NaN or Inf: some point (block gradient) is not finite")
     return GeometricMedianInfo(torch.from_numpy(lam), iterations, converged)
 

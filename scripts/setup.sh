@@ -7,3 +7,5 @@ PY=${PYTHON:-python3}
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -c constraints.txt torch==2.13.0
 .venv/bin/python -m pip install -q -c constraints.txt -e ".[dev,ray,analysis]"
+# compile the numba kernels once (~20 s), so that the first GMOM step does not stall
+.venv/bin/python -m robustgrad._kernels

@@ -518,3 +518,42 @@ def test_public_names_and_lazy_exports():
 def test_docstring_examples():
     result = doctest.testmod(advantages_module, optionflags=doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_wrapper_repr_of_positional_partials_and_callables_without_a_qualname():
+    class Estimator:
+        def __call__(self, adv):
+            return adv
+
+        def __repr__(self):
+            return "Estimator()"
+
+    def identity(scale, adv):
+        return scale * adv
+
+    wrapped = AdvantageClipping(functools.partial(identity, 2.0), lower=-1.0)
+    assert repr(wrapped) == ("AdvantageClipping(partial(test_wrapper_repr_of_positional_partials_and_callables_"
+                             "without_a_qualname.<locals>.identity, 2.0), lower=-1.0, upper=None)")
+    assert repr(AdvantageClipping(Estimator(), upper=1.0)) == "AdvantageClipping(Estimator(), lower='auto', upper=1.0)"
+
+
+def test_a_value_exactly_at_a_bound_is_not_counted_as_clipped():
+    raw = torch.tensor([-3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 4.0])
+    wrapped = AdvantageClipping(lambda: raw.clone(), lower=-2.0, upper=3.0)
+    out = wrapped()
+    assert torch.equal(out, raw.clamp(-2.0, 3.0))
+    assert wrapped.last_clip_fraction == 2 / 8  # -3 and 4; -2 and 3 sit on the bounds
+
+
+def test_equal_bounds_are_allowed_and_clip_to_that_value():
+    wrapped = AdvantageClipping(lambda: torch.tensor([-1.0, 0.5, 2.0]), lower=0.5, upper=0.5)
+    assert torch.equal(wrapped(), torch.full((3,), 0.5))
+
+
+def test_bound_errors_name_the_type_and_what_to_pass():
+    with pytest.raises(TypeError, match=r"lower must be .*; got \[1\.0\] of type list"):
+        AdvantageClipping(gae, lower=[1.0])
+    with pytest.raises(ValueError) as error:
+        AdvantageClipping(gae, lower=None, upper=None)
+    assert str(error.value) == ("AdvantageClipping needs at least one bound, got lower=None and upper=None; "
+                                "pass lower='auto' (the paper clips negative advantages) or a number")

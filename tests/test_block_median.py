@@ -1,6 +1,11 @@
-"""The compiled CPU aggregation of Linear layers (robustgrad/_block_median.py) and the engine's switch into it."""
+"""The compiled CPU aggregation of Linear layers (robustgrad/_kernels.py) and the engine's switch into it."""
 
 import functools
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,10 +13,11 @@ import torch
 from torch import nn
 from torch.optim.optimizer import register_optimizer_step_post_hook, register_optimizer_step_pre_hook
 
+import robustgrad
 from robustgrad import GMOMOptimizer
-from robustgrad._block_median import block_median
-from robustgrad._weiszfeld import NOT_FINITE
+from robustgrad._kernels import NOT_FINITE, block_median
 from robustgrad.grad_sample import GroupGradients, SampleGroups
+from robustgrad.grad_sample.grams import FactorPacker
 from reference import block_loop, median_residual, weiszfeld
 from test_gmom import Actor, make_batch, ratio_loss
 
@@ -57,7 +63,7 @@ def _step(dtype, *, compiled, monkeypatch, inner_lr=1.0, diagnostics=False):
                         inner=functools.partial(torch.optim.SGD, lr=inner_lr), modules=actor)
     with monkeypatch.context() as patch:
         if not compiled:
-            patch.setattr(GroupGradients, "_linear_factors", lambda self, *args: None)
+            patch.setattr(FactorPacker, "pack", lambda self, *args: None)
         opt.zero_grad()
         opt.backward(ratio_loss(actor, batch))
         assert (opt._pending.packed is not None) == compiled
@@ -278,3 +284,63 @@ def test_two_backwards_before_a_step_add_up_their_block_gradients():
     got = torch.cat([p.grad.flatten() for p in params])
     expected = weiszfeld(summed)
     assert (got - expected).norm() <= 1e-6 * expected.norm()
+
+
+_KERNEL_RESULTS = """
+import sys
+import numpy as np
+from robustgrad import _kernels
+rng = np.random.default_rng(0)
+x = rng.standard_normal((7, 5)) * np.array([1.0, 1.0, 1.0, 1.0, 30.0, 1.0, 1.0])[:, None]
+gram = x @ x.T
+a = np.full(7, 1.0 / 7.0)
+lam, iterations, converged, point = _kernels.gram_median(gram, a, 100, 1e-10, 1e-12)
+acts, deltas = rng.standard_normal(21 * 4), rng.standard_normal(21 * 3 + 21 * 2)
+layers = np.array([(0, 4, 0, 3, 1, 0), (0, 0, 63, 2, 1, 15)], dtype=np.int64)
+bounds = np.array([0, 3, 6, 9, 12, 15, 18, 21], dtype=np.int64)
+out, blocks = np.empty(17), np.empty((7, 17))
+block = _kernels.block_median(acts, deltas, layers, bounds, a, 100, 1e-10, 1e-12, blocks, out)
+np.savez(sys.argv[1], lam=lam, iterations=iterations, point=point, out=out, block_lam=block[0], gram=block[4],
+         uncached=len(_kernels._uncached))
+"""
+
+
+def _kernel_results(tmp_path, name, env=None, prelude=""):
+    script = tmp_path / f"{name}.py"
+    script.write_text(prelude + _KERNEL_RESULTS)
+    result = tmp_path / f"{name}.npz"
+    run = subprocess.run([sys.executable, str(script), str(result)], env={**os.environ, **(env or {})},
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    return dict(np.load(result)), run.stderr
+
+
+def test_the_kernels_as_plain_python_give_the_compiled_numbers(tmp_path):
+    compiled, _ = _kernel_results(tmp_path, "compiled")
+    plain, _ = _kernel_results(tmp_path, "plain", env={"NUMBA_DISABLE_JIT": "1"})
+    for key in ("lam", "out", "block_lam", "gram"):
+        np.testing.assert_allclose(plain[key], compiled[key], rtol=1e-12, atol=1e-14)
+    assert plain["iterations"] == compiled["iterations"] and plain["point"] == compiled["point"]
+    assert compiled["iterations"] > 0  # the outlying point: a real iteration, not a vertex at once
+
+
+@pytest.mark.slow  # compiles every kernel from scratch (~25-75 s)
+def test_no_writable_cache_gives_one_warning_not_a_failed_import(tmp_path):
+    """A read-only install, an unwritable HOME or NUMBA_CACHE_DIR: numba finds no cache locator. Played by removing
+    every locator (as root, file permissions cannot)."""
+    prelude = "import numba.core.caching as caching\ncaching.CacheImpl._locator_classes = []\n"
+    uncached, stderr = _kernel_results(tmp_path, "uncached", prelude=prelude)
+    compiled, _ = _kernel_results(tmp_path, "cached")
+    assert stderr.count("numba cannot cache its compiled kernels") == 1
+    assert uncached["uncached"] > 0 and compiled["uncached"] == 0
+    for key in ("lam", "out", "gram"):
+        np.testing.assert_array_equal(uncached[key], compiled[key])
+
+
+def test_numba_is_used_in_one_file_only_so_an_edit_recompiles_every_kernel():
+    """numba's cache is keyed by each function's file: a cached kernel calling one in another file would keep its
+    old compiled callee after an edit of that file. Every kernel lives in robustgrad/_kernels.py."""
+    package = Path(robustgrad.__file__).parent
+    imports = re.compile(r"^\s*(import numba|from numba[.\w]* import)", re.MULTILINE)
+    users = sorted(str(p.relative_to(package)) for p in package.rglob("*.py") if imports.search(p.read_text()))
+    assert users == ["_kernels.py"]

@@ -1,16 +1,18 @@
 """GMOMOptimizer: a genuine torch optimizer doing Block-GMOM (Sec. 5, Alg. 1)."""
 
+import copy
 import functools
 import gc
 import io
+import pickle
 
 import pytest
 import torch
 from torch import nn
 
 from robustgrad import GMOMOptimizer
-from robustgrad import grad_sample
 from robustgrad.grad_sample import GroupGradients, SampleGroups
+from robustgrad.grad_sample import hooks as watching
 from reference import block_loop, median_residual, weiszfeld
 
 
@@ -682,7 +684,7 @@ def test_modules_argument_hooks_no_layer_of_an_mlp_and_gives_the_same_step():
         actor = Actor(hidden=8).double()
         opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.1), num_blocks=4,
                             modules=actor if modules else None)
-        global_hook = any(h is grad_sample._record_forward for h in nn.modules.module._global_forward_hooks.values())
+        global_hook = any(h is watching._record_forward for h in nn.modules.module._global_forward_hooks.values())
         assert global_hook == (modules is None)
         assert not any(m._forward_hooks or m._forward_pre_hooks for m in actor.modules())  # Linear calls: in the graph
         opt.zero_grad()
@@ -752,3 +754,59 @@ def test_defaults_are_the_papers_and_boundary_settings_are_accepted():
         bounded.backward(model(x).pow(2).sum(1))
         bounded.step()
         assert bounded.last_step[0].iterations <= kwargs.get("max_iter", 100)
+
+
+def test_step_adds_the_median_to_a_gradient_backpropagated_before_like_tensor_backward():
+    """torch's gradient contract: an L2 term backpropagated first is kept, the median is added to it."""
+    actor = Actor().double()
+    batch = make_batch(64, torch.float64)
+    params = list(actor.parameters())
+    ref = block_loop(lambda: ratio_loss(actor, batch), params, 64, 8)
+    median = weiszfeld(torch.cat([ref[p].flatten(1) for p in params], 1))
+    opt = GMOMOptimizer(torch.optim.SGD(params, lr=0.0), num_blocks=8, scope="all")
+    opt.zero_grad()
+    (1e-2 * sum(p.pow(2).sum() for p in params)).backward()
+    opt.backward(ratio_loss(actor, batch))
+    opt.step()
+    expected = torch.cat([2e-2 * p.detach().flatten() for p in params]) + median
+    torch.testing.assert_close(torch.cat([p.grad.flatten() for p in params]), expected, rtol=1e-6, atol=1e-9)
+    opt.zero_grad()  # zero_grad as before: the next step sees the median alone
+    opt.backward(ratio_loss(actor, batch))
+    opt.step()
+    torch.testing.assert_close(torch.cat([p.grad.flatten() for p in params]), median, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("inner", [None, functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9)],
+                         ids=["gram", "momentum"])
+@pytest.mark.parametrize("copy_of", ["deepcopy", "pickle"])
+def test_a_copy_steps_exactly_like_the_original(copy_of, inner):
+    torch.manual_seed(0)
+    actor = Actor()
+    batch = make_batch(64)
+    opt = GMOMOptimizer(torch.optim.Adam(actor.parameters(), lr=1e-2), num_blocks=8, inner=inner, modules=actor)
+    for _ in range(2):  # Adam's and the inner optimizers' state filled
+        opt.zero_grad()
+        opt.backward(ratio_loss(actor, batch))
+        opt.step()
+    twin, twin_opt = copy.deepcopy((actor, opt)) if copy_of == "deepcopy" else pickle.loads(pickle.dumps((actor, opt)))
+    assert twin_opt.param_groups[0]["params"][0] is next(twin.parameters())  # the copy steps the copied model
+    for model, optimizer in ((actor, opt), (twin, twin_opt)):
+        for _ in range(3):
+            optimizer.zero_grad()
+            optimizer.backward(ratio_loss(model, batch))
+            optimizer.step()
+    for a, b in zip(actor.parameters(), twin.parameters()):
+        assert torch.equal(a, b)
+    assert len(twin_opt.state_dict()["inner"]) == (0 if inner is None else 8)
+
+
+def test_copying_between_backward_and_step_raises_and_loses_nothing():
+    actor = Actor()
+    opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.1), num_blocks=8)
+    opt.zero_grad()
+    opt.backward(ratio_loss(actor, make_batch(64)))
+    with pytest.raises(RuntimeError, match="between backward\\(\\) and step\\(\\)"):
+        copy.deepcopy(opt)
+    opt.step()  # the pending block gradients are still there
+    assert all(p.grad is not None for p in actor.parameters())
+    copy.deepcopy(opt)

@@ -10,8 +10,8 @@ import pytest
 import torch
 from torch import nn
 
-from robustgrad import grad_sample
 from robustgrad.grad_sample import GroupGradients, SampleGroups
+from robustgrad.grad_sample import hooks as watching
 from reference import block_loop
 
 N, BLOCKS = 12, 4
@@ -124,11 +124,11 @@ def test_a_measured_graph_can_be_measured_again_and_backpropagated():
 def test_engines_share_one_global_hook_removed_with_the_last(monkeypatch):
     calls = _exact_calls(monkeypatch)
     gc.collect()
-    assert not any(True for _ in grad_sample._OPEN_ENGINES)  # no engine of another test is still open
+    assert not any(True for _ in watching._OPEN_ENGINES)  # no engine of another test is still open
     hooks = torch.nn.modules.module._global_forward_hooks
 
     def ours():
-        return sum(hook is grad_sample._record_forward for hook in hooks.values())
+        return sum(hook is watching._record_forward for hook in hooks.values())
 
     layer = nn.Linear(3, 2)
     first, second = GroupGradients(layer.parameters()), GroupGradients(layer.parameters())
@@ -167,7 +167,7 @@ def test_an_engine_given_its_modules_hooks_only_their_layers(monkeypatch):
     hooks = torch.nn.modules.module._global_forward_hooks
     model = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.LayerNorm(4), nn.Linear(4, 1))
     engine = GroupGradients(model.parameters(), modules=[model])
-    assert not any(hook is grad_sample._record_forward for hook in hooks.values())
+    assert not any(hook is watching._record_forward for hook in hooks.values())
     assert [len(m._forward_hooks) for m in model] == [0, 0, 1, 0]  # Linear calls are read off the graph
     x = torch.randn(8, 3)
     grads = engine.group_gradients(model(x).squeeze(1).square(), SampleGroups(8, 2))

@@ -39,7 +39,7 @@ def test_every_preset_and_the_probe_run_on_dm_control_through_the_cli(algo, tmp_
     run_dir = tmp_path / algo
     extra = ["--probe-offpolicy-at", "2"] if algo == "ppo-noclip" else []
     train_main(["--env", DM_CONTROL, "--algo", algo, *SMOKE, "--probe", *extra, "--run-dir", str(run_dir)])
-    out = capsys.readouterr().out.strip().splitlines()
+    out = [line for line in capsys.readouterr().out.strip().splitlines() if not line.startswith("compiling")]
     assert out[0].startswith("[1/2] step       256") and out[-1] == f"run directory: {run_dir}"
     assert [r["iteration"] for r in rundir.read_jsonl(run_dir / rundir.METRICS)] == [1, 2]
     tails = rundir.read_jsonl(run_dir / rundir.TAILS)

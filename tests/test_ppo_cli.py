@@ -1,6 +1,7 @@
 """The command line as a user meets it: bad input, SIGKILL + --resume, --list-envs (subprocesses)."""
 
 import collections
+import errno
 import os
 import random
 import signal
@@ -12,7 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from robustgrad.ppo import preset, rundir, train
+from robustgrad import _kernels
+from robustgrad.ppo import cli, preset, rundir, train
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "MUJOCO_GL": "disable"}
@@ -121,3 +123,68 @@ def test_sigkill_then_resume_leaves_no_gap_and_no_duplicate(tmp_path):
     assert result.returncode == 0, result.stderr
     assert [r["iteration"] for r in rundir.read_jsonl(metrics)] == list(range(1, iterations + 1))
     assert result.stdout.strip().splitlines()[-1] == f"run directory: {run_dir}"
+
+
+def test_the_cli_says_when_it_compiles_the_kernels_and_is_silent_when_they_load(monkeypatch, capsys):
+    monkeypatch.setattr(cli, "COMPILE_NOTICE_S", 0.05)
+    monkeypatch.setattr(_kernels, "warm_up", lambda: time.sleep(0.5))  # a compilation: slow
+    cli._warm_up_kernels()
+    assert "compiling the geometric-median kernels" in capsys.readouterr().out
+    monkeypatch.setattr(_kernels, "warm_up", lambda: None)  # loaded from the cache: at once
+    cli._warm_up_kernels()
+    time.sleep(0.1)
+    assert capsys.readouterr().out == ""
+
+
+def test_a_full_disk_gives_one_line_and_the_last_checkpoint_resumes(tmp_path, monkeypatch, capsys):
+    run_dir = tmp_path / "run"
+    argv = [*TINY, "--total-steps", "384", "--run-dir", str(run_dir)]
+    real_save, saves = torch.save, []
+
+    def disk_fills_at_the_second_checkpoint(obj, file, *args, **kwargs):
+        saves.append(1)
+        if len(saves) == 2:
+            file.write(b"half a checkpoint")
+            raise OSError(errno.ENOSPC, "No space left on device", str(file.name))
+        return real_save(obj, file, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "save", disk_fills_at_the_second_checkpoint)
+    with pytest.raises(SystemExit) as stopped:
+        cli.train_main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stopped.value.code == 2 and len(err) == 1
+    assert "No space left on device" in err[0] and "--resume" in err[0] and "Traceback" not in err[0]
+    assert rundir.load_checkpoint(run_dir / rundir.CHECKPOINT)["iteration"] == 1  # the previous one, intact
+    assert not list(run_dir.glob(".checkpoint.pt.*"))  # no temporary file left behind
+    monkeypatch.setattr(torch, "save", real_save)
+    cli.train_main([*argv, "--resume"])
+    assert [r["iteration"] for r in rundir.read_jsonl(run_dir / rundir.METRICS)] == [1, 2, 3]
+
+
+def test_an_unwritable_run_directory_gives_one_line(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    result = run("robustgrad-ppo", *TINY, "--total-steps", "128", "--run-dir", str(blocker / "run"), cwd=tmp_path)
+    assert_one_line_error(result, "cannot write", str(blocker / "run"))
+
+
+def test_resume_with_a_larger_total_continues_a_finished_run(tmp_path, saved_run, capsys):
+    before = rundir.read_jsonl(saved_run / rundir.METRICS)
+    cli.train_main(["--run-dir", str(saved_run), "--resume", "--total-steps", "512"])
+    after = rundir.read_jsonl(saved_run / rundir.METRICS)
+    assert [r["iteration"] for r in after] == [1, 2, 3, 4] and after[:2] == before
+    assert rundir.read_config(saved_run)["total_steps"] == 512
+    assert "[3/4]" in capsys.readouterr().out
+    result = run("robustgrad-ppo", "--run-dir", str(saved_run), "--resume", "--total-steps", "256", cwd=tmp_path)
+    assert_one_line_error(result, "already holds 512 steps", "--total-steps 256")
+
+
+def test_the_progress_line_shows_elapsed_time_and_an_eta(monkeypatch, capsys):
+    clock = iter([100.0, 160.0, 220.0])  # start, then one minute per iteration
+    monkeypatch.setattr(time, "monotonic", lambda: next(clock))
+    show = cli._print_progress(10)
+    record = {"global_step": 0, "episodic_return": 1.0, "approx_kl": 0.01, "sps": 1000.0}
+    show({**record, "iteration": 3})  # a resumed run: its first iteration here is the third
+    show({**record, "iteration": 4})
+    first, second = capsys.readouterr().out.splitlines()
+    assert first.endswith("0:01:00 elapsed, ETA 0:07:00") and second.endswith("0:02:00 elapsed, ETA 0:06:00")

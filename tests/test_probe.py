@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from robustgrad import GradientTailProbe, TailReport
-from robustgrad import grad_sample, tails
+from robustgrad import _compat, tails
 from robustgrad.grad_sample import GroupGradients
 
 EXAMPLE = pathlib.Path(__file__).resolve().parents[1] / "examples" / "probe_any_model.py"
@@ -173,7 +173,7 @@ def test_mlp_takes_the_one_backward_path(monkeypatch):
     probe = GradientTailProbe(spec)
     loss = loss_fn()
     plain, other = [], []
-    real_plain, real_grad = grad_sample._grad_to, torch.autograd.grad
+    real_plain, real_grad = _compat.grad_to, torch.autograd.grad
 
     def spy(target, calls):
         def call(*args, **kwargs):
@@ -181,7 +181,7 @@ def test_mlp_takes_the_one_backward_path(monkeypatch):
             return target(*args, **kwargs)
         return call
 
-    monkeypatch.setattr(grad_sample, "_grad_to", spy(real_plain, plain))
+    monkeypatch.setattr(_compat, "grad_to", spy(real_plain, plain))
     monkeypatch.setattr(torch.autograd, "grad", spy(real_grad, other))
     probe.measure(loss)
     probe.measure(loss, full=False)

@@ -57,6 +57,46 @@ class Prober:
         self.heuristics = PRESETS["ppo"]
         self._actor_probe: Optional[GradientTailProbe] = None
         self._critic_probe: Optional[GradientTailProbe] = None
+        self.iteration = 0
+        self.on_policy_due = self.off_policy_due = False
+        self._records: list[dict[str, Any]] = []
+
+    # --- the loop's hooks: the training loop calls them at every iteration and step; they measure when due ---
+
+    def begin(self, iteration: int, *, on_policy: Optional[bool] = None, off_policy: Optional[bool] = None) -> None:
+        """Start ``iteration``: on-policy reports are due every ``probe_every``-th iteration with ``--probe``,
+        off-policy ones at ``--probe-offpolicy-at`` (or as given)."""
+        self.iteration = iteration
+        self.on_policy_due = (self.args.probe and (iteration - 1) % self.args.probe_every == 0
+                              if on_policy is None else on_policy)
+        self.off_policy_due = iteration in self.args.probe_offpolicy_at if off_policy is None else off_policy
+        self._records = []
+
+    def before_value_epoch(self, epoch: int, first: torch.Tensor, batch: Any) -> None:
+        """The on-policy reports, before the first critic step (``first``: the indices of epoch 0's first
+        minibatch; ``batch``: the iteration's :class:`~robustgrad.ppo.train.Batch`)."""
+        if epoch == 0 and self.on_policy_due:
+            self._records += self.on_policy(self.iteration, batch.obs[first], batch.actions[first],
+                                            batch.old_log_prob[first], batch.advantages[first], batch.values[first],
+                                            batch.returns[first])
+
+    def before_critic_step(self, step: int, obs: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor) -> None:
+        if self.off_policy_due:
+            self._records += self.critic_step(self.iteration, step, obs, old_values, returns)
+
+    def before_actor_step(self, step: int, obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor,
+                          advantages: torch.Tensor) -> None:
+        if self.off_policy_due:
+            self._records += self.actor_step(self.iteration, step, obs, actions, old_log_prob, advantages)
+
+    def end(self) -> list[dict[str, Any]]:
+        """The iteration's tail records (the probes closed after an off-policy iteration)."""
+        if self.off_policy_due:
+            self.release()
+        records, self._records = self._records, []
+        return records
+
+    # --- the reports ---
 
     def _probes(self) -> tuple[GradientTailProbe, GradientTailProbe]:
         """The two probes, built on first use after :meth:`release` (their directions are seeded, so a

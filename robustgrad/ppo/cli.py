@@ -8,9 +8,12 @@ corrupt checkpoint, ...) ends with a one-line ``<prog>: error: ...`` on stderr a
 from __future__ import annotations
 
 import argparse
+import errno
 import dataclasses
 import json
 import sys
+import threading
+import time
 from pathlib import Path
 from typing import Any, NoReturn, Optional
 
@@ -23,6 +26,8 @@ from robustgrad.ppo.config import ALGOS, Args, ConfigError, preset
 __all__ = ["eval_main", "parse_train_args", "plot_main", "probe_main", "train_main"]
 
 _USER_ERRORS = (ConfigError, UnknownEnvError, rundir.RunDirError, rundir.CheckpointError)
+_WRITE_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR})
+"""OSErrors of a run directory that cannot be written (full disk, permissions, a file in the way)."""
 
 
 def _fail(prog: str, exc: BaseException) -> NoReturn:
@@ -51,17 +56,52 @@ def parse_train_args(argv: list[str]) -> Args:
     return args
 
 
+def _clock(seconds: float) -> str:
+    minutes, secs = divmod(int(round(seconds)), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}:{minutes:02d}:{secs:02d}"
+
+
 def _print_progress(total: int) -> Any:
+    """The CLI's line per iteration: progress, return, KL, speed, time elapsed in this process and the ETA (from
+    this process's mean time per iteration)."""
+    started, first = time.monotonic(), None
+
     def show(record: dict[str, Any]) -> None:
+        nonlocal first
+        first = record["iteration"] if first is None else first
+        elapsed = time.monotonic() - started
+        eta = elapsed / (record["iteration"] - first + 1) * (total - record["iteration"])
         episodic_return = record["episodic_return"]
         shown = "     n/a" if episodic_return is None else f"{episodic_return:8.1f}"
         print(
             f"[{record['iteration']:>{len(str(total))}}/{total}] step {record['global_step']:>9} | "
-            f"return {shown} | kl {record['approx_kl']:.4f} | {record['sps']:6.0f} sps",
+            f"return {shown} | kl {record['approx_kl']:.4f} | {record['sps']:6.0f} sps | "
+            f"{_clock(elapsed)} elapsed, ETA {_clock(eta)}",
             flush=True,
         )
 
     return show
+
+
+COMPILE_NOTICE_S = 3.0
+"""A warm-up of the kernels longer than this is a compilation (loading them from the cache takes ~1 s)."""
+
+
+def _warm_up_kernels() -> None:
+    """Compile (or load from numba's cache) the median kernels before training, saying so when that takes a while:
+    the first run of a fresh install that skipped ``scripts/setup.sh``'s warm-up, or a machine with no writable
+    cache."""
+    from robustgrad import _kernels
+
+    notice = threading.Timer(
+        COMPILE_NOTICE_S, lambda: print("compiling the geometric-median kernels (numba, once per installation, ~20 s)", flush=True)
+    )
+    notice.start()
+    try:
+        _kernels.warm_up()
+    finally:
+        notice.cancel()
 
 
 def train_main(argv: Optional[list[str]] = None) -> None:
@@ -76,9 +116,17 @@ def train_main(argv: Optional[list[str]] = None) -> None:
         args = parse_train_args(argv)
         from robustgrad.ppo.train import train
 
+        if args.aggregator == "gmom":
+            _warm_up_kernels()
+
         run_dir = train(args, progress=_print_progress(args.total_steps // args.steps_per_iteration))
     except _USER_ERRORS as exc:
         _fail("robustgrad-ppo", exc)
+    except OSError as exc:
+        if exc.errno not in _WRITE_ERRORS:
+            raise
+        _fail("robustgrad-ppo", f"cannot write {exc.filename or 'the run directory'}: {exc.strerror}. The last "
+                                f"checkpoint is intact: free space (or fix the permissions) and rerun with --resume")
     print(f"run directory: {run_dir}", flush=True)
 
 

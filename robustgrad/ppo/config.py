@@ -3,7 +3,7 @@
 Every variant of the paper is a preset of :class:`Args` (never a copy of the training loop):
 
 =====================  ==========================================================================
-preset                 what differs from ``ppo`` (paper Table 1; ``DESIGN.md`` §3)
+preset                 what differs from ``ppo`` (paper Table 1)
 =====================  ==========================================================================
 ``ppo``                ratio clip 0.2 (Eq. 2), value clip 0.2 (Eq. 4), grad-norm clip 0.5, lr 3e-4
 ``ppo-noclip``         none of the three clippings (Eq. 1 and Eq. 3), lr 8e-5

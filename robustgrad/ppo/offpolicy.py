@@ -102,13 +102,14 @@ def probe(run_dir: str | Path, iteration: int) -> list[dict[str, Any]]:
     prober = Prober(args, actor, critic)
     rng = torch.get_rng_state()
     torch.set_rng_state(state["torch_rng"])
+    prober.begin(iteration, on_policy=False, off_policy=True)
     try:
-        _, tails = value_phase(args, critic, critic_opt, batch, prober, iteration, off_policy_probe=True)
-        *_, policy_tails = policy_phase(args, actor, actor_opt, batch, prober, iteration, off_policy_probe=True)
+        value_phase(args, critic, critic_opt, batch, prober)
+        policy_phase(args, actor, actor_opt, batch, prober)
     finally:
-        prober.release()
+        tails = prober.end()
         torch.set_rng_state(rng)
-    return tails + policy_tails
+    return tails
 
 
 def probe_stages(run_dir: str | Path, chosen: Optional[dict[str, int]] = None) -> dict[str, int]:

@@ -22,6 +22,7 @@ import dataclasses
 import json
 import os
 import pickle
+import random
 import tempfile
 import zipfile
 from pathlib import Path
@@ -30,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+import integrations
 from robustgrad.ppo.config import Args
 
 __all__ = [
@@ -49,7 +51,11 @@ __all__ = [
     "read_jsonl",
     "resolve_run_dir",
     "read_config",
+    "restore_run_state",
+    "rng_state",
+    "run_state",
     "save_checkpoint",
+    "set_rng_state",
     "to_arrays",
     "to_tensors",
     "truncate_jsonl",
@@ -70,7 +76,7 @@ CHECKPOINT_KEYS = frozenset(
      "critic_optimizer", "normalization", "rng"}
 )
 
-_NOT_COMPARED = ("resume", "run_dir")
+_NOT_COMPARED = ("resume", "run_dir", "total_steps")  # a resumed run may be given a new total
 """Args fields that may differ between a run and its resumption."""
 
 
@@ -145,6 +151,9 @@ def read_config(run_dir: Path) -> dict[str, Any]:
 def prepare_run_dir(args: Args) -> Path:
     """Create or reopen the run directory of ``args`` and write its config.json.
 
+    With ``args.resume``, ``total_steps`` may differ from the stored run's: the run continues to the new total
+    (as SB3's ``learn(..., reset_num_timesteps=False)``), and config.json records it.
+
     Raises:
         RunDirError: the directory holds a run and ``args.resume`` is false; it holds a run with
             another configuration; or it is a non-empty directory that holds no run.
@@ -164,13 +173,19 @@ def prepare_run_dir(args: Args) -> Path:
         ]
         if differences:
             raise RunDirError(f"{run_dir} holds a different run: {'; '.join(differences)}")
+        if stored.get("total_steps") != config["total_steps"]:  # continued to a new total (--total-steps)
+            _write_config(run_dir, config)
         return run_dir
     if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
         raise RunDirError(f"{run_dir} exists and holds no run (no {CONFIG}); choose another --run-dir")
     run_dir.mkdir(parents=True, exist_ok=True)
+    _write_config(run_dir, config)
+    return run_dir
+
+
+def _write_config(run_dir: Path, config: dict[str, Any]) -> None:
     text = json.dumps(config, indent=2, sort_keys=True) + "\n"
     atomic_write(run_dir / CONFIG, lambda file: file.write(text.encode()))
-    return run_dir
 
 
 def append_jsonl(path: Path, records: list[dict[str, Any]]) -> None:
@@ -236,6 +251,54 @@ def load_checkpoint(path: Path) -> dict[str, Any] | None:
     if state["format"] != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} has checkpoint format {state['format']!r}, expected {CHECKPOINT_FORMAT}")
     return state
+
+
+def rng_state() -> dict[str, Any]:
+    """torch, numpy and Python RNG states, as tensors and primitives."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "python": random.getstate(),
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore :func:`rng_state`'s output."""
+    torch.set_rng_state(state["torch"])
+    numpy_state = state["numpy"]
+    np.random.set_state((numpy_state["kind"], numpy_state["keys"].numpy().astype(np.uint32), numpy_state["pos"],
+                         numpy_state["has_gauss"], numpy_state["cached_gaussian"]))
+    random.setstate(state["python"])
+
+
+def run_state(args: Args, iteration: int, global_step: int, networks: dict[str, torch.nn.Module],
+              optimizers: dict[str, torch.optim.Optimizer], envs: Any) -> dict[str, Any]:
+    """The checkpoint after ``iteration``: networks, optimizers (GMOM's inner state included), the envs'
+    normalisation statistics, the RNG states and the progress (``networks``: ``actor``, ``critic``;
+    ``optimizers``: ``actor_optimizer``, ``critic_optimizer``)."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "iteration": iteration,
+        "global_step": global_step,
+        "config": config_to_dict(args),
+        **{name: network.state_dict() for name, network in networks.items()},
+        **{name: optimizer.state_dict() for name, optimizer in optimizers.items()},
+        "normalization": [to_tensors(integrations.get_normalization(env)) for env in envs.envs],
+        "rng": rng_state(),
+    }
+
+
+def restore_run_state(checkpoint: dict[str, Any], networks: dict[str, torch.nn.Module],
+                      optimizers: dict[str, torch.optim.Optimizer], envs: Any) -> tuple[int, int]:
+    """Load :func:`run_state`'s checkpoint into the run's objects; returns its ``(iteration, global_step)``."""
+    for name, module in {**networks, **optimizers}.items():
+        module.load_state_dict(checkpoint[name])
+    for env, state in zip(envs.envs, checkpoint["normalization"]):
+        integrations.set_normalization(env, to_arrays(state))
+    set_rng_state(checkpoint["rng"])
+    return checkpoint["iteration"], checkpoint["global_step"]
 
 
 def to_tensors(tree: Any) -> Any:

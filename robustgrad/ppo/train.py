@@ -124,26 +124,6 @@ def resume_seed(seed: int, iteration: int) -> int:
     return int(np.random.SeedSequence((seed, iteration)).generate_state(1)[0])
 
 
-def rng_state() -> dict[str, Any]:
-    """torch, numpy and Python RNG states, as tensors and primitives."""
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
-    return {
-        "torch": torch.get_rng_state(),
-        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
-        "python": random.getstate(),
-    }
-
-
-def set_rng_state(state: dict[str, Any]) -> None:
-    """Restore :func:`rng_state`'s output."""
-    torch.set_rng_state(state["torch"])
-    numpy_state = state["numpy"]
-    np.random.set_state((numpy_state["kind"], numpy_state["keys"].numpy().astype(np.uint32), numpy_state["pos"],
-                         numpy_state["has_gauss"], numpy_state["cached_gaussian"]))
-    random.setstate(state["python"])
-
-
 # ------------------------------------------------------------------------------------------------
 # Rollout storage
 # ------------------------------------------------------------------------------------------------
@@ -276,57 +256,48 @@ def anneal_learning_rate(args: Args, optimizers: Iterable[torch.optim.Optimizer]
             group["lr"] = lr
 
 
-def value_phase(args: Args, critic: Critic, optimizer: torch.optim.Optimizer, batch: Batch, prober: Prober,
-                iteration: int, *, on_policy_probe: bool = False,
-                off_policy_probe: bool = False) -> tuple[list[torch.Tensor], list[dict[str, Any]]]:
+def value_phase(args: Args, critic: Critic, optimizer: torch.optim.Optimizer, batch: Batch,
+                prober: Prober) -> list[torch.Tensor]:
     """Steps 3 and 4: ``value_epochs × num_minibatches`` critic steps, Eq. 3 (or Eq. 4 with value clipping).
 
-    With ``on_policy_probe``, the on-policy probe (App. E) first measures the first minibatch of epoch 0,
-    both networks still frozen; with ``off_policy_probe``, a report before every step. Returns the
-    steps' mean losses and the tail records.
+    The prober's hooks run before epoch 0 (the on-policy probe, App. E: the first minibatch, both networks still
+    frozen) and before every step (the off-policy probe); they measure only when due. Returns the steps' mean
+    losses.
     """
     params = list(critic.parameters())
     size = batch.obs.shape[0] // args.num_minibatches
     losses: list[torch.Tensor] = []
-    tails: list[dict[str, Any]] = []
     for epoch in range(args.value_epochs):
         permutation = torch.randperm(batch.obs.shape[0])
-        if epoch == 0 and on_policy_probe:
-            first = permutation[:size]
-            tails += prober.on_policy(iteration, batch.obs[first], batch.actions[first], batch.old_log_prob[first],
-                                      batch.advantages[first], batch.values[first], batch.returns[first])
+        prober.before_value_epoch(epoch, permutation[:size], batch)
         for k, (mb_obs, mb_values, mb_returns) in enumerate(
             minibatches(permutation, args.num_minibatches, batch.obs, batch.values, batch.returns)
         ):
-            if off_policy_probe:
-                tails += prober.critic_step(iteration, epoch * args.num_minibatches + k, mb_obs, mb_values, mb_returns)
+            prober.before_critic_step(epoch * args.num_minibatches + k, mb_obs, mb_values, mb_returns)
             loss = value_loss(args, critic(mb_obs), mb_values, mb_returns)
             update(args, optimizer, params, loss)
             losses.append(loss.detach().mean())
-    return losses, tails
+    return losses
 
 
-def policy_phase(args: Args, actor: Actor, optimizer: torch.optim.Optimizer, batch: Batch, prober: Prober,
-                 iteration: int, *, off_policy_probe: bool = False
-                 ) -> tuple[list[torch.Tensor], list[torch.Tensor], list[dict[str, Any]]]:
+def policy_phase(args: Args, actor: Actor, optimizer: torch.optim.Optimizer, batch: Batch,
+                 prober: Prober) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     """Step 5: ``policy_epochs × num_minibatches`` actor steps, Eq. 1, Eq. 2 or the A2C objective.
 
-    With ``off_policy_probe``, a report before every step (App. E). Returns the steps' mean losses,
-    their ratio-clip fractions (PPO only) and the tail records.
+    The prober's hook runs before every step (the off-policy probe, App. E, when due). Returns the steps' mean
+    losses and their ratio-clip fractions (PPO only).
     """
     params = list(actor.parameters())
     losses: list[torch.Tensor] = []
     clip_fractions: list[torch.Tensor] = []
-    tails: list[dict[str, Any]] = []
     for epoch in range(args.policy_epochs):
         permutation = torch.randperm(batch.obs.shape[0])
         for k, (mb_obs, mb_actions, mb_old_log_prob, mb_advantages) in enumerate(
             minibatches(permutation, args.num_minibatches, batch.obs, batch.actions, batch.old_log_prob,
                         batch.advantages)
         ):
-            if off_policy_probe:
-                tails += prober.actor_step(iteration, epoch * args.num_minibatches + k,
-                                           mb_obs, mb_actions, mb_old_log_prob, mb_advantages)
+            prober.before_actor_step(epoch * args.num_minibatches + k, mb_obs, mb_actions, mb_old_log_prob,
+                                     mb_advantages)
             means = actor(mb_obs)
             log_prob = gaussian_log_prob(mb_actions, means, actor.log_std)
             loss, ratio = policy_loss(args, log_prob, mb_old_log_prob, mb_advantages,
@@ -335,7 +306,7 @@ def policy_phase(args: Args, actor: Actor, optimizer: torch.optim.Optimizer, bat
             losses.append(loss.detach().mean())
             if args.ratio_clip is not None:
                 clip_fractions.append(((ratio.detach() - 1.0).abs() > args.ratio_clip).float().mean())
-    return losses, clip_fractions, tails
+    return losses, clip_fractions
 
 
 # ------------------------------------------------------------------------------------------------
@@ -346,6 +317,10 @@ def policy_phase(args: Args, actor: Actor, optimizer: torch.optim.Optimizer, bat
 def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = None) -> Path:
     """Train ``args`` into its run directory and return that directory.
 
+    One function on purpose, like CleanRL's single file: it reads top to bottom as the module docstring's seven
+    steps, each a call or a few lines (restore and checkpoint in :mod:`~robustgrad.ppo.rundir`, the probes
+    behind the prober's hooks).
+
     Args:
         args: the configuration (a preset of :class:`~robustgrad.ppo.config.Args`).
         progress: called with each iteration's metrics record (the CLI prints a line); the library
@@ -353,28 +328,31 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
 
     Raises:
         ConfigError: a configuration that cannot run. UnknownEnvError: an unknown env id.
-        RunDirError: a run directory that holds another run. CheckpointError: a corrupt checkpoint.
-        (All four are ``ValueError``s with a one-line message.)
+        RunDirError: a run directory that holds another run, or a run already past ``total_steps``.
+        CheckpointError: a corrupt checkpoint. (All four are ``ValueError``s with a one-line message.)
     """
     validate(args)
     env_id = integrations.resolve_env_id(args.env)
     torch.set_num_threads(args.torch_threads)
     run_dir = rundir.prepare_run_dir(args)
     checkpoint = rundir.load_checkpoint(run_dir / rundir.CHECKPOINT)
+    num_iterations = args.total_steps // args.steps_per_iteration
+    if checkpoint is not None and checkpoint["iteration"] > num_iterations:
+        raise rundir.RunDirError(
+            f"{run_dir} already holds {checkpoint['global_step']} steps; --total-steps {args.total_steps} is fewer: "
+            f"pass a larger total to continue it"
+        )
 
     # --- seeding, environments, networks, optimizers ---
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    envs = integrations.make_vector_env(env_id, args.num_envs, args.seed, **env_options(args))
-    if not isinstance(envs.single_action_space, gym.spaces.Box):
-        envs.close()
-        raise ConfigError(f"{args.env} has a {type(envs.single_action_space).__name__} action space; "
-                          "the Gaussian policy needs a continuous (Box) one")
-    obs_dim = envs.single_observation_space.shape[0]
-    act_dim = envs.single_action_space.shape[0]
+    envs = make_envs(args, env_id)
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     actor, critic = Actor(obs_dim, act_dim), Critic(obs_dim)
     actor_opt, critic_opt = make_optimizer(args, actor), make_optimizer(args, critic)
+    networks, optimizers = {"actor": actor, "critic": critic}, {"actor_optimizer": actor_opt,
+                                                                  "critic_optimizer": critic_opt}
     advantage_clipping = None
     if args.adv_clip_lower is not None:
         advantage_clipping = AdvantageClipping(gae, lower=args.adv_clip_lower)
@@ -382,14 +360,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
     # --- resume: networks, optimizers (GMOM inner state included), normalisation, RNG, progress ---
     start_iteration, global_step = 0, 0
     if checkpoint is not None:
-        actor.load_state_dict(checkpoint["actor"])
-        critic.load_state_dict(checkpoint["critic"])
-        actor_opt.load_state_dict(checkpoint["actor_optimizer"])
-        critic_opt.load_state_dict(checkpoint["critic_optimizer"])
-        for env, state in zip(envs.envs, checkpoint["normalization"]):
-            integrations.set_normalization(env, rundir.to_arrays(state))
-        set_rng_state(checkpoint["rng"])
-        start_iteration, global_step = checkpoint["iteration"], checkpoint["global_step"]
+        start_iteration, global_step = rundir.restore_run_state(checkpoint, networks, optimizers, envs)
     for log in (rundir.METRICS, rundir.TAILS, rundir.ADVANTAGES):
         rundir.truncate_jsonl(run_dir / log, start_iteration)
     reset_seed = args.seed if checkpoint is None else resume_seed(args.seed, start_iteration)
@@ -397,10 +368,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
 
     writer = SummaryWriter(str(run_dir / rundir.TENSORBOARD), purge_step=global_step + 1 if checkpoint else None)
     prober = Prober(args, actor, critic)
-    num_steps = args.steps_per_iteration // args.num_envs
-    batch_size = args.steps_per_iteration
-    buf = Rollout(num_steps, args.num_envs, obs_dim, act_dim)
-    num_iterations = args.total_steps // args.steps_per_iteration
+    buf = Rollout(args.steps_per_iteration // args.num_envs, args.num_envs, obs_dim, act_dim)
 
     try:
         for iteration in range(start_iteration + 1, num_iterations + 1):
@@ -410,7 +378,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
 
             # ---- 1. rollout with the sampling policy π₀ ----
             next_obs = collect_rollout(envs, actor, next_obs, buf)
-            global_step += batch_size
+            global_step += args.steps_per_iteration
             rollout_s = time.perf_counter() - start
 
             # ---- 2. values, GAE advantages, value targets ----
@@ -419,16 +387,11 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
             if args.snapshot_every and (iteration - 1) % args.snapshot_every == 0:
                 snapshots.save(run_dir, iteration, args, actor, critic, actor_opt, critic_opt, batch)
 
-            # ---- 3. probe on-policy, 4. value phase, 5. policy phase ----
-            probe_on_policy = args.probe and (iteration - 1) % args.probe_every == 0
-            probe_off_policy = iteration in args.probe_offpolicy_at
-            value_losses, tails = value_phase(args, critic, critic_opt, batch, prober, iteration,
-                                              on_policy_probe=probe_on_policy, off_policy_probe=probe_off_policy)
-            policy_losses, clip_fractions, policy_tails = policy_phase(args, actor, actor_opt, batch, prober,
-                                                                       iteration, off_policy_probe=probe_off_policy)
-            tails += policy_tails
-            if probe_off_policy:
-                prober.release()
+            # ---- 3. probe on-policy (the prober's hooks, when due), 4. value phase, 5. policy phase ----
+            prober.begin(iteration)
+            value_losses = value_phase(args, critic, critic_opt, batch, prober)
+            policy_losses, clip_fractions = policy_phase(args, actor, actor_opt, batch, prober)
+            tails = prober.end()
             update_s = time.perf_counter() - start - rollout_s
 
             # ---- 6. mean KL(π₀ ‖ π_new) on the batch's states (App. F) ----
@@ -438,14 +401,9 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
 
             # ---- 7. log, checkpoint ----
             wall_s = time.perf_counter() - start
-            record: dict[str, Any] = {
-                "iteration": iteration,
-                "global_step": global_step,
-                "episodic_return": float(np.mean(buf.episode_returns)) if buf.episode_returns else None,
-                "episodic_length": float(np.mean(buf.episode_lengths)) if buf.episode_lengths else None,
-                "episodes": len(buf.episode_returns),
-                "wall_s": wall_s,
-                "sps": batch_size / wall_s,
+            record = {
+                "iteration": iteration, "global_step": global_step, **episode_statistics(buf),
+                "wall_s": wall_s, "sps": args.steps_per_iteration / wall_s,
                 "approx_kl": float(approx_kl),
                 "clip_fraction": float(torch.stack(clip_fractions).mean()) if clip_fractions else None,
                 "losses/policy_loss": float(torch.stack(policy_losses).mean()),
@@ -459,29 +417,46 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
             if advantage_clipping is not None:
                 record["advantages/clip_lower"] = advantage_clipping.last_lower
                 record["advantages/clip_fraction"] = advantage_clipping.last_clip_fraction
-            rundir.append_jsonl(run_dir / rundir.METRICS, [record])
-            rundir.append_jsonl(run_dir / rundir.TAILS, tails)
-            if probe_on_policy:  # App. G: the batch's (normalised) advantages, for histograms of log|Â| by sign
-                rundir.append_jsonl(run_dir / rundir.ADVANTAGES, [
-                    {"iteration": iteration, "advantages": [round(a, 4) for a in batch.advantages.tolist()]}])
-            for key, value in record.items():
-                if value is not None and key != "iteration":
-                    writer.add_scalar(key if "/" in key else f"charts/{key}", value, global_step)
-            rundir.save_checkpoint(run_dir / rundir.CHECKPOINT, {
-                "format": rundir.CHECKPOINT_FORMAT,
-                "iteration": iteration,
-                "global_step": global_step,
-                "config": rundir.config_to_dict(args),
-                "actor": actor.state_dict(),
-                "critic": critic.state_dict(),
-                "actor_optimizer": actor_opt.state_dict(),
-                "critic_optimizer": critic_opt.state_dict(),
-                "normalization": [rundir.to_tensors(integrations.get_normalization(env)) for env in envs.envs],
-                "rng": rng_state(),
-            })
+            log_iteration(run_dir, writer, record, tails, batch.advantages if prober.on_policy_due else None)
+            rundir.save_checkpoint(run_dir / rundir.CHECKPOINT,
+                                   rundir.run_state(args, iteration, global_step, networks, optimizers, envs))
             if progress is not None:
                 progress(record)
     finally:
         writer.close()
         envs.close()
     return run_dir
+
+
+def make_envs(args: Args, env_id: str) -> gym.vector.VectorEnv:
+    """The run's vector env (integrations.make_vector_env); ConfigError unless its actions are continuous."""
+    envs = integrations.make_vector_env(env_id, args.num_envs, args.seed, **env_options(args))
+    if not isinstance(envs.single_action_space, gym.spaces.Box):
+        envs.close()
+        raise ConfigError(f"{args.env} has a {type(envs.single_action_space).__name__} action space; "
+                          "the Gaussian policy needs a continuous (Box) one")
+    return envs
+
+
+def episode_statistics(buf: Rollout) -> dict[str, Any]:
+    """Mean return and length of the episodes that ended in the rollout (None if none did), and their number."""
+    returns, lengths = buf.episode_returns, buf.episode_lengths
+    return {
+        "episodic_return": float(np.mean(returns)) if returns else None,
+        "episodic_length": float(np.mean(lengths)) if lengths else None,
+        "episodes": len(returns),
+    }
+
+
+def log_iteration(run_dir: Path, writer: SummaryWriter, record: dict[str, Any], tails: list[dict[str, Any]],
+                  advantages: Optional[torch.Tensor]) -> None:
+    """Step 7's logs: the metrics line, the tail records, at probed iterations the batch's (normalised)
+    advantages (App. G: histograms of log|Â| by sign), and TensorBoard scalars."""
+    rundir.append_jsonl(run_dir / rundir.METRICS, [record])
+    rundir.append_jsonl(run_dir / rundir.TAILS, tails)
+    if advantages is not None:
+        rundir.append_jsonl(run_dir / rundir.ADVANTAGES, [
+            {"iteration": record["iteration"], "advantages": [round(a, 4) for a in advantages.tolist()]}])
+    for key, value in record.items():
+        if value is not None and key != "iteration":
+            writer.add_scalar(key if "/" in key else f"charts/{key}", value, record["global_step"])

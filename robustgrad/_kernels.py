@@ -1,25 +1,64 @@
-"""The b x b loop of :mod:`robustgrad.median`, compiled: Weiszfeld's iteration with Newton steps and Vardi–Zhang's
-test, on the Gram matrix of the points (App. C, Alg. 3).
+"""The compiled kernels (numba): the geometric median's b x b loop, and Block-GMOM's whole aggregation of Linear
+layers in one call (App. C, Alg. 3; Sec. 5, Alg. 1, lines 2–5).
 
-The arrays are tiny (b = 8 points in GMOM): interpreted NumPy spent ~100 calls of ~1 µs each per median, far
-more than the arithmetic, so the loop is compiled with numba (cached on disk after the first call). Inputs are
-float64 host arrays; ``point = -1`` stands for "no data point is the median".
+**The median** (:func:`gram_median`, :func:`centred_median`): Weiszfeld's iteration with Newton steps and
+Vardi–Zhang's test, on the Gram matrix of the points, for :mod:`robustgrad.median`. The arrays are tiny (b = 8
+points in GMOM): interpreted NumPy spent ~100 calls of ~1 µs each per median, far more than the arithmetic. Inputs
+are float64 host arrays; ``point = -1`` stands for "no data point is the median".
+
+**Block-GMOM's aggregation** (:func:`block_median`): given the per-sample factors of every layer, its inputs ``a_n``
+and output gradients ``delta_n`` (one backward, :mod:`robustgrad.grad_sample`), the call forms the block gradients
+``W_g = sum_{n in B_g} delta_n a_n^T`` (and ``b_g = sum_{n in B_g} delta_n``) side by side in one ``(G, D)``
+matrix, takes their ``G x G`` Gram matrix in float64, runs the median on it and writes the median's combination of
+the block gradients. The same work in torch ops costs ~25 small kernel launches with Python in between, ~3x longer
+for the PPO networks (64-64 MLPs, 8 blocks of 8 samples). A parameter that reaches the batch through a broadcast (a
+state-independent log-std) is a bias alone, a "layer" with no inputs: its per-sample gradients are its deltas.
+
+**Compilation.** Every kernel lives in this one file: numba's disk cache is keyed by the file of each function, so
+an edit here invalidates all of them (a cached kernel calling one in another file would keep running its old
+compiled callee). The cache sits in ``__pycache__`` next to this file or in numba's user-wide cache; where neither
+is writable (a read-only install, an unwritable HOME or ``NUMBA_CACHE_DIR``) the kernels compile on each import's
+first call, with one warning, instead of failing the import. ``scripts/setup.sh`` runs :func:`warm_up` once (~20 s),
+so the first training step does not stall; ``NUMBA_DISABLE_JIT=1`` runs them as plain Python (the same numbers).
 """
 
 from __future__ import annotations
 
 import math
+import warnings
+from typing import Callable
 
+import numba
 import numpy as np
-from numba import njit
 
-__all__ = ["gram_median", "centred_median"]
+__all__ = ["gram_median", "centred_median", "block_median", "LAYER_COLUMNS", "NOT_FINITE", "warm_up"]
+
+
+def _njit(fn: Callable) -> Callable:
+    """``numba.njit(cache=True)``, or uncached (one warning per process) where numba finds no writable cache."""
+    try:
+        return numba.njit(cache=True)(fn)
+    except RuntimeError as error:  # "cannot cache function ...: no locator available for file ..."
+        if not _uncached:
+            warnings.warn(
+                f"robustgrad: numba cannot cache its compiled kernels here ({error}); they compile again in each "
+                f"process (~20 s on first use). Make __pycache__ next to robustgrad, or NUMBA_CACHE_DIR, writable.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        _uncached.append(fn.__name__)
+        return numba.njit(fn)
+
+
+_uncached: list[str] = []
+"""Kernels compiled without a disk cache in this process."""
+
 
 NOT_FINITE = -2
 """``point`` returned by :func:`gram_median` when the Gram matrix holds NaN or Inf."""
 
 
-@njit(cache=True)
+@_njit
 def gram_median(gram, a, max_iter, tol, eps):
     """The median of the points with Gram matrix ``K = gram`` (b, b) and normalised weights ``a``:
     ``(lam, iterations, converged, point)`` with ``z = sum_j lam_j x_j``; ``point = NOT_FINITE`` if K is not finite.
@@ -38,7 +77,7 @@ def gram_median(gram, a, max_iter, tol, eps):
     return centred_median(centred, ka - mean_sq, mean_sq, a, max_iter, tol, eps)
 
 
-@njit(cache=True)
+@_njit
 def centred_median(gram, centred_dot_mean, mean_sq, a, max_iter, tol, eps):
     """The median from ``gram = C C^T`` (b, b) of the centred points, ``centred_dot_mean = C mean`` (b,),
     ``mean_sq = ||mean||^2`` and the normalised weights ``a``: ``(lam, iterations, converged, point)``.
@@ -54,8 +93,11 @@ def centred_median(gram, centred_dot_mean, mean_sq, a, max_iter, tol, eps):
     return full, iterations, converged, point if point < 0 else kept[point]
 
 
-@njit(cache=True)
+@_njit
 def _median(gram, centred_dot_mean, mean_sq, a, max_iter, tol, eps):
+    """:func:`centred_median` on every point: the iteration (Weiszfeld step, Newton step where it descends,
+    Vardi–Zhang's test at a vertex) in one loop, kept whole on purpose: its steps share the iterate, the distances
+    and the objective, which separate functions would pass back and forth every iteration."""
     diagonal = np.diag(gram).copy()
     spread_sq = diagonal.max()
     if spread_sq <= 0.0:  # all points coincide: the mean is the median
@@ -129,7 +171,7 @@ def _median(gram, centred_dot_mean, mean_sq, a, max_iter, tol, eps):
     return pull / pull.sum(), iteration, converged, -1
 
 
-@njit(cache=True)
+@_njit
 def _descent_step(points, a, y, offsets, distance, objective):
     """One step on f(y) = sum_j w_j ||y - P_j|| from ``y`` (off the data points): Newton's if it lowers f, else
     Weiszfeld's. Returns the new point, its offsets ``y - P``, distances and objective, and whether Newton's was taken.
@@ -152,7 +194,7 @@ def _descent_step(points, a, y, offsets, distance, objective):
     return new, new_offsets, new_distance, new_objective, False
 
 
-@njit(cache=True)
+@_njit
 def _cholesky_solve(h, g):
     """``(h^-1 g, True)`` for a symmetric positive definite ``h`` (Cholesky, ``h = L L^T``), else ``(g, False)``."""
     n = len(g)
@@ -181,7 +223,7 @@ def _cholesky_solve(h, g):
     return x, True
 
 
-@njit(cache=True)
+@_njit
 def _seen_from(y, points, a):
     """Offsets ``y - P_j``, distances ``||y - P_j||`` and objective ``sum_j w_j ||y - P_j||`` at ``y``."""
     offsets = y - points
@@ -189,12 +231,12 @@ def _seen_from(y, points, a):
     return offsets, distance, a.dot(distance)
 
 
-@njit(cache=True)
+@_njit
 def _row_norms(offsets):
     return np.sqrt((offsets * offsets).sum(axis=1))
 
 
-@njit(cache=True)
+@_njit
 def _vardi_zhang_step(points, a, k, threshold, distance):
     """Vardi & Zhang (2000) at data point ``k`` (``distance``: of every point from it), with the points within
     ``threshold`` of it (weight eta): ``(point, False)`` if they are the median (the pull r = ||sum_j w_j (x_j - y)
@@ -215,9 +257,78 @@ def _vardi_zhang_step(points, a, k, threshold, distance):
     return vertex, False
 
 
-@njit(cache=True)
+@_njit
 def _vertex_weights(a, distance, threshold):
     """Convex weights of a data point as the median (``distance``: of every point from it): the points
     within ``threshold`` of it, by weight."""
     weights = np.where(distance <= threshold, a, 0.0)
     return weights / weights.sum()
+
+
+LAYER_COLUMNS = ("acts_offset", "inputs", "deltas_offset", "outputs", "bias", "column")
+"""The int64 columns of the ``layers`` table: where the layer's ``(N, inputs)`` inputs and ``(N, outputs)`` output
+gradients start in the flat ``acts`` and ``deltas`` buffers, whether it has a bias, and where its weight (then its
+bias) starts in the block-gradient layout. A broadcast parameter is a bias alone (0 inputs)."""
+
+
+@_njit
+def block_median(acts, deltas, layers, bounds, a, max_iter, tol, eps, blocks, out):
+    """The geometric median of the ``G`` block gradients of the layers in ``layers``, written into ``out`` (D,).
+
+    Args:
+        acts, deltas: the layers' ``(N, inputs)`` inputs and ``(N, outputs)`` output gradients, each flattened
+            (row-major), one after the other (one dtype).
+        layers: ``(L, 6)`` int64 table, columns :data:`LAYER_COLUMNS`.
+        bounds: ``(G + 1,)`` int64 sample boundaries of the blocks.
+        a: ``(G,)`` float64 normalised weights of the blocks.
+        max_iter, tol, eps: as :func:`robustgrad.median.geometric_median`.
+        blocks: ``(G, D)`` workspace of the inputs' dtype, overwritten with the block gradients.
+
+    Returns:
+        ``(lam, iterations, converged, point, gram)``: the median ``sum_g lam_g X_g`` (``point`` a block that is
+        the median, else -1, or ``NOT_FINITE`` with nothing written if a block gradient holds NaN/Inf) and the
+        float64 Gram matrix of the blocks.
+    """
+    _block_gradients(acts, deltas, layers, bounds, blocks)
+    x = blocks.astype(np.float64)
+    gram = x @ x.T
+    lam, iterations, converged, point = gram_median(gram, a, max_iter, tol, eps)
+    if point != NOT_FINITE:
+        out[:] = lam @ x
+    return lam, iterations, converged, point, gram
+
+
+@_njit
+def _block_gradients(acts, deltas, layers, bounds, blocks):
+    """Row g of ``blocks``: ``W_g = D_g^T A_g`` (row-major) then ``b_g = D_g^T 1`` of every layer."""
+    n = bounds[-1]
+    for layer in range(layers.shape[0]):
+        acts_offset, inputs, deltas_offset, outputs, bias, column = layers[layer]
+        a = acts[acts_offset:acts_offset + n * inputs].reshape(n, inputs)
+        d = deltas[deltas_offset:deltas_offset + n * outputs].reshape(n, outputs)
+        for g in range(len(bounds) - 1):
+            lo, hi = bounds[g], bounds[g + 1]
+            if inputs:
+                np.dot(d[lo:hi].T, a[lo:hi], blocks[g, column:column + outputs * inputs].reshape(outputs, inputs))
+            if bias:
+                blocks[g, column + outputs * inputs:column + outputs * (inputs + 1)] = d[lo:hi].sum(axis=0)
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel for the argument types robustgrad passes: float64 Gram
+    matrices; float32 and float64 layer factors."""
+    gram = np.array([[2.0, 0.5, 0.1], [0.5, 1.0, 0.2], [0.1, 0.2, 3.0]])
+    a = np.full(3, 1.0 / 3.0)
+    gram_median(gram, a, 10, 1e-7, 1e-10)
+    ka = gram @ a
+    mean_sq = float(a @ ka)
+    centred_median(gram - ka[:, None] - ka[None, :] + mean_sq, ka - mean_sq, mean_sq, a, 10, 1e-7, 1e-10)
+    layers = np.array([(0, 2, 0, 1, 1, 0)], dtype=np.int64)
+    bounds = np.array([0, 2, 4, 6], dtype=np.int64)
+    for dtype in (np.float32, np.float64):
+        acts, deltas = np.linspace(-1.0, 1.0, 12).astype(dtype), np.linspace(0.5, -2.0, 6).astype(dtype)
+        block_median(acts, deltas, layers, bounds, a, 10, 1e-7, 1e-10, np.empty((3, 3), dtype), np.empty(3, dtype))
+
+
+if __name__ == "__main__":
+    warm_up()

@@ -1,0 +1,242 @@
+"""The walk of a loss's autograd graph: the recorded calls of watched layers, and the broadcasts of bare parameters.
+
+A forward hook leaves each watched layer call's input on the autograd node of its output (:func:`record_call`); a
+watched ``nn.Linear``'s call is read off its ``addmm``/``mm`` node instead, which saved the input for the weight's
+gradient. A parameter that no layer owns (a state-independent log-std) is found where it meets the batch through an
+``expand`` of an elementwise function of it (:class:`Broadcast`).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.autograd.graph import GradientEdge, Node, get_gradient_edge
+
+from robustgrad import _compat
+from robustgrad.grad_sample.registry import GRAD_SAMPLERS
+
+__all__ = ["Record", "Broadcast", "Graph", "record_call", "watched", "walk", "broadcast_per_sample"]
+
+RECORDS = "robustgrad.layer_calls"
+"""Key, in the metadata of a layer output's autograd node, of that call's records (by output number)."""
+MIXES = "robustgrad.mixes_samples"
+"""Key, in the metadata of a train-mode BatchNorm output's node: samples mix below it."""
+
+
+@dataclass(eq=False, slots=True)
+class Record:
+    """One recorded call of a registered layer: its input, detached, that input's version, and the autograd nodes of
+    its tensor inputs that need a gradient (where a walk of the graph goes on below the layer)."""
+
+    module: nn.Module
+    activations: Tensor
+    version: int
+    sources: tuple[Optional[Node], ...]
+
+    def intact(self) -> bool:
+        """False when the input was modified in place after the forward."""
+        return _compat.version(self.activations) == self.version
+
+
+def record_call(module: nn.Module, inputs: tuple, output: object) -> None:
+    """Forward hook body: keep a registered layer's input on the autograd node of its output (or mark a
+    train-mode BatchNorm's), where a walk of the loss's graph finds it; the record is freed with the graph.
+
+    The node is the layer's own result even if the output is later modified in place, so the gradient
+    flowing into it is the ``delta`` the layer rules need."""
+    if not isinstance(output, Tensor) or output.grad_fn is None:  # no graph: no-grad mode, or no parameter
+        return
+    if type(module) not in GRAD_SAMPLERS:
+        if module.training:
+            output.grad_fn.metadata[MIXES] = True
+        return
+    if inputs and isinstance(inputs[0], Tensor):
+        sources = tuple(get_gradient_edge(x).node for x in inputs if isinstance(x, Tensor) and x.requires_grad)
+        a = _compat.recorded(inputs[0])
+        output.grad_fn.metadata.setdefault(RECORDS, {})[output.output_nr] = Record(module, a, _compat.version(a), sources)
+
+
+def watched(module: nn.Module) -> bool:
+    """Layers whose calls are recorded: registered types, and BatchNorms (which may mix samples)."""
+    return type(module) in GRAD_SAMPLERS or _compat.is_batch_norm(module)
+
+
+# Autograd nodes of elementwise ops with one differentiable input: when the output has the input's
+# shape, their Jacobian is diagonal (a bare parameter may pass through them before its expand).
+_ELEMENTWISE = frozenset(
+    f"{name}Backward{k}"
+    for name in (
+        "Exp", "Exp2", "Expm1", "Log", "Log2", "Log10", "Log1p", "Sqrt", "Rsqrt", "Reciprocal", "Neg", "Abs",
+        "Tanh", "Sigmoid", "Softplus", "Elu", "Sin", "Cos", "Clamp", "ClampMin", "ClampMax",
+        "Mul", "Div", "Add", "Sub", "Rsub", "Pow", "Clone", "ToCopy",
+    )
+    for k in (0, 1)
+)
+
+
+@dataclass(eq=False)
+class Broadcast:
+    """An ``expand`` through which a leaf ``p`` reaches the batch: its input is ``h(p)``, ``h`` elementwise;
+    ``chain`` is the expand's input edge, ``None`` when ``h`` is the identity."""
+
+    param: Tensor
+    chain: Optional[GradientEdge]
+
+    def per_sample(self, delta: Tensor) -> Optional[Tensor]:
+        """``[N, *p.shape]``: the gradients w.r.t. ``h(p)`` of each sample, from the gradient ``delta`` of
+        the expand's output; ``None`` if that output's dim 0 is not a new (batch) dimension."""
+        shape, rest = tuple(self.param.shape), tuple(delta.shape[1:])
+        if len(shape) == len(rest) + 1 and shape[:1] == (1,):
+            shape = shape[1:]
+        elif len(shape) > len(rest):
+            return None
+        if rest == shape:  # one copy of p per sample: nothing to sum
+            return delta if shape == tuple(self.param.shape) else delta.view(delta.shape[0], *self.param.shape)
+        per_row = (1,) * (len(rest) - len(shape)) + shape
+        return delta.sum_to_size((delta.shape[0], *per_row)).reshape(delta.shape[0], *self.param.shape)
+
+    def derivative(self) -> Optional[Tensor]:
+        """``h'(p)``, the diagonal of the chain's Jacobian (``None`` for the identity); needs the graph."""
+        if self.chain is None:
+            return None
+        return torch.autograd.grad([self.chain], [self.param], [torch.ones_like(self.param)], retain_graph=True)[0]
+
+
+@functools.cache
+def _node_types() -> tuple[type, type]:
+    """The classes of autograd's ``ExpandBackward0`` and ``AccumulateGrad`` (leaf) nodes."""
+    leaf = torch.zeros(1, requires_grad=True)
+    expand = leaf.expand(2).grad_fn
+    return type(expand), type(expand.next_functions[0][0])
+
+
+@functools.cache
+def _linear_node_types() -> tuple[type, type, type]:
+    """The classes of autograd's ``AddmmBackward0`` and ``MmBackward0`` (``F.linear`` on a 2-D input, with and
+    without bias) and of the ``TBackward0`` of the weight's transpose."""
+    x, w, b = torch.zeros(1, 1), torch.zeros(1, 1, requires_grad=True), torch.zeros(1, requires_grad=True)
+    return type(F.linear(x, w, b).grad_fn), type(F.linear(x, w).grad_fn), type(w.t().grad_fn)
+
+
+def _linear_call(
+    node: Node, children: tuple[tuple[Optional[Node], int], ...], linears: dict[int, tuple[nn.Linear, Optional[Tensor]]]
+) -> Optional[Record]:
+    """The record of a watched ``nn.Linear``'s call on a 2-D input, read off its ``addmm``/``mm`` node (whose
+    ``next_functions`` are ``children``): the input that the node saved for the weight's gradient (no forward hook
+    needed). None if the node is no such call (a walk then goes through it: a weight used some other way is a use
+    outside its layer)."""
+    addmm, _, transpose_type = _linear_node_types()
+    transpose = children[-1][0]
+    if type(transpose) is not transpose_type:
+        return None
+    watched = linears.get(id(getattr(transpose.next_functions[0][0], "variable", None)))
+    if watched is None:
+        return None
+    layer, bias = watched
+    if (type(node) is addmm) != (bias is not None):
+        return None
+    if bias is not None and getattr(children[0][0], "variable", None) is not bias:
+        return None
+    a = _compat.linear_input(node, bias is not None)
+    if a is None:
+        return None
+    a = a.detach()
+    return Record(layer, a, _compat.version(a), (children[-2][0],))
+
+
+def _as_broadcast(expand: Node) -> Optional[Broadcast]:
+    """The :class:`Broadcast` of an ``ExpandBackward0`` node, if its input is an elementwise function of one leaf."""
+    edge = expand.next_functions[0]
+    node = edge[0]
+    leaf_type = _node_types()[1]
+    while node is not None and type(node) is not leaf_type:
+        inputs = [f for f, _ in node.next_functions if f is not None]
+        if node.name() not in _ELEMENTWISE or len(inputs) != 1:
+            return None
+        node = inputs[0]
+    if node is None:
+        return None
+    param = node.variable
+    # elementwise ops only broadcast: an expand input of the parameter's shape means no constant enlarged it
+    if _compat.expand_input_shape(expand) != tuple(param.shape) or param.dim() == 0:
+        return None
+    return Broadcast(param, None if edge[0] is node else GradientEdge(*edge))
+
+
+@dataclass
+class Graph:
+    """What one walk of a loss's autograd graph finds."""
+
+    calls: list[tuple[GradientEdge, Record]]  # recorded layer calls: their output edge and record
+    broadcasts: list[tuple[GradientEdge, Broadcast]]  # expands of an elementwise function of a leaf
+    direct: set[int]  # ids of the leaves reached some other way than inside those calls and through those expands
+    mixes: bool  # a train-mode BatchNorm lies in the graph
+
+
+def walk(
+    root: Node, linears: Optional[dict[int, tuple[nn.Linear, Optional[Tensor]]]] = None, hooked: bool = True
+) -> Graph:
+    """Every node below ``root`` once: layer calls (of ``linears``, the watched Linear layers and their biases by
+    weight, read off their nodes; and, if ``hooked``, those that forward hooks left in the nodes' metadata),
+    broadcasts of leaves, other uses of leaves. Below a call the walk goes on from the layer's input: the nodes in
+    between are the layer's own, and a parameter of it met anywhere else is another use. Unhooked, no metadata is
+    read: reading it creates a dict on each node."""
+    expand_type, leaf_type = _node_types()
+    linear_types = _linear_node_types()[:2] if linears else ()
+    graph = Graph([], [], set(), False)
+    seen, stack = {root}, [root]
+    while stack:
+        node = stack.pop()
+        records = None
+        if hooked and (metadata := node.metadata):
+            records = metadata.get(RECORDS)
+            graph.mixes |= MIXES in metadata
+        if records:
+            graph.calls += [(GradientEdge(node, nr), r) for nr, r in records.items()]
+            children = [(source, 0) for r in records.values() for source in r.sources]
+        else:
+            children = node.next_functions
+            call = _linear_call(node, children, linears) if type(node) in linear_types else None
+            if call is not None:
+                graph.calls.append((GradientEdge(node, 0), call))
+                children = [(source, 0) for source in call.sources]
+        for child, _ in children:
+            if child is None:
+                continue
+            if type(child) is leaf_type:
+                graph.direct.add(id(child.variable))
+                continue
+            if child in seen:
+                continue
+            seen.add(child)
+            broadcast = _as_broadcast(child) if type(child) is expand_type else None
+            if broadcast is None:
+                stack.append(child)
+            else:
+                graph.broadcasts.append((GradientEdge(child, 0), broadcast))
+    return graph
+
+
+def broadcast_per_sample(
+    broadcasts: list[tuple[Broadcast, Tensor]], n: int
+) -> tuple[dict[int, tuple[Tensor, Tensor]], set[int]]:
+    """``{id(p): (p, [N, *p.shape])}``: each broadcast parameter's per-sample gradients, summed over its expands;
+    and the ids of the parameters with an expand that does not add the batch dimension."""
+    summed: dict[int, tuple[Tensor, Tensor]] = {}
+    failed: set[int] = set()
+    for broadcast, delta in broadcasts:
+        p = broadcast.param
+        per_sample = broadcast.per_sample(delta) if delta.shape[:1] == (n,) else None
+        if per_sample is None:
+            failed.add(id(p))
+            continue
+        derivative = broadcast.derivative()
+        if derivative is not None:
+            per_sample = per_sample * derivative
+        summed[id(p)] = (p, per_sample + summed[id(p)][1] if id(p) in summed else per_sample)
+    return summed, failed

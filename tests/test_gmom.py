@@ -6,6 +6,7 @@ import gc
 import io
 import pickle
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -810,3 +811,265 @@ def test_copying_between_backward_and_step_raises_and_loses_nothing():
     opt.step()  # the pending block gradients are still there
     assert all(p.grad is not None for p in actor.parameters())
     copy.deepcopy(opt)
+
+
+# --- mutation survivors: each test below kills mutants that changed a result or a message ---
+
+
+def _actor_opt(inner=None, **options):
+    torch.manual_seed(0)
+    actor = Actor().double()
+    opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.0), num_blocks=8, inner=inner, **options)
+    return actor, opt
+
+
+def test_messages_of_the_wrappers_errors_name_what_was_given():
+    with pytest.raises(TypeError, match="not a GMOMOptimizer\\), got list: build it first"):
+        GMOMOptimizer([torch.zeros(1)])
+    for max_iter in (2.5, True, 0):
+        with pytest.raises(ValueError, match=f"max_iter must be an integer >= 1, got {max_iter!r}"):
+            GMOMOptimizer(torch.optim.SGD([torch.zeros(1, requires_grad=True)]), max_iter=max_iter)
+    actor, opt = _actor_opt(inner=lambda groups: [groups])
+    opt.zero_grad()
+    with pytest.raises(TypeError, match="^inner must build a torch.optim.Optimizer, got list$"):
+        opt.backward(ratio_loss(actor, make_batch(64, torch.float64)))
+
+
+def test_messages_of_a_non_finite_loss_list_its_first_ten_indices():
+    actor, opt = _actor_opt()
+    loss = ratio_loss(actor, make_batch(64, torch.float64))
+    bad = [3, 7, 11, 12, 20, 21, 30, 31, 40, 41, 50, 60]
+    loss = loss + torch.zeros(64, dtype=torch.float64).index_fill(0, torch.tensor(bad), float("nan"))
+    with pytest.raises(ValueError, match=r"holds NaN/Inf \(first indices \[3, 7, 11, 12, 20, 21, 30, 31, 40, 41\]\)"):
+        opt.backward(loss)
+
+
+@pytest.mark.parametrize("inner", [None, functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9)],
+                         ids=["gram", "dense"])
+def test_every_block_non_finite_in_skip_mode_says_so_exactly(inner):
+    actor, opt = _actor_opt(inner=inner, on_nonfinite="skip")
+    opt.zero_grad()
+    opt.backward(ratio_loss(actor, make_batch(64, torch.float64)) * float("inf"))
+    with pytest.raises(ValueError) as error:
+        opt.step()
+    assert str(error.value) == "every block gradient holds NaN/Inf; nothing was changed"
+
+
+def test_messages_of_load_state_dict():
+    _, opt = _actor_opt()
+    with pytest.raises(ValueError) as error:
+        opt.load_state_dict(opt.optimizer.state_dict())
+    assert str(error.value) == ("not a GMOMOptimizer state_dict (expected keys 'outer', 'inner', 'num_blocks'); to "
+                                "load a plain optimizer's state use opt.optimizer.load_state_dict(...)")
+    _, stateful = _actor_opt(inner=functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9))
+    stateful._build_inner()
+    state = stateful.state_dict()
+    with pytest.raises(ValueError) as error:
+        opt.load_state_dict(state)
+    assert str(error.value) == "state_dict holds inner optimizer state but this optimizer has inner=None"
+    with pytest.raises(ValueError) as error:
+        stateful.load_state_dict({**state, "inner": state["inner"][:3]})
+    assert str(error.value) == "state_dict holds 3 inner states, expected 8"
+
+
+def test_last_step_is_none_before_a_step_and_without_diagnostics_on_every_path():
+    for inner in (None, functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9)):
+        actor, opt = _actor_opt(inner=inner)
+        assert opt.last_step is None
+        opt.zero_grad()
+        opt.backward(ratio_loss(actor, make_batch(64, torch.float64)))
+        opt.step()
+        assert opt.last_step is None
+
+
+def test_exact_true_takes_batched_autograd_for_every_parameter():
+    actor, opt = _actor_opt(exact=True)
+    opt.zero_grad()
+    opt.backward(ratio_loss(actor, make_batch(64, torch.float64)))
+    assert set(opt._engine.last_routes.values()) == {"exact"}
+
+
+def test_wrapping_an_optimizer_that_already_stepped_keeps_its_state_and_groups():
+    torch.manual_seed(0)
+    actor = Actor()
+    adam = torch.optim.Adam(actor.parameters(), lr=1e-3)
+    ratio_loss(actor, make_batch(64)).mean().backward()
+    adam.step()
+    state = {id(p): {k: v.clone() for k, v in s.items()} for p, s in adam.state.items()}
+    groups = list(adam.param_groups)
+    opt = GMOMOptimizer(adam, num_blocks=8)
+    assert opt.state is adam.state and len(adam.state) == len(state)
+    for p, s in adam.state.items():
+        assert all(torch.equal(s[k], state[id(p)][k]) for k in s)
+    assert adam.param_groups == groups and all(a is b for a, b in zip(adam.param_groups, groups))
+
+
+def test_a_group_added_to_a_two_group_optimizer_is_tracked_and_stepped():
+    torch.manual_seed(0)
+    model = TwoNetworks().double()
+    head = nn.Linear(5, 1).double()
+    opt = GMOMOptimizer(torch.optim.SGD(model.groups(), lr=0.0), num_blocks=7, scope="group",
+                        inner=functools.partial(torch.optim.SGD, lr=1.0))
+    opt.add_param_group({"params": list(head.parameters())})
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(63, 5, generator=g, dtype=torch.float64)
+    weight = torch.randn(63, generator=g, dtype=torch.float64).pow(3)
+
+    def loss():
+        return heavy_loss(model)() + weight * head(x).squeeze(1)
+
+    ref = block_loop(loss, list(head.parameters()), 63, 7)
+    opt.zero_grad()
+    opt.backward(loss())
+    opt.step()
+    expected = weiszfeld(torch.cat([ref[p].flatten(1) for p in head.parameters()], 1))
+    torch.testing.assert_close(torch.cat([p.grad.flatten() for p in head.parameters()]), expected,
+                               rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("inner_lr", [1.0, 0.5, 2.0])
+def test_two_backwards_accumulate_even_where_the_second_reaches_other_parameters(inner_lr):
+    """The second backward turns the pending blocks into formed ones (the dense path); it reaches the critic,
+    the first only the actor; the inner SGD's lr rescales every direction."""
+    torch.manual_seed(0)
+    model = TwoNetworks().double()
+    g = torch.Generator().manual_seed(6)
+    x = torch.randn(63, 5, generator=g, dtype=torch.float64)
+    w = torch.randn(63, generator=g, dtype=torch.float64).pow(3)
+    first, second = (lambda: w * model.actor(x).sum(1)), (lambda: w.flip(0) * model.critic(x).squeeze(1).pow(2))
+    opt = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.0), num_blocks=7, scope="all",
+                        inner=functools.partial(torch.optim.SGD, lr=inner_lr), diagnostics=True)
+    params = list(model.parameters())
+    ref = block_loop(lambda: first() + second(), params, 63, 7)
+    opt.zero_grad()
+    opt.backward(first())
+    opt.backward(second())
+    opt.step()
+    assert [info.path for info in opt.last_step] == ["dense"]
+    expected = weiszfeld(inner_lr * torch.cat([ref[p].flatten(1) for p in params], 1))
+    torch.testing.assert_close(torch.cat([p.grad.flatten() for p in params]), expected, rtol=1e-6, atol=1e-9)
+
+
+def test_a_loss_whose_sum_overflows_but_whose_values_are_finite_is_accepted():
+    torch.manual_seed(0)
+    actor = Actor()
+    batch = make_batch(64)
+    opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.0), num_blocks=8)
+    loss = ratio_loss(actor, batch) * 0 + 3e38  # float32: each value finite, their sum +inf
+    assert not torch.isfinite(loss.detach().sum()) and torch.isfinite(loss).all()
+    opt.zero_grad()
+    opt.backward(loss)  # accepted: no NaN/Inf in the loss itself
+    opt.step()
+
+
+def test_an_inner_sgd_that_maximizes_flips_the_direction():
+    actor = Actor().double()
+    batch = make_batch(64, torch.float64)
+    params = list(actor.parameters())
+    ref = block_loop(lambda: ratio_loss(actor, batch), params, 64, 8)
+    opt = GMOMOptimizer(torch.optim.SGD(params, lr=0.0), num_blocks=8, scope="all",
+                        inner=functools.partial(torch.optim.SGD, lr=1.0, maximize=True))
+    opt.zero_grad()
+    opt.backward(ratio_loss(actor, batch))
+    opt.step()
+    expected = -weiszfeld(torch.cat([ref[p].flatten(1) for p in params], 1))
+    torch.testing.assert_close(torch.cat([p.grad.flatten() for p in params]), expected, rtol=1e-6, atol=1e-9)
+
+
+def test_a_stateful_inner_optimizer_with_a_parameter_the_loss_does_not_reach():
+    torch.manual_seed(0)
+    model = TwoNetworks().double()
+    g = torch.Generator().manual_seed(7)
+    x = torch.randn(63, 5, generator=g, dtype=torch.float64)
+    w = torch.randn(63, generator=g, dtype=torch.float64).pow(3)
+    opt = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), num_blocks=7, scope="tensor",
+                        inner=functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9), diagnostics=True)
+    critic = [p.detach().clone() for p in model.critic.parameters()]
+    for _ in range(2):
+        opt.zero_grad()
+        opt.backward(w * model.actor(x).sum(1))
+        opt.step()
+    assert all(p.grad is None for p in model.critic.parameters())
+    assert all(torch.equal(p, q) for p, q in zip(model.critic.parameters(), critic))
+    assert len(opt.last_step) == len(list(model.actor.parameters()))
+
+
+@pytest.mark.parametrize("inner", [None, functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9)],
+                         ids=["gram", "dense"])
+def test_max_iter_and_tol_reach_the_median_on_every_path(inner):
+    results = {}
+    for options in ({"max_iter": 1}, {"max_iter": 100}, {"max_iter": 100, "tol": 0.5}):
+        actor, opt = _actor_opt(inner=inner, diagnostics=True, scope="all", **options)
+        if inner is None:  # keep the compiled path out: this test is about the Gram and dense paths
+            opt.scope = "tensor"
+        opt.zero_grad()
+        opt.backward(ratio_loss(actor, make_batch(64, torch.float64)))
+        opt.step()
+        results[tuple(options.items())] = [info.iterations for info in opt.last_step]
+    one, hundred, loose = results.values()
+    assert max(one) <= 1 < max(hundred)
+    assert sum(loose) < sum(hundred)
+
+
+def test_dense_path_diagnostics_by_hand_in_float32():
+    actor, opt = _actor_opt(inner=functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9), diagnostics=True,
+                            scope="all")
+    actor.float()
+    batch = make_batch(64)
+    ref = block_loop(lambda: ratio_loss(actor, batch), list(actor.parameters()), 64, 8)
+    opt.zero_grad()
+    opt.backward(ratio_loss(actor, batch))
+    opt.step()
+    (info,) = opt.last_step
+    points = torch.cat([ref[p].flatten(1) for p in actor.parameters()], 1)
+    assert info.path == "dense" and info.weights.dtype == torch.float32
+    assert isinstance(info.iterations, int) and info.iterations > 0 and info.converged is True
+    torch.testing.assert_close(info.block_grad_norms, points.norm(dim=1), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("scope,groups,lrs,path", [
+    ("all", 2, (1.0, 1.0), "compiled"),
+    ("group", 1, (1.0,), "compiled"),
+    ("group", 2, (1.0, 1.0), "gram"),
+    ("tensor", 1, (1.0,), "gram"),
+    ("all", 2, (1.0, 0.5), "gram"),
+])
+def test_the_path_is_decided_by_scope_groups_and_inner_scales(scope, groups, lrs, path):
+    torch.manual_seed(0)
+    model = TwoNetworks().double()
+    param_groups = model.groups() if groups == 2 else [{"params": list(model.parameters())}]
+
+    def inner(inner_groups):
+        return torch.optim.SGD([{**g, "lr": lr} for g, lr in zip(inner_groups, lrs)], lr=1.0)
+
+    opt = GMOMOptimizer(torch.optim.SGD(param_groups, lr=0.0), num_blocks=7, scope=scope, inner=inner,
+                        diagnostics=True)
+    loss = heavy_loss(model)
+    ref = block_loop(loss, list(model.parameters()), 63, 7)
+    opt.zero_grad()
+    opt.backward(loss())
+    opt.step()
+    assert {info.path for info in opt.last_step} == {path}
+    scale = {id(p): lr for g, lr in zip(param_groups, lrs) for p in g["params"]}
+    units = scope_units(model, scope) if not (scope == "group" and groups == 1) else [list(model.parameters())]
+    for unit in units:
+        expected = weiszfeld(torch.cat([scale[id(p)] * ref[p].flatten(1) for p in unit], 1))
+        torch.testing.assert_close(torch.cat([p.grad.flatten() for p in unit]), expected, rtol=1e-6, atol=1e-9)
+
+
+def test_the_compiled_workspace_follows_a_change_of_dtype():
+    torch.manual_seed(0)
+    actor = Actor()
+    opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.0), num_blocks=8, diagnostics=True)
+    for dtype in (torch.float32, torch.float64):
+        actor.to(dtype)
+        batch = make_batch(64, dtype)
+        ref = block_loop(lambda: ratio_loss(actor, batch), list(actor.parameters()), 64, 8)
+        opt.zero_grad()
+        opt.backward(ratio_loss(actor, batch))
+        opt.step()
+        assert opt.last_step[0].path == "compiled" and opt._blocks.dtype == np.dtype(str(dtype).split(".")[1])
+        expected = weiszfeld(torch.cat([ref[p].double().flatten(1) for p in actor.parameters()], 1))
+        got = torch.cat([p.grad.double().flatten() for p in actor.parameters()])
+        tol = 1e-4 if dtype == torch.float32 else 1e-9
+        torch.testing.assert_close(got, expected, rtol=tol, atol=tol * expected.abs().max().item())

@@ -236,3 +236,15 @@ def test_ppo_resumed_after_it_learned_goes_on_where_it_stopped(tmp_path):
     records = metrics(tmp_path / "ip")
     assert records[12]["iteration"] == 13 and records[12]["episodic_return"] >= 0.5 * before
     assert final_performance(tmp_path / "ip") >= LEARNED
+
+
+def test_a_config_round_trips_through_json_and_unknown_options_are_named():
+    args = preset("robust-ppo-noclip", env="Hopper-v5", probe_offpolicy_at=(1, 37, 70), seed=4)
+    stored = json.loads(json.dumps(rundir.config_to_dict(args)))  # as config.json holds it: a list
+    assert stored["probe_offpolicy_at"] == [1, 37, 70]
+    assert rundir.config_from_dict(stored) == args
+    older = {k: v for k, v in stored.items() if k != "probe_offpolicy_at"}  # a config from before the option
+    assert rundir.config_from_dict(older).probe_offpolicy_at == ()
+    with pytest.raises(rundir.RunDirError) as error:
+        rundir.config_from_dict({**stored, "zeta": 1, "alpha": 2})
+    assert str(error.value) == "config.json has unknown options alpha, zeta"

@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -248,3 +249,27 @@ def test_a_config_round_trips_through_json_and_unknown_options_are_named():
     with pytest.raises(rundir.RunDirError) as error:
         rundir.config_from_dict({**stored, "zeta": 1, "alpha": 2})
     assert str(error.value) == "config.json has unknown options alpha, zeta"
+
+
+def test_the_default_run_dir_names_env_algo_and_seed():
+    args = preset("ppo", env="dm_control/cheetah-run-v0", seed=3)
+    assert rundir.resolve_run_dir(args) == Path("runs") / "dm_control-cheetah-run-v0__ppo__3"
+
+
+def test_read_config_says_what_is_wrong(tmp_path):
+    with pytest.raises(rundir.RunDirError) as error:
+        rundir.read_config(tmp_path)
+    assert str(error.value) == f"{tmp_path} holds no run (no config.json)"
+    (tmp_path / "config.json").write_text("{not json")
+    with pytest.raises(rundir.RunDirError, match=f"^cannot read {tmp_path / 'config.json'}: Expecting property name"):
+        rundir.read_config(tmp_path)
+    (tmp_path / "config.json").write_text("[1, 2]")
+    with pytest.raises(rundir.RunDirError) as error:
+        rundir.read_config(tmp_path)
+    assert str(error.value) == f"{tmp_path / 'config.json'} is not a JSON object"
+
+
+def test_read_jsonl_skips_unreadable_lines_and_keeps_the_rest(tmp_path):
+    path = tmp_path / "log.jsonl"
+    path.write_text('{"iteration": 1}\n{"iteration": 2, "torn\n[3]\n{"iteration": 4}\n{"iteration": 5, "x')
+    assert rundir.read_jsonl(path) == [{"iteration": 1}, {"iteration": 4}]

@@ -1,0 +1,178 @@
+"""Stable-Baselines3: the gradient-tail probe as a callback of its on-policy algorithms (PPO, A2C).
+
+Needs the ``sb3`` extra (``pip install robustgrad[sb3]``: ``stable-baselines3>=2.4``, which runs on Gymnasium 1.x).
+
+:class:`GradientTailCallback` measures, every ``every`` rollouts, the per-sample gradients of SB3's own loss terms on
+a minibatch of the rollout just collected, with the policy as it is (the on-policy probe of the paper's App. E):
+the policy-gradient term ``-min(Â ρ, Â clip(ρ))`` and the entropy term for the actor, the value term for the critic,
+with the advantage ``Â`` (normalised as SB3 does) and the ratio ``ρ`` as scalars, each split by sign. The statistics
+go to SB3's logger (``tails/actor/kurtosis``, ...: its TensorBoard shows them) and optionally to a JSONL file.
+Training does not change: the probe reads no global RNG and writes no ``.grad``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, NamedTuple, Optional, Union
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3.common.buffers import BaseBuffer, RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.type_aliases import RolloutBufferSamples
+
+from robustgrad.probe import GradientTailProbe
+
+__all__ = ["GradientTailCallback", "LossTerms", "actor_critic_parameters", "loss_terms", "rollout_minibatch"]
+
+
+class LossTerms(NamedTuple):
+    """SB3's PPO loss on a minibatch, per sample (their means are SB3's ``policy_loss``, ``entropy_loss`` and
+    ``value_loss``), and the scalars that multiply the per-sample policy gradients."""
+
+    policy: torch.Tensor  # [N] -min(Â ρ, Â clip(ρ, 1 ± ε)), or -Â ρ without a clip range
+    entropy: torch.Tensor  # [N] -H(π(·|s)) (or log π(a|s) where the entropy has no closed form)
+    value: torch.Tensor  # [N] (R̂ - V)², V clipped around the old value with a value clip range
+    advantages: torch.Tensor  # [N] Â as the loss uses it (normalised over the minibatch if SB3 does)
+    ratio: torch.Tensor  # [N] ρ = π(a|s) / π_old(a|s)
+
+    def total(self, ent_coef: float, vf_coef: float) -> torch.Tensor:
+        """The per-sample loss whose mean is SB3's ``loss``."""
+        return self.policy + ent_coef * self.entropy + vf_coef * self.value
+
+
+def actor_critic_parameters(policy: ActorCriticPolicy) -> dict[str, list[torch.nn.Parameter]]:
+    """The policy's parameters as ``actor`` (its features extractor when not shared, ``mlp_extractor.policy_net``,
+    ``action_net``, ``log_std``), ``critic`` (likewise for the value function) and, when the features extractor is
+    shared and has parameters, ``shared``."""
+    def params(*modules: Optional[torch.nn.Module]) -> list[torch.nn.Parameter]:
+        return [p for module in modules if module is not None for p in module.parameters()]
+
+    extractor = policy.mlp_extractor
+    separate = not policy.share_features_extractor
+    groups = {
+        "actor": params(policy.pi_features_extractor if separate else None, extractor.policy_net, policy.action_net)
+        + ([policy.log_std] if isinstance(getattr(policy, "log_std", None), torch.nn.Parameter) else []),
+        "critic": params(policy.vf_features_extractor if separate else None, extractor.value_net, policy.value_net),
+    }
+    shared = [] if separate else params(policy.features_extractor)
+    return {**groups, "shared": shared} if shared else groups
+
+
+def rollout_minibatch(buffer: RolloutBuffer, size: int, rng: np.random.Generator) -> RolloutBufferSamples:
+    """``size`` samples of a filled rollout buffer drawn with ``rng`` (not the global RNG), as SB3's
+    ``RolloutBufferSamples``; the buffer itself is left as it is."""
+    total = buffer.buffer_size * buffer.n_envs
+    indices = rng.choice(total, size=min(size, total), replace=False)
+
+    def flat(name: str) -> torch.Tensor:
+        return buffer.to_torch(BaseBuffer.swap_and_flatten(getattr(buffer, name))[indices])
+
+    return RolloutBufferSamples(
+        flat("observations"), flat("actions"), flat("values").flatten(), flat("log_probs").flatten(),
+        flat("advantages").flatten(), flat("returns").flatten(),
+    )
+
+
+def loss_terms(model: OnPolicyAlgorithm, data: RolloutBufferSamples, clip_range: Optional[float],
+               clip_range_vf: Optional[float]) -> LossTerms:
+    """SB3's PPO loss terms per sample on ``data`` (a ``RolloutBufferSamples``), with the policy as it is."""
+    actions = data.actions
+    if isinstance(model.action_space, gym.spaces.Discrete):
+        actions = actions.long().flatten()
+    values, log_prob, entropy = model.policy.evaluate_actions(data.observations, actions)
+    values = values.flatten()
+    advantages = data.advantages
+    if getattr(model, "normalize_advantage", False) and len(advantages) > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    ratio = torch.exp(log_prob - data.old_log_prob)
+    if clip_range is None:
+        policy = -advantages * ratio
+    else:
+        policy = -torch.min(advantages * ratio, advantages * torch.clamp(ratio, 1 - clip_range, 1 + clip_range))
+    if clip_range_vf is not None:
+        values = data.old_values + torch.clamp(values - data.old_values, -clip_range_vf, clip_range_vf)
+    value = (data.returns - values).pow(2)
+    entropy_term = log_prob if entropy is None else -entropy
+    return LossTerms(policy, entropy_term, value, advantages.detach(), ratio.detach())
+
+
+class GradientTailCallback(BaseCallback):
+    """Tail reports of an SB3 PPO or A2C agent's per-sample gradients (Sec. 3, App. E), every ``every`` rollouts.
+
+    Args:
+        every: measure after rollouts 1, 1 + every, ... (App. E: every 10th iteration).
+        batch_size: samples of the rollout per measurement (drawn with the callback's own seeded RNG).
+        jsonl: also append one JSON line per report to this file (``timesteps``, ``rollout``, ``network``, then
+            the report's statistics).
+        n_directions: random directions of the Gaussian-fraction test (App. D: 100).
+        seed: of the minibatch draws and of the probe's directions.
+        verbose: SB3's verbosity.
+
+    Attributes:
+        history: every record written (also without ``jsonl``).
+
+    Example:
+        >>> model = PPO("MlpPolicy", "InvertedPendulum-v5")  # doctest: +SKIP
+        >>> model.learn(50_000, callback=GradientTailCallback(every=5, jsonl="tails.jsonl"))  # doctest: +SKIP
+    """
+
+    def __init__(self, every: int = 10, batch_size: int = 64, jsonl: Optional[Union[str, Path]] = None,
+                 n_directions: int = 100, seed: int = 0, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"every must be an integer >= 1 (rollouts between measurements), got {every!r}")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 8:
+            raise ValueError(f"batch_size must be an integer >= 8 (the probe needs 8 samples), got {batch_size!r}")
+        self.every = every
+        self.batch_size = batch_size
+        self.jsonl = None if jsonl is None else Path(jsonl)
+        self.n_directions = n_directions
+        self.seed = seed
+        self.history: list[dict[str, Any]] = []
+        self._rng = np.random.default_rng(seed)
+        self._rollouts = 0
+
+    def _init_callback(self) -> None:
+        if not isinstance(self.model, OnPolicyAlgorithm) or not isinstance(self.model.policy, ActorCriticPolicy):
+            raise TypeError(
+                f"GradientTailCallback probes SB3's on-policy actor-critic algorithms (PPO, A2C), got "
+                f"{type(self.model).__name__}"
+            )
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self._rollouts += 1
+        if (self._rollouts - 1) % self.every == 0:
+            self._measure()
+
+    def _measure(self) -> None:
+        model = self.model
+        clip_range = getattr(model, "clip_range", None)
+        clip = None if clip_range is None else float(clip_range(model._current_progress_remaining))
+        clip_vf_schedule = getattr(model, "clip_range_vf", None)
+        clip_vf = None if clip_vf_schedule is None else float(clip_vf_schedule(model._current_progress_remaining))
+        data = rollout_minibatch(model.rollout_buffer, self.batch_size, self._rng)
+        probe = GradientTailProbe(actor_critic_parameters(model.policy), n_directions=self.n_directions,
+                                  seed=self.seed + self._rollouts)
+        try:
+            terms = loss_terms(model, data, clip, clip_vf)
+            reports = probe.measure(terms.total(float(model.ent_coef), float(model.vf_coef)),
+                                    scalars={"advantage": terms.advantages, "ratio": terms.ratio})
+        finally:
+            probe.close()
+        for network, report in reports.items():
+            record = {"timesteps": self.num_timesteps, "rollout": self._rollouts, "network": network,
+                      **report.to_dict()}
+            self.history.append(record)
+            for key, value in report.to_dict().items():
+                self.logger.record(f"tails/{network}/{key}", value)
+            if self.jsonl is not None:
+                with self.jsonl.open("a") as file:
+                    file.write(json.dumps(record) + "\n")

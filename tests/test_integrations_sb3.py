@@ -1,0 +1,117 @@
+"""The Stable-Baselines3 integration: GradientTailCallback on SB3's own PPO."""
+
+import copy
+import json
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("stable_baselines3")
+
+from stable_baselines3 import A2C, PPO  # noqa: E402
+from stable_baselines3.common.buffers import BaseBuffer  # noqa: E402
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList  # noqa: E402
+
+from integrations.sb3 import GradientTailCallback, actor_critic_parameters  # noqa: E402
+from robustgrad import GradientTailProbe  # noqa: E402
+
+
+def make_ppo(seed=0, **overrides):
+    options = dict(n_steps=128, batch_size=32, n_epochs=2, seed=seed, device="cpu")
+    return PPO("MlpPolicy", "InvertedPendulum-v5", **{**options, **overrides})
+
+
+class Snapshot(BaseCallback):
+    """Keeps, at each rollout's end, what the probe sees: the policy's weights, the buffer, the probe's RNG."""
+
+    def __init__(self, probe_callback):
+        super().__init__()
+        self.probe_callback = probe_callback
+        self.states = []
+
+    def _on_step(self):
+        return True
+
+    def _on_rollout_end(self):
+        buffer = self.model.rollout_buffer
+        arrays = {name: BaseBuffer.swap_and_flatten(getattr(buffer, name)).copy()
+                  for name in ("observations", "actions", "values", "log_probs", "advantages", "returns")}
+        self.states.append((copy.deepcopy(self.model.policy.state_dict()), arrays,
+                            copy.deepcopy(self.probe_callback._rng.bit_generator.state)))
+
+
+def reference_reports(state, batch_size, rollout, n_directions):
+    """The callback's measurement redone by hand: SB3's PPO formulas written out, GradientTailProbe directly."""
+    weights, arrays, rng_state = state
+    policy = make_ppo(seed=5).policy  # a fresh policy of the same shape, given the weights of the rollout's end
+    policy.load_state_dict(weights)
+    policy.set_training_mode(False)
+    rng = np.random.default_rng()
+    rng.bit_generator.state = rng_state
+    total = len(arrays["advantages"])
+    idx = rng.choice(total, size=batch_size, replace=False)
+    obs, actions = torch.as_tensor(arrays["observations"][idx]), torch.as_tensor(arrays["actions"][idx])
+    old_log_prob = torch.as_tensor(arrays["log_probs"][idx]).flatten()
+    adv = torch.as_tensor(arrays["advantages"][idx]).flatten()
+    returns = torch.as_tensor(arrays["returns"][idx]).flatten()
+    probe = GradientTailProbe(actor_critic_parameters(policy), n_directions=n_directions, seed=rollout)
+    values, log_prob, entropy = policy.evaluate_actions(obs, actions)
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    ratio = torch.exp(log_prob - old_log_prob)
+    eps = 0.2
+    loss = (-torch.min(adv * ratio, adv * ratio.clamp(1 - eps, 1 + eps)) - 0.0 * entropy
+            + 0.5 * (returns - values.flatten()).pow(2))
+    reports = probe.measure(loss, scalars={"advantage": adv.detach(), "ratio": ratio.detach()})
+    probe.close()
+    return reports
+
+
+def test_the_callbacks_statistics_equal_the_probe_on_the_same_batch(tmp_path):
+    model = make_ppo()
+    callback = GradientTailCallback(every=2, batch_size=48, jsonl=tmp_path / "tails.jsonl", n_directions=20, seed=0)
+    snapshot = Snapshot(callback)
+    model.learn(3 * 128, callback=CallbackList([snapshot, callback]))
+    assert [r["rollout"] for r in callback.history] == [1, 1, 3, 3]
+    assert [r["network"] for r in callback.history] == ["actor", "critic", "actor", "critic"]
+    lines = [json.loads(line) for line in (tmp_path / "tails.jsonl").read_text().splitlines()]
+    assert lines == callback.history
+    for rollout in (1, 3):
+        reports = reference_reports(snapshot.states[rollout - 1], 48, rollout, 20)
+        for network, report in reports.items():
+            (got,) = [r for r in callback.history if r["rollout"] == rollout and r["network"] == network]
+            expected = report.to_dict()
+            assert set(got) - {"timesteps", "rollout", "network"} == set(expected)
+            for key, value in expected.items():
+                assert got[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+            assert {"kurtosis", "advantage/neg/kurtosis", "advantage/pos/kurtosis"} <= set(got)  # ρ = 1 on-policy
+
+
+@pytest.mark.parametrize("algo", [PPO, A2C])
+def test_training_with_and_without_the_callback_is_identical(algo):
+    runs = []
+    for callback in (None, GradientTailCallback(every=1, batch_size=32, n_directions=10)):
+        model = algo("MlpPolicy", "InvertedPendulum-v5", n_steps=64 if algo is PPO else 16, seed=1, device="cpu",
+                     **({"batch_size": 32, "n_epochs": 2} if algo is PPO else {}))
+        model.learn(3 * model.n_steps, callback=callback)
+        runs.append((model.policy.state_dict(), model.policy.optimizer.state_dict(), torch.get_rng_state(),
+                     np.random.get_state()[1].copy()))
+        if callback is not None:
+            assert len(callback.history) == 6  # three rollouts, actor and critic
+    (weights, opt, torch_rng, np_rng), (weights_cb, opt_cb, torch_rng_cb, np_rng_cb) = runs
+    assert all(torch.equal(weights[k], weights_cb[k]) for k in weights)
+    for a, b in zip(opt["state"].values(), opt_cb["state"].values()):
+        assert all(torch.equal(a[k], b[k]) for k in a if isinstance(a[k], torch.Tensor))
+    assert torch.equal(torch_rng, torch_rng_cb) and np.array_equal(np_rng, np_rng_cb)
+
+
+def test_the_callback_refuses_an_off_policy_algorithm_and_bad_options():
+    from stable_baselines3 import SAC
+
+    with pytest.raises(ValueError, match="every must be an integer >= 1"):
+        GradientTailCallback(every=0)
+    with pytest.raises(ValueError, match="batch_size must be an integer >= 8"):
+        GradientTailCallback(batch_size=4)
+    model = SAC("MlpPolicy", "InvertedPendulum-v5", learning_starts=10, seed=0, device="cpu")
+    with pytest.raises(TypeError, match="on-policy actor-critic algorithms \\(PPO, A2C\\), got SAC"):
+        model.learn(20, callback=GradientTailCallback())

@@ -1,4 +1,4 @@
-"""Stable-Baselines3: the gradient-tail probe as a callback of its on-policy algorithms (PPO, A2C).
+"""Stable-Baselines3: the gradient-tail probe as a callback of its on-policy algorithms (PPO, A2C), and RobustPPO.
 
 Needs the ``sb3`` extra (``pip install robustgrad[sb3]``: ``stable-baselines3>=2.4``, which runs on Gymnasium 1.x).
 
@@ -8,6 +8,10 @@ the policy-gradient term ``-min(Â ρ, Â clip(ρ))`` and the entropy term for t
 with the advantage ``Â`` (normalised as SB3 does) and the ratio ``ρ`` as scalars, each split by sign. The statistics
 go to SB3's logger (``tails/actor/kurtosis``, ...: its TensorBoard shows them) and optionally to a JSONL file.
 Training does not change: the probe reads no global RNG and writes no ``.grad``.
+
+:class:`RobustPPO` is SB3's PPO with each minibatch step aggregated by Block-GMOM (Sec. 5, Alg. 1) through
+:class:`~robustgrad.GMOMOptimizer`, on the per-sample loss whose mean is SB3's loss; SB3's clips are off by default
+(Robust-PPO-NoClip) and come back with its own arguments. Everything else is SB3's.
 """
 
 from __future__ import annotations
@@ -19,15 +23,23 @@ from typing import Any, NamedTuple, Optional, Union
 import gymnasium as gym
 import numpy as np
 import torch
+import functools
+from typing import Literal
+
+import torch.nn.functional as F
+from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import BaseBuffer, RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import RolloutBufferSamples
+from stable_baselines3.common.utils import explained_variance
 
+from robustgrad.gmom import GMOMOptimizer
 from robustgrad.probe import GradientTailProbe
 
-__all__ = ["GradientTailCallback", "LossTerms", "actor_critic_parameters", "loss_terms", "rollout_minibatch"]
+__all__ = ["GradientTailCallback", "LossTerms", "RobustPPO", "actor_critic_parameters", "loss_terms",
+           "rollout_minibatch"]
 
 
 class LossTerms(NamedTuple):
@@ -39,6 +51,7 @@ class LossTerms(NamedTuple):
     value: torch.Tensor  # [N] (R̂ - V)², V clipped around the old value with a value clip range
     advantages: torch.Tensor  # [N] Â as the loss uses it (normalised over the minibatch if SB3 does)
     ratio: torch.Tensor  # [N] ρ = π(a|s) / π_old(a|s)
+    log_ratio: torch.Tensor  # [N] log ρ (for SB3's approximate KL)
 
     def total(self, ent_coef: float, vf_coef: float) -> torch.Tensor:
         """The per-sample loss whose mean is SB3's ``loss``."""
@@ -89,16 +102,17 @@ def loss_terms(model: OnPolicyAlgorithm, data: RolloutBufferSamples, clip_range:
     advantages = data.advantages
     if getattr(model, "normalize_advantage", False) and len(advantages) > 1:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-    ratio = torch.exp(log_prob - data.old_log_prob)
+    log_ratio = log_prob - data.old_log_prob
+    ratio = torch.exp(log_ratio)
     if clip_range is None:
         policy = -advantages * ratio
     else:
         policy = -torch.min(advantages * ratio, advantages * torch.clamp(ratio, 1 - clip_range, 1 + clip_range))
     if clip_range_vf is not None:
         values = data.old_values + torch.clamp(values - data.old_values, -clip_range_vf, clip_range_vf)
-    value = (data.returns - values).pow(2)
+    value = F.mse_loss(data.returns, values, reduction="none")
     entropy_term = log_prob if entropy is None else -entropy
-    return LossTerms(policy, entropy_term, value, advantages.detach(), ratio.detach())
+    return LossTerms(policy, entropy_term, value, advantages.detach(), ratio.detach(), log_ratio.detach())
 
 
 class GradientTailCallback(BaseCallback):
@@ -176,3 +190,125 @@ class GradientTailCallback(BaseCallback):
             if self.jsonl is not None:
                 with self.jsonl.open("a") as file:
                     file.write(json.dumps(record) + "\n")
+
+
+class RobustPPO(PPO):
+    """SB3's PPO with Block-GMOM in place of the minibatch mean (Garg et al. 2021, Sec. 5: Robust-PPO-NoClip).
+
+    Each minibatch step hands the per-sample loss ``policy + ent_coef * entropy + vf_coef * value`` (whose mean is
+    SB3's loss) to a :class:`~robustgrad.GMOMOptimizer` around the policy's own optimizer: ``num_blocks`` block
+    means, plain SGD per block (``inner_lr``), the geometric median, then SB3's Adam. The paper drops PPO's three
+    clips for it, so ``clip_range``, ``clip_range_vf`` and ``max_grad_norm`` default to None (off); pass SB3's
+    values to turn them back on (the gradient-norm clip then clips the median). ``gmom=False`` is SB3's PPO with
+    those clips optional. Other arguments are SB3's PPO's; ``save``/``load``, ``VecNormalize``, callbacks and
+    several envs work unchanged (the optimizer's state, GMOM's inner state included, is saved with the model).
+
+    Args:
+        gmom: aggregate with Block-GMOM (default) or take SB3's mean.
+        num_blocks: blocks per minibatch (paper: 8; the minibatch needs at least that many samples).
+        inner_lr: the per-block SGD's learning rate (paper: 1.0).
+        max_iter: geometric-median iterations at most (paper: 100).
+        scope: ``"group"`` (default): separate medians of the actor's and the critic's parameters (and of a shared
+            features extractor's), the paper's choice, where actor and critic have their own optimizers and the
+            critic's large value gradients cannot outvote the actor's; ``"all"``: one median over all parameters.
+    """
+
+    def __init__(self, policy: Any, env: Any, *, gmom: bool = True, num_blocks: int = 8, inner_lr: float = 1.0,
+                 max_iter: int = 100, scope: Literal["group", "all"] = "group",
+                 clip_range: Optional[float] = None, clip_range_vf: Optional[float] = None,
+                 max_grad_norm: Optional[float] = None, **kwargs: Any) -> None:
+        if scope not in ("group", "all"):
+            raise ValueError(f"scope must be 'group' (separate actor and critic medians) or 'all', got {scope!r}")
+        self.gmom = gmom
+        self.num_blocks = num_blocks
+        self.inner_lr = inner_lr
+        self.max_iter = max_iter
+        self.scope = scope
+        self.ratio_clip = clip_range
+        super().__init__(policy, env, clip_range=float("inf") if clip_range is None else clip_range,
+                         clip_range_vf=clip_range_vf, max_grad_norm=max_grad_norm, **kwargs)
+        if gmom and self.batch_size < num_blocks:
+            raise ValueError(f"batch_size={self.batch_size} is smaller than num_blocks={num_blocks}: each block "
+                             f"needs a sample; use a larger batch_size or fewer blocks")
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if not self.gmom:
+            return
+        policy = self.policy
+        groups = actor_critic_parameters(policy) if self.scope == "group" else {"all": list(policy.parameters())}
+        outer = policy.optimizer_class([{"params": params} for params in groups.values()],
+                                       lr=self.lr_schedule(1), **policy.optimizer_kwargs)
+        if self.max_grad_norm is not None:  # SB3's clip, on the median the outer optimizer is about to apply
+            outer.register_step_pre_hook(functools.partial(_clip_grad_norm, list(policy.parameters()),
+                                                           self.max_grad_norm))
+        policy.optimizer = GMOMOptimizer(outer, num_blocks=self.num_blocks,
+                                         inner=functools.partial(torch.optim.SGD, lr=self.inner_lr),
+                                         max_iter=self.max_iter, scope=self.scope, modules=policy)
+
+    def train(self) -> None:
+        """One pass of SB3's PPO update over the rollout buffer, each minibatch step Block-GMOM's (or the mean)."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        progress = self._current_progress_remaining
+        clip = float(self.clip_range(progress))
+        clip = None if clip == float("inf") else clip
+        clip_vf = None if self.clip_range_vf is None else float(self.clip_range_vf(progress))
+        logs: dict[str, list[float]] = {"entropy_loss": [], "policy_gradient_loss": [], "value_loss": [],
+                                        "clip_fraction": []}
+        for _ in range(self.n_epochs):
+            kls: list[float] = []
+            stop = False
+            for data in self.rollout_buffer.get(self.batch_size):
+                terms = loss_terms(self, data, clip, clip_vf)
+                policy_loss, entropy_loss, value_loss = terms.policy.mean(), terms.entropy.mean(), terms.value.mean()
+                loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
+                for key, value in (("policy_gradient_loss", policy_loss), ("entropy_loss", entropy_loss),
+                                   ("value_loss", value_loss)):
+                    logs[key].append(value.item())
+                if clip is not None:
+                    logs["clip_fraction"].append(torch.mean((torch.abs(terms.ratio - 1) > clip).float()).item())
+                with torch.no_grad():  # SB3's approximate KL, for its early stop at 1.5 target_kl
+                    kls.append(torch.mean((torch.exp(terms.log_ratio) - 1) - terms.log_ratio).cpu().numpy())
+                if self.target_kl is not None and kls[-1] > 1.5 * self.target_kl:
+                    stop = True
+                    break
+                self._step(loss, terms)
+            self._n_updates += 1
+            if stop:
+                break
+        self._log(logs, kls, loss, clip, clip_vf)
+
+    def _step(self, loss: torch.Tensor, terms: LossTerms) -> None:
+        optimizer = self.policy.optimizer
+        optimizer.zero_grad()
+        if self.gmom:
+            optimizer.backward(terms.total(self.ent_coef, self.vf_coef))
+        else:
+            loss.backward()
+            if self.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+        optimizer.step()
+
+    def _log(self, logs: dict[str, list[float]], kls: list[float], loss: torch.Tensor, clip: Optional[float],
+             clip_vf: Optional[float]) -> None:
+        """SB3's PPO training logs."""
+        buffer = self.rollout_buffer
+        for key, values in logs.items():
+            if values:
+                self.logger.record(f"train/{key}", np.mean(values))
+        self.logger.record("train/approx_kl", np.mean(kls))
+        self.logger.record("train/loss", loss.item())
+        self.logger.record("train/explained_variance",
+                           explained_variance(buffer.values.flatten(), buffer.returns.flatten()))
+        if hasattr(self.policy, "log_std"):
+            self.logger.record("train/std", torch.exp(self.policy.log_std).mean().item())
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        if clip is not None:
+            self.logger.record("train/clip_range", clip)
+        if clip_vf is not None:
+            self.logger.record("train/clip_range_vf", clip_vf)
+
+
+def _clip_grad_norm(params: list[torch.nn.Parameter], max_norm: float, *_: Any) -> None:
+    torch.nn.utils.clip_grad_norm_(params, max_norm)

@@ -115,3 +115,70 @@ def test_the_callback_refuses_an_off_policy_algorithm_and_bad_options():
     model = SAC("MlpPolicy", "InvertedPendulum-v5", learning_starts=10, seed=0, device="cpu")
     with pytest.raises(TypeError, match="on-policy actor-critic algorithms \\(PPO, A2C\\), got SAC"):
         model.learn(20, callback=GradientTailCallback())
+
+
+def _robust(**overrides):
+    from integrations.sb3 import RobustPPO
+
+    options = dict(n_steps=128, batch_size=32, n_epochs=2, seed=0, device="cpu")
+    return RobustPPO("MlpPolicy", "InvertedPendulum-v5", **{**options, **overrides})
+
+
+def test_robust_ppo_without_gmom_and_with_sb3s_clips_is_sb3s_ppo_step_for_step():
+    sb3 = make_ppo(clip_range_vf=0.3, ent_coef=0.01, target_kl=1e-6)
+    sb3.learn(4 * 128)  # each built and trained in turn: the global RNGs are seeded by the constructor
+    ours = _robust(gmom=False, clip_range=0.2, clip_range_vf=0.3, max_grad_norm=0.5, ent_coef=0.01, target_kl=1e-6)
+    ours.learn(4 * 128)
+    for (name, a), (_, b) in zip(sb3.policy.state_dict().items(), ours.policy.state_dict().items()):
+        assert torch.equal(a, b), name
+    assert sb3._n_updates == ours._n_updates < 4 * 2  # target_kl stopped some epochs early, in both
+    for key, value in sb3.logger.name_to_value.items():
+        assert ours.logger.name_to_value[key] == value, key
+
+
+def test_robust_ppo_steps_with_gmom_on_separate_actor_and_critic_medians():
+    from robustgrad import GMOMOptimizer
+
+    model = _robust()
+    optimizer = model.policy.optimizer
+    assert isinstance(optimizer, GMOMOptimizer) and optimizer.scope == "group" and optimizer.num_blocks == 8
+    groups = actor_critic_parameters(model.policy)
+    assert [len(g["params"]) for g in optimizer.param_groups] == [len(groups["actor"]), len(groups["critic"])]
+    assert model.max_grad_norm is None and model.clip_range_vf is None
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(2 * 128)
+    assert all(not torch.equal(p, q) for p, q in zip(model.policy.parameters(), before))
+    assert _robust(scope="all").policy.optimizer.scope == "all"
+
+
+def test_robust_ppo_save_and_load_round_trip_its_gmom_state(tmp_path):
+    model = _robust(n_epochs=1)
+    model.learn(2 * 128)
+    model.save(tmp_path / "robust")
+    loaded = type(model).load(tmp_path / "robust", device="cpu")
+    saved, restored = model.policy.optimizer.state_dict(), loaded.policy.optimizer.state_dict()
+    assert restored["num_blocks"] == 8 and len(restored["inner"]) == len(saved["inner"])
+    assert restored["outer"]["param_groups"] == saved["outer"]["param_groups"]
+    for key, state in saved["outer"]["state"].items():
+        assert all(torch.equal(state[k], restored["outer"]["state"][key][k]) for k in state)
+    for a, b in zip(model.policy.parameters(), loaded.policy.parameters()):
+        assert torch.equal(a, b)
+    loaded.set_env(model.get_env())
+    loaded.learn(128, reset_num_timesteps=False)
+
+
+def test_robust_ppo_refuses_blocks_larger_than_the_minibatch_and_an_unknown_scope():
+    with pytest.raises(ValueError, match="batch_size=4 is smaller than num_blocks=8"):
+        _robust(batch_size=4)
+    with pytest.raises(ValueError, match="scope must be 'group'"):
+        _robust(scope="tensor")
+
+
+@pytest.mark.slow
+def test_robust_ppo_learns_inverted_pendulum_within_50k_steps():
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    model = _robust(n_steps=1024, batch_size=64, n_epochs=10, learning_rate=3e-4, seed=1)
+    model.learn(50_000)
+    mean_return, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=10, deterministic=True)
+    assert mean_return >= 500

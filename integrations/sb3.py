@@ -82,8 +82,9 @@ def rollout_minibatch(buffer: RolloutBuffer, size: int, rng: np.random.Generator
     total = buffer.buffer_size * buffer.n_envs
     indices = rng.choice(total, size=min(size, total), replace=False)
 
-    def flat(name: str) -> torch.Tensor:
-        return buffer.to_torch(BaseBuffer.swap_and_flatten(getattr(buffer, name))[indices])
+    def flat(name: str) -> torch.Tensor:  # the buffer flattens its arrays in place once training reads them
+        array = getattr(buffer, name)
+        return buffer.to_torch((array if buffer.generator_ready else BaseBuffer.swap_and_flatten(array))[indices])
 
     return RolloutBufferSamples(
         flat("observations"), flat("actions"), flat("values").flatten(), flat("log_probs").flatten(),

@@ -5,10 +5,11 @@ The fast paths lean on five things torch does not promise to keep:
 - ``torch.autograd.graph._engine_run_backward``: the engine call under ``torch.autograd.grad``, without its
   ~25 µs of argument checks per call (a fifth of GMOM's backward on the PPO networks). Fallback:
   ``torch.autograd.grad``.
-- the saved tensors of autograd's ``addmm``/``mm``/``expand`` nodes (``_saved_mat1``, ``_saved_self``,
-  ``_saved_alpha``, ``_saved_beta``, ``_saved_self_sym_sizes``), which let a watched ``nn.Linear``'s input be read
-  off the graph without a forward hook, and a broadcast parameter be found. Fallback: forward hooks on the Linear
-  layers too; broadcast parameters take the exact path.
+- the saved tensors of autograd's ``addmm``/``mm``/``expand``/``mul`` nodes (``_saved_mat1``, ``_saved_self``,
+  ``_saved_alpha``, ``_saved_beta``, ``_saved_self_sym_sizes``, ``_saved_other``), which let a watched
+  ``nn.Linear``'s input be read off the graph without a forward hook, and a broadcast parameter be found (through an
+  ``expand``, or a product with a batch tensor). Fallback: forward hooks on the Linear layers too; broadcast
+  parameters take the exact path.
 - ``Tensor._version``, which tells whether a recorded input was modified in place after the forward. Fallback:
   hooks record a copy of the input; the graph read-off (which needs the version) is off.
 - ``torch.nn.modules.batchnorm._BatchNorm``, the base of the batch norms (which mix samples). Fallback: the
@@ -42,6 +43,7 @@ __all__ = [
     "reads_linear_inputs",
     "linear_input",
     "expand_input_shape",
+    "product_factor",
     "version",
     "recorded",
     "is_batch_norm",
@@ -53,6 +55,7 @@ __all__ = [
 ADDMM_SAVED = ("_saved_mat1", "_saved_alpha", "_saved_beta")
 MM_SAVED = "_saved_self"
 EXPAND_SAVED = "_saved_self_sym_sizes"
+MUL_SAVED = ("_saved_self", "_saved_other")
 VERSION = "_version"
 _PUBLIC_BATCH_NORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)
 
@@ -64,6 +67,7 @@ class Features:
     engine_backward: Optional[Callable[..., tuple[Optional[Tensor], ...]]]
     saved_linear_inputs: bool
     saved_expand_sizes: bool
+    saved_product_operands: bool
     versions: bool
     batch_norm_base: Optional[type]
     step_hooks: Optional[tuple[dict, dict, Callable[[], bool]]]
@@ -76,6 +80,7 @@ class Features:
                 ("torch.autograd.graph._engine_run_backward", self.engine_backward is not None),
                 ("the saved tensors of AddmmBackward0/MmBackward0", self.saved_linear_inputs),
                 ("ExpandBackward0._saved_self_sym_sizes", self.saved_expand_sizes),
+                ("MulBackward0._saved_self/_saved_other", self.saved_product_operands),
                 ("Tensor._version", self.versions),
                 ("torch.nn.modules.batchnorm._BatchNorm", self.batch_norm_base is not None),
                 ("the optimizer's private step-hook machinery", self.step_hooks is not None),
@@ -90,6 +95,7 @@ def features() -> Features:
         engine_backward=_checked(_engine_backward),
         saved_linear_inputs=bool(_checked(_saved_linear_inputs)),
         saved_expand_sizes=bool(_checked(_saved_expand_sizes)),
+        saved_product_operands=bool(_checked(_saved_product_operands)),
         versions=bool(_checked(_versions)),
         batch_norm_base=_checked(_batch_norm_base),
         step_hooks=_checked(_step_hooks),
@@ -138,6 +144,12 @@ def _saved_linear_inputs() -> bool:
 def _saved_expand_sizes() -> bool:
     leaf = torch.zeros(1, 3, requires_grad=True)
     return tuple(getattr(leaf.expand(4, 3).grad_fn, EXPAND_SAVED)) == (1, 3)
+
+
+def _saved_product_operands() -> bool:
+    batch, leaf = torch.full((4, 3), 2.0), torch.ones(3, requires_grad=True)
+    left, right = (batch * leaf).grad_fn, (leaf * batch).grad_fn
+    return torch.equal(getattr(left, MUL_SAVED[0]), batch) and torch.equal(getattr(right, MUL_SAVED[1]), batch)
 
 
 def _versions() -> bool:
@@ -201,6 +213,14 @@ def expand_input_shape(node: Node) -> Optional[tuple[int, ...]]:
     if not features().saved_expand_sizes:
         return None
     return tuple(getattr(node, EXPAND_SAVED))
+
+
+def product_factor(node: Node, side: int) -> Optional[Tensor]:
+    """The operand of a ``mul`` node other than input ``side`` (the one ``side``'s gradient is multiplied by); None
+    where torch does not show it (the product's parameter then takes the exact path)."""
+    if not features().saved_product_operands:
+        return None
+    return getattr(node, MUL_SAVED[1 - side])
 
 
 def version(t: Tensor) -> int:

@@ -20,16 +20,19 @@ from robustgrad.ppo.train import make_optimizer
 
 class Model(nn.Module):
     """A PPO actor's layout (Linear layers, a bare log-std reaching the batch through an expand) with a LayerNorm
-    (a hooked layer) and a BatchNorm in eval mode (a batch norm that mixes nothing)."""
+    (a hooked layer), a BatchNorm in eval mode (a batch norm that mixes nothing) and a bare gain reaching the batch
+    through a product (as Stable-Baselines3's Gaussian scales a batch tensor by ``log_std.exp()``)."""
 
     def __init__(self):
         super().__init__()
         self.body = nn.Sequential(nn.Linear(5, 12), nn.LayerNorm(12), nn.Tanh(), nn.BatchNorm1d(12), nn.Linear(12, 3))
         self.body[3].eval()
         self.log_std = nn.Parameter(torch.full((3,), -0.3))
+        self.gain = nn.Parameter(torch.tensor([0.2, -0.1, 0.4]))
 
     def forward(self, obs, action):
-        return gaussian_log_prob(action, self.body(obs), self.log_std)
+        mean = self.body(obs)
+        return gaussian_log_prob(action, mean, self.log_std) - 0.1 * (action * self.gain.exp() - mean).pow(2).sum(-1)
 
 
 def make_loss(model, n=48):
@@ -51,6 +54,10 @@ def _no_saved_expand_sizes(monkeypatch):
     monkeypatch.setattr(_compat, "EXPAND_SAVED", "_saved_sizes")
 
 
+def _no_saved_product_operands(monkeypatch):
+    monkeypatch.setattr(_compat, "MUL_SAVED", ("_saved_left", "_saved_right"))
+
+
 def _no_versions(monkeypatch):
     monkeypatch.setattr(_compat, "VERSION", "_version_counter")
 
@@ -67,6 +74,7 @@ REMOVALS = {
     "_engine_run_backward": _no_engine_backward,
     "AddmmBackward0": _no_saved_linear_inputs,
     "_saved_self_sym_sizes": _no_saved_expand_sizes,
+    "MulBackward0": _no_saved_product_operands,
     "Tensor._version": _no_versions,
     "_BatchNorm": _no_batch_norm_base,
     "step-hook machinery": _no_step_hook_machinery,
@@ -138,6 +146,7 @@ def test_probe_norms_and_grams_equal_the_loop_with_each_name_missing(missing, mo
         grams = engine.per_sample_grams(loss())
     log_std_route = "exact" if missing == "_saved_self_sym_sizes" else "broadcast"
     assert engine.last_routes[model.log_std] == log_std_route  # the fallback taken is the one documented
+    assert engine.last_routes[model.gain] == ("exact" if missing == "MulBackward0" else "broadcast")
     per_sample = block_loop(loss, params, 48, 48)
     for p in params:
         g = per_sample[p].flatten(1)

@@ -181,3 +181,61 @@ def test_an_engine_given_its_modules_hooks_only_their_layers(monkeypatch):
     del collected
     gc.collect()
     assert [len(m._forward_hooks) for m in model] == [0, 0, 0, 0] and not model._forward_pre_hooks
+
+@pytest.mark.parametrize("order", ["ones_first", "param_first", "no_chain"])
+def test_a_parameter_broadcast_by_a_product_with_a_batch_tensor_takes_the_fast_path(order):
+    """Stable-Baselines3's Gaussian: ``std = ones_like(mean) * log_std.exp()``, then Normal(mean, std)."""
+    torch.manual_seed(0)
+    layer = nn.Linear(4, 3).double()
+    log_std = nn.Parameter(torch.randn(3, dtype=torch.float64))
+    x, a = torch.randn(20, 4, dtype=torch.float64), torch.randn(20, 3, dtype=torch.float64)
+    scale = torch.rand(20, 3, dtype=torch.float64) + 0.5
+
+    def loss():
+        mean = layer(x)
+        if order == "ones_first":
+            std = torch.ones_like(mean) * log_std.exp()
+        elif order == "param_first":
+            std = log_std.exp() * scale
+        else:
+            std = scale * log_std  # the bare parameter, no elementwise function before the product
+        dist = torch.distributions.Normal(mean, std.abs())
+        return -dist.log_prob(a).sum(-1) - 0.1 * dist.entropy().sum(-1)
+
+    params = [*layer.parameters(), log_std]
+    engine = GroupGradients(params)
+    grads = engine.group_gradients(loss(), SampleGroups(20, 6))
+    assert engine.last_routes[log_std] == "broadcast"
+    reference = block_loop(loss, params, 20, 6)
+    for p in params:
+        torch.testing.assert_close(grads[p], reference[p], rtol=1e-10, atol=1e-12)
+    norms = engine.per_sample_sq_norms(loss())
+    assert engine.last_routes[log_std] == "broadcast"
+    per_sample = block_loop(loss, params, 20, 20)
+    torch.testing.assert_close(norms[log_std], per_sample[log_std].pow(2).sum(1), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("case,route", [("factor_needs_grad", "exact"), ("inside_another_product", "broadcast")])
+def test_products_of_a_parameter_take_the_right_route_with_the_loops_numbers(case, route):
+    """``mean * h(p)`` with ``mean`` needing a gradient is no broadcast (exact path); ``big * exp(p * big)`` is one,
+    found at the inner product (the outer one's operand is no function of p alone)."""
+    torch.manual_seed(0)
+    layer = nn.Linear(4, 3).double()
+    log_std = nn.Parameter(torch.randn(3, dtype=torch.float64))
+    x = torch.randn(12, 4, dtype=torch.float64)
+    big = torch.rand(12, 3, dtype=torch.float64)
+
+    def loss():
+        mean = layer(x)
+        if case == "factor_needs_grad":
+            return (mean * log_std.exp()).pow(2).sum(1)
+        return (big * ((log_std * big).exp())).sum(1) + mean.sum(1)
+
+    params = [*layer.parameters(), log_std]
+    engine = GroupGradients(params)
+    grads = engine.group_gradients(loss(), SampleGroups(12, 4))
+    assert engine.last_routes[log_std] == route
+    reference = block_loop(loss, params, 12, 4)
+    for p in params:
+        if p in reference:
+            torch.testing.assert_close(grads[p], reference[p], rtol=1e-10, atol=1e-12)

@@ -182,3 +182,23 @@ def test_robust_ppo_learns_inverted_pendulum_within_50k_steps():
     model.learn(50_000)
     mean_return, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=10, deterministic=True)
     assert mean_return >= 500
+
+
+def test_sb3s_gaussian_log_std_takes_the_fast_path_in_gmom_and_in_the_probe():
+    from integrations.sb3 import loss_terms, rollout_minibatch
+
+    model = _robust(n_epochs=1)
+    model.learn(128)
+    optimizer = model.policy.optimizer
+    optimizer.diagnostics = True
+    model.train()
+    routes = optimizer._engine.last_routes
+    assert routes[model.policy.log_std] in ("factors", "broadcast") and "exact" not in routes.values()
+    assert {info.path for info in optimizer.last_step} <= {"compiled", "gram"}
+    probe = GradientTailProbe(actor_critic_parameters(model.policy), n_directions=10)
+    data = rollout_minibatch(model.rollout_buffer, 64, np.random.default_rng(0))
+    terms = loss_terms(model, data, None, None)
+    probe.measure(terms.total(0.0, 0.5), scalars={"advantage": terms.advantages})
+    assert probe._engine.last_routes[model.policy.log_std] == "broadcast"
+    assert "exact" not in probe._engine.last_routes.values()
+    probe.close()

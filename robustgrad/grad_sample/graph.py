@@ -77,19 +77,34 @@ _ELEMENTWISE = frozenset(
     )
     for k in (0, 1)
 )
+# The subset whose output always has the input's shape (no tensor operand that could enlarge it): the chain of a
+# parameter that meets the batch through a product (SB3's ``ones_like(mean) * log_std.exp()``).
+_SHAPE_PRESERVING = frozenset(
+    {f"{name}Backward0" for name in (
+        "Exp", "Exp2", "Expm1", "Log", "Log2", "Log10", "Log1p", "Sqrt", "Rsqrt", "Reciprocal", "Neg", "Abs",
+        "Tanh", "Sigmoid", "Softplus", "Elu", "Sin", "Cos", "Clamp", "ClampMin", "ClampMax", "Pow", "Clone",
+        "ToCopy",
+    )} | {f"{name}Backward1" for name in ("Mul", "Div", "Add", "Sub", "Rsub")}  # with a Python number
+)
 
 
 @dataclass(eq=False)
 class Broadcast:
-    """An ``expand`` through which a leaf ``p`` reaches the batch: its input is ``h(p)``, ``h`` elementwise;
-    ``chain`` is the expand's input edge, ``None`` when ``h`` is the identity."""
+    """Where a leaf ``p`` reaches the batch: an ``expand`` of ``h(p)``, or a product ``factor * h(p)`` that
+    broadcasts it (``h`` elementwise); ``chain`` is the edge of ``h(p)``, ``None`` when ``h`` is the identity;
+    ``factor`` the product's other operand (``None`` for an expand)."""
 
     param: Tensor
     chain: Optional[GradientEdge]
+    factor: Optional[Tensor] = None
 
     def per_sample(self, delta: Tensor) -> Optional[Tensor]:
         """``[N, *p.shape]``: the gradients w.r.t. ``h(p)`` of each sample, from the gradient ``delta`` of
-        the expand's output; ``None`` if that output's dim 0 is not a new (batch) dimension."""
+        the expand's (or product's) output; ``None`` if that output's dim 0 is not a new (batch) dimension."""
+        if self.factor is not None:
+            if self.factor.shape[:1] not in ((delta.shape[0],), (1,)) or self.factor.dim() != delta.dim():
+                return None
+            delta = delta * self.factor  # d(factor * h) / dh, per element
         shape, rest = tuple(self.param.shape), tuple(delta.shape[1:])
         if len(shape) == len(rest) + 1 and shape[:1] == (1,):
             shape = shape[1:]
@@ -108,11 +123,11 @@ class Broadcast:
 
 
 @functools.cache
-def _node_types() -> tuple[type, type]:
-    """The classes of autograd's ``ExpandBackward0`` and ``AccumulateGrad`` (leaf) nodes."""
+def _node_types() -> tuple[type, type, type]:
+    """The classes of autograd's ``ExpandBackward0``, ``AccumulateGrad`` (leaf) and ``MulBackward0`` nodes."""
     leaf = torch.zeros(1, requires_grad=True)
     expand = leaf.expand(2).grad_fn
-    return type(expand), type(expand.next_functions[0][0])
+    return type(expand), type(expand.next_functions[0][0]), type((torch.ones(2) * leaf).grad_fn)
 
 
 @functools.cache
@@ -168,6 +183,27 @@ def _as_broadcast(expand: Node) -> Optional[Broadcast]:
     return Broadcast(param, None if edge[0] is node else GradientEdge(*edge))
 
 
+def _as_product_broadcast(product: Node) -> Optional[Broadcast]:
+    """The :class:`Broadcast` of a ``MulBackward0`` node ``factor * h(p)`` (either order) whose ``factor`` needs no
+    gradient and whose other operand is a shape-preserving function of one leaf ``p``."""
+    edges = product.next_functions
+    sides = [i for i, (node, _) in enumerate(edges) if node is not None]
+    if len(sides) != 1:
+        return None
+    side = sides[0]
+    node, leaf_type = edges[side][0], _node_types()[1]
+    while type(node) is not leaf_type:
+        inputs = [f for f, _ in node.next_functions if f is not None]
+        if node.name() not in _SHAPE_PRESERVING or len(inputs) != 1:
+            return None
+        node = inputs[0]
+    param = node.variable
+    factor = _compat.product_factor(product, side)
+    if factor is None or param.dim() == 0:
+        return None
+    return Broadcast(param, None if edges[side][0] is node else GradientEdge(*edges[side]), factor.detach())
+
+
 @dataclass
 class Graph:
     """What one walk of a loss's autograd graph finds."""
@@ -186,7 +222,7 @@ def walk(
     broadcasts of leaves, other uses of leaves. Below a call the walk goes on from the layer's input: the nodes in
     between are the layer's own, and a parameter of it met anywhere else is another use. Unhooked, no metadata is
     read: reading it creates a dict on each node."""
-    expand_type, leaf_type = _node_types()
+    expand_type, leaf_type, product_type = _node_types()
     linear_types = _linear_node_types()[:2] if linears else ()
     graph = Graph([], [], set(), False)
     seen, stack = {root}, [root]
@@ -214,7 +250,8 @@ def walk(
             if child in seen:
                 continue
             seen.add(child)
-            broadcast = _as_broadcast(child) if type(child) is expand_type else None
+            broadcast = (_as_broadcast(child) if type(child) is expand_type
+                         else _as_product_broadcast(child) if type(child) is product_type else None)
             if broadcast is None:
                 stack.append(child)
             else:

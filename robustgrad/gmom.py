@@ -545,8 +545,8 @@ class GMOMOptimizer(Optimizer):
     # ------------------------------------------------------------------------------------------
 
     def __getstate__(self) -> dict[str, Any]:
-        """Everything but the engine (hooks and weak references: rebuilt by ``__setstate__``) and the compiled
-        path's workspace; for ``copy.deepcopy`` and ``pickle``."""
+        """Everything but the engine (hooks and weak references: rebuilt by ``__setstate__``); for
+        ``copy.deepcopy`` and ``pickle``."""
         if self._pending is not None:
             raise RuntimeError(
                 "cannot copy or pickle a GMOMOptimizer between backward() and step(): its block gradients are "
@@ -554,7 +554,6 @@ class GMOMOptimizer(Optimizer):
             )
         state = self.__dict__.copy()
         del state["_engine"]
-        state["_blocks"] = None
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:

@@ -806,8 +806,10 @@ def test_copying_between_backward_and_step_raises_and_loses_nothing():
     opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.1), num_blocks=8)
     opt.zero_grad()
     opt.backward(ratio_loss(actor, make_batch(64)))
-    with pytest.raises(RuntimeError, match="between backward\\(\\) and step\\(\\)"):
+    with pytest.raises(RuntimeError) as error:
         copy.deepcopy(opt)
+    assert str(error.value) == ("cannot copy or pickle a GMOMOptimizer between backward() and step(): its block "
+                                "gradients are not copied. Call step() (or zero_grad()) first")
     opt.step()  # the pending block gradients are still there
     assert all(p.grad is not None for p in actor.parameters())
     copy.deepcopy(opt)
@@ -1073,3 +1075,19 @@ def test_the_compiled_workspace_follows_a_change_of_dtype():
         got = torch.cat([p.grad.double().flatten() for p in actor.parameters()])
         tol = 1e-4 if dtype == torch.float32 else 1e-9
         torch.testing.assert_close(got, expected, rtol=tol, atol=tol * expected.abs().max().item())
+
+
+@pytest.mark.parametrize("copy_of", ["deepcopy", "pickle"])
+def test_a_copy_keeps_the_exact_flag_and_the_watched_modules(copy_of):
+    actor = Actor().double()
+    for options in ({"exact": True}, {"modules": actor}):
+        opt = GMOMOptimizer(torch.optim.SGD(actor.parameters(), lr=0.0), num_blocks=8, **options)
+        twin_actor, twin = (copy.deepcopy((actor, opt)) if copy_of == "deepcopy"
+                            else pickle.loads(pickle.dumps((actor, opt))))
+        twin.zero_grad()
+        twin.backward(ratio_loss(twin_actor, make_batch(64, torch.float64)))
+        if "exact" in options:
+            assert set(twin._engine.last_routes.values()) == {"exact"}
+        else:
+            assert twin._engine._watch is not None and twin._engine not in set(watching._OPEN_ENGINES)
+            assert set(twin._engine.last_routes.values()) == {"factors"}

@@ -111,6 +111,8 @@ def test_each_missing_name_is_named_in_one_warning(missing, monkeypatch):
 def test_gmom_step_equals_the_reference_with_each_name_missing(missing, watch, monkeypatch):
     if missing is not None:
         REMOVALS[missing](monkeypatch)
+        with pytest.warns(RuntimeWarning, match="public route"):
+            _compat.features()
     torch.manual_seed(0)
     model = Model().double()
     loss = make_loss(model)
@@ -135,6 +137,8 @@ def test_gmom_step_equals_the_reference_with_each_name_missing(missing, watch, m
 def test_probe_norms_and_grams_equal_the_loop_with_each_name_missing(missing, monkeypatch):
     if missing is not None:
         REMOVALS[missing](monkeypatch)
+        with pytest.warns(RuntimeWarning, match="public route"):
+            _compat.features()
     torch.manual_seed(0)
     model = Model().double()
     loss = make_loss(model)

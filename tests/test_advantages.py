@@ -557,3 +557,30 @@ def test_bound_errors_name_the_type_and_what_to_pass():
         AdvantageClipping(gae, lower=None, upper=None)
     assert str(error.value) == ("AdvantageClipping needs at least one bound, got lower=None and upper=None; "
                                 "pass lower='auto' (the paper clips negative advantages) or a number")
+
+
+def test_gae_of_a_one_step_rollout_by_hand():
+    rewards, values = torch.tensor([[1.0, 2.0]]), torch.tensor([[0.5, 0.1]])
+    next_values = torch.tensor([[2.0, 3.0]])
+    terminated, truncated = torch.tensor([[False, True]]), torch.zeros(1, 2, dtype=torch.bool)
+    adv = gae(rewards, values, next_values, terminated, truncated, gamma=0.9, lam=0.8)
+    torch.testing.assert_close(adv, torch.tensor([[1.0 + 0.9 * 2.0 - 0.5, 2.0 - 0.1]]))
+
+
+def test_gae_error_messages_say_what_was_given_and_what_to_do():
+    rewards = torch.zeros(3)
+    good = dict(values=torch.zeros(3), next_values=torch.zeros(3), terminated=torch.zeros(3, dtype=torch.bool),
+                truncated=torch.zeros(3, dtype=torch.bool))
+    with pytest.raises(TypeError) as error:
+        gae(rewards, **good, gamma="0.9")
+    assert str(error.value) == "gamma must be a real number in [0, 1], got '0.9' of type str"
+    with pytest.raises(ValueError) as error:
+        gae(rewards, **{**good, "values": torch.zeros(3, 1)})
+    assert str(error.value) == ("values must have the shape of rewards (3,), got (3, 1); all inputs are time-major "
+                                "[T] or [T, E] (squeeze a trailing critic dimension)")
+    with pytest.raises(ValueError) as error:
+        gae(rewards, **{**good, "next_values": torch.zeros(3, device="meta")})
+    assert str(error.value) == "next_values is on meta but rewards is on cpu; move them to one device"
+    with pytest.raises(TypeError) as error:
+        gae(rewards, **{**good, "terminated": [0, 1, 0]})
+    assert str(error.value) == "terminated must be a torch.Tensor of bool or 0/1 flags, got list"

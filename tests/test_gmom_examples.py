@@ -28,3 +28,23 @@ def test_wrap_any_optimizer_checkpoints_and_learns(tmp_path):
     saved = torch.load(ckpt, weights_only=True)
     assert set(saved) == {"model", "opt", "sched"} and len(saved["opt"]["inner"]) == 8
     assert final < 0.1
+
+
+def test_transformer_tails_example_trains_both_models_on_the_fast_path(tmp_path):
+    from robustgrad import GradientTailProbe
+
+    example = load("transformer_tails")
+    out = tmp_path / "tails.png"
+    results = example.main(["--steps", "40", "--batch", "16", "--context", "16", "--probe-every", "20",
+                            "--out", str(out)])
+    assert out.stat().st_size > 10_000
+    for probed, kurtosis, losses in results.values():
+        assert probed == [0, 20, 40] and all(k is not None and k > 1.0 for k in kurtosis)
+        assert sum(losses[-5:]) < sum(losses[:5])  # it learns
+    stream = example.bigram_stream(32, 2000, 0)
+    ids = torch.stack([stream[i:i + 17] for i in range(0, 16 * 17, 17)])
+    for model in (example.TinyGPT(32, 16), example.WindowMLP(32)):
+        probe = GradientTailProbe(model, full=False)
+        probe.measure(example.per_sequence_loss(model, ids))
+        assert "exact" not in probe._engine.last_routes.values()  # every layer on the one-backward path
+        probe.close()

@@ -239,3 +239,53 @@ def test_products_of_a_parameter_take_the_right_route_with_the_loops_numbers(cas
     for p in params:
         if p in reference:
             torch.testing.assert_close(grads[p], reference[p], rtol=1e-10, atol=1e-12)
+
+
+class SequenceModel(nn.Module):
+    """Linear layers on ``[N, T, d]`` (with and without bias), a LayerNorm between, a 2-D head viewed afterwards."""
+
+    def __init__(self):
+        super().__init__()
+        self.first, self.norm = nn.Linear(5, 6), nn.LayerNorm(6)
+        self.second = nn.Linear(6, 4, bias=False)
+        self.head = nn.Linear(4, 6)
+
+    def forward(self, x):
+        h = self.second(torch.tanh(self.norm(self.first(x))))  # [N, T, 4]
+        pooled = h.mean(1)  # [N, 4]
+        return (h.pow(2).sum((1, 2)) + self.head(pooled).view(-1, 2, 3).pow(2).sum((1, 2)))
+
+
+@pytest.mark.parametrize("watch", [True, False], ids=["modules", "global-hook"])
+def test_linear_layers_on_sequences_take_the_fast_path_and_match_the_loop(watch):
+    torch.manual_seed(0)
+    model = SequenceModel().double()
+    x = torch.randn(12, 7, 5, dtype=torch.float64)
+    params = list(model.parameters())
+    engine = GroupGradients(params, modules=model if watch else None)
+    grads = engine.group_gradients(model(x), SampleGroups(12, 4))
+    assert set(engine.last_routes.values()) == {"layer"}
+    reference = block_loop(lambda: model(x), params, 12, 4)
+    for p in params:
+        torch.testing.assert_close(grads[p], reference[p], rtol=1e-10, atol=1e-12)
+    norms = engine.per_sample_sq_norms(model(x))
+    assert set(engine.last_routes.values()) <= {"rule", "layer"}
+    per_sample = block_loop(lambda: model(x), params, 12, 12)
+    for p in params:
+        torch.testing.assert_close(norms[p], per_sample[p].flatten(1).pow(2).sum(1), rtol=1e-10, atol=1e-12)
+
+
+def test_a_sequence_matmul_also_used_outside_its_view_takes_the_exact_path():
+    torch.manual_seed(0)
+    layer = nn.Linear(5, 3).double()
+    x = torch.randn(8, 4, 5, dtype=torch.float64)
+
+    def loss():
+        flat = torch.addmm(layer.bias, x.reshape(-1, 5), layer.weight.t())  # F.linear's own graph, written out
+        return flat.view(8, 4, 3).pow(2).sum((1, 2)) + flat.view(8, -1).sum(1).pow(2)  # ... and used again
+
+    engine = GroupGradients(list(layer.parameters()), modules=layer)
+    grads = engine.group_gradients(loss(), SampleGroups(8, 4))
+    reference = block_loop(loss, list(layer.parameters()), 8, 4)
+    for p in layer.parameters():
+        torch.testing.assert_close(grads[p], reference[p], rtol=1e-10, atol=1e-12)

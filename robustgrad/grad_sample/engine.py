@@ -152,7 +152,8 @@ class GroupGradients:
             params = [id(p) for p in self._owned_by(r.module)]
             called.update(params)
             alone = graph.direct.isdisjoint(params) and broadcast.isdisjoint(params)
-            if params and alone and r.activations.shape[:1] == (n,):
+            samples = r.activations.shape[0] % n == 0 if r.flat else r.activations.shape[:1] == (n,)
+            if params and alone and samples:
                 calls.append((edge, r))
         broadcasts = [
             (edge, b) for edge, b in graph.broadcasts
@@ -164,7 +165,9 @@ class GroupGradients:
             return [], []
         weights = torch.ones_like(loss) if groups.singletons else groups.sample_weights(loss)
         deltas = _compat.grad_to(loss, weights, edges)
-        records = [(r, d) for (_, r), d in zip(calls, deltas) if d is not None and d.shape[:1] == (n,)]
+        pairs = [r.unflattened(d) if r.flat else (r, d) for (_, r), d in zip(calls, deltas)
+                 if d is not None and d.shape[:1] == (n,)]
+        records = [pair for pair in pairs if pair is not None]  # a flat call that did not match: the exact path
         return records, [(b, d) for (_, b), d in zip(broadcasts, deltas[len(calls):]) if d is not None]
 
     def _pipeline(

@@ -37,10 +37,23 @@ class Record:
     activations: Tensor
     version: int
     sources: tuple[Optional[Node], ...]
+    flat: bool = False  # an nn.Linear's sequence input [N, T, in] as F.linear flattened it: [N·T, in]
 
     def intact(self) -> bool:
         """False when the input was modified in place after the forward."""
         return _compat.version(self.activations) == self.version
+
+    def unflattened(self, delta: Tensor) -> Optional[tuple[Record, Tensor]]:
+        """A flat record and the gradient ``delta`` of the view over its matmul, shaped for the layer rules: a
+        sequence call ``[N·T, in]`` with ``delta`` ``[N, T, out]`` (F.linear keeps the sample-major order of the
+        rows) gets its input viewed as ``[N, T, in]``; a 2-D call ``[N, in]`` whose output was viewed afterwards
+        keeps its input and gets ``delta`` as ``[N, out]``. None if neither fits."""
+        a = self.activations
+        if delta.shape[0] == a.shape[0]:
+            return Record(self.module, a, self.version, self.sources), delta.reshape(a.shape[0], -1)
+        if delta.dim() < 3 or delta.shape[:-1].numel() != a.shape[0]:
+            return None
+        return Record(self.module, a.view(*delta.shape[:-1], a.shape[-1]), self.version, self.sources), delta
 
 
 def record_call(module: nn.Module, inputs: tuple, output: object) -> None:
@@ -131,11 +144,14 @@ def _node_types() -> tuple[type, type, type]:
 
 
 @functools.cache
-def _linear_node_types() -> tuple[type, type, type]:
+def _linear_node_types() -> tuple[type, type, type, type, type]:
     """The classes of autograd's ``AddmmBackward0`` and ``MmBackward0`` (``F.linear`` on a 2-D input, with and
-    without bias) and of the ``TBackward0`` of the weight's transpose."""
+    without bias), of the ``TBackward0`` of the weight's transpose, and of the ``ViewBackward0`` and
+    ``UnsafeViewBackward0`` that shape F.linear's output back on a sequence input (with and without bias)."""
     x, w, b = torch.zeros(1, 1), torch.zeros(1, 1, requires_grad=True), torch.zeros(1, requires_grad=True)
-    return type(F.linear(x, w, b).grad_fn), type(F.linear(x, w).grad_fn), type(w.t().grad_fn)
+    sequence = torch.zeros(1, 2, 1)
+    return (type(F.linear(x, w, b).grad_fn), type(F.linear(x, w).grad_fn), type(w.t().grad_fn),
+            type(F.linear(sequence, w, b).grad_fn), type(F.linear(sequence, w).grad_fn))
 
 
 def _linear_call(
@@ -145,7 +161,7 @@ def _linear_call(
     ``next_functions`` are ``children``): the input that the node saved for the weight's gradient (no forward hook
     needed). None if the node is no such call (a walk then goes through it: a weight used some other way is a use
     outside its layer)."""
-    addmm, _, transpose_type = _linear_node_types()
+    addmm, _, transpose_type, _, _ = _linear_node_types()
     transpose = children[-1][0]
     if type(transpose) is not transpose_type:
         return None
@@ -162,6 +178,26 @@ def _linear_call(
         return None
     a = a.detach()
     return Record(layer, a, _compat.version(a), (children[-2][0],))
+
+
+def _sequence_linear_call(view: Node, linears: dict[int, tuple[nn.Linear, Optional[Tensor]]], seen: set[Node],
+                          inner: dict[Node, list[int]], graph: Graph) -> Optional[Record]:
+    """The flat record of a watched ``nn.Linear``'s call on a sequence input ``[N, T, in]``, read through the view
+    that shapes F.linear's ``[N·T, out]`` matmul back to ``[N, T, out]`` (the gradient is taken at the view, so its
+    samples are on dim 0). Should that matmul be met again in the walk (its result used outside the view), the
+    layer's parameters count as used elsewhere: the exact path."""
+    matmul = view.next_functions[0][0]
+    if type(matmul) not in _linear_node_types()[:2]:
+        return None
+    call = _linear_call(matmul, matmul.next_functions, linears)
+    if call is None:
+        return None
+    params = [id(p) for p in call.module.parameters(recurse=False)]
+    if matmul in seen:
+        graph.direct.update(params)
+    seen.add(matmul)
+    inner[matmul] = params
+    return Record(call.module, call.activations, call.version, call.sources, flat=True)
 
 
 def _as_broadcast(expand: Node) -> Optional[Broadcast]:
@@ -224,8 +260,10 @@ def walk(
     read: reading it creates a dict on each node."""
     expand_type, leaf_type, product_type = _node_types()
     linear_types = _linear_node_types()[:2] if linears else ()
+    view_types = _linear_node_types()[3:] if linears else ()
     graph = Graph([], [], set(), False)
     seen, stack = {root}, [root]
+    inner: dict[Node, list[int]] = {}  # F.linear's matmul nodes read through its output view: their layer's params
     while stack:
         node = stack.pop()
         records = None
@@ -238,6 +276,8 @@ def walk(
         else:
             children = node.next_functions
             call = _linear_call(node, children, linears) if type(node) in linear_types else None
+            if call is None and type(node) in view_types:
+                call = _sequence_linear_call(node, linears, seen, inner, graph)
             if call is not None:
                 graph.calls.append((GradientEdge(node, 0), call))
                 children = [(source, 0) for source in call.sources]
@@ -248,6 +288,7 @@ def walk(
                 graph.direct.add(id(child.variable))
                 continue
             if child in seen:
+                graph.direct.update(inner.get(child, ()))  # a matmul of a sequence call used elsewhere too
                 continue
             seen.add(child)
             broadcast = (_as_broadcast(child) if type(child) is expand_type

@@ -106,17 +106,22 @@ def test_each_missing_name_is_named_in_one_warning(missing, monkeypatch):
         _compat.features()  # checked once: no second warning
 
 
-@pytest.mark.parametrize("watch", [True, False], ids=["modules", "global-hook"])
-@pytest.mark.parametrize("missing", [None, *REMOVALS])
-def test_gmom_step_equals_the_reference_with_each_name_missing(missing, watch, monkeypatch):
+def _without(missing, monkeypatch):
+    """Remove the private name ``missing`` (None: none), expect its one warning; then the model, its per-sample
+    loss and parameters."""
     if missing is not None:
         REMOVALS[missing](monkeypatch)
         with pytest.warns(RuntimeWarning, match="public route"):
             _compat.features()
     torch.manual_seed(0)
     model = Model().double()
-    loss = make_loss(model)
-    params = list(model.parameters())
+    return model, make_loss(model), list(model.parameters())
+
+
+@pytest.mark.parametrize("watch", [True, False], ids=["modules", "global-hook"])
+@pytest.mark.parametrize("missing", [None, *REMOVALS])
+def test_gmom_step_equals_the_reference_with_each_name_missing(missing, watch, monkeypatch):
+    model, loss, params = _without(missing, monkeypatch)
     ref = block_loop(loss, params, 48, 6)  # before the step moves the parameters
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -135,14 +140,7 @@ def test_gmom_step_equals_the_reference_with_each_name_missing(missing, watch, m
 
 @pytest.mark.parametrize("missing", [None, *REMOVALS])
 def test_probe_norms_and_grams_equal_the_loop_with_each_name_missing(missing, monkeypatch):
-    if missing is not None:
-        REMOVALS[missing](monkeypatch)
-        with pytest.warns(RuntimeWarning, match="public route"):
-            _compat.features()
-    torch.manual_seed(0)
-    model = Model().double()
-    loss = make_loss(model)
-    params = list(model.parameters())
+    model, loss, params = _without(missing, monkeypatch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         engine = GroupGradients(params, modules=model)

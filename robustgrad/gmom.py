@@ -175,7 +175,7 @@ class GMOMOptimizer(Optimizer):
         self._inner_optimizers: list[Optimizer] = []
         self._stand_ins: dict[Tensor, list[Tensor]] = {}
         self._pending: Optional[Union[dict[Tensor, Tensor], GroupGrams]] = None
-        self._path: Path = "dense"  # of the pending block gradients, decided by backward()
+        self._compiled = False  # the pending block gradients take the compiled path (decided by backward())
         self._pending_scales: list[float] = []  # the inner steps' rescaling per group, with GroupGrams pending
         self._blocks: Optional[np.ndarray] = None  # the compiled path's workspace for the block gradients
         self._exact = exact
@@ -263,13 +263,12 @@ class GMOMOptimizer(Optimizer):
             grams = self._engine.group_grams(loss, groups)  # block gradients checked in step()
             self._pending, self._pending_scales = grams, scales
             one_median = self.scope == "all" or (self.scope == "group" and len(scales) == 1)
-            compiled = grams.packed is not None and one_median and scales.count(scales[0]) == len(scales)
-            self._path = "compiled" if compiled else "gram"
+            self._compiled = grams.packed is not None and one_median and scales.count(scales[0]) == len(scales)
             return
         grads = self._engine.group_gradients(loss, groups)
         if self.on_nonfinite == "raise" and not self._all_finite(grads):
             self._raise_nonfinite(self._finite_blocks(grads))
-        self._path = "dense"
+        self._compiled = False
         if isinstance(self._pending, GroupGrams):
             self._pending = self._pending.dense()
         if self._pending is None:
@@ -340,7 +339,7 @@ class GMOMOptimizer(Optimizer):
             )
         pending, self._pending = self._pending, None
         with torch.no_grad():
-            medians = self._compiled_median(pending, self._pending_scales[0]) if self._path == "compiled" else None
+            medians = self._compiled_median(pending, self._pending_scales[0]) if self._compiled else None
             if medians is None and isinstance(pending, GroupGrams):
                 medians = self._gram_medians(pending)
             elif medians is None:

@@ -187,6 +187,28 @@ def test_gradient_is_the_geometric_median_of_the_block_gradients():
     torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_under_autocast_the_compiled_step_is_the_median_of_the_loops_block_gradients(dtype):
+    torch.manual_seed(0)
+    actor = Actor(hidden=16)
+    batch = make_batch(64)
+    params = list(actor.parameters())
+
+    def loss():
+        with torch.autocast("cpu", dtype=dtype):
+            return ratio_loss(actor, batch)
+
+    opt = GMOMOptimizer(torch.optim.SGD(params, lr=0.0), num_blocks=8, scope="all", modules=actor, diagnostics=True)
+    opt.backward(loss())
+    opt.step()
+    assert opt.last_step[0].path == "compiled"
+    assert all(p.grad.dtype == torch.float32 for p in params)
+    ref = block_loop(loss, params, 64, 8)
+    expected = weiszfeld(torch.cat([ref[p].double().flatten(1) for p in params], 1))
+    got = torch.cat([p.grad.double().flatten() for p in params])
+    assert (got - expected).abs().max() <= 4 * torch.finfo(dtype).eps * expected.abs().max()
+
+
 def test_huge_outlier_sample_barely_moves_the_step():
     torch.manual_seed(3)
     w_true = torch.tensor([1.0, -2.0, 0.5])

@@ -289,3 +289,44 @@ def test_a_sequence_matmul_also_used_outside_its_view_takes_the_exact_path():
     reference = block_loop(loss, list(layer.parameters()), 8, 4)
     for p in layer.parameters():
         torch.testing.assert_close(grads[p], reference[p], rtol=1e-10, atol=1e-12)
+
+
+class MixedLayers(nn.Module):
+    """Every layer rule and a broadcast log-std, for autocast: Conv2d and Linear run in the low precision,
+    LayerNorm in float32 on a low-precision input, Embedding on integer indices."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv, self.norm = nn.Conv2d(2, 3, 3), nn.LayerNorm(12)
+        self.embed, self.head = nn.Embedding(6, 12), nn.Linear(12, 2)
+        self.log_std = nn.Parameter(torch.full((2,), -0.5))
+
+    def forward(self, x, ids):
+        h = self.norm(self.conv(x).flatten(1)) + self.embed(ids)
+        return (self.head(h) * self.log_std.exp().expand(x.shape[0], 2)).pow(2).sum(1)
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+@pytest.mark.parametrize("watch", [True, False], ids=["modules", "global-hook"])
+def test_under_autocast_every_layer_takes_its_rule_and_matches_the_loop_in_the_parameters_dtype(watch, dtype):
+    torch.manual_seed(0)
+    model = MixedLayers()
+    x, ids = torch.randn(16, 2, 4, 4), torch.randint(0, 6, (16,))
+    params = list(model.parameters())
+
+    def loss():
+        with torch.autocast("cpu", dtype=dtype):
+            return model(x, ids)
+
+    tol = 4 * torch.finfo(dtype).eps  # autograd computes in the low precision, the rules in float32
+    engine = GroupGradients(params, modules=model if watch else None)
+    grads = engine.group_gradients(loss(), SampleGroups(16, 4))
+    assert set(engine.last_routes.values()) == {"layer", "broadcast"}
+    reference = block_loop(loss, params, 16, 4)
+    norms = engine.per_sample_sq_norms(loss())
+    per_sample = block_loop(loss, params, 16, 16)
+    for p in params:
+        assert grads[p].dtype == norms[p].dtype == torch.float32
+        assert (grads[p] - reference[p]).abs().max() <= tol * reference[p].abs().max()
+        expected = per_sample[p].flatten(1).pow(2).sum(1)
+        assert (norms[p] - expected).abs().max() <= tol * expected.max()

@@ -167,7 +167,7 @@ class GroupGradients:
         deltas = _compat.grad_to(loss, weights, edges)
         pairs = [r.unflattened(d) if r.flat else (r, d) for (_, r), d in zip(calls, deltas)
                  if d is not None and d.shape[:1] == (n,)]
-        records = [pair for pair in pairs if pair is not None]  # a flat call that did not match: the exact path
+        records = [r.in_common_dtype(d) for r, d in filter(None, pairs)]  # a flat call that did not match: exact
         return records, [(b, d) for (_, b), d in zip(broadcasts, deltas[len(calls):]) if d is not None]
 
     def _pipeline(

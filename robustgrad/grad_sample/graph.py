@@ -55,6 +55,19 @@ class Record:
             return None
         return Record(self.module, a.view(*delta.shape[:-1], a.shape[-1]), self.version, self.sources), delta
 
+    def in_common_dtype(self, delta: Tensor) -> tuple[Record, Tensor]:
+        """The record and ``delta`` in one dtype, at least the layer's parameters': under ``torch.autocast`` a
+        layer's float32 parameters meet bfloat16 inputs and output gradients, and the rules then compute the
+        gradients in float32, the dtype autograd gives them. Integer inputs (Embedding's indices) are kept, and
+        a record whose input was modified in place is returned as it is (not intact)."""
+        if not self.intact():
+            return self, delta
+        a, floating = self.activations, self.activations.is_floating_point()
+        dtypes = {delta.dtype, *(p.dtype for p in self.module.parameters(recurse=False))} | ({a.dtype} if floating else set())
+        dtype = functools.reduce(torch.promote_types, dtypes)
+        a = a.to(dtype) if floating else a
+        return Record(self.module, a, _compat.version(a), self.sources, self.flat), delta.to(dtype)
+
 
 def record_call(module: nn.Module, inputs: tuple, output: object) -> None:
     """Forward hook body: keep a registered layer's input on the autograd node of its output (or mark a
@@ -154,6 +167,19 @@ def _linear_node_types() -> tuple[type, type, type, type, type]:
             type(F.linear(sequence, w, b).grad_fn), type(F.linear(sequence, w).grad_fn))
 
 
+@functools.cache
+def _cast_node_type() -> type:
+    """The class of autograd's ``ToCopyBackward0``: ``torch.autocast`` casts a Linear's weight and bias with it."""
+    return type(torch.zeros(1, requires_grad=True).to(torch.float64).grad_fn)
+
+
+def _leaf_variable(node: Optional[Node]) -> Optional[Tensor]:
+    """The leaf tensor of an ``AccumulateGrad`` node, also seen through one cast (autocast); None otherwise."""
+    if type(node) is _cast_node_type():
+        node = node.next_functions[0][0]
+    return getattr(node, "variable", None)
+
+
 def _linear_call(
     node: Node, children: tuple[tuple[Optional[Node], int], ...], linears: dict[int, tuple[nn.Linear, Optional[Tensor]]]
 ) -> Optional[Record]:
@@ -165,13 +191,13 @@ def _linear_call(
     transpose = children[-1][0]
     if type(transpose) is not transpose_type:
         return None
-    watched = linears.get(id(getattr(transpose.next_functions[0][0], "variable", None)))
+    watched = linears.get(id(_leaf_variable(transpose.next_functions[0][0])))
     if watched is None:
         return None
     layer, bias = watched
     if (type(node) is addmm) != (bias is not None):
         return None
-    if bias is not None and getattr(children[0][0], "variable", None) is not bias:
+    if bias is not None and _leaf_variable(children[0][0]) is not bias:
         return None
     a = _compat.linear_input(node, bias is not None)
     if a is None:

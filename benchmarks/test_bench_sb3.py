@@ -32,7 +32,8 @@ def _trained_once(algo):
 
 
 @pytest.mark.parametrize("algo", [PPO, RobustPPO], ids=["baseline_sb3_ppo", "robust_ppo"])
-def test_sb3_update(benchmark, algo):
+def test_sb3_update(benchmark, algo, tmp_path, monkeypatch):
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path))  # SB3's default logger folder, else one per run in /tmp
     model = _trained_once(algo)
     weights = copy.deepcopy(model.policy.state_dict())
     optimizer = copy.deepcopy(model.policy.optimizer.state_dict())

@@ -17,6 +17,12 @@ from integrations.sb3 import GradientTailCallback, actor_critic_parameters  # no
 from robustgrad import GradientTailProbe  # noqa: E402
 
 
+@pytest.fixture(autouse=True)
+def _sb3_log_folder(tmp_path, monkeypatch):
+    """SB3's default logger makes a folder per learn() in the system's temp dir: keep it in the test's own."""
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path / "sb3"))
+
+
 def make_ppo(seed=0, **overrides):
     options = dict(n_steps=128, batch_size=32, n_epochs=2, seed=seed, device="cpu")
     return PPO("MlpPolicy", "InvertedPendulum-v5", **{**options, **overrides})

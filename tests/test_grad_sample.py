@@ -330,3 +330,21 @@ def test_under_autocast_every_layer_takes_its_rule_and_matches_the_loop_in_the_p
         assert (grads[p] - reference[p]).abs().max() <= tol * reference[p].abs().max()
         expected = per_sample[p].flatten(1).pow(2).sum(1)
         assert (norms[p] - expected).abs().max() <= tol * expected.max()
+
+
+@pytest.mark.parametrize("watch", [True, False], ids=["modules", "global-hook"])
+def test_torchs_transformer_layer_mixes_routes_as_documented_and_matches_the_loop(watch):
+    torch.manual_seed(0)
+    layer = nn.TransformerEncoderLayer(8, 2, dim_feedforward=16, dropout=0.0, batch_first=True)
+    x = torch.randn(6, 5, 8)
+    params = list(layer.parameters())
+    engine = GroupGradients(params, modules=layer if watch else None)
+    grads = engine.group_gradients(layer(x).pow(2).sum((1, 2)), SampleGroups(6, 3))
+    routes = {name: engine.last_routes[p] for name, p in layer.named_parameters()}
+    # README: nn.MultiheadAttention calls F.linear on its own weights, inside F.multi_head_attention_forward
+    assert {name for name, route in routes.items() if route == "exact"} == {
+        "self_attn.in_proj_weight", "self_attn.in_proj_bias", "self_attn.out_proj.weight", "self_attn.out_proj.bias"}
+    assert set(routes.values()) == {"exact", "layer"}
+    reference = block_loop(lambda: layer(x).pow(2).sum((1, 2)), params, 6, 3)
+    for p in params:
+        torch.testing.assert_close(grads[p], reference[p], rtol=1e-4, atol=1e-5)

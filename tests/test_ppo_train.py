@@ -273,3 +273,16 @@ def test_read_jsonl_skips_unreadable_lines_and_keeps_the_rest(tmp_path):
     path = tmp_path / "log.jsonl"
     path.write_text('{"iteration": 1}\n{"iteration": 2, "torn\n[3]\n{"iteration": 4}\n{"iteration": 5, "x')
     assert rundir.read_jsonl(path) == [{"iteration": 1}, {"iteration": 4}]
+
+
+def test_atomic_write_writes_a_hidden_temporary_beside_the_target_and_replaces_it(tmp_path):
+    target, seen = tmp_path / "config.json", []
+
+    def write(file):
+        seen.extend(p.name for p in tmp_path.iterdir())  # the temporary file, while it is written
+        file.write(b"{}")
+
+    rundir.atomic_write(target, write)
+    (name,) = seen
+    assert name.startswith(".config.json.") and name.endswith(".tmp")  # a kill leaves a file named after its target
+    assert [p.name for p in tmp_path.iterdir()] == ["config.json"] and target.read_bytes() == b"{}"

@@ -60,9 +60,10 @@ class Record:
         layer's float32 parameters meet bfloat16 inputs and output gradients, and the rules then compute the
         gradients in float32, the dtype autograd gives them. Integer inputs (Embedding's indices) are kept, and
         a record whose input was modified in place is returned as it is (not intact)."""
-        if not self.intact():
-            return self, delta
-        a, floating = self.activations, self.activations.is_floating_point()
+        a, weight = self.activations, getattr(self.module, "weight", None)
+        if a.dtype == delta.dtype and (weight is None or weight.dtype == a.dtype) or not self.intact():
+            return self, delta  # one dtype, the common case, checked cheaply first (GMOM's hot path)
+        floating = a.is_floating_point()
         dtypes = {delta.dtype, *(p.dtype for p in self.module.parameters(recurse=False))} | ({a.dtype} if floating else set())
         dtype = functools.reduce(torch.promote_types, dtypes)
         a = a.to(dtype) if floating else a

@@ -286,3 +286,32 @@ def test_atomic_write_writes_a_hidden_temporary_beside_the_target_and_replaces_i
     (name,) = seen
     assert name.startswith(".config.json.") and name.endswith(".tmp")  # a kill leaves a file named after its target
     assert [p.name for p in tmp_path.iterdir()] == ["config.json"] and target.read_bytes() == b"{}"
+
+
+def test_atomic_write_that_fails_reraises_and_leaves_the_target_and_no_temporary(tmp_path):
+    target = tmp_path / "checkpoint.pt"
+    target.write_bytes(b"old")
+
+    def write(file):
+        file.write(b"half")
+        raise OSError(28, "No space left on device")
+
+    with pytest.raises(OSError, match="No space left"):
+        rundir.atomic_write(target, write)
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"] and target.read_bytes() == b"old"
+
+
+def test_prepare_run_dir_names_every_difference_and_records_a_new_total(tmp_path):
+    args = tiny("ppo", tmp_path / "run")
+    run_dir = rundir.prepare_run_dir(args)
+    with pytest.raises(rundir.RunDirError) as error:
+        rundir.prepare_run_dir(dataclasses.replace(args, seed=5, env="Hopper-v5", resume=True))
+    assert str(error.value) == (f"{run_dir} holds a different run: env='{ENV}' (given 'Hopper-v5'); "
+                                "seed=1 (given 5)")
+    stored = json.loads((run_dir / rundir.CONFIG).read_text())
+    (run_dir / rundir.CONFIG).write_text(json.dumps({**stored, "zeta": 1}))  # an option only the stored run has
+    with pytest.raises(rundir.RunDirError, match=r"holds a different run: zeta=1 \(given None\)$"):
+        rundir.prepare_run_dir(dataclasses.replace(args, resume=True))
+    (run_dir / rundir.CONFIG).write_text(json.dumps(stored))
+    assert rundir.prepare_run_dir(dataclasses.replace(args, resume=True, total_steps=512)) == run_dir
+    assert rundir.read_config(run_dir) == {**stored, "total_steps": 512, "resume": True}

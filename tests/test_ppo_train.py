@@ -315,3 +315,25 @@ def test_prepare_run_dir_names_every_difference_and_records_a_new_total(tmp_path
     (run_dir / rundir.CONFIG).write_text(json.dumps(stored))
     assert rundir.prepare_run_dir(dataclasses.replace(args, resume=True, total_steps=512)) == run_dir
     assert rundir.read_config(run_dir) == {**stored, "total_steps": 512, "resume": True}
+
+
+def test_prepare_run_dir_takes_a_new_or_empty_directory_and_refuses_anything_else(tmp_path):
+    nested = tmp_path / "a" / "b" / "run"
+    assert rundir.prepare_run_dir(tiny("ppo", nested)) == nested and (nested / rundir.CONFIG).exists()
+    (tmp_path / "empty").mkdir()
+    assert rundir.prepare_run_dir(tiny("ppo", tmp_path / "empty")) == tmp_path / "empty"
+    for name, make in (("full", lambda p: (p.mkdir(), (p / "notes.txt").write_text("mine"))),
+                       ("file", lambda p: p.write_text("mine"))):
+        make(tmp_path / name)
+        with pytest.raises(rundir.RunDirError) as error:
+            rundir.prepare_run_dir(tiny("ppo", tmp_path / name))
+        assert str(error.value) == f"{tmp_path / name} exists and holds no run (no config.json); choose another --run-dir"
+    assert (tmp_path / "full" / "notes.txt").read_text() == "mine" and not (tmp_path / "full" / rundir.CONFIG).exists()
+
+
+def test_config_json_has_one_option_per_line_sorted_so_two_runs_diff_line_by_line(tmp_path):
+    lines = (rundir.prepare_run_dir(tiny("ppo", tmp_path / "run")) / rundir.CONFIG).read_text().splitlines()
+    assert lines[0] == "{" and lines[-1] == "}"
+    keys = [line.split('"')[1] for line in lines[1:-1]]
+    assert all(line.startswith('  "') for line in lines[1:-1]) and keys == sorted(keys)
+    assert set(keys) == {field.name for field in dataclasses.fields(rundir.Args)}

@@ -3,7 +3,7 @@
 ::
 
     RUN_DIR/
-      config.json      the Args of the run (written once, atomically)
+      config.json      the Args of the run (atomically; one option per line, sorted: two runs diff line by line)
       metrics.jsonl    one JSON object per finished iteration, iteration 1, 2, ...
       tails.jsonl      gradient tail reports of the probe (``--probe``, ``--probe-offpolicy-at``)
       checkpoint.pt    the state after the last finished iteration (``torch.load(weights_only=True)``)

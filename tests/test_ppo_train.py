@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import shutil
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -337,3 +338,44 @@ def test_config_json_has_one_option_per_line_sorted_so_two_runs_diff_line_by_lin
     keys = [line.split('"')[1] for line in lines[1:-1]]
     assert all(line.startswith('  "') for line in lines[1:-1]) and keys == sorted(keys)
     assert set(keys) == {field.name for field in dataclasses.fields(rundir.Args)}
+
+
+def test_truncate_jsonl_keeps_records_up_to_the_iteration_and_those_without_one(tmp_path):
+    path = tmp_path / "log.jsonl"
+    rundir.write_jsonl(path, [{"note": "header"}, {"iteration": 1}, {"iteration": 2}])
+    rundir.truncate_jsonl(path, 1)
+    assert rundir.read_jsonl(path) == [{"note": "header"}, {"iteration": 1}]
+    rundir.truncate_jsonl(path, 0)  # a resume that finds no checkpoint
+    assert rundir.read_jsonl(path) == [{"note": "header"}]
+    rundir.truncate_jsonl(tmp_path / "absent.jsonl", 0)
+    assert not (tmp_path / "absent.jsonl").exists()
+
+
+class Foreign:
+    """A class that a weights-only load refuses to build (unpickling it could run code)."""
+
+
+def _write_zip(path):
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("x", "a zip archive, but not torch.save's")
+
+
+def test_load_checkpoint_says_what_is_wrong_and_runs_no_foreign_code(tmp_path):
+    path = tmp_path / "checkpoint.pt"
+    assert rundir.load_checkpoint(path) is None
+    state = {key: 0 for key in rundir.CHECKPOINT_KEYS} | {"format": rundir.CHECKPOINT_FORMAT}
+    torch.save(state, path)
+    assert rundir.load_checkpoint(path) == state
+    fix = "delete it to restart the run"
+    cases = [
+        (lambda: path.write_bytes(b"\x80\x04not a checkpoint"), f"corrupt checkpoint {path} (not a torch.save archive); {fix}"),
+        (lambda: torch.save(state | {"extra": Foreign()}, path), f"corrupt checkpoint {path} (UnpicklingError); {fix}"),
+        (lambda: _write_zip(path), f"corrupt checkpoint {path} (RuntimeError); {fix}"),
+        (lambda: torch.save({"actor": 0}, path), f"{path} is not a robustgrad-ppo checkpoint (missing keys)"),
+        (lambda: torch.save(state | {"format": 99}, path), f"{path} has checkpoint format 99, expected {rundir.CHECKPOINT_FORMAT}"),
+    ]
+    for damage, message in cases:
+        damage()
+        with pytest.raises(rundir.CheckpointError) as error:
+            rundir.load_checkpoint(path)
+        assert str(error.value) == message

@@ -220,7 +220,8 @@ def write_jsonl(path: Path, records: list[dict[str, Any]]) -> None:
 
 
 def truncate_jsonl(path: Path, last_iteration: int) -> None:
-    """Keep only the records with ``iteration ≤ last_iteration`` (atomic rewrite; no-op if absent)."""
+    """Keep only the records with ``iteration ≤ last_iteration``, a record without one counting as iteration 0
+    (atomic rewrite; no-op if absent)."""
     if path.exists():
         write_jsonl(path, [record for record in read_jsonl(path) if record.get("iteration", 0) <= last_iteration])
 

@@ -64,3 +64,15 @@ def interleaved_ratios(candidate: Callable[[], object], baseline: Callable[[], o
     c, b = times["candidate"], times["baseline"]
     return {"ratio_median": statistics.median(c) / statistics.median(b), "ratio_min": min(c) / min(b),
             "candidate_median_ms": statistics.median(c) * 1e3, "baseline_median_ms": statistics.median(b) * 1e3}
+
+
+def interleaved_benchmark(benchmark, candidate: Callable[[], object], baseline: Callable[[], object],
+                          label: str, warmup: int = 30) -> dict[str, float]:
+    """:func:`interleaved_ratios` as one pytest-benchmark round, after ``warmup`` calls of each; the ratios go to
+    ``extra_info`` and are printed with ``label``."""
+    for _ in range(size(warmup, 1)):
+        candidate(), baseline()
+    ratios = benchmark.pedantic(interleaved_ratios, args=(candidate, baseline), rounds=1, iterations=1)
+    benchmark.extra_info.update(ratios)
+    print(f"\n{label}, interleaved: {ratios}")
+    return ratios

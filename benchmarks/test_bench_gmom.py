@@ -17,7 +17,7 @@ import torch
 
 from robustgrad import GMOMOptimizer
 from robustgrad.grad_sample import GroupGradients, SampleGroups
-from common import Actor, interleaved_ratios, size, warm_benchmark
+from common import Actor, interleaved_benchmark, warm_benchmark
 
 BATCH, BLOCKS = 64, 8
 MINIBATCHES, PHASE_STEPS = 32, 320
@@ -67,6 +67,15 @@ def test_block_grads_robustgrad_engine(benchmark, hidden):
 def test_block_grads_robustgrad_engine_global_hook(benchmark, hidden):
     """Without ``modules``: one global module forward hook watches every module call."""
     _engine(benchmark, hidden)
+
+
+def test_block_grads_engine_vs_forward_backward_interleaved(benchmark, hidden):
+    """Block gradients (engine given the actor) / one forward+backward, timed in alternating blocks of 50."""
+    benchmark.group = f"block gradients H={hidden}, interleaved"
+    actor, params, loss = make(hidden)
+    engine, groups = GroupGradients(params, modules=actor), SampleGroups(BATCH, BLOCKS)
+    interleaved_benchmark(benchmark, lambda: engine.group_gradients(loss(), groups),
+                          lambda: torch.autograd.grad(loss().mean(), params), f"block gradients / backward, H={hidden}")
 
 
 def test_block_grads_anchor_batched_autograd(benchmark, hidden):
@@ -123,9 +132,4 @@ def test_step_gmom_sgd_inner(benchmark, hidden):
 def test_step_gmom_vs_adam_interleaved(benchmark, hidden):
     """The same comparison, both steps timed in alternating blocks of 50 (robust to the machine's drift)."""
     benchmark.group = f"optimizer step H={hidden}, interleaved"
-    gmom, adam = _gmom_step(hidden), _adam_step(hidden)
-    for _ in range(size(30, 1)):
-        gmom(), adam()
-    ratios = benchmark.pedantic(interleaved_ratios, args=(gmom, adam), rounds=1, iterations=1)
-    benchmark.extra_info.update(ratios)
-    print(f"\nfull GMOM step / Adam step, H={hidden}, interleaved: {ratios}")
+    interleaved_benchmark(benchmark, _gmom_step(hidden), _adam_step(hidden), f"full GMOM step / Adam step, H={hidden}")

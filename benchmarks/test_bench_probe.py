@@ -19,7 +19,7 @@ import torch
 from torch.func import functional_call, grad, vmap
 
 from robustgrad import GradientTailProbe
-from common import Actor, warm_benchmark
+from common import Actor, interleaved_benchmark, warm_benchmark
 
 BATCH = 64
 
@@ -47,8 +47,8 @@ def test_probe_baseline_forward_backward(benchmark, hidden):
     warm_benchmark(benchmark, lambda: torch.autograd.grad(loss()[0].mean(), params))
 
 
-def _measure(benchmark, hidden, full, with_scalars, probed=None):
-    benchmark.group = f"probe H={hidden}"
+def _measuring(hidden, full, with_scalars, probed=None):
+    """One probe report on the batch, as a function to time."""
     actor, batch, loss = make(hidden)
     probe = GradientTailProbe(actor if probed is None else probed(actor), full=full)
     adv = batch[3]
@@ -59,8 +59,24 @@ def _measure(benchmark, hidden, full, with_scalars, probed=None):
         probe.history.clear()
         return report
 
-    report = warm_benchmark(benchmark, run)
+    return run
+
+
+def _measure(benchmark, hidden, full, with_scalars, probed=None):
+    benchmark.group = f"probe H={hidden}"
+    report = warm_benchmark(benchmark, _measuring(hidden, full, with_scalars, probed))
     assert report.kurtosis is not None and (report.gaussian_fraction is not None) == full
+
+
+@pytest.mark.parametrize("full", [False, True], ids=["norms", "full"])
+def test_probe_vs_forward_backward_interleaved(benchmark, hidden, full):
+    """The probe (norm statistics, or the full report) / one forward+backward, timed in alternating blocks of 50."""
+    benchmark.group = f"probe H={hidden}, interleaved"
+    actor, _, loss = make(hidden)
+    params = list(actor.parameters())
+    interleaved_benchmark(benchmark, _measuring(hidden, full, with_scalars=False),
+                          lambda: torch.autograd.grad(loss()[0].mean(), params),
+                          f"probe {'full report' if full else 'norms'} / backward, H={hidden}")
 
 
 def test_probe_norm_statistics(benchmark, hidden):

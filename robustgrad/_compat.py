@@ -194,7 +194,8 @@ def grad_to(loss: Tensor, weights: Tensor, edges: list[GradientEdge]) -> tuple[O
 
 def reads_linear_inputs() -> bool:
     """Whether a Linear layer's input can be read off its autograd node (else its calls need a forward hook)."""
-    return features().saved_linear_inputs and features().versions
+    found = features()
+    return found.saved_linear_inputs and found.versions
 
 
 def linear_input(node: Node, bias: bool) -> Optional[Tensor]:
@@ -204,8 +205,8 @@ def linear_input(node: Node, bias: bool) -> Optional[Tensor]:
         return None
     if not bias:
         return getattr(node, MM_SAVED)
-    mat1, alpha, beta = (getattr(node, name) for name in ADDMM_SAVED)
-    return mat1 if alpha == 1 and beta == 1 else None
+    mat1, alpha, beta = ADDMM_SAVED
+    return getattr(node, mat1) if getattr(node, alpha) == 1 and getattr(node, beta) == 1 else None
 
 
 def expand_input_shape(node: Node) -> Optional[tuple[int, ...]]:

@@ -87,7 +87,7 @@ class GroupGradients:
         self._owns: weakref.WeakKeyDictionary[nn.Module, tuple[Tensor, ...]] = weakref.WeakKeyDictionary()
         self._watch: Optional[Watch] = None
         self._packer = FactorPacker()
-        self.last_routes: dict[Tensor, Route] = {}
+        self._routes: list[tuple[Route, list[Tensor]]] = []
         if exact:
             return
         if modules is None:
@@ -96,6 +96,12 @@ class GroupGradients:
         else:
             self._watch = Watch(self, [modules] if isinstance(modules, nn.Module) else list(modules))
             weakref.finalize(self, self._watch.pause)
+
+    @property
+    def last_routes(self) -> dict[Tensor, Route]:
+        """``{param: route}`` of the last request (see the class doc), in tracking order."""
+        table = {p: route for route, params in self._routes for p in params}
+        return {p: table[p] for p in self.params if p in table.keys()}
 
     @property
     def recording(self) -> bool:
@@ -182,28 +188,26 @@ class GroupGradients:
             gradients formed ``{param: [G, *shape]}``; :attr:`last_routes` says which route each parameter took.
         """
         pairs, broadcasts = backprops
-        calls = Counter(id(record.module) for record, _ in pairs)
         reduced: dict[Tensor, Tensor] = {}
         taken: list[tuple[Record, Tensor, list[Tensor]]] = []
-        pending: Calls = []
-        for record, delta in pairs:
-            single = calls[id(record.module)] == 1 and record.intact()
-            out = shortcut(record, delta, single) if shortcut is not None else None
-            out = {p: v for p, v in (out or {}).items() if id(p) in self._ids and p.requires_grad}
-            if out:
-                reduced.update(out)
-                taken.append((record, delta, list(out)))
-            else:
-                pending.append((record, delta))
+        pending: Calls = list(pairs) if shortcut is None else []
+        if shortcut is not None:
+            calls = Counter(id(record.module) for record, _ in pairs)
+            for record, delta in pairs:
+                out = shortcut(record, delta, calls[id(record.module)] == 1 and record.intact())
+                out = {p: v for p, v in (out or {}).items() if id(p) in self._ids and p.requires_grad}
+                if out:
+                    reduced.update(out)
+                    taken.append((record, delta, list(out)))
+                else:
+                    pending.append((record, delta))
         layers = self._layer_gradients(pending, groups)
         broadcast = self._broadcast_gradients(broadcasts, groups)
         formed = {**layers, **broadcast}
         exact = self._exact_gradients(loss, self._remaining(reduced, formed), groups, retain_graph)
         formed.update(exact)
-        routes = {**{p: "exact" for p in exact}, **{p: "broadcast" for p in broadcast}}
-        routes.update({p: "layer" for p in layers})
-        self.last_routes = {p: "rule" if p in reduced.keys() else routes[p] for p in self.params
-                            if p in reduced.keys() or p in routes.keys()}
+        self._routes = [("exact", list(exact)), ("broadcast", list(broadcast)), ("layer", list(layers)),
+                        ("rule", list(reduced))]  # later routes win: the table is built only when asked for
         if not reduced and not formed:
             raise ValueError(NOT_ATTACHED)
         return reduced, taken, formed
@@ -308,7 +312,7 @@ class GroupGradients:
         packed = self._packer.pack(pairs, broadcasts, groups, self.params, self._owned_by)
         if packed is not None:  # group gradients formed only if asked for (GMOM's compiled path needs none)
             params = [p for p in self.params if id(p) in packed._layout.covered]
-            self.last_routes = {p: "factors" for p in params}
+            self._routes = [("factors", params)]
             return GroupGrams(params, groups, {}, [], lambda: self._formed(pairs, broadcasts, groups), packed)
 
         def factored_gram(record: Record, delta: Tensor, single: bool) -> Optional[dict[Tensor, Tensor]]:

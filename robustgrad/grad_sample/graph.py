@@ -113,6 +113,16 @@ _SHAPE_PRESERVING = frozenset(
         "ToCopy",
     )} | {f"{name}Backward1" for name in ("Mul", "Div", "Add", "Sub", "Rsub")}  # with a Python number
 )
+_KINDS: dict[tuple[type, frozenset[str]], bool] = {}
+
+
+def _one_of(node: Node, names: frozenset[str]) -> bool:
+    """Whether ``node`` is one of the autograd functions ``names``, decided once per node class (``name()`` builds a
+    string at every call, on the walk's hot path)."""
+    key = (type(node), names)
+    if key not in _KINDS:
+        _KINDS[key] = node.name() in names
+    return _KINDS[key]
 
 
 @dataclass(eq=False)
@@ -176,9 +186,10 @@ def _cast_node_type() -> type:
 
 def _leaf_variable(node: Optional[Node]) -> Optional[Tensor]:
     """The leaf tensor of an ``AccumulateGrad`` node, also seen through one cast (autocast); None otherwise."""
-    if type(node) is _cast_node_type():
-        node = node.next_functions[0][0]
-    return getattr(node, "variable", None)
+    variable = getattr(node, "variable", None)
+    if variable is None and type(node) is _cast_node_type():
+        return getattr(node.next_functions[0][0], "variable", None)
+    return variable
 
 
 def _linear_call(
@@ -233,8 +244,10 @@ def _as_broadcast(expand: Node) -> Optional[Broadcast]:
     node = edge[0]
     leaf_type = _node_types()[1]
     while node is not None and type(node) is not leaf_type:
+        if not _one_of(node, _ELEMENTWISE):
+            return None
         inputs = [f for f, _ in node.next_functions if f is not None]
-        if node.name() not in _ELEMENTWISE or len(inputs) != 1:
+        if len(inputs) != 1:
             return None
         node = inputs[0]
     if node is None:
@@ -256,8 +269,10 @@ def _as_product_broadcast(product: Node) -> Optional[Broadcast]:
     side = sides[0]
     node, leaf_type = edges[side][0], _node_types()[1]
     while type(node) is not leaf_type:
+        if not _one_of(node, _SHAPE_PRESERVING):
+            return None
         inputs = [f for f, _ in node.next_functions if f is not None]
-        if node.name() not in _SHAPE_PRESERVING or len(inputs) != 1:
+        if len(inputs) != 1:
             return None
         node = inputs[0]
     param = node.variable

@@ -314,6 +314,8 @@ def test_prepare_run_dir_names_every_difference_and_records_a_new_total(tmp_path
     with pytest.raises(rundir.RunDirError, match=r"holds a different run: zeta=1 \(given None\)$"):
         rundir.prepare_run_dir(dataclasses.replace(args, resume=True))
     (run_dir / rundir.CONFIG).write_text(json.dumps(stored))
+    rundir.prepare_run_dir(dataclasses.replace(args, resume=True))
+    assert (run_dir / rundir.CONFIG).read_text() == json.dumps(stored)  # the same total: config.json left alone
     assert rundir.prepare_run_dir(dataclasses.replace(args, resume=True, total_steps=512)) == run_dir
     assert rundir.read_config(run_dir) == {**stored, "total_steps": 512, "resume": True}
 

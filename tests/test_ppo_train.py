@@ -330,7 +330,8 @@ def test_prepare_run_dir_takes_a_new_or_empty_directory_and_refuses_anything_els
         make(tmp_path / name)
         with pytest.raises(rundir.RunDirError) as error:
             rundir.prepare_run_dir(tiny("ppo", tmp_path / name))
-        assert str(error.value) == f"{tmp_path / name} exists and holds no run (no config.json); choose another --run-dir"
+        expected = f"{tmp_path / name} exists and holds no run (no config.json); choose another --run-dir"
+        assert str(error.value) == expected
     assert (tmp_path / "full" / "notes.txt").read_text() == "mine" and not (tmp_path / "full" / rundir.CONFIG).exists()
 
 
@@ -370,11 +371,13 @@ def test_load_checkpoint_says_what_is_wrong_and_runs_no_foreign_code(tmp_path):
     assert rundir.load_checkpoint(path) == state
     fix = "delete it to restart the run"
     cases = [
-        (lambda: path.write_bytes(b"\x80\x04not a checkpoint"), f"corrupt checkpoint {path} (not a torch.save archive); {fix}"),
+        (lambda: path.write_bytes(b"\x80\x04not a checkpoint"),
+         f"corrupt checkpoint {path} (not a torch.save archive); {fix}"),
         (lambda: torch.save(state | {"extra": Foreign()}, path), f"corrupt checkpoint {path} (UnpicklingError); {fix}"),
         (lambda: _write_zip(path), f"corrupt checkpoint {path} (RuntimeError); {fix}"),
         (lambda: torch.save({"actor": 0}, path), f"{path} is not a robustgrad-ppo checkpoint (missing keys)"),
-        (lambda: torch.save(state | {"format": 99}, path), f"{path} has checkpoint format 99, expected {rundir.CHECKPOINT_FORMAT}"),
+        (lambda: torch.save(state | {"format": 99}, path),
+         f"{path} has checkpoint format 99, expected {rundir.CHECKPOINT_FORMAT}"),
     ]
     for damage, message in cases:
         damage()

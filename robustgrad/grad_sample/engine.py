@@ -190,8 +190,10 @@ class GroupGradients:
         pairs, broadcasts = backprops
         reduced: dict[Tensor, Tensor] = {}
         taken: list[tuple[Record, Tensor, list[Tensor]]] = []
-        pending: Calls = list(pairs) if shortcut is None else []
-        if shortcut is not None:
+        pending: Calls = []
+        if shortcut is None:
+            pending = list(pairs)
+        else:
             calls = Counter(id(record.module) for record, _ in pairs)
             for record, delta in pairs:
                 out = shortcut(record, delta, calls[id(record.module)] == 1 and record.intact())

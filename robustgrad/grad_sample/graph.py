@@ -64,7 +64,8 @@ class Record:
         if a.dtype == delta.dtype and (weight is None or weight.dtype == a.dtype) or not self.intact():
             return self, delta  # one dtype, the common case, checked cheaply first (GMOM's hot path)
         floating = a.is_floating_point()
-        dtypes = {delta.dtype, *(p.dtype for p in self.module.parameters(recurse=False))} | ({a.dtype} if floating else set())
+        params = self.module.parameters(recurse=False)
+        dtypes = {delta.dtype, *(p.dtype for p in params), *([a.dtype] if floating else [])}
         dtype = functools.reduce(torch.promote_types, dtypes)
         a = a.to(dtype) if floating else a
         return Record(self.module, a, _compat.version(a), self.sources, self.flat), delta.to(dtype)

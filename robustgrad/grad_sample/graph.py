@@ -239,18 +239,24 @@ def _sequence_linear_call(view: Node, linears: dict[int, tuple[nn.Linear, Option
     return Record(call.module, call.activations, call.version, call.sources, flat=True)
 
 
-def _as_broadcast(expand: Node) -> Optional[Broadcast]:
-    """The :class:`Broadcast` of an ``ExpandBackward0`` node, if its input is an elementwise function of one leaf."""
-    edge = expand.next_functions[0]
-    node = edge[0]
+def _leaf_below(node: Optional[Node], kinds: frozenset[str]) -> Optional[Node]:
+    """The leaf (``AccumulateGrad``) node that ``node`` reaches through a chain of one-input nodes of ``kinds``
+    (``node`` itself if it is a leaf); None if the chain leaves those kinds or branches."""
     leaf_type = _node_types()[1]
     while node is not None and type(node) is not leaf_type:
-        if not _one_of(node, _ELEMENTWISE):
+        if not _one_of(node, kinds):
             return None
         inputs = [f for f, _ in node.next_functions if f is not None]
         if len(inputs) != 1:
             return None
         node = inputs[0]
+    return node
+
+
+def _as_broadcast(expand: Node) -> Optional[Broadcast]:
+    """The :class:`Broadcast` of an ``ExpandBackward0`` node, if its input is an elementwise function of one leaf."""
+    edge = expand.next_functions[0]
+    node = _leaf_below(edge[0], _ELEMENTWISE)
     if node is None:
         return None
     param = node.variable
@@ -268,14 +274,9 @@ def _as_product_broadcast(product: Node) -> Optional[Broadcast]:
     if len(sides) != 1:
         return None
     side = sides[0]
-    node, leaf_type = edges[side][0], _node_types()[1]
-    while type(node) is not leaf_type:
-        if not _one_of(node, _SHAPE_PRESERVING):
-            return None
-        inputs = [f for f, _ in node.next_functions if f is not None]
-        if len(inputs) != 1:
-            return None
-        node = inputs[0]
+    node = _leaf_below(edges[side][0], _SHAPE_PRESERVING)
+    if node is None:
+        return None
     param = node.variable
     factor = _compat.product_factor(product, side)
     if factor is None or param.dim() == 0:

@@ -1,6 +1,6 @@
 """Every private torch name the engine uses, each behind feature detection done once, with a public fallback.
 
-The fast paths lean on five things torch does not promise to keep:
+The fast paths lean on six things torch does not promise to keep:
 
 - ``torch.autograd.graph._engine_run_backward``: the engine call under ``torch.autograd.grad``, without its
   ~25 µs of argument checks per call (a fifth of GMOM's backward on the PPO networks). Fallback:
@@ -12,6 +12,9 @@ The fast paths lean on five things torch does not promise to keep:
   parameters take the exact path.
 - ``Tensor._version``, which tells whether a recorded input was modified in place after the forward. Fallback:
   hooks record a copy of the input; the graph read-off (which needs the version) is off.
+- ``nn.Module._parameters``, the dict of the parameters a module holds itself: the Linear rules read a layer's
+  weight and bias from it, a dozen times per measurement; ``layer.weight`` costs ~1 µs (the instance lookup fails
+  and raises before ``nn.Module.__getattr__`` runs), the dict ~0.2 µs. Fallback: ``named_parameters(recurse=False)``.
 - ``torch.nn.modules.batchnorm._BatchNorm``, the base of the batch norms (which mix samples). Fallback: the
   public batch-norm classes.
 - the optimizer's global hook dicts, ``Optimizer._optimizer_step_code`` and ``torch.autograd._profiler_enabled``,
@@ -46,6 +49,7 @@ __all__ = [
     "product_factor",
     "version",
     "recorded",
+    "own_parameter",
     "is_batch_norm",
     "hooked_step",
 ]
@@ -57,6 +61,7 @@ MM_SAVED = "_saved_self"
 EXPAND_SAVED = "_saved_self_sym_sizes"
 MUL_SAVED = ("_saved_self", "_saved_other")
 VERSION = "_version"
+PARAMETERS = "_parameters"
 _PUBLIC_BATCH_NORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)
 
 
@@ -69,6 +74,7 @@ class Features:
     saved_expand_sizes: bool
     saved_product_operands: bool
     versions: bool
+    parameter_dicts: bool
     batch_norm_base: Optional[type]
     step_hooks: Optional[tuple[dict, dict, Callable[[], bool]]]
 
@@ -82,6 +88,7 @@ class Features:
                 ("ExpandBackward0._saved_self_sym_sizes", self.saved_expand_sizes),
                 ("MulBackward0._saved_self/_saved_other", self.saved_product_operands),
                 ("Tensor._version", self.versions),
+                ("nn.Module._parameters", self.parameter_dicts),
                 ("torch.nn.modules.batchnorm._BatchNorm", self.batch_norm_base is not None),
                 ("the optimizer's private step-hook machinery", self.step_hooks is not None),
             ) if not ok
@@ -97,6 +104,7 @@ def features() -> Features:
         saved_expand_sizes=bool(_checked(_saved_expand_sizes)),
         saved_product_operands=bool(_checked(_saved_product_operands)),
         versions=bool(_checked(_versions)),
+        parameter_dicts=bool(_checked(_parameter_dicts)),
         batch_norm_base=_checked(_batch_norm_base),
         step_hooks=_checked(_step_hooks),
     )
@@ -159,6 +167,14 @@ def _versions() -> bool:
     return isinstance(before, int) and getattr(t, VERSION) > before
 
 
+def _parameter_dicts() -> bool:
+    layer = nn.Module()  # not an nn.Linear: its initialisation would draw from torch's global generator
+    layer.register_parameter("weight", nn.Parameter(torch.zeros(2)))
+    layer.register_parameter("bias", None)
+    held = vars(layer)[PARAMETERS]
+    return isinstance(held, dict) and held["weight"] is layer.weight and held["bias"] is None
+
+
 def _batch_norm_base() -> Optional[type]:
     base = nn.modules.batchnorm._BatchNorm
     return base if all(issubclass(cls, base) for cls in (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d)) else None
@@ -198,15 +214,21 @@ def reads_linear_inputs() -> bool:
     return found.saved_linear_inputs and found.versions
 
 
-def linear_input(node: Node, bias: bool) -> Optional[Tensor]:
-    """The input a ``F.linear`` node saved for its weight's gradient (``addmm`` with a bias, ``mm`` without); None
-    if the node is another use of the weight (``alpha``/``beta`` not 1) or the read-off is not available."""
-    if not reads_linear_inputs():
+def linear_input(node: Node, bias: bool) -> Optional[tuple[Tensor, int]]:
+    """The input a ``F.linear`` node saved for its weight's gradient (``addmm`` with a bias, ``mm`` without),
+    detached, and its version; None if the node is another use of the weight (``alpha``/``beta`` not 1) or the
+    read-off is not available. (One call per Linear layer of a walk: the walk's hot path.)"""
+    found = features()
+    if not (found.saved_linear_inputs and found.versions):
         return None
-    if not bias:
-        return getattr(node, MM_SAVED)
-    mat1, alpha, beta = ADDMM_SAVED
-    return getattr(node, mat1) if getattr(node, alpha) == 1 and getattr(node, beta) == 1 else None
+    if bias:
+        mat1, alpha, beta = ADDMM_SAVED
+        if getattr(node, alpha) != 1 or getattr(node, beta) != 1:
+            return None
+        a = getattr(node, mat1).detach()
+    else:
+        a = getattr(node, MM_SAVED).detach()
+    return a, getattr(a, VERSION)
 
 
 def expand_input_shape(node: Node) -> Optional[tuple[int, ...]]:
@@ -233,6 +255,14 @@ def recorded(x: Tensor) -> Tensor:
     """A layer's input as kept for later: detached, or, without version counters, a detached copy (which no
     in-place change of ``x`` can reach)."""
     return x.detach() if features().versions else x.detach().clone()
+
+
+def own_parameter(module: nn.Module, name: str) -> Optional[Tensor]:
+    """The parameter ``name`` that ``module`` holds itself (``module.weight``), or None (none of that name, or
+    registered as None like a Linear's ``bias=False``)."""
+    if features().parameter_dicts:
+        return vars(module)[PARAMETERS].get(name)
+    return dict(module.named_parameters(recurse=False)).get(name)
 
 
 def is_batch_norm(module: nn.Module) -> bool:

@@ -62,6 +62,10 @@ def _no_versions(monkeypatch):
     monkeypatch.setattr(_compat, "VERSION", "_version_counter")
 
 
+def _no_parameter_dicts(monkeypatch):
+    monkeypatch.setattr(_compat, "PARAMETERS", "_parameter_table")
+
+
 def _no_batch_norm_base(monkeypatch):
     monkeypatch.delattr(torch.nn.modules.batchnorm, "_BatchNorm")
 
@@ -76,6 +80,7 @@ REMOVALS = {
     "_saved_self_sym_sizes": _no_saved_expand_sizes,
     "MulBackward0": _no_saved_product_operands,
     "Tensor._version": _no_versions,
+    "nn.Module._parameters": _no_parameter_dicts,
     "_BatchNorm": _no_batch_norm_base,
     "step-hook machinery": _no_step_hook_machinery,
 }
@@ -92,6 +97,14 @@ def test_this_torch_has_every_private_route_and_no_warning():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert _compat.features().missing == []
+
+
+def test_the_checks_draw_no_random_numbers():
+    """The checks run at the first measurement, mid-training: a draw from torch's generator would change the run."""
+    torch.manual_seed(3)
+    before = torch.random.get_rng_state()
+    _compat.features()
+    assert torch.equal(torch.random.get_rng_state(), before)
 
 
 @pytest.mark.parametrize("missing", REMOVALS)

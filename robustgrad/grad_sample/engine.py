@@ -9,7 +9,6 @@ exact path (batched autograd) for the parameters left.
 from __future__ import annotations
 
 import weakref
-from collections import Counter
 from typing import Callable, Iterable, Literal, Optional, Union
 
 import torch
@@ -194,9 +193,9 @@ class GroupGradients:
         if shortcut is None:
             pending = list(pairs)
         else:
-            calls = Counter(id(record.module) for record, _ in pairs)
+            modules = [record.module for record, _ in pairs]
             for record, delta in pairs:
-                out = shortcut(record, delta, calls[id(record.module)] == 1 and record.intact())
+                out = shortcut(record, delta, modules.count(record.module) == 1 and record.intact())
                 out = {p: v for p, v in (out or {}).items() if id(p) in self._ids and p.requires_grad}
                 if out:
                     reduced.update(out)

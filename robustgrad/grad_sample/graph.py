@@ -60,7 +60,7 @@ class Record:
         layer's float32 parameters meet bfloat16 inputs and output gradients, and the rules then compute the
         gradients in float32, the dtype autograd gives them. Integer inputs (Embedding's indices) are kept, and
         a record whose input was modified in place is returned as it is (not intact)."""
-        a, weight = self.activations, getattr(self.module, "weight", None)
+        a, weight = self.activations, _compat.own_parameter(self.module, "weight")
         if a.dtype == delta.dtype and (weight is None or weight.dtype == a.dtype) or not self.intact():
             return self, delta  # one dtype, the common case, checked cheaply first (GMOM's hot path)
         floating = a.is_floating_point()
@@ -212,11 +212,10 @@ def _linear_call(
         return None
     if bias is not None and _leaf_variable(children[0][0]) is not bias:
         return None
-    a = _compat.linear_input(node, bias is not None)
-    if a is None:
+    saved = _compat.linear_input(node, bias is not None)
+    if saved is None:
         return None
-    a = a.detach()
-    return Record(layer, a, _compat.version(a), (children[-2][0],))
+    return Record(layer, *saved, (children[-2][0],))
 
 
 def _sequence_linear_call(view: Node, linears: dict[int, tuple[nn.Linear, Optional[Tensor]]], seen: set[Node],
@@ -246,10 +245,12 @@ def _leaf_below(node: Optional[Node], kinds: frozenset[str]) -> Optional[Node]:
     while node is not None and type(node) is not leaf_type:
         if not _one_of(node, kinds):
             return None
-        inputs = [f for f, _ in node.next_functions if f is not None]
-        if len(inputs) != 1:
-            return None
-        node = inputs[0]
+        inputs = node.next_functions
+        if len(inputs) != 1:  # an operand that needs no gradient is a None edge
+            inputs = [edge for edge in inputs if edge[0] is not None]
+            if len(inputs) != 1:
+                return None
+        node = inputs[0][0]
     return node
 
 
@@ -310,6 +311,7 @@ def walk(
     inner: dict[Node, list[int]] = {}  # F.linear's matmul nodes read through its output view: their layer's params
     while stack:
         node = stack.pop()
+        kind = type(node)
         records = None
         if hooked and (metadata := node.metadata):
             records = metadata.get(RECORDS)
@@ -319,8 +321,10 @@ def walk(
             children = [(source, 0) for r in records.values() for source in r.sources]
         else:
             children = node.next_functions
-            call = _linear_call(node, children, linears) if type(node) in linear_types else None
-            if call is None and type(node) in view_types:
+            call = None
+            if kind in linear_types:
+                call = _linear_call(node, children, linears)
+            elif kind in view_types:
                 call = _sequence_linear_call(node, linears, seen, inner, graph)
             if call is not None:
                 graph.calls.append((GradientEdge(node, 0), call))
@@ -328,15 +332,16 @@ def walk(
         for child, _ in children:
             if child is None:
                 continue
-            if type(child) is leaf_type:
+            kind = type(child)
+            if kind is leaf_type:
                 graph.direct.add(id(child.variable))
                 continue
             if child in seen:
                 graph.direct.update(inner.get(child, ()))  # a matmul of a sequence call used elsewhere too
                 continue
             seen.add(child)
-            broadcast = (_as_broadcast(child) if type(child) is expand_type
-                         else _as_product_broadcast(child) if type(child) is product_type else None)
+            broadcast = (_as_broadcast(child) if kind is expand_type
+                         else _as_product_broadcast(child) if kind is product_type else None)
             if broadcast is None:
                 stack.append(child)
             else:

@@ -121,9 +121,10 @@ def _one_of(node: Node, names: frozenset[str]) -> bool:
     """Whether ``node`` is one of the autograd functions ``names``, decided once per node class (``name()`` builds a
     string at every call, on the walk's hot path)."""
     key = (type(node), names)
-    if key not in _KINDS:
-        _KINDS[key] = node.name() in names
-    return _KINDS[key]
+    kind = _KINDS.get(key)
+    if kind is None:
+        kind = _KINDS[key] = node.name() in names
+    return kind
 
 
 @dataclass(eq=False)
@@ -271,10 +272,10 @@ def _as_product_broadcast(product: Node) -> Optional[Broadcast]:
     """The :class:`Broadcast` of a ``MulBackward0`` node ``factor * h(p)`` (either order) whose ``factor`` needs no
     gradient and whose other operand is a shape-preserving function of one leaf ``p``."""
     edges = product.next_functions
-    sides = [i for i, (node, _) in enumerate(edges) if node is not None]
-    if len(sides) != 1:
+    (left, _), (right, _) = edges  # a tensor-tensor product: two operands
+    if (left is None) == (right is None):
         return None
-    side = sides[0]
+    side = 0 if right is None else 1
     node = _leaf_below(edges[side][0], _SHAPE_PRESERVING)
     if node is None:
         return None

@@ -39,6 +39,18 @@ def test_improvement_equals_rliables_mann_whitney_metric():
     assert aggregate.improvement(same, same) == pytest.approx(0.5)
 
 
+def test_family_mean_resamples_runs_within_each_task():
+    # task 0's runs (0, 4) resample to means 0, 2, 4 with probabilities 1/4, 1/2, 1/4; task 1's (3, 3) always give 3:
+    # the family mean (t0 + 3) / 2 is 1.5, 2.5 or 3.5, so its 2.5 % and 97.5 % quantiles are the two ends
+    estimate = aggregate.family_mean([[0.0, 3.0], [4.0, 3.0]], reps=2000)
+    assert (estimate.value, estimate.low, estimate.high) == (2.5, 1.5, 3.5)
+    # runs that agree on every task: a zero-width interval
+    narrow = aggregate.family_mean([[1.0, 3.0], [1.0, 3.0], [1.0, 3.0]], reps=200)
+    assert (narrow.value, narrow.low, narrow.high) == (2.0, 2.0, 2.0)
+    with pytest.raises(ValueError, match=r"values must be a \[runs, tasks\] matrix"):
+        aggregate.family_mean([1.0, 2.0])
+
+
 def test_task_mean_interval_matches_scipys_percentile_bootstrap():
     scores = np.random.default_rng(1).lognormal(size=12)
     ours = aggregate.task_mean(scores)

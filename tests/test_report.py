@@ -103,3 +103,22 @@ def test_an_unknown_block_is_refused(results_store, tmp_path):
         report.update_results(results, {"c1": "x"})
     with pytest.raises(ValueError, match="no results record"):
         report.build(tmp_path / "empty", tmp_path / "out")
+
+
+def test_the_claims_table_gives_each_quantity_as_a_family_mean(results_store, monkeypatch):
+    monkeypatch.setattr(report, "WINDOW", 2)  # the synthetic runs probe iterations 1, 4, 7, 10
+    rows = {(cells[1], cells[2]): cells[3:5] for cells in (
+        [c.strip() for c in line.split("|")[1:-1]]
+        for line in report.tables(report.load_store(results_store), RANDOM)["claims"].splitlines()[2:])}
+    # Â's κ = 1.4 + 0.03 i: iterations 7, 10 minus 1, 4 is 0.18 in every run, on both families' single task
+    assert rows[("Â κ^¼, late − early", "ppo")] == ["+0.18 [+0.18, +0.18] (2×1)"] * 2
+    # negative advantages 1.6, positive 1.2: +0.40; off-policy ratio κ = 1.3 + 0.004 step over 64 steps: the last
+    # 32 steps' mean minus the first 32's is 0.004 · 32 = 0.128 at each stage; actor/ρ is constant
+    assert rows[("Â κ^¼, Â<0 − Â>0 (late)", "a2c")][0] == "+0.40 [+0.40, +0.40] (2×1)"
+    assert rows[("ratios κ^¼, last − first epoch", "ppo-noclip")][0] == "+0.13 [+0.13, +0.13] (2×1)"
+    assert rows[("actor/ρ κ^¼, last − first epoch", "ppo-noclip")][0] == "+0.00 [+0.00, +0.00] (2×1)"
+    data = report._Runs(report.load_store(results_store), RANDOM)
+    change = report._onpolicy_change("actor", "kurtosis")
+    by_hand = [change(run) for run in sorted(data.of("Hopper-v5", "ppo"), key=lambda run: run.config["seed"])]
+    assert data.values("mujoco", "ppo", change)[:, 0].tolist() == by_hand
+    assert all(abs(v - 0.12) < 0.011 for v in by_hand)  # κ = 1.3 + 0.02 i + 0.01 · U(0, 1)

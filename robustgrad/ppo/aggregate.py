@@ -3,6 +3,8 @@ recommend for a handful of seeds, computed with their package rliable (extra ``r
 
 - **Per task**: the mean of the runs' scores with a 95 % percentile-bootstrap confidence interval over
   runs (:func:`task_mean`).
+- **Across tasks**, on any per-run value ``[runs, tasks]`` (a change of kurtosis over training, a
+  difference between two groups of samples): its mean with a stratified-bootstrap CI (:func:`family_mean`).
 - **Across tasks**, on normalised scores ``[runs, tasks]``: the interquartile mean (the mean of the middle
   50 % of all run-task scores, :func:`iqm`) with a stratified-bootstrap CI (runs resampled within each
   task), and the probability of improvement P(X > Y) (:func:`probability_of_improvement`): for each task
@@ -21,7 +23,9 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
-__all__ = ["CONFIDENCE", "REPS", "Estimate", "improvement", "iqm", "probability_of_improvement", "task_mean"]
+__all__ = [
+    "CONFIDENCE", "REPS", "Estimate", "family_mean", "improvement", "iqm", "probability_of_improvement", "task_mean",
+]
 
 REPS = 10_000
 """Bootstrap replications when a call gives none (rliable's default is 50,000; its examples use 2,000 for the
@@ -85,6 +89,17 @@ def task_mean(scores: Sequence[float], *, reps: Optional[int] = None, seed: int 
     """
     column = _matrix(np.asarray(scores, dtype=np.float64).reshape(-1, 1), "scores")
     return _estimate(column, np.mean, reps, seed)
+
+
+def family_mean(values: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
+    """Mean of per-run values ``[runs, tasks]`` over a family's tasks and runs, with a stratified-bootstrap 95 % CI
+    (runs resampled within each task).
+
+    Example:
+        >>> print(family_mean([[0.0, 2.0], [1.0, 2.0]]))  # task 1's runs differ, task 2's agree
+        1.25 [1.00, 1.50]
+    """
+    return _estimate(_matrix(values, "values"), np.mean, reps, seed)
 
 
 def iqm(scores: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:

@@ -109,13 +109,16 @@ class _Runs:
         return float(np.nanmean(tail)) if np.isfinite(tail).any() else float("nan")
 
     def matrix(self, family: str, group: str, step: Optional[int] = None) -> Optional[np.ndarray]:
-        """Normalised scores ``[runs, tasks]`` of ``group`` on the family's tasks (the first n seeds of each,
-        n the smallest run count among them); None if a task has no run."""
+        """Normalised scores ``[runs, tasks]`` of ``group`` on the family's tasks (see :meth:`values`)."""
+        return self.values(family, group, lambda run: self.score(run, step))
+
+    def values(self, family: str, group: str, value: Callable[[Run], float]) -> Optional[np.ndarray]:
+        """``value`` of each run ``[runs, tasks]`` of ``group`` on the family's tasks (the first n seeds of each
+        with a finite value, n the smallest such count among them); None if a task has none."""
         columns = []
         for env in self.envs(family):
             runs = sorted(self.of(env, group), key=lambda run: run.config["seed"])
-            scores = [self.score(run, step) for run in runs]
-            columns.append([s for s in scores if np.isfinite(s)])
+            columns.append([v for v in (value(run) for run in runs) if np.isfinite(v)])
         if not columns or min(len(c) for c in columns) == 0:
             return None
         n = min(len(c) for c in columns)
@@ -324,10 +327,89 @@ def table_c7(data: _Runs) -> str:
     return _table(["task", "algo", "mean KL [CI]", "max KL", "KL peak (fraction of training)", "final return"], rows)
 
 
+def _onpolicy_change(network: str, key: str) -> Callable[[Run], float]:
+    """A run's on-policy statistic, last WINDOW probes minus first WINDOW probes."""
+    def change(run: Run) -> float:
+        curve = figures.mean_curve(figures.select([run], phase="on-policy", network=network, variant="update"),
+                                   "iteration", key)
+        return float("nan") if curve is None else float(np.nanmean(curve[1][-WINDOW:]) - np.nanmean(curve[1][:WINDOW]))
+    return change
+
+
+def _sign_gap(key: str) -> Callable[[Run], float]:
+    """A run's late on-policy statistic of its negative advantages minus that of its positive ones."""
+    return lambda run: _late([run], "actor", f"advantage/neg/{key}") - _late([run], "actor", f"advantage/pos/{key}")
+
+
+def _offpolicy_change(network: str, key: str) -> Callable[[Run], float]:
+    """A run's off-policy statistic, last epoch minus first epoch of a stage, averaged over its three stages."""
+    def change(run: Run) -> float:
+        changes = []
+        for stage in ("init", "half", "max"):
+            records = [r for r in figures.select([run], phase="off-policy", network=network, variant="update")
+                       if r.get("stage") == stage]
+            curve = figures.mean_curve(records, "step", key)
+            if curve is not None:
+                changes.append(np.nanmean(curve[1][-32:]) - np.nanmean(curve[1][:32]))
+        return float(np.mean(changes)) if changes else float("nan")
+    return change
+
+
+def _heuristic_gap(network: str, variant: str) -> Callable[[Run], float]:
+    """A run's mean off-policy κ^¼ (all stages' steps) with ``variant``'s heuristics minus that without."""
+    def mean(run: Run, name: str) -> float:
+        ks = [r["kurtosis"] for r in figures.select([run], phase="off-policy", network=network, variant=name)
+              if isinstance(r.get("kurtosis"), (int, float))]
+        return float(np.mean(ks)) if ks else float("nan")
+    return lambda run: mean(run, variant) - mean(run, "update")
+
+
+CLAIMS: tuple[tuple[str, str, str, Callable[[Run], float]], ...] = (
+    ("C1", "actor κ^¼, late − early", "ppo", _onpolicy_change("actor", "kurtosis")),
+    ("C1", "critic κ^¼, late − early", "ppo", _onpolicy_change("critic", "kurtosis")),
+    ("C1", "actor κ^¼, late − early", "a2c", _onpolicy_change("actor", "kurtosis")),
+    ("C1", "critic κ^¼, late − early", "a2c", _onpolicy_change("critic", "kurtosis")),
+    ("C2", "Â κ^¼, late − early", "ppo", _onpolicy_change("actor", "advantage/kurtosis")),
+    ("C2", "actor/Â κ^¼, late − early", "ppo", _onpolicy_change("actor", "advantage/grad_over_scalar_kurtosis")),
+    ("C2", "critic/Â κ^¼, late − early", "ppo", _onpolicy_change("critic", "advantage/grad_over_scalar_kurtosis")),
+    ("C3", "Â κ^¼, Â<0 − Â>0 (late)", "ppo", _sign_gap("kurtosis")),
+    ("C3", "actor grads κ^¼, Â<0 − Â>0 (late)", "ppo", _sign_gap("grad_kurtosis")),
+    ("C3", "Â κ^¼, Â<0 − Â>0 (late)", "a2c", _sign_gap("kurtosis")),
+    ("C4", "ratios κ^¼, last − first epoch", "ppo-noclip", _offpolicy_change("actor", "ratio/kurtosis")),
+    ("C4", "actor κ^¼, last − first epoch", "ppo-noclip", _offpolicy_change("actor", "kurtosis")),
+    ("C4", "actor/ρ κ^¼, last − first epoch", "ppo-noclip",
+     _offpolicy_change("actor", "ratio/grad_over_scalar_kurtosis")),
+    ("C5", "actor κ^¼, ratio-clip − none", "ppo-noclip", _heuristic_gap("actor", "ratio-clip")),
+    ("C5", "actor κ^¼, ratio-clip + grad-clip − none", "ppo-noclip", _heuristic_gap("actor", "ratio-clip+grad-clip")),
+    ("C5", "critic κ^¼, value-clip − none", "ppo-noclip", _heuristic_gap("critic", "value-clip")),
+    ("C5", "critic κ^¼, value-clip + grad-clip − none", "ppo-noclip", _heuristic_gap("critic", "value-clip+grad-clip")),
+)
+"""The claims table's rows: claim, quantity, algo, and the per-run value whose family mean the row gives."""
+
+
+def table_claims(data: _Runs) -> str:
+    """Each claim's quantities as the family mean over tasks and runs [stratified-bootstrap 95 % CI] (runs×tasks):
+    a change over training or off-policy steps, or a difference between two groups; 0 means no effect."""
+    rows = []
+    for claim, quantity, group, value in CLAIMS:
+        cells = []
+        for family in FAMILIES:
+            values = data.values(family, group, value)
+            shape = "" if values is None else f" ({values.shape[0]}×{values.shape[1]})"
+            cells.append("n/a" if values is None else f"{_signed(aggregate.family_mean(values))}{shape}")
+        rows.append([claim, quantity, group, *cells])
+    return _table(["claim", "quantity", "algo", *FAMILIES.values()], rows)
+
+
+def _signed(estimate: aggregate.Estimate) -> str:
+    return f"{estimate.value:+.2f} [{estimate.low:+.2f}, {estimate.high:+.2f}]"
+
+
 TABLES: dict[str, Callable[[_Runs], str]] = {
     "compute": table_compute, "final-returns": table_final_returns, "normalised": table_normalised,
     "early": table_early, "improvement": table_improvement, "baseline": table_baseline, "stages": table_stages,
     "c1": table_c1, "c2": table_c2, "c3": table_c3, "c4": table_c4, "c5": table_c5, "c7": table_c7,
+    "claims": table_claims,
 }
 """The generated tables of RESULTS.md, by block name."""
 

@@ -48,3 +48,15 @@ def test_transformer_tails_example_trains_both_models_on_the_fast_path(tmp_path)
         probe.measure(example.per_sequence_loss(model, ids))
         assert "exact" not in probe._engine.last_routes.values()  # every layer on the one-backward path
         probe.close()
+
+
+def test_aggregator_replay_reproduces_the_runs_first_iteration(tmp_path):
+    from robustgrad.ppo import preset, rundir, train
+
+    run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=2 * 2048, snapshot_every=1, seed=3,
+                       run_dir=str(tmp_path / "run")))
+    recorded = rundir.read_jsonl(run / rundir.METRICS)[0]["approx_kl"]
+    results = load("aggregator_from_snapshot").main([str(run), "--iterations", "1"])
+    (kl_mean, _), (kl_gmom, dlog_std_gmom) = results[(run.name, 1)]["mean"], results[(run.name, 1)]["gmom"]
+    assert abs(kl_mean - recorded) <= 1e-6 * recorded  # the run's own aggregator: the run's own update
+    assert kl_gmom > 0 and kl_gmom != kl_mean and abs(dlog_std_gmom) < 0.1

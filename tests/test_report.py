@@ -122,3 +122,14 @@ def test_the_claims_table_gives_each_quantity_as_a_family_mean(results_store, mo
     by_hand = [change(run) for run in sorted(data.of("Hopper-v5", "ppo"), key=lambda run: run.config["seed"])]
     assert data.values("mujoco", "ppo", change)[:, 0].tolist() == by_hand
     assert all(abs(v - 0.12) < 0.011 for v in by_hand)  # κ = 1.3 + 0.02 i + 0.01 · U(0, 1)
+
+
+def test_the_c6_table_gives_each_runs_median_kl_and_final_std(results_store):
+    data = report._Runs(report.load_store(results_store), RANDOM)
+    rows = {tuple(c.strip() for c in line.split("|")[1:3]): [c.strip() for c in line.split("|")[3:5]]
+            for line in report.table_c6(data).splitlines()[2:]}
+    runs = data.of("Hopper-v5", "ppo-noclip")
+    by_hand = np.mean([np.median([m["approx_kl"] for m in run.metrics]) for run in runs])
+    std_cell, kl_cell = rows[("Hopper-v5", "ppo-noclip")]
+    assert float(kl_cell.split()[0]) == pytest.approx(by_hand, abs=5e-4) and kl_cell.endswith("(2)")
+    assert std_cell == "n/a"  # the synthetic records carry no action std

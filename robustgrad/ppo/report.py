@@ -327,6 +327,30 @@ def table_c7(data: _Runs) -> str:
     return _table(["task", "algo", "mean KL [CI]", "max KL", "KL peak (fraction of training)", "final return"], rows)
 
 
+def _metric(run: Run, key: str, reduce: Callable[[np.ndarray], float]) -> float:
+    values = np.array([m.get(key) if isinstance(m.get(key), (int, float)) else np.nan for m in run.metrics])
+    return float(reduce(values)) if np.isfinite(values).any() else float("nan")
+
+
+def _cell(runs: Sequence[Run], value: Callable[[Run], float], digits: int) -> str:
+    values = [v for v in (value(run) for run in runs) if np.isfinite(v)]
+    return f"{_fmt(aggregate.task_mean(values), digits)} ({len(values)})" if values else "n/a"
+
+
+def table_c6(data: _Runs) -> str:
+    """C6's mechanism: the policy's action std at the end (mean of the FINAL iterations) and the median
+    per-iteration KL(π₀ ‖ π), per task and algo: mean over runs [95 % CI] (runs)."""
+    rows = []
+    for env in data.envs():
+        for algo in ALGOS[:3]:
+            runs = data.of(env, algo)
+            if runs:
+                rows.append([env, algo,
+                             _cell(runs, lambda run: _metric(run, "policy/action_std", lambda v: np.nanmean(v[-FINAL:])), 2),
+                             _cell(runs, lambda run: _metric(run, "approx_kl", np.nanmedian), 3)])
+    return _table(["task", "algo", "final action std", "median KL per iteration"], rows)
+
+
 def _onpolicy_change(network: str, key: str) -> Callable[[Run], float]:
     """A run's on-policy statistic, last WINDOW probes minus first WINDOW probes."""
     def change(run: Run) -> float:
@@ -408,8 +432,8 @@ def _signed(estimate: aggregate.Estimate) -> str:
 TABLES: dict[str, Callable[[_Runs], str]] = {
     "compute": table_compute, "final-returns": table_final_returns, "normalised": table_normalised,
     "early": table_early, "improvement": table_improvement, "baseline": table_baseline, "stages": table_stages,
-    "c1": table_c1, "c2": table_c2, "c3": table_c3, "c4": table_c4, "c5": table_c5, "c7": table_c7,
-    "claims": table_claims,
+    "c1": table_c1, "c2": table_c2, "c3": table_c3, "c4": table_c4, "c5": table_c5, "c6": table_c6,
+    "c7": table_c7, "claims": table_claims,
 }
 """The generated tables of RESULTS.md, by block name."""
 

@@ -125,11 +125,14 @@ class _Runs:
         return np.array([c[:n] for c in columns]).T
 
 
+def _cell(runs: Sequence[Run], value: Callable[[Run], float], digits: int) -> str:
+    """``value`` of each run with a finite one: mean [95 % CI] (runs)."""
+    values = [v for v in (value(run) for run in runs) if np.isfinite(v)]
+    return f"{_fmt(aggregate.task_mean(values), digits)} ({len(values)})" if values else "n/a"
+
+
 def _cell_final(runs: Sequence[Run], step: Optional[int] = None, digits: int = 0) -> str:
-    finals = [value for value in (_final(run, step) for run in runs) if np.isfinite(value)]
-    if not finals:
-        return "n/a"
-    return f"{_fmt(aggregate.task_mean(finals), digits)} ({len(finals)})"
+    return _cell(runs, lambda run: _final(run, step), digits)
 
 
 def table_compute(data: _Runs) -> str:
@@ -220,13 +223,19 @@ def table_stages(data: _Runs) -> str:
     return _table(["task", "algo", "half / max iteration per seed"], rows)
 
 
+def _onpolicy_curve(runs: Sequence[Run], network: str, key: str) -> Optional[np.ndarray]:
+    """The on-policy statistic per probed iteration, averaged over the runs (None if no run has it)."""
+    curve = figures.mean_curve(figures.select(runs, phase="on-policy", network=network, variant="update"),
+                               "iteration", key)
+    return None if curve is None else curve[1]
+
+
 def _onpolicy(runs: Sequence[Run], network: str, key: str) -> str:
     """"a → b": the on-policy statistic's mean over runs, first WINDOW probes → last WINDOW probes."""
-    records = figures.select(runs, phase="on-policy", network=network, variant="update")
-    curve = figures.mean_curve(records, "iteration", key)
+    curve = _onpolicy_curve(runs, network, key)
     if curve is None:
         return "n/a"
-    return f"{np.nanmean(curve[1][:WINDOW]):.2f} → {np.nanmean(curve[1][-WINDOW:]):.2f}"
+    return f"{np.nanmean(curve[:WINDOW]):.2f} → {np.nanmean(curve[-WINDOW:]):.2f}"
 
 
 def table_c1(data: _Runs) -> str:
@@ -245,9 +254,8 @@ def table_c2(data: _Runs) -> str:
 
 
 def _late(runs: Sequence[Run], network: str, key: str) -> float:
-    records = figures.select(runs, phase="on-policy", network=network, variant="update")
-    curve = figures.mean_curve(records, "iteration", key)
-    return float("nan") if curve is None else float(np.nanmean(curve[1][-WINDOW:]))
+    curve = _onpolicy_curve(runs, network, key)
+    return float("nan") if curve is None else float(np.nanmean(curve[-WINDOW:]))
 
 
 def table_c3(data: _Runs) -> str:
@@ -332,11 +340,6 @@ def _metric(run: Run, key: str, reduce: Callable[[np.ndarray], float]) -> float:
     return float(reduce(values)) if np.isfinite(values).any() else float("nan")
 
 
-def _cell(runs: Sequence[Run], value: Callable[[Run], float], digits: int) -> str:
-    values = [v for v in (value(run) for run in runs) if np.isfinite(v)]
-    return f"{_fmt(aggregate.task_mean(values), digits)} ({len(values)})" if values else "n/a"
-
-
 def table_c6(data: _Runs) -> str:
     """C6's mechanism: the policy's action std at the end (mean of the FINAL iterations) and the median
     per-iteration KL(π₀ ‖ π), per task and algo: mean over runs [95 % CI] (runs)."""
@@ -354,9 +357,8 @@ def table_c6(data: _Runs) -> str:
 def _onpolicy_change(network: str, key: str) -> Callable[[Run], float]:
     """A run's on-policy statistic, last WINDOW probes minus first WINDOW probes."""
     def change(run: Run) -> float:
-        curve = figures.mean_curve(figures.select([run], phase="on-policy", network=network, variant="update"),
-                                   "iteration", key)
-        return float("nan") if curve is None else float(np.nanmean(curve[1][-WINDOW:]) - np.nanmean(curve[1][:WINDOW]))
+        curve = _onpolicy_curve([run], network, key)
+        return float("nan") if curve is None else float(np.nanmean(curve[-WINDOW:]) - np.nanmean(curve[:WINDOW]))
     return change
 
 

@@ -135,8 +135,8 @@ class RunResult:
     Attributes:
         name: the run directory's name.
         status: ``"skipped"`` (already finished), ``"finished"`` (ran to the end now) or ``"failed"``.
-        iterations: iterations in the checkpoint at the end.
-        final_return: :func:`final_return` of the run (None without any finished episode).
+        iterations: iterations in the checkpoint at the end (in the record, for a point the store holds).
+        final_return: :func:`final_return` of the run, or of its record (None without any finished episode).
         wall_s: seconds this sweep spent on the run.
         error: the failure's last traceback line (``"failed"`` only).
     """
@@ -298,8 +298,11 @@ def is_finished(run_dir: Path, args: Args) -> bool:
 
 def final_return(run_dir: Path, last: int = FINAL_ITERATIONS) -> Optional[float]:
     """Mean episodic return over the last ``last`` iterations that finished an episode (None if none did)."""
-    returns = [record["episodic_return"] for record in rundir.read_jsonl(run_dir / rundir.METRICS)
-               if record.get("episodic_return") is not None]
+    return _final_return(rundir.read_jsonl(run_dir / rundir.METRICS), last)
+
+
+def _final_return(metrics: list[dict], last: int = FINAL_ITERATIONS) -> Optional[float]:
+    returns = [record["episodic_return"] for record in metrics if record.get("episodic_return") is not None]
     return float(np.mean(returns[-last:])) if returns else None
 
 
@@ -316,7 +319,9 @@ def run_point(point: GridPoint, out: str, store: Optional[str] = None) -> RunRes
         from robustgrad.ppo.train import train
 
         if store is not None and results.record_path(store, point.name).exists():
-            return RunResult(point.name, "skipped", wall_s=time.perf_counter() - start)
+            metrics = results.read_record(results.record_path(store, point.name))["metrics"]
+            return RunResult(point.name, "skipped", metrics[-1]["iteration"], _final_return(metrics),
+                             time.perf_counter() - start)
         torch.set_num_threads(1)
         args = parse_train_args(point.argv(run_dir))
         status = "skipped"

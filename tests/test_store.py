@@ -106,3 +106,4 @@ def test_the_sweep_records_finished_runs_and_skips_recorded_ones(tmp_path):
             file.unlink()
     again = run_sweep(points, tmp_path / "runs", store=tmp_path / "store")
     assert [r.status for r in again] == ["skipped"] and not any(p.is_file() for p in run_dir.rglob("*"))
+    assert again[0].iterations == 2 and again[0].final_return == pytest.approx(results[0].final_return, rel=1e-4)

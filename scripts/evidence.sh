@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The 1M-step evidence behind docs/RESULTS.md: 53 runs of 1,000,000 steps (Table 1 settings), each recorded in the
+# The 1M-step evidence behind docs/RESULTS.md: 61 runs of 1,000,000 steps (Table 1 settings), each recorded in the
 # results store as it finishes (docs/results/, robustgrad/ppo/store.py). Resumable: a run recorded in the store is
-# never run again, an interrupted one continues from its checkpoint. ~14 core-hours on a 2-core machine.
+# never run again, an interrupted one continues from its checkpoint. ~23 core-hours on a 2-core machine.
 # WORKERS=N sets the process pool (default 2), OUT=DIR the run directories, STORE=DIR the store.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,5 +21,5 @@ SWEEP=(.venv/bin/robustgrad-sweep --total-steps 1000000 --probe --snapshot-every
 "${SWEEP[@]}" --envs "${DM_CONTROL[@]}" --algos "${ALGOS[@]}" --seeds 1 2 --out "$OUT/main" --store "$STORE/main"
 "${SWEEP[@]}" --envs "${MUJOCO[@]}" --algos a2c --seeds 1 2 --out "$OUT/main" --store "$STORE/main"
 # C7: the KL trust region with the learning rate annealed linearly to 0 (the paper's code base; Table 1 is silent)
-"${SWEEP[@]}" --envs Hopper-v5 Walker2d-v5 --algos ppo-noclip robust-ppo-noclip --anneal-lr --seeds 1 2 \
+"${SWEEP[@]}" --envs Hopper-v5 Walker2d-v5 "${DM_CONTROL[@]}" --algos ppo-noclip robust-ppo-noclip --anneal-lr --seeds 1 2 \
     --out "$OUT/anneal" --store "$STORE/anneal"

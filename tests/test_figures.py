@@ -1,6 +1,7 @@
 """The paper's figures (robustgrad.ppo.figures) on synthetic run directories."""
 
 import json
+from pathlib import Path
 
 import matplotlib.image
 import numpy as np
@@ -8,6 +9,7 @@ import pytest
 
 from robustgrad.ppo import figures, preset, rundir
 from robustgrad.ppo.cli import plot_main
+from robustgrad.ppo.config import PRESETS
 from synthetic import fake_run
 
 @pytest.fixture(scope="module")
@@ -59,6 +61,26 @@ def test_kurtosis_figures_draw_the_gaussian_reference_and_the_decompositions(run
     stages = figures.fig2_offpolicy(runs).get_axes()
     assert [ax.get_title() for ax in stages] == ["ppo-noclip, iteration 1", "ppo-noclip, iteration 10"]
     assert {"ratios ρ", "actor/ratio"} <= {line.get_label() for line in stages[0].lines}
+
+
+def test_kl_curves_are_geometric_means_per_task():
+    def run(env, kl, anneal):
+        config = {"env": env, "algo": "ppo-noclip", "policy_epochs": PRESETS["ppo-noclip"].policy_epochs,
+                  "anneal_lr": anneal}
+        metrics = [{"iteration": i, "approx_kl": kl * (1 + (i % 2))} for i in range(1, 41)]
+        return figures.Run(Path("x"), config, metrics, [], {"iterations": []})
+
+    runs = [run("Hopper-v5", 0.01, False), run("Hopper-v5", 1.0, False), run("Walker2d-v5", 0.1, True)]
+    hopper, walker = figures.kl_curves(runs).get_axes()
+    assert [ax.get_title() for ax in (hopper, walker)] == ["KL between successive policies (Hopper-v5)",
+                                                           "KL between successive policies (Walker2d-v5)"]
+    line, = hopper.lines
+    assert line.get_label() == "ppo-noclip" and walker.lines[0].get_label() == "ppo-noclip (annealed lr)"
+    # each run's log KL averaged over 10 iterations (five of kl, five of 2 kl), then over the runs
+    expected = 10 ** np.mean([np.log10(0.01) + np.log10(2) / 2, np.log10(1.0) + np.log10(2) / 2])
+    np.testing.assert_allclose(line.get_ydata(), expected, rtol=1e-9)
+    band = hopper.collections[0].get_paths()[0].vertices[:, 1]
+    np.testing.assert_allclose([band.min(), band.max()], [expected / 10, expected * 10], rtol=1e-9)
 
 
 def test_normalised_returns_use_the_best_ppo_iteration_and_the_random_agent(run_dirs):

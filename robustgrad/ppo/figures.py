@@ -77,6 +77,8 @@ ESTIMATORS: dict[str, tuple[str, float]] = {
 
 SMOOTH_STEPS = 32
 """Off-policy curves are a moving average over this many optimizer steps (one epoch of 32 minibatches)."""
+KL_SMOOTH = 10
+"""KL curves are a moving average over this many iterations."""
 
 
 @dataclass
@@ -362,17 +364,28 @@ def fig5_rewards(runs: Sequence[Run], random: dict[str, float],
 
 
 def kl_curves(runs: Sequence[Run]) -> Any:
-    """App. E: mean KL(π₀ ‖ π_new) per iteration, one line per group."""
+    """App. E: mean KL(π₀ ‖ π_new) per iteration, one panel per task and one line per group, on a log scale:
+    each run's log KL averaged over :data:`KL_SMOOTH` iterations, then the mean over runs with a ±1 std band
+    (a geometric mean and its spread; a linear band would reach below 0)."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for group in sorted({run.group for run in runs}):
-        records = [{"_run": i, **m} for i, run in enumerate(runs) if run.group == group for m in run.metrics]
-        _draw(ax, mean_curve(records, "iteration", "approx_kl"), group)
-    ax.set_yscale("log")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("mean KL(π₀ ‖ π)")
-    ax.set_title(f"KL between successive policies ({_envs(runs)})", fontsize="medium")
-    ax.legend(fontsize="x-small")
+    envs = sorted({run.env for run in runs})
+    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.8), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        mine = [run for run in runs if run.env == env]
+        for group in sorted({run.group for run in mine}):
+            records = [{"_run": i, "iteration": m["iteration"], "log_kl": np.log10(m["approx_kl"])}
+                       for i, run in enumerate(mine) if run.group == group for m in run.metrics
+                       if isinstance(m.get("approx_kl"), (int, float)) and m["approx_kl"] > 0]
+            curve = mean_curve(records, "iteration", "log_kl", smooth=KL_SMOOTH)
+            if curve is not None:
+                xs, mean, std = curve
+                line, = ax.plot(xs, 10 ** mean, label=group)
+                ax.fill_between(xs, 10 ** (mean - std), 10 ** (mean + std), color=line.get_color(), alpha=0.15)
+        ax.set_yscale("log")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("mean KL(π₀ ‖ π)")
+        ax.set_title(f"KL between successive policies ({env})", fontsize="medium")
+        ax.legend(fontsize="x-small")
     fig.tight_layout()
     return fig
 

@@ -133,3 +133,21 @@ def test_the_c6_table_gives_each_runs_median_kl_and_final_std(results_store):
     std_cell, kl_cell = rows[("Hopper-v5", "ppo-noclip")]
     assert float(kl_cell.split()[0]) == pytest.approx(by_hand, abs=5e-4) and kl_cell.endswith("(2)")
     assert std_cell == "n/a"  # the synthetic records carry no action std
+
+
+def test_the_c7_table_sets_annealed_runs_beside_constant_ones(results_store):
+    data = report._Runs(report.load_store(results_store), RANDOM)
+    rows = {tuple(c.strip() for c in line.split("|")[1:3]): [c.strip() for c in line.split("|")[3:-1]]
+            for line in report.table_c7(data).splitlines()[2:]}
+    assert {env for env, _ in rows} == {"Hopper-v5"}  # only the task with annealed runs
+    assert [algo for _, algo in rows] == ["ppo", "ppo-noclip", "ppo-noclip (annealed lr)", "robust-ppo-noclip",
+                                          "robust-ppo-noclip (annealed lr)"]
+    mean, halves, peak, where, std, final = rows[("Hopper-v5", "ppo-noclip")]
+    kls = [np.array([m["approx_kl"] for m in run.metrics]) for run in data.of("Hopper-v5", "ppo-noclip")]
+    assert float(mean.split()[0]) == pytest.approx(np.mean([kl.mean() for kl in kls]), abs=5e-4)
+    first, second = (float(v) for v in halves.split("/"))
+    assert first == pytest.approx(np.mean([np.median(kl[:ITERATIONS // 2]) for kl in kls]), abs=5e-4)
+    assert second == pytest.approx(np.mean([np.median(kl[ITERATIONS // 2:]) for kl in kls]), abs=5e-4)
+    assert float(peak) == pytest.approx(max(kl.max() for kl in kls), abs=5e-3)
+    assert std == "n/a" and final.endswith("(2)")
+    assert rows[("Hopper-v5", "ppo-noclip (annealed lr)")][-1].endswith("(1)")

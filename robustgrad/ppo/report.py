@@ -310,20 +310,23 @@ def table_c5(data: _Runs) -> str:
     return _table(["task", "actor: none / ratio-clip / + grad-clip", "critic: none / value-clip / + grad-clip"], rows)
 
 
-def _kl(runs: Sequence[Run]) -> tuple[str, str, str]:
-    """Mean KL over the run [CI over runs], max KL, and where the seed-averaged KL peaks (fraction of training)."""
+def _kl(runs: Sequence[Run]) -> tuple[str, str, str, str]:
+    """Mean KL over the run [CI over runs], the mean over runs of the median KL in the first and in the second
+    half of training, max KL, and where the seed-averaged KL peaks (fraction of training)."""
     curves = [np.array([m.get("approx_kl") or np.nan for m in run.metrics]) for run in runs if run.metrics]
     if not curves:
-        return "n/a", "n/a", "n/a"
+        return "n/a", "n/a", "n/a", "n/a"
+    halves = [np.mean([np.nanmedian(np.array_split(c, 2)[half]) for c in curves]) for half in (0, 1)]
     length = min(len(c) for c in curves)
     mean_curve = np.nanmean(np.stack([c[:length] for c in curves]), axis=0)
     smooth = np.convolve(mean_curve, np.ones(FINAL) / FINAL, "valid")
-    return (_fmt(aggregate.task_mean([np.nanmean(c) for c in curves]), 3), f"{max(np.nanmax(c) for c in curves):.2f}",
-            f"{(np.argmax(smooth) + FINAL / 2) / length:.2f}")
+    return (_fmt(aggregate.task_mean([np.nanmean(c) for c in curves]), 3), f"{halves[0]:.3f} / {halves[1]:.3f}",
+            f"{max(np.nanmax(c) for c in curves):.2f}", f"{(np.argmax(smooth) + FINAL / 2) / length:.2f}")
 
 
 def table_c7(data: _Runs) -> str:
-    """C7: KL(π₀ ‖ π) per iteration and final return, constant vs annealed learning rate."""
+    """C7: KL(π₀ ‖ π) per iteration, the final action std and the final return, constant vs annealed learning
+    rate, on the tasks that have annealed runs."""
     rows = []
     annealed_envs = sorted({run.env for run in data.runs if run.config.get("anneal_lr")})
     for env in annealed_envs:
@@ -331,13 +334,19 @@ def table_c7(data: _Runs) -> str:
                       "robust-ppo-noclip (annealed lr)"):
             runs = data.of(env, group)
             if runs:
-                rows.append([env, group, *_kl(runs), _cell_final(runs)])
-    return _table(["task", "algo", "mean KL [CI]", "max KL", "KL peak (fraction of training)", "final return"], rows)
+                rows.append([env, group, *_kl(runs), _final_std(runs), _cell_final(runs)])
+    return _table(["task", "algo", "mean KL [CI]", "median KL, 1st / 2nd half", "max KL",
+                   "KL peak (fraction of training)", "final action std", "final return"], rows)
 
 
 def _metric(run: Run, key: str, reduce: Callable[[np.ndarray], float]) -> float:
     values = np.array([m.get(key) if isinstance(m.get(key), (int, float)) else np.nan for m in run.metrics])
     return float(reduce(values)) if np.isfinite(values).any() else float("nan")
+
+
+def _final_std(runs: Sequence[Run]) -> str:
+    """The policy's action std, mean of the FINAL iterations: mean over runs [95 % CI] (runs)."""
+    return _cell(runs, lambda run: _metric(run, "policy/action_std", lambda v: np.nanmean(v[-FINAL:])), 2)
 
 
 def table_c6(data: _Runs) -> str:
@@ -348,8 +357,7 @@ def table_c6(data: _Runs) -> str:
         for algo in ALGOS[:3]:
             runs = data.of(env, algo)
             if runs:
-                rows.append([env, algo,
-                             _cell(runs, lambda run: _metric(run, "policy/action_std", lambda v: np.nanmean(v[-FINAL:])), 2),
+                rows.append([env, algo, _final_std(runs),
                              _cell(runs, lambda run: _metric(run, "approx_kl", np.nanmedian), 3)])
     return _table(["task", "algo", "final action std", "median KL per iteration"], rows)
 

@@ -81,6 +81,8 @@ def test_kl_curves_are_geometric_means_per_task():
     np.testing.assert_allclose(line.get_ydata(), expected, rtol=1e-9)
     band = hopper.collections[0].get_paths()[0].vertices[:, 1]
     np.testing.assert_allclose([band.min(), band.max()], [expected / 10, expected * 10], rtol=1e-9)
+    four = figures.kl_curves([run(env, 0.1, False) for env in ("A-v0", "B-v0", "C-v0", "D-v0")]).get_axes()
+    assert [ax.get_subplotspec().get_geometry()[:2] for ax in four] == [(2, 2)] * 4  # more than 3 tasks: 2 columns
 
 
 def test_normalised_returns_use_the_best_ppo_iteration_and_the_random_agent(run_dirs):

@@ -369,8 +369,12 @@ def kl_curves(runs: Sequence[Run]) -> Any:
     (a geometric mean and its spread; a linear band would reach below 0)."""
     plt = _plt()
     envs = sorted({run.env for run in runs})
-    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.8), squeeze=False)
-    for ax, env in zip(axes[0], envs):
+    cols = len(envs) if len(envs) <= 3 else 2
+    rows = -(-len(envs) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.8 * rows), squeeze=False)
+    for ax in axes.flat[len(envs):]:
+        ax.remove()
+    for ax, env in zip(axes.flat, envs):
         mine = [run for run in runs if run.env == env]
         for group in sorted({run.group for run in mine}):
             records = [{"_run": i, "iteration": m["iteration"], "log_kl": np.log10(m["approx_kl"])}

@@ -318,8 +318,9 @@ def run_point(point: GridPoint, out: str, store: Optional[str] = None) -> RunRes
         from robustgrad.ppo.cli import parse_train_args
         from robustgrad.ppo.train import train
 
-        if store is not None and results.record_path(store, point.name).exists():
-            metrics = results.read_record(results.record_path(store, point.name))["metrics"]
+        record = None if store is None else results.record_path(store, point.name)
+        if record is not None and record.exists():
+            metrics = results.read_record(record)["metrics"]
             return RunResult(point.name, "skipped", metrics[-1]["iteration"], _final_return(metrics),
                              time.perf_counter() - start)
         torch.set_num_threads(1)
@@ -328,10 +329,10 @@ def run_point(point: GridPoint, out: str, store: Optional[str] = None) -> RunRes
         if not is_finished(run_dir, args):
             train(dataclasses.replace(args, torch_threads=1))
             status = "finished"
-        if store is not None:
+        if record is not None:
             if args.snapshot_every:
                 offpolicy.probe_stages(run_dir)
-            results.export_run(run_dir, results.record_path(store, point.name))
+            results.export_run(run_dir, record)
         return RunResult(point.name, status, _checkpoint_iteration(run_dir), final_return(run_dir),
                          time.perf_counter() - start)
     except (Exception, SystemExit) as exc:  # isolate the run (SystemExit: tyro rejecting a value)

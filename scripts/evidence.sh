@@ -21,5 +21,5 @@ SWEEP=(.venv/bin/robustgrad-sweep --total-steps 1000000 --probe --snapshot-every
 "${SWEEP[@]}" --envs "${DM_CONTROL[@]}" --algos "${ALGOS[@]}" --seeds 1 2 --out "$OUT/main" --store "$STORE/main"
 "${SWEEP[@]}" --envs "${MUJOCO[@]}" --algos a2c --seeds 1 2 --out "$OUT/main" --store "$STORE/main"
 # C7: the KL trust region with the learning rate annealed linearly to 0 (the paper's code base; Table 1 is silent)
-"${SWEEP[@]}" --envs Hopper-v5 Walker2d-v5 "${DM_CONTROL[@]}" --algos ppo-noclip robust-ppo-noclip --anneal-lr --seeds 1 2 \
-    --out "$OUT/anneal" --store "$STORE/anneal"
+"${SWEEP[@]}" --envs Hopper-v5 Walker2d-v5 "${DM_CONTROL[@]}" --algos ppo-noclip robust-ppo-noclip --anneal-lr \
+    --seeds 1 2 --out "$OUT/anneal" --store "$STORE/anneal"

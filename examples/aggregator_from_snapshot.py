@@ -4,8 +4,9 @@
 
 The two replays start from the same actor and the same batch, take the same minibatches in the same order
 (the snapshot's RNG state, advanced by the value phase as in the run) and a fresh Adam each; only the aggregator
-of each step's per-sample gradients differs (Sec. 5, Alg. 1: 8 blocks, SGD per block, Adam outside). For each replay it prints the mean
-KL(π₀ ‖ π) on the batch's states after the phase, and the change of the policy's mean log-std.
+of each step's per-sample gradients differs (Sec. 5, Alg. 1: 8 blocks, SGD per block, Adam outside). For each
+replay it prints the mean KL(π₀ ‖ π) on the batch's states after the phase, and the change of the policy's mean
+log-std.
 
 A median of block means is not the mean when the per-sample gradients are skewed, and the log-std's are: the
 per-sample surrogate -ρ·Â has log-std gradient -ρ·Â·(z² − 1) per action dimension (z the standardised action),
@@ -26,20 +27,8 @@ import torch
 
 from robustgrad.ppo import rundir, snapshots
 from robustgrad.ppo.agent import Actor, Critic, gaussian_kl
+from robustgrad.ppo.analysis import Prober
 from robustgrad.ppo.train import Batch, make_optimizer, policy_phase, value_phase
-
-
-class _NoProbe:
-    """The phases' probe hooks, switched off."""
-
-    def before_value_epoch(self, *args: object) -> None:
-        pass
-
-    def before_critic_step(self, *args: object) -> None:
-        pass
-
-    def before_actor_step(self, *args: object) -> None:
-        pass
 
 
 def replay(run_dir: Path, iteration: int, aggregator: str) -> tuple[float, float]:
@@ -56,11 +45,13 @@ def replay(run_dir: Path, iteration: int, aggregator: str) -> tuple[float, float
     critic.load_state_dict(state["critic"])
     with torch.no_grad():
         means, log_std = actor(batch.obs), actor.log_std.clone()
+    off = Prober(args, actor, critic)
+    off.begin(iteration, on_policy=False, off_policy=False)  # the phases' probe hooks, measuring nothing
     rng = torch.get_rng_state()
     torch.set_rng_state(state["torch_rng"])
     try:
-        value_phase(run_args, critic, make_optimizer(run_args, critic), batch, _NoProbe())
-        policy_phase(args, actor, make_optimizer(args, actor), batch, _NoProbe())
+        value_phase(run_args, critic, make_optimizer(run_args, critic), batch, off)
+        policy_phase(args, actor, make_optimizer(args, actor), batch, off)
     finally:
         torch.set_rng_state(rng)
     with torch.no_grad():

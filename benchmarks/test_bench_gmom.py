@@ -1,5 +1,6 @@
-"""Block-GMOM cost on the PPO actor (issue targets: block gradients <= 1.5x one forward+backward,
-a full GMOM step <= 2.0x a plain Adam step). Run: pytest benchmarks/test_bench_gmom.py --benchmark-only
+"""Block-GMOM and the other estimators of RobustOptimizer on the PPO actor (issue targets: block gradients <= 1.5x
+one forward+backward, a full GMOM step <= 2.0x a plain Adam step, every estimator's step <= 2.0x, the clipped
+mean's <= 1.6x). Run: pytest benchmarks/test_bench_gmom.py --benchmark-only
 
 The step benchmarks run the PPO policy phase's pattern: 32 minibatches of 64 in turn, and every 320
 steps (10 epochs) the actor's parameters go back to their initial values, so that every round sees the
@@ -15,7 +16,7 @@ import time
 import pytest
 import torch
 
-from robustgrad import GMOMOptimizer
+from robustgrad import GMOMOptimizer, RobustOptimizer
 from robustgrad.grad_sample import GroupGradients, SampleGroups
 from common import Actor, interleaved_benchmark, warm_benchmark
 
@@ -133,3 +134,34 @@ def test_step_gmom_vs_adam_interleaved(benchmark, hidden):
     """The same comparison, both steps timed in alternating blocks of 50 (robust to the machine's drift)."""
     benchmark.group = f"optimizer step H={hidden}, interleaved"
     interleaved_benchmark(benchmark, _gmom_step(hidden), _adam_step(hidden), f"full GMOM step / Adam step, H={hidden}")
+
+
+def _robust_step(hidden, estimator, log_std_mean=False):
+    """RobustOptimizer as the reference PPO builds it (``--aggregator estimator``; with ``log_std_mean``,
+    ``--log-std-aggregator mean``: the log-std in a group of its own with the plain mean)."""
+    actor, _, loss = make(hidden)
+    groups = [{"params": actor.parameters()}]
+    if log_std_mean:
+        groups = [{"params": actor.mean.parameters()}, {"params": [actor.logstd], "estimator": "mean"}]
+    opt = RobustOptimizer(torch.optim.Adam(groups, lr=8e-5), estimator=estimator, num_blocks=BLOCKS,
+                          inner=functools.partial(torch.optim.SGD, lr=1.0), max_iter=100, modules=actor)
+
+    def step():
+        opt.zero_grad()
+        opt.backward(loss())
+        opt.step()
+
+    return step
+
+
+ESTIMATOR_STEPS = [("mean", False), ("gmom", True), ("coordinate-median", False), ("trimmed-mean", False),
+                   ("clipped-mean", False)]
+
+
+@pytest.mark.parametrize("estimator,log_std_mean", ESTIMATOR_STEPS,
+                         ids=[f"{e}{'-logstd-mean' if m else ''}" for e, m in ESTIMATOR_STEPS])
+def test_step_estimator_vs_adam_interleaved(benchmark, hidden, estimator, log_std_mean):
+    """Each estimator's full step / a plain Adam step, in alternating blocks of 50."""
+    benchmark.group = f"estimator step H={hidden}, interleaved"
+    label = f"{estimator}{' (log-std mean)' if log_std_mean else ''} step / Adam step, H={hidden}"
+    interleaved_benchmark(benchmark, _robust_step(hidden, estimator, log_std_mean), _adam_step(hidden), label)

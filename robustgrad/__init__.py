@@ -14,6 +14,7 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "geometric_median": "robustgrad.median",
     "GMOMOptimizer": "robustgrad.gmom",
+    "RobustOptimizer": "robustgrad.gmom",
     "GradientTailProbe": "robustgrad.probe",
     "TailReport": "robustgrad.probe",
     "AdvantageClipping": "robustgrad.advantages",

@@ -123,7 +123,7 @@ def test_is_a_torch_optimizer_with_aliased_state():
     assert opt.param_groups is adam.param_groups
     assert opt.state is adam.state
     assert opt.defaults is adam.defaults
-    assert "GMOMOptimizer(num_blocks=4" in repr(opt)
+    assert "GMOMOptimizer(estimator='gmom', num_blocks=4" in repr(opt)
 
 
 OPTIMIZERS = {
@@ -722,7 +722,7 @@ def test_repr_names_the_inner_optimizer_and_the_settings():
     model = nn.Linear(2, 1)
     plain = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), num_blocks=3, inner=torch.optim.SGD,
                           max_iter=7, scope="tensor")
-    assert repr(plain).startswith("GMOMOptimizer(num_blocks=3, inner=SGD, max_iter=7, scope='tensor', optimizer=SGD (")
+    assert repr(plain).startswith("GMOMOptimizer(estimator='gmom', num_blocks=3, inner=SGD, max_iter=7, scope='tensor', optimizer=SGD (")
     partial = functools.partial(torch.optim.SGD, lr=1.0)
     assert f"inner={partial!r}," in repr(GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1), inner=partial))
     assert "inner=None," in repr(GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=0.1)))
@@ -830,7 +830,7 @@ def test_copying_between_backward_and_step_raises_and_loses_nothing():
     opt.backward(ratio_loss(actor, make_batch(64)))
     with pytest.raises(RuntimeError) as error:
         copy.deepcopy(opt)
-    assert str(error.value) == ("cannot copy or pickle a GMOMOptimizer between backward() and step(): its block "
+    assert str(error.value) == ("cannot copy or pickle a GMOMOptimizer between backward() and step(): its pending "
                                 "gradients are not copied. Call step() (or zero_grad()) first")
     opt.step()  # the pending block gradients are still there
     assert all(p.grad is not None for p in actor.parameters())

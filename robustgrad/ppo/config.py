@@ -28,6 +28,8 @@ from typing import Annotated, Any, Literal, Optional, Union
 
 import tyro
 
+from robustgrad.gmom.names import BLOCK_ESTIMATORS, DEFAULT_CLIP_FACTOR, Estimator
+
 __all__ = ["ALGOS", "PRESETS", "Args", "ConfigError", "preset", "validate"]
 
 Algo = Literal["ppo", "ppo-noclip", "robust-ppo-noclip", "a2c", "ppo-advclip"]
@@ -123,14 +125,20 @@ class Args:
     """Anneal the learning rate linearly to 0 over the run, lr·(1 − (iteration − 1)/iterations), as the paper's code base does (Table 1 does not: off)."""
     max_grad_norm: Optional[float] = 0.5
     """Clip each network's gradient to this global L2 norm (None: no clipping)."""
-    aggregator: Literal["mean", "gmom"] = "mean"
-    """mean: the minibatch mean gradient; gmom: Block-GMOM (Sec. 5, Alg. 1) on actor and critic separately."""
+    aggregator: Estimator = "mean"
+    """The minibatch gradient, on actor and critic separately: mean; gmom (Block-GMOM, Sec. 5, Alg. 1); coordinate-median or trimmed-mean of the block means; clipped-mean (per-sample gradients clipped at clip-factor × their median norm)."""
+    log_std_aggregator: Literal["same", "mean"] = "same"
+    """The actor's state-independent log-std: the same aggregator as its network, or the plain mean (its own parameter group)."""
     gmom_blocks: int = 8
-    """GMOM: number of blocks b."""
+    """Number of blocks b of the block aggregators (gmom, coordinate-median, trimmed-mean)."""
     gmom_max_iter: int = 100
     """GMOM: Weiszfeld iterations."""
     gmom_inner_lr: float = 1.0
-    """GMOM: learning rate of the per-block SGD optimizer."""
+    """Learning rate of the per-block SGD optimizer of the block aggregators."""
+    trim: int = 1
+    """trimmed-mean: block means dropped at each end (2·trim < gmom-blocks)."""
+    clip_factor: float = DEFAULT_CLIP_FACTOR
+    """clipped-mean: the clip norm as a multiple of the minibatch's median per-sample gradient norm."""
 
 
 _NOCLIP = dict(ratio_clip=None, value_clip=None, max_grad_norm=None, learning_rate=8e-5)
@@ -203,12 +211,19 @@ def validate(args: Args) -> None:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive or None, got {value}")
     if args.policy_objective == "log-prob" and args.ratio_clip is not None:
         raise ConfigError("--ratio-clip needs --policy-objective ratio (the log-prob objective has no ratio)")
-    if args.aggregator == "gmom":
-        if args.max_grad_norm is not None:
-            raise ConfigError("--aggregator gmom replaces gradient clipping: pass --max-grad-norm None")
+    if args.aggregator != "mean" and args.max_grad_norm is not None:
+        raise ConfigError(f"--aggregator {args.aggregator} replaces gradient clipping: pass --max-grad-norm None")
+    if args.aggregator in BLOCK_ESTIMATORS:
         minibatch = args.steps_per_iteration // args.num_minibatches
         if minibatch < args.gmom_blocks:
             raise ConfigError(f"--gmom-blocks ({args.gmom_blocks}) exceeds the minibatch size ({minibatch})")
+    if args.aggregator == "trimmed-mean" and not 0 <= 2 * args.trim < args.gmom_blocks:
+        raise ConfigError(f"--trim ({args.trim}) must be >= 0 and below half of --gmom-blocks ({args.gmom_blocks})")
+    if args.clip_factor <= 0:
+        raise ConfigError(f"--clip-factor must be positive, got {args.clip_factor}")
+    if args.log_std_aggregator == "mean" and args.aggregator == "mean":
+        raise ConfigError("--log-std-aggregator mean sets the log-std apart from a robust --aggregator; with "
+                          "--aggregator mean every parameter already takes the mean")
     if args.snapshot_every < 0:
         raise ConfigError(f"--snapshot-every must be 0 (no snapshots) or positive, got {args.snapshot_every}")
     if any(iteration < 1 for iteration in args.probe_offpolicy_at):

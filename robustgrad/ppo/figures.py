@@ -104,11 +104,27 @@ class Run:
 
     @property
     def group(self) -> str:
-        """``algo``, with ``(N epochs)`` when the policy epochs differ from the preset's and ``(annealed lr)``."""
+        """``algo``, with ``(N epochs)`` when the policy epochs differ from the preset's, ``[aggregator]`` when the
+        aggregator differs from the preset's or the log-std takes the mean (``[gmom, log-std mean]``), and
+        ``(annealed lr)``."""
         algo = self.config["algo"]
         epochs = self.config["policy_epochs"]
         group = algo if epochs == PRESETS[algo].policy_epochs else f"{algo} ({epochs} epochs)"
+        aggregator = self.aggregator
+        if aggregator != PRESETS[algo].aggregator or self.config.get("log_std_aggregator", "same") != "same":
+            group = f"{group} [{aggregator}]"
         return f"{group} (annealed lr)" if self.config.get("anneal_lr") else group
+
+    @property
+    def aggregator(self) -> str:
+        """The aggregator with its parameter (``clipped-mean c=2``, ``trimmed-mean t=1``) and ``, log-std mean``
+        when the log-std takes the mean (records written before these options existed: the defaults)."""
+        name = self.config.get("aggregator", PRESETS[self.config["algo"]].aggregator)
+        if name == "clipped-mean":
+            name = f"{name} c={self.config['clip_factor']:g}"
+        elif name == "trimmed-mean":
+            name = f"{name} t={self.config['trim']}"
+        return f"{name}, log-std mean" if self.config.get("log_std_aggregator", "same") == "mean" else name
 
     def returns(self) -> np.ndarray:
         """Episodic return per iteration, carried forward over iterations that finished no episode."""

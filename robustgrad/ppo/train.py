@@ -18,7 +18,8 @@ One iteration:
    advantages in advantages.jsonl), TensorBoard, checkpoint.pt (rundir.py).
 
 Each network has its own optimizer; each step turns a per-sample loss ``[64]`` into an update
-through :func:`update`: the mean (optionally with gradient-norm clipping) or Block-GMOM.
+through :func:`update`: the mean (optionally with gradient-norm clipping) or a robust estimator (Block-GMOM
+or another of :class:`~robustgrad.gmom.RobustOptimizer`'s).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 import integrations
 from robustgrad.advantages import AdvantageClipping, gae
-from robustgrad.gmom import GMOMOptimizer
+from robustgrad.gmom import RobustOptimizer
 from robustgrad.ppo import rundir, snapshots
 from robustgrad.ppo.agent import Actor, Critic, gaussian_entropy, gaussian_kl, gaussian_log_prob, numpy_mean
 from robustgrad.ppo.analysis import Prober
@@ -73,19 +74,26 @@ def env_options(args: Args) -> dict[str, Any]:
 
 
 def make_optimizer(args: Args, network: torch.nn.Module) -> torch.optim.Optimizer:
-    """Adam on ``network``'s parameters; wrapped in Block-GMOM (SGD per block, Alg. 1) for ``--aggregator gmom``,
-    which then watches that network's layers only.
+    """Adam on ``network``'s parameters; for a robust ``--aggregator``, wrapped in a RobustOptimizer (SGD per block,
+    Alg. 1) that watches that network's layers only. ``--log-std-aggregator mean`` puts the actor's log-std in a
+    parameter group of its own that takes the plain mean.
 
     Adam is torch's fused CPU kernel: ~10% faster on these small networks than the per-tensor loop.
     """
-    adam = torch.optim.Adam(network.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)
+    params: list[dict[str, Any]] = [{"params": list(network.parameters())}]
+    if args.log_std_aggregator == "mean" and isinstance(network, Actor):
+        params = [{"params": list(network.mean.parameters())}, {"params": [network.log_std], "estimator": "mean"}]
+    adam = torch.optim.Adam(params, lr=args.learning_rate, eps=args.adam_eps, fused=True)
     if args.aggregator == "mean":
         return adam
-    return GMOMOptimizer(
+    return RobustOptimizer(
         adam,
+        estimator=args.aggregator,
         num_blocks=args.gmom_blocks,
         inner=functools.partial(torch.optim.SGD, lr=args.gmom_inner_lr),
         max_iter=args.gmom_max_iter,
+        trim=args.trim,
+        clip_factor=args.clip_factor,
         modules=network,
     )
 
@@ -93,9 +101,9 @@ def make_optimizer(args: Args, network: torch.nn.Module) -> torch.optim.Optimize
 def update(
     args: Args, optimizer: torch.optim.Optimizer, params: list[torch.nn.Parameter], per_sample_loss: torch.Tensor
 ) -> None:
-    """One optimizer step on a per-sample loss ``[N]``: mean (+ grad-norm clip) or Block-GMOM."""
+    """One optimizer step on a per-sample loss ``[N]``: the mean (+ grad-norm clip) or a robust estimate."""
     optimizer.zero_grad()
-    if args.aggregator == "gmom":
+    if args.aggregator != "mean":
         optimizer.backward(per_sample_loss)
     else:
         per_sample_loss.mean().backward()

@@ -1,4 +1,5 @@
-"""GMOMOptimizer: Block-GMOM (Sec. 5, Alg. 1) as a wrapper of any torch optimizer."""
+"""RobustOptimizer: robust estimators of the minibatch gradient (Block-GMOM, Sec. 5, Alg. 1, and others) as a
+wrapper of any torch optimizer; GMOMOptimizer is its Block-GMOM preset."""
 
 from __future__ import annotations
 
@@ -14,6 +15,8 @@ from torch.optim import Optimizer
 
 from robustgrad._kernels import NOT_FINITE, block_median
 from robustgrad._compat import hooked_step
+from robustgrad.gmom import estimators
+from robustgrad.gmom.names import BLOCK_ESTIMATORS, DEFAULT_CLIP_FACTOR, Estimator
 from robustgrad.grad_sample import GroupGradients, GroupGrams, SampleGroups, check_per_sample_loss
 from robustgrad.median import (
     DEFAULT_EPS,
@@ -23,7 +26,7 @@ from robustgrad.median import (
     geometric_median_weights,
 )
 
-__all__ = ["GMOMOptimizer", "GMOMStepInfo"]
+__all__ = ["GMOMOptimizer", "GMOMStepInfo", "RobustOptimizer"]
 
 InnerFactory = Callable[[list[dict[str, Any]]], Optimizer]
 Scope = Literal["group", "all", "tensor"]
@@ -64,71 +67,87 @@ class GMOMStepInfo:
     path: Path
 
 
-class GMOMOptimizer(Optimizer):
-    r"""Block-GMOM around any optimizer (Garg et al. 2021, Sec. 5, Alg. 1).
+class RobustOptimizer(Optimizer):
+    r"""A robust estimator of the minibatch gradient around any optimizer (Garg et al. 2021, Sec. 5).
 
-    Each step splits the per-sample loss of a batch into ``b`` contiguous blocks and, per block
-    :math:`B_i`, takes the gradient of the block-mean loss through that block's own inner optimizer
-    :math:`\mathcal{O}_B^{(i)}`; the geometric median of the ``b`` results (Weiszfeld, App. C) is
-    the gradient handed to the wrapped optimizer :math:`\mathcal{O}_G`:
+    Each step turns a per-sample loss ``[N]`` into one gradient per parameter group, by that group's estimator
+    (:mod:`robustgrad.gmom.estimators`): the group's own ``"estimator"`` key, as ``lr`` is read from a group in
+    torch, else ``estimator``. Then the wrapped optimizer :math:`\mathcal{O}_G` steps on it.
 
-    .. math::
-        \hat\mu_i = \mathcal{O}_B^{(i)}\Big(\tfrac{1}{|B_i|}\sum_{x_j \in B_i} \nabla_\theta \ell(f_\theta, x_j)\Big),
-        \qquad \theta \leftarrow \mathcal{O}_G\big(\mathrm{Weiszfeld}(\hat\mu_1, \dots, \hat\mu_b)\big).
+    - ``"mean"``: the minibatch mean :math:`\frac1N\sum_n \nabla\ell_n` (the reference).
+    - The block estimators split the ``N`` samples into ``b`` contiguous blocks like :func:`torch.tensor_split`
+      (the first ``N % b`` blocks hold one sample more), take the gradient of each block-mean loss through that
+      block's own inner optimizer :math:`\mathcal{O}_B^{(i)}`, and aggregate the ``b`` results:
 
-    ``backward(per_sample_loss)`` runs the stage **block gradients** (one forward graph, the ``b``
-    block gradients from one backward, see :mod:`robustgrad.grad_sample`). ``step()`` runs
-    **inner updates** -> **geometric median** -> **write p.grad** -> **outer step**.
+      .. math::
+          \hat\mu_i = \mathcal{O}_B^{(i)}\Big(\tfrac{1}{|B_i|}\sum_{x_j \in B_i} \nabla_\theta \ell(f_\theta, x_j)\Big),
+          \qquad \theta \leftarrow \mathcal{O}_G\big(\mathrm{agg}(\hat\mu_1, \dots, \hat\mu_b)\big)
+
+      with agg the geometric median (``"gmom"``, Block-GMOM, Alg. 1; Weiszfeld, App. C), the coordinate-wise
+      median (``"coordinate-median"``; even ``b``: the mean of the two middle values) or the coordinate-wise mean
+      after dropping the ``trim`` smallest and largest (``"trimmed-mean"``).
+    - ``"clipped-mean"``: :math:`\frac1N\sum_n g_n\min(1, c/\lVert g_n\rVert)`, :math:`\lVert g_n\rVert` the
+      norm of sample ``n``'s gradient over the group's parameters and ``c = clip_factor`` times the median of
+      the ``N`` norms: the norms from one backward (:meth:`GroupGradients.per_sample_sq_norms
+      <robustgrad.grad_sample.GroupGradients.per_sample_sq_norms>`), the clipped mean from a second, weighted one.
+
+    ``backward(per_sample_loss)`` computes these gradients (the block gradients from one forward graph and one
+    backward, see :mod:`robustgrad.grad_sample`); ``step()`` runs **inner updates** -> **aggregation** -> **write
+    p.grad** -> **outer step**.
 
     The wrapper is a genuine :class:`torch.optim.Optimizer`: ``param_groups``, ``state`` and
     ``defaults`` are the wrapped optimizer's own objects, so lr schedulers and step hooks work on it.
 
-    Blocks: ``N`` samples split like :func:`torch.tensor_split` (the first ``N % b`` blocks hold
-    one sample more). Inner optimizers see zero-valued stand-ins for the parameters, so their
-    update (minus sign removed) is the block's direction and the model is never touched by them;
-    weight decay in an inner optimizer therefore has no effect. Identity and plain SGD (no momentum,
-    no weight decay) only rescale, and the median commutes with scaling: then no inner step runs, the
-    median iteration runs on the blocks' ``b x b`` Gram matrix, which one backward gives layer by layer
-    (from per-sample factors for wide layers, whose block gradients are never formed), and only the
-    median's combination of the blocks is built (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`).
-    On the CPU, when the loss reaches only Linear layers and broadcast parameters (an MLP policy and its
-    log-std), block gradients, Gram matrix, median and combination run in one compiled call
-    (:mod:`robustgrad._kernels`; numba compiles it once per installation, ~20 s, then loads it in ~1 s).
+    Inner optimizers see zero-valued stand-ins for the parameters, so their update (minus sign removed) is the
+    block's direction and the model is never touched by them; weight decay in an inner optimizer therefore has no
+    effect. Identity and plain SGD (no momentum, no weight decay) only rescale, and every block estimator commutes
+    with a positive rescaling: then no inner step runs. For ``"gmom"`` the median iteration then runs on the
+    blocks' ``b x b`` Gram matrix, which one backward gives layer by layer (from per-sample factors for wide
+    layers, whose block gradients are never formed), and only the median's combination of the blocks is built
+    (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`). On the CPU, when the loss reaches only Linear
+    layers and broadcast parameters (an MLP policy and its log-std) and one median covers them all, block
+    gradients, Gram matrix, median and combination run in one compiled call (:mod:`robustgrad._kernels`; numba
+    compiles it once per installation, ~20 s, then loads it in ~1 s).
 
-    Gradients accumulate as with ``Tensor.backward``: ``step()`` *adds* the median to whatever ``p.grad`` holds (an
-    L2 term or an auxiliary loss backpropagated before or after ``backward``), so call ``zero_grad()`` before each
-    ``backward`` as usual. ``state_dict()`` holds ``{"outer": ..., "inner": [per block], "num_blocks": b}``;
+    Gradients accumulate as with ``Tensor.backward``: ``step()`` *adds* the estimate to whatever ``p.grad`` holds
+    (an L2 term or an auxiliary loss backpropagated before or after ``backward``), so call ``zero_grad()`` before
+    each ``backward`` as usual. ``state_dict()`` holds ``{"outer": ..., "inner": [per block], "num_blocks": b}``;
     ``copy.deepcopy`` and ``pickle`` work as for the wrapped optimizer (between ``backward`` and ``step`` they
-    raise: the pending block gradients are not copied).
+    raise: the pending gradients are not copied).
 
     Args:
-        optimizer: the outer optimizer :math:`\mathcal{O}_G`, already built on the parameters.
-        num_blocks: ``b``, the number of blocks (paper: 8).
+        optimizer: the outer optimizer :math:`\mathcal{O}_G`, already built on the parameters; a group's
+            ``"estimator"`` key overrides ``estimator`` for that group.
+        estimator: one of :data:`~robustgrad.gmom.estimators.ESTIMATORS`.
+        num_blocks: ``b``, the number of blocks of the block estimators (paper: 8).
         inner: class or factory of the per-block optimizer :math:`\mathcal{O}_B` (called with a
             list of parameter-group dicts), e.g. ``functools.partial(torch.optim.SGD, lr=1.0)``;
             ``None`` is the identity.
         max_iter: geometric-median iterations at most (paper: 100 Weiszfeld iterations).
         tol: the median iteration stops when a step is below ``tol`` relative to the iterate;
             ``None`` keeps :func:`~robustgrad.median.geometric_median`'s default.
-        scope: one geometric median per parameter ``"group"`` (default; the paper's actor and
-            critic as two groups or two wrappers), over ``"all"`` parameters, or per ``"tensor"``.
+        trim: ``"trimmed-mean"``: block means dropped at each end (``0 <= trim < num_blocks / 2``).
+        clip_factor: ``"clipped-mean"``: the clip norm as a multiple of the median per-sample norm (> 0).
+        scope: ``"gmom"``: one geometric median per parameter ``"group"`` (default; the paper's actor and
+            critic as two groups or two wrappers), over ``"all"`` its groups' parameters, or per ``"tensor"``.
         on_nonfinite: ``"raise"`` (default) stops before any parameter changes when the loss or a
-            block gradient holds NaN/Inf; ``"skip"`` drops those blocks from the median (and their
-            inner optimizers do not step), raising only when every block is bad.
-        exact: compute block gradients with batched autograd only (for models that mix samples).
-        diagnostics: record :class:`GMOMStepInfo` in ``last_step`` after each ``step()``.
+            gradient holds NaN/Inf; ``"skip"`` drops such blocks from a block estimator (and their
+            inner optimizers do not step), raising only when every block is bad (or, for the coordinate-wise
+            estimators, when too few are left); ``"mean"`` and ``"clipped-mean"`` raise in either mode.
+        exact: compute block gradients and per-sample norms with batched autograd only (for models that
+            mix samples).
+        diagnostics: record :class:`GMOMStepInfo` of every geometric median in ``last_step`` after ``step()``.
         modules: the model (or models) whose parameters the optimizer holds. Given, only their layers
             are watched in forwards; by default one global module forward hook watches every module
             call in the process (also in no-grad rollouts, where it costs ~2 µs per call).
 
     Example:
-        >>> import functools
-        >>> model = torch.nn.Linear(4, 1)
-        >>> opt = GMOMOptimizer(torch.optim.Adam(model.parameters(), lr=1e-2), num_blocks=4,
-        ...                     inner=functools.partial(torch.optim.SGD, lr=1.0))
-        >>> x, y = torch.randn(32, 4), torch.randn(32, 1)
+        >>> net, log_std = torch.nn.Linear(4, 2), torch.nn.Parameter(torch.zeros(2))
+        >>> adam = torch.optim.Adam([{"params": net.parameters()}, {"params": [log_std], "estimator": "mean"}])
+        >>> opt = RobustOptimizer(adam, estimator="coordinate-median", num_blocks=4)
+        >>> x, a = torch.randn(32, 4), torch.randn(32, 2)
         >>> opt.zero_grad()
-        >>> opt.backward((model(x) - y).pow(2).squeeze(1))
+        >>> opt.backward(((a - net(x)) / log_std.exp()).pow(2).sum(1) / 2 + log_std.sum())
         >>> opt.step()
     """
 
@@ -136,19 +155,22 @@ class GMOMOptimizer(Optimizer):
         self,
         optimizer: Optimizer,
         *,
+        estimator: Estimator = "gmom",
         num_blocks: int = 8,
         inner: Optional[Union[type[Optimizer], InnerFactory]] = None,
         max_iter: int = 100,
         tol: Optional[float] = None,
+        trim: int = 1,
+        clip_factor: float = DEFAULT_CLIP_FACTOR,
         scope: Scope = "group",
         on_nonfinite: Literal["raise", "skip"] = "raise",
         exact: bool = False,
         diagnostics: bool = False,
         modules: Optional[Union[nn.Module, Iterable[nn.Module]]] = None,
     ) -> None:
-        if not isinstance(optimizer, Optimizer) or isinstance(optimizer, GMOMOptimizer):
+        if not isinstance(optimizer, Optimizer) or isinstance(optimizer, RobustOptimizer):
             raise TypeError(
-                f"optimizer must be a torch.optim.Optimizer instance to wrap (not a GMOMOptimizer), "
+                f"optimizer must be a torch.optim.Optimizer instance to wrap (not a {type(self).__name__}), "
                 f"got {type(optimizer).__name__}: build it first, e.g. torch.optim.Adam(model.parameters())"
             )
         if isinstance(num_blocks, bool) or not isinstance(num_blocks, int) or num_blocks < 1:
@@ -164,10 +186,13 @@ class GMOMOptimizer(Optimizer):
         if on_nonfinite not in _ON_NONFINITE:
             raise ValueError(f"on_nonfinite must be one of {_ON_NONFINITE}, got {on_nonfinite!r}")
         self.optimizer = optimizer
+        self.estimator = estimators.check_estimator(estimator)
         self.num_blocks = num_blocks
         self.inner = inner
         self.max_iter = max_iter
         self.tol = tol
+        self.trim = trim
+        self.clip_factor = estimators.check_clip_factor(clip_factor)
         self.scope = scope
         self.on_nonfinite = on_nonfinite
         self.diagnostics = diagnostics
@@ -175,12 +200,16 @@ class GMOMOptimizer(Optimizer):
         self._inner_optimizers: list[Optimizer] = []
         self._stand_ins: dict[Tensor, list[Tensor]] = {}
         self._pending: Optional[Union[dict[Tensor, Tensor], GroupGrams]] = None
-        self._compiled = False  # the pending block gradients take the compiled path (decided by backward())
+        self._pending_direct: Optional[dict[Tensor, Tensor]] = None  # "mean" and "clipped-mean" groups' gradients
+        self._compiled: Optional[float] = None  # the compiled path's rescaling, when backward() chose that path
         self._pending_scales: list[float] = []  # the inner steps' rescaling per group, with GroupGrams pending
         self._blocks: Optional[np.ndarray] = None  # the compiled path's workspace for the block gradients
         self._exact = exact
         self._modules = modules
-        self._engine = GroupGradients(self._params(), exact=exact, modules=modules)
+        self._assignment: tuple[str, ...] = ()
+        self._engine: Optional[GroupGradients] = None  # the block estimators' parameters
+        self._sample_engine: Optional[GroupGradients] = None  # the clipped-mean groups' parameters
+        self._open_engines()
         self._wrapping = True  # torch's own set-up below must not touch the wrapped optimizer
         super().__init__(optimizer.param_groups, optimizer.defaults)
         self._wrapping = False
@@ -216,12 +245,42 @@ class GMOMOptimizer(Optimizer):
     def __repr__(self) -> str:
         inner = getattr(self.inner, "__name__", repr(self.inner))
         return (
-            f"GMOMOptimizer(num_blocks={self.num_blocks}, inner={inner}, max_iter={self.max_iter}, "
-            f"scope={self.scope!r}, optimizer={self.optimizer!r})"
+            f"{type(self).__name__}(estimator={self.estimator!r}, num_blocks={self.num_blocks}, inner={inner}, "
+            f"max_iter={self.max_iter}, scope={self.scope!r}, optimizer={self.optimizer!r})"
         )
 
     def _params(self) -> list[Tensor]:
         return [p for group in self.optimizer.param_groups for p in group["params"]]
+
+    def _estimators(self) -> tuple[str, ...]:
+        """Each parameter group's estimator: its own ``"estimator"`` key, else the default (checked)."""
+        names = tuple(
+            estimators.check_estimator(group.get("estimator", self.estimator), f"param group {i}'s 'estimator'")
+            for i, group in enumerate(self.optimizer.param_groups)
+        )
+        if "trimmed-mean" in names:
+            estimators.check_trim(self.trim, self.num_blocks)
+        return names
+
+    def _params_of(self, wanted: Iterable[str]) -> list[Tensor]:
+        """The parameters of the groups whose estimator is one of ``wanted``."""
+        wanted = tuple(wanted)
+        return [p for g, name in zip(self.optimizer.param_groups, self._assignment) if name in wanted for p in g["params"]]
+
+    def _open_engines(self) -> None:
+        """The engines of the groups' estimators, (re)built when that assignment changes: one over the block
+        estimators' parameters (block gradients), one over the ``"clipped-mean"`` groups' (per-sample norms)."""
+        assignment = self._estimators()
+        if assignment == self._assignment:
+            return
+        for engine in (self._engine, self._sample_engine):
+            if engine is not None:
+                engine.close()
+        self._assignment = assignment
+        block, clipped = self._params_of(BLOCK_ESTIMATORS), self._params_of(("clipped-mean",))
+        options = dict(exact=self._exact, modules=self._modules)
+        self._engine = GroupGradients(block, **options) if block else None
+        self._sample_engine = GroupGradients(clipped, **options) if clipped else None
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
         """Add a parameter group to the wrapped optimizer (and to every inner optimizer)."""
@@ -229,46 +288,89 @@ class GMOMOptimizer(Optimizer):
             return
         self.optimizer.add_param_group(param_group)
         new = self.optimizer.param_groups[-1]["params"]
-        self._engine.track(new)
+        self._open_engines()
         for i, inner in enumerate(self._inner_optimizers):
             inner.add_param_group({"params": [self._stand_in(p, i) for p in new]})
 
     def zero_grad(self, set_to_none: bool = True) -> None:
-        """Clear the wrapped optimizer's gradients and any block gradients not yet used by ``step``."""
+        """Clear the wrapped optimizer's gradients and any gradients not yet used by ``step``."""
         self.optimizer.zero_grad(set_to_none=set_to_none)
         self._pending = None
+        self._pending_direct = None
 
     # ------------------------------------------------------------------------------------------
-    # Stage 1: block gradients
+    # Stage 1: block gradients, mean and clipped-mean gradients
     # ------------------------------------------------------------------------------------------
 
     def backward(self, per_sample_loss: Tensor) -> None:
-        """Block gradients of a per-sample loss ``[N]`` (Alg. 1, lines 1–2); accumulates like ``Tensor.backward``.
+        """The gradients of a per-sample loss ``[N]`` that :meth:`step` aggregates; accumulates like
+        ``Tensor.backward``.
 
-        With a rescaling inner step (identity, plain SGD) the block gradients are kept in factored form
-        (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`) and checked for NaN/Inf by
-        :meth:`step`, before any parameter changes; otherwise they are formed and checked here.
+        ``"mean"`` and ``"clipped-mean"`` groups get their gradients here; the block estimators their block
+        gradients (Alg. 1, lines 1–2). With ``"gmom"`` alone and a rescaling inner step (identity, plain SGD)
+        the block gradients are kept in factored form (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`)
+        and checked for NaN/Inf by :meth:`step`, before any parameter changes; otherwise they are formed and
+        checked here.
 
         Raises:
             TypeError: if the loss is not a tensor.
-            ValueError: if it is not 1-D, has fewer than ``num_blocks`` samples, is not attached to
-                the parameters, or (with ``on_nonfinite="raise"``) holds NaN/Inf or yields a
-                non-finite block gradient. Nothing is changed when it raises.
+            ValueError: if it is not 1-D, has fewer than ``num_blocks`` samples (with a block estimator), is not
+                attached to the parameters, or (with ``on_nonfinite="raise"``, or for ``"mean"`` and
+                ``"clipped-mean"`` groups) holds NaN/Inf or yields a non-finite gradient; if a group's
+                estimator or ``trim`` is invalid. Nothing is changed when it raises.
         """
+        self._open_engines()
         loss = self._check_loss(per_sample_loss)
+        direct = self._direct_gradients(loss)
+        if self._engine is not None:
+            self._block_gradients(loss)
+        if direct:
+            pending = self._pending_direct or {}
+            self._pending_direct = {p: pending[p] + g if p in pending.keys() else g for p, g in direct.items()}
+
+    def _direct_gradients(self, loss: Tensor) -> dict[Tensor, Tensor]:
+        """The ``"mean"`` and ``"clipped-mean"`` groups' gradients (the graph is kept for the block gradients)."""
+        mean = self._params_of(("mean",))
+        grads = _grads(loss.mean(), mean) if mean else {}
+        for group, name in zip(self.optimizer.param_groups, self._assignment):
+            if name == "clipped-mean":
+                grads.update(self._clipped_mean(loss, group["params"]))
+        if grads and not self._all_finite(grads):
+            raise ValueError(
+                "the 'mean' or 'clipped-mean' gradient holds NaN/Inf; nothing was changed. Fix the loss (these "
+                "estimators have no blocks to leave out)"
+            )
+        return grads
+
+    def _clipped_mean(self, loss: Tensor, params: list[Tensor]) -> dict[Tensor, Tensor]:
+        """``"clipped-mean"`` of one group: its per-sample norms from one backward, then the weighted backward of
+        ``sum_n w_n l_n / N`` (:func:`~robustgrad.gmom.estimators.clip_weights`)."""
+        sq_norms = self._sample_engine.per_sample_sq_norms(loss, retain_graph=True)
+        ids = {id(p) for p in params}
+        reached = [norms for p, norms in sq_norms.items() if id(p) in ids]
+        if not reached:
+            return {}
+        weights = estimators.clip_weights(torch.stack(reached).sum(0).sqrt(), self.clip_factor)
+        return _grads((loss * (weights.to(loss.dtype) / loss.shape[0])).sum(), params)
+
+    def _block_gradients(self, loss: Tensor) -> None:
+        """Alg. 1, lines 1–2: the block gradients of the block estimators' parameters, pending for :meth:`step`."""
         groups = SampleGroups(loss.shape[0], self.num_blocks)
         self._build_inner()
-        if self._pending is None and (scales := self._rescales()) is not None:
+        only_gmom = all(name == "gmom" for name in self._assignment if name in BLOCK_ESTIMATORS)
+        if self._pending is None and only_gmom and (scales := self._rescales()) is not None:
             # a pure rescale per block (identity, plain SGD): the median needs only the blocks' Gram matrix
             grams = self._engine.group_grams(loss, groups)  # block gradients checked in step()
             self._pending, self._pending_scales = grams, scales
-            one_median = self.scope == "all" or (self.scope == "group" and len(scales) == 1)
-            self._compiled = grams.packed is not None and one_median and scales.count(scales[0]) == len(scales)
+            block_scales = [s for s, name in zip(scales, self._assignment) if name == "gmom"]
+            one_median = self.scope == "all" or (self.scope == "group" and len(block_scales) == 1)
+            compiled = grams.packed is not None and one_median and len(set(block_scales)) == 1
+            self._compiled = block_scales[0] if compiled else None
             return
         grads = self._engine.group_gradients(loss, groups)
         if self.on_nonfinite == "raise" and not self._all_finite(grads):
             self._raise_nonfinite(self._finite_blocks(grads))
-        self._compiled = False
+        self._compiled = None
         if isinstance(self._pending, GroupGrams):
             self._pending = self._pending.dense()
         if self._pending is None:
@@ -283,17 +385,18 @@ class GMOMOptimizer(Optimizer):
         if bad:
             raise ValueError(
                 f"block gradients of blocks {bad} hold NaN/Inf; nothing was changed. Fix the loss, "
-                f"or pass on_nonfinite='skip' to leave such blocks out of the median"
+                f"or pass on_nonfinite='skip' to leave such blocks out of the aggregation"
             )
 
     def _check_loss(self, loss: Tensor) -> Tensor:
+        blocks = self._engine is not None
         why = f"one per block (num_blocks={self.num_blocks}): use a larger batch or fewer blocks"
-        loss = check_per_sample_loss(loss, min_samples=self.num_blocks, why=why)
-        if self.on_nonfinite == "raise" and not self._finite(loss):
+        loss = check_per_sample_loss(loss, min_samples=self.num_blocks if blocks else 1, why=why)
+        if (self.on_nonfinite == "raise" or not blocks) and not self._finite(loss):
             where = torch.nonzero(~torch.isfinite(loss)).flatten()[:10].tolist()
+            fix = ", or pass on_nonfinite='skip' to leave the affected blocks out" if blocks else ""
             raise ValueError(
-                f"per_sample_loss holds NaN/Inf (first indices {where}); nothing was changed. Fix the "
-                f"loss, or pass on_nonfinite='skip' to leave the affected blocks out of the median"
+                f"per_sample_loss holds NaN/Inf (first indices {where}); nothing was changed. Fix the loss{fix}"
             )
         return loss
 
@@ -318,7 +421,7 @@ class GMOMOptimizer(Optimizer):
 
     @hooked_step
     def step(self, closure: Optional[Callable[[], Tensor]] = None) -> Optional[Tensor]:  # type: ignore[override]
-        """One Block-GMOM step (Alg. 1, lines 3–5).
+        """One step: inner updates -> aggregation -> write p.grad -> outer step (Alg. 1, lines 3–5, for ``"gmom"``).
 
         Args:
             closure: optional callable returning the per-sample loss ``[N]``; it is passed to
@@ -332,23 +435,30 @@ class GMOMOptimizer(Optimizer):
             with torch.enable_grad():
                 loss = closure()
             self.backward(loss)
-        if self._pending is None:
+        if self._pending is None and self._pending_direct is None:
             raise RuntimeError(
-                "step() needs block gradients: call opt.backward(per_sample_loss) after zero_grad() "
-                "and before step() (or pass a closure that returns the per-sample loss)"
+                "step() needs the gradients of a per-sample loss: call opt.backward(per_sample_loss) after "
+                "zero_grad() and before step() (or pass a closure that returns the per-sample loss)"
             )
         pending, self._pending = self._pending, None
+        direct, self._pending_direct = self._pending_direct, None
+        self.last_step = None
         with torch.no_grad():
-            medians = self._compiled_median(pending, self._pending_scales[0]) if self._compiled else None
-            if medians is None and isinstance(pending, GroupGrams):
-                medians = self._gram_medians(pending)
-            elif medians is None:
-                keep = self._kept_blocks(pending)
-                directions = self._inner_updates(pending, keep)
-                medians = self._geometric_medians(directions, keep)
-            self._write_grads(medians)
+            estimates = self._aggregate(pending) if pending is not None else {}
+            self._write_grads({**estimates, **(direct or {})})
         self.optimizer.step()
         return loss
+
+    def _aggregate(self, pending: Union[dict[Tensor, Tensor], GroupGrams]) -> dict[Tensor, Tensor]:
+        """The block estimators' estimates from the pending block gradients, by the route :meth:`backward` chose."""
+        estimates = self._compiled_median(pending, self._compiled) if self._compiled is not None else None
+        if estimates is None and isinstance(pending, GroupGrams):
+            return self._gram_medians(pending)
+        if estimates is None:
+            keep = self._kept_blocks(pending)
+            directions = self._inner_updates(pending, keep)
+            estimates = self._block_estimates(directions, keep)
+        return estimates
 
     def _kept_blocks(self, grads: dict[Tensor, Tensor]) -> Optional[Tensor]:
         """Indices of the blocks entering the median; ``None`` means all (the common case)."""
@@ -422,8 +532,10 @@ class GMOMOptimizer(Optimizer):
         return directions
 
     def _scope_units(self, present: Iterable[Tensor]) -> list[list[Tensor]]:
+        """The ``"gmom"`` groups' parameters in ``present``, one list per geometric median (``scope``)."""
         present = set(id(p) for p in present)
-        groups = [[p for p in g["params"] if id(p) in present] for g in self.optimizer.param_groups]
+        groups = [[p for p in g["params"] if id(p) in present]
+                  for g, name in zip(self.optimizer.param_groups, self._assignment) if name == "gmom"]
         if self.scope == "all":
             units = [[p for g in groups for p in g]]
         elif self.scope == "tensor":
@@ -431,6 +543,25 @@ class GMOMOptimizer(Optimizer):
         else:
             units = groups
         return [u for u in units if u]
+
+    def _block_estimates(self, directions: dict[Tensor, Tensor], keep: Optional[Tensor]) -> dict[Tensor, Tensor]:
+        """Alg. 1 line 5 and its coordinate-wise counterparts: each parameter's estimate from its ``b`` directions
+        (the coordinate-wise estimators parameter by parameter: they act on each coordinate alone)."""
+        estimates = self._geometric_medians(directions, keep)
+        kept = self.num_blocks if keep is None else len(keep)
+        for group, name in zip(self.optimizer.param_groups, self._assignment):
+            if name not in ("coordinate-median", "trimmed-mean"):
+                continue
+            if name == "trimmed-mean" and 2 * self.trim >= kept:
+                raise ValueError(
+                    f"only {kept} finite block gradients are left, too few for trim={self.trim}; nothing was changed"
+                )
+            for p in group["params"]:
+                if p in directions.keys():
+                    blocks = directions[p] if keep is None else directions[p][keep]
+                    estimates[p] = (estimators.coordinate_median(blocks) if name == "coordinate-median"
+                                    else estimators.trimmed_mean(blocks, self.trim))
+        return estimates
 
     def _geometric_medians(self, directions: dict[Tensor, Tensor], keep: Optional[Tensor]) -> dict[Tensor, Tensor]:
         """Alg. 1 line 5: Weiszfeld over the ``b`` directions, one median per scope unit."""
@@ -530,34 +661,36 @@ class GMOMOptimizer(Optimizer):
             path="dense",
         )
 
-    def _write_grads(self, medians: dict[Tensor, Tensor]) -> None:
-        """Alg. 1 line 5's median into ``p.grad``, added to what it holds (as ``Tensor.backward`` accumulates)."""
-        for p, median in medians.items():
-            median = median if median.dtype == p.dtype else median.to(p.dtype)
+    def _write_grads(self, estimates: dict[Tensor, Tensor]) -> None:
+        """The estimates into ``p.grad``, added to what it holds (as ``Tensor.backward`` accumulates)."""
+        for p, estimate in estimates.items():
+            estimate = estimate if estimate.dtype == p.dtype else estimate.to(p.dtype)
             if p.grad is None:
-                p.grad = median
+                p.grad = estimate
             else:
-                p.grad.add_(median)
+                p.grad.add_(estimate)
 
     # ------------------------------------------------------------------------------------------
     # Checkpoints and copies
     # ------------------------------------------------------------------------------------------
 
     def __getstate__(self) -> dict[str, Any]:
-        """Everything but the engine (hooks and weak references: rebuilt by ``__setstate__``); for
+        """Everything but the engines (hooks and weak references: rebuilt by ``__setstate__``); for
         ``copy.deepcopy`` and ``pickle``."""
-        if self._pending is not None:
+        if self._pending is not None or self._pending_direct is not None:
             raise RuntimeError(
-                "cannot copy or pickle a GMOMOptimizer between backward() and step(): its block gradients are "
-                "not copied. Call step() (or zero_grad()) first"
+                f"cannot copy or pickle a {type(self).__name__} between backward() and step(): its pending "
+                f"gradients are not copied. Call step() (or zero_grad()) first"
             )
         state = self.__dict__.copy()
-        del state["_engine"]
+        for name in ("_engine", "_sample_engine", "_assignment"):
+            del state[name]
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-        self._engine = GroupGradients(self._params(), exact=self._exact, modules=self._modules)
+        self._assignment, self._engine, self._sample_engine = (), None, None
+        self._open_engines()
 
     def state_dict(self) -> dict[str, Any]:  # type: ignore[override]
         """``{"outer": wrapped state_dict, "inner": [inner state_dict per block], "num_blocks": b}``."""
@@ -571,7 +704,7 @@ class GMOMOptimizer(Optimizer):
         """Restore the outer and every inner optimizer from :meth:`state_dict`'s output."""
         if not isinstance(state_dict, dict) or not {"outer", "inner", "num_blocks"} <= state_dict.keys():
             raise ValueError(
-                "not a GMOMOptimizer state_dict (expected keys 'outer', 'inner', 'num_blocks'); to load a "
+                f"not a {type(self).__name__} state_dict (expected keys 'outer', 'inner', 'num_blocks'); to load a "
                 "plain optimizer's state use opt.optimizer.load_state_dict(...)"
             )
         if state_dict["num_blocks"] != self.num_blocks:
@@ -589,3 +722,54 @@ class GMOMOptimizer(Optimizer):
         self.optimizer.load_state_dict(state_dict["outer"])
         for inner, inner_state in zip(self._inner_optimizers, inner_states):
             inner.load_state_dict(inner_state)
+
+
+def _grads(loss: Tensor, params: list[Tensor]) -> dict[Tensor, Tensor]:
+    """``{p: d loss / d p}`` for the trainable ``params`` that ``loss`` reaches (the graph is kept)."""
+    params = [p for p in params if p.requires_grad]
+    grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True) if params else ()
+    return {p: g for p, g in zip(params, grads) if g is not None}
+
+
+class GMOMOptimizer(RobustOptimizer):
+    r"""Block-GMOM around any optimizer (Garg et al. 2021, Sec. 5, Alg. 1): :class:`RobustOptimizer` with
+    ``estimator="gmom"`` (a group's own ``"estimator"`` key still overrides it), the same numbers.
+
+    Each step splits the per-sample loss of a batch into ``b`` contiguous blocks and, per block
+    :math:`B_i`, takes the gradient of the block-mean loss through that block's own inner optimizer
+    :math:`\mathcal{O}_B^{(i)}`; the geometric median of the ``b`` results (Weiszfeld, App. C) is
+    the gradient handed to the wrapped optimizer :math:`\mathcal{O}_G`:
+
+    .. math::
+        \hat\mu_i = \mathcal{O}_B^{(i)}\Big(\tfrac{1}{|B_i|}\sum_{x_j \in B_i} \nabla_\theta \ell(f_\theta, x_j)\Big),
+        \qquad \theta \leftarrow \mathcal{O}_G\big(\mathrm{Weiszfeld}(\hat\mu_1, \dots, \hat\mu_b)\big).
+
+    Args: those of :class:`RobustOptimizer`, without ``estimator``, ``trim`` and ``clip_factor``.
+
+    Example:
+        >>> import functools
+        >>> model = torch.nn.Linear(4, 1)
+        >>> opt = GMOMOptimizer(torch.optim.Adam(model.parameters(), lr=1e-2), num_blocks=4,
+        ...                     inner=functools.partial(torch.optim.SGD, lr=1.0))
+        >>> x, y = torch.randn(32, 4), torch.randn(32, 1)
+        >>> opt.zero_grad()
+        >>> opt.backward((model(x) - y).pow(2).squeeze(1))
+        >>> opt.step()
+    """
+
+    def __init__(
+        self,
+        optimizer: Optimizer,
+        *,
+        num_blocks: int = 8,
+        inner: Optional[Union[type[Optimizer], InnerFactory]] = None,
+        max_iter: int = 100,
+        tol: Optional[float] = None,
+        scope: Scope = "group",
+        on_nonfinite: Literal["raise", "skip"] = "raise",
+        exact: bool = False,
+        diagnostics: bool = False,
+        modules: Optional[Union[nn.Module, Iterable[nn.Module]]] = None,
+    ) -> None:
+        super().__init__(optimizer, estimator="gmom", num_blocks=num_blocks, inner=inner, max_iter=max_iter, tol=tol,
+                         scope=scope, on_nonfinite=on_nonfinite, exact=exact, diagnostics=diagnostics, modules=modules)

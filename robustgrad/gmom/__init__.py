@@ -1,0 +1,36 @@
+"""Robust gradient estimation around any torch optimizer (Garg et al. 2021, Sec. 5).
+
+- :mod:`~robustgrad.gmom.names`: the estimators' names and defaults (no torch needed);
+- :mod:`~robustgrad.gmom.estimators`: the estimators as pure functions (coordinate median, trimmed mean, clip
+  weights); the geometric median itself is :mod:`robustgrad.median`'s;
+- :mod:`~robustgrad.gmom.optimizer`: :class:`RobustOptimizer`, one estimator per parameter group, and
+  :class:`GMOMOptimizer`, its Block-GMOM preset (Alg. 1).
+
+The classes load lazily: importing :mod:`robustgrad.gmom.names` imports no torch.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "GMOMOptimizer": "robustgrad.gmom.optimizer",
+    "GMOMStepInfo": "robustgrad.gmom.optimizer",
+    "RobustOptimizer": "robustgrad.gmom.optimizer",
+    "BLOCK_ESTIMATORS": "robustgrad.gmom.names",
+    "DEFAULT_CLIP_FACTOR": "robustgrad.gmom.names",
+    "ESTIMATORS": "robustgrad.gmom.names",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'robustgrad.gmom' has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + __all__)

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The runs of docs/RESULTS.md's "Which aggregator tames PPO-NoClip": 65 runs of 1,000,000 steps (Table 1 settings,
+# constant lr unless --anneal-lr), each recorded in the results store as it finishes. Two lanes of one worker each
+# run side by side (two cores), each a list of sweeps in order of importance; resumable like scripts/evidence.sh
+# (a run the store records is never run again, an interrupted one continues from its checkpoint); a sweep with a
+# failed run is reported and the lane goes on. ~24 core-hours, ~12 h on a 2-core machine.
+# OUT=DIR the run directories, STORE=DIR the store; LANE=a or LANE=b runs one lane only (in the foreground).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export MUJOCO_GL=${MUJOCO_GL:-disable}
+OUT=${OUT:-runs/tamed}
+STORE=${STORE:-docs/results}
+MUJOCO=(Hopper-v5 HalfCheetah-v5 Walker2d-v5)
+DM_CONTROL=(dm_control/cheetah-run-v0 dm_control/walker-walk-v0)
+ROBUST=(--algos robust-ppo-noclip)
+mkdir -p "$(dirname "$OUT")"
+
+sweep() {
+  .venv/bin/robustgrad-sweep --total-steps 1000000 --probe --workers 1 "$@" || echo "a run failed in: sweep $*" >&2
+}
+
+lane_a() {
+  # 1. the mechanism: Block-GMOM with the log-std on the plain mean (3 MuJoCo x 3 seeds, 2 dm-control x 2)
+  sweep --envs "${MUJOCO[@]}" "${ROBUST[@]}" --log-std-aggregator mean --seeds 1 2 3 \
+      --out "$OUT/logstd-mean" --store "$STORE/tamed/logstd-mean"
+  sweep --envs "${DM_CONTROL[@]}" "${ROBUST[@]}" --log-std-aggregator mean --seeds 1 2 \
+      --out "$OUT/logstd-mean" --store "$STORE/tamed/logstd-mean"
+  # 2. screening of the coordinate-wise estimators (3 MuJoCo x 2 seeds)
+  for aggregator in coordinate-median trimmed-mean; do
+    sweep --envs "${MUJOCO[@]}" "${ROBUST[@]}" --aggregator "$aggregator" --seeds 1 2 \
+        --out "$OUT/$aggregator" --store "$STORE/tamed/$aggregator"
+  done
+  # 4. the lineage-faithful grid: PPO with the lr annealed, as the paper's code base does
+  sweep --envs "${MUJOCO[@]}" --algos ppo --anneal-lr --seeds 1 2 3 --out "$OUT/anneal" \
+      --store "$STORE/anneal"
+}
+
+lane_b() {
+  # 1. PPO-NoClip again with snapshots (App. E protocol settings of scripts/evidence.sh), for the mechanism's
+  #    sample-by-sample analysis (examples/estimators_on_snapshots.py); no record: the store has these runs in main/
+  sweep --envs "${MUJOCO[@]}" --algos ppo-noclip --snapshot-every 8 --seeds 1 --out "$OUT/snapshots"
+  # 2. screening of the clipped mean at two clip factors (3 MuJoCo x 2 seeds)
+  sweep --envs "${MUJOCO[@]}" "${ROBUST[@]}" --aggregator clipped-mean --clip-factor 1 2 --seeds 1 2 \
+      --out "$OUT/clipped-mean" --store "$STORE/tamed/clipped-mean"
+  sweep --envs "${MUJOCO[@]}" --algos ppo-noclip --snapshot-every 8 --seeds 2 3 --out "$OUT/snapshots"
+  # 4. the lineage-faithful grid, continued
+  sweep --envs "${DM_CONTROL[@]}" --algos ppo --anneal-lr --seeds 1 2 --out "$OUT/anneal" \
+      --store "$STORE/anneal"
+  sweep --envs HalfCheetah-v5 --algos ppo-noclip robust-ppo-noclip --anneal-lr --seeds 1 2 3 \
+      --out "$OUT/anneal" --store "$STORE/anneal"
+}
+
+case "${LANE:-both}" in
+  a) lane_a ;;
+  b) lane_b ;;
+  both) lane_a > "$OUT.lane-a.log" 2>&1 & lane_b > "$OUT.lane-b.log" 2>&1 & wait ;;
+esac

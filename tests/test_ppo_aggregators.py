@@ -1,0 +1,81 @@
+"""The reference PPO's --aggregator and --log-std-aggregator: optimizers, configs, runs and errors."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from robustgrad import RobustOptimizer
+from robustgrad.gmom import ESTIMATORS
+from robustgrad.ppo import ConfigError, preset, rundir, train, validate
+from robustgrad.ppo.agent import Actor, Critic, gaussian_log_prob
+from robustgrad.ppo.train import make_optimizer, update
+
+ROBUST = [name for name in ESTIMATORS if name != "mean"]
+
+
+def tiny(run_dir, **overrides):
+    values = dict(env="InvertedPendulum-v5", total_steps=256, steps_per_iteration=128, num_minibatches=4,
+                  run_dir=str(run_dir))
+    return preset("robust-ppo-noclip", **{**values, **overrides})
+
+
+@pytest.mark.parametrize("aggregator", ROBUST)
+@pytest.mark.parametrize("log_std", ["same", "mean"])
+def test_each_aggregator_trains_and_its_config_records_it(aggregator, log_std, tmp_path):
+    run_dir = train(tiny(tmp_path / "run", aggregator=aggregator, log_std_aggregator=log_std, gmom_blocks=4))
+    records = rundir.read_jsonl(run_dir / rundir.METRICS)
+    assert [r["iteration"] for r in records] == [1, 2]
+    assert all(np.isfinite(r["approx_kl"]) for r in records)
+    config = json.loads((run_dir / rundir.CONFIG).read_text())
+    assert (config["aggregator"], config["log_std_aggregator"]) == (aggregator, log_std)
+
+
+def test_the_log_std_takes_the_mean_in_a_group_of_its_own():
+    args = preset("robust-ppo-noclip", aggregator="coordinate-median", log_std_aggregator="mean")
+    actor = Actor(4, 2).double()
+    opt = make_optimizer(args, actor)
+    assert isinstance(opt, RobustOptimizer) and opt.estimator == "coordinate-median"
+    assert [g.get("estimator") for g in opt.param_groups] == [None, "mean"]
+    assert opt.param_groups[1]["params"] == [actor.log_std]
+    critic = make_optimizer(args, Critic(4))
+    assert len(critic.param_groups) == 1  # the critic has no log-std
+    # the step: the log-std's gradient is the minibatch mean, whatever the network's estimator
+    obs, action, adv = torch.randn(64, 4, dtype=torch.float64), torch.randn(64, 2, dtype=torch.float64), \
+        torch.distributions.StudentT(1.5).sample((64,)).double()
+    loss = -gaussian_log_prob(action, actor(obs), actor.log_std) * adv
+    mean_grad = torch.autograd.grad(loss.mean(), actor.log_std, retain_graph=True)[0]
+    before = actor.log_std.detach().clone()
+    update(args, opt, list(actor.parameters()), loss)
+    torch.testing.assert_close(actor.log_std.grad, mean_grad)
+    assert not torch.equal(before, actor.log_std.detach())
+
+
+def test_presets_are_unchanged():
+    assert preset("robust-ppo-noclip").aggregator == "gmom"
+    assert all(preset(algo).log_std_aggregator == "same" for algo in ("ppo", "ppo-noclip", "robust-ppo-noclip"))
+    assert preset("ppo").aggregator == preset("ppo-noclip").aggregator == "mean"
+
+
+@pytest.mark.parametrize("overrides,message", [
+    (dict(aggregator="clipped-mean", max_grad_norm=0.5), "--aggregator clipped-mean replaces gradient clipping"),
+    (dict(aggregator="trimmed-mean", trim=4), r"--trim \(4\) must be >= 0 and below half of --gmom-blocks \(8\)"),
+    (dict(aggregator="clipped-mean", clip_factor=0.0), "--clip-factor must be positive, got 0.0"),
+    (dict(aggregator="mean", log_std_aggregator="mean"), "--log-std-aggregator mean sets the log-std apart"),
+    (dict(aggregator="coordinate-median", gmom_blocks=128), r"--gmom-blocks \(128\) exceeds the minibatch size"),
+])
+def test_bad_combinations_are_refused_by_name(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        validate(preset("robust-ppo-noclip", **overrides))
+
+
+def test_help_lists_the_estimators_and_the_log_std_aggregator():
+    out = subprocess.run([str(Path(sys.executable).parent / "robustgrad-ppo"), "--help"], capture_output=True,
+                         text=True, timeout=60, env={"COLUMNS": "200", "PATH": ""}).stdout
+    assert "--aggregator {mean,gmom,coordinate-median,trimmed-mean,clipped-mean}" in out
+    assert "--log-std-aggregator {same,mean}" in out
+    assert "--clip-factor" in out and "--trim" in out

@@ -81,3 +81,72 @@ def test_bad_scores_are_refused_with_their_shape():
         aggregate.task_mean([1.0, float("nan")])
     with pytest.raises(ValueError, match="same tasks"):
         aggregate.probability_of_improvement([[1.0, 2.0]], [[1.0]])
+
+
+def hand_stratified_bootstrap(columns, statistic, reps=20_000, seed=0):
+    """Oracle: resample each task's runs with replacement (within the task), ``statistic`` of the resampled
+    ``[runs, tasks]`` matrix, 2.5 % and 97.5 % percentiles. Written out here, independent of rliable."""
+    rng = np.random.default_rng(seed)
+    columns = [np.asarray(c, dtype=float) for c in columns]
+    draws = [statistic(np.stack([c[rng.integers(0, len(c), len(c))] for c in columns], axis=1)) for _ in range(reps)]
+    return np.percentile(draws, [2.5, 97.5])
+
+
+def iqm_by_hand(matrix):
+    """The mean of the middle half of all scores: sort, drop the lowest and highest quarter (scores 1..n)."""
+    flat = np.sort(np.asarray(matrix, dtype=float).ravel())
+    quarter = len(flat) // 4
+    return flat[quarter:len(flat) - quarter].mean()
+
+
+# one task with an outlier run: the IQM ignores it, the mean does not
+SKEWED = np.array([[0.20, 0.50, 0.90], [0.25, 0.55, 0.80], [0.30, 0.45, 0.85], [0.22, 9.00, 0.95]])
+
+
+def test_iqm_equals_scipys_trimmed_mean_on_skewed_scores_and_not_the_mean():
+    estimate = aggregate.iqm(SKEWED, reps=500)
+    assert estimate.value == pytest.approx(scipy.stats.trim_mean(SKEWED.ravel(), 0.25))
+    assert estimate.value == pytest.approx(iqm_by_hand(SKEWED))
+    assert abs(estimate.value - SKEWED.mean()) > 0.5
+
+
+def test_iqm_interval_resamples_runs_within_each_task():
+    # runs agree within each task, tasks differ: every stratified resample is the same matrix (zero width); a
+    # bootstrap that pooled the runs across tasks would mix 0.1s, 0.5s and 0.9s and give a wide interval
+    agree = np.array([[0.1, 0.5, 0.9]] * 4)
+    estimate = aggregate.iqm(agree, reps=500)
+    assert estimate.low == estimate.high == pytest.approx(iqm_by_hand(agree))
+    low, high = hand_stratified_bootstrap(SKEWED.T, iqm_by_hand)
+    ours = aggregate.iqm(SKEWED)
+    spread = high - low
+    assert spread > 0.1
+    assert abs(ours.low - low) < 0.05 * spread and abs(ours.high - high) < 0.05 * spread
+
+
+def test_family_mean_interval_equals_a_hand_written_stratified_bootstrap():
+    low, high = hand_stratified_bootstrap(SKEWED.T, np.mean)
+    ours = aggregate.family_mean(SKEWED)
+    assert ours.value == pytest.approx(SKEWED.mean())
+    spread = high - low
+    assert abs(ours.low - low) < 0.05 * spread and abs(ours.high - high) < 0.05 * spread
+
+
+def test_probability_of_improvement_interval_resamples_each_algorithm_within_each_task():
+    x = np.array([[0.9, 0.4], [0.6, 0.4], [0.2, 0.7]])
+    y = np.array([[0.5, 0.4], [0.3, 0.1], [0.6, 0.2]])
+
+    def by_hand(a, b):  # pairs by hand: a > b counts 1, a tie counts ½, per task, then the mean over tasks
+        per_task = [np.mean([1.0 if u > v else 0.5 if u == v else 0.0 for u in a[:, t] for v in b[:, t]])
+                    for t in range(a.shape[1])]
+        return float(np.mean(per_task))
+
+    assert aggregate.probability_of_improvement(x, y, reps=200).value == pytest.approx(by_hand(x, y))
+    rng = np.random.default_rng(0)
+    draws = []
+    for _ in range(4000):
+        rx = np.stack([x[rng.integers(0, 3, 3), t] for t in range(2)], axis=1)
+        ry = np.stack([y[rng.integers(0, 3, 3), t] for t in range(2)], axis=1)
+        draws.append(by_hand(rx, ry))
+    low, high = np.percentile(draws, [2.5, 97.5])
+    ours = aggregate.probability_of_improvement(x, y)
+    assert abs(ours.low - low) <= 0.06 and abs(ours.high - high) <= 0.06

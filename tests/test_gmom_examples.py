@@ -3,6 +3,7 @@
 import importlib.util
 from pathlib import Path
 
+import pytest
 import torch
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -60,3 +61,41 @@ def test_aggregator_replay_reproduces_the_runs_first_iteration(tmp_path):
     (kl_mean, _), (kl_gmom, dlog_std_gmom) = results[(run.name, 1)]["mean"], results[(run.name, 1)]["gmom"]
     assert abs(kl_mean - recorded) <= 1e-6 * recorded  # the run's own aggregator: the run's own update
     assert kl_gmom > 0 and kl_gmom != kl_mean and abs(dlog_std_gmom) < 0.1
+
+
+def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):
+    """Minibatch 0 of a snapshot, by hand: per-sample gradients from one backward each, NumPy's median of the block
+    means, the gap in units of the mean's standard error; and the log-std's skewness by scipy."""
+    import numpy as np
+    import scipy.stats
+
+    from robustgrad.ppo import preset, snapshots, train
+    from robustgrad.ppo.agent import Actor, gaussian_log_prob
+
+    run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=2 * 2048, snapshot_every=1, seed=3,
+                       run_dir=str(tmp_path / "run")))
+    out = tmp_path / "mechanism.json"
+    rows = load("estimators_on_snapshots").main([str(run), "--iterations", "2", "--out", str(out)])
+    assert len(rows) == 32 and json_rows(out) == rows
+    state = snapshots.load(run, 2)
+    batch = state["batch"]
+    actor = Actor(batch["obs"].shape[1], batch["actions"].shape[1])
+    actor.load_state_dict(state["actor"])
+    index = torch.randperm(2048, generator=torch.Generator().manual_seed(2))[:64]
+    samples = []
+    for i in index.tolist():
+        log_prob = gaussian_log_prob(batch["actions"][i:i + 1], actor(batch["obs"][i:i + 1]), actor.log_std)
+        loss = -(log_prob - batch["old_log_prob"][i:i + 1]).exp() * batch["advantages"][i:i + 1]
+        samples.append(-torch.autograd.grad(loss[0], actor.log_std)[0].double().numpy())  # update directions
+    samples = np.stack(samples)
+    median = np.median(np.stack([block.mean(0) for block in np.array_split(samples, 8)]), axis=0)
+    se = samples.std(0, ddof=1) / 8.0
+    row = rows[0]
+    assert row["gap/coordinate-median/log_std"] == pytest.approx(((median - samples.mean(0)) / se).mean(), abs=2e-4)
+    assert row["skew/log_std"] == pytest.approx(scipy.stats.skew(samples, axis=0).mean(), abs=2e-4)
+
+
+def json_rows(path):
+    import json
+
+    return json.loads(path.read_text())["rows"]

@@ -142,6 +142,22 @@ def test_robust_ppo_without_gmom_and_with_sb3s_clips_is_sb3s_ppo_step_for_step()
         assert ours.logger.name_to_value[key] == value, key
 
 
+@pytest.mark.parametrize("clips", [
+    dict(clip_range=0.05, clip_range_vf=None, max_grad_norm=0.3, target_kl=None),
+    dict(clip_range=0.3, clip_range_vf=0.05, max_grad_norm=10.0, target_kl=0.02),
+])
+def test_robust_ppo_without_gmom_is_sb3s_ppo_at_other_clips(clips):
+    sb3 = make_ppo(**clips)
+    sb3.learn(3 * 128)
+    ours = _robust(gmom=False, **clips)
+    ours.learn(3 * 128)
+    for (name, a), (_, b) in zip(sb3.policy.state_dict().items(), ours.policy.state_dict().items()):
+        assert torch.equal(a, b), name
+    assert ours.logger.name_to_value["train/clip_range"] == clips["clip_range"]
+    for key, value in sb3.logger.name_to_value.items():
+        assert ours.logger.name_to_value[key] == value, key
+
+
 def test_robust_ppo_steps_with_gmom_on_separate_actor_and_critic_medians():
     from robustgrad import GMOMOptimizer
 

@@ -110,10 +110,16 @@ class Run:
         algo = self.config["algo"]
         epochs = self.config["policy_epochs"]
         group = algo if epochs == PRESETS[algo].policy_epochs else f"{algo} ({epochs} epochs)"
-        aggregator = self.aggregator
-        if aggregator != PRESETS[algo].aggregator or self.config.get("log_std_aggregator", "same") != "same":
-            group = f"{group} [{aggregator}]"
+        if self.custom_aggregator:
+            group = f"{group} [{self.aggregator}]"
         return f"{group} (annealed lr)" if self.config.get("anneal_lr") else group
+
+    @property
+    def custom_aggregator(self) -> bool:
+        """Whether the run's aggregator is not its preset's (another estimator, or the log-std on the mean)."""
+        preset = PRESETS[self.config["algo"]].aggregator
+        return (self.config.get("aggregator", preset) != preset
+                or self.config.get("log_std_aggregator", "same") != "same")
 
     @property
     def aggregator(self) -> str:

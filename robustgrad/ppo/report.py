@@ -88,8 +88,8 @@ class _Runs:
         self.runs = list(runs)
         self.random = random
         self.main = [run for run in runs if not run.config.get("anneal_lr")]
-        normalised = figures.normalised_returns(self.main, random)
-        self.normalised = {id(run): normalised[i] for i, run in enumerate(self.main) if i in normalised}
+        normalised = figures.normalised_returns(self.runs, random)  # the reference: the constant-lr ppo runs
+        self.normalised = {id(run): normalised[i] for i, run in enumerate(self.runs) if i in normalised}
 
     def of(self, env: str, group: str) -> list[Run]:
         return [run for run in self.runs if run.env == env and run.group == group]
@@ -487,7 +487,8 @@ def build(store: str | Path, out_dir: str | Path, results: Optional[str | Path] 
         raise ValueError(f"{store} holds no results record (*.json.gz)")
     random_file = store / "random_returns.json"
     random = json.loads(random_file.read_text()) if random_file.exists() else {}
-    main = [run for run in runs if not run.config.get("anneal_lr")]
+    paper = [run for run in runs if not run.custom_aggregator]  # the paper's variants, as their presets run them
+    main = [run for run in paper if not run.config.get("anneal_lr")]
     written = []
     for family in FAMILIES:
         members = [run for run in main if _family(run.env) == family]
@@ -495,7 +496,7 @@ def build(store: str | Path, out_dir: str | Path, results: Optional[str | Path] 
             written += figures.write_figures(members, out_dir, random, dpi=dpi, aggregate=family)
     annealed_envs = {run.env for run in runs if run.config.get("anneal_lr")}
     if annealed_envs:
-        members = [run for run in runs if run.env in annealed_envs and run.config["algo"] != "a2c"]
+        members = [run for run in paper if run.env in annealed_envs and run.config["algo"] != "a2c"]
         written.append(figures.save(figures.kl_curves(members), out_dir / "fig_kl_annealed_lr.png", dpi))
     if results is not None:
         update_results(results, tables(runs, random))

@@ -1,0 +1,122 @@
+"""The mechanism behind C6, sample by sample: how each robust estimator departs from the mean, and where.
+
+    python examples/estimators_on_snapshots.py RUN_DIR [RUN_DIR ...] --out docs/results/tamed/mechanism.json
+
+For each run directory (PPO-NoClip runs with snapshots, ``--snapshot-every``) and each of its first, middle and
+last snapshots, the batch of 2048 samples is split into 32 minibatches of 64 (a fixed permutation), and on each
+minibatch, at the sampling policy π₀ (the on-policy step: ρ = 1), the actor's per-sample gradients of the
+surrogate −ρ·Â are taken (:class:`~robustgrad.grad_sample.GroupGradients`, one group per sample) together with
+the gradient that each estimator of :class:`~robustgrad.RobustOptimizer` hands to Adam, as the reference PPO
+builds it (one parameter group, 8 blocks, SGD per block). Per coordinate group, the mean network's weights and
+the log-std, it records:
+
+- ``skew``: the skewness of the per-sample update directions −g_n (the log-std's: the mean over its coordinates,
+  signed; the network's: the median of |skewness| over its coordinates, whose signs are arbitrary);
+- ``gap/<estimator>``: the estimator's update minus the mean's, in units of the mean's standard error
+  sd(g_n)/√64, per coordinate: for the log-std the mean over its coordinates, signed (below 0: the estimator
+  lowers σ relative to the mean), for the network the median of |gap|.
+
+The log-std's per-sample update is ρ·Â·(z² − 1) per action dimension (z the standardised action): the mechanism
+of docs/RESULTS.md (C6) says its rare large values carry the "widen σ" signal, which a median of block means
+discounts. The rows go to ``--out`` as JSON (docs/RESULTS.md's "Which aggregator" tables read them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+import scipy.stats
+import torch
+
+from robustgrad import RobustOptimizer
+from robustgrad.grad_sample import GroupGradients, SampleGroups
+from robustgrad.ppo import rundir, snapshots
+from robustgrad.ppo.agent import Actor, gaussian_entropy, gaussian_log_prob
+from robustgrad.ppo.losses import policy_loss
+
+ESTIMATES = {"gmom": {}, "coordinate-median": {}, "trimmed-mean": {"trim": 1}, "clipped-mean c=1": {"clip_factor": 1.0},
+             "clipped-mean c=2": {"clip_factor": 2.0}}
+"""The estimators compared with the mean, as ``name: RobustOptimizer options`` (the name before a space is the
+estimator)."""
+MINIBATCH, BLOCKS = 64, 8
+
+
+def _flat(grads: dict[torch.Tensor, torch.Tensor], params: list[torch.Tensor]) -> np.ndarray:
+    return torch.cat([grads[p].reshape(grads[p].shape[0], -1) for p in params], 1).double().numpy()
+
+
+def measure(run_dir: Path, iteration: int) -> list[dict[str, Any]]:
+    """The rows of one snapshot: one per minibatch."""
+    args = rundir.config_from_dict(rundir.read_config(run_dir))
+    state = snapshots.load(run_dir, iteration)
+    batch = state["batch"]
+    actor = Actor(batch["obs"].shape[1], batch["actions"].shape[1])
+    actor.load_state_dict(state["actor"])
+    net, log_std = list(actor.mean.parameters()), [actor.log_std]
+    params = net + log_std
+    engine = GroupGradients(params, modules=actor)
+    optimizers = {name: RobustOptimizer(torch.optim.SGD(params, lr=0.0), estimator=name.split()[0], num_blocks=BLOCKS,
+                                        inner=functools.partial(torch.optim.SGD, lr=1.0), modules=actor, **options)
+                  for name, options in ESTIMATES.items()}
+    permutation = torch.randperm(batch["obs"].shape[0], generator=torch.Generator().manual_seed(iteration))
+    rows = []
+    for k, index in enumerate(permutation.split(MINIBATCH)):
+
+        def loss() -> torch.Tensor:
+            means = actor(batch["obs"][index])
+            log_prob = gaussian_log_prob(batch["actions"][index], means, actor.log_std)
+            return policy_loss(args, log_prob, batch["old_log_prob"][index], batch["advantages"][index],
+                               gaussian_entropy(actor.log_std.expand_as(means)))[0]
+
+        per_sample = engine.group_gradients(loss(), SampleGroups(MINIBATCH, MINIBATCH))
+        updates = {"net": -_flat(per_sample, net), "log_std": -_flat(per_sample, log_std)}  # -g_n: update directions
+        row: dict[str, Any] = {"env": args.env, "seed": args.seed, "iteration": iteration, "minibatch": k,
+                               "skew/log_std": float(np.mean(scipy.stats.skew(updates["log_std"], axis=0))),
+                               "skew/net": float(np.nanmedian(np.abs(scipy.stats.skew(updates["net"], axis=0))))}
+        for name, opt in optimizers.items():
+            opt.zero_grad()
+            opt.backward(loss())
+            opt.step()
+            estimate = {"net": -torch.cat([p.grad.flatten() for p in net]).double().numpy(),
+                        "log_std": -actor.log_std.grad.double().numpy()}
+            for part, u in updates.items():
+                se = u.std(0, ddof=1) / np.sqrt(MINIBATCH)
+                keep = se > 0
+                gap = (estimate[part][keep] - u.mean(0)[keep]) / se[keep]
+                row[f"gap/{name}/{part}"] = float(gap.mean() if part == "log_std" else np.median(np.abs(gap)))
+        rows.append({key: round(value, 4) if isinstance(value, float) else value for key, value in row.items()})
+    return rows
+
+
+def main(argv: Optional[list[str]] = None) -> list[dict[str, Any]]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="PPO-NoClip run directories with snapshots")
+    parser.add_argument("--iterations", nargs="+", type=int, default=None,
+                        help="snapshots to measure (default: the first, middle and last)")
+    parser.add_argument("--out", type=Path, default=None, help="write the rows here (JSON)")
+    options = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    rows = []
+    for run_dir in options.runs:
+        have = snapshots.iterations(run_dir)
+        chosen = options.iterations or sorted({have[0], have[len(have) // 2], have[-1]})
+        for iteration in chosen:
+            mine = measure(run_dir, iteration)
+            rows += mine
+            gaps = {name: np.median([r[f"gap/{name}/log_std"] for r in mine]) for name in ESTIMATES}
+            print(f"{run_dir.name} iteration {iteration}: log-std skew "
+                  f"{np.median([r['skew/log_std'] for r in mine]):+.2f}, log-std gap (SE) "
+                  + ", ".join(f"{name} {gap:+.2f}" for name, gap in gaps.items()), flush=True)
+    if options.out is not None:
+        options.out.parent.mkdir(parents=True, exist_ok=True)
+        options.out.write_text(json.dumps({"format": 1, "rows": rows}, separators=(",", ":")) + "\n")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,120 @@
+"""The reference PPO's glue (ppo/train.py) against hand computations: the gradient-norm clip, the lr annealing, the
+critic's targets under advantage clipping, the KL's direction and a constant-advantage batch."""
+
+import numpy as np
+import pytest
+import torch
+
+from robustgrad.advantages import AdvantageClipping, gae
+from robustgrad.ppo import preset, rundir, snapshots, train
+from robustgrad.ppo.agent import Actor, Critic, gaussian_log_prob
+from robustgrad.ppo.train import Rollout, anneal_learning_rate, make_batch, make_optimizer, update
+
+
+def actor_loss(actor, n=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs, action = torch.randn(n, 4, generator=g), torch.randn(n, 2, generator=g)
+    adv = 10.0 * torch.randn(n, generator=g)
+    return lambda: -gaussian_log_prob(action, actor(obs), actor.log_std) * adv
+
+
+@pytest.mark.parametrize("max_grad_norm", [1e-3, 1e3])
+def test_the_step_takes_the_mean_gradient_scaled_to_max_grad_norm(max_grad_norm):
+    args = preset("ppo", max_grad_norm=max_grad_norm)
+    actor = Actor(4, 2)
+    loss = actor_loss(actor)
+    params = list(actor.parameters())
+    mean = torch.autograd.grad(loss().mean(), params)
+    norm = float(np.sqrt(sum(float((g.double() ** 2).sum()) for g in mean)))  # by hand, not clip_grad_norm_
+    scale = min(1.0, max_grad_norm / norm)
+    assert (scale < 1.0) == (max_grad_norm < 1.0)  # the small bound clips, the large one does not
+    update(args, make_optimizer(args, actor), params, loss())
+    for p, g in zip(params, mean):
+        torch.testing.assert_close(p.grad, g * scale, rtol=1e-5, atol=1e-9)
+
+
+def test_annealing_sets_every_groups_lr_by_hand_at_iterations_1_2_and_n():
+    args = preset("robust-ppo-noclip", anneal_lr=True, log_std_aggregator="mean", learning_rate=8e-5)
+    optimizers = [make_optimizer(args, Actor(4, 2)), make_optimizer(args, Critic(4))]
+    n = 50
+    for iteration, lr in ((1, 8e-5), (2, 8e-5 * 49 / 50), (n, 8e-5 / 50)):
+        anneal_learning_rate(args, optimizers, iteration, n)
+        assert [g["lr"] for opt in optimizers for g in opt.param_groups] == pytest.approx([lr] * 3, rel=1e-12)
+
+
+def test_the_loop_anneals_before_each_rollout(tmp_path):
+    args = preset("ppo", env="InvertedPendulum-v5", total_steps=3 * 128, steps_per_iteration=128, num_minibatches=4,
+                  anneal_lr=True, run_dir=str(tmp_path / "run"))
+    checkpoint = torch.load(train(args) / rundir.CHECKPOINT, weights_only=True)
+    for name in ("actor_optimizer", "critic_optimizer"):  # iteration 3 of 3 ran at lr (1 - 2/3)
+        assert checkpoint[name]["param_groups"][0]["lr"] == pytest.approx(3e-4 / 3, rel=1e-12)
+
+
+def rollout(num_steps=256, obs_dim=3, act_dim=2, seed=0):
+    rng = np.random.default_rng(seed)
+    buf = Rollout(num_steps, 1, obs_dim, act_dim)
+    buf.obs.copy_(torch.from_numpy(rng.normal(size=(num_steps, 1, obs_dim)).astype(np.float32)))
+    buf.actions.copy_(torch.from_numpy(rng.normal(size=(num_steps, 1, act_dim)).astype(np.float32)))
+    buf.rewards[:] = rng.standard_t(2, size=(num_steps, 1)) * 3.0  # heavy tails: some advantages far below
+    buf.terminated[100] = True
+    return buf, rng.normal(size=(1, obs_dim)).astype(np.float32)
+
+
+def gae_by_hand(rewards, values, next_values, terminated, gamma, lam):
+    advantages, running = np.zeros_like(rewards), 0.0
+    for t in reversed(range(len(rewards))):
+        alive = 0.0 if terminated[t] else 1.0
+        delta = rewards[t] + gamma * alive * next_values[t] - values[t]
+        running = delta + gamma * lam * alive * running
+        advantages[t] = running
+    return advantages
+
+
+def test_critic_targets_use_the_unclipped_advantages_and_the_actor_the_clipped_ones():
+    args = preset("ppo-advclip", adv_clip_lower=-1.0)
+    actor, critic = Actor(3, 2), Critic(3)
+    buf, next_obs = rollout()
+    batch, _ = make_batch(args, actor, critic, buf, next_obs, AdvantageClipping(gae, lower=-1.0))
+    with torch.no_grad():
+        values = critic(buf.obs[:, 0]).double().numpy()
+        next_values = np.append(values[1:], critic(torch.from_numpy(next_obs)).double().numpy())
+    advantages = gae_by_hand(buf.rewards[:, 0].astype(np.float64), values, next_values, buf.terminated[:, 0],
+                             args.gamma, args.gae_lambda)
+    clipped = np.maximum(advantages, -1.0)
+    assert 0.05 < np.mean(advantages < -1.0) < 0.95  # the threshold clips some, not all
+    np.testing.assert_allclose(batch.returns.numpy(), advantages + values, rtol=1e-4, atol=1e-4)
+    normalised = (clipped - clipped.mean()) / (clipped.std(ddof=1) + 1e-8)
+    np.testing.assert_allclose(batch.advantages.numpy(), normalised, rtol=1e-4, atol=1e-4)
+
+
+def test_a_constant_advantage_batch_gives_finite_advantages():
+    args = preset("ppo", gamma=0.0)
+    actor, critic = Actor(3, 2), Critic(3)
+    with torch.no_grad():
+        for p in critic.parameters():
+            p.zero_()  # V = 0 everywhere: with γ = 0 every advantage is the (constant) reward
+    buf, next_obs = rollout()
+    buf.rewards[:] = 0.7
+    buf.terminated[:] = False
+    batch, _ = make_batch(args, actor, critic, buf, next_obs, None)
+    assert torch.isfinite(batch.advantages).all()
+    assert batch.advantages.abs().max() < 1.0
+
+
+def test_approx_kl_is_kl_of_the_sampling_policy_from_the_updated_one(tmp_path):
+    run = train(preset("ppo-noclip", env="InvertedPendulum-v5", total_steps=128, steps_per_iteration=128,
+                       num_minibatches=4, snapshot_every=1, run_dir=str(tmp_path / "run")))
+    recorded = rundir.read_jsonl(run / rundir.METRICS)[0]["approx_kl"]
+    state = snapshots.load(run, 1)
+    checkpoint = torch.load(run / rundir.CHECKPOINT, weights_only=True)
+    obs = state["batch"]["obs"]
+    old, new = Actor(obs.shape[1], 1), Actor(obs.shape[1], 1)
+    old.load_state_dict(state["actor"])
+    new.load_state_dict(checkpoint["actor"])
+    with torch.no_grad():
+        p = torch.distributions.Normal(old(obs), old.log_std.exp())
+        q = torch.distributions.Normal(new(obs), new.log_std.exp())
+        forward = torch.distributions.kl_divergence(p, q).sum(-1).mean()
+        backward = torch.distributions.kl_divergence(q, p).sum(-1).mean()
+    assert recorded == pytest.approx(float(forward), rel=1e-4)
+    assert abs(float(backward) - float(forward)) > 1e-3 * float(forward)  # the direction is visible here

@@ -66,7 +66,7 @@ def _step(dtype, *, compiled, monkeypatch, inner_lr=1.0, diagnostics=False):
             patch.setattr(FactorPacker, "pack", lambda self, *args: None)
         opt.zero_grad()
         opt.backward(ratio_loss(actor, batch))
-        assert (opt._pending.packed is not None) == compiled
+        assert (opt._pending.blocks.packed is not None) == compiled
         opt.step()
     return actor, batch, opt
 
@@ -98,7 +98,7 @@ def test_the_general_path_takes_over_a_nonfinite_block(monkeypatch):
     before = [p.detach().clone() for p in actor.parameters()]
     loss = ratio_loss(actor, (obs, action, old_logp, adv)).nan_to_num(0.0)
     opt.backward(loss)
-    assert opt._pending.packed is not None
+    assert opt._pending.blocks.packed is not None
     with pytest.raises(ValueError, match=r"blocks \[1\]"):
         opt.step()
     for b, p in zip(before, actor.parameters()):
@@ -232,7 +232,7 @@ def test_gmom_with_a_weight_decay_term_in_the_loss_takes_the_general_path():
     opt = GMOMOptimizer(torch.optim.SGD(model.parameters(), lr=1.0), num_blocks=4, modules=model)
     opt.zero_grad()
     opt.backward(loss())
-    assert opt._pending.packed is None  # the first layer's weight is not only the layer's: no compiled path
+    assert opt._pending.blocks.packed is None  # the first layer's weight is not only the layer's: no compiled path
     ref = block_loop(loss, list(model.parameters()), 16, 4)
     median = weiszfeld(torch.cat([ref[p].flatten(1) for p in model.parameters()], 1))
     opt.step()

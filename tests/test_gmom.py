@@ -317,7 +317,7 @@ def test_zero_grad_set_to_none_and_add_param_group():
     opt.backward((a(x) + b(x)).squeeze(1))
     opt.step()
     assert not torch.equal(before, b.weight)
-    assert len(opt._inner_optimizers[0].param_groups) == 2
+    assert len(opt._inner.optimizers[0].param_groups) == 2
 
 
 def test_unused_parameters_keep_grad_none_and_do_not_move():
@@ -373,7 +373,7 @@ def test_inner_state_is_kept_per_block_and_changes_the_step():
         opt.backward(ratio_loss(actor, batch))
         opt.step()
     first_layer = [p is actor.mean[0].weight for p in actor.parameters()].index(True)
-    bufs = [inner.state[inner.param_groups[0]["params"][first_layer]]["momentum_buffer"] for inner in opt._inner_optimizers]
+    bufs = [inner.state[inner.param_groups[0]["params"][first_layer]]["momentum_buffer"] for inner in opt._inner.optimizers]
     assert len({float(b.norm()) for b in bufs}) == 4  # each block its own momentum
     # with a fixed batch and lr 0 the momentum buffers are 1.9 x the block gradient after two steps
     ref = block_loop(lambda: ratio_loss(actor, batch), list(actor.parameters()), 16, 4)
@@ -618,7 +618,7 @@ def test_skip_mode_takes_the_median_of_the_finite_blocks_only(inner):
     torch.testing.assert_close(info.weights[1:] @ points, expected, rtol=1e-6, atol=1e-9)
     assert float(info.mean_median_distance) == pytest.approx(float((points.mean(0) - expected).norm()), rel=1e-6)
     if inner is not None and "momentum" in inner.keywords:  # the bad block's inner optimizer did not step
-        assert not opt._inner_optimizers[0].state and opt._inner_optimizers[1].state
+        assert not opt._inner.optimizers[0].state and opt._inner.optimizers[1].state
 
 
 @pytest.mark.parametrize("scope", ["all", "group", "tensor"])
@@ -886,7 +886,7 @@ def test_messages_of_load_state_dict():
     assert str(error.value) == ("not a GMOMOptimizer state_dict (expected keys 'outer', 'inner', 'num_blocks'); to "
                                 "load a plain optimizer's state use opt.optimizer.load_state_dict(...)")
     _, stateful = _actor_opt(inner=functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9))
-    stateful._build_inner()
+    stateful._inner.build(stateful.param_groups)
     state = stateful.state_dict()
     with pytest.raises(ValueError) as error:
         opt.load_state_dict(state)
@@ -1092,7 +1092,7 @@ def test_the_compiled_workspace_follows_a_change_of_dtype():
         opt.zero_grad()
         opt.backward(ratio_loss(actor, batch))
         opt.step()
-        assert opt.last_step[0].path == "compiled" and opt._blocks.dtype == np.dtype(str(dtype).split(".")[1])
+        assert opt.last_step[0].path == "compiled" and opt._workspace.dtype == np.dtype(str(dtype).split(".")[1])
         expected = weiszfeld(torch.cat([ref[p].double().flatten(1) for p in actor.parameters()], 1))
         got = torch.cat([p.grad.double().flatten() for p in actor.parameters()])
         tol = 1e-4 if dtype == torch.float32 else 1e-9

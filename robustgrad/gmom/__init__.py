@@ -3,8 +3,12 @@
 - :mod:`~robustgrad.gmom.names`: the estimators' names and defaults (no torch needed);
 - :mod:`~robustgrad.gmom.estimators`: the estimators as pure functions (coordinate median, trimmed mean, clip
   weights); the geometric median itself is :mod:`robustgrad.median`'s;
+- :mod:`~robustgrad.gmom.routes`: from pending block gradients to the block estimators' estimates, one pure
+  function per route (compiled, gram, dense);
+- :mod:`~robustgrad.gmom.inner`: the per-block inner optimizers (Alg. 1, line 3);
 - :mod:`~robustgrad.gmom.optimizer`: :class:`RobustOptimizer`, one estimator per parameter group, and
-  :class:`GMOMOptimizer`, its Block-GMOM preset (Alg. 1).
+  :class:`GMOMOptimizer`, its Block-GMOM preset (Alg. 1): the torch API and state; it gathers tensors and writes
+  ``p.grad``.
 
 The classes load lazily: importing :mod:`robustgrad.gmom.names` imports no torch.
 """
@@ -16,7 +20,7 @@ from typing import Any
 
 _EXPORTS = {
     "GMOMOptimizer": "robustgrad.gmom.optimizer",
-    "GMOMStepInfo": "robustgrad.gmom.optimizer",
+    "GMOMStepInfo": "robustgrad.gmom.routes",
     "RobustOptimizer": "robustgrad.gmom.optimizer",
     "BLOCK_ESTIMATORS": "robustgrad.gmom.names",
     "DEFAULT_CLIP_FACTOR": "robustgrad.gmom.names",

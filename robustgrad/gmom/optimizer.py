@@ -3,9 +3,7 @@ wrapper of any torch optimizer; GMOMOptimizer is its Block-GMOM preset."""
 
 from __future__ import annotations
 
-import functools
 import math
-from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Literal, Optional, Union
 
 import numpy as np
@@ -13,58 +11,18 @@ import torch
 from torch import Tensor, nn
 from torch.optim import Optimizer
 
-from robustgrad._kernels import NOT_FINITE, block_median
 from robustgrad._compat import hooked_step
-from robustgrad.gmom import estimators
+from robustgrad.gmom import estimators, routes
+from robustgrad.gmom.inner import InnerFactory, InnerOptimizers
 from robustgrad.gmom.names import BLOCK_ESTIMATORS, DEFAULT_CLIP_FACTOR, Estimator
-from robustgrad.grad_sample import GroupGradients, GroupGrams, SampleGroups, check_per_sample_loss
-from robustgrad.median import (
-    DEFAULT_EPS,
-    DEFAULT_TOL,
-    GeometricMedianInfo,
-    geometric_median,
-    geometric_median_weights,
-)
+from robustgrad.gmom.routes import GMOMStepInfo, Pending
+from robustgrad.grad_sample import GroupGradients, SampleGroups, check_per_sample_loss
 
 __all__ = ["GMOMOptimizer", "GMOMStepInfo", "RobustOptimizer"]
 
-InnerFactory = Callable[[list[dict[str, Any]]], Optimizer]
 Scope = Literal["group", "all", "tensor"]
-Path = Literal["compiled", "gram", "dense"]
 _SCOPES = ("group", "all", "tensor")
 _ON_NONFINITE = ("raise", "skip")
-
-
-@functools.lru_cache(maxsize=16)
-def _uniform(b: int) -> np.ndarray:
-    """``(b,)`` float64 weights ``1 / b``, read-only."""
-    weights = np.full(b, 1.0 / b)
-    weights.flags.writeable = False
-    return weights
-
-
-@dataclass(frozen=True)
-class GMOMStepInfo:
-    """Diagnostics of one median (one per scope unit), exposed by ``GMOMOptimizer.last_step``.
-
-    Attributes:
-        block_grad_norms: ``[b]`` L2 norms of the block update directions (NaN for skipped blocks).
-        weights: ``[b]`` the median as a convex combination of the directions (0 for skipped blocks).
-        iterations: geometric-median iterations used.
-        converged: whether the step-size criterion was met before ``max_iter``.
-        mean_median_distance: ``|mean - median|`` of the directions, 0-dim tensor.
-        path: how the step aggregated: ``"compiled"`` (block gradients, Gram matrix, median and combination in one
-            compiled call), ``"gram"`` (the median on the blocks' Gram matrix, only its combination formed) or
-            ``"dense"`` (block directions formed: a stateful inner optimizer, or blocks dropped by
-            ``on_nonfinite="skip"``).
-    """
-
-    block_grad_norms: Tensor
-    weights: Tensor
-    iterations: int
-    converged: bool
-    mean_median_distance: Tensor
-    path: Path
 
 
 class RobustOptimizer(Optimizer):
@@ -197,13 +155,10 @@ class RobustOptimizer(Optimizer):
         self.on_nonfinite = on_nonfinite
         self.diagnostics = diagnostics
         self.last_step: Optional[list[GMOMStepInfo]] = None
-        self._inner_optimizers: list[Optimizer] = []
-        self._stand_ins: dict[Tensor, list[Tensor]] = {}
-        self._pending: Optional[Union[dict[Tensor, Tensor], GroupGrams]] = None
+        self._inner = InnerOptimizers(inner, num_blocks)
+        self._pending: Optional[Pending] = None  # the block estimators' block gradients and their route
         self._pending_direct: Optional[dict[Tensor, Tensor]] = None  # "mean" and "clipped-mean" groups' gradients
-        self._compiled: Optional[float] = None  # the compiled path's rescaling, when backward() chose that path
-        self._pending_scales: list[float] = []  # the inner steps' rescaling per group, with GroupGrams pending
-        self._blocks: Optional[np.ndarray] = None  # the compiled path's workspace for the block gradients
+        self._workspace: Optional[np.ndarray] = None  # the compiled route's block gradients, reused step to step
         self._exact = exact
         self._modules = modules
         self._assignment: tuple[str, ...] = ()
@@ -289,8 +244,7 @@ class RobustOptimizer(Optimizer):
         self.optimizer.add_param_group(param_group)
         new = self.optimizer.param_groups[-1]["params"]
         self._open_engines()
-        for i, inner in enumerate(self._inner_optimizers):
-            inner.add_param_group({"params": [self._stand_in(p, i) for p in new]})
+        self._inner.add_group(new)
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         """Clear the wrapped optimizer's gradients and any gradients not yet used by ``step``."""
@@ -335,7 +289,7 @@ class RobustOptimizer(Optimizer):
         for group, name in zip(self.optimizer.param_groups, self._assignment):
             if name == "clipped-mean":
                 grads.update(self._clipped_mean(loss, group["params"]))
-        if grads and not self._all_finite(grads):
+        if grads and not routes.all_finite(grads):
             raise ValueError(
                 "the 'mean' or 'clipped-mean' gradient holds NaN/Inf; nothing was changed. Fix the loss (these "
                 "estimators have no blocks to leave out)"
@@ -354,39 +308,31 @@ class RobustOptimizer(Optimizer):
         return _grads((loss * (weights.to(loss.dtype) / loss.shape[0])).sum(), params)
 
     def _block_gradients(self, loss: Tensor) -> None:
-        """Alg. 1, lines 1–2: the block gradients of the block estimators' parameters, pending for :meth:`step`."""
+        """Alg. 1, lines 1–2: the block gradients of the block estimators' parameters, pending for :meth:`step` with
+        the route they take (:mod:`robustgrad.gmom.routes`)."""
         groups = SampleGroups(loss.shape[0], self.num_blocks)
-        self._build_inner()
+        self._inner.build(self.optimizer.param_groups)
         only_gmom = all(name == "gmom" for name in self._assignment if name in BLOCK_ESTIMATORS)
-        if self._pending is None and only_gmom and (scales := self._rescales()) is not None:
+        scales = self._inner.rescales(len(self.optimizer.param_groups))
+        if self._pending is None and only_gmom and scales is not None:
             # a pure rescale per block (identity, plain SGD): the median needs only the blocks' Gram matrix
             grams = self._engine.group_grams(loss, groups)  # block gradients checked in step()
-            self._pending, self._pending_scales = grams, scales
-            block_scales = [s for s, name in zip(scales, self._assignment) if name == "gmom"]
-            one_median = self.scope == "all" or (self.scope == "group" and len(block_scales) == 1)
-            compiled = grams.packed is not None and one_median and len(set(block_scales)) == 1
-            self._compiled = block_scales[0] if compiled else None
+            gmom_scales = {s for s, name in zip(scales, self._assignment) if name == "gmom"}
+            one_median = self.scope == "all" or (self.scope == "group" and self._assignment.count("gmom") == 1)
+            compiled = grams.packed is not None and one_median and len(gmom_scales) == 1
+            self._pending = Pending("compiled" if compiled else "gram", grams, scales)
             return
         grads = self._engine.group_gradients(loss, groups)
-        if self.on_nonfinite == "raise" and not self._all_finite(grads):
-            self._raise_nonfinite(self._finite_blocks(grads))
-        self._compiled = None
-        if isinstance(self._pending, GroupGrams):
-            self._pending = self._pending.dense()
+        if self.on_nonfinite == "raise" and not routes.all_finite(grads):
+            routes.raise_nonfinite(routes.finite_blocks(grads))
         if self._pending is None:
-            self._pending = grads
-        else:
-            for p, g in grads.items():
-                self._pending[p] = self._pending[p] + g if p in self._pending.keys() else g
-
-    @staticmethod
-    def _raise_nonfinite(finite: Tensor) -> None:
-        bad = torch.nonzero(~finite).flatten().tolist()
-        if bad:
-            raise ValueError(
-                f"block gradients of blocks {bad} hold NaN/Inf; nothing was changed. Fix the loss, "
-                f"or pass on_nonfinite='skip' to leave such blocks out of the aggregation"
-            )
+            self._pending = Pending("dense", grads)
+            return
+        pending = self._pending.blocks
+        merged = dict(pending) if isinstance(pending, dict) else pending.dense()
+        for p, g in grads.items():
+            merged[p] = merged[p] + g if p in merged.keys() else g
+        self._pending = Pending("dense", merged)
 
     def _check_loss(self, loss: Tensor) -> Tensor:
         blocks = self._engine is not None
@@ -404,16 +350,6 @@ class RobustOptimizer(Optimizer):
     def _finite(loss: Tensor) -> bool:
         """No NaN/Inf in the loss: its sum first (one cheap op), element by element only if that overflows or is NaN."""
         return math.isfinite(loss.detach().sum().item()) or bool(torch.isfinite(loss).all())
-
-    @staticmethod
-    def _all_finite(tensors: dict[Tensor, Tensor]) -> bool:
-        """One cheap check: NaN/Inf anywhere make the total non-finite (an overflow only costs the detailed check)."""
-        return bool(torch.isfinite(torch.stack([t.sum() for t in tensors.values()]).sum()))
-
-    @staticmethod
-    def _finite_blocks(grads: dict[Tensor, Tensor]) -> Tensor:
-        """``[b]`` bool: blocks whose gradient is finite in every parameter."""
-        return torch.stack([torch.isfinite(g.flatten(1)).all(1) for g in grads.values()]).all(0)
 
     # ------------------------------------------------------------------------------------------
     # step: inner updates -> geometric median -> write p.grad -> outer step
@@ -449,217 +385,40 @@ class RobustOptimizer(Optimizer):
         self.optimizer.step()
         return loss
 
-    def _aggregate(self, pending: Union[dict[Tensor, Tensor], GroupGrams]) -> dict[Tensor, Tensor]:
-        """The block estimators' estimates from the pending block gradients, by the route :meth:`backward` chose."""
-        estimates = self._compiled_median(pending, self._compiled) if self._compiled is not None else None
-        if estimates is None and isinstance(pending, GroupGrams):
-            return self._gram_medians(pending)
-        if estimates is None:
-            keep = self._kept_blocks(pending)
-            directions = self._inner_updates(pending, keep)
-            estimates = self._block_estimates(directions, keep)
+    def _aggregate(self, pending: Pending) -> dict[Tensor, Tensor]:
+        """The block estimators' estimates: the route's function (:mod:`robustgrad.gmom.routes`) on the pending
+        block gradients (the compiled route hands a block gradient with NaN/Inf to the gram route)."""
+        settings = routes.Median(self.max_iter, self.tol, self.num_blocks, self.trim, self.diagnostics)
+        infos: list[GMOMStepInfo] = []
+        estimates = None
+        if pending.route == "compiled":
+            scale = next(s for s, name in zip(pending.scales, self._assignment) if name == "gmom")
+            estimates, infos, self._workspace = routes.compiled(pending.blocks, scale, settings, self._workspace)
+        if estimates is None and pending.route != "dense":
+            groups = self.optimizer.param_groups
+            scale_of = {id(p): s for s, g in zip(pending.scales, groups) for p in g["params"]}
+            units = [unit for _, unit in self._units(pending.blocks.params)]
+            estimates, infos = routes.gram(pending.blocks, units, scale_of, settings, self.on_nonfinite)
+        elif estimates is None:
+            keep = routes.kept_blocks(pending.blocks, self.on_nonfinite)
+            directions = self._inner.directions(pending.blocks, keep, self.optimizer.param_groups)
+            estimates, infos = routes.dense(directions, self._units(directions.keys()), keep, settings)
+        self.last_step = infos if self.diagnostics else None
         return estimates
 
-    def _kept_blocks(self, grads: dict[Tensor, Tensor]) -> Optional[Tensor]:
-        """Indices of the blocks entering the median; ``None`` means all (the common case)."""
-        if self.on_nonfinite == "raise" or self._all_finite(grads):
-            return None
-        finite = self._finite_blocks(grads)
-        if bool(finite.all()):
-            return None
-        if not bool(finite.any()):
-            raise ValueError("every block gradient holds NaN/Inf; nothing was changed")
-        return torch.nonzero(finite).flatten()
-
-    def _stand_in(self, p: Tensor, block: int) -> Tensor:
-        """Zero-valued stand-in of ``p`` for block ``block``'s inner optimizer."""
-        stand_ins = self._stand_ins.setdefault(p, [])
-        while len(stand_ins) <= block:
-            stand_ins.append(torch.zeros_like(p, memory_format=torch.preserve_format))
-        return stand_ins[block]
-
-    def _build_inner(self) -> None:
-        if self.inner is None or self._inner_optimizers:
-            return
-        for i in range(self.num_blocks):
-            groups = [{"params": [self._stand_in(p, i) for p in g["params"]]} for g in self.optimizer.param_groups]
-            inner = self.inner(groups)
-            if not isinstance(inner, Optimizer):
-                raise TypeError(f"inner must build a torch.optim.Optimizer, got {type(inner).__name__}")
-            self._inner_optimizers.append(inner)
-
-    def _rescales(self) -> Optional[list[float]]:
-        """Per-group factor if each block's inner step is a pure rescale (identity, or momentum-free,
-        decay-free SGD); ``None`` for stateful inner optimizers."""
-        if self.inner is None:
-            return [1.0] * len(self.optimizer.param_groups)
-        lrs = None
-        for inner in self._inner_optimizers:
-            if type(inner) is not torch.optim.SGD:
-                return None
-            for g in inner.param_groups:
-                if g["momentum"] != 0 or g["weight_decay"] != 0 or g["maximize"]:
-                    return None
-            current = [float(g["lr"]) for g in inner.param_groups]
-            if lrs is not None and current != lrs:
-                return None
-            lrs = current
-        return lrs
-
-    def _inner_updates(self, grads: dict[Tensor, Tensor], keep: Optional[Tensor]) -> dict[Tensor, Tensor]:
-        """Alg. 1 line 3: block ``i``'s direction is ``O_B^(i)``'s update of its gradient."""
-        lrs = self._rescales()
-        if lrs is not None:  # geometric median commutes with this rescaling
-            return {
-                p: g if lr == 1.0 else g * lr
-                for lr, group in zip(lrs, self.optimizer.param_groups)
-                for p in group["params"]
-                if (g := grads.get(p)) is not None
-            }
-        blocks = range(self.num_blocks) if keep is None else keep.tolist()
-        directions = {p: torch.zeros_like(g) for p, g in grads.items()}
-        for i in blocks:
-            for p, g in grads.items():
-                s = self._stand_in(p, i)
-                s.zero_()
-                s.grad = g[i]
-            for p in self._params():
-                if p not in grads.keys():
-                    self._stand_in(p, i).grad = None
-            self._inner_optimizers[i].step()
-            for p in grads:
-                directions[p][i] = self._stand_in(p, i).neg()
-        return directions
-
-    def _scope_units(self, present: Iterable[Tensor]) -> list[list[Tensor]]:
-        """The ``"gmom"`` groups' parameters in ``present``, one list per geometric median (``scope``)."""
+    def _units(self, present: Iterable[Tensor]) -> list[routes.Unit]:
+        """The block estimators' units among ``present``: the ``"gmom"`` groups' parameters, one unit per geometric
+        median (``scope``), then each coordinate-wise group."""
         present = set(id(p) for p in present)
-        groups = [[p for p in g["params"] if id(p) in present]
-                  for g, name in zip(self.optimizer.param_groups, self._assignment) if name == "gmom"]
+        groups = [(name, [p for p in g["params"] if id(p) in present])
+                  for g, name in zip(self.optimizer.param_groups, self._assignment) if name in BLOCK_ESTIMATORS]
+        gmom = [params for name, params in groups if name == "gmom"]
         if self.scope == "all":
-            units = [[p for g in groups for p in g]]
+            gmom = [[p for params in gmom for p in params]]
         elif self.scope == "tensor":
-            units = [[p] for g in groups for p in g]
-        else:
-            units = groups
-        return [u for u in units if u]
-
-    def _block_estimates(self, directions: dict[Tensor, Tensor], keep: Optional[Tensor]) -> dict[Tensor, Tensor]:
-        """Alg. 1 line 5 and its coordinate-wise counterparts: each parameter's estimate from its ``b`` directions
-        (the coordinate-wise estimators parameter by parameter: they act on each coordinate alone)."""
-        estimates = self._geometric_medians(directions, keep)
-        kept = self.num_blocks if keep is None else len(keep)
-        for group, name in zip(self.optimizer.param_groups, self._assignment):
-            if name not in ("coordinate-median", "trimmed-mean"):
-                continue
-            if name == "trimmed-mean" and 2 * self.trim >= kept:
-                raise ValueError(
-                    f"only {kept} finite block gradients are left, too few for trim={self.trim}; nothing was changed"
-                )
-            for p in group["params"]:
-                if p in directions.keys():
-                    blocks = directions[p] if keep is None else directions[p][keep]
-                    estimates[p] = (estimators.coordinate_median(blocks) if name == "coordinate-median"
-                                    else estimators.trimmed_mean(blocks, self.trim))
-        return estimates
-
-    def _geometric_medians(self, directions: dict[Tensor, Tensor], keep: Optional[Tensor]) -> dict[Tensor, Tensor]:
-        """Alg. 1 line 5: Weiszfeld over the ``b`` directions, one median per scope unit."""
-        medians: dict[Tensor, Tensor] = {}
-        infos: list[GMOMStepInfo] = []
-        for unit in self._scope_units(directions.keys()):
-            points = torch.cat([directions[p].flatten(1) for p in unit], dim=1)
-            if keep is not None:
-                points = points[keep]
-            median, info = geometric_median(points, max_iter=self.max_iter, **self._tol(), return_info=True)
-            if self.diagnostics:
-                infos.append(self._info(points, median, info, keep))
-            for p, flat in zip(unit, median.split([p.numel() for p in unit])):
-                medians[p] = flat.view_as(p)
-        self.last_step = infos if self.diagnostics else None
-        return medians
-
-    def _gram_medians(self, grams: GroupGrams) -> dict[Tensor, Tensor]:
-        """Alg. 1 lines 3–5 for rescaling inner steps: Weiszfeld on the blocks' Gram matrix, then only
-        the median's combination of the block gradients is formed."""
-        group_scales = self._pending_scales
-        scale_of = {id(p): lr for lr, g in zip(group_scales, self.optimizer.param_groups) for p in g["params"]}
-        units = self._scope_units(grams.params)
-        scales = {p: scale_of[id(p)] for p in grams.params}
-        unit_grams = [grams.gram(unit, scales).cpu().numpy() for unit in units]  # read on the host by the median
-        keep = None
-        if not math.isfinite(sum(float(k.trace()) for k in unit_grams)):  # NaN/Inf in a block shows on the diagonal
-            finite = np.logical_and.reduce([np.isfinite(k.diagonal()) for k in unit_grams])
-            if self.on_nonfinite == "raise":
-                self._raise_nonfinite(torch.from_numpy(finite))
-            if not finite.any():
-                raise ValueError("every block gradient holds NaN/Inf; nothing was changed")
-            keep = torch.from_numpy(np.flatnonzero(finite))
-        coefficients: dict[Tensor, Tensor] = {}
-        infos: list[GMOMStepInfo] = []
-        for unit, gram in zip(units, unit_grams):
-            kept = gram if keep is None else gram[np.ix_(keep.numpy(), keep.numpy())]
-            info = geometric_median_weights(kept, max_iter=self.max_iter, **self._tol())
-            lam = info.weights if keep is None else torch.zeros(self.num_blocks, dtype=torch.float64).index_copy(0, keep, info.weights)
-            scaled = {scale: lam if scale == 1.0 else lam * scale for scale in {scale_of[id(p)] for p in unit}}
-            coefficients.update({p: scaled[scale_of[id(p)]] for p in unit})
-            if self.diagnostics:
-                infos.append(self._gram_info(torch.from_numpy(kept), info, keep, "gram"))
-        self.last_step = infos if self.diagnostics else None
-        return grams.combine(coefficients)
-
-    def _compiled_median(self, grams: GroupGrams, scale: float) -> Optional[dict[Tensor, Tensor]]:
-        """Alg. 1 lines 2–5 for Linear layers and broadcasts on the CPU, one median of every parameter: block
-        gradients, Gram matrix, Weiszfeld and the combination in one compiled call (:mod:`robustgrad._kernels`).
-        None, with nothing changed, if a block gradient holds NaN/Inf (the Gram path then deals with it)."""
-        factors, groups = grams.packed, grams.groups
-        shape, dtype = (groups.num_groups, factors.width), factors.deltas.dtype
-        if self._blocks is None or self._blocks.shape != shape or self._blocks.dtype != dtype:
-            self._blocks = np.empty(shape, dtype)  # reused from step to step: never seen outside
-        out = np.empty(factors.width, dtype)
-        tol = DEFAULT_TOL if self.tol is None else float(self.tol)
-        lam, iterations, converged, point, gram = block_median(
-            factors.acts, factors.deltas, factors.layers, groups.bounds(), _uniform(groups.num_groups), self.max_iter,
-            tol, DEFAULT_EPS, self._blocks, out,
-        )
-        if point == NOT_FINITE:
-            return None
-        if scale != 1.0:  # the median commutes with the inner step's rescaling
-            out *= scale
-        self.last_step = None
-        if self.diagnostics:
-            info = GeometricMedianInfo(torch.from_numpy(lam), iterations, converged)
-            self.last_step = [self._gram_info(torch.from_numpy(gram * scale**2), info, None, "compiled")]
-        return factors.split(out)
-
-    def _gram_info(self, gram: Tensor, info: Any, keep: Optional[Tensor], path: Path) -> GMOMStepInfo:
-        lam = info.weights.to(gram.device)
-        offset = torch.full_like(lam, 1.0 / len(lam)) - lam  # mean minus median, as weights of the blocks
-        distance = (offset @ gram @ offset).clamp_min(0).sqrt()
-        norms, weights = gram.diagonal().clamp_min(0).sqrt(), lam
-        if keep is not None:
-            norms = torch.full((self.num_blocks,), float("nan"), dtype=gram.dtype, device=gram.device).index_copy(0, keep, norms)
-            weights = torch.zeros(self.num_blocks, dtype=gram.dtype, device=gram.device).index_copy(0, keep, weights)
-        return GMOMStepInfo(norms, weights, int(info.iterations), bool(info.converged), distance, path)
-
-    def _tol(self) -> dict[str, float]:
-        return {} if self.tol is None else {"tol": self.tol}
-
-    def _info(self, points: Tensor, median: Tensor, info: Any, keep: Optional[Tensor]) -> GMOMStepInfo:
-        norms = points.norm(dim=1)
-        weights = info.weights.to(points.dtype)
-        if keep is not None:
-            full_norms = points.new_full((self.num_blocks,), float("nan"))
-            full_weights = points.new_zeros(self.num_blocks)
-            norms, weights = full_norms.index_copy(0, keep, norms), full_weights.index_copy(0, keep, weights)
-        return GMOMStepInfo(
-            block_grad_norms=norms,
-            weights=weights,
-            iterations=int(info.iterations),
-            converged=bool(info.converged),
-            mean_median_distance=(points.mean(0) - median).norm(),
-            path="dense",
-        )
+            gmom = [[p] for params in gmom for p in params]
+        units = [("gmom", unit) for unit in gmom] + [(name, params) for name, params in groups if name != "gmom"]
+        return [(name, unit) for name, unit in units if unit]
 
     def _write_grads(self, estimates: dict[Tensor, Tensor]) -> None:
         """The estimates into ``p.grad``, added to what it holds (as ``Tensor.backward`` accumulates)."""
@@ -696,7 +455,7 @@ class RobustOptimizer(Optimizer):
         """``{"outer": wrapped state_dict, "inner": [inner state_dict per block], "num_blocks": b}``."""
         return {
             "outer": self.optimizer.state_dict(),
-            "inner": [inner.state_dict() for inner in self._inner_optimizers],
+            "inner": self._inner.state_dicts(),
             "num_blocks": self.num_blocks,
         }
 
@@ -712,17 +471,9 @@ class RobustOptimizer(Optimizer):
                 f"state_dict was saved with num_blocks={state_dict['num_blocks']}, this optimizer has "
                 f"num_blocks={self.num_blocks}"
             )
-        inner_states = state_dict["inner"]
-        if inner_states:
-            if self.inner is None:
-                raise ValueError("state_dict holds inner optimizer state but this optimizer has inner=None")
-            self._build_inner()
-            if len(inner_states) != len(self._inner_optimizers):
-                raise ValueError(f"state_dict holds {len(inner_states)} inner states, expected {self.num_blocks}")
+        self._inner.check_states(state_dict["inner"], self.optimizer.param_groups)
         self.optimizer.load_state_dict(state_dict["outer"])
-        for inner, inner_state in zip(self._inner_optimizers, inner_states):
-            inner.load_state_dict(inner_state)
-
+        self._inner.load_states(state_dict["inner"])
 
 def _grads(loss: Tensor, params: list[Tensor]) -> dict[Tensor, Tensor]:
     """``{p: d loss / d p}`` for the trainable ``params`` that ``loss`` reaches (the graph is kept)."""

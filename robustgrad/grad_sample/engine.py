@@ -8,6 +8,7 @@ exact path (batched autograd) for the parameters left.
 
 from __future__ import annotations
 
+import functools
 import weakref
 from typing import Callable, Iterable, Literal, Optional, Union
 
@@ -202,8 +203,8 @@ class GroupGradients:
                     taken.append((record, delta, list(out)))
                 else:
                     pending.append((record, delta))
-        layers = self._layer_gradients(pending, groups)
-        broadcast = self._broadcast_gradients(broadcasts, groups)
+        layers = layer_gradients(pending, groups, self._ids)
+        broadcast = broadcast_gradients(broadcasts, groups)
         formed = {**layers, **broadcast}
         exact = self._exact_gradients(loss, self._remaining(reduced, formed), groups, retain_graph)
         formed.update(exact)
@@ -212,37 +213,6 @@ class GroupGradients:
         if not reduced and not formed:
             raise ValueError(NOT_ATTACHED)
         return reduced, taken, formed
-
-    def _formed(self, pairs: Calls, broadcasts: Broadcasts, groups: SampleGroups) -> dict[Tensor, Tensor]:
-        """Group gradients by the layer rules and the broadcast path."""
-        return {**self._layer_gradients(pairs, groups), **self._broadcast_gradients(broadcasts, groups)}
-
-    def _broadcast_gradients(self, broadcasts: Broadcasts, groups: SampleGroups) -> dict[Tensor, Tensor]:
-        """Broadcast-path gradients ``[G, *p.shape]``, summed over a parameter's expands; a parameter with an
-        expand that does not add the batch dimension is left out (to the exact path)."""
-        summed, failed = broadcast_per_sample(broadcasts, groups.num_samples)
-        return {
-            p: per_sample if groups.singletons else groups.stack(per_sample).sum(1)
-            for key, (p, per_sample) in summed.items()
-            if key not in failed
-        }
-
-    def _layer_gradients(self, pairs: Calls, groups: SampleGroups) -> dict[Tensor, Tensor]:
-        """Fast-path gradients, summed over a layer's calls; a layer with any unusable record is left out."""
-        by_module: dict[int, Calls] = {}
-        for record, delta in pairs:
-            by_module.setdefault(id(record.module), []).append((record, delta))
-        result: dict[Tensor, Tensor] = {}
-        for records in by_module.values():
-            module = records[0][0].module
-            rule = GRAD_SAMPLERS[type(module)]
-            calls = [rule(module, r.activations, delta, groups) if r.intact() else None for r, delta in records]
-            if any(grads is None for grads in calls):
-                continue
-            for p, g in calls[0].items():
-                if id(p) in self._ids and p.requires_grad:
-                    result[p] = g if len(calls) == 1 else sum(grads[p] for grads in calls)
-        return result
 
     def _exact_gradients(
         self, loss: Tensor, params: list[Tensor], groups: SampleGroups, retain_graph: bool
@@ -312,9 +282,10 @@ class GroupGradients:
         pairs, broadcasts = backprops = self._backprops(loss, groups)  # deltas carry 1 / |B_g|
         packed = self._packer.pack(pairs, broadcasts, groups, self.params, self._owned_by)
         if packed is not None:  # group gradients formed only if asked for (GMOM's compiled path needs none)
-            params = [p for p in self.params if id(p) in packed._layout.covered]
+            params = [p for p in self.params if id(p) in packed.covered]
             self._routes = [("factors", params)]
-            return GroupGrams(params, groups, {}, [], lambda: self._formed(pairs, broadcasts, groups), packed)
+            formed = functools.partial(formed_gradients, pairs, broadcasts, groups, frozenset(self._ids))
+            return GroupGrams(params, groups, {}, [], formed, packed)
 
         def factored_gram(record: Record, delta: Tensor, single: bool) -> Optional[dict[Tensor, Tensor]]:
             rule = GRAM_SAMPLERS.get(type(record.module))
@@ -397,3 +368,40 @@ def _sq_norms(g: Tensor) -> Tensor:
 def _grams(g: Tensor) -> Tensor:
     """``[N, D] -> [N, N]``: inner products of the rows."""
     return g @ g.T
+
+
+def formed_gradients(pairs: Calls, broadcasts: Broadcasts, groups: SampleGroups,
+                     ids: frozenset[int]) -> dict[Tensor, Tensor]:
+    """Group gradients by the layer rules and the broadcast path (of the parameters with ``ids``)."""
+    return {**layer_gradients(pairs, groups, ids), **broadcast_gradients(broadcasts, groups)}
+
+
+def broadcast_gradients(broadcasts: Broadcasts, groups: SampleGroups) -> dict[Tensor, Tensor]:
+    """Broadcast-path gradients ``[G, *p.shape]``, summed over a parameter's expands; a parameter with an
+    expand that does not add the batch dimension is left out (to the exact path)."""
+    summed, failed = broadcast_per_sample(broadcasts, groups.num_samples)
+    return {
+        p: per_sample if groups.singletons else groups.stack(per_sample).sum(1)
+        for key, (p, per_sample) in summed.items()
+        if key not in failed
+    }
+
+
+def layer_gradients(pairs: Calls, groups: SampleGroups, ids: Iterable[int]) -> dict[Tensor, Tensor]:
+    """Fast-path gradients of the trainable parameters with ``ids``, summed over a layer's calls; a layer with
+    any unusable record is left out."""
+    ids = ids if isinstance(ids, (set, frozenset)) else set(ids)
+    by_module: dict[int, Calls] = {}
+    for record, delta in pairs:
+        by_module.setdefault(id(record.module), []).append((record, delta))
+    result: dict[Tensor, Tensor] = {}
+    for records in by_module.values():
+        module = records[0][0].module
+        rule = GRAD_SAMPLERS[type(module)]
+        calls = [rule(module, r.activations, delta, groups) if r.intact() else None for r, delta in records]
+        if any(grads is None for grads in calls):
+            continue
+        for p, g in calls[0].items():
+            if id(p) in ids and p.requires_grad:
+                result[p] = g if len(calls) == 1 else sum(grads[p] for grads in calls)
+    return result

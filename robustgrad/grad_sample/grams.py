@@ -219,6 +219,11 @@ class LinearFactors:
         """The length ``D`` of the group-gradient layout."""
         return self._layout.width
 
+    @property
+    def covered(self) -> frozenset[int]:
+        """The ids of the parameters the factors give the group gradients of."""
+        return self._layout.covered
+
     def split(self, flat: np.ndarray) -> dict[Tensor, Tensor]:
         """A ``(D,)`` array in the group-gradient layout as ``{param: tensor of its part, shaped like param}``
         (sharing ``flat``'s memory)."""

@@ -5,7 +5,7 @@ while the models run with grad enabled."""
 from __future__ import annotations
 
 import weakref
-from typing import TYPE_CHECKING, Optional
+from typing import Optional, Protocol
 
 import torch
 from torch import nn
@@ -13,14 +13,18 @@ from torch import nn
 from robustgrad import _compat
 from robustgrad.grad_sample.graph import record_call, watched
 
-if TYPE_CHECKING:
-    from robustgrad.grad_sample.engine import GroupGradients
+
+
+class Recorder(Protocol):
+    """What the hooks need of an engine (:class:`~robustgrad.grad_sample.GroupGradients`): whether it records."""
+
+    recording: bool
 
 __all__ = ["open_engine", "close_engine", "release", "global_hook_installed", "Watch"]
 
 # One global module forward hook serves every open engine without modules: it is installed while any
 # such engine is open, and a forward in no-grad mode (a rollout, an evaluation) costs one check per module call.
-_OPEN_ENGINES: "weakref.WeakSet[GroupGradients]" = weakref.WeakSet()
+_OPEN_ENGINES: "weakref.WeakSet[Recorder]" = weakref.WeakSet()
 _forward_hook: Optional[torch.utils.hooks.RemovableHandle] = None
 
 
@@ -29,14 +33,14 @@ def _record_forward(module: nn.Module, inputs: tuple, output: object) -> None:
         record_call(module, inputs, output)
 
 
-def open_engine(engine: GroupGradients) -> None:
+def open_engine(engine: Recorder) -> None:
     global _forward_hook
     _OPEN_ENGINES.add(engine)
     if _forward_hook is None:
         _forward_hook = nn.modules.module.register_module_forward_hook(_record_forward)
 
 
-def close_engine(engine: GroupGradients) -> None:
+def close_engine(engine: Recorder) -> None:
     """The engine sees no more calls; the global hook goes once no engine is open."""
     _OPEN_ENGINES.discard(engine)
     release()
@@ -58,7 +62,7 @@ def release() -> None:
 class _LayerHook:
     """Forward hook on one layer of a given model, which does not keep its engine alive."""
 
-    def __init__(self, engine: GroupGradients) -> None:
+    def __init__(self, engine: Recorder) -> None:
         self._engine = weakref.ref(engine)
 
     def __call__(self, module: nn.Module, inputs: tuple, output: object) -> None:
@@ -80,7 +84,7 @@ class Watch:
     forward (a rollout, an evaluation) then costs one check per model call; paused, nothing. Holds its engine
     weakly."""
 
-    def __init__(self, engine: GroupGradients, roots: list[nn.Module]) -> None:
+    def __init__(self, engine: Recorder, roots: list[nn.Module]) -> None:
         self._engine = weakref.ref(engine)
         self._hook = _LayerHook(engine)
         layers = {id(m): m for root in roots for m in root.modules() if watched(m)}.values()

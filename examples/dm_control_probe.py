@@ -26,7 +26,7 @@ import torch
 
 import integrations
 from robustgrad import GradientTailProbe, gae
-from robustgrad.ppo import preset, rundir, train
+from robustgrad.ppo import checkpoints, preset, rundir, train
 from robustgrad.ppo.agent import Actor, Critic, gaussian_log_prob
 from robustgrad.ppo.train import env_options
 
@@ -37,9 +37,9 @@ MINIBATCH = 64
 def collect(run_dir: Path, seed: int) -> dict[str, Any]:
     """One on-policy batch of the checkpoint's agent: observations, actions, old log-probs, advantages, targets."""
     config = rundir.config_from_dict(rundir.read_config(run_dir))
-    checkpoint = rundir.load_checkpoint(run_dir / rundir.CHECKPOINT)
+    checkpoint = checkpoints.load_checkpoint(run_dir / rundir.CHECKPOINT)
     env = integrations.make_env(config.env, seed=seed, **env_options(config))  # the run's wrapper stack
-    integrations.set_normalization(env, rundir.to_arrays(checkpoint["normalization"][0]))
+    integrations.set_normalization(env, checkpoints.to_arrays(checkpoint["normalization"][0]))
     integrations.freeze_normalization(env)
     actor = Actor(env.observation_space.shape[0], env.action_space.shape[0])
     critic = Critic(env.observation_space.shape[0])

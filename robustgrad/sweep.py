@@ -53,7 +53,7 @@ from typing import Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
-from robustgrad.ppo import rundir
+from robustgrad.ppo import checkpoints, rundir
 from robustgrad.ppo.config import ALGOS, Args, ConfigError
 
 __all__ = [
@@ -287,7 +287,7 @@ def _planned_iterations(args: Args) -> int:
 
 
 def _checkpoint_iteration(run_dir: Path) -> int:
-    state = rundir.load_checkpoint(run_dir / rundir.CHECKPOINT)
+    state = checkpoints.load_checkpoint(run_dir / rundir.CHECKPOINT)
     return 0 if state is None else int(state["iteration"])
 
 

@@ -15,7 +15,7 @@ import integrations
 import integrations.factory
 import integrations.registry
 import integrations.wrappers
-from robustgrad.ppo import rundir
+from robustgrad.ppo import checkpoints, rundir
 
 DM_CONTROL_TASKS = [f"dm_control/{task}-v0" for task in
                     ("cartpole-swingup", "cheetah-run", "walker-walk", "hopper-hop", "finger-spin", "reacher-easy")]
@@ -277,8 +277,8 @@ def test_statistics_restored_from_a_checkpoint_normalise_identically(env_id, tmp
     trained = integrations.make_env(env_id, seed=0)
     _run(trained, steps=200)
     # The PPO's checkpoint path: arrays -> tensors -> torch.save, torch.load(weights_only=True) -> arrays.
-    torch.save({"normalization": rundir.to_tensors(integrations.get_normalization(trained))}, tmp_path / "ckpt.pt")
-    saved = rundir.to_arrays(torch.load(tmp_path / "ckpt.pt", weights_only=True)["normalization"])
+    torch.save({"normalization": checkpoints.to_tensors(integrations.get_normalization(trained))}, tmp_path / "ckpt.pt")
+    saved = checkpoints.to_arrays(torch.load(tmp_path / "ckpt.pt", weights_only=True)["normalization"])
 
     restored = integrations.make_env(env_id, seed=1)
     integrations.set_normalization(restored, saved)

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from robustgrad import _kernels
-from robustgrad.ppo import cli, preset, rundir, train
+from robustgrad.ppo import checkpoints, cli, preset, rundir, train
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "MUJOCO_GL": "disable"}
@@ -154,7 +154,7 @@ def test_a_full_disk_gives_one_line_and_the_last_checkpoint_resumes(tmp_path, mo
     err = capsys.readouterr().err.strip().splitlines()
     assert stopped.value.code == 2 and len(err) == 1
     assert "No space left on device" in err[0] and "--resume" in err[0] and "Traceback" not in err[0]
-    assert rundir.load_checkpoint(run_dir / rundir.CHECKPOINT)["iteration"] == 1  # the previous one, intact
+    assert checkpoints.load_checkpoint(run_dir / rundir.CHECKPOINT)["iteration"] == 1  # the previous one, intact
     assert not list(run_dir.glob(".checkpoint.pt.*"))  # no temporary file left behind
     monkeypatch.setattr(torch, "save", real_save)
     cli.train_main([*argv, "--resume"])

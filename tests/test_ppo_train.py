@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from robustgrad.ppo import ALGOS, preset, train
+from robustgrad.ppo import ALGOS, checkpoints, preset, train
 from robustgrad.ppo import rundir, snapshots
 from robustgrad.ppo.cli import eval_main
 from robustgrad.ppo.evaluate import evaluate
@@ -46,7 +46,7 @@ def test_two_iteration_smoke_run_of_every_preset(algo, tmp_path):
     assert all(r["approx_kl"] >= 0 for r in records)
     assert (records[0]["clip_fraction"] is None) == (preset(algo).ratio_clip is None)
     checkpoint = torch.load(run_dir / rundir.CHECKPOINT, weights_only=True)
-    assert rundir.CHECKPOINT_KEYS <= set(checkpoint)
+    assert checkpoints.CHECKPOINT_KEYS <= set(checkpoint)
     assert checkpoint["iteration"] == 2 and checkpoint["global_step"] == 256
     assert set(checkpoint["normalization"][0]) == {"obs_rms", "return_rms", "discounted_reward"}
     if preset(algo).aggregator == "gmom":
@@ -365,10 +365,10 @@ def _write_zip(path):
 
 def test_load_checkpoint_says_what_is_wrong_and_runs_no_foreign_code(tmp_path):
     path = tmp_path / "checkpoint.pt"
-    assert rundir.load_checkpoint(path) is None
-    state = {key: 0 for key in rundir.CHECKPOINT_KEYS} | {"format": rundir.CHECKPOINT_FORMAT}
+    assert checkpoints.load_checkpoint(path) is None
+    state = {key: 0 for key in checkpoints.CHECKPOINT_KEYS} | {"format": checkpoints.CHECKPOINT_FORMAT}
     torch.save(state, path)
-    assert rundir.load_checkpoint(path) == state
+    assert checkpoints.load_checkpoint(path) == state
     fix = "delete it to restart the run"
     cases = [
         (lambda: path.write_bytes(b"\x80\x04not a checkpoint"),
@@ -377,10 +377,10 @@ def test_load_checkpoint_says_what_is_wrong_and_runs_no_foreign_code(tmp_path):
         (lambda: _write_zip(path), f"corrupt checkpoint {path} (RuntimeError); {fix}"),
         (lambda: torch.save({"actor": 0}, path), f"{path} is not a robustgrad-ppo checkpoint (missing keys)"),
         (lambda: torch.save(state | {"format": 99}, path),
-         f"{path} has checkpoint format 99, expected {rundir.CHECKPOINT_FORMAT}"),
+         f"{path} has checkpoint format 99, expected {checkpoints.CHECKPOINT_FORMAT}"),
     ]
     for damage, message in cases:
         damage()
-        with pytest.raises(rundir.CheckpointError) as error:
-            rundir.load_checkpoint(path)
+        with pytest.raises(checkpoints.CheckpointError) as error:
+            checkpoints.load_checkpoint(path)
         assert str(error.value) == message

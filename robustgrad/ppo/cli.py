@@ -20,12 +20,12 @@ from typing import Any, NoReturn, Optional
 import tyro
 
 from integrations import UnknownEnvError
-from robustgrad.ppo import rundir
+from robustgrad.ppo import checkpoints, rundir
 from robustgrad.ppo.config import ALGOS, Args, ConfigError, preset
 
 __all__ = ["eval_main", "parse_train_args", "plot_main", "probe_main", "train_main"]
 
-_USER_ERRORS = (ConfigError, UnknownEnvError, rundir.RunDirError, rundir.CheckpointError)
+_USER_ERRORS = (ConfigError, UnknownEnvError, rundir.RunDirError, checkpoints.CheckpointError)
 _WRITE_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR})
 """OSErrors of a run directory that cannot be written (full disk, permissions, a file in the way)."""
 

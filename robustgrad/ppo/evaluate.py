@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 import integrations
-from robustgrad.ppo import rundir
+from robustgrad.ppo import checkpoints, rundir
 from robustgrad.ppo.agent import Actor
 from robustgrad.ppo.train import env_options
 
@@ -46,11 +46,11 @@ def evaluate(
         raise ValueError(f"--episodes must be positive, got {episodes}")
     run_dir = Path(run_dir)
     args = rundir.config_from_dict(rundir.read_config(run_dir))
-    checkpoint = rundir.load_checkpoint(run_dir / rundir.CHECKPOINT)
+    checkpoint = checkpoints.load_checkpoint(run_dir / rundir.CHECKPOINT)
     if checkpoint is None:
-        raise rundir.CheckpointError(f"{run_dir} has no {rundir.CHECKPOINT} yet (no iteration finished)")
+        raise checkpoints.CheckpointError(f"{run_dir} has no {rundir.CHECKPOINT} yet (no iteration finished)")
     env = integrations.make_env(args.env, seed=args.seed if seed is None else seed, **env_options(args))
-    integrations.set_normalization(env, rundir.to_arrays(checkpoint["normalization"][0]))
+    integrations.set_normalization(env, checkpoints.to_arrays(checkpoint["normalization"][0]))
     integrations.freeze_normalization(env)
     actor = Actor(env.observation_space.shape[0], env.action_space.shape[0])
     actor.load_state_dict(checkpoint["actor"])

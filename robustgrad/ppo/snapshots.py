@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from robustgrad.ppo import rundir
+from robustgrad.ppo import checkpoints, rundir
 from robustgrad.ppo.config import Args
 
 __all__ = ["DIRECTORY", "SNAPSHOT_FORMAT", "SnapshotError", "iterations", "load", "path", "save"]
@@ -54,7 +54,7 @@ def save(run_dir: Path, iteration: int, args: Args, actor: torch.nn.Module, crit
     """Write the snapshot of ``iteration`` (atomically) with torch's RNG state as it is now; returns its path."""
     target = path(run_dir, iteration)
     target.parent.mkdir(exist_ok=True)
-    rundir.save_checkpoint(target, {
+    checkpoints.save_checkpoint(target, {
         "format": SNAPSHOT_FORMAT,
         "iteration": iteration,
         "config": rundir.config_to_dict(args),

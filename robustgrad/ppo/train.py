@@ -39,7 +39,7 @@ from torch.utils.tensorboard import SummaryWriter
 import integrations
 from robustgrad.advantages import AdvantageClipping, gae
 from robustgrad.gmom import RobustOptimizer
-from robustgrad.ppo import rundir, snapshots
+from robustgrad.ppo import checkpoints, rundir, snapshots
 from robustgrad.ppo.agent import Actor, Critic, gaussian_entropy, gaussian_kl, gaussian_log_prob, numpy_mean
 from robustgrad.ppo.analysis import Prober
 from robustgrad.ppo.config import Args, ConfigError, validate
@@ -343,7 +343,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
     env_id = integrations.resolve_env_id(args.env)
     torch.set_num_threads(args.torch_threads)
     run_dir = rundir.prepare_run_dir(args)
-    checkpoint = rundir.load_checkpoint(run_dir / rundir.CHECKPOINT)
+    checkpoint = checkpoints.load_checkpoint(run_dir / rundir.CHECKPOINT)
     num_iterations = args.total_steps // args.steps_per_iteration
     if checkpoint is not None and checkpoint["iteration"] > num_iterations:
         raise rundir.RunDirError(
@@ -368,7 +368,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
     # --- resume: networks, optimizers (GMOM inner state included), normalisation, RNG, progress ---
     start_iteration, global_step = 0, 0
     if checkpoint is not None:
-        start_iteration, global_step = rundir.restore_run_state(checkpoint, networks, optimizers, envs)
+        start_iteration, global_step = checkpoints.restore_run_state(checkpoint, networks, optimizers, envs)
     for log in (rundir.METRICS, rundir.TAILS, rundir.ADVANTAGES):
         rundir.truncate_jsonl(run_dir / log, start_iteration)
     reset_seed = args.seed if checkpoint is None else resume_seed(args.seed, start_iteration)
@@ -426,8 +426,8 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
                 record["advantages/clip_lower"] = advantage_clipping.last_lower
                 record["advantages/clip_fraction"] = advantage_clipping.last_clip_fraction
             log_iteration(run_dir, writer, record, tails, batch.advantages if prober.on_policy_due else None)
-            rundir.save_checkpoint(run_dir / rundir.CHECKPOINT,
-                                   rundir.run_state(args, iteration, global_step, networks, optimizers, envs))
+            checkpoints.save_checkpoint(run_dir / rundir.CHECKPOINT,
+                                   checkpoints.run_state(args, iteration, global_step, networks, optimizers, envs))
             if progress is not None:
                 progress(record)
     finally:

@@ -28,7 +28,8 @@ import pytest
 
 import integrations
 from common import mean_seconds, size
-from robustgrad.ppo import preset, rundir, train
+from robustgrad.ppo import preset, rundir
+from robustgrad.ppo.train import train
 
 STEPS = size(2000, 50)
 ITERATIONS = size(3, 1)

@@ -18,7 +18,8 @@ import statistics
 from pathlib import Path
 
 from common import size
-from robustgrad.ppo import preset, rundir, train
+from robustgrad.ppo import preset, rundir
+from robustgrad.ppo.train import train
 
 ENV = "HalfCheetah-v5"
 ITERATIONS = size(10, 1)

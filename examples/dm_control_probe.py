@@ -26,7 +26,8 @@ import torch
 
 import integrations
 from robustgrad import GradientTailProbe, gae
-from robustgrad.ppo import checkpoints, preset, rundir, train
+from robustgrad.ppo import checkpoints, preset, rundir
+from robustgrad.ppo.train import train
 from robustgrad.ppo.agent import Actor, Critic, gaussian_log_prob
 from robustgrad.ppo.train import env_options
 

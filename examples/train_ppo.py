@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 
-from robustgrad.ppo import ALGOS, evaluate, preset, train
+from robustgrad.ppo import ALGOS, preset
+from robustgrad.ppo.train import train
+from robustgrad.ppo.evaluate import evaluate
 from robustgrad.ppo.plot import plot_runs
 
 

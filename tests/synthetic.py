@@ -6,7 +6,7 @@ import json
 import numpy as np
 
 from robustgrad.ppo import preset, rundir
-from robustgrad.ppo.offpolicy import OFFPOLICY
+from robustgrad.ppo.rundir import OFFPOLICY
 
 ITERATIONS = 12
 STEPS = 64  # off-policy steps per probed iteration in the synthetic runs

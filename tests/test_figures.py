@@ -142,7 +142,7 @@ def test_advantage_histograms_need_recorded_advantages(run_dirs):
 
 
 def test_training_with_probe_records_the_batch_advantages(tmp_path):
-    from robustgrad.ppo import train
+    from robustgrad.ppo.train import train
 
     args = preset("ppo", env="InvertedPendulum-v5", total_steps=512, steps_per_iteration=256, num_minibatches=4,
                   probe=True, probe_every=1, run_dir=str(tmp_path / "run"))

@@ -52,7 +52,8 @@ def test_transformer_tails_example_trains_both_models_on_the_fast_path(tmp_path)
 
 
 def test_aggregator_replay_reproduces_the_runs_first_iteration(tmp_path):
-    from robustgrad.ppo import preset, rundir, train
+    from robustgrad.ppo import preset, rundir
+    from robustgrad.ppo.train import train
 
     run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=2 * 2048, snapshot_every=1, seed=3,
                        run_dir=str(tmp_path / "run")))
@@ -69,7 +70,8 @@ def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):
     import numpy as np
     import scipy.stats
 
-    from robustgrad.ppo import preset, snapshots, train
+    from robustgrad.ppo import preset, snapshots
+    from robustgrad.ppo.train import train
     from robustgrad.ppo.agent import Actor, gaussian_log_prob
 
     run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=2 * 2048, snapshot_every=1, seed=3,

@@ -12,7 +12,9 @@ import pytest
 import torch
 
 import integrations
-from robustgrad.ppo import ALGOS, evaluate, preset, rundir, train
+from robustgrad.ppo import ALGOS, preset, rundir
+from robustgrad.ppo.train import train
+from robustgrad.ppo.evaluate import evaluate
 from robustgrad.ppo.cli import train_main
 
 DM_CONTROL = "dm_control/cheetah-run-v0"

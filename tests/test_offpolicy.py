@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from robustgrad.ppo import offpolicy, preset, rundir, snapshots, train
+from robustgrad.ppo import offpolicy, preset, rundir, snapshots
+from robustgrad.ppo.train import train
 from robustgrad.ppo.cli import probe_main
 
 ENV = "InvertedPendulum-v5"
@@ -65,12 +66,12 @@ def test_stages_follow_the_smoothed_returns():
 def test_probe_stages_writes_each_iteration_once_with_its_stage_names(tmp_path):
     run_dir = train(tiny("ppo-noclip", tmp_path / "run"))
     chosen = offpolicy.probe_stages(run_dir, {"init": 1, "half": 5, "max": 5})
-    records = rundir.read_jsonl(run_dir / offpolicy.OFFPOLICY)
+    records = rundir.read_jsonl(run_dir / rundir.OFFPOLICY)
     assert chosen == {"init": 1, "half": 5, "max": 5}
     assert {(r["stage"], r["iteration"]) for r in records} == {("init", 1), ("half+max", 5)}
     # a second call replaces the file (no duplicates)
     offpolicy.probe_stages(run_dir, {"init": 1})
-    assert {r["stage"] for r in rundir.read_jsonl(run_dir / offpolicy.OFFPOLICY)} == {"init"}
+    assert {r["stage"] for r in rundir.read_jsonl(run_dir / rundir.OFFPOLICY)} == {"init"}
 
 
 def test_missing_snapshots_are_named(tmp_path, capsys):
@@ -93,4 +94,4 @@ def test_probe_cli_reports_the_stages(tmp_path, capsys):
     assert "init: iteration 1" in out and "max: iteration" in out
     probe_main([str(run_dir), "--iteration", "3"])
     assert "iteration-3: iteration 3" in capsys.readouterr().out
-    assert {r["stage"] for r in rundir.read_jsonl(run_dir / offpolicy.OFFPOLICY)} == {"iteration-3"}
+    assert {r["stage"] for r in rundir.read_jsonl(run_dir / rundir.OFFPOLICY)} == {"iteration-3"}

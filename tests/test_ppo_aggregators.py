@@ -11,7 +11,8 @@ import torch
 
 from robustgrad import RobustOptimizer
 from robustgrad.gmom import ESTIMATORS
-from robustgrad.ppo import ConfigError, preset, rundir, train, validate
+from robustgrad.ppo import ConfigError, preset, rundir, validate
+from robustgrad.ppo.train import train
 from robustgrad.ppo.agent import Actor, Critic, gaussian_log_prob
 from robustgrad.ppo.train import make_optimizer, update
 

@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from robustgrad import _kernels
-from robustgrad.ppo import checkpoints, cli, preset, rundir, train
+from robustgrad.ppo import checkpoints, cli, preset, rundir
+from robustgrad.ppo.train import train
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "MUJOCO_GL": "disable"}

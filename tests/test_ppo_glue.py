@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from robustgrad.advantages import AdvantageClipping, gae
-from robustgrad.ppo import preset, rundir, snapshots, train
+from robustgrad.ppo import preset, rundir, snapshots
+from robustgrad.ppo.train import train
 from robustgrad.ppo.agent import Actor, Critic, gaussian_log_prob
 from robustgrad.ppo.train import Rollout, anneal_learning_rate, make_batch, make_optimizer, update
 

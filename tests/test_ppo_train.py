@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from robustgrad.ppo import ALGOS, checkpoints, preset, train
+from robustgrad.ppo import ALGOS, checkpoints, preset
+from robustgrad.ppo.train import train
 from robustgrad.ppo import rundir, snapshots
 from robustgrad.ppo.cli import eval_main
 from robustgrad.ppo.evaluate import evaluate

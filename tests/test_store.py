@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from robustgrad.ppo import offpolicy, preset, rundir, store, train
+from robustgrad.ppo import offpolicy, preset, rundir, store
+from robustgrad.ppo.train import train
 from robustgrad.sweep import expand_grid, run_sweep
 
 ENV = "InvertedPendulum-v5"
@@ -48,7 +49,7 @@ def test_a_record_round_trips_the_run(probed_run, tmp_path):
 
     assert where(record["tails"]) == where(onpolicy)
     assert all(close(theirs[k], v) for mine, theirs in zip(record["tails"], onpolicy) for k, v in mine.items())
-    full = rundir.read_jsonl(probed_run / offpolicy.OFFPOLICY)
+    full = rundir.read_jsonl(probed_run / rundir.OFFPOLICY)
     assert len(record["offpolicy"]) == len(full)
     assert set(record["offpolicy"][0]) <= set(store.OFFPOLICY_KEYS)
     assert record["offpolicy"][0]["kurtosis"] == pytest.approx(full[0]["kurtosis"], rel=1e-4)

@@ -19,13 +19,21 @@ from typing import Any, NoReturn, Optional
 
 import tyro
 
-from integrations import UnknownEnvError
-from robustgrad.ppo import checkpoints, rundir
+from robustgrad.ppo import rundir
 from robustgrad.ppo.config import ALGOS, Args, ConfigError, preset
 
 __all__ = ["eval_main", "parse_train_args", "plot_main", "probe_main", "train_main"]
 
-_USER_ERRORS = (ConfigError, UnknownEnvError, rundir.RunDirError, checkpoints.CheckpointError)
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    """The errors that end in one line: a bad config, env id, run directory or checkpoint (imported when one is
+    raised, so that ``--help`` answers without importing torch or the env factories)."""
+    from integrations import UnknownEnvError
+    from robustgrad.ppo.checkpoints import CheckpointError
+
+    return ConfigError, UnknownEnvError, rundir.RunDirError, CheckpointError
+
+
 _WRITE_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR})
 """OSErrors of a run directory that cannot be written (full disk, permissions, a file in the way)."""
 
@@ -112,15 +120,18 @@ def train_main(argv: Optional[list[str]] = None) -> None:
 
         print("\n".join(list_envs()))
         return
-    try:
+    try:  # before torch is imported: --help answers at once
         args = parse_train_args(argv)
+    except (ConfigError, rundir.RunDirError) as exc:
+        _fail("robustgrad-ppo", exc)
+    try:
         from robustgrad.ppo.train import train
 
         if args.aggregator == "gmom":
             _warm_up_kernels()
 
         run_dir = train(args, progress=_print_progress(args.total_steps // args.steps_per_iteration))
-    except _USER_ERRORS as exc:
+    except _user_errors() as exc:
         _fail("robustgrad-ppo", exc)
     except OSError as exc:
         if exc.errno not in _WRITE_ERRORS:
@@ -146,7 +157,7 @@ def eval_main(argv: Optional[list[str]] = None) -> None:
             seed=options.seed,
             progress=lambda i, ret, length: print(f"episode {i + 1}: return {ret:.1f}, length {length}", flush=True),
         )
-    except (*_USER_ERRORS, ValueError) as exc:
+    except (*_user_errors(), ValueError) as exc:
         _fail("robustgrad-eval", exc)
     print(json.dumps(result), flush=True)
 
@@ -169,11 +180,11 @@ def probe_main(argv: Optional[list[str]] = None) -> None:
         torch.set_num_threads(config.torch_threads)
         chosen = None if options.iteration is None else {f"iteration-{k}": k for k in options.iteration}
         chosen = offpolicy.probe_stages(options.run_dir, chosen)
-    except (*_USER_ERRORS, snapshots.SnapshotError) as exc:
+    except (*_user_errors(), snapshots.SnapshotError) as exc:
         _fail("robustgrad-probe", exc)
     for name, iteration in chosen.items():
         print(f"{name}: iteration {iteration}", flush=True)
-    print(f"records: {Path(options.run_dir) / offpolicy.OFFPOLICY}", flush=True)
+    print(f"records: {Path(options.run_dir) / rundir.OFFPOLICY}", flush=True)
 
 
 def _paper_main(argv: list[str]) -> None:
@@ -249,7 +260,7 @@ def plot_main(argv: Optional[list[str]] = None) -> None:
         prog, command = commands[argv[0]]
         try:
             command(argv[1:])
-        except (*_USER_ERRORS, ValueError, OSError) as exc:
+        except (*_user_errors(), ValueError, OSError) as exc:
             _fail(prog, exc)
         return
     parser = argparse.ArgumentParser(prog="robustgrad-plot", description=plot_main.__doc__)
@@ -260,6 +271,6 @@ def plot_main(argv: Optional[list[str]] = None) -> None:
         from robustgrad.ppo.plot import plot_runs
 
         paths = plot_runs(options.run_dirs, options.out)
-    except (*_USER_ERRORS, ValueError) as exc:
+    except (*_user_errors(), ValueError) as exc:
         _fail("robustgrad-plot", exc)
     print("\n".join(str(path) for path in paths), flush=True)

@@ -42,7 +42,7 @@ import numpy as np
 
 from robustgrad.ppo import rundir, store
 from robustgrad.ppo.config import PRESETS
-from robustgrad.ppo.offpolicy import OFFPOLICY
+from robustgrad.ppo.rundir import OFFPOLICY
 from robustgrad.ppo.plot import GAUSSIAN_KURTOSIS
 
 __all__ = [

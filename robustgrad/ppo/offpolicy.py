@@ -28,17 +28,15 @@ import numpy as np
 import torch
 
 from robustgrad.ppo import rundir, snapshots
+from robustgrad.ppo.rundir import OFFPOLICY, STAGES
 from robustgrad.ppo.agent import Actor, Critic
 from robustgrad.ppo.analysis import Prober
 from robustgrad.ppo.train import Batch, make_optimizer, policy_phase, value_phase
 
 __all__ = ["OFFPOLICY", "SMOOTH", "STAGES", "probe", "probe_stages", "stages"]
 
-OFFPOLICY = "offpolicy.jsonl"
-"""The run directory's file of off-policy records at the chosen stages (each record has a ``stage`` key)."""
 SMOOTH = 9
 """Width in iterations of the centred moving mean of the returns that the stages are read from."""
-STAGES = ("init", "half", "max")
 
 
 def _smoothed(returns: Sequence[Optional[float]]) -> np.ndarray:

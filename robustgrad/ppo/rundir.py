@@ -8,6 +8,7 @@
       tails.jsonl      gradient tail reports of the probe (``--probe``, ``--probe-offpolicy-at``)
       checkpoint.pt    the state after the last finished iteration (:mod:`~robustgrad.ppo.checkpoints`)
       tb/              TensorBoard events
+      offpolicy.jsonl  off-policy tail reports at the stages chosen after the run (robustgrad-probe)
 
 Order of writes at the end of iteration k: metrics line (flushed, fsynced), tail lines, then the
 checkpoint (temporary file, fsync, ``os.replace``). A SIGKILL at any moment therefore leaves a
@@ -32,6 +33,8 @@ __all__ = [
     "CONFIG",
     "ADVANTAGES",
     "METRICS",
+    "OFFPOLICY",
+    "STAGES",
     "TAILS",
     "RunDirError",
     "append_jsonl",
@@ -52,6 +55,11 @@ TAILS = "tails.jsonl"
 ADVANTAGES = "advantages.jsonl"
 CHECKPOINT = "checkpoint.pt"
 TENSORBOARD = "tb"
+OFFPOLICY = "offpolicy.jsonl"
+"""The file of off-policy records at the stages chosen after the run (:mod:`~robustgrad.ppo.offpolicy`; each
+record has a ``stage`` key, one of :data:`STAGES` or several joined by ``+``)."""
+STAGES = ("init", "half", "max")
+"""The off-policy stages (App. E): initialisation, ~50 % of the maximum return, the maximum return."""
 
 _NOT_COMPARED = ("resume", "run_dir", "total_steps")  # a resumed run may be given a new total
 """Args fields that may differ between a run and its resumption."""

@@ -29,7 +29,7 @@ from typing import Any, Iterable, Optional
 import numpy as np
 
 from robustgrad.ppo import rundir
-from robustgrad.ppo.offpolicy import OFFPOLICY, STAGES
+from robustgrad.ppo.rundir import OFFPOLICY, STAGES
 
 __all__ = [
     "DIGITS", "HISTOGRAM_EDGES", "OFFPOLICY_KEYS", "RECORD_FORMAT", "StoreError", "advantage_histograms",

@@ -12,7 +12,7 @@ import argparse
 from robustgrad.ppo import ALGOS, preset
 from robustgrad.ppo.train import train
 from robustgrad.ppo.evaluate import evaluate
-from robustgrad.ppo.plot import plot_runs
+from robustgrad.experiments.plot import plot_runs
 
 
 def main() -> None:

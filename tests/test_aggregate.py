@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from robustgrad.ppo import aggregate
+from robustgrad.experiments import stats
 
 pytest.importorskip("rliable")
 
@@ -12,7 +12,7 @@ pytest.importorskip("rliable")
 def test_iqm_is_the_mean_of_the_middle_half_of_all_scores():
     # 2 runs x 4 tasks = 8 scores; the middle half of 1..8 is 3, 4, 5, 6
     scores = [[8.0, 1.0, 3.0, 6.0], [2.0, 7.0, 5.0, 4.0]]
-    estimate = aggregate.iqm(scores, reps=200)
+    estimate = stats.iqm(scores, reps=200)
     assert estimate.value == pytest.approx(4.5)
     assert estimate.low <= estimate.value <= estimate.high
 
@@ -21,10 +21,10 @@ def test_probability_of_improvement_by_hand():
     # task 0: x (3, 4) vs y (1, 3.5): 3 of 4 pairs; task 1: x (7, 5) vs y (5, 6): 7>5, 7>6, 5=5 (½) → 2.5 of 4
     x = [[3.0, 7.0], [4.0, 5.0]]
     y = [[1.0, 5.0], [3.5, 6.0]]
-    assert aggregate.improvement(np.array(x), np.array(y)) == pytest.approx((0.75 + 0.625) / 2)
-    assert aggregate.probability_of_improvement(x, y, reps=200).value == pytest.approx(0.6875)
+    assert stats.improvement(np.array(x), np.array(y)) == pytest.approx((0.75 + 0.625) / 2)
+    assert stats.probability_of_improvement(x, y, reps=200).value == pytest.approx(0.6875)
     # symmetric: P(X > Y) + P(Y > X) = 1
-    assert aggregate.improvement(np.array(y), np.array(x)) == pytest.approx(1 - 0.6875)
+    assert stats.improvement(np.array(y), np.array(x)) == pytest.approx(1 - 0.6875)
 
 
 def test_improvement_equals_rliables_mann_whitney_metric():
@@ -34,26 +34,26 @@ def test_improvement_equals_rliables_mann_whitney_metric():
     for runs_x, runs_y in ((3, 3), (2, 5)):
         x = rng.integers(0, 4, size=(runs_x, 6)).astype(float)  # small integers: many ties
         y = rng.integers(0, 4, size=(runs_y, 6)).astype(float)
-        assert aggregate.improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
+        assert stats.improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
     same = rng.normal(size=(3, 2))
-    assert aggregate.improvement(same, same) == pytest.approx(0.5)
+    assert stats.improvement(same, same) == pytest.approx(0.5)
 
 
 def test_family_mean_resamples_runs_within_each_task():
     # task 0's runs (0, 4) resample to means 0, 2, 4 with probabilities 1/4, 1/2, 1/4; task 1's (3, 3) always give 3:
     # the family mean (t0 + 3) / 2 is 1.5, 2.5 or 3.5, so its 2.5 % and 97.5 % quantiles are the two ends
-    estimate = aggregate.family_mean([[0.0, 3.0], [4.0, 3.0]], reps=2000)
+    estimate = stats.family_mean([[0.0, 3.0], [4.0, 3.0]], reps=2000)
     assert (estimate.value, estimate.low, estimate.high) == (2.5, 1.5, 3.5)
     # runs that agree on every task: a zero-width interval
-    narrow = aggregate.family_mean([[1.0, 3.0], [1.0, 3.0], [1.0, 3.0]], reps=200)
+    narrow = stats.family_mean([[1.0, 3.0], [1.0, 3.0], [1.0, 3.0]], reps=200)
     assert (narrow.value, narrow.low, narrow.high) == (2.0, 2.0, 2.0)
     with pytest.raises(ValueError, match=r"values must be a \[runs, tasks\] matrix"):
-        aggregate.family_mean([1.0, 2.0])
+        stats.family_mean([1.0, 2.0])
 
 
 def test_task_mean_interval_matches_scipys_percentile_bootstrap():
     scores = np.random.default_rng(1).lognormal(size=12)
-    ours = aggregate.task_mean(scores)
+    ours = stats.task_mean(scores)
     theirs = scipy.stats.bootstrap((scores,), np.mean, confidence_level=0.95, method="percentile",
                                    n_resamples=10_000, random_state=0).confidence_interval
     assert ours.value == pytest.approx(scores.mean())
@@ -62,25 +62,25 @@ def test_task_mean_interval_matches_scipys_percentile_bootstrap():
 
 
 def test_constant_scores_have_a_zero_width_interval_and_seeds_repeat():
-    estimate = aggregate.task_mean([2.0, 2.0, 2.0], reps=100)
+    estimate = stats.task_mean([2.0, 2.0, 2.0], reps=100)
     assert (estimate.value, estimate.low, estimate.high) == (2.0, 2.0, 2.0)
     scores = [[0.1, 0.9], [0.5, 0.2], [0.7, 0.4]]
-    assert aggregate.iqm(scores, reps=300, seed=4) == aggregate.iqm(scores, reps=300, seed=4)
+    assert stats.iqm(scores, reps=300, seed=4) == stats.iqm(scores, reps=300, seed=4)
     np.random.seed(7)
     expected = np.random.rand()
     np.random.seed(7)
-    aggregate.iqm(scores, reps=50)  # rliable resamples from the global RNG: seeded and restored around the call
+    stats.iqm(scores, reps=50)  # rliable resamples from the global RNG: seeded and restored around the call
     assert np.random.rand() == expected
-    assert str(aggregate.Estimate(1.0, 0.5, 1.25)) == "1.00 [0.50, 1.25]"
+    assert str(stats.Estimate(1.0, 0.5, 1.25)) == "1.00 [0.50, 1.25]"
 
 
 def test_bad_scores_are_refused_with_their_shape():
     with pytest.raises(ValueError, match=r"\[runs, tasks\].*shape \(3,\)"):
-        aggregate.iqm([1.0, 2.0, 3.0])
+        stats.iqm([1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="NaN"):
-        aggregate.task_mean([1.0, float("nan")])
+        stats.task_mean([1.0, float("nan")])
     with pytest.raises(ValueError, match="same tasks"):
-        aggregate.probability_of_improvement([[1.0, 2.0]], [[1.0]])
+        stats.probability_of_improvement([[1.0, 2.0]], [[1.0]])
 
 
 def hand_stratified_bootstrap(columns, statistic, reps=20_000, seed=0):
@@ -104,7 +104,7 @@ SKEWED = np.array([[0.20, 0.50, 0.90], [0.25, 0.55, 0.80], [0.30, 0.45, 0.85], [
 
 
 def test_iqm_equals_scipys_trimmed_mean_on_skewed_scores_and_not_the_mean():
-    estimate = aggregate.iqm(SKEWED, reps=500)
+    estimate = stats.iqm(SKEWED, reps=500)
     assert estimate.value == pytest.approx(scipy.stats.trim_mean(SKEWED.ravel(), 0.25))
     assert estimate.value == pytest.approx(iqm_by_hand(SKEWED))
     assert abs(estimate.value - SKEWED.mean()) > 0.5
@@ -114,10 +114,10 @@ def test_iqm_interval_resamples_runs_within_each_task():
     # runs agree within each task, tasks differ: every stratified resample is the same matrix (zero width); a
     # bootstrap that pooled the runs across tasks would mix 0.1s, 0.5s and 0.9s and give a wide interval
     agree = np.array([[0.1, 0.5, 0.9]] * 4)
-    estimate = aggregate.iqm(agree, reps=500)
+    estimate = stats.iqm(agree, reps=500)
     assert estimate.low == estimate.high == pytest.approx(iqm_by_hand(agree))
     low, high = hand_stratified_bootstrap(SKEWED.T, iqm_by_hand)
-    ours = aggregate.iqm(SKEWED)
+    ours = stats.iqm(SKEWED)
     spread = high - low
     assert spread > 0.1
     assert abs(ours.low - low) < 0.05 * spread and abs(ours.high - high) < 0.05 * spread
@@ -125,7 +125,7 @@ def test_iqm_interval_resamples_runs_within_each_task():
 
 def test_family_mean_interval_equals_a_hand_written_stratified_bootstrap():
     low, high = hand_stratified_bootstrap(SKEWED.T, np.mean)
-    ours = aggregate.family_mean(SKEWED)
+    ours = stats.family_mean(SKEWED)
     assert ours.value == pytest.approx(SKEWED.mean())
     spread = high - low
     assert abs(ours.low - low) < 0.05 * spread and abs(ours.high - high) < 0.05 * spread
@@ -140,7 +140,7 @@ def test_probability_of_improvement_interval_resamples_each_algorithm_within_eac
                     for t in range(a.shape[1])]
         return float(np.mean(per_task))
 
-    assert aggregate.probability_of_improvement(x, y, reps=200).value == pytest.approx(by_hand(x, y))
+    assert stats.probability_of_improvement(x, y, reps=200).value == pytest.approx(by_hand(x, y))
     rng = np.random.default_rng(0)
     draws = []
     for _ in range(4000):
@@ -148,5 +148,5 @@ def test_probability_of_improvement_interval_resamples_each_algorithm_within_eac
         ry = np.stack([y[rng.integers(0, 3, 3), t] for t in range(2)], axis=1)
         draws.append(by_hand(rx, ry))
     low, high = np.percentile(draws, [2.5, 97.5])
-    ours = aggregate.probability_of_improvement(x, y)
+    ours = stats.probability_of_improvement(x, y)
     assert abs(ours.low - low) <= 0.06 and abs(ours.high - high) <= 0.06

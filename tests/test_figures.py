@@ -1,4 +1,4 @@
-"""The paper's figures (robustgrad.ppo.figures) on synthetic run directories."""
+"""The paper's figures (robustgrad.experiments.figures) on synthetic run directories."""
 
 import json
 from pathlib import Path
@@ -7,8 +7,9 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from robustgrad.ppo import figures, preset, rundir
-from robustgrad.ppo.cli import plot_main
+from robustgrad.ppo import preset, rundir
+from robustgrad.experiments import figures, records, stats
+from robustgrad.experiments.cli import plot_main
 from robustgrad.ppo.config import PRESETS
 from synthetic import fake_run
 
@@ -47,12 +48,12 @@ def labelled(fig):
     figures.advantage_histograms,
 ])
 def test_every_figure_has_labelled_axes_with_data(run_dirs, draw):
-    fig = draw(figures.load_runs(run_dirs))
+    fig = draw(records.load_runs(run_dirs))
     labelled(fig)
 
 
 def test_kurtosis_figures_draw_the_gaussian_reference_and_the_decompositions(run_dirs):
-    runs = figures.load_runs(run_dirs)
+    runs = records.load_runs(run_dirs)
     axes = figures.fig1_onpolicy(runs).get_axes()
     labels = [line.get_label() for line in axes[1].lines]
     assert {"actor", "advantages Â", "actor/Â"} <= set(labels)
@@ -68,7 +69,7 @@ def test_kl_curves_are_geometric_means_per_task():
         config = {"env": env, "algo": "ppo-noclip", "policy_epochs": PRESETS["ppo-noclip"].policy_epochs,
                   "anneal_lr": anneal}
         metrics = [{"iteration": i, "approx_kl": kl * (1 + (i % 2))} for i in range(1, 41)]
-        return figures.Run(Path("x"), config, metrics, [], {"iterations": []})
+        return records.Run(Path("x"), config, metrics, [], {"iterations": []})
 
     runs = [run("Hopper-v5", 0.01, False), run("Hopper-v5", 1.0, False), run("Walker2d-v5", 0.1, True)]
     hopper, walker = figures.kl_curves(runs).get_axes()
@@ -86,15 +87,15 @@ def test_kl_curves_are_geometric_means_per_task():
 
 
 def test_normalised_returns_use_the_best_ppo_iteration_and_the_random_agent(run_dirs):
-    runs = figures.load_runs(run_dirs)
-    normalised = figures.normalised_returns(runs, RANDOM)
+    runs = records.load_runs(run_dirs)
+    normalised = stats.normalised_returns(runs, RANDOM)
     ppo = [normalised[i] for i, run in enumerate(runs) if run.group == "ppo" and run.env == "Hopper-v5"]
     assert np.nanmax(np.nanmean(np.stack(ppo), axis=0)) == pytest.approx(1.0)
     assert {run.group for run in runs} >= {"ppo-noclip (20 epochs)", "ppo-noclip (30 epochs)", "ppo-noclip"}
 
 
 def test_summary_holds_the_results_numbers(run_dirs):
-    summary = figures.summarise(figures.load_runs(run_dirs), RANDOM)
+    summary = figures.summarise(records.load_runs(run_dirs), RANDOM)
     entry = summary["Hopper-v5 ppo"]
     assert entry["runs"] == 2 and entry["normalised_final"][0] > 0
     first, last = entry["on/actor/advantage/kurtosis"]
@@ -134,7 +135,7 @@ def test_paper_command_reports_a_directory_without_a_run(tmp_path, capsys):
 
 
 def test_advantage_histograms_need_recorded_advantages(run_dirs):
-    runs = figures.load_runs(run_dirs)
+    runs = records.load_runs(run_dirs)
     with pytest.raises(ValueError, match="--probe"):
         figures.advantage_histograms([run for run in runs if run.env != "Hopper-v5"])
     fig = figures.advantage_histograms(runs)

@@ -15,7 +15,7 @@ import integrations
 import integrations.factory
 import integrations.registry
 import integrations.wrappers
-from robustgrad.ppo import checkpoints, rundir
+from robustgrad.ppo import checkpoints
 
 DM_CONTROL_TASKS = [f"dm_control/{task}-v0" for task in
                     ("cartpole-swingup", "cheetah-run", "walker-walk", "hopper-hop", "finger-spin", "reacher-easy")]

@@ -20,3 +20,47 @@ def test_help_imports_no_torch():
               "try:\n    train_main(['--help'])\nexcept SystemExit:\n    pass\n"
               "print('torch' in sys.modules, 'gymnasium' in sys.modules)")
     assert out.stdout.strip().splitlines()[-1] == "False False", out.stderr
+
+
+def test_reading_records_and_building_tables_imports_none_of_the_trainers_stack():
+    out = run("import sys\nfrom robustgrad.experiments import figures, records, stats, tables\n"
+              "run = records.load_records(['docs/results/main/Hopper-v5__ppo__s1.json.gz'])[0]\n"
+              "print(round(run.final_return(), 1), stats.iqm([[0.1, 0.4], [0.3, 0.2]], reps=20).value)\n"
+              "print([m for m in ('torch', 'gymnasium', 'tensorboard', 'numba', 'mujoco') if m in sys.modules])")
+    lines = out.stdout.strip().splitlines()
+    assert lines[-1] == "[]", out.stderr
+    assert float(lines[0].split()[0]) > 0
+
+
+def library_modules():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    return {".".join(p.relative_to(root).with_suffix("").parts).removesuffix(".__init__"): p
+            for top in ("robustgrad", "integrations") for p in (root / top).rglob("*.py")}
+
+
+def test_no_import_cycle_between_library_modules():
+    import ast
+
+    modules = library_modules()
+    graph = {}
+    for name, path in modules.items():
+        edges = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                targets = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            else:
+                continue
+            edges |= {t for t in targets if t in modules and t != name}
+        graph[name] = edges
+
+    def reaches(start, goal, seen):
+        return any(n == goal or (n not in seen and not seen.add(n) and reaches(n, goal, seen)) for n in graph[start])
+
+    packages = {name for name in modules if modules[name].name == "__init__.py"}
+    cycles = [(a, b) for a in graph for b in graph[a]
+              if b not in packages and a not in packages and reaches(b, a, set())]
+    assert not cycles

@@ -6,8 +6,8 @@ import matplotlib.image
 import numpy as np
 
 from robustgrad.ppo import preset, rundir
-from robustgrad.ppo.cli import plot_main
-from robustgrad.ppo.plot import plot_runs
+from robustgrad.experiments.cli import plot_main
+from robustgrad.experiments.plot import plot_runs
 
 
 def fake_run(path, algo, seed, iterations=6, tails=True):

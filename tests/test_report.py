@@ -6,8 +6,8 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from robustgrad.ppo import aggregate, report, store
-from robustgrad.ppo.cli import plot_main
+from robustgrad.experiments import records, stats, tables
+from robustgrad.experiments.cli import plot_main
 from synthetic import ITERATIONS, fake_run
 
 pytest.importorskip("rliable")
@@ -33,7 +33,7 @@ More prose.
 def few_reps():
     """200 bootstrap replications: the tables' numbers, not their intervals' precision, are under test."""
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(aggregate, "REPS", 200)
+        patch.setattr(stats, "REPS", 200)
         yield
 
 
@@ -44,10 +44,10 @@ def results_store(tmp_path_factory):
         for algo in ("ppo", "ppo-noclip", "robust-ppo-noclip", "a2c"):
             for seed in (1, 2):
                 run = fake_run(root / "runs", env, algo, seed, stages=True)
-                store.export_run(run, store.record_path(root / "store" / "main", f"{run.name}"))
+                records.export_run(run, records.record_path(root / "store" / "main", f"{run.name}"))
     for algo in ("ppo-noclip", "robust-ppo-noclip"):
         run = fake_run(root / "runs", "Hopper-v5", algo, 1, stages=True, anneal_lr=True)
-        store.export_run(run, store.record_path(root / "store" / "anneal", run.name))
+        records.export_run(run, records.record_path(root / "store" / "anneal", run.name))
     (root / "store" / "random_returns.json").write_text(json.dumps(RANDOM))
     return root / "store"
 
@@ -70,25 +70,25 @@ def test_the_results_command_rebuilds_figures_and_tables_from_the_store(results_
 
 
 def test_final_returns_and_compute_follow_the_records(results_store):
-    runs = report.load_store(results_store)
+    runs = tables.load_store(results_store)
     assert len(runs) == 2 * 4 * 2 + 2
-    tables = report.tables(runs, RANDOM)
+    generated = tables.tables(runs, RANDOM)
     # synthetic PPO returns are 200·i + N(0, 1): the last 10 of 12 iterations average 200 · 7.5 = 1500
-    row = next(line for line in tables["final-returns"].splitlines() if line.startswith("| Hopper-v5 |"))
+    row = next(line for line in generated["final-returns"].splitlines() if line.startswith("| Hopper-v5 |"))
     ppo_cell = row.split("|")[2]
     assert float(ppo_cell.split()[0]) == pytest.approx(1500, abs=2) and ppo_cell.strip().endswith("(2)")
     # every synthetic iteration took 2 s: 18 runs × 12 iterations × 2 s
-    assert f"**{18 * ITERATIONS * 2 / 3600:.1f}**" in tables["compute"]
-    assert "P(robust-ppo-noclip > ppo)" in tables["improvement"]
-    stages = next(line for line in tables["stages"].splitlines() if "Hopper-v5 | ppo-noclip |" in line)
+    assert f"**{18 * ITERATIONS * 2 / 3600:.1f}**" in generated["compute"]
+    assert "P(robust-ppo-noclip > ppo)" in generated["improvement"]
+    stages = next(line for line in generated["stages"].splitlines() if "Hopper-v5 | ppo-noclip |" in line)
     assert "s1: 10 / 10" in stages  # half and max share iteration 10 in the synthetic records
-    c4 = next(line for line in tables["c4"].splitlines() if "| Hopper-v5 | half |" in line)
+    c4 = next(line for line in generated["c4"].splitlines() if "| Hopper-v5 | half |" in line)
     first, last = c4.split("|")[3].split("→")  # ratio κ rises with the step in the synthetic records
     assert float(last) > float(first)
 
 
 def test_normalised_iqm_uses_each_tasks_ppo_reference(results_store):
-    data = report._Runs(report.load_store(results_store), RANDOM)
+    data = tables._Runs(tables.load_store(results_store), RANDOM)
     matrix = data.matrix("mujoco", "ppo")
     assert matrix.shape == (2, 1)
     # PPO's best seed-averaged iteration is its reference: final scores below 1, near (1500 - 20)/(2400 - 20)
@@ -100,16 +100,16 @@ def test_an_unknown_block_is_refused(results_store, tmp_path):
     results = tmp_path / "RESULTS.md"
     results.write_text("<!-- begin nonsense -->\n<!-- end nonsense -->\n")
     with pytest.raises(ValueError, match="nonsense"):
-        report.update_results(results, {"c1": "x"})
+        tables.update_results(results, {"c1": "x"})
     with pytest.raises(ValueError, match="no results record"):
-        report.build(tmp_path / "empty", tmp_path / "out")
+        tables.build(tmp_path / "empty", tmp_path / "out")
 
 
 def test_the_claims_table_gives_each_quantity_as_a_family_mean(results_store, monkeypatch):
-    monkeypatch.setattr(report, "WINDOW", 2)  # the synthetic runs probe iterations 1, 4, 7, 10
+    monkeypatch.setattr(tables, "WINDOW", 2)  # the synthetic runs probe iterations 1, 4, 7, 10
     rows = {(cells[1], cells[2]): cells[3:5] for cells in (
         [c.strip() for c in line.split("|")[1:-1]]
-        for line in report.tables(report.load_store(results_store), RANDOM)["claims"].splitlines()[2:])}
+        for line in tables.tables(tables.load_store(results_store), RANDOM)["claims"].splitlines()[2:])}
     # Â's κ = 1.4 + 0.03 i: iterations 7, 10 minus 1, 4 is 0.18 in every run, on both families' single task
     assert rows[("Â κ^¼, late − early", "ppo")] == ["+0.18 [+0.18, +0.18] (2×1)"] * 2
     # negative advantages 1.6, positive 1.2: +0.40; off-policy ratio κ = 1.3 + 0.004 step over 64 steps: the last
@@ -117,17 +117,17 @@ def test_the_claims_table_gives_each_quantity_as_a_family_mean(results_store, mo
     assert rows[("Â κ^¼, Â<0 − Â>0 (late)", "a2c")][0] == "+0.40 [+0.40, +0.40] (2×1)"
     assert rows[("ratios κ^¼, last − first epoch", "ppo-noclip")][0] == "+0.13 [+0.13, +0.13] (2×1)"
     assert rows[("actor/ρ κ^¼, last − first epoch", "ppo-noclip")][0] == "+0.00 [+0.00, +0.00] (2×1)"
-    data = report._Runs(report.load_store(results_store), RANDOM)
-    change = report._onpolicy_change("actor", "kurtosis")
+    data = tables._Runs(tables.load_store(results_store), RANDOM)
+    change = tables._onpolicy_change("actor", "kurtosis")
     by_hand = [change(run) for run in sorted(data.of("Hopper-v5", "ppo"), key=lambda run: run.config["seed"])]
     assert data.values("mujoco", "ppo", change)[:, 0].tolist() == by_hand
     assert all(abs(v - 0.12) < 0.011 for v in by_hand)  # κ = 1.3 + 0.02 i + 0.01 · U(0, 1)
 
 
 def test_the_c6_table_gives_each_runs_median_kl_and_final_std(results_store):
-    data = report._Runs(report.load_store(results_store), RANDOM)
+    data = tables._Runs(tables.load_store(results_store), RANDOM)
     rows = {tuple(c.strip() for c in line.split("|")[1:3]): [c.strip() for c in line.split("|")[3:5]]
-            for line in report.table_c6(data).splitlines()[2:]}
+            for line in tables.table_c6(data).splitlines()[2:]}
     runs = data.of("Hopper-v5", "ppo-noclip")
     by_hand = np.mean([np.median([m["approx_kl"] for m in run.metrics]) for run in runs])
     std_cell, kl_cell = rows[("Hopper-v5", "ppo-noclip")]
@@ -136,9 +136,9 @@ def test_the_c6_table_gives_each_runs_median_kl_and_final_std(results_store):
 
 
 def test_the_c7_table_sets_annealed_runs_beside_constant_ones(results_store):
-    data = report._Runs(report.load_store(results_store), RANDOM)
+    data = tables._Runs(tables.load_store(results_store), RANDOM)
     rows = {tuple(c.strip() for c in line.split("|")[1:3]): [c.strip() for c in line.split("|")[3:-1]]
-            for line in report.table_c7(data).splitlines()[2:]}
+            for line in tables.table_c7(data).splitlines()[2:]}
     assert {env for env, _ in rows} == {"Hopper-v5"}  # only the task with annealed runs
     assert [algo for _, algo in rows] == ["ppo", "ppo-noclip", "ppo-noclip (annealed lr)", "robust-ppo-noclip",
                                           "robust-ppo-noclip (annealed lr)"]

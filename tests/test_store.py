@@ -6,9 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from robustgrad.ppo import offpolicy, preset, rundir, store
+from robustgrad.ppo import offpolicy, preset, rundir
+from robustgrad.experiments import records
 from robustgrad.ppo.train import train
-from robustgrad.sweep import expand_grid, run_sweep
+from robustgrad.experiments.sweep import expand_grid, run_sweep
 
 ENV = "InvertedPendulum-v5"
 
@@ -28,14 +29,14 @@ def probed_run(tmp_path_factory):
 def close(a, b):
     """Equal up to the record's DIGITS significant digits."""
     if isinstance(a, float):
-        return b == pytest.approx(a, rel=10.0 ** (1 - store.DIGITS), abs=1e-300)
+        return b == pytest.approx(a, rel=10.0 ** (1 - records.DIGITS), abs=1e-300)
     return a == b
 
 
 def test_a_record_round_trips_the_run(probed_run, tmp_path):
-    path = store.export_run(probed_run, store.record_path(tmp_path, "name"))
+    path = records.export_run(probed_run, records.record_path(tmp_path, "name"))
     assert path == tmp_path / "name.json.gz"
-    record = store.read_record(path)
+    record = records.read_record(path)
     assert record["name"] == "name" and record["config"] == rundir.read_config(probed_run)
     assert record["code"]["torch"] and record["code"]["gymnasium"]
     metrics = rundir.read_jsonl(probed_run / rundir.METRICS)
@@ -51,15 +52,15 @@ def test_a_record_round_trips_the_run(probed_run, tmp_path):
     assert all(close(theirs[k], v) for mine, theirs in zip(record["tails"], onpolicy) for k, v in mine.items())
     full = rundir.read_jsonl(probed_run / rundir.OFFPOLICY)
     assert len(record["offpolicy"]) == len(full)
-    assert set(record["offpolicy"][0]) <= set(store.OFFPOLICY_KEYS)
+    assert set(record["offpolicy"][0]) <= set(records.OFFPOLICY_KEYS)
     assert record["offpolicy"][0]["kurtosis"] == pytest.approx(full[0]["kurtosis"], rel=1e-4)
     assert set(record["stages"]) == {"init", "half", "max"} and record["stages"]["init"] == 1
 
 
 def test_advantage_histograms_count_each_sign():
-    records = [{"iteration": 1, "advantages": [-2.0, -0.5, 0.0, 0.5, 1e-9, 300.0]},
-               {"iteration": 11, "advantages": [-1.0]}]
-    histograms = store.advantage_histograms(records)
+    rows = [{"iteration": 1, "advantages": [-2.0, -0.5, 0.0, 0.5, 1e-9, 300.0]},
+            {"iteration": 11, "advantages": [-1.0]}]
+    histograms = records.advantage_histograms(rows)
     assert histograms["iterations"] == [1, 11]
     neg, pos = np.array(histograms["neg"]), np.array(histograms["pos"])
     assert neg.sum(axis=1).tolist() == [2, 1] and pos.sum(axis=1).tolist() == [3, 0]
@@ -69,26 +70,26 @@ def test_advantage_histograms_count_each_sign():
 
 
 def test_floats_keep_their_significant_digits_and_records_are_small(probed_run, tmp_path):
-    assert store._compact(1.23456789) == 1.2346 and store._compact(-1.23456789e-7) == -1.2346e-07
-    assert store._compact(3) == 3 and store._compact(None) is None and store._compact(0.0) == 0.0
-    path = store.export_run(probed_run, tmp_path / "r.json.gz")
+    assert records._compact(1.23456789) == 1.2346 and records._compact(-1.23456789e-7) == -1.2346e-07
+    assert records._compact(3) == 3 and records._compact(None) is None and records._compact(0.0) == 0.0
+    path = records.export_run(probed_run, tmp_path / "r.json.gz")
     assert path.stat().st_size < 100_000
-    assert json.loads(gzip.decompress(path.read_bytes()))["format"] == store.RECORD_FORMAT
+    assert json.loads(gzip.decompress(path.read_bytes()))["format"] == records.RECORD_FORMAT
 
 
 def test_bad_records_are_named(tmp_path):
-    with pytest.raises(store.StoreError, match="no record"):
-        store.read_record(tmp_path / "missing.json.gz")
+    with pytest.raises(records.StoreError, match="no record"):
+        records.read_record(tmp_path / "missing.json.gz")
     (tmp_path / "torn.json.gz").write_bytes(b"not gzip")
-    with pytest.raises(store.StoreError, match="cannot read"):
-        store.read_record(tmp_path / "torn.json.gz")
+    with pytest.raises(records.StoreError, match="cannot read"):
+        records.read_record(tmp_path / "torn.json.gz")
     (tmp_path / "old.json.gz").write_bytes(gzip.compress(b'{"format": 0}'))
-    with pytest.raises(store.StoreError, match="format"):
-        store.read_record(tmp_path / "old.json.gz")
+    with pytest.raises(records.StoreError, match="format"):
+        records.read_record(tmp_path / "old.json.gz")
     (tmp_path / "empty").mkdir()
     (tmp_path / "empty" / rundir.CONFIG).write_text("{}")
-    with pytest.raises(store.StoreError, match="no finished iteration"):
-        store.export_run(tmp_path / "empty", tmp_path / "x.json.gz")
+    with pytest.raises(records.StoreError, match="no finished iteration"):
+        records.export_run(tmp_path / "empty", tmp_path / "x.json.gz")
 
 
 def test_the_sweep_records_finished_runs_and_skips_recorded_ones(tmp_path):
@@ -97,7 +98,7 @@ def test_the_sweep_records_finished_runs_and_skips_recorded_ones(tmp_path):
     points = expand_grid([ENV], ["ppo"], [1], fields)
     results = run_sweep(points, tmp_path / "runs", store=tmp_path / "store")
     assert [r.status for r in results] == ["finished"]
-    record = store.read_record(store.record_path(tmp_path / "store", points[0].name))
+    record = records.read_record(records.record_path(tmp_path / "store", points[0].name))
     assert len(record["metrics"]) == 2 and record["stages"]["init"] == 1
     assert {r["stage"] for r in record["offpolicy"]} <= {"init", "half", "max", "init+half", "half+max",
                                                          "init+max", "init+half+max"}

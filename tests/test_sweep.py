@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from robustgrad.ppo import rundir
-from robustgrad.sweep import (GridPoint, SweepError, expand_grid, final_return, main, parse_sweep_args, run_point,
+from robustgrad.experiments.sweep import (GridPoint, SweepError, expand_grid, final_return, main, parse_sweep_args, run_point,
                               run_sweep, summary_table)
 
 

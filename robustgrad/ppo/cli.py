@@ -1,5 +1,6 @@
-"""Console scripts: ``robustgrad-ppo`` (train), ``robustgrad-eval`` (evaluate a run), ``robustgrad-plot`` (figures),
-``robustgrad-probe`` (the off-policy protocol from a run's snapshots).
+"""Console scripts of the reference PPO: ``robustgrad-ppo`` (train), ``robustgrad-eval`` (evaluate a run),
+``robustgrad-probe`` (the off-policy protocol from a run's snapshots). ``robustgrad-plot`` and ``robustgrad-sweep``
+are the experiments layer's (:mod:`robustgrad.experiments.cli`, :mod:`robustgrad.experiments.sweep`).
 
 Bad input (unknown env id or algo, non-positive steps, a run directory that holds another run, a
 corrupt checkpoint, ...) ends with a one-line ``<prog>: error: ...`` on stderr and exit status 2.
@@ -22,7 +23,7 @@ import tyro
 from robustgrad.ppo import rundir
 from robustgrad.ppo.config import ALGOS, Args, ConfigError, preset
 
-__all__ = ["eval_main", "parse_train_args", "plot_main", "probe_main", "train_main"]
+__all__ = ["eval_main", "fail", "parse_train_args", "probe_main", "train_main"]
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
@@ -38,7 +39,8 @@ _WRITE_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM
 """OSErrors of a run directory that cannot be written (full disk, permissions, a file in the way)."""
 
 
-def _fail(prog: str, exc: BaseException) -> NoReturn:
+def fail(prog: str, exc: BaseException | str) -> NoReturn:
+    """End the command with one line ``<prog>: error: ...`` on stderr and exit status 2."""
     message = " ".join(str(exc).split())
     print(f"{prog}: error: {message}", file=sys.stderr)
     sys.exit(2)
@@ -123,7 +125,7 @@ def train_main(argv: Optional[list[str]] = None) -> None:
     try:  # before torch is imported: --help answers at once
         args = parse_train_args(argv)
     except (ConfigError, rundir.RunDirError) as exc:
-        _fail("robustgrad-ppo", exc)
+        fail("robustgrad-ppo", exc)
     try:
         from robustgrad.ppo.train import train
 
@@ -132,11 +134,11 @@ def train_main(argv: Optional[list[str]] = None) -> None:
 
         run_dir = train(args, progress=_print_progress(args.total_steps // args.steps_per_iteration))
     except _user_errors() as exc:
-        _fail("robustgrad-ppo", exc)
+        fail("robustgrad-ppo", exc)
     except OSError as exc:
         if exc.errno not in _WRITE_ERRORS:
             raise
-        _fail("robustgrad-ppo", f"cannot write {exc.filename or 'the run directory'}: {exc.strerror}. The last "
+        fail("robustgrad-ppo", f"cannot write {exc.filename or 'the run directory'}: {exc.strerror}. The last "
                                 f"checkpoint is intact: free space (or fix the permissions) and rerun with --resume")
     print(f"run directory: {run_dir}", flush=True)
 
@@ -158,7 +160,7 @@ def eval_main(argv: Optional[list[str]] = None) -> None:
             progress=lambda i, ret, length: print(f"episode {i + 1}: return {ret:.1f}, length {length}", flush=True),
         )
     except (*_user_errors(), ValueError) as exc:
-        _fail("robustgrad-eval", exc)
+        fail("robustgrad-eval", exc)
     print(json.dumps(result), flush=True)
 
 
@@ -181,96 +183,7 @@ def probe_main(argv: Optional[list[str]] = None) -> None:
         chosen = None if options.iteration is None else {f"iteration-{k}": k for k in options.iteration}
         chosen = offpolicy.probe_stages(options.run_dir, chosen)
     except (*_user_errors(), snapshots.SnapshotError) as exc:
-        _fail("robustgrad-probe", exc)
+        fail("robustgrad-probe", exc)
     for name, iteration in chosen.items():
         print(f"{name}: iteration {iteration}", flush=True)
     print(f"records: {Path(options.run_dir) / rundir.OFFPOLICY}", flush=True)
-
-
-def _paper_main(argv: list[str]) -> None:
-    """``robustgrad-plot paper RUN_DIR... --out DIR``: the paper's figures (robustgrad.ppo.figures)."""
-    parser = argparse.ArgumentParser(prog="robustgrad-plot paper", description=_paper_main.__doc__)
-    parser.add_argument("run_dirs", nargs="+", help="run directories written by robustgrad-ppo or robustgrad-sweep")
-    parser.add_argument("--out", required=True, help="directory for the PNG files")
-    parser.add_argument("--random-returns", default=None,
-                        help="JSON {env: random-agent return} (robustgrad-plot random-returns): adds Fig. 3 and Fig. 5")
-    parser.add_argument("--summary", default=None, help="also write the RESULTS.md numbers as JSON to this file")
-    parser.add_argument("--dpi", type=int, default=80, help="PNG resolution (default 80)")
-    parser.add_argument("--aggregate", default=None, metavar="NAME",
-                        help="one set of figures over all the runs (mean over tasks), named fig_*_NAME.png")
-    options = parser.parse_args(argv)
-    from robustgrad.ppo import figures
-
-    random = json.loads(open(options.random_returns).read()) if options.random_returns else None
-    paths = figures.paper_figures(options.run_dirs, options.out, random, dpi=options.dpi, aggregate=options.aggregate)
-    if options.summary:
-        summary = figures.summarise(figures.load_runs(options.run_dirs), random or {})
-        with open(options.summary, "w") as file:
-            file.write(json.dumps(summary, indent=1, sort_keys=True) + "\n")
-        paths.append(options.summary)
-    print("\n".join(str(path) for path in paths), flush=True)
-
-
-def _results_main(argv: list[str]) -> None:
-    """``robustgrad-plot results STORE --out DIR [--results FILE]``: docs/RESULTS.md's figures and tables from the
-    results store alone (robustgrad.ppo.report)."""
-    parser = argparse.ArgumentParser(prog="robustgrad-plot results", description=_results_main.__doc__)
-    parser.add_argument("store", help="results store (docs/results): *.json.gz records and random_returns.json")
-    parser.add_argument("--out", required=True, help="directory for the PNG files")
-    parser.add_argument("--results", default=None,
-                        help="Markdown file whose <!-- begin NAME --> ... <!-- end NAME --> tables are rewritten")
-    parser.add_argument("--dpi", type=int, default=110, help="PNG resolution (default 110)")
-    options = parser.parse_args(argv)
-    from robustgrad.ppo import report
-
-    paths = report.build(options.store, options.out, options.results, dpi=options.dpi)
-    print("\n".join(str(path) for path in paths), flush=True)
-
-
-def _random_returns_main(argv: list[str]) -> None:
-    """``robustgrad-plot random-returns --envs ENV... --out FILE``: random-agent returns for normalised rewards."""
-    parser = argparse.ArgumentParser(prog="robustgrad-plot random-returns", description=_random_returns_main.__doc__)
-    parser.add_argument("--envs", nargs="+", required=True, help="environment ids")
-    parser.add_argument("--episodes", type=int, default=10, help="episodes per env (default 10)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the envs and the actions (default 0)")
-    parser.add_argument("--out", required=True, help="JSON file to write {env: mean return}")
-    options = parser.parse_args(argv)
-    from robustgrad.ppo.figures import random_returns
-
-    result = {}
-    for env in options.envs:
-        result[env] = random_returns(env, options.episodes, options.seed)
-        print(f"{env}: random-agent return {result[env]:.1f} over {options.episodes} episodes", flush=True)
-    with open(options.out, "w") as file:
-        file.write(json.dumps(result, indent=1, sort_keys=True) + "\n")
-
-
-def plot_main(argv: Optional[list[str]] = None) -> None:
-    """``robustgrad-plot RUN_DIR... --out DIR``: reward, KL and kurtosis figures (PNG).
-
-    Sub-commands: ``robustgrad-plot paper RUN_DIR... --out DIR`` (the paper's figures),
-    ``robustgrad-plot results STORE --out DIR --results FILE`` (docs/RESULTS.md from the results store) and
-    ``robustgrad-plot random-returns --envs ENV... --out FILE`` (random-agent returns).
-    """
-    argv = sys.argv[1:] if argv is None else argv
-    commands = {"paper": ("robustgrad-plot paper", _paper_main),
-                "results": ("robustgrad-plot results", _results_main),
-                "random-returns": ("robustgrad-plot random-returns", _random_returns_main)}
-    if argv and argv[0] in commands:
-        prog, command = commands[argv[0]]
-        try:
-            command(argv[1:])
-        except (*_user_errors(), ValueError, OSError) as exc:
-            _fail(prog, exc)
-        return
-    parser = argparse.ArgumentParser(prog="robustgrad-plot", description=plot_main.__doc__)
-    parser.add_argument("run_dirs", nargs="+", help="run directories written by robustgrad-ppo")
-    parser.add_argument("--out", required=True, help="directory for the PNG files")
-    options = parser.parse_args(argv)
-    try:
-        from robustgrad.ppo.plot import plot_runs
-
-        paths = plot_runs(options.run_dirs, options.out)
-    except (*_user_errors(), ValueError) as exc:
-        _fail("robustgrad-plot", exc)
-    print("\n".join(str(path) for path in paths), flush=True)

@@ -26,6 +26,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from robustgrad.ppo.config import Args
 
 __all__ = [
@@ -38,6 +40,7 @@ __all__ = [
     "TAILS",
     "RunDirError",
     "append_jsonl",
+    "carried_returns",
     "atomic_write",
     "config_from_dict",
     "config_to_dict",
@@ -205,3 +208,14 @@ def truncate_jsonl(path: Path, last_iteration: int) -> None:
     (atomic rewrite; no-op if absent)."""
     if path.exists():
         write_jsonl(path, [record for record in read_jsonl(path) if record.get("iteration", 0) <= last_iteration])
+
+
+def carried_returns(metrics: list[dict[str, Any]]) -> np.ndarray:
+    """The ``episodic_return`` of each metrics row, the last one carried forward over iterations that finished no
+    episode (NaN before the first): the one definition of a run's per-iteration return."""
+    out, last = np.full(len(metrics), np.nan), np.nan
+    for i, record in enumerate(metrics):
+        value = record.get("episodic_return")
+        last = last if value is None else float(value)
+        out[i] = last
+    return out

@@ -19,10 +19,10 @@ characters replaced by ``-``. The same command therefore always maps a point to 
 - any other run is started, or continued from its checkpoint with the PPO's ``--resume``;
 - a run that fails is reported with its error; the other runs go on, and the exit status is 1.
 
-With ``--store DIR`` (the results store, :mod:`robustgrad.ppo.store`), a point whose record is in DIR
+With ``--store DIR`` (the results store, :mod:`robustgrad.experiments.records`), a point whose record is in DIR
 is skipped without looking at its run directory, and a run that finishes is turned into a record there:
 first, if it kept snapshots (``--snapshot-every``), the off-policy protocol at the stages chosen from
-its returns (:func:`robustgrad.ppo.offpolicy.probe_stages`), then :func:`robustgrad.ppo.store.export_run`.
+its returns (:func:`robustgrad.ppo.offpolicy.probe_stages`), then :func:`robustgrad.experiments.records.export_run`.
 A store committed as runs finish lets another machine continue the sweep without repeating one.
 
 Backends: ``local`` (a process pool of ``--workers`` processes, default the number of cores, one
@@ -30,8 +30,9 @@ torch thread per run) and ``ray`` (one Ray task per run, ``num_cpus=1``; ``--add
 running cluster, otherwise Ray starts a local one; needs the ``robustgrad[ray]`` extra). On a
 cluster, ``--out`` must be a directory that every node sees (a shared file system).
 
-The sweep ends with a summary table: mean ± std over seeds of each run's final return (the mean
-episodic return of its last :data:`FINAL_ITERATIONS` iterations) per env, algo and swept field.
+The sweep ends with a summary table: mean ± std over seeds of each run's final return
+(:func:`robustgrad.experiments.records.final_return`, the number docs/RESULTS.md prints) per env, algo and swept
+field.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ import argparse
 import dataclasses
 import difflib
 import itertools
+import math
 import os
 import re
 import sys
@@ -53,11 +55,11 @@ from typing import Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
-from robustgrad.ppo import checkpoints, rundir
+from robustgrad.experiments import records
+from robustgrad.ppo import rundir
 from robustgrad.ppo.config import ALGOS, Args, ConfigError
 
 __all__ = [
-    "FINAL_ITERATIONS",
     "GridPoint",
     "RunResult",
     "SweepError",
@@ -71,8 +73,6 @@ __all__ = [
     "summary_table",
 ]
 
-FINAL_ITERATIONS = 10
-"""The final return of a run is the mean episodic return of its last this-many iterations."""
 
 _GRID_AXES = ("env", "algo", "seed")
 """Fields that have their own sweep options (``--envs``, ``--algos``, ``--seeds``)."""
@@ -287,7 +287,9 @@ def _planned_iterations(args: Args) -> int:
 
 
 def _checkpoint_iteration(run_dir: Path) -> int:
-    state = checkpoints.load_checkpoint(run_dir / rundir.CHECKPOINT)
+    from robustgrad.ppo.checkpoints import load_checkpoint  # torch: only where a run is checked or started
+
+    state = load_checkpoint(run_dir / rundir.CHECKPOINT)
     return 0 if state is None else int(state["iteration"])
 
 
@@ -296,14 +298,14 @@ def is_finished(run_dir: Path, args: Args) -> bool:
     return _checkpoint_iteration(run_dir) >= _planned_iterations(args)
 
 
-def final_return(run_dir: Path, last: int = FINAL_ITERATIONS) -> Optional[float]:
-    """Mean episodic return over the last ``last`` iterations that finished an episode (None if none did)."""
-    return _final_return(rundir.read_jsonl(run_dir / rundir.METRICS), last)
+def final_return(run_dir: Path) -> Optional[float]:
+    """The run's :func:`robustgrad.experiments.records.final_return` (None if no episode finished)."""
+    return _final_return(rundir.read_jsonl(run_dir / rundir.METRICS))
 
 
-def _final_return(metrics: list[dict], last: int = FINAL_ITERATIONS) -> Optional[float]:
-    returns = [record["episodic_return"] for record in metrics if record.get("episodic_return") is not None]
-    return float(np.mean(returns[-last:])) if returns else None
+def _final_return(metrics: list[dict]) -> Optional[float]:
+    value = records.final_return(metrics)
+    return None if math.isnan(value) else value
 
 
 def run_point(point: GridPoint, out: str, store: Optional[str] = None) -> RunResult:
@@ -314,13 +316,13 @@ def run_point(point: GridPoint, out: str, store: Optional[str] = None) -> RunRes
     try:
         import torch
 
-        from robustgrad.ppo import offpolicy, store as results
+        from robustgrad.ppo import offpolicy
         from robustgrad.ppo.cli import parse_train_args
         from robustgrad.ppo.train import train
 
-        record = None if store is None else results.record_path(store, point.name)
+        record = None if store is None else records.record_path(store, point.name)
         if record is not None and record.exists():
-            metrics = results.read_record(record)["metrics"]
+            metrics = records.read_record(record)["metrics"]
             return RunResult(point.name, "skipped", metrics[-1]["iteration"], _final_return(metrics),
                              time.perf_counter() - start)
         torch.set_num_threads(1)
@@ -332,7 +334,7 @@ def run_point(point: GridPoint, out: str, store: Optional[str] = None) -> RunRes
         if record is not None:
             if args.snapshot_every:
                 offpolicy.probe_stages(run_dir)
-            results.export_run(run_dir, record)
+            records.export_run(run_dir, record)
         return RunResult(point.name, status, _checkpoint_iteration(run_dir), final_return(run_dir),
                          time.perf_counter() - start)
     except (Exception, SystemExit) as exc:  # isolate the run (SystemExit: tyro rejecting a value)

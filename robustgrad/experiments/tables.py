@@ -4,7 +4,7 @@
 
     robustgrad-plot results docs/results --out docs --results docs/RESULTS.md
 
-reads every record under the store (:mod:`robustgrad.ppo.store`; ``main/``, ``anneal/``) and its
+reads every record under the store (:mod:`robustgrad.experiments.records`; ``main/``, ``anneal/``) and its
 ``random_returns.json``, draws the paper's figures for each family of tasks (MuJoCo, dm-control: the mean over
 the family's tasks, as the paper aggregates) into ``--out``, and rewrites each generated table of the results
 file in place: a table sits between ``<!-- begin NAME -->`` and ``<!-- end NAME -->`` lines, and the prose
@@ -12,12 +12,12 @@ around it is left as it is. :data:`TABLES` lists the names.
 
 Conventions (stated once, used by every table):
 
-- the **final return** of a run is the mean episodic return of its last :data:`FINAL` iterations (returns
+- the **final return** of a run is the mean episodic return of its last :data:`~robustgrad.experiments.records.FINAL` iterations (returns
   carried forward over iterations that finish no episode); ``early`` is the same at 150k steps;
 - the **normalised score** is (R − R_random) / (R_PPO,max − R_random), R_PPO,max the largest seed-averaged
   per-iteration return of the ``ppo`` runs on that task (the paper's Fig. 5 reference);
 - per task: mean over runs [95 % bootstrap CI] (n runs); across a family's tasks: the IQM and the probability
-  of improvement with stratified-bootstrap 95 % CIs (:mod:`robustgrad.ppo.aggregate`);
+  of improvement with stratified-bootstrap 95 % CIs (:mod:`robustgrad.experiments.stats`);
 - on-policy statistics "a → b": mean over runs of the first :data:`WINDOW` probed iterations → the last ones;
   off-policy "a → b": the first → the last epoch (32 steps) of the 320 steps at a stage.
 """
@@ -32,13 +32,11 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from robustgrad.ppo import aggregate, figures
-from robustgrad.ppo.figures import Run
+from robustgrad.experiments import figures, records, stats
+from robustgrad.experiments.records import Run
 
-__all__ = ["CLEANRL_V4", "FINAL", "TABLES", "WINDOW", "build", "load_store", "tables", "update_results"]
+__all__ = ["CLEANRL_V4", "TABLES", "WINDOW", "build", "load_store", "tables", "update_results"]
 
-FINAL = 10
-"""Iterations averaged for a run's final return."""
 EARLY_STEP = 150_000
 """The step of the "early training" figures (the scale of this project's first reproduction)."""
 WINDOW = 5
@@ -53,23 +51,14 @@ _BLOCK = re.compile(r"(<!-- begin (?P<name>[a-z0-9-]+) -->\n).*?(<!-- end (?P=na
 
 def load_store(store: str | Path) -> list[Run]:
     """Every record under ``store`` (recursively), in name order."""
-    return figures.load_records(sorted(Path(store).rglob("*.json.gz")))
+    return records.load_records(sorted(Path(store).rglob("*.json.gz")))
 
 
 def _family(env: str) -> str:
     return "dm_control" if env.startswith("dm_control/") else "mujoco"
 
 
-def _final(run: Run, step: Optional[int] = None) -> float:
-    """Mean return of the FINAL iterations up to ``step`` (default: the run's end)."""
-    returns = run.returns()
-    if step is not None:
-        returns = returns[: step // run.config["steps_per_iteration"]]
-    tail = returns[-FINAL:]
-    return float(np.nanmean(tail)) if np.isfinite(tail).any() else float("nan")
-
-
-def _fmt(estimate: Optional[aggregate.Estimate], digits: int = 2) -> str:
+def _fmt(estimate: Optional[stats.Estimate], digits: int = 2) -> str:
     if estimate is None:
         return "n/a"
     return f"{estimate.value:.{digits}f} [{estimate.low:.{digits}f}, {estimate.high:.{digits}f}]"
@@ -88,7 +77,7 @@ class _Runs:
         self.runs = list(runs)
         self.random = random
         self.main = [run for run in runs if not run.config.get("anneal_lr")]
-        normalised = figures.normalised_returns(self.runs, random)  # the reference: the constant-lr ppo runs
+        normalised = stats.normalised_returns(self.runs, random)  # the reference: the constant-lr ppo runs
         self.normalised = {id(run): normalised[i] for i, run in enumerate(self.runs) if i in normalised}
 
     def of(self, env: str, group: str) -> list[Run]:
@@ -105,8 +94,7 @@ class _Runs:
             return float("nan")
         if step is not None:
             curve = curve[: step // run.config["steps_per_iteration"]]
-        tail = curve[-FINAL:]
-        return float(np.nanmean(tail)) if np.isfinite(tail).any() else float("nan")
+        return records.tail_mean(curve)
 
     def matrix(self, family: str, group: str, step: Optional[int] = None) -> Optional[np.ndarray]:
         """Normalised scores ``[runs, tasks]`` of ``group`` on the family's tasks (see :meth:`values`)."""
@@ -128,11 +116,11 @@ class _Runs:
 def _cell(runs: Sequence[Run], value: Callable[[Run], float], digits: int) -> str:
     """``value`` of each run with a finite one: mean [95 % CI] (runs)."""
     values = [v for v in (value(run) for run in runs) if np.isfinite(v)]
-    return f"{_fmt(aggregate.task_mean(values), digits)} ({len(values)})" if values else "n/a"
+    return f"{_fmt(stats.task_mean(values), digits)} ({len(values)})" if values else "n/a"
 
 
 def _cell_final(runs: Sequence[Run], step: Optional[int] = None, digits: int = 0) -> str:
-    return _cell(runs, lambda run: _final(run, step), digits)
+    return _cell(runs, lambda run: run.final_return(step), digits)
 
 
 def table_compute(data: _Runs) -> str:
@@ -163,14 +151,14 @@ def table_normalised(data: _Runs) -> str:
         cells = []
         for algo in ALGOS:
             scores = [s for s in (data.score(run) for run in data.of(env, algo)) if np.isfinite(s)]
-            cells.append(f"{_fmt(aggregate.task_mean(scores))} ({len(scores)})" if scores else "n/a")
+            cells.append(f"{_fmt(stats.task_mean(scores))} ({len(scores)})" if scores else "n/a")
         rows.append([env, *cells])
     for family, name in FAMILIES.items():
         cells = []
         for algo in ALGOS:
             matrix = data.matrix(family, algo)
             shape = "" if matrix is None else f" ({matrix.shape[0]}×{matrix.shape[1]})"
-            cells.append("n/a" if matrix is None else f"**{_fmt(aggregate.iqm(matrix))}**{shape}")
+            cells.append("n/a" if matrix is None else f"**{_fmt(stats.iqm(matrix))}**{shape}")
         rows.append([f"IQM, {name}", *cells])
     return _table(["task", *ALGOS], rows)
 
@@ -182,8 +170,8 @@ def table_early(data: _Runs) -> str:
         for algo in ALGOS[:3]:
             early, final = data.matrix(family, algo, EARLY_STEP), data.matrix(family, algo)
             if final is not None:
-                early_iqm = None if early is None else aggregate.iqm(early)
-                rows.append([name, algo, _fmt(early_iqm), _fmt(aggregate.iqm(final))])
+                early_iqm = None if early is None else stats.iqm(early)
+                rows.append([name, algo, _fmt(early_iqm), _fmt(stats.iqm(final))])
     return _table(["family", "algo", "IQM at 150k steps", "IQM at 1M steps"], rows)
 
 
@@ -195,7 +183,7 @@ def table_improvement(data: _Runs) -> str:
         for x, y in pairs:
             mx, my = data.matrix(family, x), data.matrix(family, y)
             if mx is not None and my is not None:
-                rows.append([name, f"P({x} > {y})", _fmt(aggregate.probability_of_improvement(mx, my))])
+                rows.append([name, f"P({x} > {y})", _fmt(stats.probability_of_improvement(mx, my))])
     return _table(["family", "comparison", "probability [95 % CI]"], rows)
 
 
@@ -214,7 +202,8 @@ def table_stages(data: _Runs) -> str:
     keyed = defaultdict(list)
     for run in data.main:
         stages = sorted({(r.get("stage"), r["iteration"]) for r in run.tails if r.get("stage")})
-        keyed[(run.env, run.group)].append((run.config["seed"], dict(stages)))
+        if stages:
+            keyed[(run.env, run.group)].append((run.config["seed"], dict(stages)))
     rows = []
     for (env, group), members in sorted(keyed.items()):
         cells = [f"s{seed}: {stages.get('half', '–')} / {stages.get('max', '–')}"
@@ -225,7 +214,7 @@ def table_stages(data: _Runs) -> str:
 
 def _onpolicy_curve(runs: Sequence[Run], network: str, key: str) -> Optional[np.ndarray]:
     """The on-policy statistic per probed iteration, averaged over the runs (None if no run has it)."""
-    curve = figures.mean_curve(figures.select(runs, phase="on-policy", network=network, variant="update"),
+    curve = stats.mean_curve(records.select(runs, phase="on-policy", network=network, variant="update"),
                                "iteration", key)
     return None if curve is None else curve[1]
 
@@ -273,9 +262,9 @@ def table_c3(data: _Runs) -> str:
 
 
 def _offpolicy(runs: Sequence[Run], stage: str, network: str, key: str) -> str:
-    records = [r for r in figures.select(runs, phase="off-policy", network=network, variant="update")
-               if r.get("stage") == stage]
-    curve = figures.mean_curve(records, "step", key)
+    tails = [r for r in records.select(runs, phase="off-policy", network=network, variant="update")
+             if r.get("stage") == stage]
+    curve = stats.mean_curve(tails, "step", key)
     if curve is None:
         return "n/a"
     return f"{np.nanmean(curve[1][:32]):.2f} → {np.nanmean(curve[1][-32:]):.2f}"
@@ -297,7 +286,7 @@ def table_c5(data: _Runs) -> str:
     """C5: PPO-NoClip off-policy κ^¼ with PPO's heuristics added one at a time (mean over all stages' steps)."""
     rows = []
     for env in data.envs():
-        off = figures.select(data.of(env, "ppo-noclip"), phase="off-policy")
+        off = records.select(data.of(env, "ppo-noclip"), phase="off-policy")
         cells = []
         for network, clip in (("actor", "ratio-clip"), ("critic", "value-clip")):
             values = []
@@ -319,9 +308,9 @@ def _kl(runs: Sequence[Run]) -> tuple[str, str, str, str]:
     halves = [np.mean([np.nanmedian(np.array_split(c, 2)[half]) for c in curves]) for half in (0, 1)]
     length = min(len(c) for c in curves)
     mean_curve = np.nanmean(np.stack([c[:length] for c in curves]), axis=0)
-    smooth = np.convolve(mean_curve, np.ones(FINAL) / FINAL, "valid")
-    return (_fmt(aggregate.task_mean([np.nanmean(c) for c in curves]), 3), f"{halves[0]:.3f} / {halves[1]:.3f}",
-            f"{max(np.nanmax(c) for c in curves):.2f}", f"{(np.argmax(smooth) + FINAL / 2) / length:.2f}")
+    smooth = np.convolve(mean_curve, np.ones(records.FINAL) / records.FINAL, "valid")
+    return (_fmt(stats.task_mean([np.nanmean(c) for c in curves]), 3), f"{halves[0]:.3f} / {halves[1]:.3f}",
+            f"{max(np.nanmax(c) for c in curves):.2f}", f"{(np.argmax(smooth) + records.FINAL / 2) / length:.2f}")
 
 
 def table_c7(data: _Runs) -> str:
@@ -346,7 +335,7 @@ def _metric(run: Run, key: str, reduce: Callable[[np.ndarray], float]) -> float:
 
 def _final_std(runs: Sequence[Run]) -> str:
     """The policy's action std, mean of the FINAL iterations: mean over runs [95 % CI] (runs)."""
-    return _cell(runs, lambda run: _metric(run, "policy/action_std", lambda v: np.nanmean(v[-FINAL:])), 2)
+    return _cell(runs, lambda run: _metric(run, "policy/action_std", lambda v: np.nanmean(v[-records.FINAL:])), 2)
 
 
 def table_c6(data: _Runs) -> str:
@@ -380,9 +369,9 @@ def _offpolicy_change(network: str, key: str) -> Callable[[Run], float]:
     def change(run: Run) -> float:
         changes = []
         for stage in ("init", "half", "max"):
-            records = [r for r in figures.select([run], phase="off-policy", network=network, variant="update")
-                       if r.get("stage") == stage]
-            curve = figures.mean_curve(records, "step", key)
+            tails = [r for r in records.select([run], phase="off-policy", network=network, variant="update")
+                     if r.get("stage") == stage]
+            curve = stats.mean_curve(tails, "step", key)
             if curve is not None:
                 changes.append(np.nanmean(curve[1][-32:]) - np.nanmean(curve[1][:32]))
         return float(np.mean(changes)) if changes else float("nan")
@@ -392,7 +381,7 @@ def _offpolicy_change(network: str, key: str) -> Callable[[Run], float]:
 def _heuristic_gap(network: str, variant: str) -> Callable[[Run], float]:
     """A run's mean off-policy κ^¼ (all stages' steps) with ``variant``'s heuristics minus that without."""
     def mean(run: Run, name: str) -> float:
-        ks = [r["kurtosis"] for r in figures.select([run], phase="off-policy", network=network, variant=name)
+        ks = [r["kurtosis"] for r in records.select([run], phase="off-policy", network=network, variant=name)
               if isinstance(r.get("kurtosis"), (int, float))]
         return float(np.mean(ks)) if ks else float("nan")
     return lambda run: mean(run, variant) - mean(run, "update")
@@ -430,12 +419,12 @@ def table_claims(data: _Runs) -> str:
         for family in FAMILIES:
             values = data.values(family, group, value)
             shape = "" if values is None else f" ({values.shape[0]}×{values.shape[1]})"
-            cells.append("n/a" if values is None else f"{_signed(aggregate.family_mean(values))}{shape}")
+            cells.append("n/a" if values is None else f"{_signed(stats.family_mean(values))}{shape}")
         rows.append([claim, quantity, group, *cells])
     return _table(["claim", "quantity", "algo", *FAMILIES.values()], rows)
 
 
-def _signed(estimate: aggregate.Estimate) -> str:
+def _signed(estimate: stats.Estimate) -> str:
     return f"{estimate.value:+.2f} [{estimate.low:+.2f}, {estimate.high:+.2f}]"
 
 

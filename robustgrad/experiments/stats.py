@@ -17,14 +17,20 @@ it as the uncertainty these runs leave, not as a property of the algorithm.
 
 from __future__ import annotations
 
+import os
 import warnings
 from dataclasses import dataclass
-from typing import Any, Callable, Optional, Sequence
+from collections import defaultdict
+from typing import TYPE_CHECKING, Any, Callable, Optional, Sequence
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from robustgrad.experiments.records import Run
+
 __all__ = [
-    "CONFIDENCE", "REPS", "Estimate", "family_mean", "improvement", "iqm", "probability_of_improvement", "task_mean",
+    "CONFIDENCE", "REPS", "Estimate", "family_mean", "improvement", "iqm", "mean_curve", "normalised_returns",
+    "probability_of_improvement", "task_mean",
 ]
 
 REPS = 10_000
@@ -46,6 +52,9 @@ class Estimate:
 
 
 def _rliable() -> tuple[Any, Any]:
+    # arch (rliable's bootstrap) jit-compiles its volatility models with numba when it can; the bootstrap uses none
+    # of them, so reading results does without numba's import (unless the caller asked for it)
+    os.environ.setdefault("ARCH_DISABLE_NUMBA", "1")
     try:
         from rliable import library, metrics
     except ImportError as exc:
@@ -132,3 +141,42 @@ def improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
     Mann-Whitney call per task, which makes its bootstrap ~100× faster."""
     x, y = scores_x[:, None, :], scores_y[None, :, :]
     return float(np.mean((x > y).mean(axis=(0, 1)) + 0.5 * (x == y).mean(axis=(0, 1))))
+
+
+def mean_curve(records: Sequence[dict[str, Any]], x_key: str, key: str,
+           smooth: int = 1) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(x, mean, std) of ``key`` over the runs: each run's value per x, then mean and std across runs."""
+    per_run: dict[int, dict[int, float]] = defaultdict(dict)
+    for record in records:
+        value = record.get(key)
+        if isinstance(value, (int, float)) and np.isfinite(value):
+            per_run[record["_run"]][record[x_key]] = float(value)
+    if not per_run:
+        return None
+    xs = np.array(sorted({x for values in per_run.values() for x in values}))
+    table = np.full((len(per_run), len(xs)), np.nan)
+    for row, values in enumerate(per_run.values()):
+        for col, x in enumerate(xs):
+            table[row, col] = values.get(x, np.nan)
+    if smooth > 1:
+        kernel = np.ones(smooth) / smooth
+        table = np.stack([np.convolve(np.nan_to_num(r, nan=np.nanmean(r)), kernel, mode="valid") for r in table])
+        stride = max(1, smooth // 8)  # neighbours of a moving average are alike: keep every stride-th point
+        xs, table = xs[smooth - 1::stride], table[:, ::stride]
+    with np.errstate(all="ignore"):
+        return xs, np.nanmean(table, axis=0), np.nanstd(table, axis=0)
+
+
+def normalised_returns(runs: Sequence["Run"], random: dict[str, float]) -> dict[int, np.ndarray]:
+    """Per run index, (R − R_random)/(R_PPO,max − R_random) per iteration, with R_PPO,max the largest
+    seed-averaged per-iteration return of the env's ``ppo`` runs (runs of an env without PPO runs or
+    without a random return are left out)."""
+    ppo_max: dict[str, float] = {}
+    for env in {run.env for run in runs}:
+        curves = [run.returns() for run in runs if run.env == env and run.group == "ppo" and run.metrics]
+        if curves and env in random:
+            length = min(len(c) for c in curves)
+            with np.errstate(all="ignore"):
+                ppo_max[env] = float(np.nanmax(np.nanmean(np.stack([c[:length] for c in curves]), axis=0)))
+    return {i: (run.returns() - random[run.env]) / (ppo_max[run.env] - random[run.env])
+            for i, run in enumerate(runs) if run.env in ppo_max and run.metrics}

@@ -34,20 +34,18 @@ draw the gradient curves without the scalar decompositions. Reference lines: Gau
 from __future__ import annotations
 
 from collections import defaultdict
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
-from robustgrad.ppo import rundir, store
-from robustgrad.ppo.config import PRESETS
-from robustgrad.ppo.rundir import OFFPOLICY
-from robustgrad.ppo.plot import GAUSSIAN_KURTOSIS
+from robustgrad.ppo import rundir
+from robustgrad.experiments import stats
+from robustgrad.experiments.records import Run, load_runs, select, tail_mean
 
 __all__ = [
     "ESTIMATORS",
-    "Run",
+    "GAUSSIAN_KURTOSIS",
     "advantage_histograms",
     "advantage_signs",
     "fig1_onpolicy",
@@ -56,18 +54,15 @@ __all__ = [
     "fig4_heuristics",
     "fig5_rewards",
     "kl_curves",
-    "load_records",
-    "load_runs",
-    "normalised_returns",
     "paper_figures",
-    "mean_curve",
     "random_returns",
     "save",
-    "select",
     "summarise",
     "write_figures",
 ]
 
+GAUSSIAN_KURTOSIS = 3.0 ** 0.25
+"""κ^¼ of a Gaussian (≈ 1.316), the dotted reference line of the paper's kurtosis figures."""
 ESTIMATORS: dict[str, tuple[str, float]] = {
     "kurtosis": ("kurtosis κ^¼", GAUSSIAN_KURTOSIS),
     "alpha": ("alpha-index α", 2.0),
@@ -81,93 +76,6 @@ KL_SMOOTH = 10
 """KL curves are a moving average over this many iterations."""
 
 
-@dataclass
-class Run:
-    """One run's config, metrics, tail records (on- and off-policy) and advantage histograms.
-
-    Attributes:
-        source: the run directory or the store record it was read from.
-        advantages: :func:`robustgrad.ppo.store.advantage_histograms` of its probed iterations (empty
-            ``iterations`` when it recorded none).
-    """
-
-    source: Path
-    config: dict[str, Any]
-    metrics: list[dict[str, Any]]
-    tails: list[dict[str, Any]]
-    advantages: dict[str, Any]
-
-    @property
-    def env(self) -> str:
-        """The environment id."""
-        return self.config["env"]
-
-    @property
-    def group(self) -> str:
-        """``algo``, with ``(N epochs)`` when the policy epochs differ from the preset's, ``[aggregator]`` when the
-        aggregator differs from the preset's or the log-std takes the mean (``[gmom, log-std mean]``), and
-        ``(annealed lr)``."""
-        algo = self.config["algo"]
-        epochs = self.config["policy_epochs"]
-        group = algo if epochs == PRESETS[algo].policy_epochs else f"{algo} ({epochs} epochs)"
-        if self.custom_aggregator:
-            group = f"{group} [{self.aggregator}]"
-        return f"{group} (annealed lr)" if self.config.get("anneal_lr") else group
-
-    @property
-    def custom_aggregator(self) -> bool:
-        """Whether the run's aggregator is not its preset's (another estimator, or the log-std on the mean)."""
-        preset = PRESETS[self.config["algo"]].aggregator
-        return (self.config.get("aggregator", preset) != preset
-                or self.config.get("log_std_aggregator", "same") != "same")
-
-    @property
-    def aggregator(self) -> str:
-        """The aggregator with its parameter (``clipped-mean c=2``, ``trimmed-mean t=1``) and ``, log-std mean``
-        when the log-std takes the mean (records written before these options existed: the defaults)."""
-        name = self.config.get("aggregator", PRESETS[self.config["algo"]].aggregator)
-        if name == "clipped-mean":
-            name = f"{name} c={self.config['clip_factor']:g}"
-        elif name == "trimmed-mean":
-            name = f"{name} t={self.config['trim']}"
-        return f"{name}, log-std mean" if self.config.get("log_std_aggregator", "same") == "mean" else name
-
-    def returns(self) -> np.ndarray:
-        """Episodic return per iteration, carried forward over iterations that finished no episode."""
-        out, last = np.full(len(self.metrics), np.nan), np.nan
-        for i, record in enumerate(self.metrics):
-            value = record.get("episodic_return")
-            last = last if value is None else float(value)
-            out[i] = last
-        return out
-
-
-def _by_stage(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One record per stage: a record that serves several (``"half+max"``) is repeated for each."""
-    return [{**record, "stage": stage} if "stage" in record else record
-            for record in records for stage in record.get("stage", "").split("+")]
-
-
-def load_runs(run_dirs: Iterable[str | Path]) -> list[Run]:
-    """Read the run directories (:class:`~robustgrad.ppo.rundir.RunDirError` for one that holds no run)."""
-    runs = []
-    for run_dir in map(Path, run_dirs):
-        tails = rundir.read_jsonl(run_dir / rundir.TAILS) + _by_stage(rundir.read_jsonl(run_dir / OFFPOLICY))
-        runs.append(Run(run_dir, rundir.read_config(run_dir), rundir.read_jsonl(run_dir / rundir.METRICS), tails,
-                        store.advantage_histograms(rundir.read_jsonl(run_dir / rundir.ADVANTAGES))))
-    return runs
-
-
-def load_records(paths: Iterable[str | Path]) -> list[Run]:
-    """Read results-store records (:class:`~robustgrad.ppo.store.StoreError` for one that is not a record)."""
-    runs = []
-    for path in map(Path, paths):
-        record = store.read_record(path)
-        runs.append(Run(path, record["config"], record["metrics"], record["tails"] + _by_stage(record["offpolicy"]),
-                        record["advantage_histograms"]))
-    return runs
-
-
 def _plt() -> Any:
     import matplotlib
 
@@ -175,42 +83,6 @@ def _plt() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
-
-
-def select(runs: Iterable[Run], group: Optional[str] = None, **where: Any) -> list[dict[str, Any]]:
-    """Tail records of the runs (of ``group``) whose fields equal ``where``, each tagged with its run index."""
-    records = []
-    for index, run in enumerate(runs):
-        if group is not None and run.group != group:
-            continue
-        for record in run.tails:
-            if all(record.get(key) == value for key, value in where.items()):
-                records.append({**record, "_run": index})
-    return records
-
-
-def mean_curve(records: Sequence[dict[str, Any]], x_key: str, key: str,
-           smooth: int = 1) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(x, mean, std) of ``key`` over the runs: each run's value per x, then mean and std across runs."""
-    per_run: dict[int, dict[int, float]] = defaultdict(dict)
-    for record in records:
-        value = record.get(key)
-        if isinstance(value, (int, float)) and np.isfinite(value):
-            per_run[record["_run"]][record[x_key]] = float(value)
-    if not per_run:
-        return None
-    xs = np.array(sorted({x for values in per_run.values() for x in values}))
-    table = np.full((len(per_run), len(xs)), np.nan)
-    for row, values in enumerate(per_run.values()):
-        for col, x in enumerate(xs):
-            table[row, col] = values.get(x, np.nan)
-    if smooth > 1:
-        kernel = np.ones(smooth) / smooth
-        table = np.stack([np.convolve(np.nan_to_num(r, nan=np.nanmean(r)), kernel, mode="valid") for r in table])
-        stride = max(1, smooth // 8)  # neighbours of a moving average are alike: keep every stride-th point
-        xs, table = xs[smooth - 1::stride], table[:, ::stride]
-    with np.errstate(all="ignore"):
-        return xs, np.nanmean(table, axis=0), np.nanstd(table, axis=0)
 
 
 def _draw(ax: Any, curve: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]], label: str,
@@ -242,14 +114,14 @@ def fig1_onpolicy(runs: Sequence[Run], estimator: str = "kurtosis") -> Any:
     for algo, style in (("a2c", "--"), ("ppo", "-")):
         for network in ("actor", "critic"):
             records = select(runs, algo, phase="on-policy", network=network, variant="update")
-            _draw(axes[0], mean_curve(records, "iteration", estimator), f"{algo.upper()} {network}", linestyle=style)
+            _draw(axes[0], stats.mean_curve(records, "iteration", estimator), f"{algo.upper()} {network}", linestyle=style)
     _finish(axes[0], "(a) A2C vs PPO", "iteration", estimator)
     for ax, network, letter in ((axes[1], "actor", "b"), (axes[2], "critic", "c")):
         records = select(runs, "ppo", phase="on-policy", network=network, variant="update")
-        _draw(ax, mean_curve(records, "iteration", estimator), network)
+        _draw(ax, stats.mean_curve(records, "iteration", estimator), network)
         if estimator == "kurtosis":
-            _draw(ax, mean_curve(records, "iteration", "advantage/kurtosis"), "advantages Â")
-            _draw(ax, mean_curve(records, "iteration", "advantage/grad_over_scalar_kurtosis"), f"{network}/Â")
+            _draw(ax, stats.mean_curve(records, "iteration", "advantage/kurtosis"), "advantages Â")
+            _draw(ax, stats.mean_curve(records, "iteration", "advantage/grad_over_scalar_kurtosis"), f"{network}/Â")
         _finish(ax, f"({letter}) PPO {network}", "iteration", estimator)
     fig.suptitle(f"On-policy heavy-tailedness ({_envs(runs)})", fontsize="medium")
     fig.tight_layout()
@@ -280,36 +152,16 @@ def fig2_offpolicy(runs: Sequence[Run], group: str = "ppo-noclip", estimator: st
     for ax, stage in zip(axes[0], stages):
         actor = [r for r in records if _stage(r) == stage and r["network"] == "actor"]
         critic = [r for r in records if _stage(r) == stage and r["network"] == "critic"]
-        _draw(ax, mean_curve(actor, "step", estimator, SMOOTH_STEPS), "actor")
-        _draw(ax, mean_curve(critic, "step", estimator, SMOOTH_STEPS), "critic")
+        _draw(ax, stats.mean_curve(actor, "step", estimator, SMOOTH_STEPS), "actor")
+        _draw(ax, stats.mean_curve(critic, "step", estimator, SMOOTH_STEPS), "critic")
         if estimator == "kurtosis":
-            _draw(ax, mean_curve(actor, "step", "ratio/kurtosis", SMOOTH_STEPS), "ratios ρ")
-            _draw(ax, mean_curve(actor, "step", "ratio/grad_over_scalar_kurtosis", SMOOTH_STEPS), "actor/ratio")
+            _draw(ax, stats.mean_curve(actor, "step", "ratio/kurtosis", SMOOTH_STEPS), "ratios ρ")
+            _draw(ax, stats.mean_curve(actor, "step", "ratio/grad_over_scalar_kurtosis", SMOOTH_STEPS), "actor/ratio")
         _finish(ax, f"{group}, {stage}", "off-policy step", estimator)
     fig.suptitle(f"Off-policy heavy-tailedness ({_envs(runs)}; {SMOOTH_STEPS}-step moving average)",
                  fontsize="medium")
     fig.tight_layout()
     return fig
-
-
-def normalised_returns(runs: Sequence[Run], random: dict[str, float]) -> dict[int, np.ndarray]:
-    """Per run index, (R − R_random)/(R_PPO,max − R_random) per iteration, with R_PPO,max the largest
-    seed-averaged per-iteration return of the env's ``ppo`` runs (runs of an env without PPO runs or
-    without a random return are left out)."""
-    ppo_max: dict[str, float] = {}
-    for env in {run.env for run in runs}:
-        curves = [run.returns() for run in runs if run.env == env and run.group == "ppo" and run.metrics]
-        if curves and env in random:
-            length = min(len(c) for c in curves)
-            with np.errstate(all="ignore"):
-                ppo_max[env] = float(np.nanmax(np.nanmean(np.stack([c[:length] for c in curves]), axis=0)))
-    return {i: (run.returns() - random[run.env]) / (ppo_max[run.env] - random[run.env])
-            for i, run in enumerate(runs) if run.env in ppo_max and run.metrics}
-
-
-def _final(values: np.ndarray, last: int = 10) -> float:
-    tail = values[-last:]
-    return float(np.nanmean(tail)) if np.isfinite(tail).any() else float("nan")
 
 
 def fig3_ablations(runs: Sequence[Run], random: dict[str, float]) -> Any:
@@ -318,7 +170,7 @@ def fig3_ablations(runs: Sequence[Run], random: dict[str, float]) -> Any:
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for group in ("ppo", "ppo-advclip"):
         records = select(runs, group, phase="on-policy", network="actor", variant="update")
-        _draw(axes[0], mean_curve(records, "iteration", "advantage/kurtosis"), f"{group} advantages")
+        _draw(axes[0], stats.mean_curve(records, "iteration", "advantage/kurtosis"), f"{group} advantages")
     _finish(axes[0], "(a) advantage clipping", "iteration")
     noclip = sorted({run.group for run in runs if run.config["algo"] == "ppo-noclip"},
                     key=lambda g: (len(g), g))
@@ -326,13 +178,13 @@ def fig3_ablations(runs: Sequence[Run], random: dict[str, float]) -> Any:
         records = select(runs, group, phase="off-policy", network="actor", variant="update")
         minibatches = next(run.config["num_minibatches"] for run in runs if run.group == group)
         pooled = [{**r, "_run": (r["_run"], _stage(r))} for r in records]  # stages averaged like runs
-        _draw(axes[1], mean_curve(pooled, "step", "ratio/kurtosis", SMOOTH_STEPS), group, xscale=1.0 / minibatches)
+        _draw(axes[1], stats.mean_curve(pooled, "step", "ratio/kurtosis", SMOOTH_STEPS), group, xscale=1.0 / minibatches)
     _finish(axes[1], "(b) PPO-NoClip ratios", "off-policy epochs (steps / minibatches per epoch)")
-    normalised = normalised_returns(runs, random)
+    normalised = stats.normalised_returns(runs, random)
     groups = [g for g in ("ppo-advclip", *noclip) if any(run.group == g for run in runs)]
     means, stds = [], []
     for group in groups:
-        finals = [_final(normalised[i]) for i, run in enumerate(runs) if run.group == group and i in normalised]
+        finals = [tail_mean(normalised[i]) for i, run in enumerate(runs) if run.group == group and i in normalised]
         means.append(np.nanmean(finals) if finals else np.nan)
         stds.append(np.nanstd(finals) if finals else 0.0)
     axes[2].bar(range(len(groups)), means, yerr=stds, color="tab:gray")
@@ -353,7 +205,7 @@ def fig4_heuristics(runs: Sequence[Run], group: str = "ppo-noclip") -> Any:
         for variant, label in (("update", group), (clip, f"{network}-clip"), (f"{clip}+grad-clip", f"{network}-gradclip")):
             records = select(runs, group, phase="off-policy", network=network, variant=variant)
             pooled = [{**r, "_run": (r["_run"], _stage(r))} for r in records]
-            _draw(ax, mean_curve(pooled, "step", "kurtosis", SMOOTH_STEPS), label)
+            _draw(ax, stats.mean_curve(pooled, "step", "kurtosis", SMOOTH_STEPS), label)
         _finish(ax, f"{network}: PPO heuristics added progressively", "off-policy step")
     fig.suptitle(f"Progressive heuristics ({_envs(runs)}; stages pooled)", fontsize="medium")
     fig.tight_layout()
@@ -365,7 +217,7 @@ def fig5_rewards(runs: Sequence[Run], random: dict[str, float],
     """Fig. 5: normalised reward vs environment steps, mean over runs (envs and seeds)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 4))
-    normalised = normalised_returns(runs, random)
+    normalised = stats.normalised_returns(runs, random)
     for group in groups:
         members = [i for i, run in enumerate(runs) if run.group == group and i in normalised]
         if not members:
@@ -402,7 +254,7 @@ def kl_curves(runs: Sequence[Run]) -> Any:
             records = [{"_run": i, "iteration": m["iteration"], "log_kl": np.log10(m["approx_kl"])}
                        for i, run in enumerate(mine) if run.group == group for m in run.metrics
                        if isinstance(m.get("approx_kl"), (int, float)) and m["approx_kl"] > 0]
-            curve = mean_curve(records, "iteration", "log_kl", smooth=KL_SMOOTH)
+            curve = stats.mean_curve(records, "iteration", "log_kl", smooth=KL_SMOOTH)
             if curve is not None:
                 xs, mean, std = curve
                 line, = ax.plot(xs, 10 ** mean, label=group)
@@ -423,8 +275,8 @@ def advantage_signs(runs: Sequence[Run], group: str = "ppo") -> Any:
     for ax, network in zip(axes, ("actor", "critic")):
         records = select(runs, group, phase="on-policy", network=network, variant="update")
         for sign, style in (("neg", "-"), ("pos", "--")):
-            _draw(ax, mean_curve(records, "iteration", f"advantage/{sign}/kurtosis"), f"Â {sign}", linestyle=style)
-            _draw(ax, mean_curve(records, "iteration", f"advantage/{sign}/grad_kurtosis"), f"{network} | Â {sign}",
+            _draw(ax, stats.mean_curve(records, "iteration", f"advantage/{sign}/kurtosis"), f"Â {sign}", linestyle=style)
+            _draw(ax, stats.mean_curve(records, "iteration", f"advantage/{sign}/grad_kurtosis"), f"{network} | Â {sign}",
                   linestyle=style)
         _finish(ax, f"{group} {network}: split by the sign of Â", "iteration")
     fig.suptitle(f"Advantages by sign ({_envs(runs)})", fontsize="medium")
@@ -435,7 +287,7 @@ def advantage_signs(runs: Sequence[Run], group: str = "ppo") -> Any:
 def advantage_histograms(runs: Sequence[Run], group: str = "ppo", panels: int = 4) -> Any:
     """App. G: histograms of log|Â| for negative and positive advantages at iterations across training.
 
-    Draws the binned advantages (:func:`robustgrad.ppo.store.advantage_histograms`) of the first run of
+    Draws the binned advantages (:func:`robustgrad.experiments.records.advantage_histograms`) of the first run of
     ``group`` that recorded them, at ``panels`` probed iterations spread over the run.
 
     Raises:
@@ -494,10 +346,11 @@ def _window(values: Sequence[float], first: bool, size: int) -> float:
 
 
 def summarise(runs: Sequence[Run], random: dict[str, float]) -> dict[str, Any]:
-    """The numbers of docs/RESULTS.md per env and group: on-policy statistics at the first two and the last
+    """The numbers of the first, reduced-scale reproduction (docs/early/README.md, ``--summary``) per env and group:
+    on-policy statistics at the first two and the last
     two probed iterations; off-policy ratio/actor/actor-ratio κ^¼ over the first and the last 32 steps of each
     probed iteration; heuristics' mean off-policy κ^¼; final and max return, normalised final return."""
-    normalised = normalised_returns(runs, random)
+    normalised = stats.normalised_returns(runs, random)
     out: dict[str, Any] = {}
     keyed: dict[tuple[str, str], list[int]] = defaultdict(list)
     for i, run in enumerate(runs):
@@ -505,10 +358,10 @@ def summarise(runs: Sequence[Run], random: dict[str, float]) -> dict[str, Any]:
     for (env, group), members in sorted(keyed.items()):
         subset = [runs[i] for i in members]
         entry: dict[str, Any] = {"runs": len(members)}
-        finals = [_final(run.returns()) for run in subset]
+        finals = [run.final_return() for run in subset]
         entry["final_return"] = [float(np.nanmean(finals)), float(np.nanstd(finals))]
         entry["max_return"] = float(np.nanmax([np.nanmax(run.returns()) for run in subset if run.metrics]))
-        norm = [_final(normalised[i]) for i in members if i in normalised]
+        norm = [tail_mean(normalised[i]) for i in members if i in normalised]
         if norm:
             entry["normalised_final"] = [float(np.nanmean(norm)), float(np.nanstd(norm))]
         for network in ("actor", "critic"):
@@ -516,7 +369,7 @@ def summarise(runs: Sequence[Run], random: dict[str, float]) -> dict[str, Any]:
             for key in ("kurtosis", "alpha", "gaussian_fraction", "advantage/kurtosis",
                         "advantage/grad_over_scalar_kurtosis", "advantage/neg/kurtosis", "advantage/pos/kurtosis",
                         "advantage/neg/grad_kurtosis", "advantage/pos/grad_kurtosis"):
-                curve = mean_curve(records, "iteration", key)
+                curve = stats.mean_curve(records, "iteration", key)
                 if curve is not None:
                     entry[f"on/{network}/{key}"] = [_window(curve[1], True, 2), _window(curve[1], False, 2)]
         off = select(subset, phase="off-policy")
@@ -525,7 +378,7 @@ def summarise(runs: Sequence[Run], random: dict[str, float]) -> dict[str, Any]:
                                  ("actor", "ratio/grad_over_scalar_kurtosis"), ("critic", "kurtosis")):
                 records = [r for r in off if _stage(r) == stage and r["network"] == network
                            and r["variant"] == "update"]
-                curve = mean_curve(records, "step", key)
+                curve = stats.mean_curve(records, "step", key)
                 if curve is not None:
                     entry[f"off/{stage}/{network}/{key}"] = [_window(curve[1], True, 32),
                                                              _window(curve[1], False, 32)]

@@ -24,16 +24,19 @@ import platform
 import subprocess
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Iterable, Optional
+from dataclasses import dataclass
+from typing import Any, Iterable, Optional, Sequence
 
 import numpy as np
 
 from robustgrad.ppo import rundir
-from robustgrad.ppo.rundir import OFFPOLICY, STAGES
+from robustgrad.ppo.config import PRESETS
+from robustgrad.ppo.rundir import OFFPOLICY, STAGES, carried_returns
 
 __all__ = [
-    "DIGITS", "HISTOGRAM_EDGES", "OFFPOLICY_KEYS", "RECORD_FORMAT", "StoreError", "advantage_histograms",
-    "export_run", "read_record", "record_path",
+    "DIGITS", "FINAL", "HISTOGRAM_EDGES", "OFFPOLICY_KEYS", "RECORD_FORMAT", "Run", "StoreError",
+    "advantage_histograms", "carried_returns", "export_run", "final_return", "load_records", "load_runs",
+    "read_record", "record_path", "select", "tail_mean",
 ]
 
 RECORD_FORMAT = 1
@@ -151,3 +154,119 @@ def read_record(path: str | Path) -> dict[str, Any]:
     for key in ("metrics", "tails", "offpolicy"):
         record[key] = _rows(record[key])
     return record
+
+
+FINAL = 10
+"""The final return of a run is the mean of its carried-forward episodic returns over its last this-many
+iterations (:func:`final_return`); a final score likewise of its normalised curve."""
+
+
+def tail_mean(values: Sequence[float], last: int = FINAL) -> float:
+    """The mean of the finite values among the last ``last`` (NaN if none is finite)."""
+    tail = np.asarray(values, dtype=np.float64)[-last:]
+    return float(np.nanmean(tail)) if np.isfinite(tail).any() else float("nan")
+
+
+def final_return(metrics: Sequence[dict[str, Any]], last: int = FINAL) -> float:
+    """A run's final return from its metrics rows: :func:`tail_mean` of :func:`carried_returns` (NaN when no
+    episode finished). The one definition: the sweep's summary and docs/RESULTS.md print this number."""
+    return tail_mean(carried_returns(metrics), last)
+
+
+@dataclass
+class Run:
+    """One run's config, metrics, tail records (on- and off-policy) and advantage histograms.
+
+    Attributes:
+        source: the run directory or the store record it was read from.
+        advantages: :func:`advantage_histograms` of its probed iterations (empty
+            ``iterations`` when it recorded none).
+    """
+
+    source: Path
+    config: dict[str, Any]
+    metrics: list[dict[str, Any]]
+    tails: list[dict[str, Any]]
+    advantages: dict[str, Any]
+
+    @property
+    def env(self) -> str:
+        """The environment id."""
+        return self.config["env"]
+
+    @property
+    def group(self) -> str:
+        """``algo``, with ``(N epochs)`` when the policy epochs differ from the preset's, ``[aggregator]`` when the
+        aggregator differs from the preset's or the log-std takes the mean (``[gmom, log-std mean]``), and
+        ``(annealed lr)``."""
+        algo = self.config["algo"]
+        epochs = self.config["policy_epochs"]
+        group = algo if epochs == PRESETS[algo].policy_epochs else f"{algo} ({epochs} epochs)"
+        if self.custom_aggregator:
+            group = f"{group} [{self.aggregator}]"
+        return f"{group} (annealed lr)" if self.config.get("anneal_lr") else group
+
+    @property
+    def custom_aggregator(self) -> bool:
+        """Whether the run's aggregator is not its preset's (another estimator, or the log-std on the mean)."""
+        preset = PRESETS[self.config["algo"]].aggregator
+        return (self.config.get("aggregator", preset) != preset
+                or self.config.get("log_std_aggregator", "same") != "same")
+
+    @property
+    def aggregator(self) -> str:
+        """The aggregator with its parameter (``clipped-mean c=2``, ``trimmed-mean t=1``) and ``, log-std mean``
+        when the log-std takes the mean (records written before these options existed: the defaults)."""
+        name = self.config.get("aggregator", PRESETS[self.config["algo"]].aggregator)
+        if name == "clipped-mean":
+            name = f"{name} c={self.config['clip_factor']:g}"
+        elif name == "trimmed-mean":
+            name = f"{name} t={self.config['trim']}"
+        return f"{name}, log-std mean" if self.config.get("log_std_aggregator", "same") == "mean" else name
+
+    def returns(self) -> np.ndarray:
+        """Episodic return per iteration, carried forward over iterations that finished no episode."""
+        return carried_returns(self.metrics)
+
+    def final_return(self, step: Optional[int] = None) -> float:
+        """:func:`final_return` of the run (up to ``step`` environment steps if given)."""
+        metrics = self.metrics if step is None else self.metrics[: step // self.config["steps_per_iteration"]]
+        return final_return(metrics)
+
+
+def _by_stage(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One record per stage: a record that serves several (``"half+max"``) is repeated for each."""
+    return [{**record, "stage": stage} if "stage" in record else record
+            for record in records for stage in record.get("stage", "").split("+")]
+
+
+def load_runs(run_dirs: Iterable[str | Path]) -> list[Run]:
+    """Read the run directories (:class:`~robustgrad.ppo.rundir.RunDirError` for one that holds no run)."""
+    runs = []
+    for run_dir in map(Path, run_dirs):
+        tails = rundir.read_jsonl(run_dir / rundir.TAILS) + _by_stage(rundir.read_jsonl(run_dir / OFFPOLICY))
+        runs.append(Run(run_dir, rundir.read_config(run_dir), rundir.read_jsonl(run_dir / rundir.METRICS), tails,
+                        advantage_histograms(rundir.read_jsonl(run_dir / rundir.ADVANTAGES))))
+    return runs
+
+
+def load_records(paths: Iterable[str | Path]) -> list[Run]:
+    """Read results-store records (:class:`StoreError` for one that is not a record)."""
+    runs = []
+    for path in map(Path, paths):
+        record = read_record(path)
+        runs.append(Run(path, record["config"], record["metrics"], record["tails"] + _by_stage(record["offpolicy"]),
+                        record["advantage_histograms"]))
+    return runs
+
+
+def select(runs: Iterable[Run], group: Optional[str] = None, **where: Any) -> list[dict[str, Any]]:
+    """Tail records of the runs (of ``group``) whose fields equal ``where``, each tagged with its run index."""
+    records = []
+    for index, run in enumerate(runs):
+        if group is not None and run.group != group:
+            continue
+        for record in run.tails:
+            if all(record.get(key) == value for key, value in where.items()):
+                records.append({**record, "_run": index})
+    return records

@@ -21,31 +21,13 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from robustgrad.ppo import rundir
+from robustgrad.experiments.figures import GAUSSIAN_KURTOSIS
+from robustgrad.experiments.records import Run, load_runs
 
 __all__ = ["GAUSSIAN_KURTOSIS", "plot_runs"]
 
-GAUSSIAN_KURTOSIS = 3.0 ** 0.25
-"""κ^¼ of a Gaussian (≈ 1.316), the dotted reference line of the paper's kurtosis figures."""
-
-
-def _load(run_dir: Path) -> dict[str, Any]:
-    config = rundir.read_config(run_dir)
-    return {
-        "dir": run_dir,
-        "env": config["env"],
-        "algo": config["algo"],
-        "metrics": rundir.read_jsonl(run_dir / rundir.METRICS),
-        "tails": rundir.read_jsonl(run_dir / rundir.TAILS),
-    }
-
-
-def _forward_filled(values: list[Any]) -> np.ndarray:
-    out, last = np.full(len(values), np.nan), np.nan
-    for i, value in enumerate(values):
-        last = last if value is None else float(value)
-        out[i] = last
-    return out
+def _kl(run: Run) -> np.ndarray:
+    return np.array([record.get("approx_kl", np.nan) for record in run.metrics], dtype=float)
 
 
 def _band(ax: Any, x: np.ndarray, series: list[np.ndarray], label: str) -> None:
@@ -108,27 +90,26 @@ def plot_runs(run_dirs: Iterable[str | Path], out_dir: str | Path) -> list[Path]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = [_load(Path(run_dir)) for run_dir in run_dirs]
+    runs = load_runs(run_dirs)
     if not runs:
         raise ValueError("give at least one run directory")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    groups: dict[str, dict[str, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
+    groups: dict[str, dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))
     for run in runs:
-        groups[run["env"]][run["algo"]].append(run)
+        groups[run.env][run.group].append(run)
     paths: list[Path] = []
     for env, by_algo in sorted(groups.items()):
-        for metric, ylabel, filename in (("episodic_return", "episodic return", "reward"),
-                                         ("approx_kl", "mean KL(π₀ ‖ π)", "kl")):
+        for series_of, ylabel, filename in ((Run.returns, "episodic return", "reward"),
+                                            (_kl, "mean KL(π₀ ‖ π)", "kl")):
             fig, ax = plt.subplots(figsize=(6, 4))
             for algo, members in sorted(by_algo.items()):
-                usable = [run for run in members if run["metrics"]]
+                usable = [run for run in members if run.metrics]
                 if not usable:
                     continue
-                longest = max(usable, key=lambda run: len(run["metrics"]))
-                steps = np.array([record["global_step"] for record in longest["metrics"]], dtype=float)
-                series = [_forward_filled([record.get(metric) for record in run["metrics"]]) for run in usable]
-                _band(ax, steps, series, algo)
+                longest = max(usable, key=lambda run: len(run.metrics))
+                steps = np.array([record["global_step"] for record in longest.metrics], dtype=float)
+                _band(ax, steps, [series_of(run) for run in usable], algo)
             ax.set_title(env)
             ax.set_xlabel("environment steps")
             ax.set_ylabel(ylabel)
@@ -139,7 +120,7 @@ def plot_runs(run_dirs: Iterable[str | Path], out_dir: str | Path) -> list[Path]
             plt.close(fig)
             paths.append(path)
         for algo, members in sorted(by_algo.items()):
-            tails = [record for run in members for record in run["tails"] if record.get("variant") == "update"]
+            tails = [record for run in members for record in run.tails if record.get("variant") == "update"]
             on_policy = [record for record in tails if record.get("phase") == "on-policy"]
             if on_policy:
                 path = out_dir / f"kurtosis_{_safe(env)}_{algo}.png"

@@ -37,6 +37,7 @@ from torch import Tensor, nn
 from torch.optim import Optimizer
 
 from robustgrad import tails
+from robustgrad.tails import moments, tail_index
 from robustgrad.grad_sample import GroupGradients, check_per_sample_loss
 
 __all__ = ["GradientTailProbe", "TailReport", "ProbeHandle", "MIN_SAMPLES"]
@@ -185,7 +186,7 @@ def _is_prime(n: int) -> bool:
 def _alpha(norms: Tensor) -> Optional[float]:
     """Alpha-index (App. B) of finite float64 norms, ``None`` if they are constant; a prime N drops the last sample."""
     g = norms[:-1] if _is_prime(norms.shape[0]) else norms
-    alpha = tails._alpha_index(g, tails._largest_divisor_up_to_sqrt(g.shape[0]), 0, "median")  # None: constant
+    alpha = tail_index.raw_alpha_index(g, tail_index.largest_divisor_up_to_sqrt(g.shape[0]), 0, "median")  # None: constant
     return None if alpha is None else _optional(float(alpha))
 
 
@@ -239,7 +240,7 @@ def _statistics(norms: Tensor, scalars: dict[str, Tensor], gaussian_fraction: Op
     g = norms.double()
     return TailReport(
         grad_norms=norms,
-        kurtosis=_optional(float(tails._kurtosis(g, 0, True))),  # NaN (0/0) when the norms are constant
+        kurtosis=_optional(float(moments.raw_kurtosis(g, 0, True))),  # NaN (0/0) when the norms are constant
         alpha=_alpha(g),
         gaussian_fraction=gaussian_fraction,
         scalars=_scalar_statistics(g, scalars),

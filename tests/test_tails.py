@@ -36,9 +36,11 @@ def scipy_a2(column: np.ndarray) -> float:
 
 
 def test_docstring_examples_run() -> None:
-    result = doctest.testmod(tails, optionflags=doctest.ELLIPSIS)
-    assert result.attempted >= 6
-    assert result.failed == 0
+    from robustgrad.tails import gaussianity, moments, tail_index
+
+    results = [doctest.testmod(module, optionflags=doctest.ELLIPSIS) for module in (moments, tail_index, gaussianity)]
+    assert sum(r.attempted for r in results) >= 6
+    assert sum(r.failed for r in results) == 0
 
 
 # ---------------------------------------------------------------------------------------------------------------------

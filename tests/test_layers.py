@@ -64,3 +64,8 @@ def test_no_import_cycle_between_library_modules():
     cycles = [(a, b) for a in graph for b in graph[a]
               if b not in packages and a not in packages and reaches(b, a, set())]
     assert not cycles
+
+
+def test_no_library_module_over_600_lines():
+    long = {name: n for name, p in library_modules().items() if (n := len(p.read_text().splitlines())) > 600}
+    assert not long

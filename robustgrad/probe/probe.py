@@ -17,18 +17,16 @@ a bare log-std ``nn.Parameter`` broadcast by an expand, batched autograd for eve
 ("both networks frozen", App. D), and leaves the graph intact for the caller's own backward.
 
 Hook style: :meth:`GradientTailProbe.attach` counts optimizer steps (or model forwards) and
-:meth:`GradientTailProbe.observe` measures every ``every``-th one, keeping :attr:`~GradientTailProbe.history`,
-JSON lines (:meth:`~GradientTailProbe.to_jsonl`) and TensorBoard scalars.
+:meth:`GradientTailProbe.observe` measures every ``every``-th one (:mod:`~robustgrad.probe.schedule`), keeping
+:attr:`~GradientTailProbe.history`, JSON lines (:meth:`~GradientTailProbe.to_jsonl`) and TensorBoard scalars
+(:mod:`~robustgrad.probe.log`).
 """
 
 from __future__ import annotations
 
-import json
 import math
-import operator
 import pathlib
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
 from typing import Any, Optional, Union
 
 import numpy as np
@@ -37,251 +35,26 @@ from torch import Tensor, nn
 from torch.optim import Optimizer
 
 from robustgrad import tails
-from robustgrad.tails import moments, tail_index
 from robustgrad.grad_sample import GroupGradients, check_per_sample_loss
+from robustgrad.probe.log import ProbeLog, TagValue, check_tags
+from robustgrad.probe.report import (
+    MIN_GAUSSIAN_FRACTION,
+    MIN_SAMPLES,
+    TailReport,
+    gaussian_fraction,
+    nonfinite,
+    statistics,
+)
+from robustgrad.probe.schedule import ProbeHandle, Schedule
 
-__all__ = ["GradientTailProbe", "TailReport", "ProbeHandle", "MIN_SAMPLES"]
+__all__ = ["GradientTailProbe"]
 
-MIN_SAMPLES = 4
-"""Smallest batch the probe accepts, and smallest sign group that gets statistics: the alpha-index
-needs N = K1·K2 with K1, K2 ≥ 2 (App. B)."""
-
-_MIN_GAUSSIAN_FRACTION = 8  # Anderson-Darling critical values are tabulated for n >= 8 (robustgrad.tails)
 _CLIP_EPS = 1e-6  # torch.nn.utils.clip_grad_norm_ divides by (norm + 1e-6)
-_SIGNS = ("neg", "pos")
-_RESERVED_TAGS = ("step", "group")
 
 ParamSource = Union[nn.Module, Tensor, Iterable[Tensor]]
 ModelSpec = Union[ParamSource, Mapping[str, ParamSource]]
-TagValue = Union[str, int, float, bool, None]
 
 
-# ---------------------------------------------------------------------------------------------------------------------
-# The report
-# ---------------------------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, repr=False)
-class TailReport:
-    r"""Tail statistics of the per-sample gradients of one parameter group on one batch.
-
-    Statistics that are undefined on this batch (a constant sample, a sign group with fewer than
-    :data:`MIN_SAMPLES` samples, a Gaussian fraction with N < 8 or not requested) are ``None`` and left
-    out of :meth:`to_dict`.
-
-    Attributes:
-        grad_norms: ``[N]`` L2 norms :math:`\|g_i\|` of the per-sample gradients (after per-sample
-            clipping when ``max_grad_norm`` was given).
-        kurtosis: :math:`\kappa^{1/4}` of ``grad_norms`` (Sec. 2.1: :math:`\kappa = m_4/m_2^2`;
-            Gaussian 1.316), :func:`robustgrad.tails.kurtosis`.
-        alpha: alpha-index of ``grad_norms`` (App. B, Mohammadi et al. 2015; Gaussian 2, Cauchy 1),
-            :func:`robustgrad.tails.alpha_index`. For a prime N the last sample is left out (the
-            estimator needs N = K1·K2). ``None`` (like every statistic) when undefined, e.g.
-            constant norms, or infinite (norms that are almost all equal).
-        gaussian_fraction: fraction of ``n_directions`` random projections of the gradient noise
-            :math:`g_i - \bar g` accepted as Gaussian by Anderson-Darling (App. B, Panigrahi et al.
-            2019): :func:`robustgrad.tails.gaussian_fraction_gram` of the per-sample gradients' Gram
-            matrix, the same test as :func:`robustgrad.tails.gaussian_fraction` on the gradients
-            themselves (see :class:`GradientTailProbe`); ``None`` for norm-only reports.
-        scalars: per named scalar :math:`c_i` (e.g. advantages :math:`\hat A_i`, ratios
-            :math:`\rho_i`): ``"kurtosis"`` (of :math:`c_i`), ``"grad_over_scalar_kurtosis"`` (of
-            :math:`\|g_i\|/|c_i|` over :math:`c_i \ne 0`: the paper's "actor/Â", "critic/Â",
-            "actor/ratios", Sec. 3), and ``"neg"`` / ``"pos"``: the samples with :math:`c_i < 0` /
-            :math:`c_i > 0` (App. F), each ``{"count", "kurtosis", "grad_kurtosis",
-            "grad_over_scalar_kurtosis"}`` (``grad_kurtosis``: of :math:`\|g_i\|` in that group).
-
-    Example:
-        >>> import torch
-        >>> from robustgrad import GradientTailProbe
-        >>> model = torch.nn.Linear(5, 1)
-        >>> x, y, adv = torch.randn(64, 5), torch.randn(64), torch.randn(64)
-        >>> report = GradientTailProbe(model).measure(adv * (model(x).squeeze(1) - y) ** 2,
-        ...                                           scalars={"advantage": adv})
-        >>> report.grad_norms.shape
-        torch.Size([64])
-        >>> sorted(report.scalars["advantage"])
-        ['grad_over_scalar_kurtosis', 'kurtosis', 'neg', 'pos']
-        >>> "advantage/neg/kurtosis" in report.to_dict()
-        True
-    """
-
-    grad_norms: Tensor
-    kurtosis: Optional[float]
-    alpha: Optional[float]
-    gaussian_fraction: Optional[float]
-    scalars: dict[str, dict[str, Any]] = field(default_factory=dict)
-
-    @property
-    def num_samples(self) -> int:
-        """N, the batch size."""
-        return self.grad_norms.shape[0]
-
-    def to_dict(self) -> dict[str, float]:
-        """Flat, JSON-able statistics: ``"n"``, ``"kurtosis"``, ``"alpha"``, ``"gaussian_fraction"``,
-        ``"<scalar>/kurtosis"``, ``"<scalar>/grad_over_scalar_kurtosis"``, ``"<scalar>/neg/count"``,
-        ``"<scalar>/neg/kurtosis"``, ... (``None`` statistics left out; counts are ints)."""
-        flat: dict[str, float] = {"n": self.num_samples}
-        for key in ("kurtosis", "alpha", "gaussian_fraction"):
-            value = getattr(self, key)
-            if value is not None:
-                flat[key] = value
-        for name, stats in self.scalars.items():
-            for key, value in stats.items():
-                if isinstance(value, dict):
-                    flat.update({f"{name}/{key}/{k}": v for k, v in value.items() if v is not None})
-                elif value is not None:
-                    flat[f"{name}/{key}"] = value
-        return flat
-
-    def __repr__(self) -> str:
-        def fmt(value: Optional[float]) -> str:
-            return "None" if value is None else f"{value:.3f}"
-
-        return (
-            f"TailReport(n={self.num_samples}, kurtosis={fmt(self.kurtosis)}, alpha={fmt(self.alpha)}, "
-            f"gaussian_fraction={fmt(self.gaussian_fraction)}, scalars={list(self.scalars)})"
-        )
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Statistics on the norms (pure functions of tensors; robustgrad.tails does the estimating)
-# ---------------------------------------------------------------------------------------------------------------------
-
-
-def _masked_kurtoses(x: Tensor, mask: Tensor) -> Tensor:
-    r""":math:`\kappa^{1/4}` (Sec. 2.1) of the masked entries of every column, in one vectorised pass.
-
-    Column ``k`` gives ``tails.kurtosis(x[mask[:, k], k])`` (biased moments, :math:`\kappa = m_4 /
-    m_2^2`, computed on values rescaled by their largest magnitude as there), or NaN where fewer than
-    :data:`MIN_SAMPLES` entries are selected or they are constant. One pass instead of one
-    :func:`tails.kurtosis` call per subset keeps the sign split (App. F) cheap.
-
-    Args:
-        x: ``[N, K]`` float64 samples; entries outside the mask may be anything, even infinite.
-        mask: ``[N, K]`` bool, the entries of each column that form its sample.
-
-    Returns:
-        ``[K]`` float64.
-    """
-    count = mask.sum(0)
-    u = torch.where(mask, x, 0.0)
-    u = u / u.abs().amax(0).clamp(min=torch.finfo(x.dtype).tiny)  # kappa is scale-free; avoids over/underflow
-    d2 = torch.where(mask, u - u.sum(0) / count, 0.0).square()
-    m2 = d2.sum(0) / count
-    kappa = d2.square().sum(0) / count / m2.square()  # 0/0 = NaN for empty or constant samples
-    return torch.where((count >= MIN_SAMPLES) & (m2 > 0), kappa.pow(0.25), float("nan"))
-
-
-def _nonfinite(x: Tensor) -> list[int]:
-    """The first (up to 10) indices of NaN/Inf entries of a 1-D tensor; one reduction when there are none."""
-    if math.isfinite(float(x.sum())):  # NaN and Inf propagate into the sum
-        return []
-    return torch.nonzero(~torch.isfinite(x)).flatten()[:10].tolist()
-
-
-def _is_prime(n: int) -> bool:
-    return n > 1 and all(n % d for d in range(2, math.isqrt(n) + 1))
-
-
-def _alpha(norms: Tensor) -> Optional[float]:
-    """Alpha-index (App. B) of finite float64 norms, ``None`` if they are constant; a prime N drops the last sample."""
-    g = norms[:-1] if _is_prime(norms.shape[0]) else norms
-    alpha = tail_index.raw_alpha_index(g, tail_index.largest_divisor_up_to_sqrt(g.shape[0]), 0, "median")  # None: constant
-    return None if alpha is None else _optional(float(alpha))
-
-
-def _gaussian_fraction(gram: Optional[Tensor], n_directions: int, level: float,
-                       generator: Optional[torch.Generator]) -> Optional[float]:
-    """:func:`tails.gaussian_fraction_gram` of the ``[N, N]`` Gram matrix; ``None`` when not requested,
-    N < 8, or all per-sample gradients are identical (a constant Gram matrix)."""
-    if gram is None or gram.shape[0] < _MIN_GAUSSIAN_FRACTION:
-        return None
-    k = gram.detach().double()
-    low, high = torch.aminmax(k)
-    if not bool(high > low):
-        return None
-    return tails.gaussian_fraction_gram(k, n_directions, level, generator)
-
-
-def _optional(value: float) -> Optional[float]:
-    """``None`` for an undefined (NaN) or infinite statistic: reports stay JSON-able."""
-    return value if math.isfinite(value) else None
-
-
-_SCALAR_KEYS = ("kurtosis", "grad_over_scalar_kurtosis")
-_SIGN_KEYS = ("kurtosis", "grad_kurtosis", "grad_over_scalar_kurtosis")
-
-
-def _scalar_statistics(g: Tensor, scalars: dict[str, Tensor]) -> dict[str, dict[str, Any]]:
-    """Per scalar c: kurtosis of c and of g/|c|, and per sign group (App. F) of c, g and g/|c|; one pass for all."""
-    if not scalars:
-        return {}
-    c = torch.stack(list(scalars.values()), 1)  # [N, S]
-    grad = g[:, None].expand_as(c)
-    ratio = grad / c.abs()  # infinite where c == 0, masked out
-    neg, pos = c < 0, c > 0
-    # eight blocks of S columns: c, g/|c| | c, g, g/|c| on c < 0 | c, g, g/|c| on c > 0
-    samples = torch.cat([c, ratio, c, grad, ratio, c, grad, ratio], 1)
-    masks = torch.cat([torch.ones_like(neg), c != 0, neg, neg, neg, pos, pos, pos], 1)
-    values = _masked_kurtoses(samples, masks).view(8, -1).T.tolist()
-    counts = torch.stack([neg.sum(0), pos.sum(0)], 1).tolist()
-    out: dict[str, dict[str, Any]] = {}
-    for name, v, count in zip(scalars, values, counts):
-        v = [_optional(x) for x in v]
-        stats: dict[str, Any] = dict(zip(_SCALAR_KEYS, v[:2]))
-        for s, sign in enumerate(_SIGNS):
-            stats[sign] = {"count": count[s], **dict(zip(_SIGN_KEYS, v[2 + 3 * s : 5 + 3 * s]))}
-        out[name] = stats
-    return out
-
-
-def _statistics(norms: Tensor, scalars: dict[str, Tensor], gaussian_fraction: Optional[float]) -> TailReport:
-    """The :class:`TailReport` of one group from its norms ``[N]`` and scalars."""
-    g = norms.double()
-    return TailReport(
-        grad_norms=norms,
-        kurtosis=_optional(float(moments.raw_kurtosis(g, 0, True))),  # NaN (0/0) when the norms are constant
-        alpha=_alpha(g),
-        gaussian_fraction=gaussian_fraction,
-        scalars=_scalar_statistics(g, scalars),
-    )
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Hook handle
-# ---------------------------------------------------------------------------------------------------------------------
-
-
-class ProbeHandle:
-    """What :meth:`GradientTailProbe.attach` returns: ``remove()`` detaches; also a context manager.
-
-    Example:
-        >>> model = torch.nn.Linear(3, 1)
-        >>> opt = torch.optim.SGD(model.parameters(), lr=0.1)
-        >>> probe = GradientTailProbe(model)
-        >>> with probe.attach(opt, every=5):
-        ...     pass
-        >>> probe.attached
-        False
-    """
-
-    def __init__(self, probe: GradientTailProbe) -> None:
-        self._probe = probe
-
-    def remove(self) -> None:
-        """Detach the probe (same as :meth:`GradientTailProbe.detach`)."""
-        self._probe.detach()
-
-    def __enter__(self) -> ProbeHandle:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.remove()
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# The probe
-# ---------------------------------------------------------------------------------------------------------------------
 
 
 class GradientTailProbe:
@@ -380,33 +153,22 @@ class GradientTailProbe:
         if isinstance(n_directions, bool) or not isinstance(n_directions, int) or n_directions < 1:
             raise ValueError(f"n_directions must be an int >= 1 (App. D uses 100), got {n_directions!r}")
         try:
-            tails.anderson_darling_critical(_MIN_GAUSSIAN_FRACTION, level)
+            tails.anderson_darling_critical(MIN_GAUSSIAN_FRACTION, level)
         except ValueError as err:
             raise ValueError(f"level={level!r} is not a tabulated Anderson-Darling level ({err})") from None
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
             raise TypeError(f"seed must be an int or None, got {seed!r}")
-        if writer is not None and not callable(getattr(writer, "add_scalar", None)):
-            raise TypeError(
-                f"writer must have add_scalar(tag, value, step), e.g. a torch.utils.tensorboard.SummaryWriter; "
-                f"got {type(writer).__name__}"
-            )
         self.n_directions = n_directions
         self.level = level
         self.seed = seed
         self.full = full
-        self.writer = writer
-        self.tag_prefix = tag_prefix
-        self.history: list[dict[str, Any]] = []
-        self.every: Optional[int] = None
-        self.step = 0
+        self.log = ProbeLog(writer, tag_prefix)
         sources = list(model.values()) if isinstance(model, Mapping) else [model]
         modules = sources if all(isinstance(m, nn.Module) for m in sources) else None  # else a global hook
         self._engine = GroupGradients([p for params in self.groups.values() for p in params], exact=exact,
                                       modules=modules)
         self._generator = None if seed is None else torch.Generator().manual_seed(seed)
-        self._hook: Optional[torch.utils.hooks.RemovableHandle] = None
-        self._forwards = 0
-        self._measurements = 0
+        self.schedule = Schedule(self._set_recording)
 
     # -- construction ---------------------------------------------------------------------------------------------------
 
@@ -497,7 +259,7 @@ class GradientTailProbe:
         loss = self._check_loss(per_sample_loss)
         n = loss.shape[0]
         values = {k: v.to(loss.device) for k, v in self._check_scalars(scalars, n).items()}
-        record_tags = self._check_tags(tags)
+        record_tags = check_tags(tags)
         if max_grad_norm is not None and not (
             isinstance(max_grad_norm, (int, float)) and not isinstance(max_grad_norm, bool)
             and math.isfinite(max_grad_norm) and max_grad_norm > 0
@@ -528,9 +290,11 @@ class GradientTailProbe:
                 coef = (max_grad_norm / (norms + _CLIP_EPS)).clamp(max=1.0)
                 norms = norms * coef
                 gram = None if gram is None else gram * coef[:, None] * coef[None, :]
-            fraction = _gaussian_fraction(gram, self.n_directions, self.level, self._generator)
-            reports[name] = _statistics(norms.detach(), values, fraction)
-        self._record(reports, record_tags, step)
+            fraction = gaussian_fraction(gram, self.n_directions, self.level, self._generator)
+            reports[name] = statistics(norms.detach(), values, fraction)
+        if step is None:
+            step = self.schedule.step if self.schedule.attached else self.log.measurements
+        self.log.record(reports, record_tags, step)
         if None in reports:
             return reports[None]
         return {name: report for name, report in reports.items() if name is not None}
@@ -538,7 +302,7 @@ class GradientTailProbe:
     def _check_loss(self, loss: Any) -> Tensor:
         why = "the alpha-index splits N = K1*K2 with K1, K2 >= 2; the paper uses batches of 64"
         loss = check_per_sample_loss(loss, min_samples=MIN_SAMPLES, why=why)
-        where = _nonfinite(loss.detach())
+        where = nonfinite(loss.detach())
         if where:
             raise ValueError(f"per_sample_loss holds NaN/Inf at samples {where}: fix the loss before measuring it")
         return loss
@@ -562,30 +326,15 @@ class GradientTailProbe:
                     "per_sample_loss, in the same order"
                 )
             c = c.double()
-            where = _nonfinite(c)
+            where = nonfinite(c)
             if where:
                 raise ValueError(f"scalars[{name!r}] holds NaN/Inf at samples {where}")
             out[name] = c
         return out
 
     @staticmethod
-    def _check_tags(tags: Optional[Mapping[str, TagValue]]) -> dict[str, TagValue]:
-        if tags is None:
-            return {}
-        if not isinstance(tags, Mapping):
-            raise TypeError(f"tags must be a mapping name -> str/int/float/bool/None, got {type(tags).__name__}")
-        for key, value in tags.items():
-            if not isinstance(key, str) or key in _RESERVED_TAGS:
-                raise ValueError(f"tag names must be strings other than {_RESERVED_TAGS}, got {key!r}")
-            if value is not None and not isinstance(value, (str, int, float, bool)):
-                raise ValueError(f"tag {key!r} must be a str, int, float, bool or None (JSON), got {type(value).__name__}")
-            if isinstance(value, float) and not math.isfinite(value):
-                raise ValueError(f"tag {key!r} is {value}: JSON has no NaN/Inf")
-        return dict(tags)
-
-    @staticmethod
     def _check_finite_gradients(norms: Tensor, group: Optional[str]) -> None:
-        where = _nonfinite(norms)
+        where = nonfinite(norms)
         if where:
             which = "" if group is None else f" of group {group!r}"
             raise ValueError(
@@ -593,50 +342,39 @@ class GradientTailProbe:
                 "(e.g. sqrt or log at 0 inside the loss): fix the loss before measuring it"
             )
 
-    # -- history, JSON lines, TensorBoard -------------------------------------------------------------------------------
+    # -- the log (history, JSON lines, TensorBoard) and the schedule (attach, observe) -----------------------------------
 
-    def _record(self, reports: dict[Optional[str], TailReport], tags: dict[str, TagValue], step: Optional[int]) -> None:
-        """Append one record per group to :attr:`history` and write it to TensorBoard."""
-        if step is None:
-            step = self.step if self.attached else self._measurements
-        else:
-            step = operator.index(step)
-        stats = {name: report.to_dict() for name, report in reports.items()}
-        clash = sorted({k for flat in stats.values() for k in tags if k in flat})
-        if clash:
-            raise ValueError(f"tags {clash} clash with statistics of the report: rename them")
-        self._measurements += 1
-        series = "/".join(v for v in tags.values() if isinstance(v, str))
-        for name, flat in stats.items():
-            record: dict[str, Any] = {"step": step, **tags}
-            if name is not None:
-                record["group"] = name
-            record.update(flat)
-            self.history.append(record)
-            if self.writer is not None:
-                path = "/".join(part for part in (self.tag_prefix, series, name) if part)
-                for key, value in flat.items():
-                    self.writer.add_scalar(f"{path}/{key}", value, step)
+    @property
+    def history(self) -> list[dict[str, Any]]:
+        """One record per group and measurement: ``step``, the tags, ``group`` and the statistics (:class:`ProbeLog`)."""
+        return self.log.history
+
+    @property
+    def writer(self) -> Optional[Any]:
+        return self.log.writer
 
     def to_jsonl(self, path: Union[str, pathlib.Path]) -> pathlib.Path:
         """Write :attr:`history`, one JSON object per line (overwrites ``path``); returns the path."""
-        path = pathlib.Path(path)
-        with path.open("w") as f:
-            for record in self.history:
-                f.write(json.dumps(record, allow_nan=False) + "\n")
-        return path
-
-    # -- hook style -----------------------------------------------------------------------------------------------------
+        return self.log.to_jsonl(path)
 
     @property
     def attached(self) -> bool:
         """Whether :meth:`attach` is in effect."""
-        return self._hook is not None
+        return self.schedule.attached
 
     @property
     def due(self) -> bool:
         """Whether :meth:`observe` measures now: always when detached, else every ``every``-th step."""
-        return self.every is None or self.step % self.every == 0
+        return self.schedule.due
+
+    @property
+    def every(self) -> Optional[int]:
+        return self.schedule.every
+
+    @property
+    def step(self) -> int:
+        """The steps counted since :meth:`attach`."""
+        return self.schedule.step
 
     def attach(self, target: Union[Optimizer, nn.Module], every: int = 10) -> ProbeHandle:
         """Count steps and let :meth:`observe` measure every ``every``-th one (App. D: every 10th iteration).
@@ -667,39 +405,15 @@ class GradientTailProbe:
             RuntimeError: already attached.
             TypeError, ValueError: bad ``target`` or ``every``.
         """
-        if self.attached:
-            raise RuntimeError("the probe is already attached: call probe.detach() (or handle.remove()) first")
-        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-            raise ValueError(f"every must be an int >= 1, got {every!r}")
-        if isinstance(target, Optimizer):
-            self._hook = target.register_step_post_hook(self._after_step)
-        elif isinstance(target, nn.Module):
-            self._hook = target.register_forward_pre_hook(self._before_forward)
-        else:
-            raise TypeError(f"attach needs a torch.optim.Optimizer or an nn.Module, got {type(target).__name__}")
-        self.every = every
-        self.step = 0
-        self._forwards = 0
-        self._engine.recording = True
-        return ProbeHandle(self)
+        self.schedule.attach(target, every)
+        return ProbeHandle(self.schedule)
 
     def detach(self) -> None:
         """Stop counting steps; :meth:`observe` then measures on every call. No-op if not attached."""
-        if self._hook is not None:
-            self._hook.remove()
-            self._hook = None
-        self.every = None
-        self._engine.recording = True
+        self.schedule.detach()
 
-    def _after_step(self, optimizer: Optimizer, args: tuple, kwargs: dict) -> None:
-        self.step += 1
-        self._engine.recording = self.due
-
-    def _before_forward(self, module: nn.Module, args: tuple) -> None:
-        if torch.is_grad_enabled():
-            self.step = self._forwards
-            self._forwards += 1
-            self._engine.recording = self.due
+    def _set_recording(self, on: bool) -> None:
+        self._engine.recording = on
 
     def observe(
         self, per_sample_loss: Tensor, scalars: Optional[Mapping[str, Any]] = None, **options: Any

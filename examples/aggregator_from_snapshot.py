@@ -27,7 +27,7 @@ import torch
 
 from robustgrad.ppo import rundir, snapshots
 from robustgrad.ppo.agent import Actor, Critic, gaussian_kl
-from robustgrad.ppo.analysis import Prober
+from robustgrad.ppo.analysis import TailProtocol
 from robustgrad.ppo.train import Batch, make_optimizer, policy_phase, value_phase
 
 
@@ -45,7 +45,7 @@ def replay(run_dir: Path, iteration: int, aggregator: str) -> tuple[float, float
     critic.load_state_dict(state["critic"])
     with torch.no_grad():
         means, log_std = actor(batch.obs), actor.log_std.clone()
-    off = Prober(args, actor, critic)
+    off = TailProtocol(args, actor, critic)
     off.begin(iteration, on_policy=False, off_policy=False)  # the phases' probe hooks, measuring nothing
     rng = torch.get_rng_state()
     torch.set_rng_state(state["torch_rng"])

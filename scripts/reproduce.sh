@@ -24,8 +24,8 @@ ALGOS=(--algos ppo ppo-noclip robust-ppo-noclip a2c)
     --random-returns "$OUT/random_returns.json" --summary "$OUT/summary.json"
 # docs/early/: MuJoCo (Hopper + HalfCheetah, with the ablations) and dm-control, each as the mean over its tasks
 .venv/bin/robustgrad-plot paper "$OUT"/main/Hopper* "$OUT"/main/HalfCheetah* "$OUT"/epochs/* "$OUT"/advclip/* \
-    --out docs/early --dpi 64 --aggregate mujoco --random-returns "$OUT/random_returns.json"
-.venv/bin/robustgrad-plot paper "$OUT"/main/dm_control-* --out docs/early --dpi 64 --aggregate dm_control \
+    --out docs/early --dpi 64 --family mujoco --random-returns "$OUT/random_returns.json"
+.venv/bin/robustgrad-plot paper "$OUT"/main/dm_control-* --out docs/early --dpi 64 --family dm_control \
     --random-returns "$OUT/random_returns.json"
 # App. G: PPO on HalfCheetah with the batch advantages of every probed iteration (advantages.jsonl): histograms of log|Â|
 .venv/bin/robustgrad-sweep --total-steps 150000 --probe --workers 1 --envs HalfCheetah-v5 --algos ppo --seeds 1 \

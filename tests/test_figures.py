@@ -117,7 +117,7 @@ def test_paper_command_writes_non_empty_pngs(run_dirs, tmp_path, capsys):
         assert image.ndim == 3 and image.std() > 0
     assert json.loads((tmp_path / "summary.json").read_text())["Hopper-v5 a2c"]["runs"] == 2
     assert str(pngs[0]) in capsys.readouterr().out
-    plot_main(["paper", *map(str, run_dirs), "--out", str(tmp_path / "all"), "--aggregate", "mujoco", "--dpi", "30"])
+    plot_main(["paper", *map(str, run_dirs), "--out", str(tmp_path / "all"), "--family", "mujoco", "--dpi", "30"])
     assert len(list((tmp_path / "all").glob("fig*_mujoco.png"))) == 9  # without random returns: no Fig. 3, Fig. 5
 
 

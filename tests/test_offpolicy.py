@@ -8,7 +8,7 @@ import pytest
 
 from robustgrad.ppo import offpolicy, preset, rundir, snapshots
 from robustgrad.ppo.train import train
-from robustgrad.ppo.cli import probe_main
+from robustgrad.ppo.cli import offpolicy_main
 
 ENV = "InvertedPendulum-v5"
 
@@ -31,7 +31,7 @@ def test_replay_from_a_snapshot_equals_the_in_run_probe_of_that_iteration(algo, 
     assert snapshots.iterations(run_dir) == [1, 3, 5]
     in_run = offpolicy_records(run_dir)
     assert {r["iteration"] for r in in_run} == {3} and len(in_run) >= 2 * 2 * 4
-    replayed = json.loads(json.dumps(offpolicy.probe(run_dir, 3)))  # through JSON, as tails.jsonl stores them
+    replayed = json.loads(json.dumps(offpolicy.replay(run_dir, 3)))  # through JSON, as tails.jsonl stores them
     assert replayed == in_run
 
 
@@ -63,35 +63,35 @@ def test_stages_follow_the_smoothed_returns():
         offpolicy.stages([1.0], available=[])
 
 
-def test_probe_stages_writes_each_iteration_once_with_its_stage_names(tmp_path):
+def test_measure_stages_writes_each_iteration_once_with_its_stage_names(tmp_path):
     run_dir = train(tiny("ppo-noclip", tmp_path / "run"))
-    chosen = offpolicy.probe_stages(run_dir, {"init": 1, "half": 5, "max": 5})
+    chosen = offpolicy.measure_stages(run_dir, {"init": 1, "half": 5, "max": 5})
     records = rundir.read_jsonl(run_dir / rundir.OFFPOLICY)
     assert chosen == {"init": 1, "half": 5, "max": 5}
     assert {(r["stage"], r["iteration"]) for r in records} == {("init", 1), ("half+max", 5)}
     # a second call replaces the file (no duplicates)
-    offpolicy.probe_stages(run_dir, {"init": 1})
+    offpolicy.measure_stages(run_dir, {"init": 1})
     assert {r["stage"] for r in rundir.read_jsonl(run_dir / rundir.OFFPOLICY)} == {"init"}
 
 
 def test_missing_snapshots_are_named(tmp_path, capsys):
     run_dir = train(tiny("ppo", tmp_path / "run", snapshot_every=0, total_steps=128))
     with pytest.raises(snapshots.SnapshotError, match="--snapshot-every"):
-        offpolicy.probe_stages(run_dir)
+        offpolicy.measure_stages(run_dir)
     with pytest.raises(SystemExit) as exit_info:
-        probe_main([str(run_dir)])
+        offpolicy_main([str(run_dir)])
     assert exit_info.value.code == 2
-    assert capsys.readouterr().err.startswith("robustgrad-probe: error:")
+    assert capsys.readouterr().err.startswith("robustgrad-offpolicy: error:")
     with_snapshots = train(tiny("ppo", tmp_path / "snap", total_steps=3 * 128))
     with pytest.raises(snapshots.SnapshotError, match="snapshots: 1, 3"):
-        offpolicy.probe(with_snapshots, 2)
+        offpolicy.replay(with_snapshots, 2)
 
 
 def test_probe_cli_reports_the_stages(tmp_path, capsys):
     run_dir = train(tiny("a2c", tmp_path / "run"))
-    probe_main([str(run_dir)])
+    offpolicy_main([str(run_dir)])
     out = capsys.readouterr().out
     assert "init: iteration 1" in out and "max: iteration" in out
-    probe_main([str(run_dir), "--iteration", "3"])
+    offpolicy_main([str(run_dir), "--iteration", "3"])
     assert "iteration-3: iteration 3" in capsys.readouterr().out
     assert {r["stage"] for r in rundir.read_jsonl(run_dir / rundir.OFFPOLICY)} == {"iteration-3"}

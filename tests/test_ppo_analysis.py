@@ -1,11 +1,11 @@
-"""The App. E analysis (robustgrad.ppo.analysis.Prober) against direct probe measurements."""
+"""The App. E analysis (robustgrad.ppo.analysis.TailProtocol) against direct probe measurements."""
 
 import torch
 
 from robustgrad import GradientTailProbe, tails
 from robustgrad.ppo import preset
 from robustgrad.ppo.agent import Actor, Critic
-from robustgrad.ppo.analysis import Prober
+from robustgrad.ppo.analysis import TailProtocol
 from robustgrad.ppo.losses import value_loss
 
 
@@ -18,7 +18,7 @@ def test_critic_scalar_is_the_raw_advantage():
     raw = 3.0 * torch.randn(64) + 2.0  # GAE advantages: neither zero-mean nor unit-variance
     returns = old_values + raw
     normalised = (raw - raw.mean()) / raw.std()
-    records = Prober(args, actor, critic).on_policy(1, obs, actions, torch.zeros(64) - 4, normalised, old_values, returns)
+    records = TailProtocol(args, actor, critic).on_policy(1, obs, actions, torch.zeros(64) - 4, normalised, old_values, returns)
     critic_record = next(r for r in records if r["network"] == "critic")
     actor_record = next(r for r in records if r["network"] == "actor")
     # the critic divides by R̂ - V (its residual), the actor by the normalised advantages it is trained on

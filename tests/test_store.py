@@ -22,7 +22,7 @@ def probed_run(tmp_path_factory):
                   value_epochs=2, policy_epochs=2, probe=True, probe_every=2, snapshot_every=2,
                   run_dir=str(root / "run"))
     run_dir = train(args)
-    offpolicy.probe_stages(run_dir)
+    offpolicy.measure_stages(run_dir)
     return run_dir
 
 

@@ -26,13 +26,13 @@ def _paper_main(argv: list[str]) -> None:
                         help="JSON {env: random-agent return} (robustgrad-plot random-returns): adds Fig. 3 and Fig. 5")
     parser.add_argument("--summary", default=None, help="also write the RESULTS.md numbers as JSON to this file")
     parser.add_argument("--dpi", type=int, default=80, help="PNG resolution (default 80)")
-    parser.add_argument("--aggregate", default=None, metavar="NAME",
+    parser.add_argument("--family", default=None, metavar="NAME",
                         help="one set of figures over all the runs (mean over tasks), named fig_*_NAME.png")
     options = parser.parse_args(argv)
     from robustgrad.experiments import figures, records
 
     random = json.loads(open(options.random_returns).read()) if options.random_returns else None
-    paths = figures.paper_figures(options.run_dirs, options.out, random, dpi=options.dpi, aggregate=options.aggregate)
+    paths = figures.paper_figures(options.run_dirs, options.out, random, dpi=options.dpi, family=options.family)
     if options.summary:
         summary = figures.summarise(records.load_runs(options.run_dirs), random or {})
         with open(options.summary, "w") as file:

@@ -402,11 +402,11 @@ def save(fig: Any, path: Path, dpi: int) -> Path:
 
 
 def write_figures(runs: Sequence[Run], out_dir: str | Path, random: Optional[dict[str, float]] = None,
-                  dpi: int = 80, aggregate: Optional[str] = None) -> list[Path]:
+                  dpi: int = 80, family: Optional[str] = None) -> list[Path]:
     """Write every figure as ``fig_<name>_<env>.png`` for ``runs`` into ``out_dir``; return the paths.
 
-    With ``aggregate``, one set of figures over all the runs instead (the paper's mean over tasks; each
-    run's reward normalised with its own task's PPO and random returns), named ``fig_<name>_<aggregate>.png``.
+    With ``family``, one set of figures over all the runs instead (the paper's mean over a family's tasks; each
+    run's reward normalised with its own task's PPO and random returns), named ``fig_<name>_<family>.png``.
 
     Fig. 3 and Fig. 5 need ``random`` (env id → random-agent return, :func:`random_returns`) and are left
     out without it. Figures whose runs are missing (e.g. no A2C run for Fig. 1) draw the curves that exist.
@@ -432,7 +432,7 @@ def write_figures(runs: Sequence[Run], out_dir: str | Path, random: Optional[dic
     if random:
         figures += [("fig3_ablations", lambda r: fig3_ablations(r, random)),
                     ("fig5_rewards", lambda r: fig5_rewards(r, random))]
-    sets = {aggregate: list(runs)} if aggregate else {env: [run for run in runs if run.env == env]
+    sets = {family: list(runs)} if family else {env: [run for run in runs if run.env == env]
                                                       for env in sorted({run.env for run in runs})}
     paths = []
     for label, mine in sets.items():
@@ -444,7 +444,7 @@ def write_figures(runs: Sequence[Run], out_dir: str | Path, random: Optional[dic
 
 
 def paper_figures(run_dirs: Iterable[str | Path], out_dir: str | Path, random: Optional[dict[str, float]] = None,
-                  dpi: int = 80, aggregate: Optional[str] = None) -> list[Path]:
+                  dpi: int = 80, family: Optional[str] = None) -> list[Path]:
     """:func:`write_figures` of the runs in ``run_dirs``.
 
     Raises:
@@ -453,4 +453,4 @@ def paper_figures(run_dirs: Iterable[str | Path], out_dir: str | Path, random: O
     runs = load_runs(run_dirs)
     if not runs:
         raise ValueError("give at least one run directory")
-    return write_figures(runs, out_dir, random, dpi=dpi, aggregate=aggregate)
+    return write_figures(runs, out_dir, random, dpi=dpi, family=family)

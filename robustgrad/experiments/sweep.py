@@ -22,7 +22,7 @@ characters replaced by ``-``. The same command therefore always maps a point to 
 With ``--store DIR`` (the results store, :mod:`robustgrad.experiments.records`), a point whose record is in DIR
 is skipped without looking at its run directory, and a run that finishes is turned into a record there:
 first, if it kept snapshots (``--snapshot-every``), the off-policy protocol at the stages chosen from
-its returns (:func:`robustgrad.ppo.offpolicy.probe_stages`), then :func:`robustgrad.experiments.records.export_run`.
+its returns (:func:`robustgrad.ppo.offpolicy.measure_stages`), then :func:`robustgrad.experiments.records.export_run`.
 A store committed as runs finish lets another machine continue the sweep without repeating one.
 
 Backends: ``local`` (a process pool of ``--workers`` processes, default the number of cores, one
@@ -333,7 +333,7 @@ def run_point(point: GridPoint, out: str, store: Optional[str] = None) -> RunRes
             status = "finished"
         if record is not None:
             if args.snapshot_every:
-                offpolicy.probe_stages(run_dir)
+                offpolicy.measure_stages(run_dir)
             records.export_run(run_dir, record)
         return RunResult(point.name, status, _checkpoint_iteration(run_dir), final_return(run_dir),
                          time.perf_counter() - start)

@@ -482,7 +482,7 @@ def build(store: str | Path, out_dir: str | Path, results: Optional[str | Path] 
     for family in FAMILIES:
         members = [run for run in main if _family(run.env) == family]
         if members:
-            written += figures.write_figures(members, out_dir, random, dpi=dpi, aggregate=family)
+            written += figures.write_figures(members, out_dir, random, dpi=dpi, family=family)
     annealed_envs = {run.env for run in runs if run.config.get("anneal_lr")}
     if annealed_envs:
         members = [run for run in paper if run.env in annealed_envs and run.config["algo"] != "a2c"]

@@ -32,10 +32,10 @@ from robustgrad.ppo.config import PRESETS, Args
 from robustgrad.ppo.losses import clipped_surrogate_loss, clipped_value_loss, policy_loss, value_loss
 from robustgrad.probe import GradientTailProbe
 
-__all__ = ["Prober"]
+__all__ = ["TailProtocol"]
 
 
-class Prober:
+class TailProtocol:
     """Tail reports of the actor's and the critic's per-sample gradients for the loop (module docstring).
 
     Args:

@@ -1,5 +1,5 @@
 """Console scripts of the reference PPO: ``robustgrad-ppo`` (train), ``robustgrad-eval`` (evaluate a run),
-``robustgrad-probe`` (the off-policy protocol from a run's snapshots). ``robustgrad-plot`` and ``robustgrad-sweep``
+``robustgrad-offpolicy`` (the off-policy protocol from a run's snapshots). ``robustgrad-plot`` and ``robustgrad-sweep``
 are the experiments layer's (:mod:`robustgrad.experiments.cli`, :mod:`robustgrad.experiments.sweep`).
 
 Bad input (unknown env id or algo, non-positive steps, a run directory that holds another run, a
@@ -23,7 +23,7 @@ import tyro
 from robustgrad.ppo import rundir
 from robustgrad.ppo.config import ALGOS, Args, ConfigError, preset
 
-__all__ = ["eval_main", "fail", "parse_train_args", "probe_main", "train_main"]
+__all__ = ["eval_main", "fail", "parse_train_args", "offpolicy_main", "train_main"]
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
@@ -164,11 +164,11 @@ def eval_main(argv: Optional[list[str]] = None) -> None:
     print(json.dumps(result), flush=True)
 
 
-def probe_main(argv: Optional[list[str]] = None) -> None:
-    """``robustgrad-probe RUN_DIR [--iteration K ...]``: the off-policy protocol (App. E) replayed from the run's
+def offpolicy_main(argv: Optional[list[str]] = None) -> None:
+    """``robustgrad-offpolicy RUN_DIR [--iteration K ...]``: the off-policy protocol (App. E) replayed from the run's
     snapshots, at the stages chosen from its returns (init, ~50 % and max return) or at the given iterations,
     written to RUN_DIR/offpolicy.jsonl; prints the stages."""
-    parser = argparse.ArgumentParser(prog="robustgrad-probe", description=probe_main.__doc__)
+    parser = argparse.ArgumentParser(prog="robustgrad-offpolicy", description=offpolicy_main.__doc__)
     parser.add_argument("run_dir", help="run directory trained with --snapshot-every P")
     parser.add_argument("--iteration", type=int, nargs="+", default=None,
                         help="probe these snapshot iterations instead of the stages")
@@ -181,9 +181,9 @@ def probe_main(argv: Optional[list[str]] = None) -> None:
         config = rundir.config_from_dict(rundir.read_config(Path(options.run_dir)))
         torch.set_num_threads(config.torch_threads)
         chosen = None if options.iteration is None else {f"iteration-{k}": k for k in options.iteration}
-        chosen = offpolicy.probe_stages(options.run_dir, chosen)
+        chosen = offpolicy.measure_stages(options.run_dir, chosen)
     except (*_user_errors(), snapshots.SnapshotError) as exc:
-        fail("robustgrad-probe", exc)
+        fail("robustgrad-offpolicy", exc)
     for name, iteration in chosen.items():
         print(f"{name}: iteration {iteration}", flush=True)
     print(f"records: {Path(options.run_dir) / rundir.OFFPOLICY}", flush=True)

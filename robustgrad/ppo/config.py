@@ -71,7 +71,7 @@ class Args:
     probe_offpolicy_at: Annotated[tuple[int, ...], _ITERATION_LIST] = ()
     """Iterations at which every value and policy step records a tail report (App. E off-policy protocol)."""
     snapshot_every: int = 0
-    """Keep the state at the start of the update of iterations 1, 1 + snapshot-every, ... (networks, optimizers, RNG, batch) in snapshots/, so that robustgrad-probe can run the off-policy protocol on stages chosen after the run (0: none)."""
+    """Keep the state at the start of the update of iterations 1, 1 + snapshot-every, ... (networks, optimizers, RNG, batch) in snapshots/, so that robustgrad-offpolicy can run the off-policy protocol on stages chosen after the run (0: none)."""
 
     # --- rollout ---
     num_envs: int = 1

@@ -6,10 +6,10 @@ and its maximum return. The last two are known only once the run is over, so a r
 ``--snapshot-every P`` keeps the state its updates start from (:mod:`robustgrad.ppo.snapshots`), and
 
 - :func:`stages` picks the three iterations from the run's returns (below);
-- :func:`probe` replays a snapshot's value and policy phases with the probe on. The records equal,
+- :func:`replay` replays a snapshot's value and policy phases with the probe on. The records equal,
   bit for bit, those that ``--probe-offpolicy-at K`` writes during the run: same networks, optimizer
   states, batch and minibatch permutations, and the probe's seeded directions;
-- :func:`probe_stages` does both and writes ``RUN_DIR/offpolicy.jsonl`` (``robustgrad-probe``).
+- :func:`measure_stages` does both and writes ``RUN_DIR/offpolicy.jsonl`` (``robustgrad-offpolicy``).
 
 **Stages.** R_t is the mean episodic return of iteration t (carried forward over iterations that finish no
 episode), smoothed by a centred moving mean over :data:`SMOOTH` iterations. ``init`` is iteration 1;
@@ -30,10 +30,10 @@ import torch
 from robustgrad.ppo import rundir, snapshots
 from robustgrad.ppo.rundir import OFFPOLICY, STAGES
 from robustgrad.ppo.agent import Actor, Critic
-from robustgrad.ppo.analysis import Prober
+from robustgrad.ppo.analysis import TailProtocol
 from robustgrad.ppo.train import Batch, make_optimizer, policy_phase, value_phase
 
-__all__ = ["OFFPOLICY", "SMOOTH", "STAGES", "probe", "probe_stages", "stages"]
+__all__ = ["SMOOTH", "measure_stages", "replay", "stages"]
 
 SMOOTH = 9
 """Width in iterations of the centred moving mean of the returns that the stages are read from."""
@@ -78,7 +78,7 @@ def stages(returns: Sequence[Optional[float]], available: Sequence[int]) -> dict
     return {"init": nearest(1), "half": nearest(half + 1), "max": nearest(best + 1)}
 
 
-def probe(run_dir: str | Path, iteration: int) -> list[dict[str, Any]]:
+def replay(run_dir: str | Path, iteration: int) -> list[dict[str, Any]]:
     """Replay the update of ``iteration`` from its snapshot with the off-policy probe on; return the records.
 
     Runs in the calling process's torch settings (the run's ``torch_threads``, 1 by default, gives the
@@ -97,7 +97,7 @@ def probe(run_dir: str | Path, iteration: int) -> list[dict[str, Any]]:
     actor_opt, critic_opt = make_optimizer(args, actor), make_optimizer(args, critic)
     actor_opt.load_state_dict(state["actor_optimizer"])
     critic_opt.load_state_dict(state["critic_optimizer"])
-    prober = Prober(args, actor, critic)
+    prober = TailProtocol(args, actor, critic)
     rng = torch.get_rng_state()
     torch.set_rng_state(state["torch_rng"])
     prober.begin(iteration, on_policy=False, off_policy=True)
@@ -110,7 +110,7 @@ def probe(run_dir: str | Path, iteration: int) -> list[dict[str, Any]]:
     return tails
 
 
-def probe_stages(run_dir: str | Path, chosen: Optional[dict[str, int]] = None) -> dict[str, int]:
+def measure_stages(run_dir: str | Path, chosen: Optional[dict[str, int]] = None) -> dict[str, int]:
     """Probe the stages of a finished run and write their records to ``offpolicy.jsonl`` (replacing it).
 
     Args:
@@ -133,6 +133,6 @@ def probe_stages(run_dir: str | Path, chosen: Optional[dict[str, int]] = None) -
     records = []
     for iteration in sorted(set(chosen.values())):
         names = "+".join(name for name in chosen if chosen[name] == iteration)
-        records += [{"stage": names, **record} for record in probe(run_dir, iteration)]
+        records += [{"stage": names, **record} for record in replay(run_dir, iteration)]
     rundir.write_jsonl(run_dir / OFFPOLICY, records)
     return chosen

@@ -8,7 +8,7 @@
       tails.jsonl      gradient tail reports of the probe (``--probe``, ``--probe-offpolicy-at``)
       checkpoint.pt    the state after the last finished iteration (:mod:`~robustgrad.ppo.checkpoints`)
       tb/              TensorBoard events
-      offpolicy.jsonl  off-policy tail reports at the stages chosen after the run (robustgrad-probe)
+      offpolicy.jsonl  off-policy tail reports at the stages chosen after the run (robustgrad-offpolicy)
 
 Order of writes at the end of iteration k: metrics line (flushed, fsynced), tail lines, then the
 checkpoint (temporary file, fsync, ``os.replace``). A SIGKILL at any moment therefore leaves a

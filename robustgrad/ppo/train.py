@@ -41,7 +41,7 @@ from robustgrad.advantages import AdvantageClipping, gae
 from robustgrad.gmom import RobustOptimizer
 from robustgrad.ppo import checkpoints, rundir, snapshots
 from robustgrad.ppo.agent import Actor, Critic, gaussian_entropy, gaussian_kl, gaussian_log_prob, numpy_mean
-from robustgrad.ppo.analysis import Prober
+from robustgrad.ppo.analysis import TailProtocol
 from robustgrad.ppo.config import Args, ConfigError, validate
 from robustgrad.ppo.losses import policy_loss, value_loss
 
@@ -265,7 +265,7 @@ def anneal_learning_rate(args: Args, optimizers: Iterable[torch.optim.Optimizer]
 
 
 def value_phase(args: Args, critic: Critic, optimizer: torch.optim.Optimizer, batch: Batch,
-                prober: Prober) -> list[torch.Tensor]:
+                prober: TailProtocol) -> list[torch.Tensor]:
     """Steps 3 and 4: ``value_epochs × num_minibatches`` critic steps, Eq. 3 (or Eq. 4 with value clipping).
 
     The prober's hooks run before epoch 0 (the on-policy probe, App. E: the first minibatch, both networks still
@@ -289,7 +289,7 @@ def value_phase(args: Args, critic: Critic, optimizer: torch.optim.Optimizer, ba
 
 
 def policy_phase(args: Args, actor: Actor, optimizer: torch.optim.Optimizer, batch: Batch,
-                 prober: Prober) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+                 prober: TailProtocol) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     """Step 5: ``policy_epochs × num_minibatches`` actor steps, Eq. 1, Eq. 2 or the A2C objective.
 
     The prober's hook runs before every step (the off-policy probe, App. E, when due). Returns the steps' mean
@@ -375,7 +375,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
     next_obs, _ = envs.reset(seed=reset_seed)
 
     writer = SummaryWriter(str(run_dir / rundir.TENSORBOARD), purge_step=global_step + 1 if checkpoint else None)
-    prober = Prober(args, actor, critic)
+    prober = TailProtocol(args, actor, critic)
     buf = Rollout(args.steps_per_iteration // args.num_envs, args.num_envs, obs_dim, act_dim)
 
     try:

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from robustgrad.ppo import rundir
+from robustgrad.ppo import preset, rundir
 from robustgrad.experiments.sweep import (GridPoint, SweepError, expand_grid, final_return, main, parse_sweep_args, run_point,
                               run_sweep, summary_table)
 
@@ -118,3 +118,26 @@ def test_ray_backend_runs_a_tiny_grid(tmp_path):
         ray.shutdown()
     assert [r.status for r in results] == ["finished", "failed"], [r.error for r in results]
     assert (tmp_path / points[0].name / rundir.CHECKPOINT).exists() and "NoSuchEnv-v0" in results[1].error
+
+
+def test_the_sweeps_summary_and_results_md_give_the_same_final_return(tmp_path):
+    """Iterations that finish no episode carry the last return forward in both (one definition): the sweep's
+    summary and the final-returns table of docs/RESULTS.md print the same number for a run."""
+    from robustgrad.experiments import records, tables
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    config = rundir.config_to_dict(preset("ppo", env="Hopper-v5", steps_per_iteration=2048, total_steps=2048 * 12))
+    (run_dir / rundir.CONFIG).write_text(json.dumps(config))
+    returns = [100.0, None, 300.0, None, None, None, None, None, None, None, None, 700.0]  # 12 iterations
+    rundir.append_jsonl(run_dir / rundir.METRICS, [
+        {"iteration": i + 1, "global_step": 2048 * (i + 1), "episodic_return": r, "approx_kl": 0.01, "wall_s": 1.0}
+        for i, r in enumerate(returns)])
+    by_hand = (300.0 * 9 + 700.0) / 10  # the last 10 iterations: 300 carried over 9 of them, then 700
+    assert final_return(run_dir) == pytest.approx(by_hand)
+    record = records.export_run(run_dir, tmp_path / "store" / "main" / "Hopper-v5__ppo__s1.json.gz")
+    run = records.load_records([record])[0]
+    assert run.final_return() == pytest.approx(by_hand)
+    row = next(line for line in tables.table_final_returns(tables._Runs([run], {})).splitlines()
+               if line.startswith("| Hopper-v5"))
+    assert row.split("|")[2].split()[0] == f"{by_hand:.0f}"

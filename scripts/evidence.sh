@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The 1M-step evidence behind docs/RESULTS.md: 61 runs of 1,000,000 steps (Table 1 settings), each recorded in the
-# results store as it finishes (docs/results/, robustgrad/ppo/store.py). Resumable: a run recorded in the store is
+# results store as it finishes (docs/results/, robustgrad/experiments/records.py). Resumable: a run recorded in the store is
 # never run again, an interrupted one continues from its checkpoint. ~23 core-hours on a 2-core machine.
 # WORKERS=N sets the process pool (default 2), OUT=DIR the run directories, STORE=DIR the store.
 set -euo pipefail

@@ -6,7 +6,7 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from robustgrad.experiments import records, stats, tables
+from robustgrad.experiments import claims, records, results, stats, tables
 from robustgrad.experiments.cli import plot_main
 from synthetic import ITERATIONS, fake_run
 
@@ -53,9 +53,9 @@ def results_store(tmp_path_factory):
 
 
 def test_the_results_command_rebuilds_figures_and_tables_from_the_store(results_store, tmp_path, capsys):
-    results = tmp_path / "RESULTS.md"
-    results.write_text(RESULTS)
-    plot_main(["results", str(results_store), "--out", str(tmp_path / "docs"), "--results", str(results),
+    results_md = tmp_path / "RESULTS.md"
+    results_md.write_text(RESULTS)
+    plot_main(["results", str(results_store), "--out", str(tmp_path / "docs"), "--results", str(results_md),
                "--dpi", "40"])
     pngs = sorted((tmp_path / "docs").glob("*.png"))
     names = {png.name for png in pngs}
@@ -63,16 +63,16 @@ def test_the_results_command_rebuilds_figures_and_tables_from_the_store(results_
             "fig_advantage_hist_mujoco.png", "fig_kl_annealed_lr.png"} <= names
     for png in pngs:
         assert matplotlib.image.imread(png).std() > 0
-    text = results.read_text()
+    text = results_md.read_text()
     assert "Some prose that stays." in text and "More prose." in text and "old table" not in text
     assert "| Hopper-v5 |" in text and "robust-ppo-noclip (annealed lr)" in text
-    assert str(results) in capsys.readouterr().out
+    assert str(results_md) in capsys.readouterr().out
 
 
 def test_final_returns_and_compute_follow_the_records(results_store):
-    runs = tables.load_store(results_store)
+    runs = results.load_store(results_store)
     assert len(runs) == 2 * 4 * 2 + 2
-    generated = tables.tables(runs, RANDOM)
+    generated = results.tables(runs, RANDOM)
     # synthetic PPO returns are 200·i + N(0, 1): the last 10 of 12 iterations average 200 · 7.5 = 1500
     row = next(line for line in generated["final-returns"].splitlines() if line.startswith("| Hopper-v5 |"))
     ppo_cell = row.split("|")[2]
@@ -88,7 +88,7 @@ def test_final_returns_and_compute_follow_the_records(results_store):
 
 
 def test_normalised_iqm_uses_each_tasks_ppo_reference(results_store):
-    data = tables._Runs(tables.load_store(results_store), RANDOM)
+    data = tables.Runs(results.load_store(results_store), RANDOM)
     matrix = data.matrix("mujoco", "ppo")
     assert matrix.shape == (2, 1)
     # PPO's best seed-averaged iteration is its reference: final scores below 1, near (1500 - 20)/(2400 - 20)
@@ -97,19 +97,19 @@ def test_normalised_iqm_uses_each_tasks_ppo_reference(results_store):
 
 
 def test_an_unknown_block_is_refused(results_store, tmp_path):
-    results = tmp_path / "RESULTS.md"
-    results.write_text("<!-- begin nonsense -->\n<!-- end nonsense -->\n")
+    results_md = tmp_path / "RESULTS.md"
+    results_md.write_text("<!-- begin nonsense -->\n<!-- end nonsense -->\n")
     with pytest.raises(ValueError, match="nonsense"):
-        tables.update_results(results, {"c1": "x"})
+        results.update_results(results_md, {"c1": "x"})
     with pytest.raises(ValueError, match="no results record"):
-        tables.build(tmp_path / "empty", tmp_path / "out")
+        results.build(tmp_path / "empty", tmp_path / "out")
 
 
 def test_the_claims_table_gives_each_quantity_as_a_family_mean(results_store, monkeypatch):
-    monkeypatch.setattr(tables, "WINDOW", 2)  # the synthetic runs probe iterations 1, 4, 7, 10
+    monkeypatch.setattr(claims, "WINDOW", 2)  # the synthetic runs probe iterations 1, 4, 7, 10
     rows = {(cells[1], cells[2]): cells[3:5] for cells in (
         [c.strip() for c in line.split("|")[1:-1]]
-        for line in tables.tables(tables.load_store(results_store), RANDOM)["claims"].splitlines()[2:])}
+        for line in results.tables(results.load_store(results_store), RANDOM)["claims"].splitlines()[2:])}
     # Â's κ = 1.4 + 0.03 i: iterations 7, 10 minus 1, 4 is 0.18 in every run, on both families' single task
     assert rows[("Â κ^¼, late − early", "ppo")] == ["+0.18 [+0.18, +0.18] (2×1)"] * 2
     # negative advantages 1.6, positive 1.2: +0.40; off-policy ratio κ = 1.3 + 0.004 step over 64 steps: the last
@@ -117,17 +117,17 @@ def test_the_claims_table_gives_each_quantity_as_a_family_mean(results_store, mo
     assert rows[("Â κ^¼, Â<0 − Â>0 (late)", "a2c")][0] == "+0.40 [+0.40, +0.40] (2×1)"
     assert rows[("ratios κ^¼, last − first epoch", "ppo-noclip")][0] == "+0.13 [+0.13, +0.13] (2×1)"
     assert rows[("actor/ρ κ^¼, last − first epoch", "ppo-noclip")][0] == "+0.00 [+0.00, +0.00] (2×1)"
-    data = tables._Runs(tables.load_store(results_store), RANDOM)
-    change = tables._onpolicy_change("actor", "kurtosis")
+    data = tables.Runs(results.load_store(results_store), RANDOM)
+    change = claims._onpolicy_change("actor", "kurtosis")
     by_hand = [change(run) for run in sorted(data.of("Hopper-v5", "ppo"), key=lambda run: run.config["seed"])]
     assert data.values("mujoco", "ppo", change)[:, 0].tolist() == by_hand
     assert all(abs(v - 0.12) < 0.011 for v in by_hand)  # κ = 1.3 + 0.02 i + 0.01 · U(0, 1)
 
 
 def test_the_c6_table_gives_each_runs_median_kl_and_final_std(results_store):
-    data = tables._Runs(tables.load_store(results_store), RANDOM)
+    data = tables.Runs(results.load_store(results_store), RANDOM)
     rows = {tuple(c.strip() for c in line.split("|")[1:3]): [c.strip() for c in line.split("|")[3:5]]
-            for line in tables.table_c6(data).splitlines()[2:]}
+            for line in claims.table_c6(data).splitlines()[2:]}
     runs = data.of("Hopper-v5", "ppo-noclip")
     by_hand = np.mean([np.median([m["approx_kl"] for m in run.metrics]) for run in runs])
     std_cell, kl_cell = rows[("Hopper-v5", "ppo-noclip")]
@@ -136,9 +136,9 @@ def test_the_c6_table_gives_each_runs_median_kl_and_final_std(results_store):
 
 
 def test_the_c7_table_sets_annealed_runs_beside_constant_ones(results_store):
-    data = tables._Runs(tables.load_store(results_store), RANDOM)
+    data = tables.Runs(results.load_store(results_store), RANDOM)
     rows = {tuple(c.strip() for c in line.split("|")[1:3]): [c.strip() for c in line.split("|")[3:-1]]
-            for line in tables.table_c7(data).splitlines()[2:]}
+            for line in claims.table_c7(data).splitlines()[2:]}
     assert {env for env, _ in rows} == {"Hopper-v5"}  # only the task with annealed runs
     assert [algo for _, algo in rows] == ["ppo", "ppo-noclip", "ppo-noclip (annealed lr)", "robust-ppo-noclip",
                                           "robust-ppo-noclip (annealed lr)"]

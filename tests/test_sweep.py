@@ -138,6 +138,6 @@ def test_the_sweeps_summary_and_results_md_give_the_same_final_return(tmp_path):
     record = records.export_run(run_dir, tmp_path / "store" / "main" / "Hopper-v5__ppo__s1.json.gz")
     run = records.load_records([record])[0]
     assert run.final_return() == pytest.approx(by_hand)
-    row = next(line for line in tables.table_final_returns(tables._Runs([run], {})).splitlines()
+    row = next(line for line in tables.table_final_returns(tables.Runs([run], {})).splitlines()
                if line.startswith("| Hopper-v5"))
     assert row.split("|")[2].split()[0] == f"{by_hand:.0f}"

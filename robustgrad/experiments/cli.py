@@ -51,9 +51,9 @@ def _results_main(argv: list[str]) -> None:
                         help="Markdown file whose <!-- begin NAME --> ... <!-- end NAME --> tables are rewritten")
     parser.add_argument("--dpi", type=int, default=110, help="PNG resolution (default 110)")
     options = parser.parse_args(argv)
-    from robustgrad.experiments import tables
+    from robustgrad.experiments import results
 
-    paths = tables.build(options.store, options.out, options.results, dpi=options.dpi)
+    paths = results.build(options.store, options.out, options.results, dpi=options.dpi)
     print("\n".join(str(path) for path in paths), flush=True)
 
 

@@ -151,3 +151,40 @@ def test_the_c7_table_sets_annealed_runs_beside_constant_ones(results_store):
     assert float(peak) == pytest.approx(max(kl.max() for kl in kls), abs=5e-3)
     assert std == "n/a" and final.endswith("(2)")
     assert rows[("Hopper-v5", "ppo-noclip (annealed lr)")][-1].endswith("(1)")
+
+
+def test_the_aggregator_section_separates_each_estimator_and_leaves_the_paper_tables_alone(tmp_path, results_store):
+    from robustgrad.experiments import tamed
+
+    extra = []
+    for env in ENVS:
+        for seed in (1, 2):
+            path = fake_run(tmp_path / "runs", env, "robust-ppo-noclip", seed, aggregator="coordinate-median")
+            extra.append(records.export_run(path, tmp_path / "tamed" / f"{path.name}.json.gz"))
+    base = results.load_store(results_store)
+    runs = base + records.load_records(extra)
+    data = tables.Runs(runs, RANDOM)
+    assert {run.group for run in records.load_records(extra)} == {"robust-ppo-noclip [coordinate-median]"}
+    rows = {tuple(c.strip() for c in line.split("|")[1:3]): [c.strip() for c in line.split("|")[3:-1]]
+            for line in tamed.table_tamed(data).splitlines()[2:]}
+    cells = rows[("MuJoCo", "robust-ppo-noclip [coordinate-median]")]
+    assert cells[0].endswith("(2×1)") and cells[1] != "n/a" and cells[2] != "n/a"
+    matrix = data.matrix("mujoco", "robust-ppo-noclip [coordinate-median]")
+    assert float(cells[0].split()[0]) == pytest.approx(stats.iqm(matrix, reps=50).value, abs=0.006)
+    # the paper's own tables ignore the new runs: the robust-ppo-noclip column is the preset's
+    assert results.tables(runs, RANDOM)["final-returns"] == results.tables(base, RANDOM)["final-returns"]
+
+
+def test_the_mechanism_table_gives_medians_and_quartiles_by_hand():
+    from robustgrad.experiments import tamed
+
+    rows = [{"env": "Hopper-v5", "seed": 1, "iteration": it, "minibatch": k, "skew/log_std": 1.0, "skew/net": 2.0,
+             "gap/gmom/log_std": gap, "gap/gmom/net": 0.5}
+            for it, gaps in ((1, (-3.0, -1.0, 0.0, 2.0)), (241, (-2.0,) * 4), (481, (1.0,) * 4))
+            for k, gap in enumerate(gaps)]
+    table = tamed.table_tamed_mechanism(tables.Runs([], {}, rows)).splitlines()
+    gmom = [c.strip() for c in table[3].split("|")[1:-1]]
+    assert gmom[0] == "gmom"
+    assert gmom[1] == "-0.50 [-1.50, +0.50]"  # first snapshot: quartiles of -3, -1, 0, 2 (linear interpolation)
+    assert gmom[2] == "-2.00 [-2.00, -2.00]" and gmom[3] == "+1.00 [+1.00, +1.00]"
+    assert gmom[5] == f"{6 / 12:.2f}"  # 2 + 4 + 0 of the 12 minibatches below 0

@@ -76,7 +76,8 @@ KL_SMOOTH = 10
 """KL curves are a moving average over this many iterations."""
 
 
-def _plt() -> Any:
+def pyplot() -> Any:
+    """matplotlib's pyplot on the file-only Agg backend (imported on first use)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -109,7 +110,7 @@ def _envs(runs: Sequence[Run]) -> str:
 
 def fig1_onpolicy(runs: Sequence[Run], estimator: str = "kurtosis") -> Any:
     """Fig. 1: on-policy tail statistic vs iteration (module table)."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for algo, style in (("a2c", "--"), ("ppo", "-")):
         for network in ("actor", "critic"):
@@ -145,7 +146,7 @@ def _stages(records: Iterable[dict[str, Any]]) -> list[str]:
 
 def fig2_offpolicy(runs: Sequence[Run], group: str = "ppo-noclip", estimator: str = "kurtosis") -> Any:
     """Fig. 2: off-policy statistic vs step within an iteration, a panel per stage (or probed iteration)."""
-    plt = _plt()
+    plt = pyplot()
     records = select(runs, group, phase="off-policy", variant="update")
     stages = _stages(records) or ["none"]
     fig, axes = plt.subplots(1, len(stages), figsize=(4.4 * len(stages), 3.8), squeeze=False)
@@ -166,7 +167,7 @@ def fig2_offpolicy(runs: Sequence[Run], group: str = "ppo-noclip", estimator: st
 
 def fig3_ablations(runs: Sequence[Run], random: dict[str, float]) -> Any:
     """Fig. 3: (a) advantage κ^¼ with advantage clipping, (b) ratio κ^¼ vs off-policy epochs, (c) rewards."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for group in ("ppo", "ppo-advclip"):
         records = select(runs, group, phase="on-policy", network="actor", variant="update")
@@ -199,7 +200,7 @@ def fig3_ablations(runs: Sequence[Run], random: dict[str, float]) -> Any:
 
 def fig4_heuristics(runs: Sequence[Run], group: str = "ppo-noclip") -> Any:
     """Fig. 4: off-policy κ^¼ of PPO-NoClip's gradients with PPO's heuristics added progressively."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for ax, network, clip in ((axes[0], "actor", "ratio-clip"), (axes[1], "critic", "value-clip")):
         for variant, label in (("update", group), (clip, f"{network}-clip"), (f"{clip}+grad-clip", f"{network}-gradclip")):
@@ -215,7 +216,7 @@ def fig4_heuristics(runs: Sequence[Run], group: str = "ppo-noclip") -> Any:
 def fig5_rewards(runs: Sequence[Run], random: dict[str, float],
                  groups: Sequence[str] = ("ppo", "ppo-noclip", "robust-ppo-noclip")) -> Any:
     """Fig. 5: normalised reward vs environment steps, mean over runs (envs and seeds)."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     normalised = stats.normalised_returns(runs, random)
     for group in groups:
@@ -241,7 +242,7 @@ def kl_curves(runs: Sequence[Run]) -> Any:
     """App. E: mean KL(π₀ ‖ π_new) per iteration, one panel per task and one line per group, on a log scale:
     each run's log KL averaged over :data:`KL_SMOOTH` iterations, then the mean over runs with a ±1 std band
     (a geometric mean and its spread; a linear band would reach below 0)."""
-    plt = _plt()
+    plt = pyplot()
     envs = sorted({run.env for run in runs})
     cols = len(envs) if len(envs) <= 3 else 2
     rows = -(-len(envs) // cols)
@@ -270,7 +271,7 @@ def kl_curves(runs: Sequence[Run]) -> Any:
 
 def advantage_signs(runs: Sequence[Run], group: str = "ppo") -> Any:
     """App. F: κ^¼ of negative vs positive advantages, and of the gradient norms in each sign group."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for ax, network in zip(axes, ("actor", "critic")):
         records = select(runs, group, phase="on-policy", network=network, variant="update")
@@ -300,7 +301,7 @@ def advantage_histograms(runs: Sequence[Run], group: str = "ppo", panels: int = 
     count = len(histograms["iterations"])
     chosen = [round(i * (count - 1) / max(panels - 1, 1)) for i in range(min(panels, count))]
     edges = np.asarray(histograms["edges"])
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(chosen), figsize=(3.2 * len(chosen), 3.2), squeeze=False)
     for ax, index in zip(axes[0], chosen):
         for sign, label, color in (("neg", "Â < 0", "tab:red"), ("pos", "Â > 0", "tab:blue")):
@@ -397,7 +398,7 @@ def summarise(runs: Sequence[Run], random: dict[str, float]) -> dict[str, Any]:
 def save(fig: Any, path: Path, dpi: int) -> Path:
     """Write ``fig`` as PNG at ``dpi`` and close it; returns ``path``."""
     fig.savefig(path, dpi=dpi)
-    _plt().close(fig)
+    pyplot().close(fig)
     return path
 
 

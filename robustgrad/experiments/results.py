@@ -16,15 +16,15 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
-from robustgrad.experiments import claims, figures, records, tables as run_tables
+from robustgrad.experiments import claims, figures, records, tamed, tables as run_tables
 from robustgrad.experiments.records import Run
 from robustgrad.experiments.tables import FAMILIES, Runs, family_of
 
 __all__ = ["TABLES", "build", "load_store", "tables", "update_results"]
 
-TABLES: dict[str, Callable[[Runs], str]] = {**run_tables.TABLES, **claims.TABLES}
+TABLES: dict[str, Callable[[Runs], str]] = {**run_tables.TABLES, **claims.TABLES, **tamed.TABLES}
 """The generated tables of RESULTS.md, by block name."""
 _BLOCK = re.compile(r"(<!-- begin (?P<name>[a-z0-9-]+) -->\n).*?(<!-- end (?P=name) -->)", re.S)
 
@@ -34,9 +34,9 @@ def load_store(store: str | Path) -> list[Run]:
     return records.load_records(sorted(Path(store).rglob("*.json.gz")))
 
 
-def tables(runs: Sequence[Run], random: dict[str, float]) -> dict[str, str]:
-    """Every table of :data:`TABLES` as Markdown."""
-    data = Runs(runs, random)
+def tables(runs: Sequence[Run], random: dict[str, float], mechanism: Sequence[dict[str, Any]] = ()) -> dict[str, str]:
+    """Every table of :data:`TABLES` as Markdown (``mechanism``: the rows of the store's ``tamed/mechanism.json``)."""
+    data = Runs(runs, random, mechanism)
     return {name: make(data) for name, make in TABLES.items()}
 
 
@@ -84,7 +84,10 @@ def build(store: str | Path, out_dir: str | Path, results: Optional[str | Path] 
     if annealed_envs:
         members = [run for run in paper if run.env in annealed_envs and run.config["algo"] != "a2c"]
         written.append(figures.save(figures.kl_curves(members), out_dir / "fig_kl_annealed_lr.png", dpi))
+    mechanism = tamed.load_mechanism(store)
+    if mechanism:
+        written.append(figures.save(tamed.mechanism_figure(mechanism), out_dir / "fig_tamed_mechanism.png", dpi))
     if results is not None:
-        update_results(results, tables(runs, random))
+        update_results(results, tables(runs, random, mechanism))
         written.append(Path(results))
     return written

@@ -17,7 +17,7 @@ Conventions (stated once, used by every table):
 from __future__ import annotations
 
 from collections import defaultdict
-from typing import Callable, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
@@ -57,11 +57,14 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 
 class Runs:
-    """The store's runs, indexed the ways the tables need them."""
+    """The store's runs, indexed the ways the tables need them, and the store's other rows the tables read
+    (``mechanism``: :func:`robustgrad.experiments.tamed.load_mechanism`)."""
 
-    def __init__(self, runs: Sequence[Run], random: dict[str, float]) -> None:
+    def __init__(self, runs: Sequence[Run], random: dict[str, float],
+                 mechanism: Sequence[dict[str, Any]] = ()) -> None:
         self.runs = list(runs)
         self.random = random
+        self.mechanism = list(mechanism)
         self.main = [run for run in runs if not run.config.get("anneal_lr")]
         normalised = stats.normalised_returns(self.runs, random)  # the reference: the constant-lr ppo runs
         self.normalised = {id(run): normalised[i] for i, run in enumerate(self.runs) if i in normalised}

@@ -1,0 +1,139 @@
+"""docs/RESULTS.md's "Which aggregator tames PPO-NoClip": the robust estimators of :class:`robustgrad.RobustOptimizer`
+at 1M steps against the plain mean, and the mechanism sample by sample (conventions:
+:mod:`~robustgrad.experiments.tables`).
+
+- ``tamed``: per family and aggregator, the IQM of the normalised final score, P(> PPO-NoClip), P(> PPO) (each
+  with its stratified-bootstrap CI), the final action std and the median KL per iteration;
+- ``tamed-returns``: the final return per task and aggregator;
+- ``tamed-mechanism``: from ``tamed/mechanism.json`` (``examples/estimators_on_snapshots.py`` on PPO-NoClip
+  snapshots): per estimator, its update minus the mean's in units of the mean's standard error, for the log-std
+  (signed: below 0 lowers σ) and the network's weights (median |gap|), and the skewness of the per-sample updates.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+
+from robustgrad.experiments import stats
+from robustgrad.experiments.tables import FAMILIES, Runs, cell, cell_final, final_std, fmt, markdown_table, metric
+
+__all__ = ["GROUPS", "MECHANISM", "TABLES", "load_mechanism", "mechanism_figure"]
+
+GROUPS = (
+    "ppo-noclip", "robust-ppo-noclip", "robust-ppo-noclip [gmom, log-std mean]",
+    "robust-ppo-noclip [coordinate-median]", "robust-ppo-noclip [trimmed-mean t=1]",
+    "robust-ppo-noclip [clipped-mean c=1]", "robust-ppo-noclip [clipped-mean c=2]", "ppo",
+    "ppo-noclip (annealed lr)", "robust-ppo-noclip (annealed lr)", "ppo (annealed lr)",
+)
+"""The rows of the section's tables, in order (those with no run are left out)."""
+MECHANISM = "tamed/mechanism.json"
+"""Where in the store the sample-by-sample rows are."""
+STAGES = ("first", "middle", "last")
+
+
+def _present(data: Runs, family: Optional[str] = None) -> list[str]:
+    envs = set(data.envs(family))
+    return [g for g in GROUPS if any(run.group == g and run.env in envs for run in data.runs)]
+
+
+def table_tamed(data: Runs) -> str:
+    """Per family and aggregator: IQM [CI] (runs × tasks), P(> PPO-NoClip) and P(> PPO) on the same lr schedule,
+    final action std and median KL per iteration (mean over the runs of every task [CI] (runs))."""
+    rows = []
+    for family, name in FAMILIES.items():
+        for group in _present(data, family):
+            matrix = data.matrix(family, group)
+            runs = [run for env in data.envs(family) for run in data.of(env, group)]
+            shape = "" if matrix is None else f" ({matrix.shape[0]}×{matrix.shape[1]})"
+            schedule = " (annealed lr)" if group.endswith(" (annealed lr)") else ""
+            better = []
+            for reference in (f"ppo-noclip{schedule}", f"ppo{schedule}"):  # on the same lr schedule
+                other = data.matrix(family, reference)
+                better.append(fmt(None if matrix is None or other is None or group == reference
+                                  else stats.probability_of_improvement(matrix, other)))
+            rows.append([name, group, "n/a" if matrix is None else f"{fmt(stats.iqm(matrix))}{shape}", *better,
+                         final_std(runs), cell(runs, lambda run: metric(run, "approx_kl", np.nanmedian), 3)])
+    return markdown_table(["family", "aggregator", "IQM [CI]", "P(> PPO-NoClip)", "P(> PPO)", "final action std",
+                           "median KL per iteration"], rows)
+
+
+def table_tamed_returns(data: Runs) -> str:
+    """Final return per task and aggregator: mean [95 % CI] (runs)."""
+    groups = _present(data)
+    rows = [[env, *(cell_final(data.of(env, group)) for group in groups)] for env in data.envs()]
+    return markdown_table(["task", *groups], rows)
+
+
+def load_mechanism(store: str | Path) -> list[dict[str, Any]]:
+    """The rows of ``MECHANISM`` in the store (none if it has no such file)."""
+    path = Path(store) / MECHANISM
+    return json.loads(path.read_text())["rows"] if path.exists() else []
+
+
+def _estimators(rows: Sequence[dict[str, Any]]) -> list[str]:
+    return sorted({key.split("/")[1] for row in rows for key in row if key.startswith("gap/")},
+                  key=lambda name: (name.split()[0] != "gmom", name))
+
+
+def _stage_of(rows: Sequence[dict[str, Any]]) -> Callable[[dict[str, Any]], str]:
+    """A row's stage: its snapshot's rank among its run's (first, middle, last)."""
+    ranks: dict[tuple[str, int], list[int]] = {}
+    for row in rows:
+        ranks.setdefault((row["env"], row["seed"]), []).append(row["iteration"])
+    order = {key: sorted(set(values)) for key, values in ranks.items()}
+    return lambda row: STAGES[min(order[(row["env"], row["seed"])].index(row["iteration"]), 2)]
+
+
+def _median_iqr(values: Sequence[float]) -> str:
+    if not values:
+        return "n/a"
+    low, mid, high = np.percentile(values, [25, 50, 75])
+    return f"{mid:+.2f} [{low:+.2f}, {high:+.2f}]"
+
+
+def table_tamed_mechanism(data: Runs) -> str:
+    """Per estimator: its update minus the mean's, in units of the mean's standard error, median [interquartile
+    range] over the minibatches of the snapshots: the log-std's (signed, per stage and overall, and the fraction
+    below 0) and the network's (median |gap|); first row: the skewness of the per-sample updates."""
+    rows_in = data.mechanism
+    if not rows_in:
+        return markdown_table(["estimator", "log-std gap (SE)"], [["n/a", "no tamed/mechanism.json in the store"]])
+    stage = _stage_of(rows_in)
+    header = ["estimator", *(f"log-std, {s}" for s in STAGES), "log-std, all", "P(log-std gap < 0)", "network |gap|"]
+    skew = ["skewness of the per-sample updates",
+            *(_median_iqr([r["skew/log_std"] for r in rows_in if stage(r) == s]) for s in STAGES),
+            _median_iqr([r["skew/log_std"] for r in rows_in]), "", _median_iqr([r["skew/net"] for r in rows_in])]
+    rows = [skew]
+    for name in _estimators(rows_in):
+        gaps = [r[f"gap/{name}/log_std"] for r in rows_in]
+        rows.append([name, *(_median_iqr([r[f"gap/{name}/log_std"] for r in rows_in if stage(r) == s]) for s in STAGES),
+                     _median_iqr(gaps), f"{np.mean(np.array(gaps) < 0):.2f}",
+                     _median_iqr([r[f"gap/{name}/net"] for r in rows_in])])
+    return markdown_table(header, rows)
+
+
+def mechanism_figure(rows: Sequence[dict[str, Any]]) -> Any:
+    """Box plots, per estimator, of the log-std gap and of the network's |gap| over the minibatches (SE units)."""
+    from robustgrad.experiments.figures import pyplot
+
+    names = _estimators(rows)
+    fig, axes = pyplot().subplots(1, 2, figsize=(11, 3.8))
+    for ax, part, title in ((axes[0], "log_std", "log-std: estimator − mean (SE), < 0 lowers σ"),
+                            (axes[1], "net", "network weights: median |estimator − mean| (SE)")):
+        ax.boxplot([[r[f"gap/{name}/{part}"] for r in rows] for name in names], showfliers=False)
+        ax.set_xticks(range(1, len(names) + 1), names, rotation=20, fontsize="small")
+        ax.axhline(0.0, color="black", linewidth=0.8, linestyle=":")
+        ax.set_title(title, fontsize="medium")
+    fig.suptitle(f"{len(rows)} minibatches of 64 at PPO-NoClip's first, middle and last snapshots")
+    fig.tight_layout()
+    return fig
+
+
+TABLES: dict[str, Callable[[Runs], str]] = {
+    "tamed": table_tamed, "tamed-returns": table_tamed_returns, "tamed-mechanism": table_tamed_mechanism,
+}
+"""The section's tables, by block name."""

@@ -348,3 +348,25 @@ def test_torchs_transformer_layer_mixes_routes_as_documented_and_matches_the_loo
     reference = block_loop(lambda: layer(x).pow(2).sum((1, 2)), params, 6, 3)
     for p in params:
         torch.testing.assert_close(grads[p], reference[p], rtol=1e-4, atol=1e-5)
+
+
+def test_per_sample_sums_give_norms_and_weighted_sums_of_a_loop_of_per_sample_backwards():
+    from robustgrad.grad_sample import GroupGradients
+
+    torch.manual_seed(3)
+    net = nn.Sequential(nn.Linear(4, 6), nn.Tanh(), nn.Linear(6, 2)).double()
+    log_std = nn.Parameter(torch.randn(2, dtype=torch.float64))
+    x, a = torch.randn(12, 4, dtype=torch.float64), torch.randn(12, 2, dtype=torch.float64)
+
+    def loss():
+        mean = net(x)
+        return ((a - mean) * torch.exp(-log_std.expand_as(mean))).pow(2).sum(1) + log_std.expand_as(mean).sum(1)
+
+    params = [*net.parameters(), log_std]
+    sums = GroupGradients(params, modules=net).per_sample_sums(loss())
+    rows = [torch.autograd.grad(loss()[i], params) for i in range(12)]
+    w = torch.rand(12, dtype=torch.float64)
+    weighted = sums.weighted(w, params)
+    for k, p in enumerate(params):
+        torch.testing.assert_close(sums.sq_norms[p], torch.stack([r[k].pow(2).sum() for r in rows]))
+        torch.testing.assert_close(weighted[p], sum(w[i] * rows[i][k] for i in range(12)))

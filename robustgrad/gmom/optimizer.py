@@ -297,15 +297,18 @@ class RobustOptimizer(Optimizer):
         return grads
 
     def _clipped_mean(self, loss: Tensor, params: list[Tensor]) -> dict[Tensor, Tensor]:
-        """``"clipped-mean"`` of one group: its per-sample norms from one backward, then the weighted backward of
-        ``sum_n w_n l_n / N`` (:func:`~robustgrad.gmom.estimators.clip_weights`)."""
-        sq_norms = self._sample_engine.per_sample_sq_norms(loss, retain_graph=True)
+        """``"clipped-mean"`` of one group from ONE backward (Opacus's ghost clipping): the per-sample norms over the
+        group's parameters, then only the weighted sum ``sum_n w_n g_n / N`` from the factors that backward left
+        (:meth:`GroupGradients.per_sample_sums <robustgrad.grad_sample.GroupGradients.per_sample_sums>`,
+        :func:`~robustgrad.gmom.estimators.clip_weights`)."""
+        sums = self._sample_engine.per_sample_sums(loss, retain_graph=True)
         ids = {id(p) for p in params}
-        reached = [norms for p, norms in sq_norms.items() if id(p) in ids]
+        reached = [p for p in sums.sq_norms if id(p) in ids]
         if not reached:
             return {}
-        weights = estimators.clip_weights(torch.stack(reached).sum(0).sqrt(), self.clip_factor)
-        return _grads((loss * (weights.to(loss.dtype) / loss.shape[0])).sum(), params)
+        norms = torch.stack([sums.sq_norms[p] for p in reached]).sum(0).sqrt()
+        weights = estimators.clip_weights(norms, self.clip_factor) / loss.shape[0]
+        return sums.weighted(weights, reached)
 
     def _block_gradients(self, loss: Tensor) -> None:
         """Alg. 1, lines 1–2: the block gradients of the block estimators' parameters, pending for :meth:`step` with

@@ -56,7 +56,7 @@ Private torch internals are used only through :mod:`robustgrad._compat`, each wi
 
 from robustgrad.grad_sample import conv, embedding, layer_norm, linear  # noqa: F401  (they register the rules)
 from robustgrad.grad_sample.engine import GroupGradients, Route
-from robustgrad.grad_sample.grams import GroupGrams, LinearFactors
+from robustgrad.grad_sample.grams import GroupGrams, LinearFactors, SampleSums
 from robustgrad.grad_sample.groups import SampleGroups, check_per_sample_loss
 from robustgrad.grad_sample.registry import (
     GRAD_SAMPLERS,
@@ -73,6 +73,7 @@ __all__ = [
     "GroupGradients",
     "GroupGrams",
     "LinearFactors",
+    "SampleSums",
     "Route",
     "register_per_sample_grad",
     "register_per_sample_sq_norm",

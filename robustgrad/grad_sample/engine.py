@@ -16,7 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from robustgrad import _compat
-from robustgrad.grad_sample.grams import FactorPacker, GroupGrams, factoring_is_cheaper
+from robustgrad.grad_sample.grams import FactorPacker, GroupGrams, SampleSums, factoring_is_cheaper
 from robustgrad.grad_sample.graph import Broadcast, Record, broadcast_per_sample, walk
 from robustgrad.grad_sample.groups import NOT_ATTACHED, SampleGroups
 from robustgrad.grad_sample.hooks import Watch, close_engine, global_hook_installed, open_engine, release
@@ -317,6 +317,31 @@ class GroupGradients:
             ValueError: if the loss does not depend on any tracked parameter.
         """
         return self._per_sample_reduced(loss, SQ_NORM_SAMPLERS, _sq_norms, retain_graph)
+
+    def per_sample_sums(self, loss: Tensor, *, retain_graph: bool = False) -> SampleSums:
+        """Per-sample squared norms (as :meth:`per_sample_sq_norms`, from the same one backward) and what forms
+        weighted sums ``sum_n w_n nabla_p l_n`` afterwards without a second backward (:class:`SampleSums`: a
+        Linear layer's is ``(w * Delta)^T A``, from the output gradients and inputs that backward left): clipped
+        per-sample means, as Opacus's ghost clipping.
+
+        Args:
+            loss: per-sample loss ``[N]`` attached to the parameters' graph.
+            retain_graph: keep the graph of ``loss`` for a later backward (like ``Tensor.backward``).
+
+        Raises:
+            ValueError: if the loss does not depend on any tracked parameter.
+        """
+        if not loss.requires_grad:
+            raise ValueError(NOT_ATTACHED)
+
+        def rule(record: Record, delta: Tensor, single: bool) -> Optional[dict[Tensor, Tensor]]:
+            reducer = SQ_NORM_SAMPLERS.get(type(record.module))
+            return reducer(record.module, record.activations, delta) if reducer is not None and single else None
+
+        per_sample = SampleGroups(loss.shape[0], loss.shape[0])
+        reduced, taken, grads = self._pipeline(loss, per_sample, self._backprops(loss, per_sample), rule, retain_graph)
+        reduced.update({p: _sq_norms(g.flatten(1)) for p, g in grads.items()})
+        return SampleSums(self._in_order(reduced), taken, grads)
 
     def per_sample_grams(self, loss: Tensor, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
         """Gram matrices ``K[n, m] = <nabla_p l_n, nabla_p l_m>`` ``[N, N]`` per tracked parameter.

@@ -17,7 +17,7 @@ from robustgrad.grad_sample.graph import Broadcast, Record, broadcast_per_sample
 from robustgrad.grad_sample.groups import SampleGroups
 from robustgrad.grad_sample.registry import GRAD_SAMPLERS
 
-__all__ = ["GroupGrams", "LinearFactors", "FactorLayout", "FactorPacker", "factoring_is_cheaper"]
+__all__ = ["GroupGrams", "LinearFactors", "FactorLayout", "FactorPacker", "SampleSums", "factoring_is_cheaper"]
 
 
 class GroupGrams:
@@ -149,6 +149,38 @@ class GroupGrams:
                 result[p] = self._flat[:, start:stop].reshape(g, *p.shape)
             else:
                 result[p] = torch.stack([row[p] for row in rows])
+        return result
+
+
+class SampleSums:
+    """What :meth:`GroupGradients.per_sample_sums <robustgrad.grad_sample.GroupGradients.per_sample_sums>` returns:
+    the per-sample squared norms, and :meth:`weighted` sums of the per-sample gradients from the factors that one
+    backward left (no per-sample tensor of a Linear layer is formed).
+
+    Attributes:
+        sq_norms: ``{param: [N]}``, in tracking order.
+    """
+
+    def __init__(self, sq_norms: dict[Tensor, Tensor], factored: list[tuple[Record, Tensor, list[Tensor]]],
+                 formed: dict[Tensor, Tensor]) -> None:
+        self.sq_norms = sq_norms
+        self._factored = factored
+        self._formed = formed
+
+    def weighted(self, weights: Tensor, params: Iterable[Tensor]) -> dict[Tensor, Tensor]:
+        """``{p: sum_n weights[n] * nabla_p l_n}`` for ``params`` (those the loss reaches); ``weights`` ``[N]``."""
+        wanted = {id(p) for p in params}
+        everything = SampleGroups(weights.shape[0], 1)
+        result: dict[Tensor, Tensor] = {}
+        for record, delta, taken in self._factored:
+            mine = [p for p in taken if id(p) in wanted]
+            if mine:
+                w = weights.to(delta.device, delta.dtype).view(-1, *([1] * (delta.dim() - 1)))
+                grads = GRAD_SAMPLERS[type(record.module)](record.module, record.activations, delta * w, everything)
+                result.update({p: grads[p][0] for p in mine})
+        for p, per_sample in self._formed.items():
+            if id(p) in wanted:
+                result[p] = (weights.to(per_sample.device, per_sample.dtype) @ per_sample.flatten(1)).view_as(p)
         return result
 
 

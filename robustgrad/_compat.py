@@ -97,17 +97,21 @@ class Features:
 
 @functools.cache
 def features() -> Features:
-    """The private routes available, checked once; warns once, naming what is missing."""
-    found = Features(
-        engine_backward=_checked(_engine_backward),
-        saved_linear_inputs=bool(_checked(_saved_linear_inputs)),
-        saved_expand_sizes=bool(_checked(_saved_expand_sizes)),
-        saved_product_operands=bool(_checked(_saved_product_operands)),
-        versions=bool(_checked(_versions)),
-        parameter_dicts=bool(_checked(_parameter_dicts)),
-        batch_norm_base=_checked(_batch_norm_base),
-        step_hooks=_checked(_step_hooks),
-    )
+    """The private routes available, checked once; warns once, naming what is missing.
+
+    The checks build small graphs, so they run with grad enabled whatever the caller's mode: the first call may
+    come from inside a no-grad rollout (a probe's forward hook), and the answer is cached for every later call."""
+    with torch.inference_mode(False), torch.enable_grad():
+        found = Features(
+            engine_backward=_checked(_engine_backward),
+            saved_linear_inputs=bool(_checked(_saved_linear_inputs)),
+            saved_expand_sizes=bool(_checked(_saved_expand_sizes)),
+            saved_product_operands=bool(_checked(_saved_product_operands)),
+            versions=bool(_checked(_versions)),
+            parameter_dicts=bool(_checked(_parameter_dicts)),
+            batch_norm_base=_checked(_batch_norm_base),
+            step_hooks=_checked(_step_hooks),
+        )
     if found.missing:
         warnings.warn(
             f"robustgrad: this torch ({torch.__version__}) lacks {'; '.join(found.missing)}. The per-sample engine "

@@ -233,3 +233,19 @@ def test_the_ppo_probe_takes_one_backward_and_no_exact_path():
             expected = {"rule", "broadcast"} if network is actor else {"rule"}
             assert set(routes.values()) == expected
         probe.close()
+
+
+@pytest.mark.parametrize("mode", ["no_grad", "inference_mode"])
+def test_the_feature_check_gives_the_same_answer_when_first_called_without_grad(mode, recwarn):
+    from robustgrad import _compat
+
+    _compat.features.cache_clear()
+    reference = _compat.features()
+    _compat.features.cache_clear()
+    try:
+        with getattr(torch, mode)():
+            first = _compat.features()
+        assert first == reference and not first.missing
+        assert not [w for w in recwarn if "lacks" in str(w.message)]
+    finally:
+        _compat.features.cache_clear()

@@ -3,10 +3,11 @@
 Needs the ``sb3`` extra (``pip install robustgrad[sb3]``: ``stable-baselines3>=2.4``, which runs on Gymnasium 1.x).
 
 :class:`GradientTailCallback` measures, every ``every`` rollouts, the per-sample gradients of SB3's own loss terms on
-a minibatch of the rollout just collected, with the policy as it is (the on-policy probe of the paper's App. E):
-the policy-gradient term ``-min(Â ρ, Â clip(ρ))`` and the entropy term for the actor, the value term for the critic,
-with the advantage ``Â`` (normalised as SB3 does) and the ratio ``ρ`` as scalars, each split by sign. The statistics
-go to SB3's logger (``tails/actor/kurtosis``, ...: its TensorBoard shows them) and optionally to a JSONL file.
+a minibatch of the rollout just collected (the policy-gradient term ``-min(Â ρ, Â clip(ρ))`` and the entropy term
+for the actor, the value term for the critic), twice: with the policy that collected it (on-policy, ρ = 1; the
+advantage ``Â``, normalised as SB3 does, as scalar) and, after SB3's ``train()``, with the trained policy
+(off-policy; ``Â`` and the ratio ``ρ`` as scalars), each split by sign. The statistics go to SB3's logger at their
+own step (``tails/on-policy/actor/kurtosis``, ...: its TensorBoard shows them) and optionally to a JSONL file.
 Training does not change: the probe reads no global RNG and writes no ``.grad``.
 
 :class:`RobustPPO` is SB3's PPO with each minibatch step aggregated by Block-GMOM (Sec. 5, Alg. 1) through
@@ -17,6 +18,7 @@ Training does not change: the probe reads no global RNG and writes no ``.grad``.
 from __future__ import annotations
 
 import json
+from collections import defaultdict
 from pathlib import Path
 from typing import Any, NamedTuple, Optional, Union
 
@@ -119,11 +121,25 @@ def loss_terms(model: OnPolicyAlgorithm, data: RolloutBufferSamples, clip_range:
 class GradientTailCallback(BaseCallback):
     """Tail reports of an SB3 PPO or A2C agent's per-sample gradients (Sec. 3, App. E), every ``every`` rollouts.
 
+    Each measurement draws ``batch_size`` samples of the rollout just collected and takes two reports of them:
+
+    - ``"on-policy"``, before ``train()``: the policy that collected them (ρ = 1 exactly), with the advantage as
+      scalar (App. E's on-policy protocol);
+    - ``"off-policy"``, after that ``train()``: the same samples, the policy trained on the rollout, with the
+      advantage and the likelihood ratio ρ ≠ 1 as scalars (the paper's off-policy question: how far the trained
+      policy's ratios spread on the data it was trained on).
+
+    Every report reaches SB3's logger at its own step (``tails/<phase>/<network>/<statistic>``, written at once
+    with ``timesteps`` as the step, so none is overwritten before SB3's next dump), and optionally a JSONL file.
+    Training does not change: the callback reads no global RNG and writes no ``.grad``.
+
     Args:
         every: measure after rollouts 1, 1 + every, ... (App. E: every 10th iteration).
-        batch_size: samples of the rollout per measurement (drawn with the callback's own seeded RNG).
-        jsonl: also append one JSON line per report to this file (``timesteps``, ``rollout``, ``network``, then
-            the report's statistics).
+        batch_size: samples of the rollout per measurement (drawn with the callback's own seeded RNG). A rollout
+            of fewer samples is refused when training starts (A2C's default ``n_steps=5`` holds 5 per env: pass
+            ``n_steps`` so that ``n_steps × n_envs >= batch_size``).
+        jsonl: also append one JSON line per report to this file (``timesteps``, ``rollout``, ``phase``,
+            ``network``, then the report's statistics).
         n_directions: random directions of the Gaussian-fraction test (App. D: 100).
         seed: of the minibatch draws and of the probe's directions.
         verbose: SB3's verbosity.
@@ -151,12 +167,22 @@ class GradientTailCallback(BaseCallback):
         self.history: list[dict[str, Any]] = []
         self._rng = np.random.default_rng(seed)
         self._rollouts = 0
+        self._pending: Optional[RolloutBufferSamples] = None  # the last on-policy samples, for the off-policy report
 
     def _init_callback(self) -> None:
-        if not isinstance(self.model, OnPolicyAlgorithm) or not isinstance(self.model.policy, ActorCriticPolicy):
+        model = self.model
+        if not isinstance(model, OnPolicyAlgorithm) or not isinstance(model.policy, ActorCriticPolicy):
             raise TypeError(
                 f"GradientTailCallback probes SB3's on-policy actor-critic algorithms (PPO, A2C), got "
-                f"{type(self.model).__name__}"
+                f"{type(model).__name__}"
+            )
+        rollout = model.n_steps * model.n_envs
+        if rollout < self.batch_size:
+            raise ValueError(
+                f"{type(model).__name__}'s rollout holds n_steps × n_envs = {model.n_steps} × {model.n_envs} = "
+                f"{rollout} samples, fewer than batch_size={self.batch_size}: pass n_steps >= "
+                f"{-(-self.batch_size // model.n_envs)} (e.g. {type(model).__name__}(..., n_steps=64)), more envs, "
+                f"or a smaller batch_size (>= 8)"
             )
 
     def _on_step(self) -> bool:
@@ -165,32 +191,60 @@ class GradientTailCallback(BaseCallback):
     def _on_rollout_end(self) -> None:
         self._rollouts += 1
         if (self._rollouts - 1) % self.every == 0:
-            self._measure()
+            self._pending = rollout_minibatch(self.model.rollout_buffer, self.batch_size, self._rng)
+            self._measure(self._pending, "on-policy")
 
-    def _measure(self) -> None:
+    def _on_rollout_start(self) -> None:  # after the previous rollout's train()
+        self._measure_trained()
+
+    def _on_training_end(self) -> None:
+        self._measure_trained()
+
+    def _measure_trained(self) -> None:
+        if self._pending is not None:
+            data, self._pending = self._pending, None
+            self._measure(data, "off-policy")
+
+    def _measure(self, data: RolloutBufferSamples, phase: str) -> None:
         model = self.model
+        progress = model._current_progress_remaining
         clip_range = getattr(model, "clip_range", None)
-        clip = None if clip_range is None else float(clip_range(model._current_progress_remaining))
+        clip = None if clip_range is None else float(clip_range(progress))
         clip_vf_schedule = getattr(model, "clip_range_vf", None)
-        clip_vf = None if clip_vf_schedule is None else float(clip_vf_schedule(model._current_progress_remaining))
-        data = rollout_minibatch(model.rollout_buffer, self.batch_size, self._rng)
+        clip_vf = None if clip_vf_schedule is None else float(clip_vf_schedule(progress))
         probe = GradientTailProbe(actor_critic_parameters(model.policy), n_directions=self.n_directions,
                                   seed=self.seed + self._rollouts)
         try:
             terms = loss_terms(model, data, clip, clip_vf)
-            reports = probe.measure(terms.total(float(model.ent_coef), float(model.vf_coef)),
-                                    scalars={"advantage": terms.advantages, "ratio": terms.ratio})
+            scalars = {"advantage": terms.advantages}
+            if phase == "off-policy":
+                scalars["ratio"] = terms.ratio
+            reports = probe.measure(terms.total(float(model.ent_coef), float(model.vf_coef)), scalars=scalars)
         finally:
             probe.close()
+        values = {}
         for network, report in reports.items():
-            record = {"timesteps": self.num_timesteps, "rollout": self._rollouts, "network": network,
-                      **report.to_dict()}
+            record = {"timesteps": self.num_timesteps, "rollout": self._rollouts, "phase": phase,
+                      "network": network, **report.to_dict()}
             self.history.append(record)
-            for key, value in report.to_dict().items():
-                self.logger.record(f"tails/{network}/{key}", value)
+            values.update({f"tails/{phase}/{network}/{key}": value for key, value in report.to_dict().items()})
             if self.jsonl is not None:
                 with self.jsonl.open("a") as file:
                     file.write(json.dumps(record) + "\n")
+        self._write(values)
+
+    def _write(self, values: dict[str, float]) -> None:
+        """``values`` to SB3's logger at this measurement's own step, leaving what SB3 has recorded for its next
+        dump where it is (a dump of the logger's current values would write SB3's own too early)."""
+        logger = self.logger
+        pending = logger.name_to_value, logger.name_to_count, logger.name_to_excluded
+        logger.name_to_value, logger.name_to_count, logger.name_to_excluded = defaultdict(float), defaultdict(int), {}
+        try:
+            for key, value in values.items():
+                logger.record(key, value)
+            logger.dump(step=self.num_timesteps)
+        finally:
+            logger.name_to_value, logger.name_to_count, logger.name_to_excluded = pending
 
 
 class RobustPPO(PPO):

@@ -68,7 +68,7 @@ def reference_reports(state, batch_size, rollout, n_directions):
     eps = 0.2
     loss = (-torch.min(adv * ratio, adv * ratio.clamp(1 - eps, 1 + eps)) - 0.0 * entropy
             + 0.5 * (returns - values.flatten()).pow(2))
-    reports = probe.measure(loss, scalars={"advantage": adv.detach(), "ratio": ratio.detach()})
+    reports = probe.measure(loss, scalars={"advantage": adv.detach()})  # on-policy: ρ = 1, no ratio statistics
     probe.close()
     return reports
 
@@ -78,32 +78,79 @@ def test_the_callbacks_statistics_equal_the_probe_on_the_same_batch(tmp_path):
     callback = GradientTailCallback(every=2, batch_size=48, jsonl=tmp_path / "tails.jsonl", n_directions=20, seed=0)
     snapshot = Snapshot(callback)
     model.learn(3 * 128, callback=CallbackList([snapshot, callback]))
-    assert [r["rollout"] for r in callback.history] == [1, 1, 3, 3]
-    assert [r["network"] for r in callback.history] == ["actor", "critic", "actor", "critic"]
+    assert [(r["rollout"], r["phase"]) for r in callback.history] == [
+        (1, "on-policy"), (1, "on-policy"), (1, "off-policy"), (1, "off-policy"),
+        (3, "on-policy"), (3, "on-policy"), (3, "off-policy"), (3, "off-policy")]
+    assert [r["network"] for r in callback.history] == ["actor", "critic"] * 4
     lines = [json.loads(line) for line in (tmp_path / "tails.jsonl").read_text().splitlines()]
     assert lines == callback.history
     for rollout in (1, 3):
         reports = reference_reports(snapshot.states[rollout - 1], 48, rollout, 20)
         for network, report in reports.items():
-            (got,) = [r for r in callback.history if r["rollout"] == rollout and r["network"] == network]
+            (got,) = [r for r in callback.history
+                      if r["rollout"] == rollout and r["network"] == network and r["phase"] == "on-policy"]
             expected = report.to_dict()
-            assert set(got) - {"timesteps", "rollout", "network"} == set(expected)
+            assert set(got) - {"timesteps", "rollout", "phase", "network"} == set(expected)
             for key, value in expected.items():
                 assert got[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
-            assert {"kurtosis", "advantage/neg/kurtosis", "advantage/pos/kurtosis"} <= set(got)  # ρ = 1 on-policy
+            assert {"kurtosis", "advantage/neg/kurtosis", "advantage/pos/kurtosis"} <= set(got)
+
+
+def test_the_ratio_statistics_come_from_the_trained_policy_on_the_same_samples():
+    """On-policy, ρ = 1 exactly: no ratio statistics there (a constant has no kurtosis). After train(), the same
+    samples under the trained policy: ρ spreads, and its kurtosis is defined."""
+    model = make_ppo(n_epochs=4)
+    callback = GradientTailCallback(every=1, batch_size=64, n_directions=10)
+    model.learn(2 * 128, callback=callback)
+    on = [r for r in callback.history if r["phase"] == "on-policy" and r["network"] == "actor"]
+    off = [r for r in callback.history if r["phase"] == "off-policy" and r["network"] == "actor"]
+    assert len(on) == len(off) == 2
+    assert not any(key.startswith("ratio/") for r in on for key in r)
+    for record in off:
+        assert record["ratio/kurtosis"] > 1.0 and record["ratio/grad_over_scalar_kurtosis"] > 1.0
+        assert record["ratio/pos/count"] == record["n"] == 64  # ρ > 0
+
+
+def test_every_measurement_reaches_sb3s_logger_at_its_own_step():
+    from stable_baselines3.common.logger import KVWriter, Logger
+
+    class Capture(KVWriter):
+        def __init__(self):
+            self.rows = []
+
+        def write(self, key_values, key_excluded, step=0):
+            self.rows.append((step, dict(key_values)))
+
+    capture = Capture()
+    model = A2C("MlpPolicy", "InvertedPendulum-v5", n_steps=32, seed=0, device="cpu")  # SB3 dumps every 100 rollouts
+    model.set_logger(Logger(None, [capture]))
+    callback = GradientTailCallback(every=1, batch_size=32, n_directions=10)
+    model.learn(4 * 32, callback=callback)
+    written = [(step, row) for step, row in capture.rows if any(key.startswith("tails/") for key in row)]
+    assert len(written) == 8  # 4 rollouts: an on-policy and an off-policy measurement each
+    assert [step for step, _ in written] == [32, 32, 64, 64, 96, 96, 128, 128]
+    assert all("tails/on-policy/actor/kurtosis" in row for _, row in written[::2])
+    assert not any(key.startswith("train/") for _, row in written for key in row)  # SB3's own values wait
+
+
+def test_a_rollout_smaller_than_the_batch_is_refused_with_what_to_do():
+    model = A2C("MlpPolicy", "InvertedPendulum-v5", seed=0, device="cpu")  # n_steps=5
+    with pytest.raises(ValueError, match=r"rollout holds n_steps × n_envs = 5 × 1 = 5 samples, fewer than "
+                                         r"batch_size=64: pass n_steps >= 64"):
+        model.learn(10, callback=GradientTailCallback())
 
 
 @pytest.mark.parametrize("algo", [PPO, A2C])
 def test_training_with_and_without_the_callback_is_identical(algo):
     runs = []
     for callback in (None, GradientTailCallback(every=1, batch_size=32, n_directions=10)):
-        model = algo("MlpPolicy", "InvertedPendulum-v5", n_steps=64 if algo is PPO else 16, seed=1, device="cpu",
+        model = algo("MlpPolicy", "InvertedPendulum-v5", n_steps=64 if algo is PPO else 32, seed=1, device="cpu",
                      **({"batch_size": 32, "n_epochs": 2} if algo is PPO else {}))
         model.learn(3 * model.n_steps, callback=callback)
         runs.append((model.policy.state_dict(), model.policy.optimizer.state_dict(), torch.get_rng_state(),
                      np.random.get_state()[1].copy()))
         if callback is not None:
-            assert len(callback.history) == 6  # three rollouts, actor and critic
+            assert len(callback.history) == 12  # three rollouts, on- and off-policy, actor and critic
     (weights, opt, torch_rng, np_rng), (weights_cb, opt_cb, torch_rng_cb, np_rng_cb) = runs
     assert all(torch.equal(weights[k], weights_cb[k]) for k in weights)
     for a, b in zip(opt["state"].values(), opt_cb["state"].values()):

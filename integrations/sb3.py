@@ -18,6 +18,7 @@ Training does not change: the probe reads no global RNG and writes no ``.grad``.
 from __future__ import annotations
 
 import json
+import math
 from collections import defaultdict
 from pathlib import Path
 from typing import Any, NamedTuple, Optional, Union
@@ -34,10 +35,14 @@ from stable_baselines3.common.buffers import BaseBuffer, RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import RolloutBufferSamples
 from stable_baselines3.common.utils import explained_variance
 
-from robustgrad.gmom import GMOMOptimizer
+from robustgrad.gmom import RobustOptimizer
+from robustgrad.gmom.estimators import check_estimator
+from robustgrad.gmom.inner import InnerFactory
+from robustgrad.gmom.names import BLOCK_ESTIMATORS, DEFAULT_CLIP_FACTOR
 from robustgrad.probe import GradientTailProbe
 
 __all__ = ["GradientTailCallback", "LossTerms", "RobustPPO", "actor_critic_parameters", "loss_terms",
@@ -248,58 +253,110 @@ class GradientTailCallback(BaseCallback):
 
 
 class RobustPPO(PPO):
-    """SB3's PPO with Block-GMOM in place of the minibatch mean (Garg et al. 2021, Sec. 5: Robust-PPO-NoClip).
+    """SB3's PPO with a robust estimator in place of the minibatch mean (Garg et al. 2021, Sec. 5: Robust-PPO-NoClip).
 
     Each minibatch step hands the per-sample loss ``policy + ent_coef * entropy + vf_coef * value`` (whose mean is
-    SB3's loss) to a :class:`~robustgrad.GMOMOptimizer` around the policy's own optimizer: ``num_blocks`` block
-    means, plain SGD per block (``inner_lr``), the geometric median, then SB3's Adam. The paper drops PPO's three
-    clips for it, so ``clip_range``, ``clip_range_vf`` and ``max_grad_norm`` default to None (off); pass SB3's
-    values to turn them back on (the gradient-norm clip then clips the median). ``gmom=False`` is SB3's PPO with
-    those clips optional. Other arguments are SB3's PPO's; ``save``/``load``, ``VecNormalize``, callbacks and
-    several envs work unchanged (the optimizer's state, GMOM's inner state included, is saved with the model).
+    SB3's loss) to a :class:`~robustgrad.RobustOptimizer` around the policy's own optimizer: by default Block-GMOM
+    (``num_blocks`` block means, plain SGD per block, the geometric median, then SB3's Adam). The paper drops PPO's
+    three clips for it, so ``clip_range``, ``clip_range_vf`` and ``max_grad_norm`` default to None (off), and the
+    learning rate defaults to Table 1's 8e-5 (SB3's 3e-4 is PPO's, with its clips); pass SB3's values to turn them
+    back on (the gradient-norm clip then clips the estimate). ``gmom=False`` is SB3's PPO with those clips optional.
+    Other arguments are SB3's PPO's; ``VecNormalize``, callbacks and several envs work unchanged.
+
+    ``save`` writes the optimizer's state as SB3's own PPO does (one Adam state over the policy's parameters), so a
+    stock ``PPO.load("robust.zip")`` reads a RobustPPO model (for evaluation, rl-zoo, the hub tools); the robust
+    optimizer's own state (its per-block inner optimizers) sits beside it, under the key ``"robustgrad"`` of that
+    state, where ``RobustPPO.load`` finds it and SB3's Adam ignores it.
 
     Args:
-        gmom: aggregate with Block-GMOM (default) or take SB3's mean.
-        num_blocks: blocks per minibatch (paper: 8; the minibatch needs at least that many samples).
-        inner_lr: the per-block SGD's learning rate (paper: 1.0).
+        gmom: aggregate with a robust estimator (default) or take SB3's mean (its own ``loss.backward()``).
+        estimator: one of :data:`~robustgrad.gmom.ESTIMATORS` (default ``"gmom"``, Block-GMOM).
+        num_blocks: blocks per minibatch of the block estimators (paper: 8; every minibatch, the last one of a
+            rollout included, needs at least that many samples).
+        inner: class or factory of the per-block optimizer (``RobustOptimizer``'s ``inner``); default plain SGD
+            with ``inner_lr``.
+        inner_lr: the default per-block SGD's learning rate (paper: 1.0), a finite number > 0.
         max_iter: geometric-median iterations at most (paper: 100).
-        scope: ``"group"`` (default): separate medians of the actor's and the critic's parameters (and of a shared
+        scope: ``"group"`` (default): separate estimates of the actor's and the critic's parameters (and of a shared
             features extractor's), the paper's choice, where actor and critic have their own optimizers and the
-            critic's large value gradients cannot outvote the actor's; ``"all"``: one median over all parameters.
+            critic's large value gradients cannot outvote the actor's; ``"all"``: one over all parameters.
+        trim, clip_factor: those of ``"trimmed-mean"`` and ``"clipped-mean"``.
     """
 
-    def __init__(self, policy: Any, env: Any, *, gmom: bool = True, num_blocks: int = 8, inner_lr: float = 1.0,
-                 max_iter: int = 100, scope: Literal["group", "all"] = "group",
+    def __init__(self, policy: Any, env: Any, *, gmom: bool = True, estimator: str = "gmom", num_blocks: int = 8,
+                 inner: Optional[Union[type[torch.optim.Optimizer], InnerFactory]] = None, inner_lr: float = 1.0,
+                 max_iter: int = 100, scope: Literal["group", "all"] = "group", trim: int = 1,
+                 clip_factor: float = DEFAULT_CLIP_FACTOR, learning_rate: Any = 8e-5,
                  clip_range: Optional[float] = None, clip_range_vf: Optional[float] = None,
                  max_grad_norm: Optional[float] = None, **kwargs: Any) -> None:
         if scope not in ("group", "all"):
             raise ValueError(f"scope must be 'group' (separate actor and critic medians) or 'all', got {scope!r}")
+        check_estimator(estimator)
+        if isinstance(inner_lr, bool) or not isinstance(inner_lr, (int, float)) or not (
+                math.isfinite(inner_lr) and inner_lr > 0):
+            raise ValueError(f"inner_lr must be a finite number > 0 (the per-block SGD's learning rate), got "
+                             f"{inner_lr!r}")
+        if inner is not None and inner_lr != 1.0:
+            raise ValueError("inner_lr sets the default per-block SGD; with inner=..., give the lr in the factory")
         self.gmom = gmom
+        self.estimator = estimator
         self.num_blocks = num_blocks
+        self.inner = inner
         self.inner_lr = inner_lr
         self.max_iter = max_iter
         self.scope = scope
+        self.trim = trim
+        self.clip_factor = clip_factor
         self.ratio_clip = clip_range
-        super().__init__(policy, env, clip_range=float("inf") if clip_range is None else clip_range,
+        super().__init__(policy, env, learning_rate=learning_rate,
+                         clip_range=float("inf") if clip_range is None else clip_range,
                          clip_range_vf=clip_range_vf, max_grad_norm=max_grad_norm, **kwargs)
-        if gmom and self.batch_size < num_blocks:
-            raise ValueError(f"batch_size={self.batch_size} is smaller than num_blocks={num_blocks}: each block "
-                             f"needs a sample; use a larger batch_size or fewer blocks")
 
     def _setup_model(self) -> None:
         super()._setup_model()
         if not self.gmom:
             return
+        if self.estimator in BLOCK_ESTIMATORS:
+            rollout = self.n_steps * self.n_envs
+            smallest = min(self.batch_size, rollout % self.batch_size or self.batch_size)
+            if smallest < self.num_blocks:
+                raise ValueError(
+                    f"a minibatch of {smallest} samples (n_steps × n_envs = {rollout} in minibatches of "
+                    f"batch_size={self.batch_size}) is smaller than num_blocks={self.num_blocks}: each block needs "
+                    f"a sample; make n_steps × n_envs a multiple of batch_size, or use fewer blocks"
+                )
         policy = self.policy
         groups = actor_critic_parameters(policy) if self.scope == "group" else {"all": list(policy.parameters())}
         outer = policy.optimizer_class([{"params": params} for params in groups.values()],
                                        lr=self.lr_schedule(1), **policy.optimizer_kwargs)
-        if self.max_grad_norm is not None:  # SB3's clip, on the median the outer optimizer is about to apply
+        if self.max_grad_norm is not None:  # SB3's clip, on the estimate the outer optimizer is about to apply
             outer.register_step_pre_hook(functools.partial(_clip_grad_norm, list(policy.parameters()),
                                                            self.max_grad_norm))
-        policy.optimizer = GMOMOptimizer(outer, num_blocks=self.num_blocks,
-                                         inner=functools.partial(torch.optim.SGD, lr=self.inner_lr),
-                                         max_iter=self.max_iter, scope=self.scope, modules=policy)
+        inner = self.inner or functools.partial(torch.optim.SGD, lr=self.inner_lr)
+        policy.optimizer = RobustOptimizer(outer, estimator=self.estimator, num_blocks=self.num_blocks, inner=inner,
+                                           max_iter=self.max_iter, scope=self.scope, trim=self.trim,
+                                           clip_factor=self.clip_factor, modules=policy)
+
+    def get_parameters(self) -> dict[str, dict]:
+        """SB3's state dicts, the optimizer's as SB3's PPO writes it (class docstring)."""
+        params = super().get_parameters()
+        if self.gmom:
+            params["policy.optimizer"] = _as_sb3_state(self.policy.optimizer, list(self.policy.parameters()),
+                                                       params["policy.optimizer"])
+        return params
+
+    def set_parameters(self, load_path_or_dict: Union[str, dict], exact_match: bool = True,
+                       device: Union[torch.device, str] = "auto") -> None:
+        """SB3's ``set_parameters``, reading the optimizer's state as :meth:`get_parameters` writes it (or as a
+        robust optimizer's own ``state_dict``)."""
+        params = load_path_or_dict
+        if not isinstance(params, dict):
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        state = params.get("policy.optimizer")
+        if self.gmom and state is not None and "robustgrad" in state:
+            params = {**params, "policy.optimizer": _from_sb3_state(self.policy.optimizer,
+                                                                    list(self.policy.parameters()), state)}
+        super().set_parameters(params, exact_match=exact_match, device=device)
 
     def train(self) -> None:
         """One pass of SB3's PPO update over the rollout buffer, each minibatch step Block-GMOM's (or the mean)."""
@@ -367,3 +424,34 @@ class RobustPPO(PPO):
 
 def _clip_grad_norm(params: list[torch.nn.Parameter], max_norm: float, *_: Any) -> None:
     torch.nn.utils.clip_grad_norm_(params, max_norm)
+
+
+def _as_sb3_state(optimizer: RobustOptimizer, params: list[torch.nn.Parameter], state: dict[str, Any]) -> dict:
+    """A robust optimizer's ``state_dict`` as SB3's PPO saves its Adam: the outer optimizer's state in one parameter
+    group over ``params`` (the policy's parameters, in order), its own state beside it under ``"robustgrad"``."""
+    outer = state["outer"]
+    order = [p for group in optimizer.param_groups for p in group["params"]]
+    position = {id(p): i for i, p in enumerate(params)}
+    groups = outer["param_groups"]
+    settings = {key: value for key, value in groups[0].items() if key not in ("params", "estimator")}
+    return {
+        "state": {position[id(order[i])]: value for i, value in outer["state"].items()},
+        "param_groups": [{**settings, "params": list(range(len(params)))}],
+        "robustgrad": {"inner": state["inner"], "num_blocks": state["num_blocks"],
+                       "groups": [[position[id(p)] for p in group["params"]] for group in optimizer.param_groups]},
+    }
+
+
+def _from_sb3_state(optimizer: RobustOptimizer, params: list[torch.nn.Parameter], state: dict[str, Any]) -> dict:
+    """The inverse of :func:`_as_sb3_state`: the robust optimizer's ``state_dict``."""
+    extra = state["robustgrad"]
+    settings = {key: value for key, value in state["param_groups"][0].items() if key != "params"}
+    index, groups = 0, []
+    saved: dict[int, Any] = {}
+    for group, positions in zip(optimizer.param_groups, extra["groups"]):
+        groups.append({**settings, **{k: group[k] for k in ("estimator",) if k in group},
+                       "params": list(range(index, index + len(positions)))})
+        saved.update({index + k: state["state"][pos] for k, pos in enumerate(positions) if pos in state["state"]})
+        index += len(positions)
+    return {"outer": {"state": saved, "param_groups": groups}, "inner": extra["inner"],
+            "num_blocks": extra["num_blocks"]}

@@ -1,6 +1,7 @@
 """The Stable-Baselines3 integration: GradientTailCallback on SB3's own PPO."""
 
 import copy
+import functools
 import json
 
 import numpy as np
@@ -180,7 +181,8 @@ def _robust(**overrides):
 def test_robust_ppo_without_gmom_and_with_sb3s_clips_is_sb3s_ppo_step_for_step():
     sb3 = make_ppo(clip_range_vf=0.3, ent_coef=0.01, target_kl=1e-6)
     sb3.learn(4 * 128)  # each built and trained in turn: the global RNGs are seeded by the constructor
-    ours = _robust(gmom=False, clip_range=0.2, clip_range_vf=0.3, max_grad_norm=0.5, ent_coef=0.01, target_kl=1e-6)
+    ours = _robust(gmom=False, clip_range=0.2, clip_range_vf=0.3, max_grad_norm=0.5, ent_coef=0.01, target_kl=1e-6,
+                   learning_rate=3e-4)  # SB3's default, not RobustPPO's (Table 1's 8e-5)
     ours.learn(4 * 128)
     for (name, a), (_, b) in zip(sb3.policy.state_dict().items(), ours.policy.state_dict().items()):
         assert torch.equal(a, b), name
@@ -196,7 +198,7 @@ def test_robust_ppo_without_gmom_and_with_sb3s_clips_is_sb3s_ppo_step_for_step()
 def test_robust_ppo_without_gmom_is_sb3s_ppo_at_other_clips(clips):
     sb3 = make_ppo(**clips)
     sb3.learn(3 * 128)
-    ours = _robust(gmom=False, **clips)
+    ours = _robust(gmom=False, learning_rate=3e-4, **clips)
     ours.learn(3 * 128)
     for (name, a), (_, b) in zip(sb3.policy.state_dict().items(), ours.policy.state_dict().items()):
         assert torch.equal(a, b), name
@@ -206,11 +208,12 @@ def test_robust_ppo_without_gmom_is_sb3s_ppo_at_other_clips(clips):
 
 
 def test_robust_ppo_steps_with_gmom_on_separate_actor_and_critic_medians():
-    from robustgrad import GMOMOptimizer
+    from robustgrad import RobustOptimizer
 
     model = _robust()
     optimizer = model.policy.optimizer
-    assert isinstance(optimizer, GMOMOptimizer) and optimizer.scope == "group" and optimizer.num_blocks == 8
+    assert isinstance(optimizer, RobustOptimizer) and optimizer.estimator == "gmom"
+    assert optimizer.scope == "group" and optimizer.num_blocks == 8
     groups = actor_critic_parameters(model.policy)
     assert [len(g["params"]) for g in optimizer.param_groups] == [len(groups["actor"]), len(groups["critic"])]
     assert model.max_grad_norm is None and model.clip_range_vf is None
@@ -221,12 +224,16 @@ def test_robust_ppo_steps_with_gmom_on_separate_actor_and_critic_medians():
 
 
 def test_robust_ppo_save_and_load_round_trip_its_gmom_state(tmp_path):
-    model = _robust(n_epochs=1)
+    model = _robust(n_epochs=1, inner=functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9))  # stateful blocks
     model.learn(2 * 128)
     model.save(tmp_path / "robust")
     loaded = type(model).load(tmp_path / "robust", device="cpu")
     saved, restored = model.policy.optimizer.state_dict(), loaded.policy.optimizer.state_dict()
-    assert restored["num_blocks"] == 8 and len(restored["inner"]) == len(saved["inner"])
+    assert restored["num_blocks"] == 8 and len(restored["inner"]) == len(saved["inner"]) == 8
+    assert all(inner["state"] for inner in saved["inner"])  # momentum buffers: a real inner state
+    for a, b in zip(saved["inner"], restored["inner"]):
+        for key, state in a["state"].items():
+            assert torch.equal(state["momentum_buffer"], b["state"][key]["momentum_buffer"])
     assert restored["outer"]["param_groups"] == saved["outer"]["param_groups"]
     for key, state in saved["outer"]["state"].items():
         assert all(torch.equal(state[k], restored["outer"]["state"][key][k]) for k in state)
@@ -237,7 +244,7 @@ def test_robust_ppo_save_and_load_round_trip_its_gmom_state(tmp_path):
 
 
 def test_robust_ppo_refuses_blocks_larger_than_the_minibatch_and_an_unknown_scope():
-    with pytest.raises(ValueError, match="batch_size=4 is smaller than num_blocks=8"):
+    with pytest.raises(ValueError, match=r"a minibatch of 4 samples .* is smaller than num_blocks=8"):
         _robust(batch_size=4)
     with pytest.raises(ValueError, match="scope must be 'group'"):
         _robust(scope="tensor")
@@ -271,3 +278,40 @@ def test_sb3s_gaussian_log_std_takes_the_fast_path_in_gmom_and_in_the_probe():
     assert probe._engine.last_routes[model.policy.log_std] == "broadcast"
     assert "exact" not in probe._engine.last_routes.values()
     probe.close()
+
+
+def test_a_saved_robust_ppo_loads_in_stock_sb3_ppo_and_acts_the_same(tmp_path):
+    model = _robust(n_epochs=1)
+    model.learn(2 * 128)
+    model.save(tmp_path / "robust.zip")
+    stock = PPO.load(tmp_path / "robust.zip", device="cpu")
+    assert type(stock.policy.optimizer) is torch.optim.Adam
+    obs = np.stack([model.observation_space.sample() for _ in range(16)])
+    assert np.array_equal(stock.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    # the outer Adam's moments reached SB3's own optimizer, parameter by parameter
+    ours = model.policy.optimizer.optimizer
+    for p, q in zip(model.policy.parameters(), stock.policy.parameters()):
+        assert torch.equal(ours.state[p]["exp_avg"], stock.policy.optimizer.state[q]["exp_avg"])
+
+
+def test_robust_ppo_defaults_and_checks():
+    model = _robust()
+    assert model.learning_rate == 8e-5  # Table 1's, not SB3's 3e-4
+    with pytest.raises(ValueError, match="inner_lr must be a finite number > 0"):
+        _robust(inner_lr=-1)
+    with pytest.raises(ValueError, match=r"a minibatch of 2 samples \(n_steps × n_envs = 514 in minibatches of "
+                                         r"batch_size=64\) is smaller than num_blocks=8"):
+        _robust(n_steps=514, batch_size=64)
+    with pytest.raises(ValueError, match="estimator must be one of"):
+        _robust(estimator="median")
+    with pytest.raises(ValueError, match="with inner=..., give the lr in the factory"):
+        _robust(inner=torch.optim.SGD, inner_lr=0.5)
+
+
+@pytest.mark.parametrize("estimator", ["clipped-mean", "coordinate-median"])
+def test_robust_ppo_takes_the_other_estimators(estimator):
+    model = _robust(estimator=estimator, n_epochs=1)
+    assert model.policy.optimizer.estimator == estimator
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(128)
+    assert all(not torch.equal(p, q) for p, q in zip(model.policy.parameters(), before))

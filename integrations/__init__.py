@@ -9,7 +9,7 @@ evaluation; ``list_envs`` lists the tested tasks (what ``robustgrad-ppo --list-e
 
 dm-control and Shimmy are optional: they are imported the first time a ``dm_control/`` id is used.
 
-Example:
+Examples:
     >>> import integrations
     >>> env = integrations.make_env("Hopper-v5", seed=0)
     >>> obs, info = env.reset()

@@ -132,7 +132,7 @@ def make_env(
         UnknownEnvError: ``env_id`` cannot be made (the message lists close matches).
         ValueError: an option out of range (the message names it, its range and its value).
 
-    Example:
+    Examples:
         >>> env = make_env("InvertedPendulum-v5", seed=0)
         >>> obs, info = env.reset()
         >>> obs.dtype, obs.shape
@@ -177,7 +177,7 @@ def make_vector_env(
     Raises:
         UnknownEnvError: ``env_id`` cannot be made. ValueError: ``num_envs`` < 1 or a bad option.
 
-    Example:
+    Examples:
         >>> envs = make_vector_env("InvertedPendulum-v5", num_envs=2, seed=0)
         >>> obs, infos = envs.reset()
         >>> obs.shape
@@ -236,7 +236,7 @@ def get_normalization(env: gym.Env) -> dict[str, Any]:
     Raises:
         TypeError: ``env`` is a vector env.
 
-    Example:
+    Examples:
         >>> env = make_env("InvertedPendulum-v5", seed=0)
         >>> _ = env.reset()
         >>> state = get_normalization(env)

@@ -82,7 +82,7 @@ def dm_control_tasks() -> list[str]:
     Raises:
         UnknownEnvError: dm-control or Shimmy is not installed.
 
-    Example:
+    Examples:
         >>> "dm_control/cheetah-run-v0" in dm_control_tasks()
         True
     """
@@ -103,7 +103,7 @@ def list_envs(family: Optional[Literal["mujoco", "dm_control"]] = None) -> list[
         ValueError: an unknown ``family``.
         UnknownEnvError: dm-control tasks asked for, and dm-control or Shimmy is not installed.
 
-    Example:
+    Examples:
         >>> list_envs("mujoco")[:2]
         ['HalfCheetah-v5', 'Hopper-v5']
     """
@@ -149,7 +149,7 @@ def resolve_env_id(env_id: str) -> str:
             the tasks), is one of the paper's mujoco-py versions (the message names the v5 id), or
             is a ``dm_control/`` id and dm-control or Shimmy is not installed.
 
-    Example:
+    Examples:
         >>> resolve_env_id("Hopper-v5")
         'Hopper-v5'
         >>> resolve_env_id("Hopper-v2")

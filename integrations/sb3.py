@@ -152,7 +152,7 @@ class GradientTailCallback(BaseCallback):
     Attributes:
         history: every record written (also without ``jsonl``).
 
-    Example:
+    Examples:
         >>> model = PPO("MlpPolicy", "InvertedPendulum-v5")  # doctest: +SKIP
         >>> model.learn(50_000, callback=GradientTailCallback(every=5, jsonl="tails.jsonl"))  # doctest: +SKIP
     """
@@ -280,7 +280,8 @@ class RobustPPO(PPO):
         scope: ``"group"`` (default): separate estimates of the actor's and the critic's parameters (and of a shared
             features extractor's), the paper's choice, where actor and critic have their own optimizers and the
             critic's large value gradients cannot outvote the actor's; ``"all"``: one over all parameters.
-        trim, clip_factor: those of ``"trimmed-mean"`` and ``"clipped-mean"``.
+        trim: ``"trimmed-mean"``: block means dropped at each end.
+        clip_factor: ``"clipped-mean"``: the clip norm as a multiple of the median per-sample norm.
     """
 
     def __init__(self, policy: Any, env: Any, *, gmom: bool = True, estimator: str = "gmom", num_blocks: int = 8,

@@ -27,7 +27,7 @@ class ClipObservation(TransformObservation, gym.utils.RecordConstructorArgs):
         InvalidBound: ``bound`` is not positive.
         TypeError: the observation space is not a ``Box``.
 
-    Example:
+    Examples:
         >>> import gymnasium as gym
         >>> env = ClipObservation(gym.make("CartPole-v1"), bound=0.01)
         >>> obs, _ = env.reset(seed=0)
@@ -62,7 +62,7 @@ class IncrementalRunningMeanStd(RunningMeanStd):
     saving ~30 µs per env step of the two wrappers (about half their cost; HalfCheetah-v5's physics
     step is ~40 µs). The attributes (``mean``, ``var``, ``count``) and their dtypes are the stock ones.
 
-    Example:
+    Examples:
         >>> import numpy as np
         >>> stock, fast = RunningMeanStd(shape=(3,)), IncrementalRunningMeanStd(shape=(3,))
         >>> for x in np.random.default_rng(0).standard_normal((50, 1, 3)):

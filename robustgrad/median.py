@@ -340,7 +340,7 @@ def geometric_median_weights(
         >>> import torch
         >>> points = torch.tensor([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0], [100.0, 100.0]], dtype=torch.float64)
         >>> info = geometric_median_weights(points @ points.T)
-        >>> info.weights @ points
+        >>> (info.weights @ points).round(decimals=6)  # the median: the unit vectors to the points sum to 0 there
         tensor([1., 1.], dtype=torch.float64)
     """
     k = gram.detach().to("cpu", torch.float64).numpy() if isinstance(gram, torch.Tensor) else np.asarray(gram, np.float64)

@@ -2,6 +2,11 @@
 a bare ``actor_logstd`` expanded to the batch, a separate critic), against loops of backwards."""
 
 import functools
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -104,3 +109,65 @@ def test_the_gmom_recipe_steps_with_the_median_of_each_networks_block_gradients(
         expected = weiszfeld(torch.cat([reference[p].flatten(1) for p in params], 1))
         got = torch.cat([p.grad.flatten() for p in params])
         torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
+
+
+SHAPE = Path(__file__).with_name("cleanrl_shape.py")
+
+
+def run_patched(tmp_path, *flags, **args):
+    """The same-shape script, patched by ``python -m integrations.cleanrl`` with ``flags``, run for 11 iterations;
+    returns what its writer recorded."""
+    from integrations.cleanrl import patch
+
+    name = "_".join(f.strip("-") for f in flags) or "plain"
+    script = tmp_path / f"{name}.py"
+    script.write_text(patch(SHAPE.read_text(), **{f.strip("-").replace("-", "_"): True for f in flags}))
+    out = tmp_path / f"{name}.json"
+    argv = [sys.executable, str(script), "--out", str(out)]
+    for key, value in args.items():
+        argv += [f"--{key.replace('_', '-')}"] if value is True else [f"--{key.replace('_', '-')}", str(value)]
+    result = subprocess.run(argv, capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "MUJOCO_GL": "disable", "OMP_NUM_THREADS": "1"})
+    assert result.returncode == 0, result.stderr[-2000:]
+    return json.loads(out.read_text())
+
+
+def test_cleanrls_file_needs_the_gymnasium_1_edits(tmp_path):
+    result = subprocess.run([sys.executable, str(SHAPE), "--out", str(tmp_path / "x.json")], capture_output=True,
+                            text=True, timeout=120, env={**os.environ, "MUJOCO_GL": "disable"})
+    assert result.returncode != 0 and "TransformObservation" in result.stderr
+
+
+def test_the_patched_probe_measures_once_per_probed_iteration(tmp_path):
+    scalars = run_patched(tmp_path, "--probe", update_epochs=3)
+    steps = [step for tag, _, step in scalars["rows"] if tag == "tails/actor/kurtosis"]
+    assert steps == [64, 11 * 64]  # iterations 1 and 11, the first minibatch of the first epoch only
+    assert any(tag == "tails/critic/advantage/neg/kurtosis" for tag, _, _ in scalars["rows"])
+    assert any(tag == "charts/episodic_return" for tag, _, _ in scalars["rows"])  # the episode statistics, 1.x
+
+
+def test_the_patched_gmom_anneals_every_group_and_robust_runs_without_any_clip(tmp_path):
+    gmom = run_patched(tmp_path, "--gmom")
+    assert gmom["lrs"] == pytest.approx([3e-4 / 11] * 2)  # iteration 11 of 11, actor and critic groups
+    robust = run_patched(tmp_path, "--gmom", "--no-clip", "--probe", learning_rate=8e-5, no_clip_vloss=True)
+    assert robust["lrs"] == pytest.approx([8e-5 / 11] * 2)
+    assert any(tag == "tails/actor/kurtosis" for tag, _, _ in robust["rows"])
+
+
+def test_the_patched_gmom_clips_the_median_before_adam_and_robust_does_not():
+    from integrations.cleanrl import patch
+
+    gmom, robust = patch(SHAPE.read_text(), gmom=True), patch(SHAPE.read_text(), gmom=True, no_clip=True)
+    assert "register_step_pre_hook(clip_grad_norm)" in gmom and "register_step_pre_hook" not in robust
+    assert "pg_per_sample = pg_loss1" in robust and "loss.backward()" not in gmom + robust
+
+
+def test_a_file_that_drifted_from_cleanrls_is_refused_with_the_line():
+    from integrations.cleanrl import PatchError, patch
+
+    drifted = SHAPE.read_text().replace("optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)",
+                                        "optimizer = optim.AdamW(agent.parameters())")
+    with pytest.raises(PatchError, match=r"0 copies of the line 'optimizer = optim.Adam\(agent.parameters\(\)"):
+        patch(drifted, gmom=True)
+    with pytest.raises(PatchError, match="pass it with --gmom"):
+        patch(SHAPE.read_text(), no_clip=True)

@@ -69,3 +69,10 @@ def test_no_import_cycle_between_library_modules():
 def test_no_library_module_over_600_lines():
     long = {name: n for name, p in library_modules().items() if (n := len(p.read_text().splitlines())) > 600}
     assert not long
+
+
+def test_the_readme_is_a_landing_page():
+    from pathlib import Path
+
+    lines = (Path(__file__).resolve().parents[1] / "README.md").read_text().splitlines()
+    assert len(lines) <= 250 and max(len(line) for line in lines) <= 400

@@ -92,7 +92,7 @@ def _estimate(data: Any, func: Callable[..., float], reps: Optional[int], seed: 
 def task_mean(scores: Sequence[float], *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
     """Mean of one task's run scores with a 95 % percentile-bootstrap CI.
 
-    Example:
+    Examples:
         >>> print(task_mean([1.0, 2.0, 3.0, 6.0]))
         3.00 [1.50, 5.00]
     """
@@ -104,7 +104,7 @@ def family_mean(values: Any, *, reps: Optional[int] = None, seed: int = 0) -> Es
     """Mean of per-run values ``[runs, tasks]`` over a family's tasks and runs, with a stratified-bootstrap 95 % CI
     (runs resampled within each task).
 
-    Example:
+    Examples:
         >>> print(family_mean([[0.0, 2.0], [1.0, 2.0]]))  # task 1's runs differ, task 2's agree
         1.25 [1.00, 1.50]
     """
@@ -114,7 +114,7 @@ def family_mean(values: Any, *, reps: Optional[int] = None, seed: int = 0) -> Es
 def iqm(scores: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
     """Interquartile mean of normalised scores ``[runs, tasks]`` with a stratified-bootstrap 95 % CI.
 
-    Example:
+    Examples:
         >>> iqm([[1.0], [2.0], [3.0], [4.0], [5.0], [6.0], [7.0], [8.0]]).value  # mean of 3, 4, 5, 6
         4.5
     """
@@ -125,7 +125,7 @@ def iqm(scores: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
 def probability_of_improvement(scores_x: Any, scores_y: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
     """P(X > Y) averaged over tasks, for scores ``[runs_x, tasks]`` and ``[runs_y, tasks]``, with a 95 % CI.
 
-    Example:
+    Examples:
         >>> probability_of_improvement([[3.0], [4.0]], [[1.0], [3.5]]).value  # 3 of the 4 pairs
         0.75
     """

@@ -227,7 +227,7 @@ def expand_grid(envs: Sequence[str], algos: Sequence[str], seeds: Sequence[int],
                 fields: Optional[dict[str, list[tuple[str, ...]]]] = None) -> list[GridPoint]:
     """The product of the axes, env-major then algo, swept fields, seed (a stable order).
 
-    Example:
+    Examples:
         >>> points = expand_grid(["Hopper-v5"], ["ppo", "a2c"], [1, 2], {"learning_rate": [("8e-5",), ("1e-4",)]})
         >>> len(points), points[0].name
         (8, 'Hopper-v5__ppo__learning_rate=8e-5__s1')

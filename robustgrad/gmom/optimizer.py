@@ -99,7 +99,7 @@ class RobustOptimizer(Optimizer):
             are watched in forwards; by default one global module forward hook watches every module
             call in the process (also in no-grad rollouts, where it costs ~2 µs per call).
 
-    Example:
+    Examples:
         >>> net, log_std = torch.nn.Linear(4, 2), torch.nn.Parameter(torch.zeros(2))
         >>> adam = torch.optim.Adam([{"params": net.parameters()}, {"params": [log_std], "estimator": "mean"}])
         >>> opt = RobustOptimizer(adam, estimator="coordinate-median", num_blocks=4)
@@ -500,7 +500,7 @@ class GMOMOptimizer(RobustOptimizer):
 
     Args: those of :class:`RobustOptimizer`, without ``estimator``, ``trim`` and ``clip_factor``.
 
-    Example:
+    Examples:
         >>> import functools
         >>> model = torch.nn.Linear(4, 1)
         >>> opt = GMOMOptimizer(torch.optim.Adam(model.parameters(), lr=1e-2), num_blocks=4,

@@ -63,7 +63,7 @@ class GroupGradients:
             steps, or runs forwards that no measurement uses, turns it off in between: given ``modules``, those
             then carry no hook at all.
 
-    Example:
+    Examples:
         >>> model = nn.Linear(3, 2)
         >>> engine = GroupGradients(model.parameters())
         >>> x = torch.randn(8, 3)

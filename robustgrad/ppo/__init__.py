@@ -9,7 +9,7 @@ directory) and :mod:`~robustgrad.ppo.checkpoints`, :mod:`~robustgrad.ppo.evaluat
 The package itself holds only the configuration (no torch is imported with it); the loop and the evaluation are
 their modules' functions, so that no submodule is shadowed by a function of its name.
 
-Example:
+Examples:
     >>> from robustgrad.ppo import preset
     >>> from robustgrad.ppo.train import train
     >>> args = preset("ppo", env="InvertedPendulum-v5", total_steps=40_960, run_dir="runs/ip")

@@ -169,7 +169,7 @@ class ConfigError(ValueError):
 def preset(algo: str, **overrides: Any) -> Args:
     """A fresh copy of preset ``algo`` with ``overrides`` applied.
 
-    Example:
+    Examples:
         >>> preset("ppo-noclip", env="Hopper-v5").learning_rate
         8e-05
     """

@@ -58,7 +58,7 @@ def _smoothed(returns: Sequence[Optional[float]]) -> np.ndarray:
 def stages(returns: Sequence[Optional[float]], available: Sequence[int]) -> dict[str, int]:
     """The iterations of the three stages (module docstring) for per-iteration ``returns`` (iteration 1 first).
 
-    Example:
+    Examples:
         >>> stages([0.0] * 10 + [10.0] * 10 + [20.0] * 30, available=range(1, 51, 4))
         {'init': 1, 'half': 13, 'max': 25}
 

@@ -111,7 +111,7 @@ class GradientTailProbe:
         ValueError: a group has no trainable parameter, a parameter is in two groups, or
             ``n_directions`` / ``level`` is out of range.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from robustgrad import GradientTailProbe
         >>> _ = torch.manual_seed(0)

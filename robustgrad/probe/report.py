@@ -52,7 +52,7 @@ class TailReport:
             :math:`c_i > 0` (App. F), each ``{"count", "kurtosis", "grad_kurtosis",
             "grad_over_scalar_kurtosis"}`` (``grad_kurtosis``: of :math:`\|g_i\|` in that group).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from robustgrad import GradientTailProbe
         >>> model = torch.nn.Linear(5, 1)

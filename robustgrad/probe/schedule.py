@@ -81,7 +81,7 @@ class ProbeHandle:
     """What :meth:`GradientTailProbe.attach <robustgrad.GradientTailProbe.attach>` returns: ``remove()`` detaches;
     also a context manager.
 
-    Example:
+    Examples:
         >>> from robustgrad import GradientTailProbe
         >>> model = torch.nn.Linear(3, 1)
         >>> opt = torch.optim.SGD(model.parameters(), lr=0.1)

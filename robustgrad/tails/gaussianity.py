@@ -61,7 +61,7 @@ def anderson_darling(x: ArrayLike, dim: int = 0) -> torch.Tensor:
       ValueError: ``x`` is empty, 0-dim, has NaN/Inf, has N < 8 along ``dim`` (the critical values are
         tabulated for n >= 8, as in R's ``nortest::ad.test``), or is constant along ``dim``.
 
-    Example:
+    Examples:
       >>> import torch
       >>> from robustgrad.tails import anderson_darling, anderson_darling_critical
       >>> g = torch.Generator().manual_seed(0)
@@ -103,7 +103,7 @@ def anderson_darling_critical(n: int, level: float = 0.05) -> float:
       TypeError: ``n`` is not an int.
       ValueError: ``n`` < 8, or ``level`` is not in the table.
 
-    Example:
+    Examples:
       >>> from robustgrad.tails import anderson_darling_critical
       >>> round(anderson_darling_critical(64), 3)
       0.743
@@ -160,7 +160,7 @@ def gaussian_fraction(
       ValueError: ``samples`` is not 2-D, is empty or has NaN/Inf, N < 8, ``n_directions`` < 1, ``level``
         is not tabulated, or all N samples are identical (every projection constant).
 
-    Example:
+    Examples:
       >>> import torch
       >>> from robustgrad.tails import gaussian_fraction
       >>> g = torch.Generator().manual_seed(0)
@@ -230,7 +230,7 @@ def gaussian_fraction_gram(
       TypeError: ``gram`` is not a floating tensor/array.
       ValueError: ``gram`` is not square, N < 8, has NaN/Inf, or is constant after centring (identical samples).
 
-    Example:
+    Examples:
       >>> import torch
       >>> g = torch.Generator().manual_seed(0)
       >>> noise = torch.randn(64, 1000, generator=g, dtype=torch.float64)

@@ -33,7 +33,7 @@ def kurtosis(x: ArrayLike, dim: int = 0, root: bool = True) -> torch.Tensor:
       ValueError: ``x`` is empty, 0-dim, has NaN/Inf, has N < 2 along ``dim`` (one value has no spread),
         or is constant along ``dim``.
 
-    Example:
+    Examples:
       >>> import torch
       >>> from robustgrad.tails import kurtosis
       >>> x = torch.tensor([0.0, 0.0, 0.0, 1.0])  # one outlier among N = 4: kappa = N - 2 + 1/(N - 1)

@@ -73,7 +73,7 @@ def alpha_index(
         :math:`K_1, K_2 \ge 2`), N is prime and ``k1`` is not given, ``k1`` does not divide N, ``center``
         is unknown, ``x`` is constant along ``dim``, or every block sum is exactly zero.
 
-    Example:
+    Examples:
       >>> import torch
       >>> from robustgrad.tails import alpha_index
       >>> g = torch.Generator().manual_seed(0)
@@ -167,7 +167,7 @@ def hill(x: ArrayLike, k: Optional[int] = None, dim: int = 0) -> torch.Tensor:
         :math:`|X|_{(k+1)} = 0` (fewer than k + 1 non-zero values), or the k + 1 largest :math:`|X|`
         are all equal (no tail to fit).
 
-    Example:
+    Examples:
       >>> import torch
       >>> from robustgrad.tails import hill
       >>> x = torch.tensor([8.0, 4.0, 2.0, 1.0])  # k = 2: 1 / (mean(log 8, log 4) - log 2) = 1 / (1.5 log 2)

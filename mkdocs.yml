@@ -1,0 +1,45 @@
+site_name: robustgrad
+site_description: Heavy-tailed policy gradients, measured and tamed (Garg et al., ICML 2021)
+docs_dir: docs
+site_dir: site
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            members_order: source
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Guide:
+      - Wrap any torch optimizer: guide/optimizers.md
+      - Probe the gradient tails: guide/probe.md
+      - Clip advantages: guide/advantages.md
+      - The reference PPO: guide/ppo.md
+  - Integrations:
+      - Stable-Baselines3: sb3.md
+      - CleanRL: cleanrl.md
+  - Results:
+      - The evidence at 1M steps: RESULTS.md
+      - Reproducing the paper: reproducing.md
+      - The first reproduction (150k steps): early/README.md
+      - The results store: results/README.md
+  - Examples: examples.md
+  - Benchmarks: benchmarks.md
+  - Development: development.md
+  - API reference: api.md

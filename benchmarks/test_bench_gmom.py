@@ -16,7 +16,7 @@ import time
 import pytest
 import torch
 
-from robustgrad import GMOMOptimizer, RobustOptimizer
+from robustgrad import RobustOptimizer
 from robustgrad.grad_sample import GroupGradients, SampleGroups
 from common import Actor, interleaved_benchmark, warm_benchmark
 
@@ -108,16 +108,8 @@ def _adam_step(hidden):
 
 
 def _gmom_step(hidden):
-    actor, _, loss = make(hidden)
-    opt = GMOMOptimizer(torch.optim.Adam(actor.parameters(), lr=8e-5), num_blocks=BLOCKS,
-                        inner=functools.partial(torch.optim.SGD, lr=1.0), max_iter=100, modules=actor)
-
-    def step():
-        opt.zero_grad()
-        opt.backward(loss())
-        opt.step()
-
-    return step
+    """GMOMOptimizer as the reference PPO builds it (RobustOptimizer's Block-GMOM preset)."""
+    return _robust_step(hidden, "gmom")
 
 
 def test_step_baseline_adam(benchmark, hidden):

@@ -316,7 +316,7 @@ class GroupGradients:
         Raises:
             ValueError: if the loss does not depend on any tracked parameter.
         """
-        return self._per_sample_reduced(loss, SQ_NORM_SAMPLERS, _sq_norms, retain_graph)
+        return self.per_sample_sums(loss, retain_graph=retain_graph).sq_norms
 
     def per_sample_sums(self, loss: Tensor, *, retain_graph: bool = False) -> SampleSums:
         """Per-sample squared norms (as :meth:`per_sample_sq_norms`, from the same one backward) and what forms

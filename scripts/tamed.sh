@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The runs of docs/RESULTS.md's "Which aggregator tames PPO-NoClip": 65 runs of 1,000,000 steps (Table 1 settings,
+# The runs of docs/RESULTS.md's "Which aggregator tames PPO-NoClip": 62 runs of 1,000,000 steps (Table 1 settings,
 # constant lr unless --anneal-lr), each recorded in the results store as it finishes. Two lanes of one worker each
 # run side by side (two cores), each a list of sweeps in order of importance; resumable like scripts/evidence.sh
 # (a run the store records is never run again, an interrupted one continues from its checkpoint); a sweep with a
@@ -25,29 +25,33 @@ lane_a() {
       --out "$OUT/logstd-mean" --store "$STORE/tamed/logstd-mean"
   sweep --envs "${DM_CONTROL[@]}" "${ROBUST[@]}" --log-std-aggregator mean --seeds 1 2 \
       --out "$OUT/logstd-mean" --store "$STORE/tamed/logstd-mean"
-  # 2. screening of the coordinate-wise estimators (3 MuJoCo x 2 seeds)
-  for aggregator in coordinate-median trimmed-mean; do
-    sweep --envs "${MUJOCO[@]}" "${ROBUST[@]}" --aggregator "$aggregator" --seeds 1 2 \
-        --out "$OUT/$aggregator" --store "$STORE/tamed/$aggregator"
-  done
-  # 4. the lineage-faithful grid: PPO with the lr annealed, as the paper's code base does
+  # 4. the lineage-faithful grid: PPO with the lr annealed, as the paper's code base does, and C6 on that schedule
   sweep --envs "${MUJOCO[@]}" --algos ppo --anneal-lr --seeds 1 2 3 --out "$OUT/anneal" \
       --store "$STORE/anneal"
-}
-
-lane_b() {
-  # 1. PPO-NoClip again with snapshots (App. E protocol settings of scripts/evidence.sh), for the mechanism's
-  #    sample-by-sample analysis (examples/estimators_on_snapshots.py); no record: the store has these runs in main/
-  sweep --envs "${MUJOCO[@]}" --algos ppo-noclip --snapshot-every 8 --seeds 1 --out "$OUT/snapshots"
-  # 2. screening of the clipped mean at two clip factors (3 MuJoCo x 2 seeds)
-  sweep --envs "${MUJOCO[@]}" "${ROBUST[@]}" --aggregator clipped-mean --clip-factor 1 2 --seeds 1 2 \
-      --out "$OUT/clipped-mean" --store "$STORE/tamed/clipped-mean"
-  sweep --envs "${MUJOCO[@]}" --algos ppo-noclip --snapshot-every 8 --seeds 2 3 --out "$OUT/snapshots"
-  # 4. the lineage-faithful grid, continued
   sweep --envs "${DM_CONTROL[@]}" --algos ppo --anneal-lr --seeds 1 2 --out "$OUT/anneal" \
       --store "$STORE/anneal"
   sweep --envs HalfCheetah-v5 --algos ppo-noclip robust-ppo-noclip --anneal-lr --seeds 1 2 3 \
       --out "$OUT/anneal" --store "$STORE/anneal"
+}
+
+screen() {
+  # 2. screening on the 3 MuJoCo tasks, one seed at a time over every estimator (a verdict on all four early)
+  local seed=$1
+  sweep --envs "${MUJOCO[@]}" "${ROBUST[@]}" --aggregator clipped-mean --clip-factor 1 2 --seeds "$seed" \
+      --out "$OUT/clipped-mean" --store "$STORE/tamed/clipped-mean"
+  for aggregator in coordinate-median trimmed-mean; do
+    sweep --envs "${MUJOCO[@]}" "${ROBUST[@]}" --aggregator "$aggregator" --seeds "$seed" \
+        --out "$OUT/$aggregator" --store "$STORE/tamed/$aggregator"
+  done
+}
+
+lane_b() {
+  screen 1
+  screen 2
+  # 3. PPO-NoClip again with snapshots (App. E protocol settings of scripts/evidence.sh), for the mechanism's
+  #    sample-by-sample analysis (examples/estimators_on_snapshots.py); no record: the store has these runs in main/.
+  #    Seed 1's rows are in docs/results/tamed/mechanism.json already.
+  sweep --envs "${MUJOCO[@]}" --algos ppo-noclip --snapshot-every 8 --seeds 2 3 --out "$OUT/snapshots"
 }
 
 case "${LANE:-both}" in

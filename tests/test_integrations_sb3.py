@@ -36,6 +36,7 @@ class Snapshot(BaseCallback):
         super().__init__()
         self.probe_callback = probe_callback
         self.states = []
+        self.trained = []
 
     def _on_step(self):
         return True
@@ -47,12 +48,21 @@ class Snapshot(BaseCallback):
         self.states.append((copy.deepcopy(self.model.policy.state_dict()), arrays,
                             copy.deepcopy(self.probe_callback._rng.bit_generator.state)))
 
+    def _on_rollout_start(self):  # after the previous rollout's train(): the weights its off-policy report sees
+        if self.states:
+            self.trained.append(copy.deepcopy(self.model.policy.state_dict()))
 
-def reference_reports(state, batch_size, rollout, n_directions):
-    """The callback's measurement redone by hand: SB3's PPO formulas written out, GradientTailProbe directly."""
+    def _on_training_end(self):
+        self.trained.append(copy.deepcopy(self.model.policy.state_dict()))
+
+
+def reference_reports(state, batch_size, rollout, n_directions, trained=None, eps=0.2):
+    """The callback's measurement redone by hand: SB3's PPO formulas written out, GradientTailProbe directly. With
+    ``trained`` (the weights after the rollout's train()), the off-policy one: the same samples, ρ ≠ 1, clipped at
+    ``eps``."""
     weights, arrays, rng_state = state
     policy = make_ppo(seed=5).policy  # a fresh policy of the same shape, given the weights of the rollout's end
-    policy.load_state_dict(weights)
+    policy.load_state_dict(weights if trained is None else trained)
     policy.set_training_mode(False)
     rng = np.random.default_rng()
     rng.bit_generator.state = rng_state
@@ -66,10 +76,12 @@ def reference_reports(state, batch_size, rollout, n_directions):
     values, log_prob, entropy = policy.evaluate_actions(obs, actions)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     ratio = torch.exp(log_prob - old_log_prob)
-    eps = 0.2
     loss = (-torch.min(adv * ratio, adv * ratio.clamp(1 - eps, 1 + eps)) - 0.0 * entropy
             + 0.5 * (returns - values.flatten()).pow(2))
-    reports = probe.measure(loss, scalars={"advantage": adv.detach()})  # on-policy: ρ = 1, no ratio statistics
+    scalars = {"advantage": adv.detach()}  # on-policy: ρ = 1, no ratio statistics
+    if trained is not None:
+        scalars["ratio"] = ratio.detach()
+    reports = probe.measure(loss, scalars=scalars)
     probe.close()
     return reports
 
@@ -95,6 +107,25 @@ def test_the_callbacks_statistics_equal_the_probe_on_the_same_batch(tmp_path):
             for key, value in expected.items():
                 assert got[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
             assert {"kurtosis", "advantage/neg/kurtosis", "advantage/pos/kurtosis"} <= set(got)
+
+
+def test_the_off_policy_statistics_equal_the_probe_on_the_trained_policy_at_the_models_clip_range():
+    """After train(), the same samples under the trained policy, with the model's own (non-default) clip range:
+    at 0.05 many ratios leave the clip, and those samples' policy gradient is zero."""
+    model = make_ppo(n_epochs=4, clip_range=0.05)
+    callback = GradientTailCallback(every=1, batch_size=48, n_directions=20, seed=0)
+    snapshot = Snapshot(callback)
+    model.learn(2 * 128, callback=CallbackList([snapshot, callback]))
+    assert len(snapshot.trained) == 2
+    for rollout in (1, 2):
+        reports = reference_reports(snapshot.states[rollout - 1], 48, rollout, 20,
+                                    trained=snapshot.trained[rollout - 1], eps=0.05)
+        for network, report in reports.items():
+            (got,) = [r for r in callback.history
+                      if r["rollout"] == rollout and r["network"] == network and r["phase"] == "off-policy"]
+            for key, value in report.to_dict().items():
+                assert got[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+            assert "ratio/kurtosis" in got
 
 
 def test_the_ratio_statistics_come_from_the_trained_policy_on_the_same_samples():

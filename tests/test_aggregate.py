@@ -150,3 +150,46 @@ def test_probability_of_improvement_interval_resamples_each_algorithm_within_eac
     low, high = np.percentile(draws, [2.5, 97.5])
     ours = stats.probability_of_improvement(x, y)
     assert abs(ours.low - low) <= 0.06 and abs(ours.high - high) <= 0.06
+
+
+def test_mean_curve_averages_each_runs_finite_values_per_x_by_hand():
+    records = [{"_run": 0, "it": 1, "v": 1.0}, {"_run": 0, "it": 2, "v": 3.0}, {"_run": 1, "it": 1, "v": 5},
+               {"_run": 1, "it": 2, "v": float("nan")}, {"_run": 1, "it": 3, "v": "n/a"}, {"_run": 0, "it": 3},
+               {"_run": 0, "it": 4, "v": None}, {"_run": 1, "it": 5, "v": float("inf")}]
+    for smooth in (1, None):  # smooth=1 is no smoothing: run 1's missing x=2 stays missing, not its row's mean
+        xs, mean, std = stats.mean_curve(records, "it", "v", **({} if smooth is None else {"smooth": smooth}))
+        np.testing.assert_array_equal(xs, [1, 2])  # x = 3, 4, 5 hold no finite number in any run
+        np.testing.assert_allclose(mean, [3.0, 3.0])
+        np.testing.assert_allclose(std, [2.0, 0.0])
+    assert stats.mean_curve(records[5:7], "it", "v") is None
+
+
+def test_mean_curve_smooths_each_run_with_a_moving_average_by_hand():
+    records = ([{"_run": 0, "it": i, "v": float(i)} for i in range(1, 5)]
+               + [{"_run": 1, "it": i, "v": 3.0} for i in range(1, 5)])
+    xs, mean, std = stats.mean_curve(records, "it", "v", smooth=2)
+    # run 0: (1.5, 2.5, 3.5), run 1: (3, 3, 3), placed at each window's last x
+    np.testing.assert_array_equal(xs, [2, 3, 4])
+    np.testing.assert_allclose(mean, [2.25, 2.75, 3.25])
+    np.testing.assert_allclose(std, [0.75, 0.25, 0.25])
+
+
+def test_normalised_returns_by_hand_per_task_with_tasks_left_out():
+    from pathlib import Path
+
+    from robustgrad.experiments.records import Run
+    from robustgrad.ppo.config import PRESETS
+
+    def run(env, algo, returns):
+        config = {"env": env, "algo": algo, "policy_epochs": PRESETS[algo].policy_epochs}
+        return Run(Path("x"), config, [{"episodic_return": r} for r in returns], [], {"iterations": []})
+
+    runs = [run("A-v0", "ppo", [0, 10, 20]), run("A-v0", "ppo", [0, 30, 10, 100]),  # seed mean (0, 20, 15): max 20
+            run("A-v0", "ppo-noclip", [5, 10, 40]), run("B-v0", "ppo", [110, 210]),  # B: random 10, max 210
+            run("C-v0", "ppo-noclip", [1, 2]),  # no PPO run on C
+            run("D-v0", "ppo", [1, 2]),  # no random return for D
+            run("A-v0", "ppo-noclip", [])]  # no metrics
+    normalised = stats.normalised_returns(runs, {"A-v0": 0.0, "B-v0": 10.0, "C-v0": 0.0})
+    assert sorted(normalised) == [0, 1, 2, 3]
+    for index, expected in {0: [0, 0.5, 1.0], 1: [0, 1.5, 0.5, 5.0], 2: [0.25, 0.5, 2.0], 3: [0.5, 1.0]}.items():
+        np.testing.assert_allclose(normalised[index], expected)

@@ -189,7 +189,30 @@ def test_normalised_returns_by_hand_per_task_with_tasks_left_out():
             run("C-v0", "ppo-noclip", [1, 2]),  # no PPO run on C
             run("D-v0", "ppo", [1, 2]),  # no random return for D
             run("A-v0", "ppo-noclip", [])]  # no metrics
-    normalised = stats.normalised_returns(runs, {"A-v0": 0.0, "B-v0": 10.0, "C-v0": 0.0})
+    import warnings
+
+    runs += [run("E-v0", "ppo", [None, 4.0]), run("E-v0", "ppo", [None, None])]  # no episode at iteration 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "Mean of empty slice" from the columns before any episode
+        normalised = stats.normalised_returns(runs, {"A-v0": 0.0, "B-v0": 10.0, "C-v0": 0.0, "E-v0": 2.0})
+    np.testing.assert_array_equal(normalised.pop(7), [np.nan, 1.0])
+    np.testing.assert_array_equal(normalised.pop(8), [np.nan, np.nan])
     assert sorted(normalised) == [0, 1, 2, 3]
     for index, expected in {0: [0, 0.5, 1.0], 1: [0, 1.5, 0.5, 5.0], 2: [0.25, 0.5, 2.0], 3: [0.5, 1.0]}.items():
         np.testing.assert_allclose(normalised[index], expected)
+
+
+def test_columns_without_a_finite_value_give_nan_without_numpys_warnings():
+    import warnings
+
+    table = np.array([[np.nan, 1.0, 2.0], [np.nan, np.nan, 4.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        mean, std = stats.nan_mean_std(table)
+    np.testing.assert_array_equal(mean, [np.nan, 1.0, 3.0])
+    np.testing.assert_array_equal(std, [np.nan, 0.0, 1.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        stats.nan_mean_std(table)  # the quiet reduction leaves the caller's warning filters as they were
+        with pytest.warns(RuntimeWarning):
+            np.nanmean(table[:, :1])

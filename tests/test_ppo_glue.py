@@ -9,7 +9,8 @@ from robustgrad.advantages import AdvantageClipping, gae
 from robustgrad.ppo import preset, rundir, snapshots
 from robustgrad.ppo.train import train
 from robustgrad.ppo.agent import Actor, Critic, gaussian_log_prob
-from robustgrad.ppo.train import Rollout, anneal_learning_rate, make_batch, make_optimizer, update
+from robustgrad.ppo.train import (Batch, Rollout, anneal_learning_rate, make_batch, make_optimizer, minibatches,
+                                  policy_phase, update)
 
 
 def actor_loss(actor, n=64, seed=0):
@@ -119,3 +120,43 @@ def test_approx_kl_is_kl_of_the_sampling_policy_from_the_updated_one(tmp_path):
         backward = torch.distributions.kl_divergence(q, p).sum(-1).mean()
     assert recorded == pytest.approx(float(forward), rel=1e-4)
     assert abs(float(backward) - float(forward)) > 1e-3 * float(forward)  # the direction is visible here
+
+
+def test_an_epochs_minibatches_are_contiguous_equal_slices_of_the_permuted_batch():
+    n, k = 12, 3
+    permutation = torch.randperm(n, generator=torch.Generator().manual_seed(0))
+    a, b = torch.arange(n) * 10, torch.arange(2 * n).reshape(n, 2)
+    parts = list(minibatches(permutation, k, a, b))
+    assert len(parts) == k
+    for i, (mb_a, mb_b) in enumerate(parts):
+        rows = permutation[i * (n // k):(i + 1) * (n // k)]
+        torch.testing.assert_close(mb_a, a[rows])
+        torch.testing.assert_close(mb_b, b[rows])
+
+
+class RatioCounter:
+    """A prober that counts, before each actor step, the minibatch's |ρ − 1| > ε at the actor's current weights."""
+
+    def __init__(self, actor, eps):
+        self.actor, self.eps, self.fractions = actor, eps, []
+
+    def before_actor_step(self, step, obs, actions, old_log_prob, advantages):
+        with torch.no_grad():
+            ratio = torch.exp(gaussian_log_prob(actions, self.actor(obs), self.actor.log_std) - old_log_prob)
+        self.fractions.append(((ratio - 1.0).abs() > self.eps).double().mean().item())
+
+
+def test_the_policy_phase_reports_each_steps_fraction_of_ratios_outside_the_clip():
+    args = preset("ppo", ratio_clip=0.05, policy_epochs=3, num_minibatches=4, learning_rate=3e-3)
+    torch.manual_seed(0)
+    actor, n = Actor(4, 2), 256
+    with torch.no_grad():
+        obs = torch.randn(n, 4)
+        actions = actor(obs) + torch.randn(n, 2)
+        old_log_prob = gaussian_log_prob(actions, actor(obs), actor.log_std)
+    batch = Batch(obs, actions, old_log_prob, torch.randn(n), torch.zeros(n), torch.zeros(n))
+    counter = RatioCounter(actor, args.ratio_clip)
+    losses, fractions = policy_phase(args, actor, make_optimizer(args, actor), batch, counter)
+    assert len(losses) == len(fractions) == len(counter.fractions) == 12
+    assert counter.fractions[0] == 0.0 and max(counter.fractions) > 0.1  # ρ = 1 at first, then leaves the clip
+    np.testing.assert_allclose([float(f) for f in fractions], counter.fractions, atol=1e-6)

@@ -226,8 +226,7 @@ def fig5_rewards(runs: Sequence[Run], random: dict[str, float],
         length = min(len(normalised[i]) for i in members)
         steps = np.array([r["global_step"] for r in runs[members[0]].metrics[:length]], dtype=float)
         stacked = np.stack([normalised[i][:length] for i in members])
-        with np.errstate(all="ignore"):
-            mean, std = np.nanmean(stacked, axis=0), np.nanstd(stacked, axis=0)
+        mean, std = stats.nan_mean_std(stacked)
         line, = ax.plot(steps, mean, label=f"{group} (n={len(members)})")
         ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.15)
     ax.set_xlabel("environment steps")

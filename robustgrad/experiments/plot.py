@@ -21,6 +21,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from robustgrad.experiments import stats
 from robustgrad.experiments.figures import GAUSSIAN_KURTOSIS
 from robustgrad.experiments.records import Run, load_runs
 
@@ -34,8 +35,7 @@ def _band(ax: Any, x: np.ndarray, series: list[np.ndarray], label: str) -> None:
     """Mean ± std over runs, on the iterations that every run has."""
     length = min(len(s) for s in series)
     stacked = np.stack([s[:length] for s in series])
-    with np.errstate(all="ignore"):
-        mean, std = np.nanmean(stacked, axis=0), np.nanstd(stacked, axis=0)
+    mean, std = stats.nan_mean_std(stacked)
     line, = ax.plot(x[:length], mean, label=f"{label} (n={len(series)})")
     ax.fill_between(x[:length], mean - std, mean + std, color=line.get_color(), alpha=0.2)
 

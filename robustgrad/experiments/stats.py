@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import os
 import warnings
-from dataclasses import dataclass
 from collections import defaultdict
-from typing import TYPE_CHECKING, Any, Callable, Optional, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Optional, Sequence
 
 import numpy as np
 
@@ -29,8 +30,8 @@ if TYPE_CHECKING:
     from robustgrad.experiments.records import Run
 
 __all__ = [
-    "CONFIDENCE", "REPS", "Estimate", "family_mean", "improvement", "iqm", "mean_curve", "normalised_returns",
-    "probability_of_improvement", "task_mean",
+    "CONFIDENCE", "REPS", "Estimate", "family_mean", "improvement", "iqm", "mean_curve", "nan_mean_std",
+    "normalised_returns", "probability_of_improvement", "task_mean",
 ]
 
 REPS = 10_000
@@ -163,8 +164,23 @@ def mean_curve(records: Sequence[dict[str, Any]], x_key: str, key: str,
         table = np.stack([np.convolve(np.nan_to_num(r, nan=np.nanmean(r)), kernel, mode="valid") for r in table])
         stride = max(1, smooth // 8)  # neighbours of a moving average are alike: keep every stride-th point
         xs, table = xs[smooth - 1::stride], table[:, ::stride]
-    with np.errstate(all="ignore"):
-        return xs, np.nanmean(table, axis=0), np.nanstd(table, axis=0)
+    return (xs, *nan_mean_std(table))
+
+
+@contextmanager
+def _empty_slices_quiet() -> Iterator[None]:
+    """numpy's NaN-aware reductions give NaN over a column with no finite value (iterations before a run's first
+    episode) and warn ("Mean of empty slice", "All-NaN slice encountered"); ``np.errstate`` does not reach those
+    warnings."""
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
+
+
+def nan_mean_std(table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per column of ``[runs, x]``, the mean and std over the runs' finite values (NaN where there is none)."""
+    with _empty_slices_quiet():
+        return np.nanmean(table, axis=0), np.nanstd(table, axis=0)
 
 
 def normalised_returns(runs: Sequence["Run"], random: dict[str, float]) -> dict[int, np.ndarray]:
@@ -176,7 +192,7 @@ def normalised_returns(runs: Sequence["Run"], random: dict[str, float]) -> dict[
         curves = [run.returns() for run in runs if run.env == env and run.group == "ppo" and run.metrics]
         if curves and env in random:
             length = min(len(c) for c in curves)
-            with np.errstate(all="ignore"):
+            with _empty_slices_quiet():
                 ppo_max[env] = float(np.nanmax(np.nanmean(np.stack([c[:length] for c in curves]), axis=0)))
     return {i: (run.returns() - random[run.env]) / (ppo_max[run.env] - random[run.env])
             for i, run in enumerate(runs) if run.env in ppo_max and run.metrics}

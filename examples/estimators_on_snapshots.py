@@ -18,7 +18,16 @@ the log-std, it records:
 
 The log-std's per-sample update is ρ·Â·(z² − 1) per action dimension (z the standardised action): the mechanism
 of docs/RESULTS.md (C6) says its rare large values carry the "widen σ" signal, which a median of block means
-discounts. The rows go to ``--out`` as JSON (docs/RESULTS.md's "Which aggregator" tables read them).
+discounts.
+
+Per snapshot, Adam's view of each estimator (the mean's included): over the 32 minibatches, a stream of estimates
+ĝ_k at one policy, Adam's step per unit lr settles at |E ĝ| / √E ĝ² per coordinate (its first moment averages
+the noise out, its second moment keeps it). ``adam/<estimator>/<part>`` is that step relative to the mean's (the
+median over the network's coordinates, the mean over the log-std's): above 1, Adam turns the estimator's less
+noisy estimates into larger steps than the mean's; ``rms/<estimator>/<part>`` is √E ĝ² relative to the mean's.
+
+The minibatch rows go to ``--out`` as JSON under ``rows`` (docs/RESULTS.md's "Which aggregator" tables read them),
+the snapshot rows under ``snapshots``.
 """
 
 from __future__ import annotations
@@ -50,8 +59,27 @@ def _flat(grads: dict[torch.Tensor, torch.Tensor], params: list[torch.Tensor]) -
     return torch.cat([grads[p].reshape(grads[p].shape[0], -1) for p in params], 1).double().numpy()
 
 
-def measure(run_dir: Path, iteration: int) -> list[dict[str, Any]]:
-    """The rows of one snapshot: one per minibatch."""
+def adam_steps(estimates: dict[str, dict[str, list[np.ndarray]]]) -> dict[str, float]:
+    """Adam's settled step |E ĝ| / √E ĝ² per coordinate over a snapshot's minibatch estimates, and √E ĝ², each
+    estimator's relative to the mean's (module docstring; ``estimates[name][part]``: one vector per minibatch)."""
+    def settled(stream: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        g = np.stack(stream)
+        rms = np.sqrt(np.mean(g ** 2, axis=0))
+        return np.abs(g.mean(0)) / rms, rms
+
+    out = {}
+    for name in ESTIMATES:
+        for part in ("net", "log_std"):
+            (step, rms), (step_0, rms_0) = settled(estimates[name][part]), settled(estimates["mean"][part])
+            keep = (rms_0 > 0) & (step_0 > 0)
+            summary = np.mean if part == "log_std" else np.median
+            out[f"adam/{name}/{part}"] = float(summary(step[keep] / step_0[keep]))
+            out[f"rms/{name}/{part}"] = float(summary(rms[keep] / rms_0[keep]))
+    return out
+
+
+def measure(run_dir: Path, iteration: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The rows of one snapshot, one per minibatch, and its snapshot row (:func:`adam_steps`)."""
     args = rundir.config_from_dict(rundir.read_config(run_dir))
     state = snapshots.load(run_dir, iteration)
     batch = state["batch"]
@@ -65,6 +93,7 @@ def measure(run_dir: Path, iteration: int) -> list[dict[str, Any]]:
                   for name, options in ESTIMATES.items()}
     permutation = torch.randperm(batch["obs"].shape[0], generator=torch.Generator().manual_seed(iteration))
     rows = []
+    estimates: dict[str, dict[str, list[np.ndarray]]] = {name: {"net": [], "log_std": []} for name in ["mean", *ESTIMATES]}
     for k, index in enumerate(permutation.split(MINIBATCH)):
 
         def loss() -> torch.Tensor:
@@ -75,6 +104,8 @@ def measure(run_dir: Path, iteration: int) -> list[dict[str, Any]]:
 
         per_sample = engine.group_gradients(loss(), SampleGroups(MINIBATCH, MINIBATCH))
         updates = {"net": -_flat(per_sample, net), "log_std": -_flat(per_sample, log_std)}  # -g_n: update directions
+        for part, u in updates.items():
+            estimates["mean"][part].append(u.mean(0))
         row: dict[str, Any] = {"env": args.env, "seed": args.seed, "iteration": iteration, "minibatch": k,
                                "skew/log_std": float(np.mean(scipy.stats.skew(updates["log_std"], axis=0))),
                                "skew/net": float(np.nanmedian(np.abs(scipy.stats.skew(updates["net"], axis=0))))}
@@ -85,15 +116,20 @@ def measure(run_dir: Path, iteration: int) -> list[dict[str, Any]]:
             estimate = {"net": -torch.cat([p.grad.flatten() for p in net]).double().numpy(),
                         "log_std": -actor.log_std.grad.double().numpy()}
             for part, u in updates.items():
+                estimates[name][part].append(estimate[part])
                 se = u.std(0, ddof=1) / np.sqrt(MINIBATCH)
                 keep = se > 0
                 gap = (estimate[part][keep] - u.mean(0)[keep]) / se[keep]
                 row[f"gap/{name}/{part}"] = float(gap.mean() if part == "log_std" else np.median(np.abs(gap)))
-        rows.append({key: round(value, 4) if isinstance(value, float) else value for key, value in row.items()})
-    return rows
+        rows.append(_rounded(row))
+    return rows, _rounded({"env": args.env, "seed": args.seed, "iteration": iteration, **adam_steps(estimates)})
 
 
-def main(argv: Optional[list[str]] = None) -> list[dict[str, Any]]:
+def _rounded(row: dict[str, Any]) -> dict[str, Any]:
+    return {key: round(value, 4) if isinstance(value, float) else value for key, value in row.items()}
+
+
+def main(argv: Optional[list[str]] = None) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="PPO-NoClip run directories with snapshots")
     parser.add_argument("--iterations", nargs="+", type=int, default=None,
@@ -101,21 +137,26 @@ def main(argv: Optional[list[str]] = None) -> list[dict[str, Any]]:
     parser.add_argument("--out", type=Path, default=None, help="write the rows here (JSON)")
     options = parser.parse_args(argv)
     torch.set_num_threads(1)
-    rows = []
+    rows, snapshot_rows = [], []
     for run_dir in options.runs:
         have = snapshots.iterations(run_dir)
         chosen = options.iterations or sorted({have[0], have[len(have) // 2], have[-1]})
         for iteration in chosen:
-            mine = measure(run_dir, iteration)
+            mine, snapshot = measure(run_dir, iteration)
             rows += mine
+            snapshot_rows.append(snapshot)
             gaps = {name: np.median([r[f"gap/{name}/log_std"] for r in mine]) for name in ESTIMATES}
             print(f"{run_dir.name} iteration {iteration}: log-std skew "
                   f"{np.median([r['skew/log_std'] for r in mine]):+.2f}, log-std gap (SE) "
-                  + ", ".join(f"{name} {gap:+.2f}" for name, gap in gaps.items()), flush=True)
+                  + ", ".join(f"{name} {gap:+.2f}" for name, gap in gaps.items())
+                  + "; Adam's step / the mean's (network, log-std) "
+                  + ", ".join(f"{name} {snapshot[f'adam/{name}/net']:.2f} {snapshot[f'adam/{name}/log_std']:.2f}"
+                              for name in ESTIMATES), flush=True)
     if options.out is not None:
         options.out.parent.mkdir(parents=True, exist_ok=True)
-        options.out.write_text(json.dumps({"format": 1, "rows": rows}, separators=(",", ":")) + "\n")
-    return rows
+        options.out.write_text(json.dumps({"format": 1, "rows": rows, "snapshots": snapshot_rows},
+                                          separators=(",", ":")) + "\n")
+    return rows, snapshot_rows
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Smoke runs of the GMOM examples (they are what users copy)."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -77,27 +78,41 @@ def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):
     run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=2 * 2048, snapshot_every=1, seed=3,
                        run_dir=str(tmp_path / "run")))
     out = tmp_path / "mechanism.json"
-    rows = load("estimators_on_snapshots").main([str(run), "--iterations", "2", "--out", str(out)])
+    rows, snapshot_rows = load("estimators_on_snapshots").main([str(run), "--iterations", "2", "--out", str(out)])
     assert len(rows) == 32 and json_rows(out) == rows
+    assert len(snapshot_rows) == 1 and json.loads(out.read_text())["snapshots"] == snapshot_rows
     state = snapshots.load(run, 2)
     batch = state["batch"]
     actor = Actor(batch["obs"].shape[1], batch["actions"].shape[1])
     actor.load_state_dict(state["actor"])
-    index = torch.randperm(2048, generator=torch.Generator().manual_seed(2))[:64]
-    samples = []
-    for i in index.tolist():
-        log_prob = gaussian_log_prob(batch["actions"][i:i + 1], actor(batch["obs"][i:i + 1]), actor.log_std)
-        loss = -(log_prob - batch["old_log_prob"][i:i + 1]).exp() * batch["advantages"][i:i + 1]
-        samples.append(-torch.autograd.grad(loss[0], actor.log_std)[0].double().numpy())  # update directions
-    samples = np.stack(samples)
-    median = np.median(np.stack([block.mean(0) for block in np.array_split(samples, 8)]), axis=0)
+
+    def log_std_updates(index):  # one backward per sample: the update directions -g_n of the log-std
+        samples = []
+        for i in index.tolist():
+            log_prob = gaussian_log_prob(batch["actions"][i:i + 1], actor(batch["obs"][i:i + 1]), actor.log_std)
+            loss = -(log_prob - batch["old_log_prob"][i:i + 1]).exp() * batch["advantages"][i:i + 1]
+            samples.append(-torch.autograd.grad(loss[0], actor.log_std)[0].double().numpy())
+        return np.stack(samples)
+
+    def block_median(samples):
+        return np.median(np.stack([block.mean(0) for block in np.array_split(samples, 8)]), axis=0)
+
+    minibatches = [log_std_updates(index)
+                   for index in torch.randperm(2048, generator=torch.Generator().manual_seed(2)).split(64)]
+    samples = minibatches[0]
     se = samples.std(0, ddof=1) / 8.0
     row = rows[0]
-    assert row["gap/coordinate-median/log_std"] == pytest.approx(((median - samples.mean(0)) / se).mean(), abs=2e-4)
+    assert row["gap/coordinate-median/log_std"] == pytest.approx(
+        ((block_median(samples) - samples.mean(0)) / se).mean(), abs=2e-4)
     assert row["skew/log_std"] == pytest.approx(scipy.stats.skew(samples, axis=0).mean(), abs=2e-4)
+    # Adam's settled step |E g| / sqrt(E g^2) over the 32 minibatches, the coordinate median's over the mean's
+    median, mean = (np.stack([f(s) for s in minibatches]) for f in (block_median, lambda s: s.mean(0)))
+    step = np.abs(median.mean(0)) / np.sqrt((median ** 2).mean(0))
+    step_0 = np.abs(mean.mean(0)) / np.sqrt((mean ** 2).mean(0))
+    assert snapshot_rows[0]["adam/coordinate-median/log_std"] == pytest.approx((step / step_0).mean(), abs=2e-4)
+    rms_ratio = np.sqrt((median ** 2).mean(0) / (mean ** 2).mean(0)).mean()
+    assert snapshot_rows[0]["rms/coordinate-median/log_std"] == pytest.approx(rms_ratio, abs=2e-4)
 
 
 def json_rows(path):
-    import json
-
     return json.loads(path.read_text())["rows"]

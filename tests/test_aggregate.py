@@ -74,11 +74,26 @@ def test_constant_scores_have_a_zero_width_interval_and_seeds_repeat():
     assert str(stats.Estimate(1.0, 0.5, 1.25)) == "1.00 [0.50, 1.25]"
 
 
+SCATTERED = np.random.default_rng(0).lognormal(size=(15, 2))  # 15 runs: a bootstrap with many distinct values
+
+
+@pytest.mark.parametrize("estimate, scores", [
+    (stats.task_mean, SCATTERED[:, 0]), (stats.family_mean, SCATTERED), (stats.iqm, SCATTERED),
+])
+def test_an_interval_follows_its_seed_and_replications_and_defaults_to_seed_0(estimate, scores):
+    first = estimate(scores, seed=1)
+    assert estimate(scores, seed=1) == first != estimate(scores, seed=2)
+    assert estimate(scores) == estimate(scores, seed=0)  # the seed of RESULTS.md's intervals
+    assert estimate(scores, reps=20, seed=1) != first  # 20 replications, not the default 10,000
+
+
 def test_bad_scores_are_refused_with_their_shape():
     with pytest.raises(ValueError, match=r"\[runs, tasks\].*shape \(3,\)"):
         stats.iqm([1.0, 2.0, 3.0])
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(ValueError, match="^scores holds NaN"):
         stats.task_mean([1.0, float("nan")])
+    with pytest.raises(ValueError, match="^values must be a"):
+        stats.family_mean([])
     with pytest.raises(ValueError, match="same tasks"):
         stats.probability_of_improvement([[1.0, 2.0]], [[1.0]])
 

@@ -72,8 +72,9 @@ def gae_by_hand(rewards, values, next_values, terminated, gamma, lam):
     return advantages
 
 
-def test_critic_targets_use_the_unclipped_advantages_and_the_actor_the_clipped_ones():
-    args = preset("ppo-advclip", adv_clip_lower=-1.0)
+@pytest.mark.parametrize("gamma, gae_lambda", [(0.99, 0.95), (0.9, 0.5)])  # the defaults, and others
+def test_critic_targets_use_the_unclipped_advantages_and_the_actor_the_clipped_ones(gamma, gae_lambda):
+    args = preset("ppo-advclip", adv_clip_lower=-1.0, gamma=gamma, gae_lambda=gae_lambda)
     actor, critic = Actor(3, 2), Critic(3)
     buf, next_obs = rollout()
     batch, _ = make_batch(args, actor, critic, buf, next_obs, AdvantageClipping(gae, lower=-1.0))

@@ -77,8 +77,13 @@ def test_constant_scores_have_a_zero_width_interval_and_seeds_repeat():
 SCATTERED = np.random.default_rng(0).lognormal(size=(15, 2))  # 15 runs: a bootstrap with many distinct values
 
 
+def improvement_over_scattered(scores, **options):
+    return stats.probability_of_improvement(scores, SCATTERED[::-1] * 1.2, **options)
+
+
 @pytest.mark.parametrize("estimate, scores", [
     (stats.task_mean, SCATTERED[:, 0]), (stats.family_mean, SCATTERED), (stats.iqm, SCATTERED),
+    (improvement_over_scattered, SCATTERED),
 ])
 def test_an_interval_follows_its_seed_and_replications_and_defaults_to_seed_0(estimate, scores):
     first = estimate(scores, seed=1)
@@ -96,6 +101,10 @@ def test_bad_scores_are_refused_with_their_shape():
         stats.family_mean([])
     with pytest.raises(ValueError, match="same tasks"):
         stats.probability_of_improvement([[1.0, 2.0]], [[1.0]])
+    with pytest.raises(ValueError, match="^scores_x holds NaN"):
+        stats.probability_of_improvement([[float("nan")]], [[1.0]])
+    with pytest.raises(ValueError, match="^scores_y must be a"):
+        stats.probability_of_improvement([[1.0]], [1.0])
 
 
 def hand_stratified_bootstrap(columns, statistic, reps=20_000, seed=0):

@@ -92,8 +92,17 @@ def test_an_interval_follows_its_seed_and_replications_and_defaults_to_seed_0(es
     assert estimate(scores, reps=20, seed=1) != first  # 20 replications, not the default 10,000
 
 
+def test_the_bootstrap_passes_on_no_warning_of_the_libraries_under_it():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # arch >= 7 deprecates the random_state that rliable passes it
+        stats.task_mean(SCATTERED[:, 0], reps=50)
+        stats.iqm(SCATTERED, reps=50)
+
+
 def test_bad_scores_are_refused_with_their_shape():
-    with pytest.raises(ValueError, match=r"\[runs, tasks\].*shape \(3,\)"):
+    with pytest.raises(ValueError, match=r"^scores must be a \[runs, tasks\].*shape \(3,\)"):
         stats.iqm([1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="^scores holds NaN"):
         stats.task_mean([1.0, float("nan")])

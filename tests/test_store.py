@@ -33,12 +33,28 @@ def close(a, b):
     return a == b
 
 
+def expected_code():
+    """What a record says ran it: this checkout's commit (git asked here, from the repository root) and the
+    versions of Python and of the packages that shape a run."""
+    import platform
+    import subprocess
+    from importlib import metadata
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True)
+    commit = head.stdout.strip() if head.returncode == 0 else None
+    return {"commit": commit, "python": platform.python_version(), "torch": metadata.version("torch"),
+            "gymnasium": metadata.version("gymnasium"), "mujoco": metadata.version("mujoco"),
+            "dm_control": metadata.version("dm-control")}
+
+
 def test_a_record_round_trips_the_run(probed_run, tmp_path):
     path = records.export_run(probed_run, records.record_path(tmp_path, "name"))
     assert path == tmp_path / "name.json.gz"
     record = records.read_record(path)
     assert record["name"] == "name" and record["config"] == rundir.read_config(probed_run)
-    assert record["code"]["torch"] and record["code"]["gymnasium"]
+    assert record["code"] == expected_code()
     metrics = rundir.read_jsonl(probed_run / rundir.METRICS)
     assert len(record["metrics"]) == len(metrics) == 6
     for mine, theirs in zip(record["metrics"], metrics):

@@ -93,11 +93,34 @@ def test_floats_keep_their_significant_digits_and_records_are_small(probed_run, 
     assert json.loads(gzip.decompress(path.read_bytes()))["format"] == records.RECORD_FORMAT
 
 
+def test_a_record_is_compact_json_the_same_bytes_each_time_with_shared_stages_split(probed_run, tmp_path):
+    import shutil
+
+    run = shutil.copytree(probed_run, tmp_path / "run")
+    stages = rundir.read_jsonl(run / rundir.OFFPOLICY)
+    iterations = sorted({r["iteration"] for r in stages})
+    for record in stages:  # the last probed iteration serves as both "half" and "max"
+        if record["stage"] in ("half", "max"):
+            record["stage"], record["iteration"] = "half+max", iterations[-1]
+    (run / rundir.OFFPOLICY).write_text("".join(json.dumps(r) + "\n" for r in stages))
+    first = records.export_run(run, records.record_path(tmp_path / "new" / "store", "a"))  # parents made
+    second = records.export_run(run, records.record_path(tmp_path, "b"))
+    raw = first.read_bytes()
+    assert raw[4:8] == b"\0\0\0\0"  # gzip's header time is 0: a record's bytes depend on the run alone
+    text = gzip.decompress(raw).decode()
+    assert json.loads(text)["name"] == "a" and json.loads(gzip.decompress(second.read_bytes()))["name"] == "b"
+    assert text == json.dumps(json.loads(text), separators=(",", ":"))  # no spaces
+    record = records.read_record(first)
+    assert record["stages"] == {"init": 1, "half": iterations[-1], "max": iterations[-1]}
+    assert record["advantage_histograms"] == records.advantage_histograms(rundir.read_jsonl(run / rundir.ADVANTAGES))
+    assert record["advantage_histograms"]["iterations"]
+
+
 def test_bad_records_are_named(tmp_path):
     with pytest.raises(records.StoreError, match="no record"):
         records.read_record(tmp_path / "missing.json.gz")
     (tmp_path / "torn.json.gz").write_bytes(b"not gzip")
-    with pytest.raises(records.StoreError, match="cannot read"):
+    with pytest.raises(records.StoreError, match="cannot read record .*torn.json.gz: BadGzipFile"):
         records.read_record(tmp_path / "torn.json.gz")
     (tmp_path / "old.json.gz").write_bytes(gzip.compress(b'{"format": 0}'))
     with pytest.raises(records.StoreError, match="format"):

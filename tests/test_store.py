@@ -148,3 +148,18 @@ def test_the_sweep_records_finished_runs_and_skips_recorded_ones(tmp_path):
     again = run_sweep(points, tmp_path / "runs", store=tmp_path / "store")
     assert [r.status for r in again] == ["skipped"] and not any(p.is_file() for p in run_dir.rglob("*"))
     assert again[0].iterations == 2 and again[0].final_return == pytest.approx(results[0].final_return, rel=1e-4)
+
+
+def test_final_return_is_the_mean_of_the_last_carried_forward_returns_by_hand():
+    from pathlib import Path
+
+    from robustgrad.ppo.config import PRESETS
+
+    metrics = [{"episodic_return": 1.0}, {}, {"episodic_return": 5.0}, {}, {"episodic_return": 9.0}]  # 1 1 5 5 9
+    assert records.final_return(metrics, last=2) == 7.0
+    assert records.final_return(metrics, 3) == pytest.approx(19.0 / 3.0)
+    assert records.final_return(metrics) == 4.2  # FINAL = 10 > 5 iterations: all of them
+    assert np.isnan(records.final_return([{}, {}]))
+    config = {"env": ENV, "algo": "ppo", "policy_epochs": PRESETS["ppo"].policy_epochs, "steps_per_iteration": 100}
+    run = records.Run(Path("x"), config, metrics, [], {"iterations": []})
+    assert run.final_return() == 4.2 and run.final_return(step=300) == pytest.approx(7.0 / 3.0)  # 1 1 5

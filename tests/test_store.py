@@ -163,3 +163,32 @@ def test_final_return_is_the_mean_of_the_last_carried_forward_returns_by_hand():
     config = {"env": ENV, "algo": "ppo", "policy_epochs": PRESETS["ppo"].policy_epochs, "steps_per_iteration": 100}
     run = records.Run(Path("x"), config, metrics, [], {"iterations": []})
     assert run.final_return() == 4.2 and run.final_return(step=300) == pytest.approx(7.0 / 3.0)  # 1 1 5
+
+
+def test_both_loaders_repeat_a_record_shared_by_two_stages_once_per_stage(probed_run, tmp_path):
+    import shutil
+    import warnings
+
+    run = shutil.copytree(probed_run, tmp_path / "run")
+    rows = rundir.read_jsonl(run / rundir.OFFPOLICY)
+    shared = [{**r, "stage": "half+max"} for r in rows if r["stage"] == "half"]
+    (run / rundir.OFFPOLICY).write_text("".join(json.dumps(r) + "\n" for r in
+                                                [r for r in rows if r["stage"] == "init"] + shared))
+    path = records.export_run(run, records.record_path(tmp_path, "run"))
+    from_dir, from_record = records.load_runs([run])[0], records.load_records([path])[0]
+    assert (from_dir.source, from_record.source) == (run, path)
+    for loaded in (from_dir, from_record):
+        staged = [r for r in loaded.tails if "stage" in r]
+        assert [r["stage"] for r in staged].count("init") == sum(r["stage"] == "init" for r in rows)
+        for stage in ("half", "max"):
+            mine = [r for r in staged if r["stage"] == stage]
+            assert len(mine) == len(shared)
+            assert [r["kurtosis"] for r in mine] == pytest.approx([r["kurtosis"] for r in shared], rel=1e-4)
+        assert not any("+" in r["stage"] for r in staged)
+    assert from_dir.group == "ppo-noclip (2 epochs)"
+    assert [r["_run"] for r in records.select([from_dir], group=from_dir.group, stage="max")] == [0] * len(shared)
+    assert records.select([from_dir], group="ppo-noclip") == []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no episode: NaN, without numpy's "Mean of empty slice"
+        assert np.isnan(records.tail_mean([float("nan")] * 3))
+    assert records.tail_mean([1.0, 2.0, 3.0, 4.0], last=1) == 4.0

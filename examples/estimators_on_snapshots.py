@@ -93,7 +93,8 @@ def measure(run_dir: Path, iteration: int) -> tuple[list[dict[str, Any]], dict[s
                   for name, options in ESTIMATES.items()}
     permutation = torch.randperm(batch["obs"].shape[0], generator=torch.Generator().manual_seed(iteration))
     rows = []
-    estimates: dict[str, dict[str, list[np.ndarray]]] = {name: {"net": [], "log_std": []} for name in ["mean", *ESTIMATES]}
+    estimates: dict[str, dict[str, list[np.ndarray]]] = {name: {"net": [], "log_std": []}
+                                                        for name in ["mean", *ESTIMATES]}
     for k, index in enumerate(permutation.split(MINIBATCH)):
 
         def loss() -> torch.Tensor:
@@ -104,8 +105,9 @@ def measure(run_dir: Path, iteration: int) -> tuple[list[dict[str, Any]], dict[s
 
         per_sample = engine.group_gradients(loss(), SampleGroups(MINIBATCH, MINIBATCH))
         updates = {"net": -_flat(per_sample, net), "log_std": -_flat(per_sample, log_std)}  # -g_n: update directions
-        for part, u in updates.items():
-            estimates["mean"][part].append(u.mean(0))
+        means = {part: u.mean(0) for part, u in updates.items()}
+        for part, mean in means.items():
+            estimates["mean"][part].append(mean)
         row: dict[str, Any] = {"env": args.env, "seed": args.seed, "iteration": iteration, "minibatch": k,
                                "skew/log_std": float(np.mean(scipy.stats.skew(updates["log_std"], axis=0))),
                                "skew/net": float(np.nanmedian(np.abs(scipy.stats.skew(updates["net"], axis=0))))}
@@ -119,7 +121,7 @@ def measure(run_dir: Path, iteration: int) -> tuple[list[dict[str, Any]], dict[s
                 estimates[name][part].append(estimate[part])
                 se = u.std(0, ddof=1) / np.sqrt(MINIBATCH)
                 keep = se > 0
-                gap = (estimate[part][keep] - u.mean(0)[keep]) / se[keep]
+                gap = (estimate[part][keep] - means[part][keep]) / se[keep]
                 row[f"gap/{name}/{part}"] = float(gap.mean() if part == "log_std" else np.median(np.abs(gap)))
         rows.append(_rounded(row))
     return rows, _rounded({"env": args.env, "seed": args.seed, "iteration": iteration, **adam_steps(estimates)})

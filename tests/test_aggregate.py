@@ -1,10 +1,15 @@
 """Run statistics against hand-computed values, rliable's own metric and scipy's bootstrap."""
 
+import warnings
+from pathlib import Path
+
 import numpy as np
 import pytest
 import scipy.stats
 
 from robustgrad.experiments import stats
+from robustgrad.experiments.records import Run
+from robustgrad.ppo.config import PRESETS
 
 pytest.importorskip("rliable")
 
@@ -93,8 +98,6 @@ def test_an_interval_follows_its_seed_and_replications_and_defaults_to_seed_0(es
 
 
 def test_the_bootstrap_passes_on_no_warning_of_the_libraries_under_it():
-    import warnings
-
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # arch >= 7 deprecates the random_state that rliable passes it
         stats.task_mean(SCATTERED[:, 0], reps=50)
@@ -208,11 +211,6 @@ def test_mean_curve_smooths_each_run_with_a_moving_average_by_hand():
 
 
 def test_normalised_returns_by_hand_per_task_with_tasks_left_out():
-    from pathlib import Path
-
-    from robustgrad.experiments.records import Run
-    from robustgrad.ppo.config import PRESETS
-
     def run(env, algo, returns):
         config = {"env": env, "algo": algo, "policy_epochs": PRESETS[algo].policy_epochs}
         return Run(Path("x"), config, [{"episodic_return": r} for r in returns], [], {"iterations": []})
@@ -222,8 +220,6 @@ def test_normalised_returns_by_hand_per_task_with_tasks_left_out():
             run("C-v0", "ppo-noclip", [1, 2]),  # no PPO run on C
             run("D-v0", "ppo", [1, 2]),  # no random return for D
             run("A-v0", "ppo-noclip", [])]  # no metrics
-    import warnings
-
     runs += [run("E-v0", "ppo", [None, 4.0]), run("E-v0", "ppo", [None, None])]  # no episode at iteration 1
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no "Mean of empty slice" from the columns before any episode
@@ -236,8 +232,6 @@ def test_normalised_returns_by_hand_per_task_with_tasks_left_out():
 
 
 def test_columns_without_a_finite_value_give_nan_without_numpys_warnings():
-    import warnings
-
     table = np.array([[np.nan, 1.0, 2.0], [np.nan, np.nan, 4.0]])
     with warnings.catch_warnings():
         warnings.simplefilter("error")

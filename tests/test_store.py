@@ -2,11 +2,18 @@
 
 import gzip
 import json
+import platform
+import shutil
+import subprocess
+import warnings
+from importlib import metadata
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from robustgrad.ppo import offpolicy, preset, rundir
+from robustgrad.ppo.config import PRESETS
 from robustgrad.experiments import records
 from robustgrad.ppo.train import train
 from robustgrad.experiments.sweep import expand_grid, run_sweep
@@ -36,11 +43,6 @@ def close(a, b):
 def expected_code():
     """What a record says ran it: this checkout's commit (git asked here, from the repository root) and the
     versions of Python and of the packages that shape a run."""
-    import platform
-    import subprocess
-    from importlib import metadata
-    from pathlib import Path
-
     root = Path(__file__).resolve().parents[1]
     head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True)
     commit = head.stdout.strip() if head.returncode == 0 else None
@@ -94,8 +96,6 @@ def test_floats_keep_their_significant_digits_and_records_are_small(probed_run, 
 
 
 def test_a_record_is_compact_json_the_same_bytes_each_time_with_shared_stages_split(probed_run, tmp_path):
-    import shutil
-
     run = shutil.copytree(probed_run, tmp_path / "run")
     stages = rundir.read_jsonl(run / rundir.OFFPOLICY)
     iterations = sorted({r["iteration"] for r in stages})
@@ -151,10 +151,6 @@ def test_the_sweep_records_finished_runs_and_skips_recorded_ones(tmp_path):
 
 
 def test_final_return_is_the_mean_of_the_last_carried_forward_returns_by_hand():
-    from pathlib import Path
-
-    from robustgrad.ppo.config import PRESETS
-
     metrics = [{"episodic_return": 1.0}, {}, {"episodic_return": 5.0}, {}, {"episodic_return": 9.0}]  # 1 1 5 5 9
     assert records.final_return(metrics, last=2) == 7.0
     assert records.final_return(metrics, 3) == pytest.approx(19.0 / 3.0)
@@ -166,9 +162,6 @@ def test_final_return_is_the_mean_of_the_last_carried_forward_returns_by_hand():
 
 
 def test_both_loaders_repeat_a_record_shared_by_two_stages_once_per_stage(probed_run, tmp_path):
-    import shutil
-    import warnings
-
     run = shutil.copytree(probed_run, tmp_path / "run")
     rows = rundir.read_jsonl(run / rundir.OFFPOLICY)
     shared = [{**r, "stage": "half+max"} for r in rows if r["stage"] == "half"]

@@ -188,3 +188,24 @@ def test_the_mechanism_table_gives_medians_and_quartiles_by_hand():
     assert gmom[1] == "-0.50 [-1.50, +0.50]"  # first snapshot: quartiles of -3, -1, 0, 2 (linear interpolation)
     assert gmom[2] == "-2.00 [-2.00, -2.00]" and gmom[3] == "+1.00 [+1.00, +1.00]"
     assert gmom[5] == f"{6 / 12:.2f}"  # 2 + 4 + 0 of the 12 minibatches below 0
+
+
+def test_the_kl_table_gives_each_windows_median_kl_as_the_mean_over_runs(tmp_path):
+    from robustgrad.experiments import tamed
+
+    paths = [fake_run(tmp_path, "Hopper-v5", "ppo-noclip", seed, iterations=200) for seed in (1, 2, 3)]
+    paths.append(fake_run(tmp_path, "Hopper-v5", "ppo", 1, iterations=40))
+    runs = records.load_records([records.export_run(path, tmp_path / "store" / f"{path.name}.json.gz")
+                                 for path in paths])
+    for run in runs:  # KL growing with the iteration (its median in a window is not its mean), per seed
+        for m in run.metrics:
+            m["approx_kl"] = run.config["seed"] * m["iteration"] ** 2 / 1e4
+    table = tamed.table_tamed_kl(tables.Runs(runs, RANDOM)).splitlines()
+    assert [c.strip() for c in table[0].split("|")[3:-1]] == [
+        "iterations 1–16", "iterations 17–64", "iterations 65–192", "iterations 193–488"]
+    rows = {c.split("|")[2].strip(): [c.strip() for c in c.split("|")[3:-1]] for c in table[2:]}
+    for cell, (first, last) in zip(rows["ppo-noclip"], tamed.KL_WINDOWS):
+        medians = [seed * np.median(np.arange(first, min(last, 200) + 1) ** 2) / 1e4 for seed in (1, 2, 3)]
+        assert float(cell.split()[0]) == pytest.approx(np.mean(medians), abs=1e-3) and cell.endswith("(3)")
+    assert rows["ppo"][1].startswith(f"{np.median(np.arange(17, 41) ** 2) / 1e4:.3f} ")
+    assert rows["ppo"][2:] == ["n/a"] * 2

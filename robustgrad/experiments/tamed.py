@@ -5,6 +5,8 @@ at 1M steps against the plain mean, and the mechanism sample by sample (conventi
 - ``tamed``: per family and aggregator, the IQM of the normalised final score, P(> PPO-NoClip), P(> PPO) (each
   with its stratified-bootstrap CI), the final action std and the median KL per iteration;
 - ``tamed-returns``: the final return per task and aggregator;
+- ``tamed-kl``: per family and aggregator, the median KL per iteration in each window of :data:`KL_WINDOWS` (when in
+  training the steps grow);
 - ``tamed-mechanism``: from ``tamed/mechanism.json`` (``examples/estimators_on_snapshots.py`` on PPO-NoClip
   snapshots): per estimator, its update minus the mean's in units of the mean's standard error, for the log-std
   (signed: below 0 lowers σ) and the network's weights (median |gap|), and the skewness of the per-sample updates.
@@ -19,9 +21,10 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from robustgrad.experiments import stats
+from robustgrad.experiments.records import Run
 from robustgrad.experiments.tables import FAMILIES, Runs, cell, cell_final, final_std, fmt, markdown_table, metric
 
-__all__ = ["GROUPS", "MECHANISM", "TABLES", "load_mechanism", "mechanism_figure"]
+__all__ = ["GROUPS", "KL_WINDOWS", "MECHANISM", "TABLES", "load_mechanism", "mechanism_figure"]
 
 GROUPS = (
     "ppo-noclip", "robust-ppo-noclip", "robust-ppo-noclip [gmom, log-std mean]",
@@ -33,6 +36,8 @@ GROUPS = (
 MECHANISM = "tamed/mechanism.json"
 """Where in the store the sample-by-sample rows are."""
 STAGES = ("first", "middle", "last")
+KL_WINDOWS = ((1, 16), (17, 64), (65, 192), (193, 488))
+"""The iteration windows (first, last; inclusive) of ``tamed-kl``: each 4× the last one's end (of 488 at 1M steps)."""
 
 
 def _present(data: Runs, family: Optional[str] = None) -> list[str]:
@@ -66,6 +71,25 @@ def table_tamed_returns(data: Runs) -> str:
     groups = _present(data)
     rows = [[env, *(cell_final(data.of(env, group)) for group in groups)] for env in data.envs()]
     return markdown_table(["task", *groups], rows)
+
+
+def _median_kl(first: int, last: int) -> Callable[[Run], float]:
+    """A run's median KL per iteration over iterations ``first``–``last`` (NaN if it logged none there)."""
+    def value(run: Run) -> float:
+        kl = [m["approx_kl"] for m in run.metrics
+              if first <= m["iteration"] <= last and isinstance(m.get("approx_kl"), (int, float))]
+        return float(np.median(kl)) if kl else float("nan")
+    return value
+
+
+def table_tamed_kl(data: Runs) -> str:
+    """Per family and aggregator: in each window of :data:`KL_WINDOWS`, the median KL per iteration (mean over the
+    runs of every task [CI] (runs))."""
+    rows = [[name, group, *(cell([run for env in data.envs(family) for run in data.of(env, group)],
+                                 _median_kl(first, last), 3) for first, last in KL_WINDOWS)]
+            for family, name in FAMILIES.items() for group in _present(data, family)]
+    return markdown_table(["family", "aggregator", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)],
+                          rows)
 
 
 def load_mechanism(store: str | Path) -> list[dict[str, Any]]:
@@ -134,6 +158,7 @@ def mechanism_figure(rows: Sequence[dict[str, Any]]) -> Any:
 
 
 TABLES: dict[str, Callable[[Runs], str]] = {
-    "tamed": table_tamed, "tamed-returns": table_tamed_returns, "tamed-mechanism": table_tamed_mechanism,
+    "tamed": table_tamed, "tamed-returns": table_tamed_returns, "tamed-kl": table_tamed_kl,
+    "tamed-mechanism": table_tamed_mechanism,
 }
 """The section's tables, by block name."""

@@ -59,8 +59,32 @@ def test_stages_follow_the_smoothed_returns():
     assert offpolicy.stages(returns, available=[1, 21, 29, 41, 49]) == {"init": 1, "half": 21, "max": 41}
     # no episode finished in the first iterations (None): carried back from the first return
     assert offpolicy.stages([None, None, 0.0, 10.0, 10.0], available=[1, 2, 3, 4, 5])["init"] == 1
-    with pytest.raises(ValueError, match="snapshot"):
+    with pytest.raises(ValueError, match="^stages need the run's returns and at least one snapshot iteration$"):
         offpolicy.stages([1.0], available=[])
+
+
+def hand_stages(returns):
+    """The module docstring's stages, by hand: carry forward (the first return back), a centred window of 9."""
+    first = next(value for value in returns if value is not None)
+    carried, last = [], first
+    for value in returns:
+        last = last if value is None else value
+        carried.append(last)
+    smooth = [np.mean(carried[max(0, i - 4): i + 5]) for i in range(len(carried))]
+    best = max(range(len(smooth)), key=lambda i: (smooth[i], -i))
+    half = next(i for i, value in enumerate(smooth) if value >= smooth[0] + (smooth[best] - smooth[0]) / 2)
+    return {"init": 1, "half": half + 1, "max": best + 1}
+
+
+def test_stages_equal_a_hand_computation_on_random_curves_with_missing_returns():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        returns = np.cumsum(rng.normal(0.0, 10.0, 40)).round(1).tolist()
+        returns = [None if missing else value for value, missing in zip(returns, rng.random(40) < 0.3)]
+        returns[0] = None  # the first iterations finish no episode: the first return is carried back
+        assert offpolicy.stages(returns, available=range(1, 41)) == hand_stages(returns)
+    # no episode at all: a flat curve, every stage at the start
+    assert offpolicy.stages([None] * 12, available=range(1, 13)) == {"init": 1, "half": 1, "max": 1}
 
 
 def test_measure_stages_writes_each_iteration_once_with_its_stage_names(tmp_path):
@@ -72,6 +96,16 @@ def test_measure_stages_writes_each_iteration_once_with_its_stage_names(tmp_path
     # a second call replaces the file (no duplicates)
     offpolicy.measure_stages(run_dir, {"init": 1})
     assert {r["stage"] for r in rundir.read_jsonl(run_dir / rundir.OFFPOLICY)} == {"init"}
+
+
+def test_measure_stages_reads_the_stages_from_the_runs_returns(tmp_path):
+    run_dir = train(tiny("ppo-noclip", tmp_path / "run"))
+    returns = [0.0] * 10 + [10.0] * 10  # smoothed: half at iteration 11, max at 15; snapshots 1, 3, 5
+    rundir.write_jsonl(run_dir / rundir.METRICS, [{"iteration": i + 1, "episodic_return": value}
+                                                  for i, value in enumerate(returns)])
+    assert offpolicy.measure_stages(run_dir) == {"init": 1, "half": 5, "max": 5}
+    assert {(r["stage"], r["iteration"]) for r in rundir.read_jsonl(run_dir / rundir.OFFPOLICY)} == {
+        ("init", 1), ("half+max", 5)}
 
 
 def test_missing_snapshots_are_named(tmp_path, capsys):

@@ -1,12 +1,13 @@
 """Replay one iteration's policy phase from a snapshot twice: with the minibatch mean, then with Block-GMOM.
 
-    python examples/aggregator_from_snapshot.py RUN_DIR [RUN_DIR ...] [--iterations 1 241 481]
+    python examples/aggregator_from_snapshot.py RUN_DIR [RUN_DIR ...] [--iterations 1 241 481] [--out FILE]
 
 The two replays start from the same actor and the same batch, take the same minibatches in the same order
 (the snapshot's RNG state, advanced by the value phase as in the run) and a fresh Adam each; only the aggregator
 of each step's per-sample gradients differs (Sec. 5, Alg. 1: 8 blocks, SGD per block, Adam outside). For each
 replay it prints the mean KL(π₀ ‖ π) on the batch's states after the phase, and the change of the policy's mean
-log-std.
+log-std; ``--out`` also writes them as JSON rows (``run``, ``iteration``, ``kl/<aggregator>``,
+``dlog_std/<aggregator>``).
 
 A median of block means is not the mean when the per-sample gradients are skewed, and the log-std's are: the
 per-sample surrogate -ρ·Â has log-std gradient -ρ·Â·(z² − 1) per action dimension (z the standardised action),
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from pathlib import Path
 from typing import Optional
 
@@ -64,6 +66,7 @@ def main(argv: Optional[list[str]] = None) -> dict[tuple[str, int], dict[str, tu
     parser.add_argument("runs", nargs="+", type=Path, help="run directories with snapshots")
     parser.add_argument("--iterations", nargs="+", type=int, default=None,
                         help="snapshots to replay (default: the first, middle and last)")
+    parser.add_argument("--out", type=Path, default=None, help="also write the results as JSON rows here")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     results = {}
@@ -76,6 +79,11 @@ def main(argv: Optional[list[str]] = None) -> dict[tuple[str, int], dict[str, tu
             results[(run_dir.name, iteration)] = out
             (kl_mean, ds_mean), (kl_gmom, ds_gmom) = out["mean"], out["gmom"]
             print(f"{run_dir.name:44s} {iteration:5d}  {kl_mean:8.4f} {kl_gmom:8.4f}  {ds_mean:+10.4f} {ds_gmom:+10.4f}")
+    if args.out is not None:
+        rows = [{"run": run, "iteration": iteration, **{f"kl/{name}": kl for name, (kl, _) in out.items()},
+                 **{f"dlog_std/{name}": change for name, (_, change) in out.items()}}
+                for (run, iteration), out in results.items()]
+        args.out.write_text(json.dumps({"format": 1, "rows": rows}, indent=1) + "\n")
     return results
 
 

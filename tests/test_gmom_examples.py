@@ -59,10 +59,14 @@ def test_aggregator_replay_reproduces_the_runs_first_iteration(tmp_path):
     run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=2 * 2048, snapshot_every=1, seed=3,
                        run_dir=str(tmp_path / "run")))
     recorded = rundir.read_jsonl(run / rundir.METRICS)[0]["approx_kl"]
-    results = load("aggregator_from_snapshot").main([str(run), "--iterations", "1"])
+    out = tmp_path / "replay.json"
+    results = load("aggregator_from_snapshot").main([str(run), "--iterations", "1", "--out", str(out)])
     (kl_mean, _), (kl_gmom, dlog_std_gmom) = results[(run.name, 1)]["mean"], results[(run.name, 1)]["gmom"]
     assert abs(kl_mean - recorded) <= 1e-6 * recorded  # the run's own aggregator: the run's own update
     assert kl_gmom > 0 and kl_gmom != kl_mean and abs(dlog_std_gmom) < 0.1
+    [row] = json.loads(out.read_text())["rows"]
+    assert row == {"run": run.name, "iteration": 1, "kl/mean": kl_mean, "kl/gmom": kl_gmom,
+                   "dlog_std/mean": results[(run.name, 1)]["mean"][1], "dlog_std/gmom": dlog_std_gmom}
 
 
 def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):

@@ -227,6 +227,8 @@ def test_mean_and_clipped_mean_accept_fewer_samples_than_blocks():
     (dict(estimator="trimmed-mean", trim=4), r"trim must be an integer with 0 <= trim < num_blocks / 2 "
                                              r"\(num_blocks=8: at most 3\), got 4"),
     (dict(estimator="trimmed-mean", trim=-1), "trim must be an integer"),
+    (dict(estimator="trimmed-mean", trim=1.5), r"trim must be an integer .*, got 1.5"),
+    (dict(estimator="trimmed-mean", trim=True), r"trim must be an integer .*, got True"),
     (dict(estimator="clipped-mean", clip_factor=0.0), "clip_factor must be a finite number > 0"),
     (dict(clip_factor=float("inf")), "clip_factor must be a finite number > 0"),
 ])
@@ -234,6 +236,12 @@ def test_bad_arguments_get_one_clear_error(kwargs, message):
     actor = Actor()
     with pytest.raises(ValueError, match=message):
         RobustOptimizer(torch.optim.SGD(actor.parameters(), lr=0.1), num_blocks=8, **kwargs)
+
+
+def test_an_odd_number_of_blocks_names_the_largest_trim():
+    actor = Actor()
+    with pytest.raises(ValueError, match=r"\(num_blocks=7: at most 3\), got 4"):
+        RobustOptimizer(torch.optim.SGD(actor.parameters(), lr=0.1), num_blocks=7, estimator="trimmed-mean", trim=4)
 
 
 def test_a_bad_group_estimator_is_refused_when_built_and_when_changed():

@@ -22,6 +22,7 @@ from robustgrad.tails import (
     anderson_darling,
     anderson_darling_critical,
     gaussian_fraction,
+    gaussian_fraction_gram,
     hill,
     kurtosis,
 )
@@ -439,6 +440,56 @@ def test_hill_bad_arguments() -> None:
         hill(torch.tensor([-2.0, 2.0, 2.0, 1.0]), k=2)
 
 
+EYE8 = torch.eye(8, dtype=torch.float64)
+
+
+@pytest.mark.parametrize(("call", "error", "message"), [
+    (lambda: kurtosis(torch.randn(1)), ValueError,
+     "kurtosis: needs at least 2 samples along dim=0, got N=1 (one value has no spread)."),
+    (lambda: alpha_index(torch.randn(3)), ValueError, "alpha_index: needs at least 4 samples along dim=0, got N=3 "
+     "(the smallest split N = K1*K2 with K1, K2 >= 2 is 2*2)."),
+    (lambda: alpha_index(torch.randn(8), dim=1), ValueError,
+     "alpha_index: dim=1 is out of range for an input with 1 dimension(s) (shape (8,))."),
+    (lambda: alpha_index(torch.randn(11)), ValueError, "alpha_index: N=11 is prime, so it has no split N = K1*K2 "
+     "with 2 <= K1 <= sqrt(N); drop one sample (N=10 = 2*5) or pass k1=11 explicitly (a single block)."),
+    (lambda: alpha_index(torch.randn(64), k1=65), ValueError, "alpha_index: k1=65 must be in [2, 64]."),
+    (lambda: alpha_index(torch.randn(70), k1=8), ValueError, "alpha_index: k1=8 does not divide N=70; pass a "
+     "divisor of N (default: 7) or trim the sample to 64 values."),
+    (lambda: hill(torch.randn(1)), ValueError, "hill: needs at least 2 samples along dim=0, got N=1 "
+     "(k largest values plus the threshold value need k + 1 >= 2)."),
+    (lambda: hill(torch.randn(8), dim=2), ValueError,
+     "hill: dim=2 is out of range for an input with 1 dimension(s) (shape (8,))."),
+    (lambda: hill(torch.randn(10), k=0), ValueError, "hill: k=0 must be in [1, 9]."),
+    (lambda: gaussian_fraction(torch.randn(7, 3)), ValueError, "gaussian_fraction: needs at least 8 samples along "
+     "dim=0, got N=7 (the finite-n critical values are tabulated for n >= 8)."),
+    (lambda: gaussian_fraction(torch.arange(64).reshape(8, 8)), TypeError, "gaussian_fraction: samples has dtype "
+     "torch.int64, expected a floating dtype; cast it first, e.g. samples.double()."),
+    (lambda: gaussian_fraction(torch.randn(64, 3), n_directions=0), ValueError,
+     "gaussian_fraction: n_directions=0 must be >= 1."),
+    (lambda: gaussian_fraction_gram(torch.eye(7)), ValueError, "gaussian_fraction_gram: needs at least 8 samples "
+     "along dim=0, got N=7 (the finite-n critical values are tabulated for n >= 8)."),
+    (lambda: gaussian_fraction_gram(np.eye(8, dtype=np.int64)), TypeError, "gaussian_fraction_gram: gram has dtype "
+     "int64, expected a floating dtype; cast it first, e.g. gram.astype(np.float64)."),
+    (lambda: gaussian_fraction_gram(EYE8, n_directions=0), ValueError,
+     "gaussian_fraction_gram: n_directions=0 must be >= 1."),
+    (lambda: gaussian_fraction_gram(EYE8, generator=3), TypeError,
+     "gaussian_fraction_gram: generator must be a torch.Generator or None, got int."),
+    (lambda: gaussian_fraction_gram(EYE8, level=0.3), ValueError, "anderson_darling_critical: level=0.3 is not "
+     "tabulated; use one of [0.01, 0.025, 0.05, 0.1, 0.15]."),
+])
+def test_each_error_names_its_function_and_says_exactly_what_fits(call, error, message) -> None:
+    with pytest.raises(error) as info:
+        call()
+    assert str(info.value) == message
+
+
+def test_the_gaussian_fractions_use_100_directions_by_default() -> None:
+    g = torch.Generator().manual_seed(0)
+    x = torch.from_numpy(np.random.default_rng(0).standard_t(3.0, (64, 30)))  # some directions pass, some fail
+    for fraction in (gaussian_fraction(x, generator=g), gaussian_fraction_gram(x @ x.T, generator=g)):
+        assert 0 < fraction < 1 and fraction * 100 == pytest.approx(round(fraction * 100), abs=1e-9)
+
+
 def test_dim_out_of_range() -> None:
     with pytest.raises(ValueError, match=r"kurtosis: dim=2 is out of range for an input with 2 dimension\(s\)"):
         kurtosis(torch.randn(5, 5), dim=2)
@@ -482,6 +533,16 @@ def test_gaussian_fraction_gram_has_the_law_of_the_projection_test():
         assert abs(direct - from_gram) < 0.03
     assert gaussian_fraction_gram(gauss @ gauss.T, generator=torch.Generator().manual_seed(0)) >= 0.85
     assert gaussian_fraction_gram(heavy @ heavy.T, generator=torch.Generator().manual_seed(0)) <= 0.3
+
+
+def test_a_singular_gram_matrix_takes_the_centred_eigendecomposition_with_the_same_law():
+    rng = np.random.default_rng(1)
+    for x in (rng.standard_normal((64, 5)), rng.standard_t(2.0, (64, 5)), rng.standard_t(1.5, (64, 3)) + 3.0):
+        x = torch.from_numpy(x)  # N = 64 samples in D <= 5 dimensions: K = x x^T has rank D, no Cholesky factor
+        assert int(torch.linalg.cholesky_ex(x @ x.T)[1]) > 0
+        direct = gaussian_fraction(x, n_directions=3000, generator=torch.Generator().manual_seed(1))
+        from_gram = gaussian_fraction_gram(x @ x.T, n_directions=3000, generator=torch.Generator().manual_seed(2))
+        assert abs(direct - from_gram) < 0.03
 
 
 def test_gaussian_fraction_gram_is_seedable_and_shift_invariant():

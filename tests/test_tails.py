@@ -490,6 +490,18 @@ def test_the_gaussian_fractions_use_100_directions_by_default() -> None:
         assert 0 < fraction < 1 and fraction * 100 == pytest.approx(round(fraction * 100), abs=1e-9)
 
 
+def test_batched_tail_indices_equal_each_slice_alone_at_any_scale() -> None:
+    rng = np.random.default_rng(5)
+    rows = torch.from_numpy(rng.standard_t(2.0, (3, 100)))
+    rows[0] *= 1e200  # slices far apart in scale: each is scaled by its own largest value
+    rows[2] *= 1e-200
+    for statistic in (alpha_index, hill):
+        batched = statistic(rows, dim=1)
+        alone = torch.stack([statistic(row) for row in rows])
+        torch.testing.assert_close(batched, alone, rtol=1e-12, atol=0.0)
+        torch.testing.assert_close(statistic(rows.T, dim=0), alone, rtol=1e-12, atol=0.0)
+
+
 def test_dim_out_of_range() -> None:
     with pytest.raises(ValueError, match=r"kurtosis: dim=2 is out of range for an input with 2 dimension\(s\)"):
         kurtosis(torch.randn(5, 5), dim=2)

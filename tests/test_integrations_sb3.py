@@ -13,6 +13,7 @@ pytest.importorskip("stable_baselines3")
 from stable_baselines3 import A2C, PPO  # noqa: E402
 from stable_baselines3.common.buffers import BaseBuffer  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList  # noqa: E402
+from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
 
 from integrations.sb3 import GradientTailCallback, actor_critic_parameters  # noqa: E402
 from robustgrad import GradientTailProbe  # noqa: E402
@@ -56,10 +57,10 @@ class Snapshot(BaseCallback):
         self.trained.append(copy.deepcopy(self.model.policy.state_dict()))
 
 
-def reference_reports(state, batch_size, rollout, n_directions, trained=None, eps=0.2):
+def reference_reports(state, batch_size, rollout, n_directions, trained=None, eps=0.2, eps_vf=None):
     """The callback's measurement redone by hand: SB3's PPO formulas written out, GradientTailProbe directly. With
     ``trained`` (the weights after the rollout's train()), the off-policy one: the same samples, ρ ≠ 1, clipped at
-    ``eps``."""
+    ``eps``, the values' change from the rollout's clipped at ``eps_vf``."""
     weights, arrays, rng_state = state
     policy = make_ppo(seed=5).policy  # a fresh policy of the same shape, given the weights of the rollout's end
     policy.load_state_dict(weights if trained is None else trained)
@@ -76,8 +77,12 @@ def reference_reports(state, batch_size, rollout, n_directions, trained=None, ep
     values, log_prob, entropy = policy.evaluate_actions(obs, actions)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     ratio = torch.exp(log_prob - old_log_prob)
+    values = values.flatten()
+    if eps_vf is not None:
+        old_values = torch.as_tensor(arrays["values"][idx]).flatten()
+        values = old_values + (values - old_values).clamp(-eps_vf, eps_vf)
     loss = (-torch.min(adv * ratio, adv * ratio.clamp(1 - eps, 1 + eps)) - 0.0 * entropy
-            + 0.5 * (returns - values.flatten()).pow(2))
+            + 0.5 * (returns - values).pow(2))
     scalars = {"advantage": adv.detach()}  # on-policy: ρ = 1, no ratio statistics
     if trained is not None:
         scalars["ratio"] = ratio.detach()
@@ -110,16 +115,18 @@ def test_the_callbacks_statistics_equal_the_probe_on_the_same_batch(tmp_path):
 
 
 def test_the_off_policy_statistics_equal_the_probe_on_the_trained_policy_at_the_models_clip_range():
-    """After train(), the same samples under the trained policy, with the model's own (non-default) clip range:
-    at 0.05 many ratios leave the clip, and those samples' policy gradient is zero."""
-    model = make_ppo(n_epochs=4, clip_range=0.05)
+    """After train(), the same samples under the trained policy, with the model's own (non-default) clip ranges:
+    at 0.05 many ratios leave the clip, and those samples' policy gradient is zero; the values' change is clipped at
+    0.01. Both are schedules of the progress remaining, as SB3 calls them (constant in value)."""
+    model = make_ppo(n_epochs=4, clip_range=lambda progress: 0.05 + 0.0 * progress,
+                     clip_range_vf=lambda progress: 0.01 + 0.0 * progress)
     callback = GradientTailCallback(every=1, batch_size=48, n_directions=20, seed=0)
     snapshot = Snapshot(callback)
     model.learn(2 * 128, callback=CallbackList([snapshot, callback]))
     assert len(snapshot.trained) == 2
     for rollout in (1, 2):
         reports = reference_reports(snapshot.states[rollout - 1], 48, rollout, 20,
-                                    trained=snapshot.trained[rollout - 1], eps=0.05)
+                                    trained=snapshot.trained[rollout - 1], eps=0.05, eps_vf=0.01)
         for network, report in reports.items():
             (got,) = [r for r in callback.history
                       if r["rollout"] == rollout and r["network"] == network and r["phase"] == "off-policy"]
@@ -162,6 +169,8 @@ def test_every_measurement_reaches_sb3s_logger_at_its_own_step():
     assert len(written) == 8  # 4 rollouts: an on-policy and an off-policy measurement each
     assert [step for step, _ in written] == [32, 32, 64, 64, 96, 96, 128, 128]
     assert all("tails/on-policy/actor/kurtosis" in row for _, row in written[::2])
+    on_policy = [r for r in callback.history if r["phase"] == "on-policy" and r["network"] == "actor"]
+    assert [row["tails/on-policy/actor/kurtosis"] for _, row in written[::2]] == [r["kurtosis"] for r in on_policy]
     assert not any(key.startswith("train/") for _, row in written for key in row)  # SB3's own values wait
 
 
@@ -170,6 +179,18 @@ def test_a_rollout_smaller_than_the_batch_is_refused_with_what_to_do():
     with pytest.raises(ValueError, match=r"rollout holds n_steps × n_envs = 5 × 1 = 5 samples, fewer than "
                                          r"batch_size=64: pass n_steps >= 64"):
         model.learn(10, callback=GradientTailCallback())
+    two = A2C("MlpPolicy", make_vec_env("InvertedPendulum-v5", n_envs=2, seed=0), seed=0, device="cpu")
+    with pytest.raises(ValueError) as info:
+        two.learn(10, callback=GradientTailCallback(batch_size=15))
+    assert str(info.value) == ("A2C's rollout holds n_steps × n_envs = 5 × 2 = 10 samples, fewer than batch_size=15: "
+                               "pass n_steps >= 8 (e.g. A2C(..., n_steps=64)), more envs, or a smaller batch_size "
+                               "(>= 8)")
+
+
+def test_the_callback_measures_the_first_rollout_and_then_every_nth():
+    callback = GradientTailCallback(every=3, batch_size=8, n_directions=5)  # 8: the smallest batch allowed
+    make_ppo(n_epochs=1).learn(4 * 128, callback=callback)
+    assert sorted({r["rollout"] for r in callback.history}) == [1, 4]
 
 
 @pytest.mark.parametrize("algo", [PPO, A2C])
@@ -195,6 +216,13 @@ def test_the_callback_refuses_an_off_policy_algorithm_and_bad_options():
 
     with pytest.raises(ValueError, match="every must be an integer >= 1"):
         GradientTailCallback(every=0)
+    for bad in (1.5, True):
+        with pytest.raises(ValueError, match=f"every must be an integer >= 1 .*, got {bad!r}"):
+            GradientTailCallback(every=bad)
+        with pytest.raises(ValueError, match=f"batch_size must be an integer >= 8 .*, got {bad!r}"):
+            GradientTailCallback(batch_size=bad)
+    with pytest.raises(ValueError, match="batch_size must be an integer >= 8 .*, got 7"):
+        GradientTailCallback(batch_size=7)
     with pytest.raises(ValueError, match="batch_size must be an integer >= 8"):
         GradientTailCallback(batch_size=4)
     model = SAC("MlpPolicy", "InvertedPendulum-v5", learning_starts=10, seed=0, device="cpu")
@@ -225,6 +253,9 @@ def test_robust_ppo_without_gmom_and_with_sb3s_clips_is_sb3s_ppo_step_for_step()
 @pytest.mark.parametrize("clips", [
     dict(clip_range=0.05, clip_range_vf=None, max_grad_norm=0.3, target_kl=None),
     dict(clip_range=0.3, clip_range_vf=0.05, max_grad_norm=10.0, target_kl=0.02),
+    # schedules of the progress remaining, as SB3 calls them (constant in value)
+    dict(clip_range=lambda progress: 0.1 + 0.0 * progress, clip_range_vf=lambda progress: 0.02 + 0.0 * progress,
+         max_grad_norm=0.5, target_kl=None),
 ])
 def test_robust_ppo_without_gmom_is_sb3s_ppo_at_other_clips(clips):
     sb3 = make_ppo(**clips)
@@ -233,7 +264,8 @@ def test_robust_ppo_without_gmom_is_sb3s_ppo_at_other_clips(clips):
     ours.learn(3 * 128)
     for (name, a), (_, b) in zip(sb3.policy.state_dict().items(), ours.policy.state_dict().items()):
         assert torch.equal(a, b), name
-    assert ours.logger.name_to_value["train/clip_range"] == clips["clip_range"]
+    clip = clips["clip_range"]
+    assert ours.logger.name_to_value["train/clip_range"] == (clip(1.0) if callable(clip) else clip)
     for key, value in sb3.logger.name_to_value.items():
         assert ours.logger.name_to_value[key] == value, key
 
@@ -272,6 +304,21 @@ def test_robust_ppo_save_and_load_round_trip_its_gmom_state(tmp_path):
         assert torch.equal(a, b)
     loaded.set_env(model.get_env())
     loaded.learn(128, reset_num_timesteps=False)
+
+
+def test_robust_ppo_set_parameters_reads_a_saved_file(tmp_path):
+    model = _robust(n_epochs=1, inner=functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9))
+    model.learn(2 * 128)
+    model.save(tmp_path / "robust.zip")
+    fresh = _robust(n_epochs=1, inner=functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9), seed=7)
+    fresh.set_parameters(str(tmp_path / "robust.zip"))
+    for a, b in zip(model.policy.parameters(), fresh.policy.parameters()):
+        assert torch.equal(a, b)
+    saved, restored = model.policy.optimizer.state_dict(), fresh.policy.optimizer.state_dict()
+    for a, b in zip(saved["inner"], restored["inner"]):
+        assert a["state"].keys() == b["state"].keys() and a["state"]
+        for key, state in a["state"].items():
+            assert torch.equal(state["momentum_buffer"], b["state"][key]["momentum_buffer"])
 
 
 def test_robust_ppo_refuses_blocks_larger_than_the_minibatch_and_an_unknown_scope():

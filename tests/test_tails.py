@@ -476,6 +476,18 @@ EYE8 = torch.eye(8, dtype=torch.float64)
      "gaussian_fraction_gram: generator must be a torch.Generator or None, got int."),
     (lambda: gaussian_fraction_gram(EYE8, level=0.3), ValueError, "anderson_darling_critical: level=0.3 is not "
      "tabulated; use one of [0.01, 0.025, 0.05, 0.1, 0.15]."),
+    (lambda: anderson_darling(torch.randn(7)), ValueError, "anderson_darling: needs at least 8 samples along dim=0, "
+     "got N=7 (the finite-n critical values are tabulated for n >= 8)."),
+    (lambda: anderson_darling(torch.randn(9), dim=1), ValueError,
+     "anderson_darling: dim=1 is out of range for an input with 1 dimension(s) (shape (9,))."),
+    (lambda: anderson_darling_critical(7), ValueError, "anderson_darling_critical: n=7 must be >= 8."),
+    (lambda: kurtosis(np.arange(64)), TypeError,
+     "kurtosis: x has dtype int64, expected a floating dtype; cast it first, e.g. x.astype(np.float64)."),
+    (lambda: kurtosis(torch.tensor([1.0, float("nan")] * 32)), ValueError,
+     "kurtosis: x contains 32 NaN/Inf value(s) of 64; drop or replace them before estimating tails."),
+    (lambda: kurtosis(torch.full((10,), 2.5)), ValueError, "kurtosis: the sample is constant along dim=0, so the "
+     "statistic is 0/0 and undefined; drop constant slices before calling."),
+    (lambda: alpha_index(torch.randn(64), k1=True), TypeError, "alpha_index: k1 must be an int, got True."),
 ])
 def test_each_error_names_its_function_and_says_exactly_what_fits(call, error, message) -> None:
     with pytest.raises(error) as info:
@@ -495,14 +507,31 @@ def test_batched_tail_indices_equal_each_slice_alone_at_any_scale() -> None:
     rows = torch.from_numpy(rng.standard_t(2.0, (3, 100)))
     rows[0] *= 1e200  # slices far apart in scale: each is scaled by its own largest value
     rows[2] *= 1e-200
-    for statistic in (alpha_index, hill):
+    for statistic in (alpha_index, hill, anderson_darling):
         batched = statistic(rows, dim=1)
         alone = torch.stack([statistic(row) for row in rows])
         torch.testing.assert_close(batched, alone, rtol=1e-12, atol=0.0)
         torch.testing.assert_close(statistic(rows.T, dim=0), alone, rtol=1e-12, atol=0.0)
 
 
+def test_anderson_darling_equals_scipy_past_the_direct_cdf_range_and_on_batches() -> None:
+    """Past N = 1000 the statistic takes log Φ in its tail-safe form; a [2, 3, N] batch reduces its last axis."""
+    rng = np.random.default_rng(11)
+    x = np.stack([rng.standard_normal((3, 1200)), rng.standard_t(3.0, (3, 1200))])
+    got = anderson_darling(x, dim=2)
+    assert got.shape == (2, 3)
+    for index in np.ndindex(2, 3):
+        expected = scipy_a2(x[index])
+        assert got[index].item() == pytest.approx(expected, rel=1e-9)
+
+
+def test_one_distinct_extreme_value_is_not_a_constant_sample() -> None:
+    for sample in ([0.0] + [1.0] * 15, [0.0] * 15 + [1.0]):
+        assert torch.isfinite(anderson_darling(torch.tensor(sample)))
+
+
 def test_dim_out_of_range() -> None:
+    assert kurtosis(torch.randn(5, 6), dim=-2).shape == (6,)  # the most negative dim is in range
     with pytest.raises(ValueError, match=r"kurtosis: dim=2 is out of range for an input with 2 dimension\(s\)"):
         kurtosis(torch.randn(5, 5), dim=2)
     with pytest.raises(TypeError, match="dim must be an int"):

@@ -231,6 +231,7 @@ def test_mean_and_clipped_mean_accept_fewer_samples_than_blocks():
     (dict(estimator="trimmed-mean", trim=True), r"trim must be an integer .*, got True"),
     (dict(estimator="clipped-mean", clip_factor=0.0), "clip_factor must be a finite number > 0"),
     (dict(clip_factor=float("inf")), "clip_factor must be a finite number > 0"),
+    (dict(clip_factor=True), "clip_factor must be a finite number > 0 .*, got True"),
 ])
 def test_bad_arguments_get_one_clear_error(kwargs, message):
     actor = Actor()

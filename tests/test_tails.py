@@ -502,12 +502,15 @@ def test_the_gaussian_fractions_use_100_directions_by_default() -> None:
         assert 0 < fraction < 1 and fraction * 100 == pytest.approx(round(fraction * 100), abs=1e-9)
 
 
-def test_batched_tail_indices_equal_each_slice_alone_at_any_scale() -> None:
+def test_batched_statistics_equal_each_slice_alone_at_any_scale() -> None:
     rng = np.random.default_rng(5)
     rows = torch.from_numpy(rng.standard_t(2.0, (3, 100)))
     rows[0] *= 1e200  # slices far apart in scale: each is scaled by its own largest value
     rows[2] *= 1e-200
-    for statistic in (alpha_index, hill, anderson_darling):
+    def centred_alpha(x, dim=0):
+        return alpha_index(x, dim=dim, center="mean")
+
+    for statistic in (alpha_index, centred_alpha, hill, anderson_darling, kurtosis):
         batched = statistic(rows, dim=1)
         alone = torch.stack([statistic(row) for row in rows])
         torch.testing.assert_close(batched, alone, rtol=1e-12, atol=0.0)

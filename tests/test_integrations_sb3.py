@@ -256,6 +256,7 @@ def test_robust_ppo_without_gmom_and_with_sb3s_clips_is_sb3s_ppo_step_for_step()
     # schedules of the progress remaining, as SB3 calls them (constant in value)
     dict(clip_range=lambda progress: 0.1 + 0.0 * progress, clip_range_vf=lambda progress: 0.02 + 0.0 * progress,
          max_grad_norm=0.5, target_kl=None),
+    dict(clip_range=float("inf"), clip_range_vf=None, max_grad_norm=0.5, target_kl=None),  # no ratio clip at all
 ])
 def test_robust_ppo_without_gmom_is_sb3s_ppo_at_other_clips(clips):
     sb3 = make_ppo(**clips)
@@ -265,9 +266,26 @@ def test_robust_ppo_without_gmom_is_sb3s_ppo_at_other_clips(clips):
     for (name, a), (_, b) in zip(sb3.policy.state_dict().items(), ours.policy.state_dict().items()):
         assert torch.equal(a, b), name
     clip = clips["clip_range"]
-    assert ours.logger.name_to_value["train/clip_range"] == (clip(1.0) if callable(clip) else clip)
+    clip = clip(1.0) if callable(clip) else clip
+    unclipped = {"train/clip_range", "train/clip_fraction"} if clip == float("inf") else set()  # SB3: inf and 0
+    assert unclipped or ours.logger.name_to_value["train/clip_range"] == clip
     for key, value in sb3.logger.name_to_value.items():
-        assert ours.logger.name_to_value[key] == value, key
+        assert key in unclipped or ours.logger.name_to_value[key] == value, key
+
+
+@pytest.mark.parametrize("clips", [dict(clip_range=0.2, clip_range_vf=0.1), dict(clip_range=float("inf"))])
+def test_robust_ppo_with_the_mean_estimator_steps_like_its_plain_backward(clips):
+    """The robust path's per-sample loss (policy + ent_coef · entropy + vf_coef · value, each sample's own) averaged
+    by the estimator "mean" is the plain path's batch loss: the same weights, to float precision (with SB3's clips,
+    and with none: RobustPPO's default)."""
+    settings = dict(ent_coef=0.05, vf_coef=0.7, max_grad_norm=None, learning_rate=3e-4, **clips)
+    plain = _robust(gmom=False, **settings)
+    plain.learn(3 * 128)
+    robust = _robust(estimator="mean", **settings)
+    robust.learn(3 * 128)
+    for (name, a), (_, b) in zip(plain.policy.state_dict().items(), robust.policy.state_dict().items()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=name)
+    assert not torch.equal(plain.policy.log_std, torch.zeros_like(plain.policy.log_std))  # it trained
 
 
 def test_robust_ppo_steps_with_gmom_on_separate_actor_and_critic_medians():

@@ -273,12 +273,14 @@ def test_robust_ppo_without_gmom_is_sb3s_ppo_at_other_clips(clips):
         assert key in unclipped or ours.logger.name_to_value[key] == value, key
 
 
-@pytest.mark.parametrize("clips", [dict(clip_range=0.2, clip_range_vf=0.1), dict(clip_range=float("inf"))])
+@pytest.mark.parametrize("clips", [dict(clip_range=0.2, clip_range_vf=0.1, max_grad_norm=None),
+                                   dict(clip_range=float("inf"), max_grad_norm=None),
+                                   dict(clip_range=float("inf"), max_grad_norm=0.05)])
 def test_robust_ppo_with_the_mean_estimator_steps_like_its_plain_backward(clips):
     """The robust path's per-sample loss (policy + ent_coef · entropy + vf_coef · value, each sample's own) averaged
     by the estimator "mean" is the plain path's batch loss: the same weights, to float precision (with SB3's clips,
-    and with none: RobustPPO's default)."""
-    settings = dict(ent_coef=0.05, vf_coef=0.7, max_grad_norm=None, learning_rate=3e-4, **clips)
+    with none: RobustPPO's default, and with the aggregated gradient's norm clipped as the plain one's)."""
+    settings = dict(ent_coef=0.05, vf_coef=0.7, learning_rate=3e-4, **clips)
     plain = _robust(gmom=False, **settings)
     plain.learn(3 * 128)
     robust = _robust(estimator="mean", **settings)
@@ -402,6 +404,26 @@ def test_robust_ppo_defaults_and_checks():
         _robust(estimator="median")
     with pytest.raises(ValueError, match="with inner=..., give the lr in the factory"):
         _robust(inner=torch.optim.SGD, inner_lr=0.5)
+
+
+def test_robust_ppo_hands_every_option_to_its_robust_optimizer():
+    model = _robust(estimator="trimmed-mean", trim=2, num_blocks=6, max_iter=7, clip_factor=3.0, inner_lr=0.5,
+                    batch_size=8)
+    optimizer = model.policy.optimizer
+    assert (optimizer.estimator, optimizer.num_blocks, optimizer.trim, optimizer.max_iter, optimizer.clip_factor) == (
+        "trimmed-mean", 6, 2, 7, 3.0)
+    assert optimizer.optimizer.defaults["eps"] == model.policy.optimizer_kwargs["eps"] == 1e-5  # SB3's Adam
+    model.learn(128)
+    assert {group["lr"] for inner in optimizer.state_dict()["inner"] for group in inner["param_groups"]} == {0.5}
+    default = _robust()
+    assert (default.trim, default.max_iter) == (1, 100)  # RobustOptimizer's own defaults
+    assert _robust(num_blocks=4, batch_size=4).policy.optimizer.num_blocks == 4  # as many samples as blocks
+    everything = _robust(scope="all").policy
+    assert [len(group["params"]) for group in everything.optimizer.param_groups] == [
+        len(list(everything.parameters()))]
+    for bad in (0, True):
+        with pytest.raises(ValueError, match="inner_lr must be a finite number > 0"):
+            _robust(inner_lr=bad)
 
 
 @pytest.mark.parametrize("estimator", ["clipped-mean", "coordinate-median"])

@@ -1,5 +1,6 @@
 """Run statistics against hand-computed values, rliable's own metric and scipy's bootstrap."""
 
+import sys
 import warnings
 from pathlib import Path
 
@@ -208,6 +209,27 @@ def test_mean_curve_smooths_each_run_with_a_moving_average_by_hand():
     np.testing.assert_array_equal(xs, [2, 3, 4])
     np.testing.assert_allclose(mean, [2.25, 2.75, 3.25])
     np.testing.assert_allclose(std, [0.75, 0.25, 0.25])
+
+
+def test_a_long_window_fills_gaps_with_the_runs_mean_and_keeps_every_eighth_of_its_width():
+    values = np.arange(1.0, 41.0) ** 2
+    records = [{"_run": 0, "it": i + 1, "v": v} for i, v in enumerate(values) if i != 20]  # x = 21 missing
+    records.append({"_run": 1, "it": 21, "v": 7.0})  # another run has it: x = 21 is a column
+    xs, mean, _ = stats.mean_curve(records, "it", "v", smooth=16)
+    filled = values.copy()
+    filled[20] = np.delete(values, 20).mean()  # the run's own mean over its finite values
+    window = np.array([filled[i - 15:i + 1].mean() for i in range(15, 40)])  # the last x of each window
+    # run 1's only value, 7, fills its whole row: a flat curve
+    np.testing.assert_array_equal(xs, np.arange(16, 41)[::2])  # stride 16 // 8 = 2
+    np.testing.assert_allclose(mean, (window[::2] + 7.0) / 2)
+
+
+def test_reading_results_without_rliable_says_what_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "rliable", None)  # an import of it fails
+    with pytest.raises(ImportError) as info:
+        stats.iqm(np.ones((2, 2)))
+    assert str(info.value).startswith("the run statistics need rliable (")
+    assert str(info.value).endswith("): pip install 'robustgrad[analysis]'")
 
 
 def test_normalised_returns_by_hand_per_task_with_tasks_left_out():

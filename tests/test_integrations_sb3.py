@@ -14,6 +14,7 @@ from stable_baselines3 import A2C, PPO  # noqa: E402
 from stable_baselines3.common.buffers import BaseBuffer  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList  # noqa: E402
 from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor  # noqa: E402
 
 from integrations.sb3 import GradientTailCallback, actor_critic_parameters  # noqa: E402
 from robustgrad import GradientTailProbe  # noqa: E402
@@ -172,6 +173,33 @@ def test_every_measurement_reaches_sb3s_logger_at_its_own_step():
     on_policy = [r for r in callback.history if r["phase"] == "on-policy" and r["network"] == "actor"]
     assert [row["tails/on-policy/actor/kurtosis"] for _, row in written[::2]] == [r["kurtosis"] for r in on_policy]
     assert not any(key.startswith("train/") for _, row in written for key in row)  # SB3's own values wait
+
+
+class LinearFeatures(BaseFeaturesExtractor):
+    """A features extractor with parameters (SB3's default, a flatten, has none)."""
+
+    def __init__(self, observation_space, features_dim=6):
+        super().__init__(observation_space, features_dim)
+        self.linear = torch.nn.Linear(observation_space.shape[0], features_dim)
+
+    def forward(self, observations):
+        return torch.tanh(self.linear(observations))
+
+
+@pytest.mark.parametrize("share", [True, False])
+def test_the_actor_critic_split_places_each_features_extractor(share):
+    policy = make_ppo(policy_kwargs=dict(features_extractor_class=LinearFeatures,
+                                         share_features_extractor=share)).policy
+    groups = actor_critic_parameters(policy)
+    ids = {name: {id(p) for p in params} for name, params in groups.items()}
+    assert sorted(p for params in ids.values() for p in params) == sorted(id(p) for p in policy.parameters())
+    pi = {id(p) for p in policy.pi_features_extractor.parameters()}
+    vf = {id(p) for p in policy.vf_features_extractor.parameters()}
+    assert id(policy.log_std) in ids["actor"] and {id(p) for p in policy.value_net.parameters()} <= ids["critic"]
+    if share:  # one extractor for both: its own group
+        assert pi == vf == ids["shared"] and not pi & (ids["actor"] | ids["critic"])
+    else:
+        assert set(groups) == {"actor", "critic"} and pi <= ids["actor"] and vf <= ids["critic"] and not pi & vf
 
 
 def test_a_rollout_smaller_than_the_batch_is_refused_with_what_to_do():

@@ -461,3 +461,130 @@ def test_robust_ppo_takes_the_other_estimators(estimator):
     before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(128)
     assert all(not torch.equal(p, q) for p, q in zip(model.policy.parameters(), before))
+
+
+def _same_weights(a, b):
+    for (name, x), (_, y) in zip(a.policy.state_dict().items(), b.policy.state_dict().items()):
+        assert torch.equal(x, y), name
+
+
+def test_robust_ppo_without_gmom_is_sb3s_ppo_on_discrete_actions():
+    """CartPole's actions are indices (SB3 stores them as floats [N, 1]; the loss needs them long and flat), and
+    its categorical policy has no log-std: no ``train/std`` in the logs, as in SB3's."""
+    from integrations.sb3 import RobustPPO
+
+    options = dict(n_steps=128, batch_size=32, n_epochs=2, seed=0, device="cpu", ent_coef=0.01)
+    sb3 = PPO("MlpPolicy", "CartPole-v1", **options)
+    sb3.learn(3 * 128)
+    ours = RobustPPO("MlpPolicy", "CartPole-v1", gmom=False, clip_range=0.2, max_grad_norm=0.5, learning_rate=3e-4,
+                     **options)
+    ours.learn(3 * 128)
+    _same_weights(sb3, ours)
+    assert set(ours.logger.name_to_value) == set(sb3.logger.name_to_value)
+    assert "train/std" not in sb3.logger.name_to_value
+    for key, value in sb3.logger.name_to_value.items():
+        assert ours.logger.name_to_value[key] == value, key
+
+
+def test_the_robust_path_and_the_actor_critic_split_on_discrete_actions():
+    from integrations.sb3 import RobustPPO
+
+    options = dict(n_steps=128, batch_size=32, n_epochs=1, seed=0, device="cpu", learning_rate=3e-4)
+    plain = RobustPPO("MlpPolicy", "CartPole-v1", gmom=False, **options)
+    plain.learn(2 * 128)
+    robust = RobustPPO("MlpPolicy", "CartPole-v1", estimator="mean", **options)
+    robust.learn(2 * 128)
+    for (name, a), (_, b) in zip(plain.policy.state_dict().items(), robust.policy.state_dict().items()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=name)
+    groups = actor_critic_parameters(robust.policy)  # no log_std: the actor is its MLP and action head
+    assert set(groups) == {"actor", "critic"}
+    policy = robust.policy
+    assert [id(p) for p in groups["actor"]] == [id(p) for m in (policy.mlp_extractor.policy_net, policy.action_net)
+                                                for p in m.parameters()]
+
+
+def test_loss_terms_normalise_the_advantages_only_where_sb3_does():
+    """A2C's default takes the advantages as they are, ``normalize_advantage=True`` centres and scales them over
+    the minibatch (unbiased std, + 1e-8), and a minibatch of one sample is left alone (SB3's rule)."""
+    from integrations.sb3 import loss_terms, rollout_minibatch
+
+    for normalize in (False, True):
+        model = A2C("MlpPolicy", "InvertedPendulum-v5", n_steps=32, seed=0, device="cpu",
+                    normalize_advantage=normalize)
+        model.learn(32)
+        data = rollout_minibatch(model.rollout_buffer, 32, np.random.default_rng(0))
+        raw = data.advantages.numpy().astype(np.float64)
+        expected = (raw - raw.mean()) / (raw.std(ddof=1) + 1e-8) if normalize else raw
+        terms = loss_terms(model, data, None, None)
+        np.testing.assert_allclose(terms.advantages.numpy(), expected, rtol=1e-5, atol=1e-6)
+        with torch.no_grad():  # the rollout's policy was trained since: ρ ≠ 1
+            _, log_prob, _ = model.policy.evaluate_actions(data.observations, data.actions)
+        ratio = np.exp(log_prob.numpy().astype(np.float64) - data.old_log_prob.numpy())
+        np.testing.assert_allclose(terms.policy.detach().numpy(), -expected * ratio, rtol=1e-5, atol=1e-6)
+        single = rollout_minibatch(model.rollout_buffer, 1, np.random.default_rng(0))
+        assert torch.equal(loss_terms(model, single, None, None).advantages, single.advantages)
+        pair = rollout_minibatch(model.rollout_buffer, 2, np.random.default_rng(0))
+        expected = pair.advantages - pair.advantages.mean()
+        expected = expected / (pair.advantages.std() + 1e-8) if normalize else pair.advantages  # two: ±1/√2
+        torch.testing.assert_close(loss_terms(model, pair, None, None).advantages, expected)
+
+
+def test_robust_ppo_without_gmom_is_sb3s_ppo_where_the_entropy_has_no_closed_form():
+    """A tanh-squashed gSDE policy's distribution has no entropy (None): SB3 takes E[log π] instead."""
+    settings = dict(use_sde=True, policy_kwargs=dict(squash_output=True), ent_coef=0.05)
+    sb3 = make_ppo(**settings)
+    sb3.learn(3 * 128)
+    ours = _robust(gmom=False, clip_range=0.2, max_grad_norm=0.5, learning_rate=3e-4, **settings)
+    ours.learn(3 * 128)
+    _same_weights(sb3, ours)
+    assert ours.logger.name_to_value["train/entropy_loss"] == sb3.logger.name_to_value["train/entropy_loss"]
+
+
+def test_the_callbacks_defaults_are_seed_0_and_100_directions():
+    histories = []
+    for callback in (GradientTailCallback(), GradientTailCallback(seed=0, n_directions=100)):
+        make_ppo(n_epochs=1).learn(128, callback=callback)
+        histories.append(callback.history)
+    assert histories[0] == histories[1] and len(histories[0]) == 4
+    other = GradientTailCallback(seed=1, n_directions=100)
+    make_ppo(n_epochs=1).learn(128, callback=other)
+    assert other.history != histories[0]  # the seed reaches the draws
+
+
+def test_the_callback_refuses_a_policy_that_is_not_an_actor_critic():
+    model = make_ppo()
+    model.policy = torch.nn.Linear(4, 1)
+    callback = GradientTailCallback()
+    with pytest.raises(TypeError) as info:
+        callback.init_callback(model)
+    assert str(info.value) == "GradientTailCallback probes SB3's on-policy actor-critic algorithms (PPO, A2C), got PPO"
+
+
+def test_a_robust_save_loads_into_robust_ppo_without_gmom(tmp_path):
+    """``gmom=False`` is SB3's Adam: it reads the outer optimizer's state of a robust save and leaves the inner
+    state beside it unread."""
+    from integrations.sb3 import RobustPPO
+
+    model = _robust(n_epochs=1)
+    model.learn(2 * 128)
+    model.save(tmp_path / "robust.zip")
+    plain = _robust(gmom=False, seed=3)
+    plain.set_parameters(str(tmp_path / "robust.zip"))
+    assert type(plain.policy.optimizer) is torch.optim.Adam
+    outer = model.policy.optimizer.optimizer
+    for p, q in zip(model.policy.parameters(), plain.policy.parameters()):
+        assert torch.equal(p, q)
+        assert torch.equal(outer.state[p]["exp_avg_sq"], plain.policy.optimizer.state[q]["exp_avg_sq"])
+    loaded = RobustPPO.load(tmp_path / "robust.zip", device="cpu", gmom=False)
+    assert type(loaded.policy.optimizer) is torch.optim.Adam
+
+
+def test_robust_ppo_explains_a_bad_inner_lr_in_full():
+    for bad in (float("nan"), "1"):
+        with pytest.raises(ValueError) as info:
+            _robust(inner_lr=bad)
+        assert str(info.value) == (f"inner_lr must be a finite number > 0 (the per-block SGD's learning rate), got "
+                                   f"{bad!r}")
+    with pytest.raises(ValueError) as info:
+        _robust(inner=torch.optim.SGD, inner_lr=0.5)
+    assert str(info.value) == "inner_lr sets the default per-block SGD; with inner=..., give the lr in the factory"

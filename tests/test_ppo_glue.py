@@ -1,6 +1,8 @@
 """The reference PPO's glue (ppo/train.py) against hand computations: the gradient-norm clip, the lr annealing, the
-critic's targets under advantage clipping, the KL's direction and a constant-advantage batch."""
+critic's targets under advantage clipping, the KL's direction, a constant-advantage batch, and the run's env
+options in its wrapper stack."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -161,3 +163,47 @@ def test_the_policy_phase_reports_each_steps_fraction_of_ratios_outside_the_clip
     assert len(losses) == len(fractions) == len(counter.fractions) == 12
     assert counter.fractions[0] == 0.0 and max(counter.fractions) > 0.1  # ρ = 1 at first, then leaves the clip
     np.testing.assert_allclose([float(f) for f in fractions], counter.fractions, atol=1e-6)
+
+
+def wrapper_settings(env):
+    """The normalising and clipping wrappers of one env's stack, outermost first, with their constructor's options."""
+    names = ("ClipReward", "NormalizeReward", "ClipObservation", "NormalizeObservation")
+    found = []
+    while isinstance(env, gym.Wrapper):
+        if type(env).__name__ in names:
+            found.append((type(env).__name__, dict(getattr(env, "_saved_kwargs", {}))))
+        env = env.env
+    return found
+
+
+def test_the_runs_normalisation_options_reach_every_env_of_its_stack():
+    from robustgrad.ppo.train import make_envs
+
+    args = preset("ppo", env="Hopper-v5", num_envs=2, obs_clip=0.5, gamma=0.9, reward_clip=0.3, seed=3)
+    envs = make_envs(args, "Hopper-v5")
+    for env in envs.envs:
+        assert wrapper_settings(env) == [("ClipReward", {"min_reward": -0.3, "max_reward": 0.3}),
+                                         ("NormalizeReward", {"gamma": 0.9, "epsilon": 1e-8}),
+                                         ("ClipObservation", {"bound": 0.5}), ("NormalizeObservation",
+                                                                              {"epsilon": 1e-8})]
+    envs.reset(seed=3)
+    observations, rewards = [], []
+    for _ in range(40):
+        obs, reward, *_ = envs.step(envs.action_space.sample())
+        observations.append(obs)
+        rewards.append(reward)
+    assert np.abs(observations).max() == np.float32(0.5) and np.abs(rewards).max() == 0.3  # both clip
+    envs.close()
+    raw = make_envs(preset("ppo", env="Hopper-v5", normalize_obs=False, normalize_reward=False), "Hopper-v5")
+    assert wrapper_settings(raw.envs[0]) == []
+    raw.close()
+
+
+def test_a_discrete_task_is_refused_with_what_the_policy_needs():
+    from robustgrad.ppo.config import ConfigError
+    from robustgrad.ppo.train import make_envs
+
+    with pytest.raises(ConfigError) as info:
+        make_envs(preset("ppo", env="CartPole-v1"), "CartPole-v1")
+    assert str(info.value) == ("CartPole-v1 has a Discrete action space; the Gaussian policy needs a continuous (Box) "
+                               "one")

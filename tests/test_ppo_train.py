@@ -2,10 +2,12 @@
 
 import dataclasses
 import json
+import random
 import shutil
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -65,12 +67,19 @@ def test_advclip_logs_its_threshold(tmp_path):
     assert fixed["advantages/clip_lower"] == -0.5
 
 
-def test_same_seed_same_metrics(tmp_path):
+def global_rngs():
+    """Python's, NumPy's and torch's global RNG states (code a run calls may draw from any of them)."""
+    return random.getstate(), np.random.get_state()[1].tolist(), torch.get_rng_state().tolist()
+
+
+def test_same_seed_same_metrics_and_global_rngs(tmp_path):
     first = metrics(train(tiny("ppo", tmp_path / "a", num_envs=2)))
+    first_rngs = global_rngs()
     second = metrics(train(tiny("ppo", tmp_path / "b", num_envs=2)))
-    assert without_timings(first) == without_timings(second)
+    assert without_timings(first) == without_timings(second) and global_rngs() == first_rngs
     other = metrics(train(tiny("ppo", tmp_path / "c", num_envs=2, seed=2)))
     assert without_timings(first) != without_timings(other)
+    assert all(a != b for a, b in zip(global_rngs(), first_rngs))  # each of the three seeded from the run's seed
 
 
 class Stop(Exception):
@@ -317,8 +326,22 @@ def test_prepare_run_dir_names_every_difference_and_records_a_new_total(tmp_path
     (run_dir / rundir.CONFIG).write_text(json.dumps(stored))
     rundir.prepare_run_dir(dataclasses.replace(args, resume=True))
     assert (run_dir / rundir.CONFIG).read_text() == json.dumps(stored)  # the same total: config.json left alone
-    assert rundir.prepare_run_dir(dataclasses.replace(args, resume=True, total_steps=512)) == run_dir
+    resumed = dataclasses.replace(args, resume=True, total_steps=512)
+    assert rundir.prepare_run_dir(resumed) == run_dir
+    assert (run_dir / rundir.CONFIG).read_text() == json.dumps(stored)  # not before train() checked the total
+    rundir.record_total(run_dir, resumed)
     assert rundir.read_config(run_dir) == {**stored, "total_steps": 512, "resume": True}
+
+
+def test_a_finished_run_resumed_at_its_total_stays_as_it_is_and_a_smaller_total_changes_nothing(tmp_path):
+    run_dir = train(tiny("ppo", tmp_path / "run"))
+    files = {name: (run_dir / name).read_bytes() for name in (rundir.CONFIG, rundir.METRICS, rundir.CHECKPOINT)}
+    assert train(tiny("ppo", run_dir, resume=True)) == run_dir  # 2 of 2 iterations done: nothing to run
+    with pytest.raises(rundir.RunDirError) as error:
+        train(tiny("ppo", run_dir, resume=True, total_steps=128))
+    assert str(error.value) == (f"{run_dir} already holds 256 steps; --total-steps 128 is fewer: pass a larger "
+                                f"total to continue it")
+    assert {name: (run_dir / name).read_bytes() for name in files} == files  # config.json still says 256
 
 
 def test_prepare_run_dir_takes_a_new_or_empty_directory_and_refuses_anything_else(tmp_path):

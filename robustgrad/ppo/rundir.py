@@ -48,6 +48,7 @@ __all__ = [
     "read_jsonl",
     "resolve_run_dir",
     "read_config",
+    "record_total",
     "truncate_jsonl",
     "write_jsonl",
 ]
@@ -133,10 +134,11 @@ def read_config(run_dir: Path) -> dict[str, Any]:
 
 
 def prepare_run_dir(args: Args) -> Path:
-    """Create or reopen the run directory of ``args`` and write its config.json.
+    """Create or reopen the run directory of ``args``; a new run's config.json is written here.
 
     With ``args.resume``, ``total_steps`` may differ from the stored run's: the run continues to the new total
-    (as SB3's ``learn(..., reset_num_timesteps=False)``), and config.json records it.
+    (as SB3's ``learn(..., reset_num_timesteps=False)``); config.json records it through :func:`record_total`,
+    once the caller has checked the new total against the steps the run holds.
 
     Raises:
         RunDirError: the directory holds a run and ``args.resume`` is false; it holds a run with
@@ -157,14 +159,19 @@ def prepare_run_dir(args: Args) -> Path:
         ]
         if differences:
             raise RunDirError(f"{run_dir} holds a different run: {'; '.join(differences)}")
-        if stored.get("total_steps") != config["total_steps"]:  # continued to a new total (--total-steps)
-            _write_config(run_dir, config)
         return run_dir
     if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
         raise RunDirError(f"{run_dir} exists and holds no run (no {CONFIG}); choose another --run-dir")
     run_dir.mkdir(parents=True, exist_ok=True)
     _write_config(run_dir, config)
     return run_dir
+
+
+def record_total(run_dir: Path, args: Args) -> None:
+    """A resumed run's config.json takes ``args.total_steps`` (``--total-steps``: continued to a new total); left
+    as it is when the total is unchanged."""
+    if read_config(run_dir).get("total_steps") != args.total_steps:
+        _write_config(run_dir, config_to_dict(args))
 
 
 def _write_config(run_dir: Path, config: dict[str, Any]) -> None:

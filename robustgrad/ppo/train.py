@@ -350,6 +350,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
             f"{run_dir} already holds {checkpoint['global_step']} steps; --total-steps {args.total_steps} is fewer: "
             f"pass a larger total to continue it"
         )
+    rundir.record_total(run_dir, args)
 
     # --- seeding, environments, networks, optimizers ---
     random.seed(args.seed)

@@ -124,6 +124,48 @@ def interrupted(args, after):
         train(args, progress=stop)
 
 
+def test_a_resumed_run_resets_its_envs_from_a_seed_of_its_own(tmp_path, monkeypatch):
+    """A fresh run resets from its seed; a resumed one from a seed derived from (seed, iteration), so that its new
+    episodes are not the fresh run's first ones again."""
+    import integrations
+
+    seeds, make = [], integrations.make_vector_env
+
+    def recording(*args, **kwargs):
+        envs = make(*args, **kwargs)
+        reset = envs.reset
+        envs.reset = lambda **options: (seeds.append(options.get("seed")), reset(**options))[1]
+        return envs
+
+    monkeypatch.setattr(integrations, "make_vector_env", recording)
+    args = tiny("ppo", tmp_path / "run", total_steps=3 * 128, seed=4)
+    interrupted(args, after=1)
+    train(dataclasses.replace(args, resume=True))
+    expected = int(np.random.SeedSequence((4, 1)).generate_state(1)[0])
+    assert seeds == [4, expected] and expected != 4
+
+
+def tensorboard_scalars(run_dir, tag):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir / rundir.TENSORBOARD))
+    events.Reload()
+    return [(event.step, event.value) for event in events.Scalars(tag)]
+
+
+def test_tensorboard_holds_one_value_per_step_after_a_kill_between_the_log_and_the_checkpoint(tmp_path):
+    args = tiny("ppo", tmp_path / "run", total_steps=3 * 128)
+    interrupted(args, after=1)
+    first_checkpoint = (tmp_path / "run" / rundir.CHECKPOINT).read_bytes()
+    interrupted(dataclasses.replace(args, resume=True), after=2)
+    (tmp_path / "run" / rundir.CHECKPOINT).write_bytes(first_checkpoint)  # killed before iteration 2's checkpoint
+    train(dataclasses.replace(args, resume=True))
+    records = metrics(tmp_path / "run")
+    assert [r["iteration"] for r in records] == [1, 2, 3]
+    expected = [(r["global_step"], pytest.approx(r["approx_kl"], rel=1e-6)) for r in records]
+    assert tensorboard_scalars(tmp_path / "run", "charts/approx_kl") == expected  # the orphaned step 256 purged
+
+
 def test_resuming_the_same_checkpoint_twice_gives_the_same_run(tmp_path):
     args = tiny("robust-ppo-noclip", tmp_path / "a", total_steps=4 * 128, probe=True, probe_every=1)
     interrupted(args, after=2)

@@ -209,3 +209,36 @@ def test_the_kl_table_gives_each_windows_median_kl_as_the_mean_over_runs(tmp_pat
         assert float(cell.split()[0]) == pytest.approx(np.mean(medians), abs=1e-3) and cell.endswith("(3)")
     assert rows["ppo"][1].startswith(f"{np.median(np.arange(17, 41) ** 2) / 1e4:.3f} ")
     assert rows["ppo"][2:] == ["n/a"] * 2
+
+
+def test_the_kl_split_table_divides_each_pairs_kl_ratio_into_sigmas_part_and_the_rest_by_hand(tmp_path):
+    from robustgrad.experiments import tamed
+
+    specs = [("ppo-noclip", 1), ("ppo-noclip", 2), ("robust-ppo-noclip", 1), ("robust-ppo-noclip", 2),
+             ("robust-ppo-noclip", 3), ("ppo", 3)]  # seed 3 has no PPO-NoClip twin: left out of the pairs
+    paths = [fake_run(tmp_path, "Hopper-v5", algo, seed, iterations=100) for algo, seed in specs]
+    runs = records.load_records([records.export_run(path, tmp_path / "store" / f"{path.name}.json.gz")
+                                 for path in paths])
+
+    def kl(algo, seed, i):
+        return 0.1 * (1 + i / 50) if algo == "ppo-noclip" else 0.4 * seed * (1 + i / 100) ** 2
+
+    def std(algo, seed, i):
+        return 0.8 - 0.002 * i if algo == "ppo-noclip" else 0.4 / seed
+
+    for run in runs:
+        for m in run.metrics:
+            m["approx_kl"] = kl(run.config["algo"], run.config["seed"], m["iteration"])
+            m["policy/action_std"] = std(run.config["algo"], run.config["seed"], m["iteration"])
+    table = tamed.table_tamed_kl_split(tables.Runs(runs, RANDOM)).splitlines()
+    rows = {c.split("|")[2].strip(): [c.strip() for c in c.split("|")[3:-1]] for c in table[2:]}
+    assert set(rows) == {"robust-ppo-noclip", "ppo"} and rows["ppo"] == ["n/a"] * 4
+    for cell, (first, last) in zip(rows["robust-ppo-noclip"][:3], tamed.KL_WINDOWS):
+        window = np.arange(first, min(last, 100) + 1)
+        ratios, sigmas = [], []
+        for seed in (1, 2):
+            ratios.append(np.median(kl("r", seed, window)) / np.median(kl("ppo-noclip", seed, window)))
+            sigmas.append((np.median(std("ppo-noclip", seed, window)) / (0.4 / seed)) ** 2)
+        ratio, sigma = np.exp(np.mean(np.log(ratios))), np.exp(np.mean(np.log(sigmas)))
+        assert cell == f"{ratio:.2f}× = {sigma:.2f} · {ratio / sigma:.2f} (2)"
+    assert rows["robust-ppo-noclip"][3] == "n/a"  # iterations 193–488: none logged

@@ -7,6 +7,8 @@ at 1M steps against the plain mean, and the mechanism sample by sample (conventi
 - ``tamed-returns``: the final return per task and aggregator;
 - ``tamed-kl``: per family and aggregator, the median KL per iteration in each window of :data:`KL_WINDOWS` (when in
   training the steps grow);
+- ``tamed-kl-split``: in the same windows, each aggregator's KL against PPO-NoClip's run of the same task and seed,
+  split into the part of its smaller action std and the rest (the action mean's larger steps);
 - ``tamed-mechanism``: from ``tamed/mechanism.json`` (``examples/estimators_on_snapshots.py`` on PPO-NoClip
   snapshots): per estimator, its update minus the mean's in units of the mean's standard error, for the log-std
   (signed: below 0 lowers σ) and the network's weights (median |gap|), and the skewness of the per-sample updates.
@@ -36,6 +38,7 @@ GROUPS = (
 MECHANISM = "tamed/mechanism.json"
 """Where in the store the sample-by-sample rows are."""
 STAGES = ("first", "middle", "last")
+STD = "policy/action_std"
 KL_WINDOWS = ((1, 16), (17, 64), (65, 192), (193, 488))
 """The iteration windows (first, last; inclusive) of ``tamed-kl``: each 4× the last one's end (of 488 at 1M steps)."""
 
@@ -73,13 +76,15 @@ def table_tamed_returns(data: Runs) -> str:
     return markdown_table(["task", *groups], rows)
 
 
+def _window_median(run: Run, key: str, first: int, last: int) -> float:
+    """A run's median ``key`` over iterations ``first``–``last`` (NaN if it logged none there)."""
+    values = [m[key] for m in run.metrics if first <= m["iteration"] <= last and isinstance(m.get(key), (int, float))]
+    return float(np.median(values)) if values else float("nan")
+
+
 def _median_kl(first: int, last: int) -> Callable[[Run], float]:
     """A run's median KL per iteration over iterations ``first``–``last`` (NaN if it logged none there)."""
-    def value(run: Run) -> float:
-        kl = [m["approx_kl"] for m in run.metrics
-              if first <= m["iteration"] <= last and isinstance(m.get("approx_kl"), (int, float))]
-        return float(np.median(kl)) if kl else float("nan")
-    return value
+    return lambda run: _window_median(run, "approx_kl", first, last)
 
 
 def table_tamed_kl(data: Runs) -> str:
@@ -88,6 +93,40 @@ def table_tamed_kl(data: Runs) -> str:
     rows = [[name, group, *(cell([run for env in data.envs(family) for run in data.of(env, group)],
                                  _median_kl(first, last), 3) for first, last in KL_WINDOWS)]
             for family, name in FAMILIES.items() for group in _present(data, family)]
+    return markdown_table(["family", "aggregator", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)],
+                          rows)
+
+
+def _kl_split(pairs: Sequence[tuple[Run, Run]], first: int, last: int) -> str:
+    """Over (run, twin) pairs, in iterations ``first``–``last``: the geometric means of the median-KL ratio and of
+    σ's part (σ_twin / σ)², and the rest (their quotient): ``"ratio× = σ's part · rest (pairs)"``."""
+    logs = []
+    for run, twin in pairs:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            kl = _window_median(run, "approx_kl", first, last) / _window_median(twin, "approx_kl", first, last)
+            sigma = (_window_median(twin, STD, first, last) / _window_median(run, STD, first, last)) ** 2
+            logs.append((np.log(kl), np.log(sigma)))
+    finite = [pair for pair in logs if np.isfinite(pair).all()]
+    if not finite:
+        return "n/a"
+    kl, sigma = np.exp(np.mean(finite, axis=0))
+    return f"{kl:.2f}× = {sigma:.2f} · {kl / sigma:.2f} ({len(finite)})"
+
+
+def table_tamed_kl_split(data: Runs) -> str:
+    """Per family and aggregator, against PPO-NoClip's run of the same task, seed and lr schedule: in each window of
+    :data:`KL_WINDOWS`, the ratio of the median KL per iteration split into σ's part, (σ_NoClip / σ)² with σ the
+    median action std after the update, and the rest (geometric means over the pairs (pairs)). With one σ in every
+    action dimension KL(π₀ ‖ π) ≈ E‖Δμ‖² / 2σ²: the rest is then the ratio of the squared step of the action mean."""
+    rows = []
+    for family, name in FAMILIES.items():
+        for group in _present(data, family):
+            twin = "ppo-noclip (annealed lr)" if group.endswith(" (annealed lr)") else "ppo-noclip"
+            twins = {(run.env, run.config["seed"]): run for env in data.envs(family) for run in data.of(env, twin)}
+            pairs = [(run, twins[(run.env, run.config["seed"])]) for env in data.envs(family)
+                     for run in data.of(env, group) if (run.env, run.config["seed"]) in twins]
+            if group != twin:
+                rows.append([name, group, *(_kl_split(pairs, first, last) for first, last in KL_WINDOWS)])
     return markdown_table(["family", "aggregator", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)],
                           rows)
 
@@ -159,6 +198,6 @@ def mechanism_figure(rows: Sequence[dict[str, Any]]) -> Any:
 
 TABLES: dict[str, Callable[[Runs], str]] = {
     "tamed": table_tamed, "tamed-returns": table_tamed_returns, "tamed-kl": table_tamed_kl,
-    "tamed-mechanism": table_tamed_mechanism,
+    "tamed-kl-split": table_tamed_kl_split, "tamed-mechanism": table_tamed_mechanism,
 }
 """The section's tables, by block name."""

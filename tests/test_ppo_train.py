@@ -48,7 +48,14 @@ def test_two_iteration_smoke_run_of_every_preset(algo, tmp_path):
     assert REQUIRED <= set(records[0])
     assert all(r["approx_kl"] >= 0 for r in records)
     assert (records[0]["clip_fraction"] is None) == (preset(algo).ratio_clip is None)
+    for r in records:  # the iteration's time: a rollout, then an update, within its wall time
+        assert 0 < r["time/rollout_s"] and 0 < r["time/update_s"]
+        assert r["time/rollout_s"] + r["time/update_s"] <= r["wall_s"] and r["sps"] == pytest.approx(128 / r["wall_s"])
     checkpoint = torch.load(run_dir / rundir.CHECKPOINT, weights_only=True)
+    log_std = checkpoint["actor"]["log_std"].double()  # the policy after the last update
+    assert records[-1]["policy/action_std"] == pytest.approx(float(log_std.exp().mean()), rel=1e-6)
+    entropy = float((0.5 + 0.5 * np.log(2 * np.pi) + log_std).sum())  # a Gaussian's, by hand
+    assert records[-1]["losses/entropy"] == pytest.approx(entropy, rel=1e-6)
     assert checkpoints.CHECKPOINT_KEYS <= set(checkpoint)
     assert checkpoint["iteration"] == 2 and checkpoint["global_step"] == 256
     assert set(checkpoint["normalization"][0]) == {"obs_rms", "return_rms", "discounted_reward"}

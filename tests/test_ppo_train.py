@@ -196,6 +196,17 @@ def equal_states(a, b):
     return a == b
 
 
+def test_snapshots_at_iterations_1_1_plus_p_and_the_explained_variance_of_their_batches_by_hand(tmp_path):
+    run_dir = train(tiny("ppo", tmp_path / "run", total_steps=4 * 128, snapshot_every=3))
+    assert snapshots.iterations(run_dir) == [1, 4]
+    records = metrics(run_dir)
+    for iteration in (1, 4):
+        batch = snapshots.load(run_dir, iteration)["batch"]
+        returns, values = batch["returns"].double().numpy(), batch["values"].double().numpy()
+        expected = 1.0 - np.var(returns - values) / np.var(returns)  # the critic's fit before the update
+        assert records[iteration - 1]["losses/explained_variance"] == pytest.approx(expected, rel=1e-5, abs=1e-6)
+
+
 @pytest.mark.parametrize("algo", ["ppo", "robust-ppo-noclip"])
 def test_a_resumed_run_starts_from_the_checkpoints_state(algo, tmp_path):
     args = tiny(algo, tmp_path / "run", total_steps=3 * 128, snapshot_every=1)

@@ -173,6 +173,28 @@ def test_tensorboard_holds_one_value_per_step_after_a_kill_between_the_log_and_t
     assert tensorboard_scalars(tmp_path / "run", "charts/approx_kl") == expected  # the orphaned step 256 purged
 
 
+def test_the_logs_hold_the_batch_advantages_at_probed_iterations_and_every_metric_in_tensorboard(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run_dir = train(tiny("ppo-noclip", tmp_path / "run", total_steps=3 * 128, probe=True, probe_every=2,
+                         snapshot_every=1))
+    saved = rundir.read_jsonl(run_dir / rundir.ADVANTAGES)
+    assert [r["iteration"] for r in saved] == [1, 3]  # App. G's histograms: the probed iterations only
+    for record in saved:  # the normalised advantages of that iteration's batch, to 4 decimals
+        advantages = snapshots.load(run_dir, record["iteration"])["batch"]["advantages"].double().numpy()
+        np.testing.assert_allclose(record["advantages"], np.round(advantages, 4), rtol=0, atol=1e-9)
+    records = metrics(run_dir)
+    events = EventAccumulator(str(run_dir / rundir.TENSORBOARD))
+    events.Reload()
+    expected = {key if "/" in key else f"charts/{key}" for r in records for key, value in r.items()
+                if value is not None and key != "iteration"}
+    assert set(events.Tags()["scalars"]) == expected and "charts/approx_kl" in expected
+    for key in ("approx_kl", "episodic_return", "losses/value_loss", "time/rollout_s"):
+        tag = key if "/" in key else f"charts/{key}"
+        assert [(e.step, e.value) for e in events.Scalars(tag)] == [
+            (r["global_step"], pytest.approx(r[key], rel=1e-6)) for r in records if r[key] is not None]
+
+
 def test_resuming_the_same_checkpoint_twice_gives_the_same_run(tmp_path):
     args = tiny("robust-ppo-noclip", tmp_path / "a", total_steps=4 * 128, probe=True, probe_every=1)
     interrupted(args, after=2)

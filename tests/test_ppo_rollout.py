@@ -9,7 +9,7 @@ import torch
 import integrations
 from robustgrad import gae
 from robustgrad.ppo.agent import Actor, numpy_mean
-from robustgrad.ppo.train import Rollout, bootstrap_values, collect_rollout
+from robustgrad.ppo.train import Rollout, bootstrap_values, collect_rollout, episode_statistics
 
 SCRIPTED_ID = "RobustgradTest/Scripted-v0"
 # (length, how it ends) of consecutive episodes; the last one is still running when the rollout stops.
@@ -64,6 +64,9 @@ def test_rollout_stores_real_transitions_and_episode_statistics():
     np.testing.assert_array_equal(buf.truncated[:, 0], [0, 0, 0, 0, 1, 0, 0])
     np.testing.assert_array_equal(next_obs, [[2, 2]])
     assert buf.episode_returns == [6.0, 23.0] and buf.episode_lengths == [3, 2]
+    assert episode_statistics(buf) == {"episodic_return": 14.5, "episodic_length": 2.5, "episodes": 2}
+    early, _ = _rollout(2)  # no episode ended yet
+    assert episode_statistics(early) == {"episodic_return": None, "episodic_length": None, "episodes": 0}
     # Only the truncated episode keeps its final observation: it is bootstrapped.
     assert [(t, i) for t, i, _ in buf.final_obs] == [(4, 0)]
     np.testing.assert_array_equal(buf.final_obs[0][2], [2, 1])

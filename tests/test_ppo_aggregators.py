@@ -80,3 +80,22 @@ def test_help_lists_the_estimators_and_the_log_std_aggregator():
     assert "--aggregator {mean,gmom,coordinate-median,trimmed-mean,clipped-mean}" in out
     assert "--log-std-aggregator {same,mean}" in out
     assert "--clip-factor" in out and "--trim" in out
+
+
+def test_make_optimizer_hands_every_option_of_the_config_to_its_optimizers():
+    actor = Actor(4, 2)
+    plain = make_optimizer(preset("ppo", learning_rate=1e-3, adam_eps=1e-7), actor)
+    assert type(plain) is torch.optim.Adam
+    assert [(g["lr"], g["eps"]) for g in plain.param_groups] == [(1e-3, 1e-7)]
+    assert plain.param_groups[0]["params"] == list(actor.parameters())
+    args = preset("robust-ppo-noclip", aggregator="trimmed-mean", gmom_blocks=6, gmom_inner_lr=0.5,
+                  gmom_max_iter=7, trim=2, clip_factor=3.0, learning_rate=2e-4, adam_eps=1e-6)
+    robust = make_optimizer(args, actor)
+    assert isinstance(robust, RobustOptimizer)
+    assert (robust.estimator, robust.num_blocks, robust.max_iter, robust.trim, robust.clip_factor) == (
+        "trimmed-mean", 6, 7, 2, 3.0)
+    outer = robust.optimizer
+    assert type(outer) is torch.optim.Adam and [(g["lr"], g["eps"]) for g in outer.param_groups] == [(2e-4, 1e-6)]
+    assert outer.param_groups[0]["params"] == list(actor.parameters())
+    inner = robust.inner([torch.nn.Parameter(torch.zeros(1))])  # the per-block optimizer: plain SGD (Alg. 1)
+    assert type(inner) is torch.optim.SGD and inner.defaults["lr"] == 0.5 and inner.defaults["momentum"] == 0

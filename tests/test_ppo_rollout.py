@@ -151,3 +151,13 @@ def test_rollout_samples_mean_plus_std_times_one_draw_of_torch_noise():
     with torch.no_grad():
         expected = actor(buf.obs) + np.exp(-0.5) * noise
     torch.testing.assert_close(buf.actions, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_the_rollout_buffer_is_time_major_float32_with_boolean_endings():
+    buf = Rollout(5, 3, 4, 2)
+    assert buf.obs.shape == (5, 3, 4) and buf.actions.shape == (5, 3, 2)
+    assert buf.obs.dtype == buf.actions.dtype == torch.float32 and not buf.obs.any() and not buf.actions.any()
+    assert buf.rewards.shape == buf.terminated.shape == buf.truncated.shape == (5, 3)
+    assert buf.rewards.dtype == np.float32 and buf.terminated.dtype == buf.truncated.dtype == np.bool_
+    assert not buf.rewards.any() and not buf.terminated.any() and not buf.truncated.any()
+    assert buf.final_obs == [] and buf.episode_returns == [] and buf.episode_lengths == []

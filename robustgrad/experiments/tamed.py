@@ -39,6 +39,7 @@ MECHANISM = "tamed/mechanism.json"
 """Where in the store the sample-by-sample rows are."""
 STAGES = ("first", "middle", "last")
 STD = "policy/action_std"
+"""The metric of the policy's action std (after each update)."""
 KL_WINDOWS = ((1, 16), (17, 64), (65, 192), (193, 488))
 """The iteration windows (first, last; inclusive) of ``tamed-kl``: each 4× the last one's end (of 488 at 1M steps)."""
 
@@ -122,11 +123,12 @@ def table_tamed_kl_split(data: Runs) -> str:
     for family, name in FAMILIES.items():
         for group in _present(data, family):
             twin = "ppo-noclip (annealed lr)" if group.endswith(" (annealed lr)") else "ppo-noclip"
+            if group == twin:
+                continue
             twins = {(run.env, run.config["seed"]): run for env in data.envs(family) for run in data.of(env, twin)}
             pairs = [(run, twins[(run.env, run.config["seed"])]) for env in data.envs(family)
                      for run in data.of(env, group) if (run.env, run.config["seed"]) in twins]
-            if group != twin:
-                rows.append([name, group, *(_kl_split(pairs, first, last) for first, last in KL_WINDOWS)])
+            rows.append([name, group, *(_kl_split(pairs, first, last) for first, last in KL_WINDOWS)])
     return markdown_table(["family", "aggregator", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)],
                           rows)
 

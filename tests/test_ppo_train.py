@@ -4,6 +4,7 @@ import dataclasses
 import json
 import random
 import shutil
+import time
 import zipfile
 from pathlib import Path
 
@@ -39,7 +40,9 @@ def without_timings(records):
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_two_iteration_smoke_run_of_every_preset(algo, tmp_path):
+    start = time.perf_counter()
     run_dir = train(tiny(algo, tmp_path / algo, probe=True))
+    elapsed = time.perf_counter() - start
     records = metrics(run_dir)
     tails = rundir.read_jsonl(run_dir / rundir.TAILS)
     assert [(r["iteration"], r["network"]) for r in tails] == [(1, "actor"), (1, "critic")]
@@ -51,6 +54,7 @@ def test_two_iteration_smoke_run_of_every_preset(algo, tmp_path):
     for r in records:  # the iteration's time: a rollout, then an update, within its wall time
         assert 0 < r["time/rollout_s"] and 0 < r["time/update_s"]
         assert r["time/rollout_s"] + r["time/update_s"] <= r["wall_s"] and r["sps"] == pytest.approx(128 / r["wall_s"])
+    assert sum(r["wall_s"] for r in records) <= elapsed
     checkpoint = torch.load(run_dir / rundir.CHECKPOINT, weights_only=True)
     log_std = checkpoint["actor"]["log_std"].double()  # the policy after the last update
     assert records[-1]["policy/action_std"] == pytest.approx(float(log_std.exp().mean()), rel=1e-6)

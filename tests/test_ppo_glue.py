@@ -11,8 +11,9 @@ from robustgrad.advantages import AdvantageClipping, gae
 from robustgrad.ppo import preset, rundir, snapshots
 from robustgrad.ppo.train import train
 from robustgrad.ppo.agent import Actor, Critic, gaussian_log_prob
-from robustgrad.ppo.train import (Batch, Rollout, anneal_learning_rate, make_batch, make_optimizer, minibatches,
-                                  policy_phase, update)
+from robustgrad.ppo.config import ConfigError
+from robustgrad.ppo.train import (Batch, Rollout, anneal_learning_rate, make_batch, make_envs, make_optimizer,
+                                  minibatches, policy_phase, update)
 
 
 def actor_loss(actor, n=64, seed=0):
@@ -177,15 +178,12 @@ def wrapper_settings(env):
 
 
 def test_the_runs_normalisation_options_reach_every_env_of_its_stack():
-    from robustgrad.ppo.train import make_envs
-
     args = preset("ppo", env="Hopper-v5", num_envs=2, obs_clip=0.5, gamma=0.9, reward_clip=0.3, seed=3)
     envs = make_envs(args, "Hopper-v5")
     for env in envs.envs:
-        assert wrapper_settings(env) == [("ClipReward", {"min_reward": -0.3, "max_reward": 0.3}),
-                                         ("NormalizeReward", {"gamma": 0.9, "epsilon": 1e-8}),
-                                         ("ClipObservation", {"bound": 0.5}), ("NormalizeObservation",
-                                                                              {"epsilon": 1e-8})]
+        assert wrapper_settings(env) == [
+            ("ClipReward", {"min_reward": -0.3, "max_reward": 0.3}), ("NormalizeReward", {"gamma": 0.9, "epsilon": 1e-8}),
+            ("ClipObservation", {"bound": 0.5}), ("NormalizeObservation", {"epsilon": 1e-8})]
     envs.reset(seed=3)
     observations, rewards = [], []
     for _ in range(40):
@@ -200,9 +198,6 @@ def test_the_runs_normalisation_options_reach_every_env_of_its_stack():
 
 
 def test_a_discrete_task_is_refused_with_what_the_policy_needs():
-    from robustgrad.ppo.config import ConfigError
-    from robustgrad.ppo.train import make_envs
-
     with pytest.raises(ConfigError) as info:
         make_envs(preset("ppo", env="CartPole-v1"), "CartPole-v1")
     assert str(info.value) == ("CartPole-v1 has a Discrete action space; the Gaussian policy needs a continuous (Box) "

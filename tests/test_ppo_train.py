@@ -156,12 +156,17 @@ def test_a_resumed_run_resets_its_envs_from_a_seed_of_its_own(tmp_path, monkeypa
     assert seeds == [4, expected] and expected != 4
 
 
-def tensorboard_scalars(run_dir, tag):
+def tensorboard(run_dir):
+    """The run's TensorBoard scalars, read back as TensorBoard reads them (steps purged on resume left out)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     events = EventAccumulator(str(run_dir / rundir.TENSORBOARD))
     events.Reload()
-    return [(event.step, event.value) for event in events.Scalars(tag)]
+    return events
+
+
+def tensorboard_scalars(run_dir, tag):
+    return [(event.step, event.value) for event in tensorboard(run_dir).Scalars(tag)]
 
 
 def test_tensorboard_holds_one_value_per_step_after_a_kill_between_the_log_and_the_checkpoint(tmp_path):
@@ -178,8 +183,6 @@ def test_tensorboard_holds_one_value_per_step_after_a_kill_between_the_log_and_t
 
 
 def test_the_logs_hold_the_batch_advantages_at_probed_iterations_and_every_metric_in_tensorboard(tmp_path):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
     run_dir = train(tiny("ppo-noclip", tmp_path / "run", total_steps=3 * 128, probe=True, probe_every=2,
                          snapshot_every=1))
     saved = rundir.read_jsonl(run_dir / rundir.ADVANTAGES)
@@ -188,8 +191,7 @@ def test_the_logs_hold_the_batch_advantages_at_probed_iterations_and_every_metri
         advantages = snapshots.load(run_dir, record["iteration"])["batch"]["advantages"].double().numpy()
         np.testing.assert_allclose(record["advantages"], np.round(advantages, 4), rtol=0, atol=1e-9)
     records = metrics(run_dir)
-    events = EventAccumulator(str(run_dir / rundir.TENSORBOARD))
-    events.Reload()
+    events = tensorboard(run_dir)
     expected = {key if "/" in key else f"charts/{key}" for r in records for key, value in r.items()
                 if value is not None and key != "iteration"}
     assert set(events.Tags()["scalars"]) == expected and "charts/approx_kl" in expected

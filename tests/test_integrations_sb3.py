@@ -265,14 +265,22 @@ def _robust(**overrides):
     return RobustPPO("MlpPolicy", "InvertedPendulum-v5", **{**options, **overrides})
 
 
+def _same_weights(a, b, exact=True):
+    """The two models' policies hold the same weights: bit for bit, or to float precision (``exact=False``)."""
+    for (name, x), (_, y) in zip(a.policy.state_dict().items(), b.policy.state_dict().items()):
+        if exact:
+            assert torch.equal(x, y), name
+        else:
+            torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-6, msg=name)
+
+
 def test_robust_ppo_without_gmom_and_with_sb3s_clips_is_sb3s_ppo_step_for_step():
     sb3 = make_ppo(clip_range_vf=0.3, ent_coef=0.01, target_kl=1e-6)
     sb3.learn(4 * 128)  # each built and trained in turn: the global RNGs are seeded by the constructor
     ours = _robust(gmom=False, clip_range=0.2, clip_range_vf=0.3, max_grad_norm=0.5, ent_coef=0.01, target_kl=1e-6,
                    learning_rate=3e-4)  # SB3's default, not RobustPPO's (Table 1's 8e-5)
     ours.learn(4 * 128)
-    for (name, a), (_, b) in zip(sb3.policy.state_dict().items(), ours.policy.state_dict().items()):
-        assert torch.equal(a, b), name
+    _same_weights(sb3, ours)
     assert sb3._n_updates == ours._n_updates < 4 * 2  # target_kl stopped some epochs early, in both
     for key, value in sb3.logger.name_to_value.items():
         assert ours.logger.name_to_value[key] == value, key
@@ -291,8 +299,7 @@ def test_robust_ppo_without_gmom_is_sb3s_ppo_at_other_clips(clips):
     sb3.learn(3 * 128)
     ours = _robust(gmom=False, learning_rate=3e-4, **clips)
     ours.learn(3 * 128)
-    for (name, a), (_, b) in zip(sb3.policy.state_dict().items(), ours.policy.state_dict().items()):
-        assert torch.equal(a, b), name
+    _same_weights(sb3, ours)
     clip = clips["clip_range"]
     clip = clip(1.0) if callable(clip) else clip
     unclipped = {"train/clip_range", "train/clip_fraction"} if clip == float("inf") else set()  # SB3: inf and 0
@@ -313,8 +320,7 @@ def test_robust_ppo_with_the_mean_estimator_steps_like_its_plain_backward(clips)
     plain.learn(3 * 128)
     robust = _robust(estimator="mean", **settings)
     robust.learn(3 * 128)
-    for (name, a), (_, b) in zip(plain.policy.state_dict().items(), robust.policy.state_dict().items()):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=name)
+    _same_weights(plain, robust, exact=False)
     assert not torch.equal(plain.policy.log_std, torch.zeros_like(plain.policy.log_std))  # it trained
 
 
@@ -463,11 +469,6 @@ def test_robust_ppo_takes_the_other_estimators(estimator):
     assert all(not torch.equal(p, q) for p, q in zip(model.policy.parameters(), before))
 
 
-def _same_weights(a, b):
-    for (name, x), (_, y) in zip(a.policy.state_dict().items(), b.policy.state_dict().items()):
-        assert torch.equal(x, y), name
-
-
 def test_robust_ppo_without_gmom_is_sb3s_ppo_on_discrete_actions():
     """CartPole's actions are indices (SB3 stores them as floats [N, 1]; the loss needs them long and flat), and
     its categorical policy has no log-std: no ``train/std`` in the logs, as in SB3's."""
@@ -494,8 +495,7 @@ def test_the_robust_path_and_the_actor_critic_split_on_discrete_actions():
     plain.learn(2 * 128)
     robust = RobustPPO("MlpPolicy", "CartPole-v1", estimator="mean", **options)
     robust.learn(2 * 128)
-    for (name, a), (_, b) in zip(plain.policy.state_dict().items(), robust.policy.state_dict().items()):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=name)
+    _same_weights(plain, robust, exact=False)
     groups = actor_critic_parameters(robust.policy)  # no log_std: the actor is its MLP and action head
     assert set(groups) == {"actor", "critic"}
     policy = robust.policy

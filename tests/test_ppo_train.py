@@ -192,12 +192,14 @@ def test_the_logs_hold_the_batch_advantages_at_probed_iterations_and_every_metri
         np.testing.assert_allclose(record["advantages"], np.round(advantages, 4), rtol=0, atol=1e-9)
     records = metrics(run_dir)
     events = tensorboard(run_dir)
-    expected = {key if "/" in key else f"charts/{key}" for r in records for key, value in r.items()
-                if value is not None and key != "iteration"}
+
+    def tag(key):  # grouped keys keep their group, the others go under charts/
+        return key if "/" in key else f"charts/{key}"
+
+    expected = {tag(key) for r in records for key, value in r.items() if value is not None and key != "iteration"}
     assert set(events.Tags()["scalars"]) == expected and "charts/approx_kl" in expected
     for key in ("approx_kl", "episodic_return", "losses/value_loss", "time/rollout_s"):
-        tag = key if "/" in key else f"charts/{key}"
-        assert [(e.step, e.value) for e in events.Scalars(tag)] == [
+        assert [(e.step, e.value) for e in events.Scalars(tag(key))] == [
             (r["global_step"], pytest.approx(r[key], rel=1e-6)) for r in records if r[key] is not None]
 
 

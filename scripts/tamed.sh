@@ -19,12 +19,25 @@ sweep() {
   .venv/bin/robustgrad-sweep --total-steps 1000000 --probe --workers 1 "$@" || echo "a run failed in: sweep $*" >&2
 }
 
+screen() {
+  # 2. screening: one seed of one estimator on the tasks given (the clipped mean at c = 1 and c = 2)
+  local seed=$1 aggregator=$2
+  shift 2
+  local options=(--aggregator "$aggregator")
+  if [[ $aggregator == clipped-mean ]]; then options+=(--clip-factor 1 2); fi
+  sweep --envs "$@" "${ROBUST[@]}" "${options[@]}" --seeds "$seed" \
+      --out "$OUT/$aggregator" --store "$STORE/tamed/$aggregator"
+}
+
 lane_a() {
   # 1. the mechanism: Block-GMOM with the log-std on the plain mean (3 MuJoCo x 3 seeds, 2 dm-control x 2)
   sweep --envs "${MUJOCO[@]}" "${ROBUST[@]}" --log-std-aggregator mean --seeds 1 2 3 \
       --out "$OUT/logstd-mean" --store "$STORE/tamed/logstd-mean"
   sweep --envs "${DM_CONTROL[@]}" "${ROBUST[@]}" --log-std-aggregator mean --seeds 1 2 \
       --out "$OUT/logstd-mean" --store "$STORE/tamed/logstd-mean"
+  # 2. seed 2 of the screening, shared with lane B and before the grid: it picks the two estimators that go on
+  screen 2 coordinate-median "${MUJOCO[@]}"
+  screen 2 trimmed-mean Walker2d-v5
   # 4. the lineage-faithful grid: PPO with the lr annealed, as the paper's code base does, and C6 on that schedule
   sweep --envs "${MUJOCO[@]}" --algos ppo --anneal-lr --seeds 1 2 3 --out "$OUT/anneal" \
       --store "$STORE/anneal"
@@ -34,20 +47,11 @@ lane_a() {
       --out "$OUT/anneal" --store "$STORE/anneal"
 }
 
-screen() {
-  # 2. screening on the 3 MuJoCo tasks, one seed at a time over every estimator (a verdict on all four early)
-  local seed=$1
-  sweep --envs "${MUJOCO[@]}" "${ROBUST[@]}" --aggregator clipped-mean --clip-factor 1 2 --seeds "$seed" \
-      --out "$OUT/clipped-mean" --store "$STORE/tamed/clipped-mean"
-  for aggregator in coordinate-median trimmed-mean; do
-    sweep --envs "${MUJOCO[@]}" "${ROBUST[@]}" --aggregator "$aggregator" --seeds "$seed" \
-        --out "$OUT/$aggregator" --store "$STORE/tamed/$aggregator"
-  done
-}
-
 lane_b() {
-  screen 1
-  screen 2
+  # 2. the screening on the 3 MuJoCo tasks, one seed at a time over every estimator (a verdict on all four early)
+  for aggregator in clipped-mean coordinate-median trimmed-mean; do screen 1 "$aggregator" "${MUJOCO[@]}"; done
+  screen 2 clipped-mean "${MUJOCO[@]}"
+  screen 2 trimmed-mean Hopper-v5 HalfCheetah-v5
   # 3. PPO-NoClip again with snapshots (App. E protocol settings of scripts/evidence.sh), for the mechanism's
   #    sample-by-sample analysis (examples/estimators_on_snapshots.py); no record: the store has these runs in main/.
   #    Seed 1's rows are in docs/results/tamed/mechanism.json already.

@@ -308,7 +308,6 @@ class RobustPPO(PPO):
         self.scope = scope
         self.trim = trim
         self.clip_factor = clip_factor
-        self.ratio_clip = clip_range
         super().__init__(policy, env, learning_rate=learning_rate,
                          clip_range=float("inf") if clip_range is None else clip_range,
                          clip_range_vf=clip_range_vf, max_grad_norm=max_grad_norm, **kwargs)
@@ -355,8 +354,7 @@ class RobustPPO(PPO):
             _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
         state = params.get("policy.optimizer")
         if self.gmom and state is not None and "robustgrad" in state:
-            params = {**params, "policy.optimizer": _from_sb3_state(self.policy.optimizer,
-                                                                    list(self.policy.parameters()), state)}
+            params = {**params, "policy.optimizer": _from_sb3_state(self.policy.optimizer, state)}
         super().set_parameters(params, exact_match=exact_match, device=device)
 
     def train(self) -> None:
@@ -443,8 +441,9 @@ def _as_sb3_state(optimizer: RobustOptimizer, params: list[torch.nn.Parameter], 
     }
 
 
-def _from_sb3_state(optimizer: RobustOptimizer, params: list[torch.nn.Parameter], state: dict[str, Any]) -> dict:
-    """The inverse of :func:`_as_sb3_state`: the robust optimizer's ``state_dict``."""
+def _from_sb3_state(optimizer: RobustOptimizer, state: dict[str, Any]) -> dict:
+    """The inverse of :func:`_as_sb3_state`: the robust optimizer's ``state_dict``, each group's estimator the
+    optimizer's own."""
     extra = state["robustgrad"]
     settings = {key: value for key, value in state["param_groups"][0].items() if key != "params"}
     index, groups = 0, []

@@ -14,6 +14,8 @@ from stable_baselines3 import A2C, PPO  # noqa: E402
 from stable_baselines3.common.buffers import BaseBuffer  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList  # noqa: E402
 from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm  # noqa: E402
+from stable_baselines3.common.policies import ActorCriticPolicy  # noqa: E402
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor  # noqa: E402
 
 from integrations.sb3 import GradientTailCallback, actor_critic_parameters  # noqa: E402
@@ -90,6 +92,19 @@ def reference_reports(state, batch_size, rollout, n_directions, trained=None, ep
     reports = probe.measure(loss, scalars=scalars)
     probe.close()
     return reports
+
+
+class OwnOnPolicy(OnPolicyAlgorithm):
+    """An on-policy algorithm of one's own on SB3's base class: no ``normalize_advantage``, no ``clip_range``, a
+    ``train()`` that leaves the policy as it is."""
+
+    def __init__(self, n_steps):
+        super().__init__(ActorCriticPolicy, "InvertedPendulum-v5", learning_rate=3e-4, n_steps=n_steps, gamma=0.99,
+                         gae_lambda=0.95, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5, use_sde=False,
+                         sde_sample_freq=-1, seed=0, device="cpu")
+
+    def train(self):
+        pass
 
 
 def test_the_callbacks_statistics_equal_the_probe_on_the_same_batch(tmp_path):
@@ -244,7 +259,7 @@ def test_the_callback_refuses_an_off_policy_algorithm_and_bad_options():
 
     with pytest.raises(ValueError, match="every must be an integer >= 1"):
         GradientTailCallback(every=0)
-    for bad in (1.5, True):
+    for bad in (1.5, True, 10.0):
         with pytest.raises(ValueError, match=f"every must be an integer >= 1 .*, got {bad!r}"):
             GradientTailCallback(every=bad)
         with pytest.raises(ValueError, match=f"batch_size must be an integer >= 8 .*, got {bad!r}"):
@@ -284,6 +299,7 @@ def test_robust_ppo_without_gmom_and_with_sb3s_clips_is_sb3s_ppo_step_for_step()
     assert sb3._n_updates == ours._n_updates < 4 * 2  # target_kl stopped some epochs early, in both
     for key, value in sb3.logger.name_to_value.items():
         assert ours.logger.name_to_value[key] == value, key
+    assert ours.logger.name_to_excluded == sb3.logger.name_to_excluded  # n_updates: not to TensorBoard
 
 
 @pytest.mark.parametrize("clips", [
@@ -304,6 +320,7 @@ def test_robust_ppo_without_gmom_is_sb3s_ppo_at_other_clips(clips):
     clip = clip(1.0) if callable(clip) else clip
     unclipped = {"train/clip_range", "train/clip_fraction"} if clip == float("inf") else set()  # SB3: inf and 0
     assert unclipped or ours.logger.name_to_value["train/clip_range"] == clip
+    assert not unclipped & ours.logger.name_to_value.keys()  # no clip, nothing said about one
     for key, value in sb3.logger.name_to_value.items():
         assert key in unclipped or ours.logger.name_to_value[key] == value, key
 
@@ -340,8 +357,15 @@ def test_robust_ppo_steps_with_gmom_on_separate_actor_and_critic_medians():
     assert _robust(scope="all").policy.optimizer.scope == "all"
 
 
-def test_robust_ppo_save_and_load_round_trip_its_gmom_state(tmp_path):
-    model = _robust(n_epochs=1, inner=functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9))  # stateful blocks
+@pytest.mark.parametrize("groups, count", [
+    (dict(), 2),  # actor and critic
+    (dict(scope="all"), 1),
+    (dict(policy_kwargs=dict(features_extractor_class=LinearFeatures, share_features_extractor=True)), 3),  # shared
+])
+def test_robust_ppo_save_and_load_round_trip_its_gmom_state(tmp_path, groups, count):
+    model = _robust(n_epochs=1, inner=functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9),  # stateful blocks
+                    **groups)
+    assert len(model.policy.optimizer.param_groups) == count
     model.learn(2 * 128)
     model.save(tmp_path / "robust")
     loaded = type(model).load(tmp_path / "robust", device="cpu")
@@ -365,7 +389,9 @@ def test_robust_ppo_set_parameters_reads_a_saved_file(tmp_path):
     model.learn(2 * 128)
     model.save(tmp_path / "robust.zip")
     fresh = _robust(n_epochs=1, inner=functools.partial(torch.optim.SGD, lr=1.0, momentum=0.9), seed=7)
+    fresh.policy.optimizer.param_groups[1]["estimator"] = "mean"  # the critic's override, set by hand
     fresh.set_parameters(str(tmp_path / "robust.zip"))
+    assert [group.get("estimator") for group in fresh.policy.optimizer.param_groups] == [None, "mean"]  # kept
     for a, b in zip(model.policy.parameters(), fresh.policy.parameters()):
         assert torch.equal(a, b)
     saved, restored = model.policy.optimizer.state_dict(), fresh.policy.optimizer.state_dict()
@@ -373,6 +399,18 @@ def test_robust_ppo_set_parameters_reads_a_saved_file(tmp_path):
         assert a["state"].keys() == b["state"].keys() and a["state"]
         for key, state in a["state"].items():
             assert torch.equal(state["momentum_buffer"], b["state"][key]["momentum_buffer"])
+
+
+def test_robust_ppo_set_parameters_matches_names_as_sb3s_ppo_does():
+    """``exact_match=True`` (SB3's default) refuses a dict without the optimizer's state, as SB3's PPO does;
+    ``exact_match=False`` loads what is there."""
+    partial = {key: value for key, value in _robust(seed=7).get_parameters().items() if key != "policy.optimizer"}
+    for model in (make_ppo(), _robust()):
+        with pytest.raises(ValueError, match="Names of parameters do not match"):
+            model.set_parameters(partial)
+        model.set_parameters(partial, exact_match=False)
+        for name, value in partial["policy"].items():
+            assert torch.equal(model.policy.state_dict()[name], value), name
 
 
 def test_robust_ppo_refuses_blocks_larger_than_the_minibatch_and_an_unknown_scope():
@@ -418,6 +456,8 @@ def test_a_saved_robust_ppo_loads_in_stock_sb3_ppo_and_acts_the_same(tmp_path):
     model.save(tmp_path / "robust.zip")
     stock = PPO.load(tmp_path / "robust.zip", device="cpu")
     assert type(stock.policy.optimizer) is torch.optim.Adam
+    (group,) = stock.policy.optimizer.param_groups  # as saved: a group's keys are the file's
+    assert group.keys() == make_ppo().policy.optimizer.param_groups[0].keys()
     obs = np.stack([model.observation_space.sample() for _ in range(16)])
     assert np.array_equal(stock.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     # the outer Adam's moments reached SB3's own optimizer, parameter by parameter
@@ -527,6 +567,21 @@ def test_loss_terms_normalise_the_advantages_only_where_sb3_does():
         expected = pair.advantages - pair.advantages.mean()
         expected = expected / (pair.advantages.std() + 1e-8) if normalize else pair.advantages  # two: ±1/√2
         torch.testing.assert_close(loss_terms(model, pair, None, None).advantages, expected)
+        close = pair._replace(advantages=torch.tensor([0.0, 1e-7]))  # std 7.1e-8: the 1e-8 is 12 % of it
+        expected = np.array([-0.5e-7, 0.5e-7]) / (np.std([0.0, 1e-7], ddof=1) + 1e-8) if normalize else [0.0, 1e-7]
+        np.testing.assert_allclose(loss_terms(model, close, None, None).advantages.numpy(), expected, rtol=1e-5)
+    own = OwnOnPolicy(n_steps=32)
+    own.learn(32)
+    data = rollout_minibatch(own.rollout_buffer, 32, np.random.default_rng(0))
+    assert torch.equal(loss_terms(own, data, None, None).advantages, data.advantages)  # no normalize_advantage
+
+
+def test_the_callback_probes_an_on_policy_algorithm_of_ones_own():
+    callback = GradientTailCallback(every=1, batch_size=32, n_directions=10)
+    OwnOnPolicy(n_steps=32).learn(2 * 32, callback=callback)
+    assert [(r["rollout"], r["phase"]) for r in callback.history] == [
+        (1, "on-policy"), (1, "on-policy"), (1, "off-policy"), (1, "off-policy"),
+        (2, "on-policy"), (2, "on-policy"), (2, "off-policy"), (2, "off-policy")]
 
 
 def test_robust_ppo_without_gmom_is_sb3s_ppo_where_the_entropy_has_no_closed_form():
@@ -549,6 +604,9 @@ def test_the_callbacks_defaults_are_seed_0_and_100_directions():
     other = GradientTailCallback(seed=1, n_directions=100)
     make_ppo(n_epochs=1).learn(128, callback=other)
     assert other.history != histories[0]  # the seed reaches the draws
+    default = GradientTailCallback(batch_size=8, n_directions=5)
+    make_ppo(n_steps=8, batch_size=8, n_epochs=1).learn(12 * 8, callback=default)
+    assert sorted({r["rollout"] for r in default.history}) == [1, 11]  # every 10th rollout by default
 
 
 def test_the_callback_refuses_a_policy_that_is_not_an_actor_critic():

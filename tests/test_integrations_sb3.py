@@ -452,6 +452,7 @@ def test_sb3s_gaussian_log_std_takes_the_fast_path_in_gmom_and_in_the_probe():
 
 def test_a_saved_robust_ppo_loads_in_stock_sb3_ppo_and_acts_the_same(tmp_path):
     model = _robust(n_epochs=1)
+    model.policy.optimizer.param_groups[0]["estimator"] = "mean"  # an override by hand: not a key of SB3's Adam
     model.learn(2 * 128)
     model.save(tmp_path / "robust.zip")
     stock = PPO.load(tmp_path / "robust.zip", device="cpu")

@@ -93,18 +93,23 @@ def test_critic_targets_use_the_unclipped_advantages_and_the_actor_the_clipped_o
     np.testing.assert_allclose(batch.advantages.numpy(), normalised, rtol=1e-4, atol=1e-4)
 
 
-def test_a_constant_advantage_batch_gives_finite_advantages():
+@pytest.mark.parametrize("reward", [0.5, 0.7])
+def test_a_constant_advantage_batch_gives_finite_advantages(reward):
+    """0.5: the float32 mean is exact, the std 0, and the epsilon turns 0 / 0 into 0; 0.7: the mean is off by a
+    rounding (std ~1e-7), and the result is finite."""
     args = preset("ppo", gamma=0.0)
     actor, critic = Actor(3, 2), Critic(3)
     with torch.no_grad():
         for p in critic.parameters():
             p.zero_()  # V = 0 everywhere: with γ = 0 every advantage is the (constant) reward
     buf, next_obs = rollout()
-    buf.rewards[:] = 0.7
+    buf.rewards[:] = reward
     buf.terminated[:] = False
     batch, _ = make_batch(args, actor, critic, buf, next_obs, None)
     assert torch.isfinite(batch.advantages).all()
     assert batch.advantages.abs().max() < 1.0
+    if reward == 0.5:
+        assert torch.equal(batch.advantages, torch.zeros_like(batch.advantages))
 
 
 def test_approx_kl_is_kl_of_the_sampling_policy_from_the_updated_one(tmp_path):

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# The runs of docs/RESULTS.md's "Which aggregator tames PPO-NoClip": 62 runs of 1,000,000 steps (Table 1 settings,
+# The runs of docs/RESULTS.md's "Which aggregator tames PPO-NoClip": 69 runs of 1,000,000 steps (Table 1 settings,
 # constant lr unless --anneal-lr), each recorded in the results store as it finishes. Two lanes of one worker each
 # run side by side (two cores), each a list of sweeps in order of importance; resumable like scripts/evidence.sh
 # (a run the store records is never run again, an interrupted one continues from its checkpoint); a sweep with a
-# failed run is reported and the lane goes on. ~24 core-hours, ~12 h on a 2-core machine.
+# failed run is reported and the lane goes on. ~27 core-hours, ~14 h on a 2-core machine.
 # OUT=DIR the run directories, STORE=DIR the store; LANE=a or LANE=b runs one lane only (in the foreground).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,13 +19,14 @@ sweep() {
   .venv/bin/robustgrad-sweep --total-steps 1000000 --probe --workers 1 "$@" || echo "a run failed in: sweep $*" >&2
 }
 
-screen() {
-  # 2. screening: one seed of one estimator on the tasks given (the clipped mean at c = 1 and c = 2)
-  local seed=$1 aggregator=$2
+estimator() {
+  # 2. one estimator on the tasks given: estimator "SEED..." AGGREGATOR TASK... (the clipped mean at c = 1 and 2)
+  local seeds aggregator=$2
+  read -ra seeds <<< "$1"
   shift 2
   local options=(--aggregator "$aggregator")
   if [[ $aggregator == clipped-mean ]]; then options+=(--clip-factor 1 2); fi
-  sweep --envs "$@" "${ROBUST[@]}" "${options[@]}" --seeds "$seed" \
+  sweep --envs "$@" "${ROBUST[@]}" "${options[@]}" --seeds "${seeds[@]}" \
       --out "$OUT/$aggregator" --store "$STORE/tamed/$aggregator"
 }
 
@@ -36,8 +37,11 @@ lane_a() {
   sweep --envs "${DM_CONTROL[@]}" "${ROBUST[@]}" --log-std-aggregator mean --seeds 1 2 \
       --out "$OUT/logstd-mean" --store "$STORE/tamed/logstd-mean"
   # 2. seed 2 of the screening, shared with lane B and before the grid: it picks the two estimators that go on
-  screen 2 coordinate-median "${MUJOCO[@]}"
-  screen 2 trimmed-mean Walker2d-v5
+  estimator 2 coordinate-median "${MUJOCO[@]}"
+  estimator 2 trimmed-mean Walker2d-v5
+  #    the first of the two, on every task with the full seeds (lane B: dm-control): the coordinate median, first
+  #    over two seeds (IQM 0.35) and above the clipped means, so in the two whatever the trimmed mean's seed 2 gives
+  estimator "1 2 3" coordinate-median "${MUJOCO[@]}"
   # 4. the lineage-faithful grid: PPO with the lr annealed, as the paper's code base does, and C6 on that schedule
   sweep --envs "${MUJOCO[@]}" --algos ppo --anneal-lr --seeds 1 2 3 --out "$OUT/anneal" \
       --store "$STORE/anneal"
@@ -49,9 +53,10 @@ lane_a() {
 
 lane_b() {
   # 2. the screening on the 3 MuJoCo tasks, one seed at a time over every estimator (a verdict on all four early)
-  for aggregator in clipped-mean coordinate-median trimmed-mean; do screen 1 "$aggregator" "${MUJOCO[@]}"; done
-  screen 2 clipped-mean "${MUJOCO[@]}"
-  screen 2 trimmed-mean Hopper-v5 HalfCheetah-v5
+  for aggregator in clipped-mean coordinate-median trimmed-mean; do estimator 1 "$aggregator" "${MUJOCO[@]}"; done
+  estimator 2 clipped-mean "${MUJOCO[@]}"
+  estimator 2 trimmed-mean Hopper-v5 HalfCheetah-v5
+  estimator "1 2" coordinate-median "${DM_CONTROL[@]}"
   # 3. PPO-NoClip again with snapshots (App. E protocol settings of scripts/evidence.sh), for the mechanism's
   #    sample-by-sample analysis (examples/estimators_on_snapshots.py); no record: the store has these runs in main/.
   #    Seed 1's rows are in docs/results/tamed/mechanism.json already.

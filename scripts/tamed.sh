@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# The runs of docs/RESULTS.md's "Which aggregator tames PPO-NoClip": 69 runs of 1,000,000 steps (Table 1 settings,
+# The runs of docs/RESULTS.md's "Which aggregator tames PPO-NoClip": 76 runs of 1,000,000 steps (Table 1 settings,
 # constant lr unless --anneal-lr), each recorded in the results store as it finishes. Two lanes of one worker each
 # run side by side (two cores), each a list of sweeps in order of importance; resumable like scripts/evidence.sh
 # (a run the store records is never run again, an interrupted one continues from its checkpoint); a sweep with a
-# failed run is reported and the lane goes on. ~27 core-hours, ~14 h on a 2-core machine.
+# failed run is reported and the lane goes on. ~30 core-hours, ~15 h on a 2-core machine.
 # OUT=DIR the run directories, STORE=DIR the store; LANE=a or LANE=b runs one lane only (in the foreground).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -39,9 +39,10 @@ lane_a() {
   # 2. seed 2 of the screening, shared with lane B and before the grid: it picks the two estimators that go on
   estimator 2 coordinate-median "${MUJOCO[@]}"
   estimator 2 trimmed-mean Walker2d-v5
-  #    the first of the two, on every task with the full seeds (lane B: dm-control): the coordinate median, first
-  #    over two seeds (IQM 0.35) and above the clipped means, so in the two whatever the trimmed mean's seed 2 gives
+  #    the two best by IQM over both seeds on every task with the full seeds (lane B: dm-control): the trimmed
+  #    mean (0.48) and the coordinate median (0.35; the clipped mean 0.31 at c = 2, 0.20 at c = 1)
   estimator "1 2 3" coordinate-median "${MUJOCO[@]}"
+  estimator "1 2 3" trimmed-mean "${MUJOCO[@]}"
   # 4. the lineage-faithful grid: PPO with the lr annealed, as the paper's code base does, and C6 on that schedule
   sweep --envs "${MUJOCO[@]}" --algos ppo --anneal-lr --seeds 1 2 3 --out "$OUT/anneal" \
       --store "$STORE/anneal"
@@ -57,6 +58,7 @@ lane_b() {
   estimator 2 clipped-mean "${MUJOCO[@]}"
   estimator 2 trimmed-mean Hopper-v5 HalfCheetah-v5
   estimator "1 2" coordinate-median "${DM_CONTROL[@]}"
+  estimator "1 2" trimmed-mean "${DM_CONTROL[@]}"
   # 3. PPO-NoClip again with snapshots (App. E protocol settings of scripts/evidence.sh), for the mechanism's
   #    sample-by-sample analysis (examples/estimators_on_snapshots.py); no record: the store has these runs in main/.
   #    Seed 1's rows are in docs/results/tamed/mechanism.json already.

@@ -187,7 +187,8 @@ def test_the_runs_normalisation_options_reach_every_env_of_its_stack():
     envs = make_envs(args, "Hopper-v5")
     for env in envs.envs:
         assert wrapper_settings(env) == [
-            ("ClipReward", {"min_reward": -0.3, "max_reward": 0.3}), ("NormalizeReward", {"gamma": 0.9, "epsilon": 1e-8}),
+            ("ClipReward", {"min_reward": -0.3, "max_reward": 0.3}),
+            ("NormalizeReward", {"gamma": 0.9, "epsilon": 1e-8}),
             ("ClipObservation", {"bound": 0.5}), ("NormalizeObservation", {"epsilon": 1e-8})]
     envs.reset(seed=3)
     observations, rewards = [], []

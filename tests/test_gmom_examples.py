@@ -53,20 +53,40 @@ def test_transformer_tails_example_trains_both_models_on_the_fast_path(tmp_path)
 
 
 def test_aggregator_replay_reproduces_the_runs_first_iteration(tmp_path):
-    from robustgrad.ppo import preset, rundir
+    """At iteration 1 the run's own aggregator is the run's own update: its KL, and its steps of the action mean
+    and of the parameters against the next snapshot's actor; the sensitivity against a loop of backwards."""
+    from robustgrad.ppo import preset, rundir, snapshots
     from robustgrad.ppo.train import train
 
     run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=2 * 2048, snapshot_every=1, seed=3,
                        run_dir=str(tmp_path / "run")))
     recorded = rundir.read_jsonl(run / rundir.METRICS)[0]["approx_kl"]
     out = tmp_path / "replay.json"
-    results = load("aggregator_from_snapshot").main([str(run), "--iterations", "1", "--out", str(out)])
-    (kl_mean, _), (kl_gmom, dlog_std_gmom) = results[(run.name, 1)]["mean"], results[(run.name, 1)]["gmom"]
-    assert abs(kl_mean - recorded) <= 1e-6 * recorded  # the run's own aggregator: the run's own update
-    assert kl_gmom > 0 and kl_gmom != kl_mean and abs(dlog_std_gmom) < 0.1
-    [row] = json.loads(out.read_text())["rows"]
-    assert row == {"run": run.name, "iteration": 1, "kl/mean": kl_mean, "kl/gmom": kl_gmom,
-                   "dlog_std/mean": results[(run.name, 1)]["mean"][1], "dlog_std/gmom": dlog_std_gmom}
+    example = load("aggregator_from_snapshot")
+    [row] = example.main([str(run), "--iterations", "1", "--out", str(out)])
+    assert json.loads(out.read_text())["rows"] == [row]
+    assert abs(row["kl/mean"] - recorded) <= 1e-6 * recorded and row["logged_kl"] == recorded
+    assert row["kl/gmom"] > 0 and row["kl/gmom"] != row["kl/mean"] and abs(row["dlog_std/gmom"]) < 0.1
+    first, second = snapshots.load(run, 1), snapshots.load(run, 2)
+    before, after = example.load_actor(first), example.load_actor(second)
+    obs = first["batch"]["obs"]
+    with torch.no_grad():
+        assert row["dlog_std/mean"] == pytest.approx(float((after.log_std - before.log_std).mean()), rel=1e-5)
+        assert row["action_std"] == pytest.approx(float(after.log_std.exp().mean()), rel=1e-6)
+        step = ((after(obs) - before(obs)) ** 2).sum(1).mean()
+        params = sum(((a - b) ** 2).sum() for a, b in zip(after.mean.parameters(), before.mean.parameters()))
+    assert row["mean_step/mean"] == pytest.approx(float(step), rel=1e-5)
+    assert row["param_step/mean"] == pytest.approx(float(params), rel=1e-5)
+    assert row["param_step/gmom"] != pytest.approx(row["param_step/mean"], rel=1e-3)
+    squares = []
+    for s in obs[:16]:  # ‖∂μ(s)/∂θ‖²_F: one backward per action dimension
+        total = 0.0
+        for d in range(3):
+            grads = torch.autograd.grad(before(s[None])[0, d], list(before.mean.parameters()))
+            total += sum(float((g ** 2).sum()) for g in grads)
+        squares.append(total)
+    assert example.mean_jacobian(before, obs[:16]) == pytest.approx(sum(squares) / 16, rel=1e-5)
+    assert row["jacobian"] == pytest.approx(example.mean_jacobian(before, obs), rel=1e-6)
 
 
 def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):

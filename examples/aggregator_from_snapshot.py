@@ -13,11 +13,12 @@ step. ``--out`` also writes them as JSON rows (``run``, ``iteration``, ``kl/<agg
 ``dlog_std/<aggregator>``, ``mean_step/<aggregator>``, ``param_step/<aggregator>``, ``jacobian``, and the run's
 own ``logged_kl`` and ``action_std`` after that iteration's update).
 
-A median of block means is not the mean when the per-sample gradients are skewed, and the log-std's are: the
-per-sample surrogate -ρ·Â has log-std gradient -ρ·Â·(z² − 1) per action dimension (z the standardised action),
-a chi-square-like tail. RESULTS.md (C6) uses this replay on the sweep's PPO-NoClip runs: Block-GMOM moves the
-log-std down relative to the mean (the wide, rewarded actions are the tail the median discounts), so
-Robust-PPO-NoClip's action std shrinks as PPO's does, without PPO's ratio clipping to keep the KL small.
+RESULTS.md uses it twice. Under C6, from the sweep's PPO-NoClip snapshots: Block-GMOM's phase ends at a
+smaller KL than the mean's but with the log-std lower. In "Which aggregator tames PPO-NoClip" ("The step or the
+state?"), from a PPO-NoClip and a Robust-PPO-NoClip run's snapshots at the same iterations: the mean's own phase
+takes the large steps from the robust run's states, and the squared steps say whether through a larger parameter
+step or a policy more sensitive to its parameters.
+
 The run directories need snapshots (``robustgrad-ppo ... --snapshot-every P``).
 """
 

@@ -33,7 +33,7 @@ from typing import NamedTuple, Optional
 import torch
 from torch.func import functional_call, jacrev, vmap
 
-from robustgrad.ppo import rundir, snapshots
+from robustgrad.ppo import Args, rundir, snapshots
 from robustgrad.ppo.agent import Actor, Critic, gaussian_kl
 from robustgrad.ppo.analysis import TailProtocol
 from robustgrad.ppo.train import Batch, make_optimizer, policy_phase, value_phase
@@ -50,14 +50,12 @@ class Replay(NamedTuple):
     param_step: float  # ‖θ − θ₀‖² over the mean network's parameters
 
 
-def replay(run_dir: Path, iteration: int, aggregator: str) -> Replay:
-    """The policy phase of ``iteration`` from its snapshot with ``aggregator`` ("mean" or "gmom") and a fresh
-    Adam. The value phase runs first, as the run's own, only for the minibatch permutations it draws; at
-    iteration 1 (a fresh Adam in the run too) the run's aggregator reproduces its ``approx_kl`` and its
-    next snapshot's actor."""
-    run_args = rundir.config_from_dict(rundir.read_config(run_dir))
+def replay(run_args: Args, state: dict, aggregator: str) -> Replay:
+    """The policy phase of a snapshot ``state`` (:func:`robustgrad.ppo.snapshots.load`) of a run with config
+    ``run_args``, with ``aggregator`` ("mean" or "gmom") and a fresh Adam. The value phase runs first, as the run's
+    own, only for the minibatch permutations it draws; at iteration 1 (a fresh Adam in the run too) the run's
+    aggregator reproduces its ``approx_kl`` and its next snapshot's actor."""
     args = dataclasses.replace(run_args, aggregator=aggregator)
-    state = snapshots.load(run_dir, iteration)
     batch = Batch(**state["batch"])
     actor, critic = load_actor(state), Critic(batch.obs.shape[1])
     critic.load_state_dict(state["critic"])
@@ -65,7 +63,7 @@ def replay(run_dir: Path, iteration: int, aggregator: str) -> Replay:
         means, log_std = actor(batch.obs), actor.log_std.clone()
         weights = [p.clone() for p in actor.mean.parameters()]
     off = TailProtocol(args, actor, critic)
-    off.begin(iteration, on_policy=False, off_policy=False)  # the phases' probe hooks, measuring nothing
+    off.begin(state["iteration"], on_policy=False, off_policy=False)  # the phases' probe hooks, measuring nothing
     rng = torch.get_rng_state()
     torch.set_rng_state(state["torch_rng"])
     try:
@@ -113,6 +111,7 @@ def main(argv: Optional[list[str]] = None) -> list[dict]:
     columns = [f"{field}/{aggregator}" for field in Replay._fields for aggregator in AGGREGATORS]
     print(f"{'run':44s} {'iter':>5s} " + " ".join(f"{c:>17s}" for c in columns + ["jacobian"]))
     for run_dir in args.runs:
+        run_args = rundir.config_from_dict(rundir.read_config(run_dir))
         have = snapshots.iterations(run_dir)
         logged = {m["iteration"]: m for m in rundir.read_jsonl(run_dir / rundir.METRICS)}
         chosen = args.iterations or sorted({have[0], have[len(have) // 2], have[-1]})
@@ -122,7 +121,7 @@ def main(argv: Optional[list[str]] = None) -> list[dict]:
                    "action_std": logged[iteration]["policy/action_std"]}
             for aggregator in AGGREGATORS:
                 row.update({f"{field}/{aggregator}": value
-                            for field, value in replay(run_dir, iteration, aggregator)._asdict().items()})
+                            for field, value in replay(run_args, state, aggregator)._asdict().items()})
             row["jacobian"] = mean_jacobian(load_actor(state), state["batch"]["obs"])
             rows.append(row)
             print(f"{run_dir.name:44s} {iteration:5d} " + " ".join(f"{row[c]:17.4g}" for c in columns + ["jacobian"]))

@@ -27,7 +27,7 @@ median over the network's coordinates, the mean over the log-std's): above 1, Ad
 noisy estimates into larger steps than the mean's; ``rms/<estimator>/<part>`` is √E ĝ² relative to the mean's.
 
 The minibatch rows go to ``--out`` as JSON under ``rows`` (docs/RESULTS.md's "Which aggregator" tables read them),
-the snapshot rows under ``snapshots``.
+the snapshot rows under ``snapshots``; an existing ``--out`` keeps the rows of the snapshots not measured again.
 """
 
 from __future__ import annotations
@@ -136,7 +136,8 @@ def main(argv: Optional[list[str]] = None) -> tuple[list[dict[str, Any]], list[d
     parser.add_argument("runs", nargs="+", type=Path, help="PPO-NoClip run directories with snapshots")
     parser.add_argument("--iterations", nargs="+", type=int, default=None,
                         help="snapshots to measure (default: the first, middle and last)")
-    parser.add_argument("--out", type=Path, default=None, help="write the rows here (JSON)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="write the rows here (JSON; merged into an existing file)")
     options = parser.parse_args(argv)
     torch.set_num_threads(1)
     rows, snapshot_rows = [], []
@@ -155,10 +156,22 @@ def main(argv: Optional[list[str]] = None) -> tuple[list[dict[str, Any]], list[d
                   + ", ".join(f"{name} {snapshot[f'adam/{name}/net']:.2f} {snapshot[f'adam/{name}/log_std']:.2f}"
                               for name in ESTIMATES), flush=True)
     if options.out is not None:
-        options.out.parent.mkdir(parents=True, exist_ok=True)
-        options.out.write_text(json.dumps({"format": 1, "rows": rows, "snapshots": snapshot_rows},
-                                          separators=(",", ":")) + "\n")
+        write_merged(options.out, rows, snapshot_rows)
     return rows, snapshot_rows
+
+
+def write_merged(out: Path, rows: list[dict[str, Any]], snapshot_rows: list[dict[str, Any]]) -> None:
+    """Write the rows to ``out``, keeping those of an existing file that belong to other snapshots: a snapshot
+    (env, seed, iteration) measured again replaces its old rows, so runs measured on different days add up."""
+    def key(row: dict[str, Any]) -> tuple:
+        return row["env"], row["seed"], row["iteration"]
+
+    measured = {key(row) for row in snapshot_rows}
+    old = json.loads(out.read_text()) if out.exists() else {"rows": [], "snapshots": []}
+    merged = {name: [row for row in old.get(name, []) if key(row) not in measured] + new
+              for name, new in (("rows", rows), ("snapshots", snapshot_rows))}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"format": 1, **merged}, separators=(",", ":")) + "\n")
 
 
 if __name__ == "__main__":

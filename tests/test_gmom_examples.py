@@ -136,6 +136,13 @@ def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):
     assert snapshot_rows[0]["adam/coordinate-median/log_std"] == pytest.approx((step / step_0).mean(), abs=2e-4)
     rms_ratio = np.sqrt((median ** 2).mean(0) / (mean ** 2).mean(0)).mean()
     assert snapshot_rows[0]["rms/coordinate-median/log_std"] == pytest.approx(rms_ratio, abs=2e-4)
+    # --out merges: another snapshot adds its rows, the same snapshot measured again replaces its own
+    example = load("estimators_on_snapshots")
+    first_rows, first_snapshot = example.main([str(run), "--iterations", "1", "--out", str(out)])
+    assert json_rows(out) == rows + first_rows
+    again, again_snapshot = example.main([str(run), "--iterations", "2", "--out", str(out)])
+    assert again == rows and json_rows(out) == first_rows + rows
+    assert json.loads(out.read_text())["snapshots"] == first_snapshot + again_snapshot
 
 
 def json_rows(path):

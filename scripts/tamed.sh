@@ -61,7 +61,7 @@ lane_b() {
   estimator "1 2" trimmed-mean "${DM_CONTROL[@]}"
   # 3. PPO-NoClip again with snapshots (App. E protocol settings of scripts/evidence.sh), for the mechanism's
   #    sample-by-sample analysis (examples/estimators_on_snapshots.py); no record: the store has these runs in main/.
-  #    Seed 1's rows are in docs/results/tamed/mechanism.json already.
+  #    Seed 1's rows were measured first; the example's --out merges these runs' rows into the same file.
   sweep --envs "${MUJOCO[@]}" --algos ppo-noclip --snapshot-every 8 --seeds 2 3 --out "$OUT/snapshots"
 }
 

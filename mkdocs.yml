@@ -1,5 +1,5 @@
 site_name: robustgrad
-site_description: Heavy-tailed policy gradients, measured and tamed (Garg et al., ICML 2021)
+site_description: Heavy-tailed policy gradients, measured, and robust estimators of them put to the test (Garg et al., ICML 2021)
 docs_dir: docs
 site_dir: site
 theme:

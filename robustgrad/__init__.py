@@ -1,4 +1,5 @@
-"""robustgrad: heavy-tailed policy gradients, measured and tamed (Garg et al., ICML 2021).
+"""robustgrad: heavy-tailed policy gradients, measured, and robust estimators of them put to the test (Garg et al.,
+ICML 2021).
 
 The public API is loaded lazily, so ``import robustgrad`` stays cheap and pulls in scipy or the
 PPO only when their names are used.

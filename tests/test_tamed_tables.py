@@ -154,13 +154,16 @@ def test_the_tamed_returns_table_gives_each_tasks_final_return_per_aggregator_in
 
 
 def test_the_kl_table_gives_every_familys_windows_in_the_section_order(data):
-    rows = rows_of(tamed.table_tamed_kl(data))
+    table = tamed.table_tamed_kl(data)
+    assert table.splitlines()[0] == "| " + " | ".join(["family", "aggregator", *WINDOWS]) + " |"
+    rows = rows_of(table)
     assert list(rows) == [(name, group) for name, groups in FIRST.items() for group in groups]
     for (name, group), cells in rows.items():
         runs = [(env, seed) for env in FAMILY_TASKS[name] for seed in seeds(env, group)]
         for cell, (first, last) in zip(cells[:3], tamed.KL_WINDOWS):
             medians = [np.median(logged(kl, env, group, seed, first, last)) for env, seed in runs]
             assert value(cell) == pytest.approx(np.mean(medians), abs=5e-4) and cell.endswith(f"] ({len(runs)})")
+            assert len(cell.split()[0].split(".")[1]) == 3
         assert cells[3] == "n/a"
 
 
@@ -302,4 +305,5 @@ def test_the_mechanism_figure_draws_each_estimators_quartiles_of_both_gaps_besid
             assert np.mean(box.get_xdata()) == pytest.approx(k + 1, abs=0.1)
         assert list(zero.get_ydata()) == [0.0, 0.0] and zero.get_color() == "black"
         assert zero.get_linewidth() == 0.8 and zero.get_linestyle() == ":"
+    assert axes[0].get_position().x1 < axes[1].get_position().x0  # side by side
     assert axes[0].get_position().x0 < matplotlib.rcParams["figure.subplot.left"]  # tight layout: narrower margins

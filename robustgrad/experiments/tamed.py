@@ -57,14 +57,14 @@ def table_tamed(data: Runs) -> str:
         for group in _present(data, family):
             matrix = data.matrix(family, group)
             runs = [run for env in data.envs(family) for run in data.of(env, group)]
-            shape = "" if matrix is None else f" ({matrix.shape[0]}×{matrix.shape[1]})"
             schedule = " (annealed lr)" if group.endswith(" (annealed lr)") else ""
             better = []
             for reference in (f"ppo-noclip{schedule}", f"ppo{schedule}"):  # on the same lr schedule
                 other = data.matrix(family, reference)
                 better.append(fmt(None if matrix is None or other is None or group == reference
                                   else stats.probability_of_improvement(matrix, other)))
-            rows.append([name, group, "n/a" if matrix is None else f"{fmt(stats.iqm(matrix))}{shape}", *better,
+            iqm = "n/a" if matrix is None else f"{fmt(stats.iqm(matrix))} ({matrix.shape[0]}×{matrix.shape[1]})"
+            rows.append([name, group, iqm, *better,
                          final_std(runs), cell(runs, lambda run: metric(run, "approx_kl", np.nanmedian), 3)])
     return markdown_table(["family", "aggregator", "IQM [CI]", "P(> PPO-NoClip)", "P(> PPO)", "final action std",
                            "median KL per iteration"], rows)
@@ -125,9 +125,10 @@ def table_tamed_kl_split(data: Runs) -> str:
             twin = "ppo-noclip (annealed lr)" if group.endswith(" (annealed lr)") else "ppo-noclip"
             if group == twin:
                 continue
-            twins = {(run.env, run.config["seed"]): run for env in data.envs(family) for run in data.of(env, twin)}
-            pairs = [(run, twins[(run.env, run.config["seed"])]) for env in data.envs(family)
-                     for run in data.of(env, group) if (run.env, run.config["seed"]) in twins]
+            envs = data.envs(family)
+            twins = {(run.env, run.config["seed"]): run for env in envs for run in data.of(env, twin)}
+            pairs = [(run, twins[(run.env, run.config["seed"])]) for env in envs for run in data.of(env, group)
+                     if (run.env, run.config["seed"]) in twins]
             rows.append([name, group, *(_kl_split(pairs, first, last) for first, last in KL_WINDOWS)])
     return markdown_table(["family", "aggregator", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)],
                           rows)

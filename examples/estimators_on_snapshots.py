@@ -167,7 +167,7 @@ def write_merged(out: Path, rows: list[dict[str, Any]], snapshot_rows: list[dict
         return row["env"], row["seed"], row["iteration"]
 
     measured = {key(row) for row in snapshot_rows}
-    old = json.loads(out.read_text()) if out.exists() else {"rows": [], "snapshots": []}
+    old = json.loads(out.read_text()) if out.exists() else {}
     merged = {name: [row for row in old.get(name, []) if key(row) not in measured] + new
               for name, new in (("rows", rows), ("snapshots", snapshot_rows))}
     out.parent.mkdir(parents=True, exist_ok=True)

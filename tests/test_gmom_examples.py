@@ -102,7 +102,8 @@ def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):
     run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=2 * 2048, snapshot_every=1, seed=3,
                        run_dir=str(tmp_path / "run")))
     out = tmp_path / "mechanism.json"
-    rows, snapshot_rows = load("estimators_on_snapshots").main([str(run), "--iterations", "2", "--out", str(out)])
+    example = load("estimators_on_snapshots")
+    rows, snapshot_rows = example.main([str(run), "--iterations", "2", "--out", str(out)])
     assert len(rows) == 32 and json_rows(out) == rows
     assert len(snapshot_rows) == 1 and json.loads(out.read_text())["snapshots"] == snapshot_rows
     state = snapshots.load(run, 2)
@@ -137,7 +138,6 @@ def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):
     rms_ratio = np.sqrt((median ** 2).mean(0) / (mean ** 2).mean(0)).mean()
     assert snapshot_rows[0]["rms/coordinate-median/log_std"] == pytest.approx(rms_ratio, abs=2e-4)
     # --out merges: another snapshot adds its rows, the same snapshot measured again replaces its own
-    example = load("estimators_on_snapshots")
     first_rows, first_snapshot = example.main([str(run), "--iterations", "1", "--out", str(out)])
     assert json_rows(out) == rows + first_rows
     again, again_snapshot = example.main([str(run), "--iterations", "2", "--out", str(out)])

@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# The runs of docs/RESULTS.md's "Which Robust-PPO-NoClip the paper ran": 58 runs of 1,000,000 steps (Table 1 settings
+# unless stated), each recorded in the results store as it finishes. Two lanes of one worker each run side by side
+# (two cores); resumable like scripts/tamed.sh (a run the store records is never run again, an interrupted one
+# continues from its checkpoint); a sweep with a failed run is reported and the lane goes on. ~20 core-hours.
+# OUT=DIR the run directories, STORE=DIR the store; LANE=a or LANE=b runs one lane only (in the foreground).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export MUJOCO_GL=${MUJOCO_GL:-disable}
+OUT=${OUT:-runs/paper}
+STORE=${STORE:-docs/results}
+MUJOCO=(Hopper-v5 HalfCheetah-v5 Walker2d-v5)
+DM_CONTROL=(dm_control/cheetah-run-v0 dm_control/walker-walk-v0)
+mkdir -p "$(dirname "$OUT")"
+
+sweep() {
+  .venv/bin/robustgrad-sweep --total-steps 1000000 --probe --workers 1 "$@" || echo "a run failed in: sweep $*" >&2
+}
+
+on_five_tasks() {
+  # one reading on the 5 tasks, 3 MuJoCo seeds and 2 dm-control: on_five_tasks NAME SWEEP-OPTION...; snapshots
+  # every 8 iterations for the Adam-ε table (examples/adam_eps_share.py) and the off-policy stages
+  local name=$1
+  shift
+  sweep --envs "${MUJOCO[@]}" "$@" --snapshot-every 8 --seeds 1 2 3 --out "$OUT/$name" --store "$STORE/paper/$name"
+  sweep --envs "${DM_CONTROL[@]}" "$@" --snapshot-every 8 --seeds 1 2 --out "$OUT/$name" --store "$STORE/paper/$name"
+}
+
+lane_a() {
+  # (a) the other reading of Alg. 1: the block SGD built with the model's lr (8e-5), so that Adam sees 8e-5 x the
+  #     median and its eps = 1e-5 acts as 0.125 on the gradient
+  on_five_tasks inner-lr --algos robust-ppo-noclip --gmom-inner-lr 8e-5
+  # (b) the control: the same damping, Adam(g, eps = 1e-5 / 8e-5), on the plain mean
+  on_five_tasks adam-eps --algos ppo-noclip --adam-eps 0.125
+}
+
+lane_b() {
+  # (d) the annealed comparison to 5 seeds on each MuJoCo task (the store holds seeds 1-2, HalfCheetah 1-3)
+  sweep --envs Hopper-v5 Walker2d-v5 --algos ppo-noclip robust-ppo-noclip --anneal-lr --seeds 3 4 5 \
+      --out "$OUT/anneal" --store "$STORE/anneal"
+  sweep --envs HalfCheetah-v5 --algos ppo-noclip robust-ppo-noclip --anneal-lr --seeds 4 5 \
+      --out "$OUT/anneal" --store "$STORE/anneal"
+  # (c) the paper's lr grid (Table 1's caption), screened below Table 1's 8e-5 on two tasks
+  sweep --envs HalfCheetah-v5 Walker2d-v5 --algos ppo-noclip robust-ppo-noclip --learning-rate 2.5e-5 5e-5 \
+      --seeds 1 2 --out "$OUT/lr" --store "$STORE/paper/lr"
+}
+
+case "${LANE:-both}" in
+  a) lane_a ;;
+  b) lane_b ;;
+  both) lane_a > "$OUT.lane-a.log" 2>&1 & lane_b > "$OUT.lane-b.log" 2>&1 & wait ;;
+esac

@@ -265,3 +265,69 @@ def test_columns_without_a_finite_value_give_nan_without_numpys_warnings():
         stats.nan_mean_std(table)  # the quiet reduction leaves the caller's warning filters as they were
         with pytest.warns(RuntimeWarning):
             np.nanmean(table[:, :1])
+
+
+# tasks with different run counts: HalfCheetah-like 5 runs with one outlier, two tasks of 2 and 3
+RAGGED = {"a": [0.20, 0.25, 0.30, 0.22, 2.40], "b": [0.50, 0.61], "c": [0.90, 0.80, 0.85]}
+
+
+def hand_ragged_bootstrap(groups, statistic, reps=20_000, seed=0):
+    """Oracle: per replicate, each task's runs (of each group) resampled with replacement, as many as it has."""
+    rng = np.random.default_rng(seed)
+    draws = []
+    for _ in range(reps):
+        resampled = [[np.asarray(c)[rng.integers(0, len(c), len(c))] for c in columns] for columns in groups]
+        draws.append(statistic(*resampled))
+    return np.percentile(draws, [2.5, 97.5])
+
+
+def test_every_run_of_every_task_enters_the_iqm_when_counts_differ():
+    pooled = np.concatenate(list(RAGGED.values()))
+    estimate = stats.iqm(RAGGED)
+    assert estimate.value == pytest.approx(scipy.stats.trim_mean(pooled, 0.25))
+    assert estimate.value == pytest.approx(iqm_by_hand(pooled))  # 10 scores: the middle 6 (drops 2 at each end)
+    low, high = hand_ragged_bootstrap([list(RAGGED.values())], lambda cols: iqm_by_hand(np.concatenate(cols)))
+    spread = high - low
+    assert spread > 0.05
+    assert abs(estimate.low - low) < 0.05 * spread and abs(estimate.high - high) < 0.05 * spread
+
+
+def test_family_mean_with_different_counts_pools_every_run_and_resamples_within_tasks():
+    estimate = stats.family_mean(RAGGED)
+    assert estimate.value == pytest.approx(np.mean(np.concatenate(list(RAGGED.values()))))
+    low, high = hand_ragged_bootstrap([list(RAGGED.values())], lambda cols: np.concatenate(cols).mean())
+    spread = high - low
+    assert abs(estimate.low - low) < 0.05 * spread and abs(estimate.high - high) < 0.05 * spread
+    agree = {"a": [0.1, 0.1, 0.1], "b": [0.5, 0.5]}  # runs agree within each task: a zero-width interval
+    narrow = stats.family_mean(agree)
+    assert narrow.value == narrow.low == narrow.high == pytest.approx((3 * 0.1 + 2 * 0.5) / 5)
+
+
+def test_probability_of_improvement_with_different_counts_by_hand():
+    y = {"a": [0.21, 0.24], "b": [0.55, 0.50, 0.70], "c": [0.85]}
+
+    def by_hand(xs, ys):
+        return float(np.mean([np.mean([1.0 if u > v else 0.5 if u == v else 0.0 for u in a for v in b])
+                              for a, b in zip(xs, ys)]))
+
+    estimate = stats.probability_of_improvement(RAGGED, y)
+    assert estimate.value == pytest.approx(by_hand(RAGGED.values(), y.values()))
+    low, high = hand_ragged_bootstrap([list(RAGGED.values()), list(y.values())], by_hand, reps=5000)
+    assert abs(estimate.low - low) <= 0.06 and abs(estimate.high - high) <= 0.06
+
+
+def test_a_balanced_mapping_is_the_matrix_through_rliable():
+    matrix = {"a": SKEWED[:, 0], "b": SKEWED[:, 1], "c": SKEWED[:, 2]}
+    assert stats.iqm(matrix, reps=300) == stats.iqm(SKEWED, reps=300)
+    assert stats.family_mean(matrix, reps=300) == stats.family_mean(SKEWED, reps=300)
+    assert stats.probability_of_improvement(matrix, matrix, reps=300) == stats.probability_of_improvement(
+        SKEWED, SKEWED, reps=300)
+
+
+def test_mappings_of_scores_are_checked_by_task():
+    with pytest.raises(ValueError, match="same tasks in the same order"):
+        stats.probability_of_improvement({"a": [1.0], "b": [2.0]}, {"b": [1.0], "a": [2.0]})
+    with pytest.raises(ValueError, match="must map each task to a 1-D sequence of at least one run score"):
+        stats.iqm({"a": [1.0], "b": []})
+    with pytest.raises(ValueError, match="holds NaN"):
+        stats.family_mean({"a": [1.0, float("nan")], "b": [2.0]})

@@ -147,3 +147,49 @@ def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):
 
 def json_rows(path):
     return json.loads(path.read_text())["rows"]
+
+
+def test_adam_eps_share_counts_the_coordinates_whose_rms_gradient_is_below_eps(tmp_path):
+    """Adam stepped t times on a constant gradient g has v̂ = g² exactly, so √v̂ < ε is |g| < ε, known per
+    coordinate; then a real run's snapshots through the example's command line, merged into an existing file."""
+    from robustgrad.ppo import preset, snapshots
+    from robustgrad.ppo.agent import Actor
+    from robustgrad.ppo.train import make_optimizer, train
+
+    example = load("adam_eps_share")
+    actor = Actor(3, 2)
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-3, eps=0.125)
+    grads = {name: torch.linspace(-0.3, 0.3, p.numel()).reshape(p.shape) for name, p in actor.named_parameters()}
+    for _ in range(3):
+        for name, p in actor.named_parameters():
+            p.grad = grads[name].clone()
+        opt.step()
+    names = [name for name, _ in actor.named_parameters()]
+    share = example.eps_share(opt.state_dict(), names)
+    layers = {"log_std": ["log_std"], "mean.0": ["mean.0.weight", "mean.0.bias"],
+              "mean.2": ["mean.2.weight", "mean.2.bias"], "mean.4": ["mean.4.weight", "mean.4.bias"]}
+    assert set(share) == set(layers)
+    for layer, members in layers.items():
+        g = torch.cat([grads[name].flatten() for name in members])
+        assert share[layer] == (int((g.abs() < 0.125).sum()), g.numel())
+    robust = make_optimizer(preset("robust-ppo-noclip", adam_eps=0.125), actor)  # the outer Adam inside
+    assert example.eps_share({"outer": opt.state_dict(), "inner": [], "num_blocks": 8}, names) == share
+    assert example.eps_share(robust.state_dict(), names) == {}  # nothing has stepped yet
+
+    runs = [train(preset(algo, env="Hopper-v5", total_steps=3 * 256, steps_per_iteration=256, num_minibatches=4,
+                         snapshot_every=1, run_dir=str(tmp_path / algo), **over))
+            for algo, over in (("robust-ppo-noclip", {"gmom_inner_lr": 8e-5}), ("ppo-noclip", {"adam_eps": 0.125}))]
+    out = tmp_path / "adam-eps.json"
+    out.write_text(json.dumps({"rows": [{"env": "Walker2d-v5", "group": "ppo", "seed": 1, "iteration": 9,
+                                         "network": "actor", "layer": "log_std", "coordinates": 6, "below": 0.5}]}))
+    rows = example.main([str(run) for run in runs] + ["--out", str(out)])
+    assert {row["group"] for row in rows} == {"robust-ppo-noclip (inner lr 8e-05)", "ppo-noclip (Adam ε 0.125)"}
+    assert {row["iteration"] for row in rows} == {2, 3}  # the snapshot of iteration 1 precedes the first step
+    assert {(row["network"], row["layer"]) for row in rows} == {
+        *(("actor", layer) for layer in layers), ("critic", "value.0"), ("critic", "value.2"), ("critic", "value.4")}
+    state = snapshots.load(runs[1], 3)
+    critic_names = list(state["critic"])
+    by_hand = example.eps_share(state["critic_optimizer"], critic_names)["value.0"]
+    [row] = [r for r in rows if r["group"].startswith("ppo-noclip") and r["iteration"] == 3 and r["layer"] == "value.0"]
+    assert (row["coordinates"], row["below"]) == (by_hand[1], pytest.approx(by_hand[0] / by_hand[1], abs=1e-5))
+    assert len(json.loads(out.read_text())["rows"]) == len(rows) + 1  # the other run's row is kept

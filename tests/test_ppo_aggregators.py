@@ -99,3 +99,33 @@ def test_make_optimizer_hands_every_option_of_the_config_to_its_optimizers():
     assert outer.param_groups[0]["params"] == list(actor.parameters())
     inner = robust.inner([torch.nn.Parameter(torch.zeros(1))])  # the per-block optimizer: plain SGD (Alg. 1)
     assert type(inner) is torch.optim.SGD and inner.defaults["lr"] == 0.5 and inner.defaults["momentum"] == 0
+
+
+def _actor_steps(args, steps=4):
+    """The reference PPO's actor (HalfCheetah's 17-64-64-6) after ``steps`` updates of the PPO-NoClip surrogate on
+    one heavy-tailed batch through :func:`make_optimizer` (the same init and batch for every ``args``)."""
+    torch.manual_seed(0)
+    actor = Actor(17, 6)
+    obs, action = torch.randn(64, 17), torch.randn(64, 6)
+    adv = torch.distributions.StudentT(1.5).sample((64,))
+    with torch.no_grad():
+        old_log_prob = gaussian_log_prob(action, actor(obs), actor.log_std)
+    opt = make_optimizer(args, actor)
+    for _ in range(steps):
+        ratio = (gaussian_log_prob(action, actor(obs), actor.log_std) - old_log_prob).exp()
+        update(args, opt, list(actor.parameters()), -ratio * adv)  # Eq. 1 (PPO-NoClip surrogate)
+    return torch.cat([p.detach().flatten() for p in actor.parameters()])
+
+
+@pytest.mark.parametrize("aggregator", ["gmom", "coordinate-median", "trimmed-mean"])
+@pytest.mark.parametrize("inner_lr", [8e-5, 3.0])
+def test_the_block_sgds_lr_is_adams_eps_divided_by_it(aggregator, inner_lr):
+    # Adam(k·g, ε) = Adam(g, ε/k): the block SGD's lr k reaches the update only through Adam's ε
+    start = _actor_steps(preset("robust-ppo-noclip", aggregator=aggregator), steps=0)
+    scaled = _actor_steps(preset("robust-ppo-noclip", aggregator=aggregator, gmom_inner_lr=inner_lr))
+    moved = _actor_steps(preset("robust-ppo-noclip", aggregator=aggregator, adam_eps=1e-5 / inner_lr))
+    torch.testing.assert_close(scaled, moved, rtol=1e-5, atol=1e-7)
+    # ... and it matters: at k = 8e-5 ε acts as 0.125 and damps the step, at k = 3 it is near Adam's own 1e-5
+    plain = _actor_steps(preset("robust-ppo-noclip", aggregator=aggregator))
+    step, plain_step = (scaled - start).norm(), (plain - start).norm()
+    assert (step < 0.5 * plain_step) if inner_lr < 1 else torch.isclose(step, plain_step, rtol=0.05)

@@ -89,9 +89,10 @@ def test_final_returns_and_compute_follow_the_records(results_store):
 
 def test_normalised_iqm_uses_each_tasks_ppo_reference(results_store):
     data = tables.Runs(results.load_store(results_store), RANDOM)
-    matrix = data.matrix("mujoco", "ppo")
-    assert matrix.shape == (2, 1)
+    scores = data.matrix("mujoco", "ppo")
+    assert list(scores) == ["Hopper-v5"] and scores["Hopper-v5"].shape == (2,)
     # PPO's best seed-averaged iteration is its reference: final scores below 1, near (1500 - 20)/(2400 - 20)
+    matrix = scores["Hopper-v5"]
     assert np.all(matrix < 1) and matrix.mean() == pytest.approx((1500 - 20) / (2400 - 20), abs=0.01)
     assert data.matrix("mujoco", "no-such-algo") is None
 
@@ -120,7 +121,7 @@ def test_the_claims_table_gives_each_quantity_as_a_family_mean(results_store, mo
     data = tables.Runs(results.load_store(results_store), RANDOM)
     change = claims._onpolicy_change("actor", "kurtosis")
     by_hand = [change(run) for run in sorted(data.of("Hopper-v5", "ppo"), key=lambda run: run.config["seed"])]
-    assert data.values("mujoco", "ppo", change)[:, 0].tolist() == by_hand
+    assert data.values("mujoco", "ppo", change)["Hopper-v5"].tolist() == by_hand
     assert all(abs(v - 0.12) < 0.011 for v in by_hand)  # κ = 1.3 + 0.02 i + 0.01 · U(0, 1)
 
 

@@ -26,6 +26,7 @@ SPECS = ([(env, algo, seed, {}) for env in TASKS
           for seed in seeds]
          + [("Hopper-v5", "robust-ppo-noclip", seed, {"aggregator": "coordinate-median"}) for seed in (1, 2)]
          + [(env, "robust-ppo-noclip", seed, ANNEALED) for env in TASKS for seed in (1, 2)]
+         + [(TASKS[1], "robust-ppo-noclip", 3, ANNEALED)]  # a task with a run more: every run counts
          + [(TASKS[2], algo, seed, ANNEALED) for algo, seeds in (("ppo", (1, 2)), ("ppo-noclip", (1, 2)),
                                                                   ("robust-ppo-noclip", (3,))) for seed in seeds])
 FIRST = {"MuJoCo": ["ppo-noclip", "robust-ppo-noclip", MEDIAN, "ppo", "robust-ppo-noclip (annealed lr)"],
@@ -94,14 +95,18 @@ def score(env, group, seed):
     return (final_return(env, group, seed) - RANDOMS[env]) / (ppo - RANDOMS[env])
 
 
-def matrix(family, group):  # [runs, tasks]: the first n seeds of each task, n the smallest count
+def matrix(family, group):  # per task, every run's score (the counts may differ)
     columns = [[score(env, group, seed) for seed in seeds(env, group)] for env in FAMILY_TASKS[family]]
-    n = min(len(column) for column in columns)
-    return np.array([column[:n] for column in columns]).T if n else None
+    return columns if min(len(column) for column in columns) else None
+
+
+def counts(columns):  # the table's "(runs×tasks)", or "(a+b)" when the counts differ
+    sizes = [len(column) for column in columns]
+    return f"({sizes[0]}×{len(sizes)})" if len(set(sizes)) == 1 else f"({'+'.join(map(str, sizes))})"
 
 
 def better(x, y):  # P(X > Y) + P(X = Y) / 2 over the pairs of each task, averaged over the tasks
-    return np.mean([np.mean([(a > b) + 0.5 * (a == b) for a in x[:, t] for b in y[:, t]]) for t in range(x.shape[1])])
+    return np.mean([np.mean([(a > b) + 0.5 * (a == b) for a in xs for b in ys]) for xs, ys in zip(x, y)])
 
 
 def value(cell):
@@ -119,8 +124,8 @@ def test_the_tamed_table_gives_each_aggregators_iqm_improvements_action_std_and_
         if scores is None:
             assert iqm == over_noclip == over_ppo == "n/a"
         else:
-            assert value(iqm) == pytest.approx(scipy.stats.trim_mean(scores.ravel(), 0.25), abs=5e-3)
-            assert iqm.endswith(f"] ({scores.shape[0]}×{scores.shape[1]})")
+            assert value(iqm) == pytest.approx(scipy.stats.trim_mean(np.concatenate(scores), 0.25), abs=5e-3)
+            assert iqm.endswith(f"] {counts(scores)}")
             schedule = " (annealed lr)" if group.endswith("(annealed lr)") else ""
             for cell, reference in ((over_noclip, f"ppo-noclip{schedule}"), (over_ppo, f"ppo{schedule}")):
                 other = matrix(name, reference)

@@ -10,7 +10,7 @@ import numpy as np
 from robustgrad.experiments import records, stats
 from robustgrad.experiments.records import Run
 from robustgrad.experiments.tables import (
-    ALGOS, FAMILIES, WINDOW, Runs, cell, cell_final, final_std, kl_summary, markdown_table, metric, signed,
+    ALGOS, FAMILIES, WINDOW, Runs, cell, cell_final, final_std, kl_summary, markdown_table, metric, shape, signed,
 )
 
 __all__ = ["CLAIMS", "TABLES"]
@@ -198,8 +198,7 @@ def table_claims(data: Runs) -> str:
         cells = []
         for family in FAMILIES:
             values = data.values(family, group, value)
-            shape = "" if values is None else f" ({values.shape[0]}×{values.shape[1]})"
-            cells.append("n/a" if values is None else f"{signed(stats.family_mean(values))}{shape}")
+            cells.append("n/a" if values is None else f"{signed(stats.family_mean(values))}{shape(values)}")
         rows.append([claim, quantity, group, *cells])
     return markdown_table(["claim", "quantity", "algo", *FAMILIES.values()], rows)
 

@@ -34,7 +34,7 @@ from robustgrad.ppo.config import PRESETS
 from robustgrad.ppo.rundir import OFFPOLICY, STAGES, carried_returns
 
 __all__ = [
-    "DIGITS", "FINAL", "HISTOGRAM_EDGES", "OFFPOLICY_KEYS", "RECORD_FORMAT", "Run", "StoreError",
+    "DIGITS", "FINAL", "HISTOGRAM_EDGES", "OFFPOLICY_KEYS", "RECORD_FORMAT", "SETTINGS", "Run", "StoreError",
     "advantage_histograms", "carried_returns", "export_run", "final_return", "load_records", "load_runs",
     "read_record", "record_path", "select", "tail_mean",
 ]
@@ -50,6 +50,8 @@ OFFPOLICY_KEYS = (
 HISTOGRAM_EDGES = np.linspace(-12.0, 4.0, 65)
 """Bin edges of log|Â| for the advantage histograms (App. G); values outside fall in the end bins."""
 _PACKAGES = ("torch", "gymnasium", "mujoco", "dm-control")
+SETTINGS = {"learning_rate": "lr", "gmom_inner_lr": "inner lr", "adam_eps": "Adam ε"}
+"""The optimiser's settings that name a run's group when they differ from its preset's (config key: label)."""
 
 
 class StoreError(ValueError):
@@ -197,13 +199,16 @@ class Run:
     @property
     def group(self) -> str:
         """``algo``, with ``(N epochs)`` when the policy epochs differ from the preset's, ``[aggregator]`` when the
-        aggregator differs from the preset's or the log-std takes the mean (``[gmom, log-std mean]``), and
-        ``(annealed lr)``."""
+        aggregator differs from the preset's or the log-std takes the mean (``[gmom, log-std mean]``), the
+        optimiser's settings that differ from the preset's (``(lr 5e-05)``, ``(inner lr 8e-05)``,
+        ``(Adam ε 0.125)``), and ``(annealed lr)``."""
         algo = self.config["algo"]
         epochs = self.config["policy_epochs"]
         group = algo if epochs == PRESETS[algo].policy_epochs else f"{algo} ({epochs} epochs)"
         if self.custom_aggregator:
             group = f"{group} [{self.aggregator}]"
+        if self.custom_settings:
+            group = f"{group} ({', '.join(self.custom_settings)})"
         return f"{group} (annealed lr)" if self.config.get("anneal_lr") else group
 
     @property
@@ -212,6 +217,18 @@ class Run:
         preset = PRESETS[self.config["algo"]].aggregator
         return (self.config.get("aggregator", preset) != preset
                 or self.config.get("log_std_aggregator", "same") != "same")
+
+    @property
+    def custom_settings(self) -> list[str]:
+        """The optimiser's settings of :data:`SETTINGS` that differ from the run's preset, as ``"label value"``."""
+        preset = PRESETS[self.config["algo"]]
+        return [f"{label} {self.config[key]:g}" for key, label in SETTINGS.items()
+                if self.config.get(key, getattr(preset, key)) != getattr(preset, key)]
+
+    @property
+    def custom(self) -> bool:
+        """Whether the run departs from its preset's aggregator or optimiser settings (Table 1 as the preset sets it)."""
+        return self.custom_aggregator or bool(self.custom_settings)
 
     @property
     def aggregator(self) -> str:

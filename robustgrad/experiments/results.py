@@ -4,7 +4,8 @@
 
     robustgrad-plot results docs/results --out docs --results docs/RESULTS.md
 
-reads every record under the store (:mod:`robustgrad.experiments.records`; ``main/``, ``anneal/``, ``tamed/``) and
+reads every record under the store (:mod:`robustgrad.experiments.records`; ``main/``, ``anneal/``, ``tamed/``,
+``paper/``) and
 its ``random_returns.json``, draws the paper's figures for each family of tasks (MuJoCo, dm-control: the mean over
 the family's tasks, as the paper aggregates) into ``--out``, and rewrites each generated table of the results
 file in place: a table sits between ``<!-- begin NAME -->`` and ``<!-- end NAME -->`` lines, and the prose
@@ -18,13 +19,13 @@ import re
 from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
-from robustgrad.experiments import claims, figures, records, tamed, tables as run_tables
+from robustgrad.experiments import claims, figures, paper, records, tamed, tables as run_tables
 from robustgrad.experiments.records import Run
 from robustgrad.experiments.tables import FAMILIES, Runs, family_of
 
 __all__ = ["TABLES", "build", "load_store", "tables", "update_results"]
 
-TABLES: dict[str, Callable[[Runs], str]] = {**run_tables.TABLES, **claims.TABLES, **tamed.TABLES}
+TABLES: dict[str, Callable[[Runs], str]] = {**run_tables.TABLES, **claims.TABLES, **tamed.TABLES, **paper.TABLES}
 """The generated tables of RESULTS.md, by block name."""
 _BLOCK = re.compile(r"(<!-- begin (?P<name>[a-z0-9-]+) -->\n).*?(<!-- end (?P=name) -->)", re.S)
 
@@ -34,9 +35,11 @@ def load_store(store: str | Path) -> list[Run]:
     return records.load_records(sorted(Path(store).rglob("*.json.gz")))
 
 
-def tables(runs: Sequence[Run], random: dict[str, float], mechanism: Sequence[dict[str, Any]] = ()) -> dict[str, str]:
-    """Every table of :data:`TABLES` as Markdown (``mechanism``: the rows of the store's ``tamed/mechanism.json``)."""
-    data = Runs(runs, random, mechanism)
+def tables(runs: Sequence[Run], random: dict[str, float], mechanism: Sequence[dict[str, Any]] = (),
+           adam_eps: Sequence[dict[str, Any]] = ()) -> dict[str, str]:
+    """Every table of :data:`TABLES` as Markdown (``mechanism``, ``adam_eps``: the rows of the store's
+    ``tamed/mechanism.json`` and ``paper/adam-eps.json``)."""
+    data = Runs(runs, random, mechanism, adam_eps)
     return {name: make(data) for name, make in TABLES.items()}
 
 
@@ -73,8 +76,8 @@ def build(store: str | Path, out_dir: str | Path, results: Optional[str | Path] 
         raise ValueError(f"{store} holds no results record (*.json.gz)")
     random_file = store / "random_returns.json"
     random = json.loads(random_file.read_text()) if random_file.exists() else {}
-    paper = [run for run in runs if not run.custom_aggregator]  # the paper's variants, as their presets run them
-    main = [run for run in paper if not run.config.get("anneal_lr")]
+    presets = [run for run in runs if not run.custom]  # the paper's variants, as their presets run them
+    main = [run for run in presets if not run.config.get("anneal_lr")]
     written = []
     for family in FAMILIES:
         members = [run for run in main if family_of(run.env) == family]
@@ -82,12 +85,12 @@ def build(store: str | Path, out_dir: str | Path, results: Optional[str | Path] 
             written += figures.write_figures(members, out_dir, random, dpi=dpi, family=family)
     annealed_envs = {run.env for run in runs if run.config.get("anneal_lr")}
     if annealed_envs:
-        members = [run for run in paper if run.env in annealed_envs and run.config["algo"] != "a2c"]
+        members = [run for run in presets if run.env in annealed_envs and run.config["algo"] != "a2c"]
         written.append(figures.save(figures.kl_curves(members), out_dir / "fig_kl_annealed_lr.png", dpi))
     mechanism = tamed.load_mechanism(store)
     if mechanism:
         written.append(figures.save(tamed.mechanism_figure(mechanism), out_dir / "fig_tamed_mechanism.png", dpi))
     if results is not None:
-        update_results(results, tables(runs, random, mechanism))
+        update_results(results, tables(runs, random, mechanism, paper.load_adam_eps(store)))
         written.append(Path(results))
     return written

@@ -3,6 +3,10 @@ recommend for a handful of seeds, computed with their package rliable (extra ``r
 
 - **Per task**: the mean of the runs' scores with a 95 % percentile-bootstrap confidence interval over
   runs (:func:`task_mean`).
+- **Scores** of a family are a ``[runs, tasks]`` matrix, or a mapping task → its runs' scores, whose counts may
+  differ: then every run enters (a pooled statistic weighs each task by its runs) and the stratified bootstrap,
+  which rliable runs only on a matrix, runs here in NumPy the same way (each task's ``n`` runs resampled with
+  replacement, ``n`` of them; percentile interval); equal counts go to rliable.
 - **Across tasks**, on any per-run value ``[runs, tasks]`` (a change of kurtosis over training, a
   difference between two groups of samples): its mean with a stratified-bootstrap CI (:func:`family_mean`).
 - **Across tasks**, on normalised scores ``[runs, tasks]``: the interquartile mean (the mean of the middle
@@ -22,9 +26,10 @@ import warnings
 from collections import defaultdict
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
+import scipy.stats
 
 if TYPE_CHECKING:
     from robustgrad.experiments.records import Run
@@ -67,9 +72,31 @@ def _matrix(scores: Any, name: str) -> np.ndarray:
     array = np.asarray(scores, dtype=np.float64)
     if array.ndim != 2 or min(array.shape) < 1:
         raise ValueError(f"{name} must be a [runs, tasks] matrix with at least one of each, got shape {array.shape}")
+    _check_finite(array, name)
+    return array
+
+
+def _check_finite(array: np.ndarray, name: str) -> None:
     if not np.isfinite(array).all():
         raise ValueError(f"{name} holds NaN or infinite scores; drop the runs that have none")
-    return array
+
+
+def _tasks(scores: Any, name: str) -> list[np.ndarray]:
+    """Per task, its runs' scores: the columns of a ``[runs, tasks]`` matrix, or the values of a mapping
+    task → scores."""
+    if not isinstance(scores, Mapping):
+        return list(_matrix(scores, name).T)
+    columns = [np.asarray(values, dtype=np.float64) for values in scores.values()]
+    if not columns or any(column.ndim != 1 or column.size < 1 for column in columns):
+        raise ValueError(f"{name} must map each task to a 1-D sequence of at least one run score, "
+                         f"got {dict(zip(scores, (np.shape(c) for c in columns)))}")
+    for column in columns:
+        _check_finite(column, name)
+    return columns
+
+
+def _balanced(*groups: list[np.ndarray]) -> bool:
+    return all(len({len(column) for column in columns}) == 1 for columns in groups)
 
 
 def _estimate(data: Any, func: Callable[..., float], reps: Optional[int], seed: int) -> Estimate:
@@ -90,6 +117,25 @@ def _estimate(data: Any, func: Callable[..., float], reps: Optional[int], seed: 
     return Estimate(float(points["x"][0]), float(intervals["x"][0, 0]), float(intervals["x"][1, 0]))
 
 
+def _ragged_estimate(groups: Sequence[list[np.ndarray]], statistic: Callable[..., np.ndarray],
+                     reps: Optional[int], seed: int) -> Estimate:
+    """The stratified bootstrap of rliable for tasks with different run counts: each task's runs (of each group)
+    resampled with replacement, as many as it has, ``reps`` times; ``statistic`` takes per group a list of
+    ``[replicates, runs]`` arrays, one per task, and returns one value per replicate; percentile interval."""
+    rng = np.random.default_rng(seed)
+    point = statistic(*([column[None, :] for column in columns] for columns in groups))
+    draws = statistic(*([column[rng.integers(0, len(column), (reps or REPS, len(column)))] for column in columns]
+                        for columns in groups))
+    tail = 50 * (1 - CONFIDENCE)
+    low, high = np.percentile(draws, [tail, 100 - tail])
+    return Estimate(float(point[0]), float(low), float(high))
+
+
+def _pooled(statistic: Callable[[np.ndarray], np.ndarray]) -> Callable[[list[np.ndarray]], np.ndarray]:
+    """``statistic`` over every run of every task, per replicate (the last axis)."""
+    return lambda columns: statistic(np.concatenate(columns, axis=-1))
+
+
 def task_mean(scores: Sequence[float], *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
     """Mean of one task's run scores with a 95 % percentile-bootstrap CI.
 
@@ -102,46 +148,68 @@ def task_mean(scores: Sequence[float], *, reps: Optional[int] = None, seed: int 
 
 
 def family_mean(values: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
-    """Mean of per-run values ``[runs, tasks]`` over a family's tasks and runs, with a stratified-bootstrap 95 % CI
-    (runs resampled within each task).
+    """Mean of per-run values (``[runs, tasks]``, or task → values) over a family's tasks and runs, with a
+    stratified-bootstrap 95 % CI (runs resampled within each task).
 
     Examples:
         >>> print(family_mean([[0.0, 2.0], [1.0, 2.0]]))  # task 1's runs differ, task 2's agree
         1.25 [1.00, 1.50]
     """
-    return _estimate(_matrix(values, "values"), np.mean, reps, seed)
+    columns = _tasks(values, "values")
+    if _balanced(columns):
+        return _estimate(np.stack(columns, axis=1), np.mean, reps, seed)
+    return _ragged_estimate([columns], _pooled(lambda pooled: pooled.mean(axis=-1)), reps, seed)
 
 
 def iqm(scores: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
-    """Interquartile mean of normalised scores ``[runs, tasks]`` with a stratified-bootstrap 95 % CI.
+    """Interquartile mean (the 25 % trimmed mean of all run-task scores) of normalised scores (``[runs, tasks]``,
+    or task → scores) with a stratified-bootstrap 95 % CI.
 
     Examples:
         >>> iqm([[1.0], [2.0], [3.0], [4.0], [5.0], [6.0], [7.0], [8.0]]).value  # mean of 3, 4, 5, 6
         4.5
+        >>> iqm({"a": [1.0, 2.0, 3.0, 4.0, 5.0, 6.0], "b": [7.0, 8.0]}).value  # every run counts
+        4.5
     """
-    _, metrics = _rliable()
-    return _estimate(_matrix(scores, "scores"), metrics.aggregate_iqm, reps, seed)
+    columns = _tasks(scores, "scores")
+    if _balanced(columns):
+        _, metrics = _rliable()
+        return _estimate(np.stack(columns, axis=1), metrics.aggregate_iqm, reps, seed)
+    return _ragged_estimate([columns], _pooled(lambda pooled: scipy.stats.trim_mean(pooled, 0.25, axis=-1)),
+                            reps, seed)
 
 
 def probability_of_improvement(scores_x: Any, scores_y: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
-    """P(X > Y) averaged over tasks, for scores ``[runs_x, tasks]`` and ``[runs_y, tasks]``, with a 95 % CI.
+    """P(X > Y) averaged over tasks, for scores ``[runs_x, tasks]`` and ``[runs_y, tasks]`` (or task → scores,
+    the same tasks in the same order), with a 95 % CI.
 
     Examples:
         >>> probability_of_improvement([[3.0], [4.0]], [[1.0], [3.5]]).value  # 3 of the 4 pairs
         0.75
     """
-    x, y = _matrix(scores_x, "scores_x"), _matrix(scores_y, "scores_y")
-    if x.shape[1] != y.shape[1]:
-        raise ValueError(f"scores_x and scores_y must cover the same tasks, got {x.shape[1]} and {y.shape[1]} columns")
-    return _estimate([x, y], improvement, reps, seed)
+    x, y = _tasks(scores_x, "scores_x"), _tasks(scores_y, "scores_y")
+    if len(x) != len(y):
+        raise ValueError(f"scores_x and scores_y must cover the same tasks, got {len(x)} and {len(y)} columns")
+    if isinstance(scores_x, Mapping) and isinstance(scores_y, Mapping) and list(scores_x) != list(scores_y):
+        raise ValueError(f"scores_x and scores_y must cover the same tasks in the same order, got {list(scores_x)} "
+                         f"and {list(scores_y)}")
+    if _balanced(x, y):
+        return _estimate([np.stack(x, axis=1), np.stack(y, axis=1)], improvement, reps, seed)
+    return _ragged_estimate([x, y], lambda xs, ys: np.mean([_wins(a, b) for a, b in zip(xs, ys)], axis=0),
+                            reps, seed)
 
 
 def improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
     """P(X > Y) + ½ P(X = Y) over all run pairs of each task, averaged over tasks: rliable's
     ``metrics.probability_of_improvement`` (U / m·n per task) in one vectorised comparison instead of a
     Mann-Whitney call per task, which makes its bootstrap ~100× faster."""
-    x, y = scores_x[:, None, :], scores_y[None, :, :]
-    return float(np.mean((x > y).mean(axis=(0, 1)) + 0.5 * (x == y).mean(axis=(0, 1))))
+    return float(np.mean(_wins(scores_x.T, scores_y.T)))
+
+
+def _wins(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) + ½ P(X = Y) over the run pairs of ``x [..., m]`` and ``y [..., n]`` (the last axis: runs)."""
+    a, b = x[..., :, None], y[..., None, :]
+    return (a > b).mean(axis=(-2, -1)) + 0.5 * (a == b).mean(axis=(-2, -1))
 
 
 def mean_curve(records: Sequence[dict[str, Any]], x_key: str, key: str,

@@ -9,7 +9,8 @@ Conventions (stated once, used by every table):
 - the **normalised score** is (R − R_random) / (R_PPO,max − R_random), R_PPO,max the largest seed-averaged
   per-iteration return of the ``ppo`` runs on that task (the paper's Fig. 5 reference);
 - per task: mean over runs [95 % bootstrap CI] (n runs); across a family's tasks: the IQM and the probability
-  of improvement with stratified-bootstrap 95 % CIs (:mod:`robustgrad.experiments.stats`);
+  of improvement with stratified-bootstrap 95 % CIs over every run of every task (:mod:`robustgrad.experiments.stats`;
+  "(3×3)": 3 runs on each of 3 tasks, "(5+5+3)": counts that differ);
 - on-policy statistics "a → b": mean over runs of the first :data:`WINDOW` probed iterations → the last ones;
   off-policy "a → b": the first → the last epoch (32 steps) of the 320 steps at a stage.
 """
@@ -26,7 +27,7 @@ from robustgrad.experiments.records import Run
 
 __all__ = [
     "ALGOS", "CLEANRL_V4", "FAMILIES", "TABLES", "WINDOW", "Runs", "cell", "cell_final", "family_of", "final_std", "fmt",
-    "kl_summary", "markdown_table", "metric", "signed",
+    "kl_summary", "markdown_table", "median_kl", "metric", "shape", "signed", "window_median",
 ]
 
 EARLY_STEP = 150_000
@@ -58,13 +59,15 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 class Runs:
     """The store's runs, indexed the ways the tables need them, and the store's other rows the tables read
-    (``mechanism``: :func:`robustgrad.experiments.tamed.load_mechanism`)."""
+    (``mechanism``: :func:`robustgrad.experiments.tamed.load_mechanism`, ``adam_eps``:
+    :func:`robustgrad.experiments.paper.load_adam_eps`)."""
 
-    def __init__(self, runs: Sequence[Run], random: dict[str, float],
-                 mechanism: Sequence[dict[str, Any]] = ()) -> None:
+    def __init__(self, runs: Sequence[Run], random: dict[str, float], mechanism: Sequence[dict[str, Any]] = (),
+                 adam_eps: Sequence[dict[str, Any]] = ()) -> None:
         self.runs = list(runs)
         self.random = random
         self.mechanism = list(mechanism)
+        self.adam_eps = list(adam_eps)
         self.main = [run for run in runs if not run.config.get("anneal_lr")]
         normalised = stats.normalised_returns(self.runs, random)  # the reference: the constant-lr ppo runs
         self.normalised = {id(run): normalised[i] for i, run in enumerate(self.runs) if i in normalised}
@@ -85,21 +88,32 @@ class Runs:
             curve = curve[: step // run.config["steps_per_iteration"]]
         return records.tail_mean(curve)
 
-    def matrix(self, family: str, group: str, step: Optional[int] = None) -> Optional[np.ndarray]:
-        """Normalised scores ``[runs, tasks]`` of ``group`` on the family's tasks (see :meth:`values`)."""
-        return self.values(family, group, lambda run: self.score(run, step))
+    def matrix(self, family: str, group: str, step: Optional[int] = None,
+               envs: Optional[Sequence[str]] = None) -> Optional[dict[str, np.ndarray]]:
+        """Normalised scores, task → runs, of ``group`` on the family's tasks (see :meth:`values`)."""
+        return self.values(family, group, lambda run: self.score(run, step), envs)
 
-    def values(self, family: str, group: str, value: Callable[[Run], float]) -> Optional[np.ndarray]:
-        """``value`` of each run ``[runs, tasks]`` of ``group`` on the family's tasks (the first n seeds of each
-        with a finite value, n the smallest such count among them); None if a task has none."""
-        columns = []
-        for env in self.envs(family):
+    def values(self, family: str, group: str, value: Callable[[Run], float],
+               envs: Optional[Sequence[str]] = None) -> Optional[dict[str, np.ndarray]]:
+        """``value`` of each run of ``group`` with a finite one, task → runs in seed order, on the family's tasks
+        (or on ``envs``): every run, however many each task has; None if a task has none."""
+        scores = {}
+        for env in self.envs(family) if envs is None else envs:
             runs = sorted(self.of(env, group), key=lambda run: run.config["seed"])
-            columns.append([v for v in (value(run) for run in runs) if np.isfinite(v)])
-        if not columns or min(len(c) for c in columns) == 0:
+            scores[env] = np.array([v for v in (value(run) for run in runs) if np.isfinite(v)])
+        if not scores or min(len(column) for column in scores.values()) == 0:
             return None
-        n = min(len(c) for c in columns)
-        return np.array([c[:n] for c in columns]).T
+        return scores
+
+
+def shape(scores: Optional[dict[str, np.ndarray]]) -> str:
+    """The runs behind a family's statistic: ``" (3×3)"`` (runs × tasks), ``" (5+5+3)"`` when the counts differ."""
+    if scores is None:
+        return ""
+    counts = [len(column) for column in scores.values()]
+    if len(set(counts)) == 1:
+        return f" ({counts[0]}×{len(counts)})"
+    return f" ({'+'.join(map(str, counts))})"
 
 
 def cell(runs: Sequence[Run], value: Callable[[Run], float], digits: int) -> str:
@@ -146,8 +160,7 @@ def table_normalised(data: Runs) -> str:
         cells = []
         for algo in ALGOS:
             matrix = data.matrix(family, algo)
-            shape = "" if matrix is None else f" ({matrix.shape[0]}×{matrix.shape[1]})"
-            cells.append("n/a" if matrix is None else f"**{fmt(stats.iqm(matrix))}**{shape}")
+            cells.append("n/a" if matrix is None else f"**{fmt(stats.iqm(matrix))}**{shape(matrix)}")
         rows.append([f"IQM, {name}", *cells])
     return markdown_table(["task", *ALGOS], rows)
 
@@ -209,6 +222,17 @@ def metric(run: Run, key: str, reduce: Callable[[np.ndarray], float]) -> float:
 def final_std(runs: Sequence[Run]) -> str:
     """The policy's action std, mean of the FINAL iterations: mean over runs [95 % CI] (runs)."""
     return cell(runs, lambda run: metric(run, "policy/action_std", lambda v: np.nanmean(v[-records.FINAL:])), 2)
+
+
+def window_median(run: Run, key: str, first: int, last: int) -> float:
+    """A run's median ``key`` over iterations ``first``–``last`` (NaN if it logged none there)."""
+    values = [m[key] for m in run.metrics if first <= m["iteration"] <= last and isinstance(m.get(key), (int, float))]
+    return float(np.median(values)) if values else float("nan")
+
+
+def median_kl(first: int, last: int) -> Callable[[Run], float]:
+    """A run's median KL per iteration over iterations ``first``–``last`` (NaN if it logged none there)."""
+    return lambda run: window_median(run, "approx_kl", first, last)
 
 
 def kl_summary(runs: Sequence[Run]) -> tuple[str, str, str, str]:

@@ -24,7 +24,9 @@ import numpy as np
 
 from robustgrad.experiments import stats
 from robustgrad.experiments.records import Run
-from robustgrad.experiments.tables import FAMILIES, Runs, cell, cell_final, final_std, fmt, markdown_table, metric
+from robustgrad.experiments.tables import (
+    FAMILIES, Runs, cell, cell_final, final_std, fmt, markdown_table, median_kl, metric, shape, window_median,
+)
 
 __all__ = ["GROUPS", "KL_WINDOWS", "MECHANISM", "TABLES", "load_mechanism", "mechanism_figure"]
 
@@ -63,7 +65,7 @@ def table_tamed(data: Runs) -> str:
                 other = data.matrix(family, reference)
                 better.append(fmt(None if matrix is None or other is None or group == reference
                                   else stats.probability_of_improvement(matrix, other)))
-            iqm = "n/a" if matrix is None else f"{fmt(stats.iqm(matrix))} ({matrix.shape[0]}×{matrix.shape[1]})"
+            iqm = "n/a" if matrix is None else f"{fmt(stats.iqm(matrix))}{shape(matrix)}"
             rows.append([name, group, iqm, *better,
                          final_std(runs), cell(runs, lambda run: metric(run, "approx_kl", np.nanmedian), 3)])
     return markdown_table(["family", "aggregator", "IQM [CI]", "P(> PPO-NoClip)", "P(> PPO)", "final action std",
@@ -77,22 +79,11 @@ def table_tamed_returns(data: Runs) -> str:
     return markdown_table(["task", *groups], rows)
 
 
-def _window_median(run: Run, key: str, first: int, last: int) -> float:
-    """A run's median ``key`` over iterations ``first``–``last`` (NaN if it logged none there)."""
-    values = [m[key] for m in run.metrics if first <= m["iteration"] <= last and isinstance(m.get(key), (int, float))]
-    return float(np.median(values)) if values else float("nan")
-
-
-def _median_kl(first: int, last: int) -> Callable[[Run], float]:
-    """A run's median KL per iteration over iterations ``first``–``last`` (NaN if it logged none there)."""
-    return lambda run: _window_median(run, "approx_kl", first, last)
-
-
 def table_tamed_kl(data: Runs) -> str:
     """Per family and aggregator: in each window of :data:`KL_WINDOWS`, the median KL per iteration (mean over the
     runs of every task [CI] (runs))."""
     rows = [[name, group, *(cell([run for env in data.envs(family) for run in data.of(env, group)],
-                                 _median_kl(first, last), 3) for first, last in KL_WINDOWS)]
+                                 median_kl(first, last), 3) for first, last in KL_WINDOWS)]
             for family, name in FAMILIES.items() for group in _present(data, family)]
     return markdown_table(["family", "aggregator", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)],
                           rows)
@@ -104,8 +95,8 @@ def _kl_split(pairs: Sequence[tuple[Run, Run]], first: int, last: int) -> str:
     logs = []
     for run, twin in pairs:
         with np.errstate(divide="ignore", invalid="ignore"):
-            kl = _window_median(run, "approx_kl", first, last) / _window_median(twin, "approx_kl", first, last)
-            sigma = (_window_median(twin, STD, first, last) / _window_median(run, STD, first, last)) ** 2
+            kl = window_median(run, "approx_kl", first, last) / window_median(twin, "approx_kl", first, last)
+            sigma = (window_median(twin, STD, first, last) / window_median(run, STD, first, last)) ** 2
             logs.append((np.log(kl), np.log(sigma)))
     finite = [pair for pair in logs if np.isfinite(pair).all()]
     if not finite:

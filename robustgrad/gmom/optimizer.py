@@ -67,6 +67,15 @@ class RobustOptimizer(Optimizer):
     gradients, Gram matrix, median and combination run in one compiled call (:mod:`robustgrad._kernels`; numba
     compiles it once per installation, ~20 s, then loads it in ~1 s).
 
+    **The inner lr is Adam's ε in disguise.** With ``inner=SGD(lr=k)`` every block direction is ``k`` times the
+    block mean, so the estimate is ``k`` times the estimate at ``lr=1``. Adam ignores the scale of its gradient
+    except through ε, exactly: :math:`\mathrm{Adam}(k g, \varepsilon) = \mathrm{Adam}(g, \varepsilon / k)`. An
+    inner ``SGD(lr=k)`` under ``Adam(eps=ε)`` therefore takes the steps of an inner ``SGD(lr=1)`` under
+    ``Adam(eps=ε / k)``: at ``k = 8e-5`` (the paper's model lr) and torch's ``ε = 1e-5``, ε acts as 0.125 on the
+    raw gradient and damps every coordinate whose gradient's RMS is below it. The paper (Sec. 5) gives no lr for
+    its block SGD; docs/RESULTS.md, "Which Robust-PPO-NoClip the paper ran", runs both readings and the control
+    with that ε on the plain mean.
+
     Gradients accumulate as with ``Tensor.backward``: ``step()`` *adds* the estimate to whatever ``p.grad`` holds
     (an L2 term or an auxiliary loss backpropagated before or after ``backward``), so call ``zero_grad()`` before
     each ``backward`` as usual. ``state_dict()`` holds ``{"outer": ..., "inner": [per block], "num_blocks": b}``;

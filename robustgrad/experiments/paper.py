@@ -1,0 +1,171 @@
+"""docs/RESULTS.md's "Which Robust-PPO-NoClip the paper ran": C6 under each reading of the paper's Algorithm 1 and
+Table 1 (conventions: :mod:`~robustgrad.experiments.tables`).
+
+The paper gives no lr for its block SGD (Sec. 5). Read as lr 1 (the preset), Adam sees the median itself; read as
+the model's lr 8e-5, Adam sees 8e-5 × the median, and since Adam(k·g, ε) = Adam(g, ε/k) its ε = 1e-5 acts as 0.125.
+The control puts that ε on the plain mean. The paper also tuned the lr per method (Table 1's caption): the
+screening runs both unclipped variants at 2.5e-5 and 5e-5 besides Table 1's 8e-5.
+
+- ``paper-returns``: the final return per task and reading, beside PPO and PPO-NoClip;
+- ``paper-kl``: per family and reading, the median KL per iteration in each window of
+  :data:`~robustgrad.experiments.tamed.KL_WINDOWS` and the final action std;
+- ``paper-family``: per family (MuJoCo also without Hopper, the paper's stated exception) and reading, at each lr
+  schedule, the IQM and P(> PPO-NoClip), P(> PPO) on the same schedule, over every run of every task;
+- ``paper-lr``: the lr screening, final return per task, algo and lr, each algo's best lr, and whether
+  Robust-PPO-NoClip at its best beats PPO-NoClip at its best on every screened task (the rule that sends both best
+  lrs to all five tasks);
+- ``paper-adam-eps``: from ``paper/adam-eps.json`` (``examples/adam_eps_share.py`` on the readings' snapshots): the
+  share of Adam's coordinates with √v̂ < ε, per layer, in each window of training.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+
+from robustgrad.experiments import stats
+from robustgrad.experiments.records import Run
+from robustgrad.experiments.tables import Runs, cell, cell_final, final_std, fmt, markdown_table, median_kl, shape
+from robustgrad.experiments.tamed import KL_WINDOWS
+
+__all__ = ["ADAM_EPS", "LRS", "READINGS", "SCOPES", "TABLES", "load_adam_eps"]
+
+READINGS = ("ppo", "ppo-noclip", "robust-ppo-noclip", "robust-ppo-noclip (inner lr 8e-05)",
+            "ppo-noclip (Adam ε 0.125)")
+"""The constant-lr groups of the section: PPO and PPO-NoClip, Robust-PPO-NoClip with the block SGD's lr 1 (the
+preset) and 8e-5 (the model's lr), and the control (the same ε on the plain mean)."""
+ANNEALED = tuple(f"{group} (annealed lr)" for group in READINGS)
+LRS = (2.5e-5, 5e-5, 8e-5)
+"""The screened learning rates (8e-5: Table 1's, the presets' own runs)."""
+SCOPES = (("MuJoCo", "mujoco", ()), ("MuJoCo without Hopper", "mujoco", ("Hopper-v5",)),
+          ("dm-control", "dm_control", ()))
+"""The family rows: name, family, tasks left out (Hopper is the paper's own exception to C6, App. H)."""
+ADAM_EPS = "paper/adam-eps.json"
+"""Where in the store the Adam-ε rows are."""
+
+
+def _present(data: Runs, groups: Sequence[str], envs: Sequence[str]) -> list[str]:
+    return [group for group in groups if any(run.group == group and run.env in envs for run in data.runs)]
+
+
+def _runs(data: Runs, envs: Sequence[str], group: str) -> list[Run]:
+    return [run for env in envs for run in data.of(env, group)]
+
+
+def table_paper_returns(data: Runs) -> str:
+    """Final return per task and reading: mean [95 % CI] (runs)."""
+    groups = _present(data, READINGS, data.envs())
+    rows = [[env, *(cell_final(data.of(env, group)) for group in groups)] for env in data.envs()]
+    return markdown_table(["task", *groups], rows)
+
+
+def table_paper_kl(data: Runs) -> str:
+    """Per family and reading: the median KL per iteration in each window of KL_WINDOWS and the final action std
+    (mean over the runs of every task [CI] (runs))."""
+    rows = []
+    for name, family, _ in SCOPES[::2]:
+        envs = data.envs(family)
+        for group in _present(data, READINGS, envs):
+            runs = _runs(data, envs, group)
+            rows.append([name, group, *(cell(runs, median_kl(first, last), 3) for first, last in KL_WINDOWS),
+                         final_std(runs)])
+    return markdown_table(["family", "reading", *(f"KL, iterations {first}–{last}" for first, last in KL_WINDOWS),
+                           "final action std"], rows)
+
+
+def table_paper_family(data: Runs) -> str:
+    """Per family scope, lr schedule and reading: IQM [CI] (runs), P(> PPO-NoClip) and P(> PPO) on the same schedule
+    [CI], over every run of every task of the scope."""
+    rows = []
+    for name, family, left_out in SCOPES:
+        envs = [env for env in data.envs(family) if env not in left_out]
+        for groups, schedule in ((READINGS, ""), (ANNEALED, " (annealed lr)")):
+            references = {reference: data.matrix(family, reference + schedule, envs=envs)
+                          for reference in ("ppo-noclip", "ppo")}
+            for group in _present(data, groups, envs):
+                scores = data.matrix(family, group, envs=envs)
+                iqm = "n/a" if scores is None else f"{fmt(stats.iqm(scores))}{shape(scores)}"
+                better = [fmt(None if scores is None or other is None or group == reference + schedule
+                              else stats.probability_of_improvement(scores, other))
+                          for reference, other in references.items()]
+                rows.append([name, schedule.strip(" ()") or "constant", group, iqm, *better])
+    return markdown_table(["family", "lr", "reading", "IQM [CI]", "P(> PPO-NoClip)", "P(> PPO)"], rows)
+
+
+def lr_group(algo: str, lr: float) -> str:
+    """The group of ``algo``'s runs at ``lr`` (Table 1's lr is the preset's own group)."""
+    return algo if lr == LRS[-1] else f"{algo} (lr {lr:g})"
+
+
+def _screened(data: Runs) -> list[str]:
+    """The tasks of the lr screening (those with a run at a screened lr)."""
+    groups = {lr_group(algo, lr) for algo in ("ppo-noclip", "robust-ppo-noclip") for lr in LRS[:-1]}
+    return [env for env in data.envs() if any(run.group in groups and run.env == env for run in data.runs)]
+
+
+def _best(data: Runs, env: str, algo: str) -> Optional[tuple[float, float]]:
+    """(lr, mean final return) of ``algo``'s best lr on ``env`` among those with runs (None: no run)."""
+    means = {lr: np.nanmean([run.final_return() for run in data.of(env, lr_group(algo, lr))])
+             for lr in LRS if data.of(env, lr_group(algo, lr))}
+    if not means:
+        return None
+    lr = max(means, key=means.__getitem__)
+    return lr, float(means[lr])
+
+
+def table_paper_lr(data: Runs) -> str:
+    """The lr screening: final return per task, algo and lr (mean [CI] (runs)), each algo's best lr; the last row:
+    whether Robust-PPO-NoClip at its best lr beats PPO-NoClip at its best on every screened task."""
+    rows, wins = [], []
+    for env in _screened(data):
+        best = {algo: _best(data, env, algo) for algo in ("ppo-noclip", "robust-ppo-noclip")}
+        for algo, top in best.items():
+            rows.append([env, algo, *(cell_final(data.of(env, lr_group(algo, lr))) for lr in LRS),
+                         "n/a" if top is None else f"{top[0]:g} ({top[1]:.0f})"])
+        robust, noclip = best["robust-ppo-noclip"], best["ppo-noclip"]
+        wins.append(robust is not None and noclip is not None and robust[1] > noclip[1])
+    if rows:
+        verdict = "yes: both best lrs go to all five tasks" if all(wins) else "no: the screening stops here"
+        rows.append(["every screened task", "Robust at its best > PPO-NoClip at its best?", "", "", "",
+                     f"{verdict} ({sum(wins)} of {len(wins)})"])
+    return markdown_table(["task", "algo", *(f"lr {lr:g}" + (" (Table 1)" if lr == LRS[-1] else "") for lr in LRS),
+                           "best lr (mean final return)"], rows)
+
+
+def load_adam_eps(store: str | Path) -> list[dict[str, Any]]:
+    """The rows of ``ADAM_EPS`` in the store (none if it has no such file)."""
+    path = Path(store) / ADAM_EPS
+    return json.loads(path.read_text())["rows"] if path.exists() else []
+
+
+def table_paper_adam_eps(data: Runs) -> str:
+    """Per reading, network and layer: the share of Adam's coordinates with √v̂ < ε in each window of KL_WINDOWS
+    (the mean over the snapshots of each run in the window, then over runs; (runs))."""
+    rows_in = data.adam_eps
+    if not rows_in:
+        return markdown_table(["reading", "share below ε"], [["n/a", f"no {ADAM_EPS} in the store"]])
+    keys = sorted({(row["group"], row["network"], row["layer"]) for row in rows_in})
+    rows = []
+    for group, network, layer in keys:
+        mine = [row for row in rows_in if (row["group"], row["network"], row["layer"]) == (group, network, layer)]
+        cells = []
+        for first, last in KL_WINDOWS:
+            per_run: dict[tuple[str, int], list[float]] = {}
+            for row in mine:
+                if first <= row["iteration"] <= last:
+                    per_run.setdefault((row["env"], row["seed"]), []).append(row["below"])
+            cells.append(f"{np.mean([np.mean(v) for v in per_run.values()]):.2f} ({len(per_run)})" if per_run
+                         else "n/a")
+        rows.append([group, network, layer, *cells])
+    return markdown_table(["reading", "network", "layer", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)],
+                          rows)
+
+
+TABLES: dict[str, Callable[[Runs], str]] = {
+    "paper-returns": table_paper_returns, "paper-kl": table_paper_kl, "paper-family": table_paper_family,
+    "paper-lr": table_paper_lr, "paper-adam-eps": table_paper_adam_eps,
+}
+"""The section's tables, by block name."""

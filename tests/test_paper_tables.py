@@ -1,0 +1,205 @@
+"""The tables of RESULTS.md's "Which Robust-PPO-NoClip the paper ran" against hand computations, on synthetic runs
+of every reading (the block SGD's lr, Adam's ε, the screened lrs, the annealed schedule), with tasks whose run
+counts differ (every run must count) and Hopper (the rows without it must leave exactly its runs out)."""
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from robustgrad.experiments import paper, records, tables
+from synthetic import fake_run
+from test_report import few_reps  # noqa: F401  (few_reps: 200 bootstrap replications here too)
+
+MUJOCO = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")
+TASKS = (*MUJOCO, "dm_control/cheetah-run-v0")
+RANDOMS = {"HalfCheetah-v5": -300.0, "Hopper-v5": 10.0, "Walker2d-v5": 0.0, "dm_control/cheetah-run-v0": 5.0}
+ITERATIONS = 40
+INNER, EPS = "robust-ppo-noclip (inner lr 8e-05)", "ppo-noclip (Adam ε 0.125)"
+ANNEALED = {"anneal_lr": True}
+# (algo, overrides, group, seeds per task)
+GROUPS = [
+    ("ppo", {}, "ppo", {env: (1, 2) for env in TASKS}),
+    ("ppo-noclip", {}, "ppo-noclip", {env: (1, 2, 3) for env in TASKS}),
+    ("robust-ppo-noclip", {}, "robust-ppo-noclip", {env: (1, 2) for env in TASKS}),
+    ("robust-ppo-noclip", {"gmom_inner_lr": 8e-5}, INNER, {**{env: (1, 2) for env in TASKS}, "Walker2d-v5": (1, 2, 3)}),
+    ("ppo-noclip", {"adam_eps": 0.125}, EPS, {env: (1, 2) for env in TASKS}),
+    *((algo, {"learning_rate": lr}, f"{algo} (lr {lr:g})", {env: (1, 2) for env in ("HalfCheetah-v5", "Walker2d-v5")})
+      for algo in ("ppo-noclip", "robust-ppo-noclip") for lr in (2.5e-5, 5e-5)),
+    *((algo, ANNEALED, f"{algo} (annealed lr)", {env: (1, 2) for env in MUJOCO})
+      for algo in ("ppo", "ppo-noclip", "robust-ppo-noclip")),
+    ("robust-ppo-noclip", {**ANNEALED, "gmom_inner_lr": 8e-5}, f"{INNER} (annealed lr)",
+     {"Walker2d-v5": (1, 2, 3), "HalfCheetah-v5": (1,), "Hopper-v5": (4,)}),
+]
+LEVEL = {group: 300 + 37 * k for k, (_, _, group, _) in enumerate(GROUPS)}
+LEVEL["ppo"] = 900
+LEVEL["robust-ppo-noclip (lr 5e-05)"] = 2000  # the robust best on HalfCheetah (Walker2d: see final_return)
+
+
+def final_return(env, group, seed):
+    value = (1 + TASKS.index(env)) * (LEVEL[group] + 90 * seed)
+    if env == "Walker2d-v5" and group in [paper.lr_group("robust-ppo-noclip", lr) for lr in paper.LRS]:
+        value /= 10  # on Walker2d no robust lr beats PPO-NoClip's best
+    return float(value)
+
+
+def kl(env, group, seed, i):
+    return 1e-3 * (1 + list(LEVEL).index(group)) * (1 + TASKS.index(env)) * seed * (1 + i / 10)
+
+
+def std(env, group, seed, i):
+    return 0.9 * np.exp(-i / (30 + 3 * list(LEVEL).index(group))) / (1 + 0.1 * seed)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("paper")
+    paths = [fake_run(root / group.replace(" ", "_"), env, algo, seed, iterations=ITERATIONS, **over)
+             for algo, over, group, seeds in GROUPS for env, listed in seeds.items() for seed in listed]
+    runs = records.load_records([records.export_run(path, root / "store" / f"{k}.json.gz")
+                                 for k, path in enumerate(paths)])
+    for run in runs:
+        group, seed = run.group, run.config["seed"]
+        for m in run.metrics:
+            m["episodic_return"] = final_return(run.env, group, seed)
+            m["approx_kl"] = kl(run.env, group, seed, m["iteration"])
+            m["policy/action_std"] = std(run.env, group, seed, m["iteration"])
+    return tables.Runs(runs, RANDOMS)
+
+
+def seeds(env, group):
+    return next((listed.get(env, ()) for _, _, g, listed in GROUPS if g == group), ())
+
+
+def score(env, group, seed):
+    ppo = np.mean([final_return(env, "ppo", s) for s in seeds(env, "ppo")])
+    return (final_return(env, group, seed) - RANDOMS[env]) / (ppo - RANDOMS[env])
+
+
+def rows_of(table, key):
+    return {tuple(c.strip() for c in line.split("|")[1:key + 1]): [c.strip() for c in line.split("|")[key + 1:-1]]
+            for line in table.splitlines()[2:]}
+
+
+def value(cell):
+    return float(cell.split()[0])
+
+
+def test_every_reading_is_a_group_of_its_own(data):
+    assert sorted({run.group for run in data.runs}) == sorted(LEVEL)
+
+
+def test_the_returns_table_gives_each_readings_mean_final_return_by_hand(data):
+    table = paper.table_paper_returns(data)
+    assert table.splitlines()[0] == f"| task | ppo | ppo-noclip | robust-ppo-noclip | {INNER} | {EPS} |"
+    rows = rows_of(table, 1)
+    assert list(rows) == [(env,) for env in ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", TASKS[3])]
+    for (env,), cells in rows.items():
+        for group, cell in zip(paper.READINGS, cells):
+            returns = [final_return(env, group, s) for s in seeds(env, group)]
+            assert value(cell) == pytest.approx(np.mean(returns), abs=0.5) and cell.endswith(f"({len(returns)})")
+
+
+def test_the_kl_table_gives_each_readings_window_medians_and_final_std_by_hand(data):
+    rows = rows_of(paper.table_paper_kl(data), 2)
+    assert list(rows) == [(family, group) for family in ("MuJoCo", "dm-control") for group in paper.READINGS]
+    envs = MUJOCO
+    cells = rows[("MuJoCo", INNER)]
+    runs = [(env, s) for env in envs for s in seeds(env, INNER)]
+    assert cells[-1].endswith("(7)")  # every run of every MuJoCo task
+    for (first, last), cell in zip(((1, 16), (17, 64)), cells):
+        medians = [np.median([kl(env, INNER, s, i) for i in range(first, min(last, ITERATIONS) + 1)])
+                   for env, s in runs]
+        assert value(cell) == pytest.approx(np.mean(medians), abs=5e-4)
+    finals = [np.mean([std(env, INNER, s, i) for i in range(ITERATIONS - 9, ITERATIONS + 1)]) for env, s in runs]
+    assert value(cells[-1]) == pytest.approx(np.mean(finals), abs=5e-3)
+    assert cells[2] == cells[3] == "n/a"  # the synthetic runs end at iteration 40
+
+
+def test_the_family_table_uses_every_run_with_and_without_hopper_on_each_schedule(data):
+    table = paper.table_paper_family(data)
+    assert table.splitlines()[0] == "| family | lr | reading | IQM [CI] | P(> PPO-NoClip) | P(> PPO) |"
+    rows = rows_of(table, 3)
+    annealed = [f"{group} (annealed lr)" for group in ("ppo", "ppo-noclip", "robust-ppo-noclip", INNER)]
+    assert list(rows) == [
+        *((scope, lr, group) for scope in ("MuJoCo", "MuJoCo without Hopper")
+          for lr, groups in (("constant", paper.READINGS), ("annealed lr", annealed)) for group in groups),
+        *(("dm-control", "constant", group) for group in paper.READINGS)]
+
+    def columns(group, envs):
+        return [[score(env, group, s) for s in seeds(env, group)] for env in envs]
+
+    def better(x, y):
+        return np.mean([np.mean([(a > b) + 0.5 * (a == b) for a in xs for b in ys]) for xs, ys in zip(x, y)])
+
+    for (scope, lr, group), (iqm, over_noclip, over_ppo) in rows.items():
+        envs = {"MuJoCo": MUJOCO, "MuJoCo without Hopper": ("HalfCheetah-v5", "Walker2d-v5"),
+                "dm-control": TASKS[3:]}[scope]
+        mine = columns(group, envs)
+        assert value(iqm) == pytest.approx(scipy.stats.trim_mean(np.concatenate(mine), 0.25), abs=5e-3)
+        counts = [len(c) for c in mine]
+        assert iqm.endswith(f"({counts[0]}×{len(counts)})" if len(set(counts)) == 1 else
+                            f"({'+'.join(map(str, counts))})")
+        suffix = " (annealed lr)" if lr == "annealed lr" else ""
+        for cell, reference in ((over_noclip, "ppo-noclip" + suffix), (over_ppo, "ppo" + suffix)):
+            if reference == group:
+                assert cell == "n/a"
+            else:
+                assert value(cell) == pytest.approx(better(mine, columns(reference, envs)), abs=5e-3)
+    # the annealed inner-lr reading has Walker2d 3 runs, HalfCheetah 1 and Hopper 1: every one of them counts
+    assert rows[("MuJoCo", "annealed lr", f"{INNER} (annealed lr)")][0].endswith("(1+1+3)")
+    assert rows[("MuJoCo without Hopper", "annealed lr", f"{INNER} (annealed lr)")][0].endswith("(1+3)")
+
+
+def test_the_lr_table_picks_each_algos_best_lr_and_says_whether_robust_wins_everywhere(data):
+    table = paper.table_paper_lr(data)
+    assert table.splitlines()[0] == ("| task | algo | lr 2.5e-05 | lr 5e-05 | lr 8e-05 (Table 1) "
+                                     "| best lr (mean final return) |")
+    rows = rows_of(table, 2)
+    assert list(rows)[:-1] == [(env, algo) for env in ("HalfCheetah-v5", "Walker2d-v5")
+                               for algo in ("ppo-noclip", "robust-ppo-noclip")]
+    wins = []
+    for env in ("HalfCheetah-v5", "Walker2d-v5"):
+        best = {}
+        for algo in ("ppo-noclip", "robust-ppo-noclip"):
+            groups = {2.5e-5: f"{algo} (lr 2.5e-05)", 5e-5: f"{algo} (lr 5e-05)", 8e-5: algo}
+            means = {lr: np.mean([final_return(env, g, s) for s in seeds(env, g)]) for lr, g in groups.items()}
+            lr = max(means, key=means.get)
+            best[algo] = means[lr]
+            cells = rows[(env, algo)]
+            assert [value(c) for c in cells[:3]] == pytest.approx(list(means.values()), abs=0.5)
+            assert cells[3] == f"{lr:g} ({means[lr]:.0f})"
+        wins.append(best["robust-ppo-noclip"] > best["ppo-noclip"])
+    assert wins == [True, False]
+    assert rows[("every screened task", "Robust at its best > PPO-NoClip at its best?")][-1] == (
+        "no: the screening stops here (1 of 2)")
+
+
+def test_the_lr_verdict_is_yes_only_when_robust_wins_on_every_task(data):
+    halfcheetah = [run for run in data.runs if run.env != "Walker2d-v5"]
+    table = paper.table_paper_lr(tables.Runs(halfcheetah, RANDOMS))
+    assert table.splitlines()[-1].endswith("| yes: both best lrs go to all five tasks (1 of 1) |")
+    unscreened = [run for run in data.runs if not (run.env == "Walker2d-v5" and run.group.startswith("robust"))]
+    rows = rows_of(paper.table_paper_lr(tables.Runs(unscreened, RANDOMS)), 2)
+    assert rows[("Walker2d-v5", "robust-ppo-noclip")] == ["n/a"] * 4  # no run: no best, and no win
+    assert rows[("every screened task", "Robust at its best > PPO-NoClip at its best?")][-1] == (
+        "no: the screening stops here (1 of 2)")
+
+
+def test_the_adam_eps_table_averages_each_runs_snapshots_per_window_by_hand():
+    rows_in = [{"env": env, "group": EPS, "seed": seed, "iteration": it, "network": "actor", "layer": "log_std",
+                "coordinates": 6, "below": below}
+               for env, seed, it, below in (("Hopper-v5", 1, 9, 0.5), ("Hopper-v5", 1, 17, 0.25),
+                                            ("Hopper-v5", 1, 25, 0.75), ("Walker2d-v5", 1, 33, 0.0),
+                                            ("Walker2d-v5", 2, 481, 1.0))]
+    rows_in.append({**rows_in[0], "layer": "mean.0", "below": 0.1})
+    rows = rows_of(paper.table_paper_adam_eps(tables.Runs([], {}, adam_eps=rows_in)), 3)
+    assert rows[(EPS, "actor", "log_std")] == ["0.50 (1)", f"{np.mean([0.5, 0.0]):.2f} (2)", "n/a", "1.00 (1)"]
+    assert rows[(EPS, "actor", "mean.0")] == ["0.10 (1)", "n/a", "n/a", "n/a"]
+    assert paper.table_paper_adam_eps(tables.Runs([], {})).endswith(f"| n/a | no {paper.ADAM_EPS} in the store |")
+
+
+def test_the_adam_eps_rows_are_read_from_the_stores_paper_folder(tmp_path):
+    assert paper.load_adam_eps(tmp_path) == []
+    (tmp_path / "paper").mkdir()
+    (tmp_path / "paper" / "adam-eps.json").write_text('{"rows": [{"env": "Hopper-v5"}]}')
+    assert paper.load_adam_eps(str(tmp_path)) == [{"env": "Hopper-v5"}]

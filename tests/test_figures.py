@@ -151,3 +151,15 @@ def test_training_with_probe_records_the_batch_advantages(tmp_path):
     assert [r["iteration"] for r in records] == [1, 2]
     adv = np.asarray(records[0]["advantages"])
     assert adv.shape == (256,) and abs(adv.mean()) < 1e-3 and abs(adv.std() - 1) < 1e-2
+
+
+def test_fig3_is_drawn_only_with_an_ablation_run(run_dirs, tmp_path):
+    runs = records.load_runs(run_dirs)
+    plain = [run for run in runs if run.group in ("ppo", "ppo-noclip", "robust-ppo-noclip")]
+    names = {path.name for path in figures.write_figures(plain, tmp_path / "plain", RANDOM, dpi=30, family="mujoco")}
+    assert "fig5_rewards_mujoco.png" in names and "fig3_ablations_mujoco.png" not in names  # its panels: empty
+    for ablation in ("ppo-advclip", "ppo-noclip (20 epochs)"):
+        mine = plain + [run for run in runs if run.group == ablation]
+        out = tmp_path / ablation.replace(" ", "_")
+        names = {path.name for path in figures.write_figures(mine, out, RANDOM, dpi=30, family="mujoco")}
+        assert "fig3_ablations_mujoco.png" in names

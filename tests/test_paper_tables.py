@@ -192,14 +192,8 @@ def test_the_adam_eps_table_averages_each_runs_snapshots_per_window_by_hand():
                                             ("Hopper-v5", 1, 25, 0.75), ("Walker2d-v5", 1, 33, 0.0),
                                             ("Walker2d-v5", 2, 481, 1.0))]
     rows_in.append({**rows_in[0], "layer": "mean.0", "below": 0.1})
-    rows = rows_of(paper.table_paper_adam_eps(tables.Runs([], {}, adam_eps=rows_in)), 3)
+    rows = rows_of(paper.table_paper_adam_eps(tables.Runs([], {}, {paper.ADAM_EPS: rows_in})), 3)
     assert rows[(EPS, "actor", "log_std")] == ["0.50 (1)", f"{np.mean([0.5, 0.0]):.2f} (2)", "n/a", "1.00 (1)"]
     assert rows[(EPS, "actor", "mean.0")] == ["0.10 (1)", "n/a", "n/a", "n/a"]
     assert paper.table_paper_adam_eps(tables.Runs([], {})).endswith(f"| n/a | no {paper.ADAM_EPS} in the store |")
 
-
-def test_the_adam_eps_rows_are_read_from_the_stores_paper_folder(tmp_path):
-    assert paper.load_adam_eps(tmp_path) == []
-    (tmp_path / "paper").mkdir()
-    (tmp_path / "paper" / "adam-eps.json").write_text('{"rows": [{"env": "Hopper-v5"}]}')
-    assert paper.load_adam_eps(str(tmp_path)) == [{"env": "Hopper-v5"}]

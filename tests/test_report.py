@@ -174,3 +174,39 @@ def test_the_aggregator_section_separates_each_estimator_and_leaves_the_paper_ta
     assert float(cells[0].split()[0]) == pytest.approx(stats.iqm(matrix, reps=50).value, abs=0.006)
     # the paper's own tables ignore the new runs: the robust-ppo-noclip column is the preset's
     assert results.tables(runs, RANDOM)["final-returns"] == results.tables(base, RANDOM)["final-returns"]
+
+
+def test_the_c5_table_gives_all_steps_and_the_last_epoch_by_hand(tmp_path):
+    # 6 minibatches: each phase's last epoch is steps 54-63 of the synthetic 64
+    path = fake_run(tmp_path / "runs", "Hopper-v5", "ppo-noclip", 1, stages=True, num_minibatches=6)
+    [run] = records.load_records([records.export_run(path, tmp_path / "store" / "run.json.gz")])
+    data = tables.Runs([run], RANDOM)
+    [row] = [line for line in claims.table_c5(data).splitlines()[2:]]
+    cells = [c.strip() for c in row.split("|")[2:-1]]
+    off = [r for r in run.tails if r.get("phase") == "off-policy"]
+    expected = []
+    for first in (0, 54):
+        for network, clip in (("actor", "ratio-clip"), ("critic", "value-clip")):
+            means = [np.mean([r["kurtosis"] for r in off if r["network"] == network and r["variant"] == variant
+                              and r["step"] >= first]) for variant in ("update", clip, f"{clip}+grad-clip")]
+            expected.append(" / ".join(f"{m:.2f}" for m in means))
+    assert cells == expected
+    assert cells[0] != cells[2]  # κ^¼ grows with the step in the synthetic records: the last epoch differs
+    gap = dict((quantity, value) for _, quantity, _, value in claims.CLAIMS if "last epoch" in quantity)
+    by_hand = (np.mean([r["kurtosis"] for r in off if r["network"] == "actor" and r["step"] >= 54
+                        and r["variant"] == "ratio-clip+grad-clip"])
+               - np.mean([r["kurtosis"] for r in off if r["network"] == "actor" and r["step"] >= 54
+                          and r["variant"] == "update"]))
+    assert gap["actor κ^¼, ratio-clip + grad-clip − none, last epoch"](run) == pytest.approx(by_hand)
+
+
+def test_a_task_of_three_runs_or_fewer_shows_their_range_not_a_ci():
+    assert tables.spread([1.0, 4.0]) == "2.50 [1.00…4.00]"
+    assert tables.spread([1.0, 2.0, 6.0], 0) == "3 [1…6]"
+    assert tables.spread([7.25]) == "7.25"
+    four = [1.0, 2.0, 3.0, 6.0]
+    assert tables.spread(four) == tables.fmt(stats.task_mean(four)) == "3.00 [1.50, 5.00]"
+    # why: a 95 % percentile bootstrap of the mean of 2 or 3 runs is exactly their range
+    for few in ([1.0, 4.0], [1.0, 2.0, 6.0]):
+        estimate = stats.task_mean(few)
+        assert (estimate.low, estimate.high) == (min(few), max(few))

@@ -135,9 +135,9 @@ def test_the_tamed_table_gives_each_aggregators_iqm_improvements_action_std_and_
                     assert value(cell) == pytest.approx(better(scores, other), abs=5e-3) and cell.endswith("]")
         runs = [(env, seed) for env in FAMILY_TASKS[name] for seed in seeds(env, group)]
         stds = [logged(std, env, group, seed)[-10:].mean() for env, seed in runs if has_std(env, group, seed)]
-        assert value(final_std) == pytest.approx(np.mean(stds), abs=5e-3) and final_std.endswith(f"] ({len(stds)})")
+        assert value(final_std) == pytest.approx(np.mean(stds), abs=5e-3) and final_std.endswith(f"({len(stds)})")
         kls = [np.median(logged(kl, env, group, seed)) for env, seed in runs]
-        assert value(median_kl) == pytest.approx(np.mean(kls), abs=5e-4) and median_kl.endswith(f"] ({len(kls)})")
+        assert value(median_kl) == pytest.approx(np.mean(kls), abs=5e-4) and median_kl.endswith(f"({len(kls)})")
         assert len(median_kl.split()[0].split(".")[1]) == 3
     assert value(rows[("MuJoCo", "robust-ppo-noclip")][1]) == pytest.approx(5.5 / 6, abs=5e-3)  # 750 ties 750
 
@@ -155,7 +155,7 @@ def test_the_tamed_returns_table_gives_each_tasks_final_return_per_aggregator_in
             if not returns:
                 assert cell == "n/a"
             else:
-                assert cell.split()[0] == f"{np.mean(returns):.0f}" and cell.endswith(f"] ({len(returns)})")
+                assert cell.split()[0] == f"{np.mean(returns):.0f}" and cell.endswith(f"({len(returns)})")
 
 
 def test_the_kl_table_gives_every_familys_windows_in_the_section_order(data):
@@ -167,7 +167,7 @@ def test_the_kl_table_gives_every_familys_windows_in_the_section_order(data):
         runs = [(env, seed) for env in FAMILY_TASKS[name] for seed in seeds(env, group)]
         for cell, (first, last) in zip(cells[:3], tamed.KL_WINDOWS):
             medians = [np.median(logged(kl, env, group, seed, first, last)) for env, seed in runs]
-            assert value(cell) == pytest.approx(np.mean(medians), abs=5e-4) and cell.endswith(f"] ({len(runs)})")
+            assert value(cell) == pytest.approx(np.mean(medians), abs=5e-4) and cell.endswith(f"({len(runs)})")
             assert len(cell.split()[0].split(".")[1]) == 3
         assert cells[3] == "n/a"
 
@@ -251,20 +251,25 @@ def stage(row):
 
 
 def test_the_mechanism_table_gives_the_skewness_row_and_every_estimators_row_by_stage_by_hand():
-    table = tamed.table_tamed_mechanism(tables.Runs([], {}, MECHANISM_ROWS))
+    table = tamed.table_tamed_mechanism(tables.Runs([], {}, {tamed.MECHANISM: MECHANISM_ROWS}))
     assert table.splitlines()[0] == ("| estimator | log-std, first | log-std, middle | log-std, last | log-std, all "
-                                     "| P(log-std gap < 0) | network |gap| |")
+                                     "| P(log-std gap < 0) | log-std, abs. gap | network, abs. gap |")
     rows = rows_of(table, key=1)
-    assert list(rows) == [("skewness of the per-sample updates",), *((name,) for name in ESTIMATORS)]
+    assert list(rows) == [("skewness of the per-sample updates",), ("abs. skewness of the per-sample updates",),
+                          *((name,) for name in ESTIMATORS)]
     rows_by_stage = [[r for r in MECHANISM_ROWS if stage(r) == s] for s in ("first", "middle", "last")]
     assert [len(rs) for rs in rows_by_stage] == [6, 6, 9]
+    network_skew = quartiles([r["skew/net"] for r in MECHANISM_ROWS])
     assert rows[("skewness of the per-sample updates",)] == [
         *(quartiles([r["skew/log_std"] for r in rs]) for rs in rows_by_stage),
-        quartiles([r["skew/log_std"] for r in MECHANISM_ROWS]), "", quartiles([r["skew/net"] for r in MECHANISM_ROWS])]
+        quartiles([r["skew/log_std"] for r in MECHANISM_ROWS]), "", "", network_skew]
+    assert rows[("abs. skewness of the per-sample updates",)] == [  # like the network's: the size, not the sign
+        *(quartiles([abs(r["skew/log_std"]) for r in rs]) for rs in rows_by_stage),
+        quartiles([abs(r["skew/log_std"]) for r in MECHANISM_ROWS]), "", "", network_skew]
     for name in ESTIMATORS:
         gaps = np.array([r[f"gap/{name}/log_std"] for r in MECHANISM_ROWS])
         assert rows[(name,)] == [*(quartiles([r[f"gap/{name}/log_std"] for r in rs]) for rs in rows_by_stage),
-                                 quartiles(gaps), f"{np.sum(gaps < 0) / len(gaps):.2f}",
+                                 quartiles(gaps), f"{np.sum(gaps < 0) / len(gaps):.2f}", quartiles(abs(gaps)),
                                  quartiles([r[f"gap/{name}/net"] for r in MECHANISM_ROWS])]
 
 
@@ -275,17 +280,17 @@ def test_the_mechanism_table_says_so_when_the_store_has_no_mechanism_file():
 
 def test_the_mechanism_table_gives_n_a_for_a_stage_that_no_run_reached():
     rows = [{**row, "iteration": 7} for row in MECHANISM_ROWS if row["env"] == "Hopper-v5" and row["iteration"] == 1]
-    table = rows_of(tamed.table_tamed_mechanism(tables.Runs([], {}, rows)), key=1)
+    table = rows_of(tamed.table_tamed_mechanism(tables.Runs([], {}, {tamed.MECHANISM: rows})), key=1)
     skew, gmom = table[("skewness of the per-sample updates",)], table[("gmom",)]
     assert skew[:4] == ["+0.00 [-0.50, +0.50]", "n/a", "n/a", "+0.00 [-0.50, +0.50]"]  # skewness -1, 0, 1
     assert gmom[:4] == ["+2.00 [+1.50, +2.50]", "n/a", "n/a", "+2.00 [+1.50, +2.50]"]  # gaps 1, 2, 3
 
 
 def test_the_mechanism_rows_are_read_from_the_stores_tamed_folder_and_none_without_it(tmp_path):
-    assert tamed.load_mechanism(tmp_path) == []
+    assert tables.load_rows(tmp_path, tamed.MECHANISM) == []
     (tmp_path / "tamed").mkdir()
     (tmp_path / "tamed" / "mechanism.json").write_text(json.dumps({"format": 1, "rows": MECHANISM_ROWS[:2]}))
-    assert tamed.load_mechanism(str(tmp_path)) == MECHANISM_ROWS[:2]
+    assert tables.load_rows(str(tmp_path), tamed.MECHANISM) == MECHANISM_ROWS[:2]
 
 
 def test_the_mechanism_figure_draws_each_estimators_quartiles_of_both_gaps_beside_a_zero_line():
@@ -312,3 +317,20 @@ def test_the_mechanism_figure_draws_each_estimators_quartiles_of_both_gaps_besid
         assert zero.get_linewidth() == 0.8 and zero.get_linestyle() == ":"
     assert axes[0].get_position().x1 < axes[1].get_position().x0  # side by side
     assert axes[0].get_position().x0 < matplotlib.rcParams["figure.subplot.left"]  # tight layout: narrower margins
+
+
+def test_the_replay_table_gives_each_snapshots_ratios_robust_state_over_noclip_state_by_hand():
+    def row(run, iteration, scale):
+        return {"run": run, "iteration": iteration, "logged_kl": 0.01, "action_std": 0.8 / scale,
+                "kl/mean": 0.02 * scale ** 2, "mean_step/mean": 0.5 * scale, "param_step/mean": 0.25,
+                "kl/gmom": 0.01 * scale, "jacobian": 100.0 * scale}
+    rows_in = [row(f"Hopper-v5__{algo}__s1", it, 2.0 if algo.startswith("robust") and it == 9 else 1.0)
+               for algo in ("ppo-noclip", "robust-ppo-noclip") for it in (1, 9)]
+    rows_in.append(row("Walker2d-v5__ppo-noclip__s1", 1, 1.0))  # no robust twin: no row
+    table = tamed.table_tamed_replay(tables.Runs([], {}, {tamed.REPLAYS: rows_in}))
+    rows = rows_of(table)
+    assert list(rows) == [("Hopper-v5", "1"), ("Hopper-v5", "9")]
+    assert rows[("Hopper-v5", "1")] == ["1.00"] * 6 + ["0.50", "2.00"]
+    # at iteration 9 the robust state's σ is half PPO-NoClip's and its steps twice: KL 4×, σ's part 4, step 2
+    assert rows[("Hopper-v5", "9")] == ["4.00", "4.00", "2.00", "1.00", "2.00", "2.00", "0.25", "2.00"]
+    assert tamed.table_tamed_replay(tables.Runs([], {})).endswith(f"| n/a | no {tamed.REPLAYS} in the store |")

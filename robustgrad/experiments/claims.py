@@ -86,41 +86,78 @@ def table_c4(data: Runs) -> str:
     return markdown_table(["task", "stage", "ratios ρ", "actor", "actor/ρ", "critic"], rows)
 
 
+def _heuristic_kurtosis(runs: Sequence[Run], network: str, variant: str, last_epoch: bool = False) -> float:
+    """Mean off-policy κ^¼ of ``network`` under ``variant`` over every step of the stages, or over each phase's last
+    epoch (its last ``num_minibatches`` steps) only; NaN without such records."""
+    ks = []
+    for run in runs:
+        epochs = run.config["policy_epochs" if network == "actor" else "value_epochs"]
+        first = (epochs - 1) * run.config["num_minibatches"] if last_epoch else 0
+        ks += [r["kurtosis"] for r in records.select([run], phase="off-policy", network=network, variant=variant)
+               if isinstance(r.get("kurtosis"), (int, float)) and r["step"] >= first]
+    return float(np.mean(ks)) if ks else float("nan")
+
+
 def table_c5(data: Runs) -> str:
-    """C5: PPO-NoClip off-policy κ^¼ with PPO's heuristics added one at a time (mean over all stages' steps)."""
+    """C5: PPO-NoClip off-policy κ^¼ with PPO's heuristics added one at a time: the mean over all the stages' steps,
+    and over each phase's last epoch (where the ratios have moved furthest from 1)."""
     rows = []
     for env in data.envs():
-        off = records.select(data.of(env, "ppo-noclip"), phase="off-policy")
+        runs = data.of(env, "ppo-noclip")
         cells = []
-        for network, clip in (("actor", "ratio-clip"), ("critic", "value-clip")):
-            values = []
-            for variant in ("update", clip, f"{clip}+grad-clip"):
-                ks = [r["kurtosis"] for r in off if r["network"] == network and r["variant"] == variant
-                      and isinstance(r.get("kurtosis"), (int, float))]
-                values.append(f"{np.mean(ks):.2f}" if ks else "n/a")
-            cells.append(" / ".join(values))
+        for last_epoch in (False, True):
+            for network, clip in (("actor", "ratio-clip"), ("critic", "value-clip")):
+                values = [_heuristic_kurtosis(runs, network, variant, last_epoch)
+                          for variant in ("update", clip, f"{clip}+grad-clip")]
+                cells.append(" / ".join("n/a" if np.isnan(v) else f"{v:.2f}" for v in values))
         rows.append([env, *cells])
-    return markdown_table(["task", "actor: none / ratio-clip / + grad-clip", "critic: none / value-clip / + grad-clip"], rows)
+    return markdown_table(["task", "actor, all steps: none / ratio-clip / + grad-clip",
+                           "critic, all steps: none / value-clip / + grad-clip", "actor, last epoch",
+                           "critic, last epoch"], rows)
 
 
 def table_c7(data: Runs) -> str:
     """C7: KL(π₀ ‖ π) per iteration, the final action std and the final return, constant vs annealed learning
     rate, on the tasks that have annealed runs."""
     rows = []
-    annealed_envs = sorted({run.env for run in data.runs if run.config.get("anneal_lr")})
-    for env in annealed_envs:
-        for group in ("ppo", "ppo-noclip", "ppo-noclip (annealed lr)", "robust-ppo-noclip",
+    for env in _annealed_envs(data):
+        for group in ("ppo", "ppo (annealed lr)", "ppo-noclip", "ppo-noclip (annealed lr)", "robust-ppo-noclip",
                       "robust-ppo-noclip (annealed lr)"):
             runs = data.of(env, group)
             if runs:
                 rows.append([env, group, *kl_summary(runs), final_std(runs), cell_final(runs)])
-    return markdown_table(["task", "algo", "mean KL [CI]", "median KL, 1st / 2nd half", "max KL",
+    return markdown_table(["task", "algo", "mean KL", "median KL, 1st / 2nd half", "max KL",
                    "KL peak (fraction of training)", "final action std", "final return"], rows)
+
+
+def _annealed_envs(data: Runs) -> list[str]:
+    return sorted({run.env for run in data.runs if run.config.get("anneal_lr")})
+
+
+def _mean_kl(runs: Sequence[Run]) -> float:
+    """The mean over runs of each run's mean KL per iteration (NaN without runs)."""
+    means = [metric(run, "approx_kl", np.nanmean) for run in runs]
+    return float(np.nanmean(means)) if means and np.isfinite(means).any() else float("nan")
+
+
+def _times(ratio: float) -> str:
+    return f"{ratio:.2f}×" if np.isfinite(ratio) else "n/a"
+
+
+def table_c7_ratios(data: Runs) -> str:
+    """C7 like for like: PPO-NoClip's mean KL per iteration as a multiple of PPO's, each at the constant lr, each
+    annealed, and annealed against PPO's constant lr."""
+    pairs = (("ppo-noclip", "ppo"), ("ppo-noclip (annealed lr)", "ppo (annealed lr)"),
+             ("ppo-noclip (annealed lr)", "ppo"))
+    rows = [[env, *(_times(_mean_kl(data.of(env, x)) / _mean_kl(data.of(env, y))) for x, y in pairs)]
+            for env in _annealed_envs(data)]
+    return markdown_table(["task", "constant lr: PPO-NoClip ÷ PPO", "annealed: PPO-NoClip ÷ PPO",
+                           "annealed PPO-NoClip ÷ constant-lr PPO"], rows)
 
 
 def table_c6(data: Runs) -> str:
     """C6's mechanism: the policy's action std at the end (mean of the FINAL iterations) and the median
-    per-iteration KL(π₀ ‖ π), per task and algo: mean over runs [95 % CI] (runs)."""
+    per-iteration KL(π₀ ‖ π), per task and algo: mean over runs [range or CI] (runs)."""
     rows = []
     for env in data.envs():
         for algo in ALGOS[:3]:
@@ -158,13 +195,11 @@ def _offpolicy_change(network: str, key: str) -> Callable[[Run], float]:
     return change
 
 
-def _heuristic_gap(network: str, variant: str) -> Callable[[Run], float]:
-    """A run's mean off-policy κ^¼ (all stages' steps) with ``variant``'s heuristics minus that without."""
-    def mean(run: Run, name: str) -> float:
-        ks = [r["kurtosis"] for r in records.select([run], phase="off-policy", network=network, variant=name)
-              if isinstance(r.get("kurtosis"), (int, float))]
-        return float(np.mean(ks)) if ks else float("nan")
-    return lambda run: mean(run, variant) - mean(run, "update")
+def _heuristic_gap(network: str, variant: str, last_epoch: bool = False) -> Callable[[Run], float]:
+    """A run's mean off-policy κ^¼ (all stages' steps, or their last epochs) with ``variant``'s heuristics minus that
+    without."""
+    return lambda run: (_heuristic_kurtosis([run], network, variant, last_epoch)
+                        - _heuristic_kurtosis([run], network, "update", last_epoch))
 
 
 CLAIMS: tuple[tuple[str, str, str, Callable[[Run], float]], ...] = (
@@ -186,6 +221,10 @@ CLAIMS: tuple[tuple[str, str, str, Callable[[Run], float]], ...] = (
     ("C5", "actor κ^¼, ratio-clip + grad-clip − none", "ppo-noclip", _heuristic_gap("actor", "ratio-clip+grad-clip")),
     ("C5", "critic κ^¼, value-clip − none", "ppo-noclip", _heuristic_gap("critic", "value-clip")),
     ("C5", "critic κ^¼, value-clip + grad-clip − none", "ppo-noclip", _heuristic_gap("critic", "value-clip+grad-clip")),
+    ("C5", "actor κ^¼, ratio-clip + grad-clip − none, last epoch", "ppo-noclip",
+     _heuristic_gap("actor", "ratio-clip+grad-clip", last_epoch=True)),
+    ("C5", "critic κ^¼, value-clip + grad-clip − none, last epoch", "ppo-noclip",
+     _heuristic_gap("critic", "value-clip+grad-clip", last_epoch=True)),
 )
 """The claims table's rows: claim, quantity, algo, and the per-run value whose family mean the row gives."""
 
@@ -205,6 +244,6 @@ def table_claims(data: Runs) -> str:
 
 TABLES: dict[str, Callable[[Runs], str]] = {
     "c1": table_c1, "c2": table_c2, "c3": table_c3, "c4": table_c4, "c5": table_c5, "c6": table_c6,
-    "c7": table_c7, "claims": table_claims,
+    "c7": table_c7, "c7-ratios": table_c7_ratios, "claims": table_claims,
 }
 """The claims' tables, by block name."""

@@ -313,7 +313,7 @@ def advantage_histograms(runs: Sequence[Run], group: str = "ppo", panels: int = 
         ax.set_ylabel("count")
         ax.set_title(f"iteration {histograms['iterations'][index]}", fontsize="small")
         ax.legend(fontsize="x-small")
-    fig.suptitle(f"Advantages by sign, {group} on {run.env}", fontsize="medium")
+    fig.suptitle(f"Advantages by sign, {group} on {run.env}, seed {run.config['seed']}", fontsize="medium")
     fig.tight_layout()
     return fig
 
@@ -409,7 +409,9 @@ def write_figures(runs: Sequence[Run], out_dir: str | Path, random: Optional[dic
     run's reward normalised with its own task's PPO and random returns), named ``fig_<name>_<family>.png``.
 
     Fig. 3 and Fig. 5 need ``random`` (env id → random-agent return, :func:`random_returns`) and are left
-    out without it. Figures whose runs are missing (e.g. no A2C run for Fig. 1) draw the curves that exist.
+    out without it; Fig. 3 also without an ablation run (``ppo-advclip``, or PPO-NoClip at other policy epochs),
+    whose panels would be empty. Figures whose runs are missing (e.g. no A2C run for Fig. 1) draw the curves that
+    exist.
 
     Raises:
         ValueError: no run given.
@@ -430,8 +432,9 @@ def write_figures(runs: Sequence[Run], out_dir: str | Path, random: Optional[dic
         ("fig_advantage_signs", advantage_signs),
     ]
     if random:
-        figures += [("fig3_ablations", lambda r: fig3_ablations(r, random)),
-                    ("fig5_rewards", lambda r: fig5_rewards(r, random))]
+        figures.append(("fig5_rewards", lambda r: fig5_rewards(r, random)))
+        if any(run.group == "ppo-advclip" or run.group.endswith(" epochs)") for run in runs):
+            figures.append(("fig3_ablations", lambda r: fig3_ablations(r, random)))
     sets = {family: list(runs)} if family else {env: [run for run in runs if run.env == env]
                                                       for env in sorted({run.env for run in runs})}
     paths = []

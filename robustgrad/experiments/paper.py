@@ -20,9 +20,7 @@ screening runs both unclipped variants at 2.5e-5 and 5e-5 besides Table 1's 8e-5
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-from typing import Any, Callable, Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -31,7 +29,7 @@ from robustgrad.experiments.records import Run
 from robustgrad.experiments.tables import Runs, cell, cell_final, final_std, fmt, markdown_table, median_kl, shape
 from robustgrad.experiments.tamed import KL_WINDOWS
 
-__all__ = ["ADAM_EPS", "LRS", "READINGS", "SCOPES", "TABLES", "load_adam_eps"]
+__all__ = ["ADAM_EPS", "LRS", "READINGS", "SCOPES", "TABLES", "lr_group"]
 
 READINGS = ("ppo", "ppo-noclip", "robust-ppo-noclip", "robust-ppo-noclip (inner lr 8e-05)",
             "ppo-noclip (Adam ε 0.125)")
@@ -56,7 +54,7 @@ def _runs(data: Runs, envs: Sequence[str], group: str) -> list[Run]:
 
 
 def table_paper_returns(data: Runs) -> str:
-    """Final return per task and reading: mean [95 % CI] (runs)."""
+    """Final return per task and reading: mean [range or CI] (runs)."""
     groups = _present(data, READINGS, data.envs())
     rows = [[env, *(cell_final(data.of(env, group)) for group in groups)] for env in data.envs()]
     return markdown_table(["task", *groups], rows)
@@ -135,16 +133,10 @@ def table_paper_lr(data: Runs) -> str:
                            "best lr (mean final return)"], rows)
 
 
-def load_adam_eps(store: str | Path) -> list[dict[str, Any]]:
-    """The rows of ``ADAM_EPS`` in the store (none if it has no such file)."""
-    path = Path(store) / ADAM_EPS
-    return json.loads(path.read_text())["rows"] if path.exists() else []
-
-
 def table_paper_adam_eps(data: Runs) -> str:
     """Per reading, network and layer: the share of Adam's coordinates with √v̂ < ε in each window of KL_WINDOWS
     (the mean over the snapshots of each run in the window, then over runs; (runs))."""
-    rows_in = data.adam_eps
+    rows_in = data.rows.get(ADAM_EPS, [])
     if not rows_in:
         return markdown_table(["reading", "share below ε"], [["n/a", f"no {ADAM_EPS} in the store"]])
     keys = sorted({(row["group"], row["network"], row["layer"]) for row in rows_in})

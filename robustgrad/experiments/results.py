@@ -21,9 +21,9 @@ from typing import Any, Callable, Optional, Sequence
 
 from robustgrad.experiments import claims, figures, paper, records, tamed, tables as run_tables
 from robustgrad.experiments.records import Run
-from robustgrad.experiments.tables import FAMILIES, Runs, family_of
+from robustgrad.experiments.tables import FAMILIES, Runs, family_of, load_rows
 
-__all__ = ["TABLES", "build", "load_store", "tables", "update_results"]
+__all__ = ["ROW_FILES", "TABLES", "build", "load_store", "tables", "update_results"]
 
 TABLES: dict[str, Callable[[Runs], str]] = {**run_tables.TABLES, **claims.TABLES, **tamed.TABLES, **paper.TABLES}
 """The generated tables of RESULTS.md, by block name."""
@@ -35,11 +35,14 @@ def load_store(store: str | Path) -> list[Run]:
     return records.load_records(sorted(Path(store).rglob("*.json.gz")))
 
 
-def tables(runs: Sequence[Run], random: dict[str, float], mechanism: Sequence[dict[str, Any]] = (),
-           adam_eps: Sequence[dict[str, Any]] = ()) -> dict[str, str]:
-    """Every table of :data:`TABLES` as Markdown (``mechanism``, ``adam_eps``: the rows of the store's
-    ``tamed/mechanism.json`` and ``paper/adam-eps.json``)."""
-    data = Runs(runs, random, mechanism, adam_eps)
+ROW_FILES = (tamed.MECHANISM, tamed.REPLAYS, paper.ADAM_EPS)
+"""The store's files of rows (outputs of the examples that measure snapshots) that tables read."""
+
+
+def tables(runs: Sequence[Run], random: dict[str, float],
+           rows: Optional[dict[str, Sequence[dict[str, Any]]]] = None) -> dict[str, str]:
+    """Every table of :data:`TABLES` as Markdown (``rows``: the store's :data:`ROW_FILES`, name → rows)."""
+    data = Runs(runs, random, rows)
     return {name: make(data) for name, make in TABLES.items()}
 
 
@@ -87,10 +90,11 @@ def build(store: str | Path, out_dir: str | Path, results: Optional[str | Path] 
     if annealed_envs:
         members = [run for run in presets if run.env in annealed_envs and run.config["algo"] != "a2c"]
         written.append(figures.save(figures.kl_curves(members), out_dir / "fig_kl_annealed_lr.png", dpi))
-    mechanism = tamed.load_mechanism(store)
-    if mechanism:
-        written.append(figures.save(tamed.mechanism_figure(mechanism), out_dir / "fig_tamed_mechanism.png", dpi))
+    rows = {name: load_rows(store, name) for name in ROW_FILES}
+    if rows[tamed.MECHANISM]:
+        written.append(figures.save(tamed.mechanism_figure(rows[tamed.MECHANISM]), out_dir / "fig_tamed_mechanism.png",
+                                    dpi))
     if results is not None:
-        update_results(results, tables(runs, random, mechanism, paper.load_adam_eps(store)))
+        update_results(results, tables(runs, random, rows))
         written.append(Path(results))
     return written

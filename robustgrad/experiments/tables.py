@@ -8,7 +8,8 @@ Conventions (stated once, used by every table):
   carried forward over iterations that finish no episode); ``early`` is the same at 150k steps;
 - the **normalised score** is (R − R_random) / (R_PPO,max − R_random), R_PPO,max the largest seed-averaged
   per-iteration return of the ``ppo`` runs on that task (the paper's Fig. 5 reference);
-- per task: mean over runs [95 % bootstrap CI] (n runs); across a family's tasks: the IQM and the probability
+- per task: mean over runs [min…max] (n runs) up to :data:`SEED_RANGE` runs, mean [95 % bootstrap CI] beyond;
+  across a family's tasks: the IQM and the probability
   of improvement with stratified-bootstrap 95 % CIs over every run of every task (:mod:`robustgrad.experiments.stats`;
   "(3×3)": 3 runs on each of 3 tasks, "(5+5+3)": counts that differ);
 - on-policy statistics "a → b": mean over runs of the first :data:`WINDOW` probed iterations → the last ones;
@@ -17,8 +18,10 @@ Conventions (stated once, used by every table):
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
-from typing import Any, Callable, Optional, Sequence
+from pathlib import Path
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -26,8 +29,9 @@ from robustgrad.experiments import records, stats
 from robustgrad.experiments.records import Run
 
 __all__ = [
-    "ALGOS", "CLEANRL_V4", "FAMILIES", "TABLES", "WINDOW", "Runs", "cell", "cell_final", "family_of", "final_std", "fmt",
-    "kl_summary", "markdown_table", "median_kl", "metric", "shape", "signed", "window_median",
+    "ALGOS", "CLEANRL_V4", "FAMILIES", "SEED_RANGE", "TABLES", "WINDOW", "Runs", "cell", "cell_final", "family_of",
+    "final_std", "fmt", "kl_summary", "load_rows", "markdown_table", "median_kl", "metric", "shape", "signed", "spread",
+    "window_median",
 ]
 
 EARLY_STEP = 150_000
@@ -59,15 +63,13 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 class Runs:
     """The store's runs, indexed the ways the tables need them, and the store's other rows the tables read
-    (``mechanism``: :func:`robustgrad.experiments.tamed.load_mechanism`, ``adam_eps``:
-    :func:`robustgrad.experiments.paper.load_adam_eps`)."""
+    (``rows``: file in the store → its rows, :func:`load_rows`; a file the store lacks has none)."""
 
-    def __init__(self, runs: Sequence[Run], random: dict[str, float], mechanism: Sequence[dict[str, Any]] = (),
-                 adam_eps: Sequence[dict[str, Any]] = ()) -> None:
+    def __init__(self, runs: Sequence[Run], random: dict[str, float],
+                 rows: Optional[Mapping[str, Sequence[dict[str, Any]]]] = None) -> None:
         self.runs = list(runs)
         self.random = random
-        self.mechanism = list(mechanism)
-        self.adam_eps = list(adam_eps)
+        self.rows = {name: list(values) for name, values in (rows or {}).items()}
         self.main = [run for run in runs if not run.config.get("anneal_lr")]
         normalised = stats.normalised_returns(self.runs, random)  # the reference: the constant-lr ppo runs
         self.normalised = {id(run): normalised[i] for i, run in enumerate(self.runs) if i in normalised}
@@ -116,33 +118,74 @@ def shape(scores: Optional[dict[str, np.ndarray]]) -> str:
     return f" ({'+'.join(map(str, counts))})"
 
 
+SEED_RANGE = 3
+"""Up to this many runs a task, a per-task interval is the runs' range ``[min…max]``: a 95 % percentile bootstrap
+of the mean of 2 or 3 runs returns exactly that range, which covers the true mean only about half (2 runs) or
+three quarters (3 runs) of the time, so it is not printed as a CI."""
+
+
+def spread(values: Sequence[float], digits: int = 2) -> str:
+    """One task's runs: ``mean [min…max]`` up to :data:`SEED_RANGE` runs (one run: its value alone), else
+    ``mean [95 % bootstrap CI]``."""
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    if len(values) <= SEED_RANGE:
+        return f"{np.mean(values):.{digits}f} [{min(values):.{digits}f}…{max(values):.{digits}f}]"
+    return fmt(stats.task_mean(values), digits)
+
+
+def load_rows(store: str | Path, name: str) -> list[dict[str, Any]]:
+    """The ``rows`` of the JSON file ``name`` in the store (none if the store has no such file): the outputs of the
+    examples that measure snapshots (``tamed/mechanism.json``, ``tamed/replay-states.json``,
+    ``paper/adam-eps.json``)."""
+    path = Path(store) / name
+    return json.loads(path.read_text())["rows"] if path.exists() else []
+
+
 def cell(runs: Sequence[Run], value: Callable[[Run], float], digits: int) -> str:
-    """``value`` of each run with a finite one: mean [95 % CI] (runs)."""
+    """``value`` of each run with a finite one: :func:`spread` (runs)."""
     values = [v for v in (value(run) for run in runs) if np.isfinite(v)]
-    return f"{fmt(stats.task_mean(values), digits)} ({len(values)})" if values else "n/a"
+    return f"{spread(values, digits)} ({len(values)})" if values else "n/a"
 
 
 def cell_final(runs: Sequence[Run], step: Optional[int] = None, digits: int = 0) -> str:
     return cell(runs, lambda run: run.final_return(step), digits)
 
 
-def table_compute(data: Runs) -> str:
-    """Runs, environment steps and compute per sweep and algo (one core per run)."""
-    rows, keyed = [], defaultdict(list)
+def _compute(data: Runs) -> dict[tuple[str, str], tuple[int, int, float]]:
+    """Per (sweep, group): runs, environment steps and core-hours (one core per run)."""
+    keyed = defaultdict(list)
     for run in data.runs:
         keyed[(run.source.parent.name, run.group)].append(run)
-    total_hours = 0.0
-    for (sweep, group), members in sorted(keyed.items()):
-        hours = sum(sum(m.get("wall_s") or 0.0 for m in run.metrics) for run in members) / 3600
-        steps = sum(run.metrics[-1]["global_step"] for run in members if run.metrics)
-        total_hours += hours
-        rows.append([sweep, group, str(len(members)), f"{steps / 1e6:.1f}M", f"{hours:.1f}"])
-    rows.append(["all", "", str(len(data.runs)), "", f"**{total_hours:.1f}**"])
+    return {key: (len(members), sum(run.metrics[-1]["global_step"] for run in members if run.metrics),
+                  sum(sum(m.get("wall_s") or 0.0 for m in run.metrics) for run in members) / 3600)
+            for key, members in sorted(keyed.items())}
+
+
+def table_compute(data: Runs) -> str:
+    """Runs, environment steps and compute per sweep and algo (one core per run)."""
+    compute = _compute(data)
+    rows = [[sweep, group, str(runs), f"{steps / 1e6:.1f}M", f"{hours:.1f}"]
+            for (sweep, group), (runs, steps, hours) in compute.items()]
+    rows.append(["all", "", str(len(data.runs)), "", f"**{sum(h for _, _, h in compute.values()):.1f}**"])
     return markdown_table(["sweep", "algo", "runs", "env steps", "core-hours"], rows)
 
 
+def table_status(data: Runs) -> str:
+    """The report's status line: the store's runs and core-hours (table "compute"), per sweep."""
+    compute = _compute(data)
+    sweeps: dict[str, int] = defaultdict(int)
+    for (sweep, _), (runs, _, _) in compute.items():
+        sweeps[sweep] += runs
+    steps = sum(steps for _, steps, _ in compute.values())
+    hours = sum(hours for _, _, hours in compute.values())
+    listed = ", ".join(f"{sweep} {runs}" for sweep, runs in sweeps.items())
+    return (f"**The store holds {len(data.runs)} runs** ({steps / 1e6:.0f}M environment steps, {hours:.1f} core-hours, "
+            f"table \"compute\"; by sweep: {listed}), and every table below is generated from them.")
+
+
 def table_final_returns(data: Runs) -> str:
-    """Final return per task and algo: mean [95 % CI] (runs)."""
+    """Final return per task and algo: mean [range or CI] (runs)."""
     rows = [[env, *(cell_final(data.of(env, algo)) for algo in ALGOS)] for env in data.envs()]
     return markdown_table(["task", *ALGOS], rows)
 
@@ -154,7 +197,7 @@ def table_normalised(data: Runs) -> str:
         cells = []
         for algo in ALGOS:
             scores = [s for s in (data.score(run) for run in data.of(env, algo)) if np.isfinite(s)]
-            cells.append(f"{fmt(stats.task_mean(scores))} ({len(scores)})" if scores else "n/a")
+            cells.append(f"{spread(scores)} ({len(scores)})" if scores else "n/a")
         rows.append([env, *cells])
     for family, name in FAMILIES.items():
         cells = []
@@ -195,7 +238,7 @@ def table_baseline(data: Runs) -> str:
     for env_v4, (mean, std) in CLEANRL_V4.items():
         env = env_v4.replace("-v4", "-v5")
         rows.append([env, cell_final(data.of(env, "ppo")), f"{mean:.0f} ± {std:.0f} (3)"])
-    header = ["task", "ours: ppo, v5, mean [95 % CI] (runs)", "CleanRL ppo_continuous_action, v4, mean ± std (runs)"]
+    header = ["task", "ours: ppo, v5, mean [min…max] (runs)", "CleanRL ppo_continuous_action, v4, mean ± std (runs)"]
     return markdown_table(header, rows)
 
 
@@ -220,7 +263,7 @@ def metric(run: Run, key: str, reduce: Callable[[np.ndarray], float]) -> float:
 
 
 def final_std(runs: Sequence[Run]) -> str:
-    """The policy's action std, mean of the FINAL iterations: mean over runs [95 % CI] (runs)."""
+    """The policy's action std, mean of the FINAL iterations: mean over runs [range or CI] (runs)."""
     return cell(runs, lambda run: metric(run, "policy/action_std", lambda v: np.nanmean(v[-records.FINAL:])), 2)
 
 
@@ -245,7 +288,7 @@ def kl_summary(runs: Sequence[Run]) -> tuple[str, str, str, str]:
     length = min(len(c) for c in curves)
     mean_curve = np.nanmean(np.stack([c[:length] for c in curves]), axis=0)
     smooth = np.convolve(mean_curve, np.ones(records.FINAL) / records.FINAL, "valid")
-    return (fmt(stats.task_mean([np.nanmean(c) for c in curves]), 3), f"{halves[0]:.3f} / {halves[1]:.3f}",
+    return (spread([np.nanmean(c) for c in curves], 3), f"{halves[0]:.3f} / {halves[1]:.3f}",
             f"{max(np.nanmax(c) for c in curves):.2f}", f"{(np.argmax(smooth) + records.FINAL / 2) / length:.2f}")
 
 
@@ -254,7 +297,7 @@ def signed(estimate: stats.Estimate) -> str:
 
 
 TABLES: dict[str, Callable[[Runs], str]] = {
-    "compute": table_compute, "final-returns": table_final_returns, "normalised": table_normalised,
+    "status": table_status, "compute": table_compute, "final-returns": table_final_returns, "normalised": table_normalised,
     "early": table_early, "improvement": table_improvement, "baseline": table_baseline, "stages": table_stages,
 }
 """The tables of the runs as a whole, by block name."""

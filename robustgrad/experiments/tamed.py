@@ -9,6 +9,8 @@ at 1M steps against the plain mean, and the mechanism sample by sample (conventi
   training the steps grow);
 - ``tamed-kl-split``: in the same windows, each aggregator's KL against PPO-NoClip's run of the same task and seed,
   split into the part of its smaller action std and the rest (the action mean's larger steps);
+- ``tamed-replay``: from ``tamed/replay-states.json``, the replays of "The step or the state?" as ratios, robust
+  run's state against PPO-NoClip's;
 - ``tamed-mechanism``: from ``tamed/mechanism.json`` (``examples/estimators_on_snapshots.py`` on PPO-NoClip
   snapshots): per estimator, its update minus the mean's in units of the mean's standard error, for the log-std
   (signed: below 0 lowers σ) and the network's weights (median |gap|), and the skewness of the per-sample updates.
@@ -16,8 +18,6 @@ at 1M steps against the plain mean, and the mechanism sample by sample (conventi
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
@@ -28,7 +28,7 @@ from robustgrad.experiments.tables import (
     FAMILIES, Runs, cell, cell_final, final_std, fmt, markdown_table, median_kl, metric, shape, window_median,
 )
 
-__all__ = ["GROUPS", "KL_WINDOWS", "MECHANISM", "TABLES", "load_mechanism", "mechanism_figure"]
+__all__ = ["GROUPS", "KL_WINDOWS", "MECHANISM", "REPLAYS", "TABLES", "mechanism_figure"]
 
 GROUPS = (
     "ppo-noclip", "robust-ppo-noclip", "robust-ppo-noclip [gmom, log-std mean]",
@@ -39,6 +39,8 @@ GROUPS = (
 """The rows of the section's tables, in order (those with no run are left out)."""
 MECHANISM = "tamed/mechanism.json"
 """Where in the store the sample-by-sample rows are."""
+REPLAYS = "tamed/replay-states.json"
+"""Where in the store the replays of "The step or the state?" are."""
 STAGES = ("first", "middle", "last")
 STD = "policy/action_std"
 """The metric of the policy's action std (after each update)."""
@@ -73,7 +75,7 @@ def table_tamed(data: Runs) -> str:
 
 
 def table_tamed_returns(data: Runs) -> str:
-    """Final return per task and aggregator: mean [95 % CI] (runs)."""
+    """Final return per task and aggregator: mean [range or CI] (runs)."""
     groups = _present(data)
     rows = [[env, *(cell_final(data.of(env, group)) for group in groups)] for env in data.envs()]
     return markdown_table(["task", *groups], rows)
@@ -125,12 +127,6 @@ def table_tamed_kl_split(data: Runs) -> str:
                           rows)
 
 
-def load_mechanism(store: str | Path) -> list[dict[str, Any]]:
-    """The rows of ``MECHANISM`` in the store (none if it has no such file)."""
-    path = Path(store) / MECHANISM
-    return json.loads(path.read_text())["rows"] if path.exists() else []
-
-
 def _estimators(rows: Sequence[dict[str, Any]]) -> list[str]:
     return sorted({key.split("/")[1] for row in rows for key in row if key.startswith("gap/")},
                   key=lambda name: (name.split()[0] != "gmom", name))
@@ -146,7 +142,7 @@ def _stage_of(rows: Sequence[dict[str, Any]]) -> Callable[[dict[str, Any]], str]
 
 
 def _median_iqr(values: Sequence[float]) -> str:
-    if not values:
+    if not len(values):
         return "n/a"
     low, mid, high = np.percentile(values, [25, 50, 75])
     return f"{mid:+.2f} [{low:+.2f}, {high:+.2f}]"
@@ -155,21 +151,58 @@ def _median_iqr(values: Sequence[float]) -> str:
 def table_tamed_mechanism(data: Runs) -> str:
     """Per estimator: its update minus the mean's, in units of the mean's standard error, median [interquartile
     range] over the minibatches of the snapshots: the log-std's (signed, per stage and overall, and the fraction
-    below 0) and the network's (median |gap|); first row: the skewness of the per-sample updates."""
-    rows_in = data.mechanism
+    below 0), the log-std's |gap| and the network's (median |gap| over its coordinates), like for like; first rows:
+    the skewness of the per-sample updates, signed and as |skewness| (the network's is always |skewness|)."""
+    rows_in = data.rows.get(MECHANISM, [])
     if not rows_in:
         return markdown_table(["estimator", "log-std gap (SE)"], [["n/a", "no tamed/mechanism.json in the store"]])
     stage = _stage_of(rows_in)
-    header = ["estimator", *(f"log-std, {s}" for s in STAGES), "log-std, all", "P(log-std gap < 0)", "network |gap|"]
-    skew = ["skewness of the per-sample updates",
-            *(_median_iqr([r["skew/log_std"] for r in rows_in if stage(r) == s]) for s in STAGES),
-            _median_iqr([r["skew/log_std"] for r in rows_in]), "", _median_iqr([r["skew/net"] for r in rows_in])]
-    rows = [skew]
+    header = ["estimator", *(f"log-std, {s}" for s in STAGES), "log-std, all", "P(log-std gap < 0)",
+              "log-std, abs. gap", "network, abs. gap"]
+
+    def by_stage(key: str, size: Callable[[float], float] = float) -> list[str]:
+        return [*(_median_iqr([size(r[key]) for r in rows_in if stage(r) == s]) for s in STAGES),
+                _median_iqr([size(r[key]) for r in rows_in])]
+
+    network_skew = _median_iqr([r["skew/net"] for r in rows_in])
+    rows = [["skewness of the per-sample updates", *by_stage("skew/log_std"), "", "", network_skew],
+            ["abs. skewness of the per-sample updates", *by_stage("skew/log_std", abs), "", "", network_skew]]
     for name in _estimators(rows_in):
         gaps = [r[f"gap/{name}/log_std"] for r in rows_in]
-        rows.append([name, *(_median_iqr([r[f"gap/{name}/log_std"] for r in rows_in if stage(r) == s]) for s in STAGES),
-                     _median_iqr(gaps), f"{np.mean(np.array(gaps) < 0):.2f}",
-                     _median_iqr([r[f"gap/{name}/net"] for r in rows_in])])
+        rows.append([name, *by_stage(f"gap/{name}/log_std"), f"{np.mean(np.array(gaps) < 0):.2f}",
+                     _median_iqr(np.abs(gaps)), _median_iqr([r[f"gap/{name}/net"] for r in rows_in])])
+    return markdown_table(header, rows)
+
+
+def table_tamed_replay(data: Runs) -> str:
+    """From ``REPLAYS`` (``examples/aggregator_from_snapshot.py`` on a PPO-NoClip and a Robust-PPO-NoClip run of each
+    task, same seed): per task and snapshot, the mean's replayed phase from the robust run's state against from
+    PPO-NoClip's, as ratios: its KL, split into σ's part (σ_NoClip / σ)² (the runs' action std after that iteration)
+    and the squared step of the action mean, that step split into the parameter step ‖Δθ‖² and the sensitivity
+    E‖Δμ‖² / ‖Δθ‖², and the mean squared Jacobian E‖∂μ/∂θ‖²_F; Block-GMOM's replayed KL from the robust state
+    against the mean's; and PPO-NoClip's replay against its run's logged KL (a fresh Adam in every replay)."""
+    rows_in = data.rows.get(REPLAYS, [])
+    header = ["task", "iteration", "KL", "σ's part", "action-mean step", "parameter step", "sensitivity", "Jacobian",
+              "Block-GMOM ÷ mean (robust state)", "NoClip replay ÷ logged"]
+    runs = {(row["run"], row["iteration"]): row for row in rows_in}
+    rows = []
+    for run, iteration in sorted(runs, key=lambda key: (key[0].split("__")[0], key[1])):
+        env, algo, seed = run.split("__")
+        twin = runs.get((f"{env}__robust-ppo-noclip__{seed}", iteration))
+        if algo != "ppo-noclip" or twin is None:
+            continue
+        noclip = runs[(run, iteration)]
+
+        def ratio(key: str) -> float:
+            return twin[key] / noclip[key]
+
+        step = ratio("mean_step/mean")
+        rows.append([env, str(iteration), *(f"{value:.2f}" for value in (
+            ratio("kl/mean"), (noclip["action_std"] / twin["action_std"]) ** 2, step, ratio("param_step/mean"),
+            step / ratio("param_step/mean"), ratio("jacobian"), twin["kl/gmom"] / twin["kl/mean"],
+            noclip["kl/mean"] / noclip["logged_kl"]))])
+    if not rows:
+        return markdown_table(["task", "replays"], [["n/a", f"no {REPLAYS} in the store"]])
     return markdown_table(header, rows)
 
 
@@ -192,6 +225,6 @@ def mechanism_figure(rows: Sequence[dict[str, Any]]) -> Any:
 
 TABLES: dict[str, Callable[[Runs], str]] = {
     "tamed": table_tamed, "tamed-returns": table_tamed_returns, "tamed-kl": table_tamed_kl,
-    "tamed-kl-split": table_tamed_kl_split, "tamed-mechanism": table_tamed_mechanism,
+    "tamed-kl-split": table_tamed_kl_split, "tamed-mechanism": table_tamed_mechanism, "tamed-replay": table_tamed_replay,
 }
 """The section's tables, by block name."""

@@ -122,7 +122,7 @@ class Args:
     policy_epochs: int = 10
     """Epochs of the policy phase (actor steps) per iteration; 20 or 30 for the off-policy ablation (Sec. 4.2)."""
     anneal_lr: bool = False
-    """Anneal the learning rate linearly to 0 over the run, lr·(1 − (iteration − 1)/iterations), as the paper's code base does (Table 1 does not: off)."""
+    """Anneal the learning rate linearly to 0 over the run, lr·(1 − (iteration − 1)/iterations), as the code base whose configuration Table 1 matches does (MadryLab/implementation-matters, src/MuJoCo.json; Table 1 does not say: off)."""
     max_grad_norm: Optional[float] = 0.5
     """Clip each network's gradient to this global L2 norm (None: no clipping)."""
     aggregator: Estimator = "mean"

@@ -6,8 +6,9 @@ Needs the ``sb3`` extra (``pip install robustgrad[sb3]``: ``stable-baselines3>=2
 a minibatch of the rollout just collected (the policy-gradient term ``-min(Â ρ, Â clip(ρ))`` and the entropy term
 for the actor, the value term for the critic), twice: with the policy that collected it (on-policy, ρ = 1; the
 advantage ``Â``, normalised as SB3 does, as scalar) and, after SB3's ``train()``, with the trained policy
-(off-policy; ``Â`` and the ratio ``ρ`` as scalars), each split by sign. The statistics go to SB3's logger at their
-own step (``tails/on-policy/actor/kurtosis``, ...: its TensorBoard shows them) and optionally to a JSONL file.
+(off-policy; ``Â`` and the ratio ``ρ`` as scalars), each split by sign. The statistics go to SB3's logger for its
+next dump (``tails/on-policy/actor/kurtosis``, ...: its CSV and TensorBoard show them) and optionally to a JSONL
+file.
 Training does not change: the probe reads no global RNG and writes no ``.grad``.
 
 :class:`RobustPPO` is SB3's PPO with each minibatch step aggregated by Block-GMOM (Sec. 5, Alg. 1) through
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-from collections import defaultdict
 from pathlib import Path
 from typing import Any, NamedTuple, Optional, Union
 
@@ -134,8 +134,12 @@ class GradientTailCallback(BaseCallback):
       advantage and the likelihood ratio ρ ≠ 1 as scalars (the paper's off-policy question: how far the trained
       policy's ratios spread on the data it was trained on).
 
-    Every report reaches SB3's logger at its own step (``tails/<phase>/<network>/<statistic>``, written at once
-    with ``timesteps`` as the step, so none is overwritten before SB3's next dump), and optionally a JSONL file.
+    Every report goes to SB3's logger (``tails/<phase>/<network>/<statistic>``) for SB3's next dump, so each row of
+    its CSV and TensorBoard holds SB3's own values and the latest report (with ``log_interval`` > 1 a dump holds the
+    last of the reports since the one before; SB3 does not dump after ``learn`` returns, so the last off-policy
+    report reaches only :attr:`history` and the JSONL file). The tail keys skip SB3's ``stdout`` and ``log``
+    formats, whose writer truncates long keys. Every report also goes to :attr:`history` and optionally a JSONL
+    file.
     Training does not change: the callback reads no global RNG and writes no ``.grad``.
 
     Args:
@@ -239,17 +243,11 @@ class GradientTailCallback(BaseCallback):
         self._write(values)
 
     def _write(self, values: dict[str, float]) -> None:
-        """``values`` to SB3's logger at this measurement's own step, leaving what SB3 has recorded for its next
-        dump where it is (a dump of the logger's current values would write SB3's own too early)."""
-        logger = self.logger
-        pending = logger.name_to_value, logger.name_to_count, logger.name_to_excluded
-        logger.name_to_value, logger.name_to_count, logger.name_to_excluded = defaultdict(float), defaultdict(int), {}
-        try:
-            for key, value in values.items():
-                logger.record(key, value)
-            logger.dump(step=self.num_timesteps)
-        finally:
-            logger.name_to_value, logger.name_to_count, logger.name_to_excluded = pending
+        """``values`` to SB3's logger for its next dump (as SB3's own ``train/`` values go), kept out of its
+        ``stdout`` and ``log`` formats: their writer truncates keys to 36 characters, where these long keys
+        collide, and SB3 itself records its long keys the same way."""
+        for key, value in values.items():
+            self.logger.record(key, value, exclude=("stdout", "log"))
 
 
 class RobustPPO(PPO):
@@ -264,7 +262,9 @@ class RobustPPO(PPO):
     Other arguments are SB3's PPO's; ``VecNormalize``, callbacks and several envs work unchanged.
 
     ``save`` writes the optimizer's state as SB3's own PPO does (one Adam state over the policy's parameters), so a
-    stock ``PPO.load("robust.zip")`` reads a RobustPPO model (for evaluation, rl-zoo, the hub tools); the robust
+    stock ``PPO.load("robust.zip")`` reads a RobustPPO model (for evaluation, rl-zoo, the hub tools) and continues
+    training it as SB3's PPO (the minibatch mean; the clips the RobustPPO had off stay off: they are saved as
+    infinite clips, which SB3 applies as no-ops); the robust
     optimizer's own state (its per-block inner optimizers) sits beside it, under the key ``"robustgrad"`` of that
     state, where ``RobustPPO.load`` finds it and SB3's Adam ignores it.
 
@@ -308,9 +308,12 @@ class RobustPPO(PPO):
         self.scope = scope
         self.trim = trim
         self.clip_factor = clip_factor
+        # no ratio or gradient-norm clip is an infinite one, so that a stock PPO.load of the saved model, which
+        # clips with these values, continues training without them (a clip at infinity changes nothing)
         super().__init__(policy, env, learning_rate=learning_rate,
                          clip_range=float("inf") if clip_range is None else clip_range,
-                         clip_range_vf=clip_range_vf, max_grad_norm=max_grad_norm, **kwargs)
+                         clip_range_vf=clip_range_vf,
+                         max_grad_norm=float("inf") if max_grad_norm is None else max_grad_norm, **kwargs)
 
     def _setup_model(self) -> None:
         super()._setup_model()
@@ -329,7 +332,7 @@ class RobustPPO(PPO):
         groups = actor_critic_parameters(policy) if self.scope == "group" else {"all": list(policy.parameters())}
         outer = policy.optimizer_class([{"params": params} for params in groups.values()],
                                        lr=self.lr_schedule(1), **policy.optimizer_kwargs)
-        if self.max_grad_norm is not None:  # SB3's clip, on the estimate the outer optimizer is about to apply
+        if math.isfinite(self.max_grad_norm):  # SB3's clip, on the estimate the outer optimizer is about to apply
             outer.register_step_pre_hook(functools.partial(_clip_grad_norm, list(policy.parameters()),
                                                            self.max_grad_norm))
         inner = self.inner or functools.partial(torch.optim.SGD, lr=self.inner_lr)
@@ -397,7 +400,7 @@ class RobustPPO(PPO):
             optimizer.backward(terms.total(self.ent_coef, self.vf_coef))
         else:
             loss.backward()
-            if self.max_grad_norm is not None:
+            if math.isfinite(self.max_grad_norm):
                 torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
         optimizer.step()
 

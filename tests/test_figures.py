@@ -163,3 +163,12 @@ def test_fig3_is_drawn_only_with_an_ablation_run(run_dirs, tmp_path):
         out = tmp_path / ablation.replace(" ", "_")
         names = {path.name for path in figures.write_figures(mine, out, RANDOM, dpi=30, family="mujoco")}
         assert "fig3_ablations_mujoco.png" in names
+
+
+def test_paper_figures_of_a_run_shorter_than_the_kl_window(tmp_path):
+    short = fake_run(tmp_path / "runs", "Hopper-v5", "ppo-noclip", 1, iterations=figures.KL_SMOOTH - 4)
+    plot_main(["paper", str(short), "--out", str(tmp_path / "figs"), "--dpi", "30"])
+    assert (tmp_path / "figs" / "fig_kl_Hopper-v5.png").exists()
+    records = [{"_run": 0, "it": i, "v": float(i)} for i in range(1, 4)] + [{"_run": 1, "it": 1, "v": 9.0}]
+    xs, mean, _ = stats.mean_curve(records, "it", "v", smooth=10)  # 3 x's under a window of 10: their mean
+    assert xs.tolist() == [3] and mean.tolist() == [pytest.approx((2.0 + 9.0) / 2)]

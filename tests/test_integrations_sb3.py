@@ -166,28 +166,33 @@ def test_the_ratio_statistics_come_from_the_trained_policy_on_the_same_samples()
         assert record["ratio/pos/count"] == record["n"] == 64  # ρ > 0
 
 
-def test_every_measurement_reaches_sb3s_logger_at_its_own_step():
-    from stable_baselines3.common.logger import KVWriter, Logger
+@pytest.mark.parametrize("robust", [False, True])
+def test_the_reports_reach_every_sb3_format_at_sb3s_own_dumps_with_verbose_1(robust, tmp_path, capsys):
+    import csv
 
-    class Capture(KVWriter):
-        def __init__(self):
-            self.rows = []
+    from stable_baselines3.common.logger import configure
 
-        def write(self, key_values, key_excluded, step=0):
-            self.rows.append((step, dict(key_values)))
-
-    capture = Capture()
-    model = A2C("MlpPolicy", "InvertedPendulum-v5", n_steps=32, seed=0, device="cpu")  # SB3 dumps every 100 rollouts
-    model.set_logger(Logger(None, [capture]))
+    model = (_robust if robust else make_ppo)(verbose=1)
+    model.set_logger(configure(str(tmp_path), ["stdout", "csv", "tensorboard", "log"]))
     callback = GradientTailCallback(every=1, batch_size=32, n_directions=10)
-    model.learn(4 * 32, callback=callback)
-    written = [(step, row) for step, row in capture.rows if any(key.startswith("tails/") for key in row)]
-    assert len(written) == 8  # 4 rollouts: an on-policy and an off-policy measurement each
-    assert [step for step, _ in written] == [32, 32, 64, 64, 96, 96, 128, 128]
-    assert all("tails/on-policy/actor/kurtosis" in row for _, row in written[::2])
-    on_policy = [r for r in callback.history if r["phase"] == "on-policy" and r["network"] == "actor"]
-    assert [row["tails/on-policy/actor/kurtosis"] for _, row in written[::2]] == [r["kurtosis"] for r in on_policy]
-    assert not any(key.startswith("train/") for _, row in written for key in row)  # SB3's own values wait
+    model.learn(4 * 128, callback=callback)  # SB3's long tail keys once collided in its stdout writer
+    assert "total_timesteps" in capsys.readouterr().out and "tails/" not in (tmp_path / "log.txt").read_text()
+    with (tmp_path / "progress.csv").open() as file:
+        rows = list(csv.DictReader(file))
+    assert [int(row["time/total_timesteps"]) for row in rows] == [128, 256, 384, 512]  # one row per SB3 dump
+    on = [r for r in callback.history if r["phase"] == "on-policy" and r["network"] == "actor"]
+    off = [r for r in callback.history if r["phase"] == "off-policy" and r["network"] == "actor"]
+    assert len(on) == 4 and len(off) == 4
+    # SB3 dumps after a rollout and before its train(): each row holds that rollout's on-policy report and the
+    # previous rollout's off-policy one (trained in between), as its train/ values are the previous train()'s
+    for row, report in zip(rows, on):
+        assert float(row["tails/on-policy/actor/kurtosis"]) == pytest.approx(report["kurtosis"], rel=1e-6)
+    assert rows[0]["tails/off-policy/actor/kurtosis"] == ""
+    for row, report in zip(rows[1:], off):
+        assert float(row["tails/off-policy/actor/kurtosis"]) == pytest.approx(report["kurtosis"], rel=1e-6)
+        assert row["train/loss"] != ""
+    events = list(tmp_path.glob("events.out.tfevents.*"))
+    assert events and events[0].stat().st_size > 0
 
 
 class LinearFeatures(BaseFeaturesExtractor):
@@ -350,7 +355,7 @@ def test_robust_ppo_steps_with_gmom_on_separate_actor_and_critic_medians():
     assert optimizer.scope == "group" and optimizer.num_blocks == 8
     groups = actor_critic_parameters(model.policy)
     assert [len(g["params"]) for g in optimizer.param_groups] == [len(groups["actor"]), len(groups["critic"])]
-    assert model.max_grad_norm is None and model.clip_range_vf is None
+    assert model.max_grad_norm == float("inf") and model.clip_range_vf is None  # no clip: an infinite one
     before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(2 * 128)
     assert all(not torch.equal(p, q) for p, q in zip(model.policy.parameters(), before))
@@ -465,6 +470,13 @@ def test_a_saved_robust_ppo_loads_in_stock_sb3_ppo_and_acts_the_same(tmp_path):
     ours = model.policy.optimizer.optimizer
     for p, q in zip(model.policy.parameters(), stock.policy.parameters()):
         assert torch.equal(ours.state[p]["exp_avg"], stock.policy.optimizer.state[q]["exp_avg"])
+    # and stock SB3 continues training it (rl-zoo's -i): its clips at infinity change nothing
+    stock.set_env(make_vec_env("InvertedPendulum-v5", n_envs=1, seed=0))
+    before = [p.detach().clone() for p in stock.policy.parameters()]
+    stock.learn(2 * 128, reset_num_timesteps=False)
+    after = list(stock.policy.parameters())
+    assert all(torch.isfinite(p).all() and not torch.equal(p, q) for p, q in zip(after, before))
+    assert stock.logger.name_to_value["train/clip_fraction"] == 0.0
 
 
 def test_robust_ppo_defaults_and_checks():

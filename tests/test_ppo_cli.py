@@ -189,3 +189,37 @@ def test_the_progress_line_shows_elapsed_time_and_an_eta(monkeypatch, capsys):
     show({**record, "iteration": 4})
     first, second = capsys.readouterr().out.splitlines()
     assert first.endswith("0:01:00 elapsed, ETA 0:07:00") and second.endswith("0:02:00 elapsed, ETA 0:06:00")
+
+
+@pytest.mark.parametrize("where", ["missing", "empty"])
+def test_resume_of_a_directory_without_a_run_says_so_and_starts_nothing(tmp_path, where):
+    run_dir = tmp_path / "runs" / "hopp"  # a typo of runs/hopper
+    if where == "empty":
+        run_dir.mkdir(parents=True)
+    result = run("robustgrad-ppo", "--run-dir", str(run_dir), "--resume", cwd=tmp_path)
+    assert_one_line_error(result, f"--resume: {run_dir} {'does not exist' if where == 'missing' else 'holds no run'}",
+                          "drop --resume to start a new one")
+    assert result.returncode == 2
+    assert not (run_dir / rundir.CONFIG).exists() and not (tmp_path / "runs" / "HalfCheetah-v5__ppo__1").exists()
+
+
+def test_resume_of_a_finished_run_says_it_is_complete_and_exits_0(tmp_path, saved_run):
+    before = rundir.read_jsonl(saved_run / rundir.METRICS)
+    result = run("robustgrad-ppo", "--run-dir", str(saved_run), "--resume", cwd=tmp_path)
+    assert result.returncode == 0 and result.stderr == ""
+    assert "already complete (2 iterations)" in result.stdout and "[" not in result.stdout  # no iteration ran
+    assert rundir.read_jsonl(saved_run / rundir.METRICS) == before
+
+
+@pytest.mark.slow
+def test_the_main_job_script_adds_its_defaults_only_where_none_is_given(tmp_path):
+    script = Path(__file__).resolve().parents[1] / "scripts" / "run.sh"
+    tiny = ["--total-steps", "256", "--steps-per-iteration", "128", "--num-minibatches", "4"]
+    for extra, (env, algo) in (([], ("HalfCheetah-v5", "robust-ppo-noclip")),
+                               (["--algo", "ppo", "--env", "InvertedPendulum-v5"], ("InvertedPendulum-v5", "ppo"))):
+        run_dir = tmp_path / algo
+        result = subprocess.run(["bash", str(script), *tiny, *extra, "--run-dir", str(run_dir)], env=ENV,
+                                capture_output=True, text=True, timeout=900)
+        assert result.returncode == 0, result.stderr[-2000:]
+        config = rundir.read_config(run_dir)
+        assert (config["env"], config["algo"], config["total_steps"]) == (env, algo, 256)

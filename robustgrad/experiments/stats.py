@@ -214,7 +214,8 @@ def _wins(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def mean_curve(records: Sequence[dict[str, Any]], x_key: str, key: str,
            smooth: int = 1) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(x, mean, std) of ``key`` over the runs: each run's value per x, then mean and std across runs."""
+    """(x, mean, std) of ``key`` over the runs: each run's value per x, then mean and std across runs; with
+    ``smooth``, each run's moving average over that many x first (over all its x if it has fewer)."""
     per_run: dict[int, dict[int, float]] = defaultdict(dict)
     for record in records:
         value = record.get(key)
@@ -227,6 +228,7 @@ def mean_curve(records: Sequence[dict[str, Any]], x_key: str, key: str,
     for row, values in enumerate(per_run.values()):
         for col, x in enumerate(xs):
             table[row, col] = values.get(x, np.nan)
+    smooth = min(smooth, len(xs))  # a run shorter than the window: one point, the mean of all it has
     if smooth > 1:
         kernel = np.ones(smooth) / smooth
         table = np.stack([np.convolve(np.nan_to_num(r, nan=np.nanmean(r)), kernel, mode="valid") for r in table])

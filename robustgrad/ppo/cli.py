@@ -114,6 +114,24 @@ def _warm_up_kernels() -> None:
         notice.cancel()
 
 
+def _check_resumable(run_dir: Path) -> None:
+    """``--resume`` needs a run to continue: a missing or empty directory (a typo, most often) is an error here, where a
+    fresh run with every default would otherwise start in silence (``robustgrad-sweep`` passes ``--resume`` to start
+    or continue each point, through :func:`parse_train_args`, and is not affected)."""
+    if not (run_dir / rundir.CONFIG).exists():
+        state = "does not exist" if not run_dir.exists() else "holds no run"
+        raise rundir.RunDirError(f"--resume: {run_dir} {state}; give the --run-dir of an existing run, or drop "
+                                 f"--resume to start a new one")
+
+
+def _finished(args: Args) -> bool:
+    """Whether the run's checkpoint holds all of its planned iterations."""
+    from robustgrad.ppo.checkpoints import load_checkpoint
+
+    state = load_checkpoint(rundir.resolve_run_dir(args) / rundir.CHECKPOINT)
+    return state is not None and int(state["iteration"]) >= args.total_steps // args.steps_per_iteration
+
+
 def train_main(argv: Optional[list[str]] = None) -> None:
     """``robustgrad-ppo``: train a preset (``--help``: every option; ``--list-envs``: MuJoCo and dm-control tasks)."""
     argv = sys.argv[1:] if argv is None else argv
@@ -124,10 +142,17 @@ def train_main(argv: Optional[list[str]] = None) -> None:
         return
     try:  # before torch is imported: --help answers at once
         args = parse_train_args(argv)
+        if args.resume:
+            _check_resumable(rundir.resolve_run_dir(args))
     except (ConfigError, rundir.RunDirError) as exc:
         fail("robustgrad-ppo", exc)
     try:
         from robustgrad.ppo.train import train
+
+        if args.resume and _finished(args):
+            print(f"{rundir.resolve_run_dir(args)} is already complete ({args.total_steps // args.steps_per_iteration} "
+                  f"iterations): nothing to resume; give a larger --total-steps to continue it", flush=True)
+            return
 
         if args.aggregator == "gmom":
             _warm_up_kernels()

@@ -59,7 +59,7 @@ class Args:
     run_dir: Optional[str] = None
     """Run directory (config, metrics, checkpoint, TensorBoard); default runs/<env>__<algo>__<seed>."""
     resume: bool = False
-    """Continue the run in run-dir from its checkpoint (starts it if the directory holds none)."""
+    """Continue the run in run-dir from its checkpoint (a run-dir that holds no run is an error; a finished run says so and exits 0)."""
     torch_threads: int = 1
     """torch.set_num_threads: one thread is fastest for these small networks."""
 

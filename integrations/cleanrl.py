@@ -13,12 +13,16 @@ Gymnasium 1.x) and keeps the update *per sample* before its means (:data:`PER_SA
 ``--no-clip-vloss`` work: the per-sample value loss of both branches). Then:
 
 - ``--probe``: a :class:`~robustgrad.GradientTailProbe` of actor and critic, measured on the first minibatch of the
-  first epoch of iterations 1, 11, 21, ... (App. E), before the step (its statistics to TensorBoard, ``tails/``);
+  first epoch of iterations 1, 11, 21, ... (App. E; ``--probe-every``), before the step (its statistics to
+  TensorBoard, ``tails/``);
 - ``--gmom``: the optimizer becomes a :class:`~robustgrad.GMOMOptimizer` (actor and critic in their own groups: two
   medians; per-block SGD with lr 1, Adam outside), every group's lr annealed (CleanRL sets group 0's only), and the
   step takes the per-sample loss; CleanRL's gradient-norm clip stays, on the median, before Adam's step;
-- ``--no-clip`` (with ``--gmom``): Robust-PPO-NoClip (Sec. 5): no ratio clip, no value clip, no gradient-norm clip.
-  Table 1's learning rate for it is 8e-5: pass ``--learning-rate 8e-5 --no-clip-vloss`` to the patched script.
+- ``--no-clip`` (with ``--gmom``): Robust-PPO-NoClip (Sec. 5): no ratio clip, no value clip, no gradient-norm clip,
+  and Table 1's learning rate 8e-5, as the patched script's defaults (its ``--help`` says so).
+
+The probe's period and GMOM's number of blocks are options of the patched script (``--probe-every``,
+``--gmom-blocks``), beside CleanRL's own.
 """
 
 from __future__ import annotations
@@ -79,13 +83,17 @@ PER_SAMPLE_EDITS: tuple[Edit, ...] = (
 branches."""
 
 PROBE_EDITS: tuple[Edit, ...] = (
+    ("    vf_coef: float = 0.5\n    \"\"\"coefficient of the value function\"\"\"\n",
+     "    vf_coef: float = 0.5\n    \"\"\"coefficient of the value function\"\"\"\n"
+     "    probe_every: int = 10\n"
+     "    \"\"\"the probe measures the first minibatch of iterations 1, 1 + probe_every, ... (App. E: 10)\"\"\"\n"),
     ("    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)\n",
      "    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)\n"
      "    from robustgrad import GradientTailProbe\n\n"
      "    probe = GradientTailProbe({\"actor\": [*agent.actor_mean.parameters(), agent.actor_logstd],\n"
      "                               \"critic\": agent.critic})\n"),
     ("                optimizer.zero_grad()\n                loss.backward()",
-     "                if iteration % 10 == 1 and epoch == 0 and start == 0:  # App. E: once per probed iteration\n"
+     "                if (iteration - 1) % args.probe_every == 0 and epoch == 0 and start == 0:  # App. E\n"
      "                    reports = probe.measure(per_sample_loss, scalars={\"advantage\": mb_advantages})\n"
      "                    for network, report in reports.items():\n"
      "                        for key, value in report.to_dict().items():\n"
@@ -95,13 +103,17 @@ PROBE_EDITS: tuple[Edit, ...] = (
 """The probe (``--probe``)."""
 
 GMOM_EDITS: tuple[Edit, ...] = (
+    ("    vf_coef: float = 0.5\n    \"\"\"coefficient of the value function\"\"\"\n",
+     "    vf_coef: float = 0.5\n    \"\"\"coefficient of the value function\"\"\"\n"
+     "    gmom_blocks: int = 8\n"
+     "    \"\"\"the number of blocks of Block-GMOM (Sec. 5, Table 1: 8); a minibatch needs at least that many\"\"\"\n"),
     ("    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)\n",
      "    import functools\n\n"
      "    from robustgrad import GMOMOptimizer\n\n"
      "    optimizer = GMOMOptimizer(  # Block-GMOM (Sec. 5, Alg. 1): a median of the actor's and one of the critic's\n"
      "        optim.Adam([{\"params\": [*agent.actor_mean.parameters(), agent.actor_logstd]},\n"
      "                    {\"params\": agent.critic.parameters()}], lr=args.learning_rate, eps=1e-5),\n"
-     "        num_blocks=8, inner=functools.partial(optim.SGD, lr=1.0), modules=agent,\n"
+     "        num_blocks=args.gmom_blocks, inner=functools.partial(optim.SGD, lr=1.0), modules=agent,\n"
      "    )\n"
      "\n"
      "    def clip_grad_norm(*_):  # CleanRL's gradient-norm clip, on the median, before Adam's step\n"
@@ -121,6 +133,12 @@ GMOM_EDITS: tuple[Edit, ...] = (
 """Block-GMOM with PPO's clips kept (``--gmom``)."""
 
 NO_CLIP_EDITS: tuple[Edit, ...] = (
+    ("    learning_rate: float = 3e-4\n    \"\"\"the learning rate of the optimizer\"\"\"\n",
+     "    learning_rate: float = 8e-5\n    \"\"\"the learning rate of the optimizer (Robust-PPO-NoClip: Table 1's 8e-5)\"\"\"\n"),
+    ("    clip_coef: float = 0.2\n    \"\"\"the surrogate clipping coefficient\"\"\"\n",
+     "    clip_coef: float = 0.2\n    \"\"\"the value clip's range with --clip-vloss (Robust-PPO-NoClip clips no ratio)\"\"\"\n"),
+    ("    clip_vloss: bool = True\n", "    clip_vloss: bool = False  # Robust-PPO-NoClip: no value clip (Eq. 3)\n"),
+    ("    max_grad_norm: float = 0.5\n    \"\"\"the maximum norm for the gradient clipping\"\"\"\n", ""),
     ("                pg_per_sample = torch.max(pg_loss1, pg_loss2)", "                pg_per_sample = pg_loss1  # no ratio clip"),
     ("\n"
      "    def clip_grad_norm(*_):  # CleanRL's gradient-norm clip, on the median, before Adam's step\n"
@@ -129,8 +147,8 @@ NO_CLIP_EDITS: tuple[Edit, ...] = (
     ("                optimizer.step()  # per-block SGD -> geometric median per group -> grad-norm clip -> Adam",
      "                optimizer.step()  # per-block SGD -> geometric median per group -> Adam"),
 )
-"""Robust-PPO-NoClip (``--gmom --no-clip``): no ratio clip, no gradient-norm clip (the value clip: the script's own
-``--no-clip-vloss``)."""
+"""Robust-PPO-NoClip (``--gmom --no-clip``): no ratio clip, no gradient-norm clip (its ``--max-grad-norm`` is gone),
+no value clip by default (``--clip-vloss`` brings it back), and Table 1's learning rate 8e-5 by default."""
 
 
 class PatchError(ValueError):
@@ -141,7 +159,8 @@ def patch(source: str, *, probe: bool = False, gmom: bool = False, no_clip: bool
     """``source`` (CleanRL's ``ppo_continuous_action.py``) with the edits of the module docstring applied.
 
     Raises:
-        PatchError: an anchor is missing or not unique, or ``no_clip`` without ``gmom``.
+        PatchError: an anchor is missing or not unique, the file is already patched, or ``no_clip`` without
+            ``gmom``.
     """
     if no_clip and not gmom:
         raise PatchError("--no-clip removes PPO's clips for Block-GMOM (Robust-PPO-NoClip): pass it with --gmom")
@@ -149,9 +168,13 @@ def patch(source: str, *, probe: bool = False, gmom: bool = False, no_clip: bool
     if gmom:
         edits += GMOM_EDITS
     if probe:  # after GMOM's: its anchors are the step's first two lines, whichever step it is
-        edits += (PROBE_EDITS[0] if not gmom else _after_gmom(PROBE_EDITS[0]), _probe_step(gmom))
+        setup = PROBE_EDITS[1] if not gmom else _after_gmom(PROBE_EDITS[1])
+        edits += (PROBE_EDITS[0], setup, _probe_step(gmom))
     if no_clip:
         edits += NO_CLIP_EDITS
+    if "from robustgrad import" in source:
+        raise PatchError("the file is already patched (it imports robustgrad): patch a fresh copy of CleanRL's "
+                         "ppo_continuous_action.py")
     for old, new in edits:
         count = source.count(old)
         if count != 1:
@@ -166,13 +189,13 @@ def patch(source: str, *, probe: bool = False, gmom: bool = False, no_clip: bool
 
 def _after_gmom(edit: Edit) -> Edit:
     """The probe's set-up anchored after GMOM's optimizer (whose first line replaced CleanRL's)."""
-    anchor = "        num_blocks=8, inner=functools.partial(optim.SGD, lr=1.0), modules=agent,\n    )\n"
+    anchor = "        num_blocks=args.gmom_blocks, inner=functools.partial(optim.SGD, lr=1.0), modules=agent,\n    )\n"
     return anchor, anchor + edit[1].split("\n", 1)[1]
 
 
 def _probe_step(gmom: bool) -> Edit:
     """The probe's measurement, before whichever step the file takes."""
-    old, new = PROBE_EDITS[1]
+    old, new = PROBE_EDITS[2]
     if not gmom:
         return old, new
     step = "                optimizer.zero_grad()\n                optimizer.backward(per_sample_loss)"
@@ -189,7 +212,12 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     parser.add_argument("-o", "--out", type=Path, default=None, help="write here (default: stdout)")
     options = parser.parse_args(argv)
     try:
-        patched = patch(options.file.read_text(), probe=options.probe, gmom=options.gmom, no_clip=options.no_clip)
+        source = options.file.read_text(encoding="utf-8")
+        patched = patch(source, probe=options.probe, gmom=options.gmom, no_clip=options.no_clip)
+    except UnicodeDecodeError as exc:
+        print(f"python -m integrations.cleanrl: error: {options.file} is not UTF-8 text (byte {exc.object[exc.start]:#04x} "
+              f"at offset {exc.start}): give a copy of CleanRL's ppo_continuous_action.py", file=sys.stderr)
+        sys.exit(2)
     except (OSError, PatchError) as exc:
         print(f"python -m integrations.cleanrl: error: {exc}", file=sys.stderr)
         sys.exit(2)

@@ -1,8 +1,8 @@
 """A script of the shape of CleanRL's ppo_continuous_action.py (tests/test_cleanrl_recipe.py patches and runs it).
 
 Written for the tests, not CleanRL's file: it keeps, character for character, the lines that
-``integrations.cleanrl`` anchors its edits on (the wrapper stack's observation clip, the vector env, the episode
-statistics, the optimizer, the lr annealing, the losses and the step), inside a loop of the same structure
+``integrations.cleanrl`` anchors its edits on (the options it adds to or changes in ``Args``, the wrapper stack's
+observation clip, the vector env, the episode statistics, the optimizer, the lr annealing, the losses and the step), inside a loop of the same structure
 (iterations; rollout; GAE; epochs x minibatches; both value-loss branches). The writer records its scalars to
 ``--out`` as JSON, so that a test can count the probe's measurements.
 """
@@ -26,6 +26,7 @@ class Args:
     capture_video: bool = False
     total_timesteps: int = 11 * 64
     learning_rate: float = 3e-4
+    """the learning rate of the optimizer"""
     num_envs: int = 1
     num_steps: int = 64
     anneal_lr: bool = True
@@ -35,10 +36,14 @@ class Args:
     update_epochs: int = 2
     norm_adv: bool = True
     clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
     clip_vloss: bool = True
+    """Toggles whether or not to use a clipped loss for the value function, as per the paper."""
     ent_coef: float = 0.0
     vf_coef: float = 0.5
+    """coefficient of the value function"""
     max_grad_norm: float = 0.5
+    """the maximum norm for the gradient clipping"""
     out: str = "scalars.json"
 
 

@@ -171,3 +171,42 @@ def test_a_file_that_drifted_from_cleanrls_is_refused_with_the_line():
         patch(drifted, gmom=True)
     with pytest.raises(PatchError, match="pass it with --gmom"):
         patch(SHAPE.read_text(), no_clip=True)
+
+
+def test_the_patched_scripts_options_say_what_they_do(tmp_path):
+    from integrations.cleanrl import patch
+
+    def help_of(**flags):
+        script = tmp_path / f"{'_'.join(flags) or 'plain'}.py"
+        script.write_text(patch(SHAPE.read_text(), **flags))
+        result = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True, timeout=120,
+                                env={**os.environ, "COLUMNS": "200"})
+        assert result.returncode == 0, result.stderr
+        return " ".join(result.stdout.split())
+
+    robust = help_of(gmom=True, no_clip=True, probe=True)
+    assert "the learning rate of the optimizer (Robust-PPO-NoClip: Table 1's 8e-5) (default: 8e-05)" in robust
+    assert "--max-grad-norm" not in robust and "--gmom-blocks INT" in robust and "--probe-every INT" in robust
+    assert "(Robust-PPO-NoClip clips no ratio)" in robust
+    assert "--max-grad-norm FLOAT" in help_of(gmom=True) and "(default: 0.0003)" in help_of(gmom=True)
+    # the options are read: 4 blocks, a probe every 5 iterations (1, 6, 11 of 11)
+    scalars = run_patched(tmp_path, "--gmom", "--no-clip", "--probe", probe_every=5, gmom_blocks=4, no_clip_vloss=True)
+    steps = [step for tag, _, step in scalars["rows"] if tag == "tails/actor/kurtosis"]
+    assert steps == [64, 6 * 64, 11 * 64]
+    assert scalars["lrs"] == pytest.approx([8e-5 / 11] * 2)  # Table 1's lr by default, annealed
+    assert "num_blocks=args.gmom_blocks" in patch(SHAPE.read_text(), gmom=True)
+
+
+def test_the_patcher_refuses_a_patched_file_and_a_file_that_is_not_utf8(tmp_path):
+    from integrations.cleanrl import PatchError, patch
+
+    with pytest.raises(PatchError, match="already patched"):
+        patch(patch(SHAPE.read_text(), probe=True), gmom=True)
+    binary = tmp_path / "ppo_continuous_action.py"
+    binary.write_bytes(SHAPE.read_bytes().replace(b"import json", b"import json  # \xff\xfe"))
+    result = subprocess.run([sys.executable, "-m", "integrations.cleanrl", str(binary), "--gmom"], capture_output=True,
+                            text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip() == (f"python -m integrations.cleanrl: error: {binary} is not UTF-8 text (byte 0xff at "
+                                     f"offset {SHAPE.read_bytes().index(b'import json') + 15}): give a copy of CleanRL's "
+                                     f"ppo_continuous_action.py")

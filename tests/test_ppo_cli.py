@@ -223,3 +223,14 @@ def test_the_main_job_script_adds_its_defaults_only_where_none_is_given(tmp_path
         assert result.returncode == 0, result.stderr[-2000:]
         config = rundir.read_config(run_dir)
         assert (config["env"], config["algo"], config["total_steps"]) == (env, algo, 256)
+
+
+def test_plot_refuses_a_file_as_out_and_a_run_with_no_iteration(tmp_path, saved_run):
+    target = tmp_path / "figure.png"
+    target.write_bytes(b"not a directory")
+    result = run("robustgrad-plot", str(saved_run), "--out", str(target), cwd=tmp_path)
+    assert_one_line_error(result, f"--out {target} is a file: give a directory")
+    (saved_run / rundir.METRICS).write_text("")  # a run killed before its first iteration ended
+    result = run("robustgrad-plot", str(saved_run), "--out", str(tmp_path / "figs"), cwd=tmp_path)
+    assert_one_line_error(result, "no finished iteration to plot in", str(saved_run))
+    assert not (tmp_path / "figs").exists()

@@ -81,9 +81,11 @@ def _kurtosis_figure(plt: Any, records: list[dict[str, Any]], x_key: str, title:
 def plot_runs(run_dirs: Iterable[str | Path], out_dir: str | Path) -> list[Path]:
     """Write the figures of the module docstring for ``run_dirs`` into ``out_dir``; return their paths.
 
+    Runs without a finished iteration are left out of the figures.
+
     Raises:
         RunDirError: a directory holds no run.
-        ValueError: no run directory was given.
+        ValueError: no run directory was given, no run has a finished iteration, or ``out_dir`` is a file.
     """
     import matplotlib
 
@@ -93,7 +95,13 @@ def plot_runs(run_dirs: Iterable[str | Path], out_dir: str | Path) -> list[Path]
     runs = load_runs(run_dirs)
     if not runs:
         raise ValueError("give at least one run directory")
+    if not any(run.metrics for run in runs):
+        listed = ", ".join(str(run.source) for run in runs)
+        raise ValueError(f"no finished iteration to plot in {listed} (metrics.jsonl is empty: the run has not "
+                         f"finished its first iteration)")
     out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out {out_dir} is a file: give a directory for the PNG files")
     out_dir.mkdir(parents=True, exist_ok=True)
     groups: dict[str, dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))
     for run in runs:

@@ -35,8 +35,9 @@ def show(title: str, report: TailReport, scalars: tuple[str, ...] = ()) -> None:
     line = f"{title:<22} kurtosis {fmt(report.kurtosis)}  alpha {fmt(report.alpha)}  gauss {fmt(report.gaussian_fraction)}"
     for name in scalars:
         stats = report.scalars[name]
-        line += (f" | {name} {fmt(stats['kurtosis'])} (neg {fmt(stats['neg']['kurtosis'])},"
-                 f" pos {fmt(stats['pos']['kurtosis'])})  grad/|{name}| {fmt(stats['grad_over_scalar_kurtosis'])}")
+        split = (f" (neg {fmt(stats['neg']['kurtosis'])}, pos {fmt(stats['pos']['kurtosis'])})"
+                 if "neg" in stats else "")  # a positive scalar (the ratio) has no sign split
+        line += f" | {name} {fmt(stats['kurtosis'])}{split}  grad/|{name}| {fmt(stats['grad_over_scalar_kurtosis'])}"
     print(line)
 
 

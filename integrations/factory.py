@@ -35,6 +35,8 @@ can be bootstrapped from V(final obs). Each copy keeps its own normalisation sta
 from __future__ import annotations
 
 import functools
+import logging
+import warnings
 from typing import Any, Optional
 
 import gymnasium as gym
@@ -60,6 +62,36 @@ __all__ = [
     "make_vector_env",
     "set_normalization",
 ]
+
+
+MUJOCO_DEPRECATION = "compiler attribute 'settotalmass' is deprecated"
+"""A MuJoCo ≥ 4 warning that Gymnasium's HalfCheetah and dm-control's cheetah print when their models compile (their
+XML sets ``settotalmass``); harmless here, and printed once per env made (every run, every evaluation)."""
+
+
+def mujoco_warning(message: str) -> None:
+    """MuJoCo's warning handler while robustgrad makes envs: :data:`MUJOCO_DEPRECATION` is dropped, any other
+    warning becomes a Python ``RuntimeWarning`` (which ``warnings`` filters can then silence or raise)."""
+    if MUJOCO_DEPRECATION not in message:
+        warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+
+
+def _install_mujoco_warning() -> None:
+    """Route MuJoCo's warnings through :func:`mujoco_warning` (unless the program has a handler of its own), and drop
+    :data:`MUJOCO_DEPRECATION` from the ``absl`` log, where dm-control's own handler sends MuJoCo's warnings."""
+    if not any(isinstance(f, _DropDeprecation) for f in logging.getLogger("absl").filters):
+        logging.getLogger("absl").addFilter(_DropDeprecation())
+    try:
+        import mujoco
+    except ImportError:
+        return
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(mujoco_warning)
+
+
+class _DropDeprecation(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return MUJOCO_DEPRECATION not in record.getMessage()
 
 
 def _check_options(gamma: float, obs_clip: Optional[float], reward_clip: Optional[float]) -> None:
@@ -139,6 +171,7 @@ def make_env(
         (dtype('float32'), (4,))
     """
     _check_options(gamma, obs_clip, reward_clip)
+    _install_mujoco_warning()
     env = gym.make(resolve_env_id(env_id))
     if seed is not None:
         env.reset(seed=seed)

@@ -163,7 +163,7 @@ def resolve_env_id(env_id: str) -> str:
     if spec is not None and _is_mujoco_py_placeholder(spec):
         raise UnknownEnvError(
             f"{env_id!r} is a mujoco-py version (the paper ran v2), which Gymnasium no longer ships; "
-            f"use {spec.name}-v5 (the README lists how v5 differs from v2)"
+            f"use {spec.name}-v5 (docs/guide/ppo.md, \"MuJoCo versions\", lists how v5 differs from v2)"
         )
     if spec is not None:
         return env_id

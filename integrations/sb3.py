@@ -18,6 +18,7 @@ Training does not change: the probe reads no global RNG and writes no ``.grad``.
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 from pathlib import Path
@@ -250,6 +251,11 @@ class GradientTailCallback(BaseCallback):
             self.logger.record(key, value, exclude=("stdout", "log"))
 
 
+_PPO_ARGUMENTS = inspect.signature(PPO.__init__).replace(
+    parameters=list(inspect.signature(PPO.__init__).parameters.values())[1:])
+"""SB3's PPO's constructor arguments in its order (``self`` left out), to bind RobustPPO's as SB3 binds them."""
+
+
 class RobustPPO(PPO):
     """SB3's PPO with a robust estimator in place of the minibatch mean (Garg et al. 2021, Sec. 5: Robust-PPO-NoClip).
 
@@ -259,7 +265,15 @@ class RobustPPO(PPO):
     three clips for it, so ``clip_range``, ``clip_range_vf`` and ``max_grad_norm`` default to None (off), and the
     learning rate defaults to Table 1's 8e-5 (SB3's 3e-4 is PPO's, with its clips); pass SB3's values to turn them
     back on (the gradient-norm clip then clips the estimate). ``gmom=False`` is SB3's PPO with those clips optional.
-    Other arguments are SB3's PPO's; ``VecNormalize``, callbacks and several envs work unchanged.
+    Other arguments are SB3's PPO's, in its order (``RobustPPO("MlpPolicy", env, 1e-4, 2048)`` binds as SB3's PPO
+    does), and keep SB3's defaults, ``vf_coef=0.5`` among them: Table 1's 2.0 is for separate actor and critic
+    optimizers, and with SB3's separate actor and critic networks under one Adam the coefficient only scales the
+    critic's gradient, which Adam undoes up to its ε (pass ``vf_coef=2.0`` for Table 1's value);
+    ``VecNormalize``, callbacks and several envs work unchanged.
+
+    ``RobustPPO.load("ppo.zip")`` also reads a stock PPO model, to fine-tune it with a robust estimator: its Adam
+    moments carry over, the per-block inner optimizers start fresh, and the model keeps the clips it was saved with
+    (pass ``clip_range=float("inf"), max_grad_norm=float("inf")`` to ``load`` for none).
 
     ``save`` writes the optimizer's state as SB3's own PPO does (one Adam state over the policy's parameters), so a
     stock ``PPO.load("robust.zip")`` reads a RobustPPO model (for evaluation, rl-zoo, the hub tools) and continues
@@ -284,12 +298,11 @@ class RobustPPO(PPO):
         clip_factor: ``"clipped-mean"``: the clip norm as a multiple of the median per-sample norm.
     """
 
-    def __init__(self, policy: Any, env: Any, *, gmom: bool = True, estimator: str = "gmom", num_blocks: int = 8,
+    def __init__(self, policy: Any, env: Any, learning_rate: Any = 8e-5, *args: Any, gmom: bool = True,
+                 estimator: str = "gmom", num_blocks: int = 8,
                  inner: Optional[Union[type[torch.optim.Optimizer], InnerFactory]] = None, inner_lr: float = 1.0,
                  max_iter: int = 100, scope: Literal["group", "all"] = "group", trim: int = 1,
-                 clip_factor: float = DEFAULT_CLIP_FACTOR, learning_rate: Any = 8e-5,
-                 clip_range: Optional[float] = None, clip_range_vf: Optional[float] = None,
-                 max_grad_norm: Optional[float] = None, **kwargs: Any) -> None:
+                 clip_factor: float = DEFAULT_CLIP_FACTOR, **kwargs: Any) -> None:
         if scope not in ("group", "all"):
             raise ValueError(f"scope must be 'group' (separate actor and critic medians) or 'all', got {scope!r}")
         check_estimator(estimator)
@@ -308,12 +321,15 @@ class RobustPPO(PPO):
         self.scope = scope
         self.trim = trim
         self.clip_factor = clip_factor
-        # no ratio or gradient-norm clip is an infinite one, so that a stock PPO.load of the saved model, which
-        # clips with these values, continues training without them (a clip at infinity changes nothing)
-        super().__init__(policy, env, learning_rate=learning_rate,
-                         clip_range=float("inf") if clip_range is None else clip_range,
-                         clip_range_vf=clip_range_vf,
-                         max_grad_norm=float("inf") if max_grad_norm is None else max_grad_norm, **kwargs)
+        # SB3's PPO's arguments, positional as in SB3, with the clips off by default; no ratio or gradient-norm clip
+        # is an infinite one, so that a stock PPO.load of the saved model, which clips with these values, continues
+        # training without them (a clip at infinity changes nothing)
+        options = _PPO_ARGUMENTS.bind_partial(policy, env, learning_rate, *args, **kwargs).arguments
+        for name in ("clip_range", "max_grad_norm"):
+            options[name] = float("inf") if options.get(name) is None else options[name]
+        options.setdefault("clip_range_vf", None)
+        options.update(options.pop("kwargs", {}))
+        super().__init__(**options)
 
     def _setup_model(self) -> None:
         super()._setup_model()
@@ -321,12 +337,18 @@ class RobustPPO(PPO):
             return
         if self.estimator in BLOCK_ESTIMATORS:
             rollout = self.n_steps * self.n_envs
-            smallest = min(self.batch_size, rollout % self.batch_size or self.batch_size)
-            if smallest < self.num_blocks:
+            if self.batch_size < self.num_blocks:
                 raise ValueError(
-                    f"a minibatch of {smallest} samples (n_steps × n_envs = {rollout} in minibatches of "
-                    f"batch_size={self.batch_size}) is smaller than num_blocks={self.num_blocks}: each block needs "
-                    f"a sample; make n_steps × n_envs a multiple of batch_size, or use fewer blocks"
+                    f"batch_size={self.batch_size} is smaller than num_blocks={self.num_blocks}: each block needs a "
+                    f"sample; pass batch_size >= {self.num_blocks} or num_blocks <= {self.batch_size}"
+                )
+            last = rollout % self.batch_size
+            if 0 < last < self.num_blocks:
+                raise ValueError(
+                    f"a minibatch of {last} samples (n_steps × n_envs = {rollout} in minibatches of "
+                    f"batch_size={self.batch_size}: the last one holds the rest) is smaller than "
+                    f"num_blocks={self.num_blocks}: each block needs a sample; make n_steps × n_envs a multiple of "
+                    f"batch_size, or use fewer blocks"
                 )
         policy = self.policy
         groups = actor_critic_parameters(policy) if self.scope == "group" else {"all": list(policy.parameters())}
@@ -356,8 +378,9 @@ class RobustPPO(PPO):
         if not isinstance(params, dict):
             _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
         state = params.get("policy.optimizer")
-        if self.gmom and state is not None and "robustgrad" in state:
-            params = {**params, "policy.optimizer": _from_sb3_state(self.policy.optimizer, state)}
+        if self.gmom and state is not None and "outer" not in state:
+            params = {**params, "policy.optimizer": _from_sb3_state(self.policy.optimizer, state,
+                                                                    list(self.policy.parameters()))}
         super().set_parameters(params, exact_match=exact_match, device=device)
 
     def train(self) -> None:
@@ -444,10 +467,16 @@ def _as_sb3_state(optimizer: RobustOptimizer, params: list[torch.nn.Parameter], 
     }
 
 
-def _from_sb3_state(optimizer: RobustOptimizer, state: dict[str, Any]) -> dict:
+def _from_sb3_state(optimizer: RobustOptimizer, state: dict[str, Any], params: list[torch.nn.Parameter]) -> dict:
     """The inverse of :func:`_as_sb3_state`: the robust optimizer's ``state_dict``, each group's estimator the
-    optimizer's own."""
-    extra = state["robustgrad"]
+    optimizer's own. A stock PPO's Adam state (no ``"robustgrad"`` key: fine-tuning a PPO model with a robust
+    estimator) keeps its moments, split into the robust optimizer's groups by the positions of their parameters
+    among ``params``, and the inner optimizers start fresh."""
+    extra = state.get("robustgrad")
+    if extra is None:
+        position = {id(p): i for i, p in enumerate(params)}
+        extra = {"inner": optimizer.state_dict()["inner"], "num_blocks": optimizer.num_blocks,
+                 "groups": [[position[id(p)] for p in group["params"]] for group in optimizer.param_groups]}
     settings = {key: value for key, value in state["param_groups"][0].items() if key != "params"}
     index, groups = 0, []
     saved: dict[int, Any] = {}

@@ -354,3 +354,27 @@ def test_vector_env_autoresets_on_the_same_step_with_normalised_final_obs():
 def test_docstring_examples(module):
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_making_the_cheetahs_prints_no_mujoco_deprecation_and_other_warnings_still_reach_python(tmp_path):
+    import os
+    import subprocess
+    import sys
+    import warnings
+
+    from integrations.factory import MUJOCO_DEPRECATION, mujoco_warning
+
+    code = ("from integrations import make_env\n"
+            "for env_id in ('HalfCheetah-v5', 'dm_control/cheetah-run-v0'):\n"
+            "    make_env(env_id, seed=0).reset()\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "MUJOCO_GL": "disable"})
+    assert result.returncode == 0, result.stderr
+    assert "settotalmass" not in result.stdout + result.stderr  # Gymnasium's (stdout) and dm-control's (absl log)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        mujoco_warning(f"{MUJOCO_DEPRECATION} and will be removed")
+        mujoco_warning("Nan, Inf or huge value in QACC at DOF 0. The simulation is unstable.")
+    assert [str(w.message) for w in caught] == ["MuJoCo: Nan, Inf or huge value in QACC at DOF 0. The simulation is "
+                                                "unstable."]
+    assert caught[0].category is RuntimeWarning

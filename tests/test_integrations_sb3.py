@@ -163,7 +163,7 @@ def test_the_ratio_statistics_come_from_the_trained_policy_on_the_same_samples()
     assert not any(key.startswith("ratio/") for r in on for key in r)
     for record in off:
         assert record["ratio/kurtosis"] > 1.0 and record["ratio/grad_over_scalar_kurtosis"] > 1.0
-        assert record["ratio/pos/count"] == record["n"] == 64  # ρ > 0
+        assert "ratio/pos/count" not in record and record["advantage/neg/count"] > 0  # ρ > 0: no sign split
 
 
 @pytest.mark.parametrize("robust", [False, True])
@@ -419,8 +419,12 @@ def test_robust_ppo_set_parameters_matches_names_as_sb3s_ppo_does():
 
 
 def test_robust_ppo_refuses_blocks_larger_than_the_minibatch_and_an_unknown_scope():
-    with pytest.raises(ValueError, match=r"a minibatch of 4 samples .* is smaller than num_blocks=8"):
+    with pytest.raises(ValueError) as info:
         _robust(batch_size=4)
+    assert str(info.value) == ("batch_size=4 is smaller than num_blocks=8: each block needs a sample; pass "
+                               "batch_size >= 8 or num_blocks <= 4")  # no advice about n_steps, which is not at fault
+    with pytest.raises(ValueError, match="batch_size=64 is smaller than num_blocks=128"):
+        _robust(num_blocks=128, batch_size=64)
     with pytest.raises(ValueError, match="scope must be 'group'"):
         _robust(scope="tensor")
 
@@ -485,7 +489,7 @@ def test_robust_ppo_defaults_and_checks():
     with pytest.raises(ValueError, match="inner_lr must be a finite number > 0"):
         _robust(inner_lr=-1)
     with pytest.raises(ValueError, match=r"a minibatch of 2 samples \(n_steps × n_envs = 514 in minibatches of "
-                                         r"batch_size=64\) is smaller than num_blocks=8"):
+                                         r"batch_size=64: the last one holds the rest\) is smaller than num_blocks=8"):
         _robust(n_steps=514, batch_size=64)
     with pytest.raises(ValueError, match="estimator must be one of"):
         _robust(estimator="median")
@@ -659,3 +663,35 @@ def test_robust_ppo_explains_a_bad_inner_lr_in_full():
     with pytest.raises(ValueError) as info:
         _robust(inner=torch.optim.SGD, inner_lr=0.5)
     assert str(info.value) == "inner_lr sets the default per-block SGD; with inner=..., give the lr in the factory"
+
+
+def test_robust_ppo_takes_sb3s_positional_arguments_in_sb3s_order():
+    from integrations.sb3 import RobustPPO
+
+    model = RobustPPO("MlpPolicy", "InvertedPendulum-v5", 1e-3, 256, 32, 3, device="cpu")
+    assert (model.learning_rate, model.n_steps, model.batch_size, model.n_epochs) == (1e-3, 256, 32, 3)
+    assert model.max_grad_norm == float("inf") and model.clip_range(1.0) == float("inf")  # still no clips
+    clipped = RobustPPO("MlpPolicy", "InvertedPendulum-v5", 1e-3, 256, 32, 3, 0.99, 0.95, 0.2, device="cpu")
+    assert clipped.clip_range(1.0) == 0.2  # SB3's position of clip_range
+    with pytest.raises(TypeError, match="multiple values for argument 'n_steps'"):
+        RobustPPO("MlpPolicy", "InvertedPendulum-v5", 1e-3, 256, n_steps=128, device="cpu")
+
+
+def test_robust_ppo_fine_tunes_a_stock_ppo_model(tmp_path):
+    from integrations.sb3 import RobustPPO
+    from robustgrad import RobustOptimizer
+
+    stock = make_ppo()
+    stock.learn(2 * 128)
+    stock.save(tmp_path / "ppo.zip")
+    model = RobustPPO.load(tmp_path / "ppo.zip", env=make_vec_env("InvertedPendulum-v5", n_envs=1, seed=0),
+                           device="cpu")
+    optimizer = model.policy.optimizer
+    assert isinstance(optimizer, RobustOptimizer) and optimizer.estimator == "gmom"
+    for p, q in zip(stock.policy.parameters(), model.policy.parameters()):  # the weights and Adam's moments
+        assert torch.equal(p, q)
+        assert torch.equal(stock.policy.optimizer.state[p]["exp_avg"], optimizer.optimizer.state[q]["exp_avg"])
+    assert model.clip_range(1.0) == 0.2 and model.max_grad_norm == 0.5  # the clips it was saved with
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(2 * 128, reset_num_timesteps=False)
+    assert all(not torch.equal(p, q) for p, q in zip(model.policy.parameters(), before))

@@ -234,3 +234,15 @@ def test_plot_refuses_a_file_as_out_and_a_run_with_no_iteration(tmp_path, saved_
     result = run("robustgrad-plot", str(saved_run), "--out", str(tmp_path / "figs"), cwd=tmp_path)
     assert_one_line_error(result, "no finished iteration to plot in", str(saved_run))
     assert not (tmp_path / "figs").exists()
+
+
+def test_the_help_texts_name_list_envs_and_show_no_restructuredtext(tmp_path):
+    ppo = run("robustgrad-ppo", "--help", cwd=tmp_path)
+    assert ppo.returncode == 0 and "robustgrad-ppo --list-envs" in " ".join(ppo.stdout.split())
+    for tool, argv in (("robustgrad-eval", ["--help"]), ("robustgrad-plot", ["--help"]),
+                       ("robustgrad-plot", ["paper", "--help"]), ("robustgrad-offpolicy", ["--help"])):
+        result = run(tool, *argv, cwd=tmp_path)
+        assert result.returncode == 0 and "``" not in result.stdout, (tool, argv)
+    v2 = run("robustgrad-ppo", "--env", "HalfCheetah-v2", "--total-steps", "2048", "--run-dir", str(tmp_path / "r"),
+             cwd=tmp_path)
+    assert_one_line_error(v2, "use HalfCheetah-v5", "docs/guide/ppo.md")

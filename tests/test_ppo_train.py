@@ -272,7 +272,7 @@ def test_probe_records_the_app_e_protocol(tmp_path):
     actor = on_policy[0]
     assert actor["n"] == 32 and actor["kurtosis"] > 0 and "advantage/neg/kurtosis" in actor
     assert "ratio/kurtosis" not in actor  # the first step's ratios are exactly 1: no tail to measure
-    assert actor["ratio/pos/count"] == 32
+    assert not any(key.startswith("ratio/pos/") for key in actor)  # ratios are positive: no sign split
     off_policy = [r for r in tails if r["phase"] == "off-policy"]
     for network, heuristic in (("actor", "ratio-clip"), ("critic", "value-clip")):
         for variant in ("update", heuristic, f"{heuristic}+grad-clip"):

@@ -222,6 +222,9 @@ def test_statistics_equal_tails_on_the_norms():
             stats = report.scalars[key]
             assert stats["kurtosis"] == pytest.approx(float(tails.kurtosis(c)), rel=1e-9)
             assert stats["grad_over_scalar_kurtosis"] == pytest.approx(float(tails.kurtosis(norms / c.abs())), rel=1e-9)
+            if key == "ratio":  # positive: no sign split
+                assert "neg" not in stats and "pos" not in stats
+                continue
             for sign, mask in (("neg", c < 0), ("pos", c > 0)):
                 group = stats[sign]
                 assert group["count"] == int(mask.sum())
@@ -233,7 +236,6 @@ def test_statistics_equal_tails_on_the_norms():
                 assert group["grad_over_scalar_kurtosis"] == pytest.approx(
                     float(tails.kurtosis(norms[mask] / c[mask].abs())), rel=1e-9
                 )
-        assert report.scalars["ratio"]["neg"]["count"] == 0
 
 
 def test_gaussian_fraction_equals_tails_on_the_loop_gram_matrix():
@@ -289,7 +291,7 @@ def test_pareto_scalars_raise_kurtosis_but_not_the_scaled_out_kurtosis():
     assert scaled.kurtosis > base.kurtosis + 0.5
     assert scaled.scalars["pareto"]["kurtosis"] > 2.0
     assert scaled.scalars["pareto"]["grad_over_scalar_kurtosis"] == pytest.approx(base.kurtosis, rel=1e-9)
-    assert scaled.scalars["pareto"]["pos"]["grad_over_scalar_kurtosis"] == pytest.approx(base.kurtosis, rel=1e-9)
+    assert "pos" not in scaled.scalars["pareto"]  # a positive scalar: its "pos" group would be every sample
 
 
 def test_undefined_statistics_are_none_and_left_out_of_to_dict():
@@ -301,13 +303,13 @@ def test_undefined_statistics_are_none_and_left_out_of_to_dict():
     ratio = report.scalars["ratio"]
     assert ratio["kurtosis"] is None
     assert ratio["grad_over_scalar_kurtosis"] == pytest.approx(report.kurtosis, rel=1e-12)
-    assert ratio["neg"] == {"count": 0, "kurtosis": None, "grad_kurtosis": None, "grad_over_scalar_kurtosis": None}
+    assert set(ratio) == {"kurtosis", "grad_over_scalar_kurtosis"}  # never negative: no sign split
     assert report.scalars["advantage"]["neg"]["count"] == 2
     assert report.scalars["advantage"]["pos"]["count"] == 0
     assert report.scalars["advantage"]["grad_over_scalar_kurtosis"] is None  # only 2 non-zero values
     flat = report.to_dict()
     assert "ratio/kurtosis" not in flat and "ratio/neg/kurtosis" not in flat
-    assert flat["ratio/neg/count"] == 0 and flat["n"] == 24
+    assert not any(key.startswith(("ratio/neg/", "ratio/pos/")) for key in flat) and flat["n"] == 24
     json.dumps(flat, allow_nan=False)
     assert all(isinstance(v, (int, float)) for v in flat.values())
 

@@ -12,14 +12,14 @@ import json
 import sys
 from typing import Optional
 
-from robustgrad.ppo.cli import fail
+from robustgrad.ppo.cli import fail, help_text
 
 __all__ = ["plot_main"]
 
 
 def _paper_main(argv: list[str]) -> None:
     """``robustgrad-plot paper RUN_DIR... --out DIR``: the paper's figures (robustgrad.experiments.figures)."""
-    parser = argparse.ArgumentParser(prog="robustgrad-plot paper", description=_paper_main.__doc__)
+    parser = argparse.ArgumentParser(prog="robustgrad-plot paper", description=help_text(_paper_main.__doc__))
     parser.add_argument("run_dirs", nargs="+", help="run directories written by robustgrad-ppo or robustgrad-sweep")
     parser.add_argument("--out", required=True, help="directory for the PNG files")
     parser.add_argument("--random-returns", default=None,
@@ -44,7 +44,7 @@ def _paper_main(argv: list[str]) -> None:
 def _results_main(argv: list[str]) -> None:
     """``robustgrad-plot results STORE --out DIR [--results FILE]``: docs/RESULTS.md's figures and tables from the
     results store alone (robustgrad.experiments.tables)."""
-    parser = argparse.ArgumentParser(prog="robustgrad-plot results", description=_results_main.__doc__)
+    parser = argparse.ArgumentParser(prog="robustgrad-plot results", description=help_text(_results_main.__doc__))
     parser.add_argument("store", help="results store (docs/results): *.json.gz records and random_returns.json")
     parser.add_argument("--out", required=True, help="directory for the PNG files")
     parser.add_argument("--results", default=None,
@@ -59,7 +59,8 @@ def _results_main(argv: list[str]) -> None:
 
 def _random_returns_main(argv: list[str]) -> None:
     """``robustgrad-plot random-returns --envs ENV... --out FILE``: random-agent returns for normalised rewards."""
-    parser = argparse.ArgumentParser(prog="robustgrad-plot random-returns", description=_random_returns_main.__doc__)
+    parser = argparse.ArgumentParser(prog="robustgrad-plot random-returns",
+                                     description=help_text(_random_returns_main.__doc__))
     parser.add_argument("--envs", nargs="+", required=True, help="environment ids")
     parser.add_argument("--episodes", type=int, default=10, help="episodes per env (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the envs and the actions (default 0)")
@@ -93,7 +94,7 @@ def plot_main(argv: Optional[list[str]] = None) -> None:
         except (ValueError, OSError) as exc:  # bad store or run directory, records, files
             fail(prog, exc)
         return
-    parser = argparse.ArgumentParser(prog="robustgrad-plot", description=plot_main.__doc__)
+    parser = argparse.ArgumentParser(prog="robustgrad-plot", description=help_text(plot_main.__doc__))
     parser.add_argument("run_dirs", nargs="+", help="run directories written by robustgrad-ppo")
     parser.add_argument("--out", required=True, help="directory for the PNG files")
     options = parser.parse_args(argv)

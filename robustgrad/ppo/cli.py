@@ -39,6 +39,11 @@ _WRITE_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM
 """OSErrors of a run directory that cannot be written (full disk, permissions, a file in the way)."""
 
 
+def help_text(doc: Optional[str]) -> str:
+    """A docstring as ``--help`` shows it: without reStructuredText's double backticks."""
+    return (doc or "").replace("``", "")
+
+
 def fail(prog: str, exc: BaseException | str) -> NoReturn:
     """End the command with one line ``<prog>: error: ...`` on stderr and exit status 2."""
     message = " ".join(str(exc).split())
@@ -170,7 +175,7 @@ def train_main(argv: Optional[list[str]] = None) -> None:
 
 def eval_main(argv: Optional[list[str]] = None) -> None:
     """``robustgrad-eval RUN_DIR [--episodes N] [--seed S]``: prints one line per episode, then the JSON summary."""
-    parser = argparse.ArgumentParser(prog="robustgrad-eval", description=eval_main.__doc__)
+    parser = argparse.ArgumentParser(prog="robustgrad-eval", description=help_text(eval_main.__doc__))
     parser.add_argument("run_dir", help="run directory written by robustgrad-ppo")
     parser.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
     parser.add_argument("--seed", type=int, default=None, help="evaluation env seed (default: the run's seed)")
@@ -193,7 +198,7 @@ def offpolicy_main(argv: Optional[list[str]] = None) -> None:
     """``robustgrad-offpolicy RUN_DIR [--iteration K ...]``: the off-policy protocol (App. E) replayed from the run's
     snapshots, at the stages chosen from its returns (init, ~50 % and max return) or at the given iterations,
     written to RUN_DIR/offpolicy.jsonl; prints the stages."""
-    parser = argparse.ArgumentParser(prog="robustgrad-offpolicy", description=offpolicy_main.__doc__)
+    parser = argparse.ArgumentParser(prog="robustgrad-offpolicy", description=help_text(offpolicy_main.__doc__))
     parser.add_argument("run_dir", help="run directory trained with --snapshot-every P")
     parser.add_argument("--iteration", type=int, nargs="+", default=None,
                         help="probe these snapshot iterations instead of the stages")

@@ -45,7 +45,8 @@ _ITERATION_LIST = tyro.constructors.PrimitiveConstructorSpec(
 
 @dataclass
 class Args:
-    """Train the reference PPO (Garg et al., ICML 2021) on a Gymnasium task."""
+    """Train the reference PPO (Garg et al., ICML 2021) on a Gymnasium task. `robustgrad-ppo --list-envs` lists the
+    MuJoCo and dm-control tasks."""
 
     # --- the run ---
     env: str = "HalfCheetah-v5"

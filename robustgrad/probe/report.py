@@ -48,9 +48,11 @@ class TailReport:
         scalars: per named scalar :math:`c_i` (e.g. advantages :math:`\hat A_i`, ratios
             :math:`\rho_i`): ``"kurtosis"`` (of :math:`c_i`), ``"grad_over_scalar_kurtosis"`` (of
             :math:`\|g_i\|/|c_i|` over :math:`c_i \ne 0`: the paper's "actor/Â", "critic/Â",
-            "actor/ratios", Sec. 3), and ``"neg"`` / ``"pos"``: the samples with :math:`c_i < 0` /
-            :math:`c_i > 0` (App. F), each ``{"count", "kurtosis", "grad_kurtosis",
-            "grad_over_scalar_kurtosis"}`` (``grad_kurtosis``: of :math:`\|g_i\|` in that group).
+            "actor/ratios", Sec. 3), and, for a scalar with some :math:`c_i < 0` (advantages), ``"neg"`` /
+            ``"pos"``: the samples with :math:`c_i < 0` / :math:`c_i > 0` (App. F), each ``{"count", "kurtosis",
+            "grad_kurtosis", "grad_over_scalar_kurtosis"}`` (``grad_kurtosis``: of :math:`\|g_i\|` in that
+            group); a scalar that is never negative on the batch (a likelihood ratio) has no sign split, whose
+            ``"neg"`` group would be empty.
 
     Examples:
         >>> import torch
@@ -172,7 +174,8 @@ _SIGN_KEYS = ("kurtosis", "grad_kurtosis", "grad_over_scalar_kurtosis")
 
 
 def _scalar_statistics(g: Tensor, scalars: dict[str, Tensor]) -> dict[str, dict[str, Any]]:
-    """Per scalar c: kurtosis of c and of g/|c|, and per sign group (App. F) of c, g and g/|c|; one pass for all."""
+    """Per scalar c: kurtosis of c and of g/|c|, and, when some c < 0, per sign group (App. F) of c, g and g/|c|; one
+    pass for all."""
     if not scalars:
         return {}
     c = torch.stack(list(scalars.values()), 1)  # [N, S]
@@ -188,8 +191,9 @@ def _scalar_statistics(g: Tensor, scalars: dict[str, Tensor]) -> dict[str, dict[
     for name, v, count in zip(scalars, values, counts):
         v = [_optional(x) for x in v]
         stats: dict[str, Any] = dict(zip(_SCALAR_KEYS, v[:2]))
-        for s, sign in enumerate(_SIGNS):
-            stats[sign] = {"count": count[s], **dict(zip(_SIGN_KEYS, v[2 + 3 * s : 5 + 3 * s]))}
+        if count[0]:  # a scalar that is never negative (a likelihood ratio) has no sign split
+            for s, sign in enumerate(_SIGNS):
+                stats[sign] = {"count": count[s], **dict(zip(_SIGN_KEYS, v[2 + 3 * s : 5 + 3 * s]))}
         out[name] = stats
     return out
 

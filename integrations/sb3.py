@@ -1,6 +1,7 @@
 """Stable-Baselines3: the gradient-tail probe as a callback of its on-policy algorithms (PPO, A2C), and RobustPPO.
 
-Needs the ``sb3`` extra (``pip install robustgrad[sb3]``: ``stable-baselines3>=2.4``, which runs on Gymnasium 1.x).
+Needs the checkout's ``sb3`` extra (``pip install -e ".[sb3]"`` in it: ``stable-baselines3>=2.4``, which runs on
+Gymnasium 1.x).
 
 :class:`GradientTailCallback` measures, every ``every`` rollouts, the per-sample gradients of SB3's own loss terms on
 a minibatch of the rollout just collected (the policy-gradient term ``-min(Â ρ, Â clip(ρ))`` and the entropy term

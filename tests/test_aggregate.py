@@ -229,7 +229,7 @@ def test_reading_results_without_rliable_says_what_to_install(monkeypatch):
     with pytest.raises(ImportError) as info:
         stats.iqm(np.ones((2, 2)))
     assert str(info.value).startswith("the run statistics need rliable (")
-    assert str(info.value).endswith("): pip install 'robustgrad[analysis]'")
+    assert str(info.value).endswith("): install the checkout's analysis extra, pip install -e '.[analysis]' in it")
 
 
 def test_normalised_returns_by_hand_per_task_with_tasks_left_out():

@@ -1,5 +1,5 @@
 """Statistics over runs, as Agarwal et al. (NeurIPS 2021, "Deep RL at the Edge of the Statistical Precipice")
-recommend for a handful of seeds, computed with their package rliable (extra ``robustgrad[analysis]``).
+recommend for a handful of seeds, computed with their package rliable (the checkout's ``analysis`` extra).
 
 - **Per task**: the mean of the runs' scores with a 95 % percentile-bootstrap confidence interval over
   runs (:func:`task_mean`).
@@ -64,7 +64,7 @@ def _rliable() -> tuple[Any, Any]:
     try:
         from rliable import library, metrics
     except ImportError as exc:
-        raise ImportError(f"the run statistics need rliable ({exc}): pip install 'robustgrad[analysis]'") from None
+        raise ImportError(f"the run statistics need rliable ({exc}): install the checkout's analysis extra, pip install -e '.[analysis]' in it") from None
     return library, metrics
 
 

@@ -27,7 +27,7 @@ A store committed as runs finish lets another machine continue the sweep without
 
 Backends: ``local`` (a process pool of ``--workers`` processes, default the number of cores, one
 torch thread per run) and ``ray`` (one Ray task per run, ``num_cpus=1``; ``--address`` connects to a
-running cluster, otherwise Ray starts a local one; needs the ``robustgrad[ray]`` extra). On a
+running cluster, otherwise Ray starts a local one; needs the checkout's ``ray`` extra). On a
 cluster, ``--out`` must be a directory that every node sees (a shared file system).
 
 The sweep ends with a summary table: mean ± std over seeds of each run's final return
@@ -383,7 +383,7 @@ def _ray(points: list[GridPoint], out: Path, store: Optional[str], address: Opti
     try:
         import ray
     except ImportError:
-        raise SweepError('--backend ray needs Ray: pip install "robustgrad[ray]"') from None
+        raise SweepError("--backend ray needs Ray: install the checkout's ray extra, pip install -e '.[ray]' in it") from None
     started = not ray.is_initialized()
     if started:
         ray.init(address=address, include_dashboard=False, log_to_driver=False)

@@ -7,6 +7,11 @@ theme:
   features:
     - navigation.sections
     - content.code.copy
+extra_javascript:
+  - assets/katex/katex.min.js
+  - javascripts/katex-init.js
+extra_css:
+  - assets/katex/katex.min.css
 plugins:
   - search
   - mkdocstrings:
@@ -15,11 +20,19 @@ plugins:
           paths: [.]
           options:
             docstring_style: google
+            docstring_section_style: list
+            filters: public
+            merge_init_into_class: true
+            separate_signature: true
+            show_signature_annotations: true
+            signature_crossrefs: true
             show_source: false
             show_root_heading: true
             members_order: source
 markdown_extensions:
   - admonition
+  - pymdownx.arithmatex:
+      generic: true
   - tables
   - toc:
       permalink: true

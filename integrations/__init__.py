@@ -1,13 +1,13 @@
 """Environment factories for robustgrad: Gymnasium MuJoCo v5, the DeepMind Control Suite (through Shimmy),
 and any other registered Gymnasium id.
 
-``make_env`` / ``make_vector_env`` build an environment with the project's standard wrapper stack
+`make_env` / `make_vector_env` build an environment with the project's standard wrapper stack
 (episode statistics, action clipping and optional rescaling, observation normalisation, reward
-scaling, float32 flat observations); ``get_normalization`` / ``set_normalization`` /
-``freeze_normalization`` save, restore and freeze the running statistics for checkpoints and
-evaluation; ``list_envs`` lists the tested tasks (what ``robustgrad-ppo --list-envs`` prints).
+scaling, float32 flat observations); `get_normalization` / `set_normalization` /
+`freeze_normalization` save, restore and freeze the running statistics for checkpoints and
+evaluation; `list_envs` lists the tested tasks (what `robustgrad-ppo --list-envs` prints).
 
-dm-control and Shimmy are optional: they are imported the first time a ``dm_control/`` id is used.
+dm-control and Shimmy are optional: they are imported the first time a `dm_control/` id is used.
 
 Examples:
     >>> import integrations

@@ -1,4 +1,4 @@
-"""Patch a copy of CleanRL's ``ppo_continuous_action.py`` with the gradient-tail probe and Block-GMOM (docs/cleanrl.md).
+"""Patch a copy of CleanRL's `ppo_continuous_action.py` with the gradient-tail probe and Block-GMOM (docs/cleanrl.md).
 
 ::
 
@@ -6,23 +6,23 @@
     python -m integrations.cleanrl ppo_continuous_action.py --gmom -o ppo_gmom.py              # GMOM, PPO's clips kept
     python -m integrations.cleanrl ppo_continuous_action.py --gmom --no-clip -o ppo_robust.py  # Robust-PPO-NoClip
 
-The edits are anchored on the lines of CleanRL's file as it is at :data:`CLEANRL_COMMIT`; each anchor must occur
+The edits are anchored on the lines of CleanRL's file as it is at `CLEANRL_COMMIT`; each anchor must occur
 exactly once, so a file that has drifted from it is refused, naming the line that is missing, rather than patched
-wrongly. Every patched file gets :data:`GYMNASIUM_1_EDITS` (the three changes that CleanRL's file needs to run on
-Gymnasium 1.x) and keeps the update *per sample* before its means (:data:`PER_SAMPLE_EDITS`, which also makes
-``--no-clip-vloss`` work: the per-sample value loss of both branches). Then:
+wrongly. Every patched file gets `GYMNASIUM_1_EDITS` (the three changes that CleanRL's file needs to run on
+Gymnasium 1.x) and keeps the update *per sample* before its means (`PER_SAMPLE_EDITS`, which also makes
+`--no-clip-vloss` work: the per-sample value loss of both branches). Then:
 
-- ``--probe``: a :class:`~robustgrad.GradientTailProbe` of actor and critic, measured on the first minibatch of the
-  first epoch of iterations 1, 11, 21, ... (App. E; ``--probe-every``), before the step (its statistics to
-  TensorBoard, ``tails/``);
-- ``--gmom``: the optimizer becomes a :class:`~robustgrad.GMOMOptimizer` (actor and critic in their own groups: two
+- `--probe`: a [`GradientTailProbe`][robustgrad.probe.probe.GradientTailProbe] of actor and critic, measured on the first minibatch of the
+  first epoch of iterations 1, 11, 21, ... (App. E; `--probe-every`), before the step (its statistics to
+  TensorBoard, `tails/`);
+- `--gmom`: the optimizer becomes a [`GMOMOptimizer`][robustgrad.gmom.optimizer.GMOMOptimizer] (actor and critic in their own groups: two
   medians; per-block SGD with lr 1, Adam outside), every group's lr annealed (CleanRL sets group 0's only), and the
   step takes the per-sample loss; CleanRL's gradient-norm clip stays, on the median, before Adam's step;
-- ``--no-clip`` (with ``--gmom``): Robust-PPO-NoClip (Sec. 5): no ratio clip, no value clip, no gradient-norm clip,
-  and Table 1's learning rate 8e-5, as the patched script's defaults (its ``--help`` says so).
+- `--no-clip` (with `--gmom`): Robust-PPO-NoClip (Sec. 5): no ratio clip, no value clip, no gradient-norm clip,
+  and Table 1's learning rate 8e-5, as the patched script's defaults (its `--help` says so).
 
-The probe's period and GMOM's number of blocks are options of the patched script (``--probe-every``,
-``--gmom-blocks``), beside CleanRL's own.
+The probe's period and GMOM's number of blocks are options of the patched script (`--probe-every`,
+`--gmom-blocks`), beside CleanRL's own.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ __all__ = ["CLEANRL_COMMIT", "GMOM_EDITS", "GYMNASIUM_1_EDITS", "NO_CLIP_EDITS",
            "PatchError", "main", "patch"]
 
 CLEANRL_COMMIT = "fe8d8a03c41a7ef5b523e2e354bd01c363e786bb"
-"""The commit of CleanRL's ``cleanrl/ppo_continuous_action.py`` that the edits were written against and run on."""
+"""The commit of CleanRL's `cleanrl/ppo_continuous_action.py` that the edits were written against and run on."""
 
 Edit = tuple[str, str]  # (the exact text that occurs once in the file, what replaces it)
 
@@ -79,7 +79,7 @@ PER_SAMPLE_EDITS: tuple[Edit, ...] = (
      "                per_sample_loss = pg_per_sample - args.ent_coef * entropy + v_per_sample * args.vf_coef"
      "  # its mean is `loss`"),
 )
-"""The minibatch loss kept per sample (``per_sample_loss``, whose mean is CleanRL's ``loss``), in both value-loss
+"""The minibatch loss kept per sample (`per_sample_loss`, whose mean is CleanRL's `loss`), in both value-loss
 branches."""
 
 PROBE_EDITS: tuple[Edit, ...] = (
@@ -100,7 +100,7 @@ PROBE_EDITS: tuple[Edit, ...] = (
      "                            writer.add_scalar(f\"tails/{network}/{key}\", value, global_step)\n"
      "                optimizer.zero_grad()\n                loss.backward()"),
 )
-"""The probe (``--probe``)."""
+"""The probe (`--probe`)."""
 
 GMOM_EDITS: tuple[Edit, ...] = (
     ("    vf_coef: float = 0.5\n    \"\"\"coefficient of the value function\"\"\"\n",
@@ -130,7 +130,7 @@ GMOM_EDITS: tuple[Edit, ...] = (
      "                optimizer.backward(per_sample_loss)  # 8 block-mean gradients from one backward\n"
      "                optimizer.step()  # per-block SGD -> geometric median per group -> grad-norm clip -> Adam"),
 )
-"""Block-GMOM with PPO's clips kept (``--gmom``)."""
+"""Block-GMOM with PPO's clips kept (`--gmom`)."""
 
 NO_CLIP_EDITS: tuple[Edit, ...] = (
     ("    learning_rate: float = 3e-4\n    \"\"\"the learning rate of the optimizer\"\"\"\n",
@@ -147,8 +147,8 @@ NO_CLIP_EDITS: tuple[Edit, ...] = (
     ("                optimizer.step()  # per-block SGD -> geometric median per group -> grad-norm clip -> Adam",
      "                optimizer.step()  # per-block SGD -> geometric median per group -> Adam"),
 )
-"""Robust-PPO-NoClip (``--gmom --no-clip``): no ratio clip, no gradient-norm clip (its ``--max-grad-norm`` is gone),
-no value clip by default (``--clip-vloss`` brings it back), and Table 1's learning rate 8e-5 by default."""
+"""Robust-PPO-NoClip (`--gmom --no-clip`): no ratio clip, no gradient-norm clip (its `--max-grad-norm` is gone),
+no value clip by default (`--clip-vloss` brings it back), and Table 1's learning rate 8e-5 by default."""
 
 
 class PatchError(ValueError):
@@ -156,11 +156,11 @@ class PatchError(ValueError):
 
 
 def patch(source: str, *, probe: bool = False, gmom: bool = False, no_clip: bool = False) -> str:
-    """``source`` (CleanRL's ``ppo_continuous_action.py``) with the edits of the module docstring applied.
+    """`source` (CleanRL's `ppo_continuous_action.py`) with the edits of the module docstring applied.
 
     Raises:
-        PatchError: an anchor is missing or not unique, the file is already patched, or ``no_clip`` without
-            ``gmom``.
+        PatchError: an anchor is missing or not unique, the file is already patched, or `no_clip` without
+            `gmom`.
     """
     if no_clip and not gmom:
         raise PatchError("--no-clip removes PPO's clips for Block-GMOM (Robust-PPO-NoClip): pass it with --gmom")
@@ -203,7 +203,7 @@ def _probe_step(gmom: bool) -> Edit:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
-    """``python -m integrations.cleanrl FILE [--probe] [--gmom [--no-clip]] [-o OUT]``."""
+    """`python -m integrations.cleanrl FILE [--probe] [--gmom [--no-clip]] [-o OUT]`."""
     parser = argparse.ArgumentParser(prog="python -m integrations.cleanrl", description=__doc__.splitlines()[0])
     parser.add_argument("file", type=Path, help="a copy of CleanRL's ppo_continuous_action.py")
     parser.add_argument("--probe", action="store_true", help="add the gradient-tail probe (App. E)")

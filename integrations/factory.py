@@ -2,32 +2,32 @@
 
 Innermost first, each wrapper with one job:
 
-1. ``FlattenObservation`` when the observations are not already a flat vector (dm-control's Dict
+1. `FlattenObservation` when the observations are not already a flat vector (dm-control's Dict
    of float64 arrays, scalars included, becomes one float64 vector in key order);
-2. ``RecordEpisodeStatistics``: undiscounted return and length of each finished episode, read from
-   ``info["episode"]`` (before any reward scaling, so they are the task's own returns);
-3. ``RescaleAction`` to ``[-1, 1]`` (option, off by default: the paper's lineage acts in each task's
-   own bounds), then ``ClipAction``: the Gaussian policy's actions are unbounded, the task's are not
-   (both for ``Box`` action spaces only; other spaces pass unchanged);
-4. ``NormalizeObservation`` (running mean/std, float32 output) then :class:`~integrations.wrappers.ClipObservation`
-   to ``±obs_clip``; without normalisation, a ``TransformObservation`` that casts to float32 where
-   needed (its space's bounds cast first: Gymnasium's ``DtypeObservation`` warns on every float64 space);
-5. ``NormalizeReward`` (divides by the running std of the discounted return, ``gamma``) then
-   ``ClipReward`` to ``±reward_clip``.
+2. `RecordEpisodeStatistics`: undiscounted return and length of each finished episode, read from
+   `info["episode"]` (before any reward scaling, so they are the task's own returns);
+3. `RescaleAction` to `[-1, 1]` (option, off by default: the paper's lineage acts in each task's
+   own bounds), then `ClipAction`: the Gaussian policy's actions are unbounded, the task's are not
+   (both for `Box` action spaces only; other spaces pass unchanged);
+4. `NormalizeObservation` (running mean/std, float32 output) then `ClipObservation`
+   to `±obs_clip`; without normalisation, a `TransformObservation` that casts to float32 where
+   needed (its space's bounds cast first: Gymnasium's `DtypeObservation` warns on every float64 space);
+5. `NormalizeReward` (divides by the running std of the discounted return, `gamma`) then
+   `ClipReward` to `±reward_clip`.
 
 Both normalisation wrappers keep their statistics in an
-:class:`~integrations.wrappers.IncrementalRunningMeanStd` (the stock update, faster for one sample
+`IncrementalRunningMeanStd` (the stock update, faster for one sample
 per step, bit for bit the same).
 
-Seeding: ``make_env(env_id, seed)`` resets the bare task once with ``seed`` (so every later
-``reset()`` without a seed is reproducible) and seeds the wrapped env's action and observation
-spaces; for dm-control, Shimmy's ``reset(seed=...)`` reseeds the task's ``RandomState``. The time
-limit is the task's: Gymnasium's ``TimeLimit`` (1000 steps; Reacher 50) or dm-control's own (1000
-steps for the suite), which Shimmy reports as ``truncated=True``, never as a termination.
+Seeding: `make_env(env_id, seed)` resets the bare task once with `seed` (so every later
+`reset()` without a seed is reproducible) and seeds the wrapped env's action and observation
+spaces; for dm-control, Shimmy's `reset(seed=...)` reseeds the task's `RandomState`. The time
+limit is the task's: Gymnasium's `TimeLimit` (1000 steps; Reacher 50) or dm-control's own (1000
+steps for the suite), which Shimmy reports as `truncated=True`, never as a termination.
 
-The vector counterpart steps its copies with ``SyncVectorEnv`` (on 2 cores ``AsyncVectorEnv`` is 2–5×
-slower) in autoreset mode ``SAME_STEP``: an episode's last observation arrives in
-``infos["final_obs"]`` (already normalised by that copy's wrappers) and the returned observation is
+The vector counterpart steps its copies with `SyncVectorEnv` (on 2 cores `AsyncVectorEnv` is 2–5×
+slower) in autoreset mode `SAME_STEP`: an episode's last observation arrives in
+`infos["final_obs"]` (already normalised by that copy's wrappers) and the returned observation is
 the next episode's first, so every step of a rollout is a real transition and a truncated episode
 can be bootstrapped from V(final obs). Each copy keeps its own normalisation statistics.
 """
@@ -66,19 +66,19 @@ __all__ = [
 
 MUJOCO_DEPRECATION = "compiler attribute 'settotalmass' is deprecated"
 """A MuJoCo ≥ 4 warning that Gymnasium's HalfCheetah and dm-control's cheetah print when their models compile (their
-XML sets ``settotalmass``); harmless here, and printed once per env made (every run, every evaluation)."""
+XML sets `settotalmass`); harmless here, and printed once per env made (every run, every evaluation)."""
 
 
 def mujoco_warning(message: str) -> None:
-    """MuJoCo's warning handler while robustgrad makes envs: :data:`MUJOCO_DEPRECATION` is dropped, any other
-    warning becomes a Python ``RuntimeWarning`` (which ``warnings`` filters can then silence or raise)."""
+    """MuJoCo's warning handler while robustgrad makes envs: `MUJOCO_DEPRECATION` is dropped, any other
+    warning becomes a Python `RuntimeWarning` (which `warnings` filters can then silence or raise)."""
     if MUJOCO_DEPRECATION not in message:
         warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
 
 
 def _install_mujoco_warning() -> None:
-    """Route MuJoCo's warnings through :func:`mujoco_warning` (unless the program has a handler of its own), and drop
-    :data:`MUJOCO_DEPRECATION` from the ``absl`` log, where dm-control's own handler sends MuJoCo's warnings."""
+    """Route MuJoCo's warnings through `mujoco_warning` (unless the program has a handler of its own), and drop
+    `MUJOCO_DEPRECATION` from the `absl` log, where dm-control's own handler sends MuJoCo's warnings."""
     if not any(isinstance(f, _DropDeprecation) for f in logging.getLogger("absl").filters):
         logging.getLogger("absl").addFilter(_DropDeprecation())
     try:
@@ -141,27 +141,27 @@ def make_env(
     """Make one environment with the standard wrapper stack (module docstring).
 
     Args:
-        env_id: a Gymnasium MuJoCo task (``"HalfCheetah-v5"``), a dm-control suite task
-            (``"dm_control/cheetah-run-v0"``) or any other registered Gymnasium id.
+        env_id: a Gymnasium MuJoCo task (`"HalfCheetah-v5"`), a dm-control suite task
+            (`"dm_control/cheetah-run-v0"`) or any other registered Gymnasium id.
         seed: seeds the task's random generator and the action and observation spaces, so that the
-            first ``reset()`` (without a seed) and every later one are reproducible; ``None`` leaves
+            first `reset()` (without a seed) and every later one are reproducible; `None` leaves
             them unseeded.
         normalize_obs: running mean/std normalisation of observations.
         normalize_reward: scale rewards by the running std of the discounted return.
-        gamma: discount of that return (use the agent's), in ``[0, 1]``.
-        obs_clip: clip normalised observations to ``±obs_clip`` (positive); ``None`` does not clip;
-            no effect without ``normalize_obs``.
-        reward_clip: clip scaled rewards to ``±reward_clip`` (positive); ``None`` does not clip; no
-            effect without ``normalize_reward``.
+        gamma: discount of that return (use the agent's), in `[0, 1]`.
+        obs_clip: clip normalised observations to `±obs_clip` (positive); `None` does not clip;
+            no effect without `normalize_obs`.
+        reward_clip: clip scaled rewards to `±reward_clip` (positive); `None` does not clip; no
+            effect without `normalize_reward`.
         clip_actions: clip actions to the action space's bounds.
-        rescale_actions: map ``[-1, 1]`` affinely onto the task's action bounds first, so that the
-            policy acts in ``[-1, 1]`` on every task (e.g. Humanoid's ±0.4, InvertedPendulum's ±3).
+        rescale_actions: map `[-1, 1]` affinely onto the task's action bounds first, so that the
+            policy acts in `[-1, 1]` on every task (e.g. Humanoid's ±0.4, InvertedPendulum's ±3).
 
     Returns:
-        The wrapped environment: flat float32 observations; ``info["episode"]`` at episode ends.
+        The wrapped environment: flat float32 observations; `info["episode"]` at episode ends.
 
     Raises:
-        UnknownEnvError: ``env_id`` cannot be made (the message lists close matches).
+        UnknownEnvError: `env_id` cannot be made (the message lists close matches).
         ValueError: an option out of range (the message names it, its range and its value).
 
     Examples:
@@ -203,12 +203,12 @@ def make_env(
 def make_vector_env(
     env_id: str, num_envs: int, seed: Optional[int] = None, **options: Any
 ) -> gym.vector.SyncVectorEnv:
-    """``num_envs`` copies of :func:`make_env` (copy ``i`` seeded ``seed + i``) in a ``SyncVectorEnv``.
+    """`num_envs` copies of `make_env` (copy `i` seeded `seed + i`) in a `SyncVectorEnv`.
 
-    Autoreset mode is ``SAME_STEP`` (module docstring). ``options`` are :func:`make_env`'s.
+    Autoreset mode is `SAME_STEP` (module docstring). `options` are `make_env`'s.
 
     Raises:
-        UnknownEnvError: ``env_id`` cannot be made. ValueError: ``num_envs`` < 1 or a bad option.
+        UnknownEnvError: `env_id` cannot be made. ValueError: `num_envs` < 1 or a bad option.
 
     Examples:
         >>> envs = make_vector_env("InvertedPendulum-v5", num_envs=2, seed=0)
@@ -262,12 +262,12 @@ def _check_matches(state: dict[str, Any], key: str, wrapper: Any, option: str) -
 def get_normalization(env: gym.Env) -> dict[str, Any]:
     """The normalisation statistics of one wrapped environment, as numpy arrays and floats.
 
-    Keys (present only where that wrapper is in the stack): ``"obs_rms"`` and ``"return_rms"``,
-    each ``{"mean", "var", "count"}``, and ``"discounted_reward"`` (``NormalizeReward``'s running
-    discounted return). For a vector env, call it on each of ``envs.envs``.
+    Keys (present only where that wrapper is in the stack): `"obs_rms"` and `"return_rms"`,
+    each `{"mean", "var", "count"}`, and `"discounted_reward"` (`NormalizeReward`'s running
+    discounted return). For a vector env, call it on each of `envs.envs`.
 
     Raises:
-        TypeError: ``env`` is a vector env.
+        TypeError: `env` is a vector env.
 
     Examples:
         >>> env = make_env("InvertedPendulum-v5", seed=0)
@@ -288,14 +288,14 @@ def get_normalization(env: gym.Env) -> dict[str, Any]:
 
 
 def set_normalization(env: gym.Env, state: dict[str, Any]) -> None:
-    """Restore statistics saved by :func:`get_normalization` into the same wrapper stack.
+    """Restore statistics saved by `get_normalization` into the same wrapper stack.
 
     Exactly: copies keep the saved dtype, so a resumed run normalises bit for bit as the saved one did.
 
     Raises:
         ValueError: the stack lacks a wrapper whose statistics were saved (or the reverse), or the
             saved shapes are another task's.
-        TypeError: ``env`` is a vector env.
+        TypeError: `env` is a vector env.
     """
     obs_wrapper = _find(env, NormalizeObservation)
     reward_wrapper = _find(env, NormalizeReward)
@@ -309,10 +309,10 @@ def set_normalization(env: gym.Env, state: dict[str, Any]) -> None:
 
 
 def freeze_normalization(env: gym.Env, frozen: bool = True) -> None:
-    """Stop (or, with ``frozen=False``, resume) updating the running statistics, e.g. for evaluation.
+    """Stop (or, with `frozen=False`, resume) updating the running statistics, e.g. for evaluation.
 
     Raises:
-        TypeError: ``env`` is a vector env (freeze each of ``envs.envs``).
+        TypeError: `env` is a vector env (freeze each of `envs.envs`).
     """
     for wrapper_type in (NormalizeObservation, NormalizeReward):
         wrapper = _find(env, wrapper_type)

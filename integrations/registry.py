@@ -1,14 +1,14 @@
 """Which environment ids the factory makes, and a clear error for those it cannot.
 
 Gymnasium's registry is the source of truth: every registered id passes straight through. Two
-families are tested here and listed by :func:`list_envs` (``robustgrad-ppo --list-envs``):
+families are tested here and listed by `list_envs` (`robustgrad-ppo --list-envs`):
 
-- the Gymnasium MuJoCo **v5** tasks of the paper's lineage (:data:`MUJOCO_TASKS`; the paper ran v2);
-- the DeepMind Control Suite, ``dm_control/<domain>-<task>-v0``: Shimmy registers these ids when it
+- the Gymnasium MuJoCo **v5** tasks of the paper's lineage (`MUJOCO_TASKS`; the paper ran v2);
+- the DeepMind Control Suite, `dm_control/<domain>-<task>-v0`: Shimmy registers these ids when it
   is imported, which Gymnasium 1.x no longer does on its own, so it is imported here, lazily, the
   first time such an id is looked up (dm-control and Shimmy are optional dependencies).
 
-The paper's own versions (``HalfCheetah-v2`` ...) are still registered by Gymnasium, as placeholders
+The paper's own versions (`HalfCheetah-v2` ...) are still registered by Gymnasium, as placeholders
 that need mujoco-py; they are refused with a pointer to their v5 counterparts.
 """
 
@@ -46,7 +46,7 @@ DM_CONTROL_PREFIX = "dm_control/"
 """Namespace of the ids that Shimmy registers for dm-control."""
 
 FAMILIES: tuple[str, ...] = ("mujoco", "dm_control")
-"""The task families :func:`list_envs` knows."""
+"""The task families `list_envs` knows."""
 
 _MUJOCO_PY_VERSIONS = (2, 3)
 _MAX_MATCHES = 5
@@ -58,11 +58,11 @@ _LIST_HINT = ("list the MuJoCo and dm-control tasks with `robustgrad-ppo --list-
 
 class UnknownEnvError(ValueError):
     """An environment id the factory cannot make: not registered (the message lists close matches), one
-    of the paper's mujoco-py versions (v2/v3), or a ``dm_control/`` id without dm-control and Shimmy."""
+    of the paper's mujoco-py versions (v2/v3), or a `dm_control/` id without dm-control and Shimmy."""
 
 
 def _import_shimmy() -> None:
-    """Import Shimmy, which registers the ``dm_control/...`` ids in Gymnasium's registry.
+    """Import Shimmy, which registers the `dm_control/...` ids in Gymnasium's registry.
 
     Raises:
         UnknownEnvError: Shimmy or dm-control is not installed (the message says how to install them).
@@ -77,7 +77,7 @@ def _import_shimmy() -> None:
 
 
 def dm_control_tasks() -> list[str]:
-    """The DeepMind Control Suite tasks (``dm_control.suite.ALL_TASKS``) as Shimmy's ids, sorted.
+    """The DeepMind Control Suite tasks (`dm_control.suite.ALL_TASKS`) as Shimmy's ids, sorted.
 
     Raises:
         UnknownEnvError: dm-control or Shimmy is not installed.
@@ -94,13 +94,13 @@ def dm_control_tasks() -> list[str]:
 
 
 def list_envs(family: Optional[Literal["mujoco", "dm_control"]] = None) -> list[str]:
-    """The ids of the tasks the factory is tested on: :data:`MUJOCO_TASKS`, then :func:`dm_control_tasks`.
+    """The ids of the tasks the factory is tested on: `MUJOCO_TASKS`, then `dm_control_tasks`.
 
     Args:
-        family: ``"mujoco"`` or ``"dm_control"`` for one family only; ``None`` for both.
+        family: `"mujoco"` or `"dm_control"` for one family only; `None` for both.
 
     Raises:
-        ValueError: an unknown ``family``.
+        ValueError: an unknown `family`.
         UnknownEnvError: dm-control tasks asked for, and dm-control or Shimmy is not installed.
 
     Examples:
@@ -118,7 +118,7 @@ def list_envs(family: Optional[Literal["mujoco", "dm_control"]] = None) -> list[
 
 
 def _is_mujoco_py_placeholder(spec: gym.envs.registration.EnvSpec) -> bool:
-    """Gymnasium keeps the mujoco-py ids (``Hopper-v2``, ``Hopper-v3``) registered with an entry point
+    """Gymnasium keeps the mujoco-py ids (`Hopper-v2`, `Hopper-v3`) registered with an entry point
     that only raises; gymnasium-robotics, if installed, replaces it with a real one (a string)."""
     return (
         spec.namespace is None
@@ -129,7 +129,7 @@ def _is_mujoco_py_placeholder(spec: gym.envs.registration.EnvSpec) -> bool:
 
 
 def _close_matches(env_id: str) -> list[str]:
-    """Registered ids that look like ``env_id`` (case-insensitive), dm-control ones included if installed."""
+    """Registered ids that look like `env_id` (case-insensitive), dm-control ones included if installed."""
     try:
         _import_shimmy()
     except UnknownEnvError:
@@ -140,14 +140,14 @@ def _close_matches(env_id: str) -> list[str]:
 
 
 def resolve_env_id(env_id: str) -> str:
-    """Return ``env_id`` if the factory can make it, else raise :class:`UnknownEnvError`.
+    """Return `env_id` if the factory can make it, else raise `UnknownEnvError`.
 
-    A ``dm_control/`` id imports Shimmy first (its ids are registered on import).
+    A `dm_control/` id imports Shimmy first (its ids are registered on import).
 
     Raises:
-        UnknownEnvError: ``env_id`` is not registered (the message lists close matches and how to list
+        UnknownEnvError: `env_id` is not registered (the message lists close matches and how to list
             the tasks), is one of the paper's mujoco-py versions (the message names the v5 id), or
-            is a ``dm_control/`` id and dm-control or Shimmy is not installed.
+            is a `dm_control/` id and dm-control or Shimmy is not installed.
 
     Examples:
         >>> resolve_env_id("Hopper-v5")

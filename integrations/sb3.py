@@ -1,19 +1,19 @@
 """Stable-Baselines3: the gradient-tail probe as a callback of its on-policy algorithms (PPO, A2C), and RobustPPO.
 
-Needs the checkout's ``sb3`` extra (``pip install -e ".[sb3]"`` in it: ``stable-baselines3>=2.4``, which runs on
+Needs the checkout's `sb3` extra (`pip install -e ".[sb3]"` in it: `stable-baselines3>=2.4`, which runs on
 Gymnasium 1.x).
 
-:class:`GradientTailCallback` measures, every ``every`` rollouts, the per-sample gradients of SB3's own loss terms on
-a minibatch of the rollout just collected (the policy-gradient term ``-min(Â ρ, Â clip(ρ))`` and the entropy term
+[`GradientTailCallback`][integrations.sb3.GradientTailCallback] measures, every `every` rollouts, the per-sample gradients of SB3's own loss terms on
+a minibatch of the rollout just collected (the policy-gradient term `-min(Â ρ, Â clip(ρ))` and the entropy term
 for the actor, the value term for the critic), twice: with the policy that collected it (on-policy, ρ = 1; the
-advantage ``Â``, normalised as SB3 does, as scalar) and, after SB3's ``train()``, with the trained policy
-(off-policy; ``Â`` and the ratio ``ρ`` as scalars), each split by sign. The statistics go to SB3's logger for its
-next dump (``tails/on-policy/actor/kurtosis``, ...: its CSV and TensorBoard show them) and optionally to a JSONL
+advantage `Â`, normalised as SB3 does, as scalar) and, after SB3's `train()`, with the trained policy
+(off-policy; `Â` and the ratio `ρ` as scalars), each split by sign. The statistics go to SB3's logger for its
+next dump (`tails/on-policy/actor/kurtosis`, ...: its CSV and TensorBoard show them) and optionally to a JSONL
 file.
-Training does not change: the probe reads no global RNG and writes no ``.grad``.
+Training does not change: the probe reads no global RNG and writes no `.grad`.
 
-:class:`RobustPPO` is SB3's PPO with each minibatch step aggregated by Block-GMOM (Sec. 5, Alg. 1) through
-:class:`~robustgrad.GMOMOptimizer`, on the per-sample loss whose mean is SB3's loss; SB3's clips are off by default
+[`RobustPPO`][integrations.sb3.RobustPPO] is SB3's PPO with each minibatch step aggregated by Block-GMOM (Sec. 5, Alg. 1) through
+[`GMOMOptimizer`][robustgrad.gmom.optimizer.GMOMOptimizer], on the per-sample loss whose mean is SB3's loss; SB3's clips are off by default
 (Robust-PPO-NoClip) and come back with its own arguments. Everything else is SB3's.
 """
 
@@ -52,8 +52,8 @@ __all__ = ["GradientTailCallback", "LossTerms", "RobustPPO", "actor_critic_param
 
 
 class LossTerms(NamedTuple):
-    """SB3's PPO loss on a minibatch, per sample (their means are SB3's ``policy_loss``, ``entropy_loss`` and
-    ``value_loss``), and the scalars that multiply the per-sample policy gradients."""
+    """SB3's PPO loss on a minibatch, per sample (their means are SB3's `policy_loss`, `entropy_loss` and
+    `value_loss`), and the scalars that multiply the per-sample policy gradients."""
 
     policy: torch.Tensor  # [N] -min(Â ρ, Â clip(ρ, 1 ± ε)), or -Â ρ without a clip range
     entropy: torch.Tensor  # [N] -H(π(·|s)) (or log π(a|s) where the entropy has no closed form)
@@ -63,14 +63,14 @@ class LossTerms(NamedTuple):
     log_ratio: torch.Tensor  # [N] log ρ (for SB3's approximate KL)
 
     def total(self, ent_coef: float, vf_coef: float) -> torch.Tensor:
-        """The per-sample loss whose mean is SB3's ``loss``."""
+        """The per-sample loss whose mean is SB3's `loss`."""
         return self.policy + ent_coef * self.entropy + vf_coef * self.value
 
 
 def actor_critic_parameters(policy: ActorCriticPolicy) -> dict[str, list[torch.nn.Parameter]]:
-    """The policy's parameters as ``actor`` (its features extractor when not shared, ``mlp_extractor.policy_net``,
-    ``action_net``, ``log_std``), ``critic`` (likewise for the value function) and, when the features extractor is
-    shared and has parameters, ``shared``."""
+    """The policy's parameters as `actor` (its features extractor when not shared, `mlp_extractor.policy_net`,
+    `action_net`, `log_std`), `critic` (likewise for the value function) and, when the features extractor is
+    shared and has parameters, `shared`."""
     def params(*modules: Optional[torch.nn.Module]) -> list[torch.nn.Parameter]:
         return [p for module in modules if module is not None for p in module.parameters()]
 
@@ -86,8 +86,8 @@ def actor_critic_parameters(policy: ActorCriticPolicy) -> dict[str, list[torch.n
 
 
 def rollout_minibatch(buffer: RolloutBuffer, size: int, rng: np.random.Generator) -> RolloutBufferSamples:
-    """``size`` samples of a filled rollout buffer drawn with ``rng`` (not the global RNG), as SB3's
-    ``RolloutBufferSamples``; the buffer itself is left as it is."""
+    """`size` samples of a filled rollout buffer drawn with `rng` (not the global RNG), as SB3's
+    `RolloutBufferSamples`; the buffer itself is left as it is."""
     total = buffer.buffer_size * buffer.n_envs
     indices = rng.choice(total, size=min(size, total), replace=False)
 
@@ -103,7 +103,7 @@ def rollout_minibatch(buffer: RolloutBuffer, size: int, rng: np.random.Generator
 
 def loss_terms(model: OnPolicyAlgorithm, data: RolloutBufferSamples, clip_range: Optional[float],
                clip_range_vf: Optional[float]) -> LossTerms:
-    """SB3's PPO loss terms per sample on ``data`` (a ``RolloutBufferSamples``), with the policy as it is."""
+    """SB3's PPO loss terms per sample on `data` (a `RolloutBufferSamples`), with the policy as it is."""
     actions = data.actions
     if isinstance(model.action_space, gym.spaces.Discrete):
         actions = actions.long().flatten()
@@ -126,37 +126,37 @@ def loss_terms(model: OnPolicyAlgorithm, data: RolloutBufferSamples, clip_range:
 
 
 class GradientTailCallback(BaseCallback):
-    """Tail reports of an SB3 PPO or A2C agent's per-sample gradients (Sec. 3, App. E), every ``every`` rollouts.
+    """Tail reports of an SB3 PPO or A2C agent's per-sample gradients (Sec. 3, App. E), every `every` rollouts.
 
-    Each measurement draws ``batch_size`` samples of the rollout just collected and takes two reports of them:
+    Each measurement draws `batch_size` samples of the rollout just collected and takes two reports of them:
 
-    - ``"on-policy"``, before ``train()``: the policy that collected them (ρ = 1 exactly), with the advantage as
+    - `"on-policy"`, before `train()`: the policy that collected them (ρ = 1 exactly), with the advantage as
       scalar (App. E's on-policy protocol);
-    - ``"off-policy"``, after that ``train()``: the same samples, the policy trained on the rollout, with the
+    - `"off-policy"`, after that `train()`: the same samples, the policy trained on the rollout, with the
       advantage and the likelihood ratio ρ ≠ 1 as scalars (the paper's off-policy question: how far the trained
       policy's ratios spread on the data it was trained on).
 
-    Every report goes to SB3's logger (``tails/<phase>/<network>/<statistic>``) for SB3's next dump, so each row of
-    its CSV and TensorBoard holds SB3's own values and the latest report (with ``log_interval`` > 1 a dump holds the
-    last of the reports since the one before; SB3 does not dump after ``learn`` returns, so the last off-policy
-    report reaches only :attr:`history` and the JSONL file). The tail keys skip SB3's ``stdout`` and ``log``
-    formats, whose writer truncates long keys. Every report also goes to :attr:`history` and optionally a JSONL
+    Every report goes to SB3's logger (`tails/<phase>/<network>/<statistic>`) for SB3's next dump, so each row of
+    its CSV and TensorBoard holds SB3's own values and the latest report (with `log_interval` > 1 a dump holds the
+    last of the reports since the one before; SB3 does not dump after `learn` returns, so the last off-policy
+    report reaches only `history` and the JSONL file). The tail keys skip SB3's `stdout` and `log`
+    formats, whose writer truncates long keys. Every report also goes to `history` and optionally a JSONL
     file.
-    Training does not change: the callback reads no global RNG and writes no ``.grad``.
+    Training does not change: the callback reads no global RNG and writes no `.grad`.
 
     Args:
         every: measure after rollouts 1, 1 + every, ... (App. E: every 10th iteration).
         batch_size: samples of the rollout per measurement (drawn with the callback's own seeded RNG). A rollout
-            of fewer samples is refused when training starts (A2C's default ``n_steps=5`` holds 5 per env: pass
-            ``n_steps`` so that ``n_steps × n_envs >= batch_size``).
-        jsonl: also append one JSON line per report to this file (``timesteps``, ``rollout``, ``phase``,
-            ``network``, then the report's statistics).
+            of fewer samples is refused when training starts (A2C's default `n_steps=5` holds 5 per env: pass
+            `n_steps` so that `n_steps × n_envs >= batch_size`).
+        jsonl: also append one JSON line per report to this file (`timesteps`, `rollout`, `phase`,
+            `network`, then the report's statistics).
         n_directions: random directions of the Gaussian-fraction test (App. D: 100).
         seed: of the minibatch draws and of the probe's directions.
         verbose: SB3's verbosity.
 
     Attributes:
-        history: every record written (also without ``jsonl``).
+        history: every record written (also without `jsonl`).
 
     Examples:
         >>> model = PPO("MlpPolicy", "InvertedPendulum-v5")  # doctest: +SKIP
@@ -245,8 +245,8 @@ class GradientTailCallback(BaseCallback):
         self._write(values)
 
     def _write(self, values: dict[str, float]) -> None:
-        """``values`` to SB3's logger for its next dump (as SB3's own ``train/`` values go), kept out of its
-        ``stdout`` and ``log`` formats: their writer truncates keys to 36 characters, where these long keys
+        """`values` to SB3's logger for its next dump (as SB3's own `train/` values go), kept out of its
+        `stdout` and `log` formats: their writer truncates keys to 36 characters, where these long keys
         collide, and SB3 itself records its long keys the same way."""
         for key, value in values.items():
             self.logger.record(key, value, exclude=("stdout", "log"))
@@ -254,49 +254,59 @@ class GradientTailCallback(BaseCallback):
 
 _PPO_ARGUMENTS = inspect.signature(PPO.__init__).replace(
     parameters=list(inspect.signature(PPO.__init__).parameters.values())[1:])
-"""SB3's PPO's constructor arguments in its order (``self`` left out), to bind RobustPPO's as SB3 binds them."""
+"""SB3's PPO's constructor arguments in its order (`self` left out), to bind RobustPPO's as SB3 binds them."""
 
 
 class RobustPPO(PPO):
     """SB3's PPO with a robust estimator in place of the minibatch mean (Garg et al. 2021, Sec. 5: Robust-PPO-NoClip).
 
-    Each minibatch step hands the per-sample loss ``policy + ent_coef * entropy + vf_coef * value`` (whose mean is
-    SB3's loss) to a :class:`~robustgrad.RobustOptimizer` around the policy's own optimizer: by default Block-GMOM
-    (``num_blocks`` block means, plain SGD per block, the geometric median, then SB3's Adam). The paper drops PPO's
-    three clips for it, so ``clip_range``, ``clip_range_vf`` and ``max_grad_norm`` default to None (off), and the
+    Each minibatch step hands the per-sample loss `policy + ent_coef * entropy + vf_coef * value` (whose mean is
+    SB3's loss) to a [`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer] around the policy's own optimizer: by default Block-GMOM
+    (`num_blocks` block means, plain SGD per block, the geometric median, then SB3's Adam). The paper drops PPO's
+    three clips for it, so `clip_range`, `clip_range_vf` and `max_grad_norm` default to None (off), and the
     learning rate defaults to Table 1's 8e-5 (SB3's 3e-4 is PPO's, with its clips); pass SB3's values to turn them
-    back on (the gradient-norm clip then clips the estimate). ``gmom=False`` is SB3's PPO with those clips optional.
-    Other arguments are SB3's PPO's, in its order (``RobustPPO("MlpPolicy", env, 1e-4, 2048)`` binds as SB3's PPO
-    does), and keep SB3's defaults, ``vf_coef=0.5`` among them: Table 1's 2.0 is for separate actor and critic
+    back on (the gradient-norm clip then clips the estimate). `gmom=False` is SB3's PPO with those clips optional.
+    Other arguments are SB3's PPO's, in its order (`RobustPPO("MlpPolicy", env, 1e-4, 2048)` binds as SB3's PPO
+    does), and keep SB3's defaults, `vf_coef=0.5` among them: Table 1's 2.0 is for separate actor and critic
     optimizers, and with SB3's separate actor and critic networks under one Adam the coefficient only scales the
-    critic's gradient, which Adam undoes up to its ε (pass ``vf_coef=2.0`` for Table 1's value);
-    ``VecNormalize``, callbacks and several envs work unchanged.
+    critic's gradient, which Adam undoes up to its ε (pass `vf_coef=2.0` for Table 1's value);
+    `VecNormalize`, callbacks and several envs work unchanged.
 
-    ``RobustPPO.load("ppo.zip")`` also reads a stock PPO model, to fine-tune it with a robust estimator: its Adam
+    `RobustPPO.load("ppo.zip")` also reads a stock PPO model, to fine-tune it with a robust estimator: its Adam
     moments carry over, the per-block inner optimizers start fresh, and the model keeps the clips it was saved with
-    (pass ``clip_range=float("inf"), max_grad_norm=float("inf")`` to ``load`` for none).
+    (pass `clip_range=float("inf"), max_grad_norm=float("inf")` to `load` for none).
 
-    ``save`` writes the optimizer's state as SB3's own PPO does (one Adam state over the policy's parameters), so a
-    stock ``PPO.load("robust.zip")`` reads a RobustPPO model (for evaluation, rl-zoo, the hub tools) and continues
+    `save` writes the optimizer's state as SB3's own PPO does (one Adam state over the policy's parameters), so a
+    stock `PPO.load("robust.zip")` reads a RobustPPO model (for evaluation, rl-zoo, the hub tools) and continues
     training it as SB3's PPO (the minibatch mean; the clips the RobustPPO had off stay off: they are saved as
     infinite clips, which SB3 applies as no-ops); the robust
-    optimizer's own state (its per-block inner optimizers) sits beside it, under the key ``"robustgrad"`` of that
-    state, where ``RobustPPO.load`` finds it and SB3's Adam ignores it.
+    optimizer's own state (its per-block inner optimizers) sits beside it, under the key `"robustgrad"` of that
+    state, where `RobustPPO.load` finds it and SB3's Adam ignores it.
 
     Args:
-        gmom: aggregate with a robust estimator (default) or take SB3's mean (its own ``loss.backward()``).
-        estimator: one of :data:`~robustgrad.gmom.ESTIMATORS` (default ``"gmom"``, Block-GMOM).
+        policy: SB3's policy (`"MlpPolicy"`, a class).
+        env: SB3's environment (an id, a `gym.Env` or a `VecEnv`).
+        learning_rate: 8e-5 (Table 1's for Robust-PPO-NoClip; SB3's default 3e-4 is PPO's, with its clips), or
+            SB3's schedule.
+        *args: SB3's PPO's further positional arguments, in its order (`n_steps`, `batch_size`, `n_epochs`, ...).
+        clip_range: keyword (or SB3's position): `None` (default: no ratio clip, the paper's) or SB3's value.
+        clip_range_vf: keyword: `None` (default, as in SB3: no value clip) or SB3's value.
+        max_grad_norm: keyword: `None` (default: no gradient-norm clip) or SB3's value (it then clips the
+            estimate before the outer optimizer's step).
+        gmom: aggregate with a robust estimator (default) or take SB3's mean (its own `loss.backward()`).
+        estimator: one of `ESTIMATORS` (default `"gmom"`, Block-GMOM).
         num_blocks: blocks per minibatch of the block estimators (paper: 8; every minibatch, the last one of a
             rollout included, needs at least that many samples).
-        inner: class or factory of the per-block optimizer (``RobustOptimizer``'s ``inner``); default plain SGD
-            with ``inner_lr``.
+        inner: class or factory of the per-block optimizer (`RobustOptimizer`'s `inner`); default plain SGD
+            with `inner_lr`.
         inner_lr: the default per-block SGD's learning rate (paper: 1.0), a finite number > 0.
         max_iter: geometric-median iterations at most (paper: 100).
-        scope: ``"group"`` (default): separate estimates of the actor's and the critic's parameters (and of a shared
+        scope: `"group"` (default): separate estimates of the actor's and the critic's parameters (and of a shared
             features extractor's), the paper's choice, where actor and critic have their own optimizers and the
-            critic's large value gradients cannot outvote the actor's; ``"all"``: one over all parameters.
-        trim: ``"trimmed-mean"``: block means dropped at each end.
-        clip_factor: ``"clipped-mean"``: the clip norm as a multiple of the median per-sample norm.
+            critic's large value gradients cannot outvote the actor's; `"all"`: one over all parameters.
+        trim: `"trimmed-mean"`: block means dropped at each end.
+        clip_factor: `"clipped-mean"`: the clip norm as a multiple of the median per-sample norm.
+        **kwargs: SB3's PPO's other keyword arguments, with SB3's defaults (`vf_coef=0.5`: see above).
     """
 
     def __init__(self, policy: Any, env: Any, learning_rate: Any = 8e-5, *args: Any, gmom: bool = True,
@@ -373,8 +383,8 @@ class RobustPPO(PPO):
 
     def set_parameters(self, load_path_or_dict: Union[str, dict], exact_match: bool = True,
                        device: Union[torch.device, str] = "auto") -> None:
-        """SB3's ``set_parameters``, reading the optimizer's state as :meth:`get_parameters` writes it (or as a
-        robust optimizer's own ``state_dict``)."""
+        """SB3's `set_parameters`, reading the optimizer's state as [`get_parameters`][integrations.sb3.RobustPPO.get_parameters] writes it (or as a
+        robust optimizer's own `state_dict`)."""
         params = load_path_or_dict
         if not isinstance(params, dict):
             _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
@@ -453,8 +463,8 @@ def _clip_grad_norm(params: list[torch.nn.Parameter], max_norm: float, *_: Any) 
 
 
 def _as_sb3_state(optimizer: RobustOptimizer, params: list[torch.nn.Parameter], state: dict[str, Any]) -> dict:
-    """A robust optimizer's ``state_dict`` as SB3's PPO saves its Adam: the outer optimizer's state in one parameter
-    group over ``params`` (the policy's parameters, in order), its own state beside it under ``"robustgrad"``."""
+    """A robust optimizer's `state_dict` as SB3's PPO saves its Adam: the outer optimizer's state in one parameter
+    group over `params` (the policy's parameters, in order), its own state beside it under `"robustgrad"`."""
     outer = state["outer"]
     order = [p for group in optimizer.param_groups for p in group["params"]]
     position = {id(p): i for i, p in enumerate(params)}
@@ -469,10 +479,10 @@ def _as_sb3_state(optimizer: RobustOptimizer, params: list[torch.nn.Parameter], 
 
 
 def _from_sb3_state(optimizer: RobustOptimizer, state: dict[str, Any], params: list[torch.nn.Parameter]) -> dict:
-    """The inverse of :func:`_as_sb3_state`: the robust optimizer's ``state_dict``, each group's estimator the
-    optimizer's own. A stock PPO's Adam state (no ``"robustgrad"`` key: fine-tuning a PPO model with a robust
+    """The inverse of `_as_sb3_state`: the robust optimizer's `state_dict`, each group's estimator the
+    optimizer's own. A stock PPO's Adam state (no `"robustgrad"` key: fine-tuning a PPO model with a robust
     estimator) keeps its moments, split into the robust optimizer's groups by the positions of their parameters
-    among ``params``, and the inner optimizers start fresh."""
+    among `params`, and the inner optimizers start fresh."""
     extra = state.get("robustgrad")
     if extra is None:
         position = {id(p): i for i, p in enumerate(params)}

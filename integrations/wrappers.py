@@ -1,4 +1,4 @@
-"""What the stack needs beyond Gymnasium 1.x: an observation twin of ``ClipReward``, and a faster running
+"""What the stack needs beyond Gymnasium 1.x: an observation twin of `ClipReward`, and a faster running
 statistic for its single-env normalisation wrappers.
 """
 
@@ -14,18 +14,18 @@ __all__ = ["ClipObservation", "IncrementalRunningMeanStd"]
 
 
 class ClipObservation(TransformObservation, gym.utils.RecordConstructorArgs):
-    """Clip every entry of a Box observation to ``[-bound, bound]``; the space's bounds shrink to match.
+    """Clip every entry of a Box observation to `[-bound, bound]`; the space's bounds shrink to match.
 
-    A :class:`gymnasium.wrappers.TransformObservation` with a clip function, as ``ClipReward`` is a
-    ``TransformReward``; the observation keeps its dtype.
+    A `gymnasium.wrappers.TransformObservation` with a clip function, as `ClipReward` is a
+    `TransformReward`; the observation keeps its dtype.
 
     Args:
-        env: an environment with a ``Box`` observation space.
+        env: an environment with a `Box` observation space.
         bound: the clip bound, positive.
 
     Raises:
-        InvalidBound: ``bound`` is not positive.
-        TypeError: the observation space is not a ``Box``.
+        InvalidBound: `bound` is not positive.
+        TypeError: the observation space is not a `Box`.
 
     Examples:
         >>> import gymnasium as gym
@@ -54,13 +54,13 @@ class ClipObservation(TransformObservation, gym.utils.RecordConstructorArgs):
 
 
 class IncrementalRunningMeanStd(RunningMeanStd):
-    """Gymnasium's ``RunningMeanStd`` with a fast path for a batch of one sample, bit for bit the same.
+    """Gymnasium's `RunningMeanStd` with a fast path for a batch of one sample, bit for bit the same.
 
-    A single env's ``NormalizeObservation`` and ``NormalizeReward`` update their statistics with a batch
-    of one sample per step, for which ``np.mean`` and ``np.var`` over the batch are the sample and
-    zeros: this update skips them and applies Gymnasium's own moment update (``update_from_moments``),
+    A single env's `NormalizeObservation` and `NormalizeReward` update their statistics with a batch
+    of one sample per step, for which `np.mean` and `np.var` over the batch are the sample and
+    zeros: this update skips them and applies Gymnasium's own moment update (`update_from_moments`),
     saving ~30 µs per env step of the two wrappers (about half their cost; HalfCheetah-v5's physics
-    step is ~40 µs). The attributes (``mean``, ``var``, ``count``) and their dtypes are the stock ones.
+    step is ~40 µs). The attributes (`mean`, `var`, `count`) and their dtypes are the stock ones.
 
     Examples:
         >>> import numpy as np
@@ -72,7 +72,7 @@ class IncrementalRunningMeanStd(RunningMeanStd):
     """
 
     def update(self, x: np.ndarray) -> None:
-        """Update from a batch ``x`` of shape ``[B, *shape]`` (``B = 1``: the fast path)."""
+        """Update from a batch `x` of shape `[B, *shape]` (`B = 1`: the fast path)."""
         if np.shape(x)[0] != 1:
             super().update(x)
             return
@@ -81,7 +81,7 @@ class IncrementalRunningMeanStd(RunningMeanStd):
 
     @classmethod
     def from_stats(cls, rms: RunningMeanStd) -> IncrementalRunningMeanStd:
-        """An instance holding ``rms``'s current statistics (the arrays are shared, not copied)."""
+        """An instance holding `rms`'s current statistics (the arrays are shared, not copied)."""
         fast = cls()
         fast.mean, fast.var, fast.count = rms.mean, rms.var, rms.count
         return fast

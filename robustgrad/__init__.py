@@ -1,7 +1,7 @@
 """robustgrad: heavy-tailed policy gradients, measured, and robust estimators of them put to the test (Garg et al.,
 ICML 2021).
 
-The public API is loaded lazily, so ``import robustgrad`` stays cheap and pulls in scipy or the
+The public API is loaded lazily, so `import robustgrad` stays cheap and pulls in scipy or the
 PPO only when their names are used.
 """
 

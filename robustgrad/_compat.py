@@ -2,28 +2,28 @@
 
 The fast paths lean on six things torch does not promise to keep:
 
-- ``torch.autograd.graph._engine_run_backward``: the engine call under ``torch.autograd.grad``, without its
+- `torch.autograd.graph._engine_run_backward`: the engine call under `torch.autograd.grad`, without its
   ~25 µs of argument checks per call (a fifth of GMOM's backward on the PPO networks). Fallback:
-  ``torch.autograd.grad``.
-- the saved tensors of autograd's ``addmm``/``mm``/``expand``/``mul`` nodes (``_saved_mat1``, ``_saved_self``,
-  ``_saved_alpha``, ``_saved_beta``, ``_saved_self_sym_sizes``, ``_saved_other``), which let a watched
-  ``nn.Linear``'s input be read off the graph without a forward hook, and a broadcast parameter be found (through an
-  ``expand``, or a product with a batch tensor). Fallback: forward hooks on the Linear layers too; broadcast
+  `torch.autograd.grad`.
+- the saved tensors of autograd's `addmm`/`mm`/`expand`/`mul` nodes (`_saved_mat1`, `_saved_self`,
+  `_saved_alpha`, `_saved_beta`, `_saved_self_sym_sizes`, `_saved_other`), which let a watched
+  `nn.Linear`'s input be read off the graph without a forward hook, and a broadcast parameter be found (through an
+  `expand`, or a product with a batch tensor). Fallback: forward hooks on the Linear layers too; broadcast
   parameters take the exact path.
-- ``Tensor._version``, which tells whether a recorded input was modified in place after the forward. Fallback:
+- `Tensor._version`, which tells whether a recorded input was modified in place after the forward. Fallback:
   hooks record a copy of the input; the graph read-off (which needs the version) is off.
-- ``nn.Module._parameters``, the dict of the parameters a module holds itself: the Linear rules read a layer's
-  weight and bias from it, a dozen times per measurement; ``layer.weight`` costs ~1 µs (the instance lookup fails
-  and raises before ``nn.Module.__getattr__`` runs), the dict ~0.2 µs. Fallback: ``named_parameters(recurse=False)``.
-- ``torch.nn.modules.batchnorm._BatchNorm``, the base of the batch norms (which mix samples). Fallback: the
+- `nn.Module._parameters`, the dict of the parameters a module holds itself: the Linear rules read a layer's
+  weight and bias from it, a dozen times per measurement; `layer.weight` costs ~1 µs (the instance lookup fails
+  and raises before `nn.Module.__getattr__` runs), the dict ~0.2 µs. Fallback: `named_parameters(recurse=False)`.
+- `torch.nn.modules.batchnorm._BatchNorm`, the base of the batch norms (which mix samples). Fallback: the
   public batch-norm classes.
-- the optimizer's global hook dicts, ``Optimizer._optimizer_step_code`` and ``torch.autograd._profiler_enabled``,
+- the optimizer's global hook dicts, `Optimizer._optimizer_step_code` and `torch.autograd._profiler_enabled`,
   with which GMOM runs the step hooks itself and opens its profiler range only while a profiler records (~40 µs
-  per step otherwise). Fallback: ``Optimizer.profile_hook_step``, torch's own public wrapper.
+  per step otherwise). Fallback: `Optimizer.profile_hook_step`, torch's own public wrapper.
 
 Each feature is checked once, on first use, against the public route on a tiny graph (so a renamed argument or a
 changed signature is caught, not bound wrongly); a missing one gives ONE warning naming it and the public route
-from then on: the same numbers, slower. :func:`features` ``.cache_clear()`` makes the check run again.
+from then on: the same numbers, slower. `features` `.cache_clear()` makes the check run again.
 """
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ def features() -> Features:
 
 
 def _checked(probe: Callable[[], Any]) -> Any:
-    """``probe()``, or None if it raises (a name that moved, an argument renamed)."""
+    """`probe()`, or None if it raises (a name that moved, an argument renamed)."""
     try:
         return probe()
     except Exception:  # noqa: BLE001 - any failure means: take the public route
@@ -201,8 +201,8 @@ def _step_hooks() -> Optional[tuple[dict, dict, Callable[[], bool]]]:
 
 
 def grad_to(loss: Tensor, weights: Tensor, edges: list[GradientEdge]) -> tuple[Optional[Tensor], ...]:
-    """``torch.autograd.grad(loss, edges, weights, retain_graph=True, allow_unused=True)``, through the engine call it
-    wraps where that is there (``weights`` has ``loss``'s shape here by construction)."""
+    """`torch.autograd.grad(loss, edges, weights, retain_graph=True, allow_unused=True)`, through the engine call it
+    wraps where that is there (`weights` has `loss`'s shape here by construction)."""
     engine = features().engine_backward
     if engine is None:
         return torch.autograd.grad(loss, edges, weights, retain_graph=True, allow_unused=True)
@@ -219,8 +219,8 @@ def reads_linear_inputs() -> bool:
 
 
 def linear_input(node: Node, bias: bool) -> Optional[tuple[Tensor, int]]:
-    """The input a ``F.linear`` node saved for its weight's gradient (``addmm`` with a bias, ``mm`` without),
-    detached, and its version; None if the node is another use of the weight (``alpha``/``beta`` not 1) or the
+    """The input a `F.linear` node saved for its weight's gradient (`addmm` with a bias, `mm` without),
+    detached, and its version; None if the node is another use of the weight (`alpha`/`beta` not 1) or the
     read-off is not available. (One call per Linear layer of a walk: the walk's hot path.)"""
     found = features()
     if not (found.saved_linear_inputs and found.versions):
@@ -236,14 +236,14 @@ def linear_input(node: Node, bias: bool) -> Optional[tuple[Tensor, int]]:
 
 
 def expand_input_shape(node: Node) -> Optional[tuple[int, ...]]:
-    """The shape of an ``expand``'s input (None where torch does not show it: broadcasts take the exact path)."""
+    """The shape of an `expand`'s input (None where torch does not show it: broadcasts take the exact path)."""
     if not features().saved_expand_sizes:
         return None
     return tuple(getattr(node, EXPAND_SAVED))
 
 
 def product_factor(node: Node, side: int) -> Optional[Tensor]:
-    """The operand of a ``mul`` node other than input ``side`` (the one ``side``'s gradient is multiplied by); None
+    """The operand of a `mul` node other than input `side` (the one `side`'s gradient is multiplied by); None
     where torch does not show it (the product's parameter then takes the exact path)."""
     if not features().saved_product_operands:
         return None
@@ -251,35 +251,35 @@ def product_factor(node: Node, side: int) -> Optional[Tensor]:
 
 
 def version(t: Tensor) -> int:
-    """``t``'s in-place version counter (0 where torch does not show it: :func:`recorded` then copies)."""
+    """`t`'s in-place version counter (0 where torch does not show it: `recorded` then copies)."""
     return getattr(t, VERSION) if features().versions else 0
 
 
 def recorded(x: Tensor) -> Tensor:
     """A layer's input as kept for later: detached, or, without version counters, a detached copy (which no
-    in-place change of ``x`` can reach)."""
+    in-place change of `x` can reach)."""
     return x.detach() if features().versions else x.detach().clone()
 
 
 def own_parameter(module: nn.Module, name: str) -> Optional[Tensor]:
-    """The parameter ``name`` that ``module`` holds itself (``module.weight``), or None (none of that name, or
-    registered as None like a Linear's ``bias=False``)."""
+    """The parameter `name` that `module` holds itself (`module.weight`), or None (none of that name, or
+    registered as None like a Linear's `bias=False`)."""
     if features().parameter_dicts:
         return vars(module)[PARAMETERS].get(name)
     return dict(module.named_parameters(recurse=False)).get(name)
 
 
 def is_batch_norm(module: nn.Module) -> bool:
-    """Whether ``module`` is a batch norm (which mixes the samples of a batch in training mode)."""
+    """Whether `module` is a batch norm (which mixes the samples of a batch in training mode)."""
     base = features().batch_norm_base
     return isinstance(module, base if base is not None else _PUBLIC_BATCH_NORMS)
 
 
 def hooked_step(step: Callable[..., Any]) -> Callable[..., Any]:
-    """``step`` with the optimizer step hooks (global and registered) run as torch's own wrapper of
-    ``Optimizer.step`` runs them, and its profiler range opened only while a profiler records: that range costs
+    """`step` with the optimizer step hooks (global and registered) run as torch's own wrapper of
+    `Optimizer.step` runs them, and its profiler range opened only while a profiler records: that range costs
     ~40 µs per step otherwise, and the wrapped optimizer's step opens its own. Where torch's private hook machinery
-    is not there, torch's public wrapper (``Optimizer.profile_hook_step``) runs instead. Marked ``hooked``, so
+    is not there, torch's public wrapper (`Optimizer.profile_hook_step`) runs instead. Marked `hooked`, so
     torch does not wrap it again."""
     public = Optimizer.profile_hook_step(step)
 

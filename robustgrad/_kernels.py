@@ -1,25 +1,25 @@
 """The compiled kernels (numba): the geometric median's b x b loop, and Block-GMOM's whole aggregation of Linear
 layers in one call (App. C, Alg. 3; Sec. 5, Alg. 1, lines 2–5).
 
-**The median** (:func:`gram_median`, :func:`centred_median`): Weiszfeld's iteration with Newton steps and
-Vardi–Zhang's test, on the Gram matrix of the points, for :mod:`robustgrad.median`. The arrays are tiny (b = 8
+**The median** (`gram_median`, `centred_median`): Weiszfeld's iteration with Newton steps and
+Vardi–Zhang's test, on the Gram matrix of the points, for `robustgrad.median`. The arrays are tiny (b = 8
 points in GMOM): interpreted NumPy spent ~100 calls of ~1 µs each per median, far more than the arithmetic. Inputs
-are float64 host arrays; ``point = -1`` stands for "no data point is the median".
+are float64 host arrays; `point = -1` stands for "no data point is the median".
 
-**Block-GMOM's aggregation** (:func:`block_median`): given the per-sample factors of every layer, its inputs ``a_n``
-and output gradients ``delta_n`` (one backward, :mod:`robustgrad.grad_sample`), the call forms the block gradients
-``W_g = sum_{n in B_g} delta_n a_n^T`` (and ``b_g = sum_{n in B_g} delta_n``) side by side in one ``(G, D)``
-matrix, takes their ``G x G`` Gram matrix in float64, runs the median on it and writes the median's combination of
+**Block-GMOM's aggregation** (`block_median`): given the per-sample factors of every layer, its inputs `a_n`
+and output gradients `delta_n` (one backward, `robustgrad.grad_sample`), the call forms the block gradients
+`W_g = sum_{n in B_g} delta_n a_n^T` (and `b_g = sum_{n in B_g} delta_n`) side by side in one `(G, D)`
+matrix, takes their `G x G` Gram matrix in float64, runs the median on it and writes the median's combination of
 the block gradients. The same work in torch ops costs ~25 small kernel launches with Python in between, ~3x longer
 for the PPO networks (64-64 MLPs, 8 blocks of 8 samples). A parameter that reaches the batch through a broadcast (a
 state-independent log-std) is a bias alone, a "layer" with no inputs: its per-sample gradients are its deltas.
 
 **Compilation.** Every kernel lives in this one file: numba's disk cache is keyed by the file of each function, so
 an edit here invalidates all of them (a cached kernel calling one in another file would keep running its old
-compiled callee). The cache sits in ``__pycache__`` next to this file or in numba's user-wide cache; where neither
-is writable (a read-only install, an unwritable HOME or ``NUMBA_CACHE_DIR``) the kernels compile on each import's
-first call, with one warning, instead of failing the import. ``scripts/setup.sh`` runs :func:`warm_up` once (~20 s),
-so the first training step does not stall; ``NUMBA_DISABLE_JIT=1`` runs them as plain Python (the same numbers).
+compiled callee). The cache sits in `__pycache__` next to this file or in numba's user-wide cache; where neither
+is writable (a read-only install, an unwritable HOME or `NUMBA_CACHE_DIR`) the kernels compile on each import's
+first call, with one warning, instead of failing the import. `scripts/setup.sh` runs `warm_up` once (~20 s),
+so the first training step does not stall; `NUMBA_DISABLE_JIT=1` runs them as plain Python (the same numbers).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ __all__ = ["gram_median", "centred_median", "block_median", "LAYER_COLUMNS", "NO
 
 
 def _njit(fn: Callable) -> Callable:
-    """``numba.njit(cache=True)``, or uncached (one warning per process) where numba finds no writable cache."""
+    """`numba.njit(cache=True)`, or uncached (one warning per process) where numba finds no writable cache."""
     try:
         return numba.njit(cache=True)(fn)
     except RuntimeError as error:  # "cannot cache function ...: no locator available for file ..."
@@ -55,16 +55,16 @@ _uncached: list[str] = []
 
 
 NOT_FINITE = -2
-"""``point`` returned by :func:`gram_median` when the Gram matrix holds NaN or Inf."""
+"""`point` returned by `gram_median` when the Gram matrix holds NaN or Inf."""
 
 
 @_njit
 def gram_median(gram, a, max_iter, tol, eps):
-    """The median of the points with Gram matrix ``K = gram`` (b, b) and normalised weights ``a``:
-    ``(lam, iterations, converged, point)`` with ``z = sum_j lam_j x_j``; ``point = NOT_FINITE`` if K is not finite.
+    """The median of the points with Gram matrix `K = gram` (b, b) and normalised weights `a`:
+    `(lam, iterations, converged, point)` with `z = sum_j lam_j x_j`; `point = NOT_FINITE` if K is not finite.
 
-    Centring by the weighted mean: ``C C^T = (I - 1 a^T) K (I - a 1^T)``, ``C mean = (I - 1 a^T) K a``,
-    ``||mean||^2 = a^T K a``."""
+    Centring by the weighted mean: `C C^T = (I - 1 a^T) K (I - a 1^T)`, `C mean = (I - 1 a^T) K a`,
+    `||mean||^2 = a^T K a`."""
     if not np.isfinite(gram).all():
         return a.copy(), 0, False, NOT_FINITE
     ka = gram.dot(a)
@@ -79,8 +79,8 @@ def gram_median(gram, a, max_iter, tol, eps):
 
 @_njit
 def centred_median(gram, centred_dot_mean, mean_sq, a, max_iter, tol, eps):
-    """The median from ``gram = C C^T`` (b, b) of the centred points, ``centred_dot_mean = C mean`` (b,),
-    ``mean_sq = ||mean||^2`` and the normalised weights ``a``: ``(lam, iterations, converged, point)``.
+    """The median from `gram = C C^T` (b, b) of the centred points, `centred_dot_mean = C mean` (b,),
+    `mean_sq = ||mean||^2` and the normalised weights `a`: `(lam, iterations, converged, point)`.
 
     Points of weight zero do not count: the iteration runs on the others."""
     kept = np.flatnonzero(a)
@@ -95,7 +95,7 @@ def centred_median(gram, centred_dot_mean, mean_sq, a, max_iter, tol, eps):
 
 @_njit
 def _median(gram, centred_dot_mean, mean_sq, a, max_iter, tol, eps):
-    """:func:`centred_median` on every point: the iteration (Weiszfeld step, Newton step where it descends,
+    """`centred_median` on every point: the iteration (Weiszfeld step, Newton step where it descends,
     Vardi–Zhang's test at a vertex) in one loop, kept whole on purpose: its steps share the iterate, the distances
     and the objective, which separate functions would pass back and forth every iteration."""
     diagonal = np.diag(gram).copy()
@@ -173,8 +173,8 @@ def _median(gram, centred_dot_mean, mean_sq, a, max_iter, tol, eps):
 
 @_njit
 def _descent_step(points, a, y, offsets, distance, objective):
-    """One step on f(y) = sum_j w_j ||y - P_j|| from ``y`` (off the data points): Newton's if it lowers f, else
-    Weiszfeld's. Returns the new point, its offsets ``y - P``, distances and objective, and whether Newton's was taken.
+    """One step on f(y) = sum_j w_j ||y - P_j|| from `y` (off the data points): Newton's if it lowers f, else
+    Weiszfeld's. Returns the new point, its offsets `y - P`, distances and objective, and whether Newton's was taken.
 
     App. C, Alg. 3 (Weiszfeld): y <- sum_j (w_j / d_j) P_j / sum_k (w_k / d_k), i.e. y - gradient / W, a step that
     never increases f. Newton's step (Hessian sum_j (w_j / d_j)(I - u_j u_j^T)) converges quadratically near the median.
@@ -196,7 +196,7 @@ def _descent_step(points, a, y, offsets, distance, objective):
 
 @_njit
 def _cholesky_solve(h, g):
-    """``(h^-1 g, True)`` for a symmetric positive definite ``h`` (Cholesky, ``h = L L^T``), else ``(g, False)``."""
+    """`(h^-1 g, True)` for a symmetric positive definite `h` (Cholesky, `h = L L^T`), else `(g, False)`."""
     n = len(g)
     low = np.zeros((n, n))
     for j in range(n):
@@ -225,7 +225,7 @@ def _cholesky_solve(h, g):
 
 @_njit
 def _seen_from(y, points, a):
-    """Offsets ``y - P_j``, distances ``||y - P_j||`` and objective ``sum_j w_j ||y - P_j||`` at ``y``."""
+    """Offsets `y - P_j`, distances `||y - P_j||` and objective `sum_j w_j ||y - P_j||` at `y`."""
     offsets = y - points
     distance = _row_norms(offsets)
     return offsets, distance, a.dot(distance)
@@ -238,9 +238,9 @@ def _row_norms(offsets):
 
 @_njit
 def _vardi_zhang_step(points, a, k, threshold, distance):
-    """Vardi & Zhang (2000) at data point ``k`` (``distance``: of every point from it), with the points within
-    ``threshold`` of it (weight eta): ``(point, False)`` if they are the median (the pull r = ||sum_j w_j (x_j - y)
-    / ||x_j - y|| || of the others is at most eta), else ``(y + (1 - eta / r)(T - y), True)``, the step towards
+    """Vardi & Zhang (2000) at data point `k` (`distance`: of every point from it), with the points within
+    `threshold` of it (weight eta): `(point, False)` if they are the median (the pull r = ||sum_j w_j (x_j - y)
+    / ||x_j - y|| || of the others is at most eta), else `(y + (1 - eta / r)(T - y), True)`, the step towards
     the others' Weiszfeld point T."""
     near = distance <= threshold
     pull = np.where(near, 0.0, a / np.maximum(distance, threshold))
@@ -259,34 +259,34 @@ def _vardi_zhang_step(points, a, k, threshold, distance):
 
 @_njit
 def _vertex_weights(a, distance, threshold):
-    """Convex weights of a data point as the median (``distance``: of every point from it): the points
-    within ``threshold`` of it, by weight."""
+    """Convex weights of a data point as the median (`distance`: of every point from it): the points
+    within `threshold` of it, by weight."""
     weights = np.where(distance <= threshold, a, 0.0)
     return weights / weights.sum()
 
 
 LAYER_COLUMNS = ("acts_offset", "inputs", "deltas_offset", "outputs", "bias", "column")
-"""The int64 columns of the ``layers`` table: where the layer's ``(N, inputs)`` inputs and ``(N, outputs)`` output
-gradients start in the flat ``acts`` and ``deltas`` buffers, whether it has a bias, and where its weight (then its
+"""The int64 columns of the `layers` table: where the layer's `(N, inputs)` inputs and `(N, outputs)` output
+gradients start in the flat `acts` and `deltas` buffers, whether it has a bias, and where its weight (then its
 bias) starts in the block-gradient layout. A broadcast parameter is a bias alone (0 inputs)."""
 
 
 @_njit
 def block_median(acts, deltas, layers, bounds, a, max_iter, tol, eps, blocks, out):
-    """The geometric median of the ``G`` block gradients of the layers in ``layers``, written into ``out`` (D,).
+    """The geometric median of the `G` block gradients of the layers in `layers`, written into `out` (D,).
 
     Args:
-        acts, deltas: the layers' ``(N, inputs)`` inputs and ``(N, outputs)`` output gradients, each flattened
+        acts, deltas: the layers' `(N, inputs)` inputs and `(N, outputs)` output gradients, each flattened
             (row-major), one after the other (one dtype).
-        layers: ``(L, 6)`` int64 table, columns :data:`LAYER_COLUMNS`.
-        bounds: ``(G + 1,)`` int64 sample boundaries of the blocks.
-        a: ``(G,)`` float64 normalised weights of the blocks.
-        max_iter, tol, eps: as :func:`robustgrad.median.geometric_median`.
-        blocks: ``(G, D)`` workspace of the inputs' dtype, overwritten with the block gradients.
+        layers: `(L, 6)` int64 table, columns `LAYER_COLUMNS`.
+        bounds: `(G + 1,)` int64 sample boundaries of the blocks.
+        a: `(G,)` float64 normalised weights of the blocks.
+        max_iter, tol, eps: as [`robustgrad.median.geometric_median`][robustgrad.median.geometric_median].
+        blocks: `(G, D)` workspace of the inputs' dtype, overwritten with the block gradients.
 
     Returns:
-        ``(lam, iterations, converged, point, gram)``: the median ``sum_g lam_g X_g`` (``point`` a block that is
-        the median, else -1, or ``NOT_FINITE`` with nothing written if a block gradient holds NaN/Inf) and the
+        `(lam, iterations, converged, point, gram)`: the median `sum_g lam_g X_g` (`point` a block that is
+        the median, else -1, or `NOT_FINITE` with nothing written if a block gradient holds NaN/Inf) and the
         float64 Gram matrix of the blocks.
     """
     _block_gradients(acts, deltas, layers, bounds, blocks)
@@ -300,7 +300,7 @@ def block_median(acts, deltas, layers, bounds, a, max_iter, tol, eps, blocks, ou
 
 @_njit
 def _block_gradients(acts, deltas, layers, bounds, blocks):
-    """Row g of ``blocks``: ``W_g = D_g^T A_g`` (row-major) then ``b_g = D_g^T 1`` of every layer."""
+    """Row g of `blocks`: `W_g = D_g^T A_g` (row-major) then `b_g = D_g^T 1` of every layer."""
     n = bounds[-1]
     for layer in range(layers.shape[0]):
         acts_offset, inputs, deltas_offset, outputs, bias, column = layers[layer]

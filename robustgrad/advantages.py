@@ -2,16 +2,16 @@
 
 Three pieces:
 
-- :func:`gae` computes GAE(γ, λ) advantages over a time-major rollout, bootstrapping at truncations and
+- [`gae`][robustgrad.advantages.gae] computes GAE(γ, λ) advantages over a time-major rollout, bootstrapping at truncations and
   not at terminations.
-- :func:`clip_advantages` clamps advantages to fixed bounds or to a robust automatic threshold
-  (:func:`auto_threshold`).
-- :class:`AdvantageClipping` wraps any advantage estimator and clips what it returns. That is its
+- [`clip_advantages`][robustgrad.advantages.clip_advantages] clamps advantages to fixed bounds or to a robust automatic threshold
+  (`auto_threshold`).
+- [`AdvantageClipping`][robustgrad.advantages.AdvantageClipping] wraps any advantage estimator and clips what it returns. That is its
   only job.
 
 The paper finds that on-policy heavy tails in PPO's gradients come from the advantages, mostly
 from the negative ones (Sec. 3, App. G). Clipping the negative advantages at a threshold tuned
-per environment improved 5 of 8 MuJoCo tasks (Sec. 4.1, App. I). ``"auto"`` removes that tuning
+per environment improved 5 of 8 MuJoCo tasks (Sec. 4.1, App. I). `"auto"` removes that tuning
 step: the threshold is set from the median and the MAD, so outliers do not move it, and Gaussian
 advantages are left untouched.
 
@@ -71,24 +71,24 @@ def gae(
 ) -> Tensor:
     r"""Generalized advantage estimation, GAE(γ, λ) (Schulman et al. 2015b, Eq. 16).
 
-    .. math::
+    $$
+    \delta_t = r_t + \gamma (1 - \mathrm{term}_t)\, V(s_{t+1}) - V(s_t), \qquad
+    \hat A_t = \delta_t + \gamma\lambda (1 - \mathrm{done}_t)\, \hat A_{t+1},
+    $$
 
-        \delta_t = r_t + \gamma (1 - \mathrm{term}_t)\, V(s_{t+1}) - V(s_t), \qquad
-        \hat A_t = \delta_t + \gamma\lambda (1 - \mathrm{done}_t)\, \hat A_{t+1},
+    where $\mathrm{done}_t = \mathrm{term}_t \lor \mathrm{trunc}_t$ and
+    $\hat A_T = 0$. Within an episode this equals Eq. 16,
+    $\hat A_t = \sum_{l \ge 0} (\gamma\lambda)^l \delta_{t+l}$.
 
-    where :math:`\mathrm{done}_t = \mathrm{term}_t \lor \mathrm{trunc}_t` and
-    :math:`\hat A_T = 0`. Within an episode this equals Eq. 16,
-    :math:`\hat A_t = \sum_{l \ge 0} (\gamma\lambda)^l \delta_{t+l}`.
-
-    A truncation (time limit) bootstraps from ``next_values``, which there holds V(final
-    observation). A termination does not bootstrap: ``next_values`` is not read at terminated
+    A truncation (time limit) bootstraps from `next_values`, which there holds V(final
+    observation). A termination does not bootstrap: `next_values` is not read at terminated
     steps, so it may hold anything there, including NaN. When both flags are set, the step counts
-    as terminated. At the last step, ``next_values[-1]`` bootstraps the end of the rollout unless
+    as terminated. At the last step, `next_values[-1]` bootstraps the end of the rollout unless
     that step terminated.
 
     Args:
-        rewards: r_t, shape ``[T]`` or ``[T, E]`` (time-major, E parallel envs), floating point.
-        values: V(s_t), same shape as ``rewards``.
+        rewards: r_t, shape `[T]` or `[T, E]` (time-major, E parallel envs), floating point.
+        values: V(s_t), same shape as `rewards`.
         next_values: V(s_{t+1}), where s_{t+1} is the observation that followed step t. At a
             truncation it is V(final observation of the episode), not V(reset observation). Same
             shape.
@@ -98,8 +98,8 @@ def gae(
         lam: GAE parameter λ in [0, 1]. λ = 0 gives δ_t. λ = 1 gives discounted returns minus values.
 
     Returns:
-        Advantages Â, with the shape, dtype and device of ``rewards``. ``values`` and
-        ``next_values`` are cast to that dtype. Autograd flows through when the inputs require grad.
+        Advantages Â, with the shape, dtype and device of `rewards` (`values` and `next_values` are cast to
+            that dtype); autograd flows through when the inputs require grad.
 
     Raises:
         TypeError: an input is not a tensor, the value tensors are not floating point, or
@@ -207,34 +207,34 @@ def _check_finite(name: str, x: Tensor, where: Optional[Tensor] = None, note: st
 
 
 def auto_threshold(adv: Tensor, side: Literal["lower", "upper"] = "lower") -> float:
-    r"""The automatic clipping threshold ``median ∓ k·σ̂``, computed over all elements of ``adv``.
+    r"""The automatic clipping threshold `median ∓ k·σ̂`, computed over all elements of `adv`.
 
-    .. math::
+    $$
+    \tau_{\mathrm{lower}} = m - k \cdot 1.4826\,\mathrm{MAD}, \qquad
+    \tau_{\mathrm{upper}} = m + k \cdot 1.4826\,\mathrm{MAD}, \qquad
+    m = \mathrm{median}(A), \quad \mathrm{MAD} = \mathrm{median}(|A - m|),
+    $$
 
-        \tau_{\mathrm{lower}} = m - k \cdot 1.4826\,\mathrm{MAD}, \qquad
-        \tau_{\mathrm{upper}} = m + k \cdot 1.4826\,\mathrm{MAD}, \qquad
-        m = \mathrm{median}(A), \quad \mathrm{MAD} = \mathrm{median}(|A - m|),
-
-    with k = :data:`AUTO_K` = 4. The factor 1.4826 = 1/Φ⁻¹(3/4) makes 1.4826·MAD estimate σ for
+    with k = `AUTO_K` = 4. The factor 1.4826 = 1/Φ⁻¹(3/4) makes 1.4826·MAD estimate σ for
     Gaussian data. The median and the MAD have a 50% breakdown point, so a heavy tail hardly moves
     the threshold. The mean and the standard deviation would follow the outliers. The median is
     the midpoint of the two middle values when the count is even.
 
     If MAD = 0, more than half of the advantages are equal and there is no scale to measure. The
-    threshold is then the extreme value on that side (``adv.min()`` or ``adv.max()``), so nothing
+    threshold is then the extreme value on that side (`adv.min()` or `adv.max()`), so nothing
     gets clipped.
 
     Args:
         adv: advantages, any shape, floating point, finite, non-empty.
-        side: ``"lower"`` (the paper's choice, since negative advantages carry the heavy tail) or
-            ``"upper"``.
+        side: `"lower"` (the paper's choice, since negative advantages carry the heavy tail) or
+            `"upper"`.
 
     Returns:
         The threshold as a Python float, ready to log.
 
     Raises:
-        TypeError: ``adv`` is not a floating-point tensor.
-        ValueError: ``adv`` is empty or not finite, or ``side`` is not ``"lower"``/``"upper"``.
+        TypeError: `adv` is not a floating-point tensor.
+        ValueError: `adv` is empty or not finite, or `side` is not `"lower"`/`"upper"`.
 
     Examples:
         >>> import torch
@@ -271,30 +271,30 @@ def _median(x: Tensor) -> Tensor:
 
 
 def clip_advantages(adv: Tensor, lower: Bound = None, upper: Bound = None) -> Tensor:
-    """Clamp advantages to ``[lower, upper]``. A bound can be a number, ``"auto"`` or ``None``.
+    """Clamp advantages to `[lower, upper]`. A bound can be a number, `"auto"` or `None`.
 
     The paper (Sec. 4.1) clips only the negative advantages, the ones that carry the heavy tail,
-    at a threshold tuned per environment. ``lower="auto"`` does the same with no tuning: the
-    threshold comes from :func:`auto_threshold`, median − 4·1.4826·MAD over all of ``adv``. On
-    Gaussian advantages this is a no-op in all but a few batches. ``upper="auto"`` is the mirror
+    at a threshold tuned per environment. `lower="auto"` does the same with no tuning: the
+    threshold comes from `auto_threshold`, median − 4·1.4826·MAD over all of `adv`. On
+    Gaussian advantages this is a no-op in all but a few batches. `upper="auto"` is the mirror
     image, median + 4·1.4826·MAD.
 
     Args:
-        adv: advantages, any shape (e.g. ``[T]`` or ``[T, E]``), floating point, finite, non-empty.
-        lower: the lowest advantage to keep. ``None`` means no lower bound, ``"auto"`` means
-            :func:`auto_threshold` with ``side="lower"``.
-        upper: the highest advantage to keep. ``None`` means no upper bound, ``"auto"`` means
-            :func:`auto_threshold` with ``side="upper"``.
+        adv: advantages, any shape (e.g. `[T]` or `[T, E]`), floating point, finite, non-empty.
+        lower: the lowest advantage to keep. `None` means no lower bound, `"auto"` means
+            `auto_threshold` with `side="lower"`.
+        upper: the highest advantage to keep. `None` means no upper bound, `"auto"` means
+            `auto_threshold` with `side="upper"`.
 
     Returns:
-        A new tensor with the shape, dtype and device of ``adv``. When both bounds are ``None`` it is
+        A new tensor with the shape, dtype and device of `adv`. When both bounds are `None` it is
         a copy, so a config can turn clipping off without a separate code path.
 
     Raises:
-        TypeError: ``adv`` is not a floating-point tensor, or a bound is neither a real number, a
+        TypeError: `adv` is not a floating-point tensor, or a bound is neither a real number, a
             string nor None.
-        ValueError: a bound is a string other than ``"auto"`` or is NaN, the resolved lower bound
-            is above the upper one, or ``adv`` is empty or not finite.
+        ValueError: a bound is a string other than `"auto"` or is NaN, the resolved lower bound
+            is above the upper one, or `adv` is empty or not finite.
 
     Examples:
         >>> import torch
@@ -315,7 +315,7 @@ def clip_advantages(adv: Tensor, lower: Bound = None, upper: Bound = None) -> Te
 
 
 def _clip(adv: Tensor, lower: Bound, upper: Bound) -> tuple[Tensor, Optional[float], Optional[float]]:
-    """Clamp validated ``adv`` to validated bounds; also return the bounds that were used."""
+    """Clamp validated `adv` to validated bounds; also return the bounds that were used."""
     lo = _auto_threshold(adv, "lower") if lower == "auto" else (None if lower is None else float(lower))
     hi = _auto_threshold(adv, "upper") if upper == "auto" else (None if upper is None else float(upper))
     if lo is not None and hi is not None and lo > hi:
@@ -357,32 +357,32 @@ def _check_advantages(adv: Any) -> None:
 
 
 class AdvantageClipping:
-    """Wraps an advantage estimator and clamps what it returns, like :func:`clip_advantages`.
+    """Wraps an advantage estimator and clamps what it returns, like [`clip_advantages`][robustgrad.advantages.clip_advantages].
 
-    The wrapper has one job, clipping. It calls ``estimator(*args, **kwargs)`` unchanged and
-    clamps the result. With the default ``lower="auto"`` it follows the paper's recipe (Sec. 4.1),
-    clipping the negative outliers, with the :func:`auto_threshold` rule in place of a threshold
+    The wrapper has one job, clipping. It calls `estimator(*args, **kwargs)` unchanged and
+    clamps the result. With the default `lower="auto"` it follows the paper's recipe (Sec. 4.1),
+    clipping the negative outliers, with the `auto_threshold` rule in place of a threshold
     tuned per environment.
 
     After each call, three attributes hold what PPO logs:
 
-    - ``last_lower``, ``last_upper``: the bounds used as floats, ``None`` if unset. With
-      ``"auto"`` they are the thresholds computed on that batch.
-    - ``last_clip_fraction``: the fraction of advantages that fell outside the bounds and were
+    - `last_lower`, `last_upper`: the bounds used as floats, `None` if unset. With
+      `"auto"` they are the thresholds computed on that batch.
+    - `last_clip_fraction`: the fraction of advantages that fell outside the bounds and were
       changed.
 
-    All three are ``None`` before the first call.
+    All three are `None` before the first call.
 
     Args:
-        estimator: any callable that returns an advantage tensor, e.g. :func:`gae` or
-            ``functools.partial(gae, gamma=0.99, lam=0.95)``.
-        lower: ``None``, a real number, or ``"auto"``. The default is ``"auto"``.
-        upper: ``None``, a real number, or ``"auto"``. The default is ``None``.
+        estimator: any callable that returns an advantage tensor, e.g. [`gae`][robustgrad.advantages.gae] or
+            `functools.partial(gae, gamma=0.99, lam=0.95)`.
+        lower: `None`, a real number, or `"auto"`. The default is `"auto"`.
+        upper: `None`, a real number, or `"auto"`. The default is `None`.
 
     Raises:
-        TypeError: ``estimator`` is not callable, or a bound has the wrong type.
-        ValueError: a bound is a string other than ``"auto"`` or is NaN, both bounds are None, or
-            ``lower > upper`` (checked here for numbers, and on each call for ``"auto"``).
+        TypeError: `estimator` is not callable, or a bound has the wrong type.
+        ValueError: a bound is a string other than `"auto"` or is NaN, both bounds are None, or
+            `lower > upper` (checked here for numbers, and on each call for `"auto"`).
 
     Examples:
         >>> import functools, torch
@@ -442,7 +442,7 @@ class AdvantageClipping:
 
 
 def _describe(fn: Callable[..., Any]) -> str:
-    """A short readable name for a callable: ``gae``, ``partial(gae, gamma=0.99)``, or its repr."""
+    """A short readable name for a callable: `gae`, `partial(gae, gamma=0.99)`, or its repr."""
     if isinstance(fn, functools.partial):
         parts = [_describe(fn.func)] + [repr(a) for a in fn.args] + [f"{k}={v!r}" for k, v in fn.keywords.items()]
         return f"partial({', '.join(parts)})"

@@ -1,17 +1,17 @@
 """Geometric median of a few vectors: Weiszfeld's algorithm (Garg et al. 2021, App. C, Alg. 3).
 
-The geometric median is the aggregation step of GMOM (Sec. 5): the robust mean of ``b`` block means.
+The geometric median is the aggregation step of GMOM (Sec. 5): the robust mean of `b` block means.
 Two functions compute it:
 
-* :func:`weiszfeld` is the textbook loop on the full ``D``-dimensional vectors, a fixed number of iterations.
+* `weiszfeld` is the textbook loop on the full `D`-dimensional vectors, a fixed number of iterations.
   It is the reference that the fast path is tested against, and the benchmark baseline.
-* :func:`geometric_median` iterates in the (at most ``b - 1``)-dimensional span of the centred points, whose
-  coordinates follow from their ``b x b`` Gram matrix. After one ``O(b^2 D)`` pass, each iteration costs
-  ``O(b^3)``, however large ``D`` is. Each iteration takes Newton's step on the objective when that lowers it,
+* [`geometric_median`][robustgrad.median.geometric_median] iterates in the (at most `b - 1`)-dimensional span of the centred points, whose
+  coordinates follow from their `b x b` Gram matrix. After one `O(b^2 D)` pass, each iteration costs
+  `O(b^3)`, however large `D` is. Each iteration takes Newton's step on the objective when that lowers it,
   else Weiszfeld's step, so it converges quadratically where Weiszfeld crawls; it stops when the step gets
   small. Medians at data points get the optimality test of Vardi & Zhang (2000), first at the most
   central data point, later wherever Newton's step fails or an iterate lands on one: they come back exactly.
-  The ``b x b`` loop itself is compiled (:mod:`robustgrad._kernels`).
+  The `b x b` loop itself is compiled (`robustgrad._kernels`).
 
 Both functions are pure, and neither records autograd history.
 """
@@ -40,14 +40,14 @@ DEFAULT_EPS = 1e-7
 
 
 class GeometricMedianInfo(NamedTuple):
-    """What :func:`geometric_median` returns next to the median when ``return_info=True``.
+    """What [`geometric_median`][robustgrad.median.geometric_median] returns next to the median when `return_info=True`.
 
     Attributes:
-        weights: ``(b,)`` float64 (float32 on MPS) on the points' device. The median is
-            ``sum_j weights[j] * points[j]`` (up to rounding); the weights are non-negative and sum to 1.
+        weights: `(b,)` float64 (float32 on MPS) on the points' device. The median is
+            `sum_j weights[j] * points[j]` (up to rounding); the weights are non-negative and sum to 1.
             They show how much each point contributes (a far outlier gets a small weight).
         iterations: iterations run (0 when a data point is the median, or all points coincide).
-        converged: True if the median was found before ``max_iter`` ran out (step-size test or data point).
+        converged: True if the median was found before `max_iter` ran out (step-size test or data point).
     """
 
     weights: torch.Tensor
@@ -62,25 +62,25 @@ def weiszfeld(
     max_iter: int = 100,
     eps: float = DEFAULT_EPS,
 ) -> torch.Tensor:
-    r"""Weiszfeld's algorithm as printed: ``max_iter`` steps on the full vectors, with no early stop.
+    r"""Weiszfeld's algorithm as printed: `max_iter` steps on the full vectors, with no early stop.
 
-    The reference implementation (and benchmark baseline) for :func:`geometric_median`. It starts at the
+    The reference implementation (and benchmark baseline) for [`geometric_median`][robustgrad.median.geometric_median]. It starts at the
     weighted mean and repeats
 
-    .. math::
+    $$
+    d_j = \max(\lVert \mu - \mu_j \rVert_2,\ \epsilon s), \qquad
+    \mu \leftarrow \frac{\sum_{j=1}^b (w_j / d_j)\, \mu_j}{\sum_{j=1}^b w_j / d_j},
+    $$
 
-        d_j = \max(\lVert \mu - \mu_j \rVert_2,\ \epsilon s), \qquad
-        \mu \leftarrow \frac{\sum_{j=1}^b (w_j / d_j)\, \mu_j}{\sum_{j=1}^b w_j / d_j},
-
-    where :math:`\mu_j` are the ``points``, :math:`w_j` the ``weights`` and
-    :math:`s = \max_j \lVert \mu_j - \bar\mu \rVert_2` the spread around the weighted mean :math:`\bar\mu`.
-    Distances are floored at :math:`\epsilon s`, so an iterate on a data point gives no division by zero.
-    Near a point that is not the median, the floor slows the iteration down; :func:`geometric_median`
-    handles that case properly. Each iteration costs ``O(b D)`` and runs in the input dtype.
+    where $\mu_j$ are the `points`, $w_j$ the `weights` and
+    $s = \max_j \lVert \mu_j - \bar\mu \rVert_2$ the spread around the weighted mean $\bar\mu$.
+    Distances are floored at $\epsilon s$, so an iterate on a data point gives no division by zero.
+    Near a point that is not the median, the floor slows the iteration down; [`geometric_median`][robustgrad.median.geometric_median]
+    handles that case properly. Each iteration costs `O(b D)` and runs in the input dtype.
 
     Args:
-        points: ``(b, D)`` tensor, or ``(b, *shape)``, or a list/tuple of ``b`` tensors of the same shape.
-        weights: Optional ``(b,)`` non-negative weights, not all zero. The default gives every point weight 1.
+        points: `(b, D)` tensor, or `(b, *shape)`, or a list/tuple of `b` tensors of the same shape.
+        weights: Optional `(b,)` non-negative weights, not all zero. The default gives every point weight 1.
         max_iter: Number of iterations (the paper uses 100).
         eps: Relative distance floor, in (0, 1).
 
@@ -150,88 +150,88 @@ def geometric_median(
     eps: float = DEFAULT_EPS,
     return_info: bool = False,
 ) -> torch.Tensor | tuple[torch.Tensor, GeometricMedianInfo]:
-    r"""Geometric median of ``b`` points: Weiszfeld's iteration with Newton steps, from the Gram matrix, cost
-    independent of ``D``.
+    r"""Geometric median of `b` points: Weiszfeld's iteration with Newton steps, from the Gram matrix, cost
+    independent of `D`.
 
     Minimises the (weighted) sum of Euclidean distances
 
-    .. math::
+    $$
+    \hat\mu = \operatorname*{arg\,min}_z \sum_{i=1}^b w_i \lVert z - x_i \rVert_2 .
+    $$
 
-        \hat\mu = \operatorname*{arg\,min}_z \sum_{i=1}^b w_i \lVert z - x_i \rVert_2 .
+    The median lies in the affine hull of the points. With the Gram matrix $G = C C^\top$ of the
+    centred points $C = X - \bar x$ (computed once, in float64) and its eigendecomposition
+    $G = V S V^\top$, the rows of $P = V S^{1/2}$ are the centred points in an orthonormal
+    basis $Q$ of their span (directions narrower than $\epsilon s$ dropped), so the iterate is
+    $z = \bar x + Q y$ with $y$ in at most `b - 1` dimensions, and with
+    $d_i = \lVert y - P_i \rVert$, $\omega_i = w_i / d_i$, $W = \sum_i \omega_i$:
 
-    The median lies in the affine hull of the points. With the Gram matrix :math:`G = C C^\top` of the
-    centred points :math:`C = X - \bar x` (computed once, in float64) and its eigendecomposition
-    :math:`G = V S V^\top`, the rows of :math:`P = V S^{1/2}` are the centred points in an orthonormal
-    basis :math:`Q` of their span (directions narrower than :math:`\epsilon s` dropped), so the iterate is
-    :math:`z = \bar x + Q y` with :math:`y` in at most ``b - 1`` dimensions, and with
-    :math:`d_i = \lVert y - P_i \rVert`, :math:`\omega_i = w_i / d_i`, :math:`W = \sum_i \omega_i`:
+    $$
+    y_{\mathrm{W}} = \frac{\sum_i \omega_i P_i}{W}, \qquad
+    y_{\mathrm{N}} = y - H^{-1} W (y - y_{\mathrm{W}}), \quad
+    H = \sum_i \omega_i \Big(I - \frac{(y - P_i)(y - P_i)^\top}{d_i^2}\Big).
+    $$
 
-    .. math::
-
-        y_{\mathrm{W}} = \frac{\sum_i \omega_i P_i}{W}, \qquad
-        y_{\mathrm{N}} = y - H^{-1} W (y - y_{\mathrm{W}}), \quad
-        H = \sum_i \omega_i \Big(I - \frac{(y - P_i)(y - P_i)^\top}{d_i^2}\Big).
-
-    :math:`y_{\mathrm{W}}` is Weiszfeld's step (App. C, Alg. 3), which never increases the objective;
-    :math:`y_{\mathrm{N}}` is Newton's, taken whenever it lowers the objective. Weiszfeld converges
+    $y_{\mathrm{W}}$ is Weiszfeld's step (App. C, Alg. 3), which never increases the objective;
+    $y_{\mathrm{N}}$ is Newton's, taken whenever it lowers the objective. Weiszfeld converges
     linearly, and slowly when the median is close to, but not at, a data point (there 100 iterations can
     leave ~1e-3 relative error); with the Newton steps the convergence is quadratic near the median. The
-    iteration starts at the weighted mean :math:`\bar x` or a better point (below) and stops when
-    :math:`s_t = \lVert z_t - z_{t-1} \rVert \le \mathrm{tol} \cdot \lVert z_t \rVert`; after two Newton
-    steps in a row, the first within :math:`0.1 \lVert z_t \rVert`, it also stops when the next step that
-    quadratic convergence predicts, :math:`s_t^3 / s_{t-1}^2`, is that small (saving the step that would
-    only confirm it); else after ``max_iter`` iterations. The result is returned as the convex
-    combination :math:`\sum_j \lambda_j x_j` of one more Weiszfeld step, :math:`\lambda = \omega / W`
+    iteration starts at the weighted mean $\bar x$ or a better point (below) and stops when
+    $s_t = \lVert z_t - z_{t-1} \rVert \le \mathrm{tol} \cdot \lVert z_t \rVert$; after two Newton
+    steps in a row, the first within $0.1 \lVert z_t \rVert$, it also stops when the next step that
+    quadratic convergence predicts, $s_t^3 / s_{t-1}^2$, is that small (saving the step that would
+    only confirm it); else after `max_iter` iterations. The result is returned as the convex
+    combination $\sum_j \lambda_j x_j$ of one more Weiszfeld step, $\lambda = \omega / W$
     (its fixed point is the median).
 
     **Medians at data points.** Weiszfeld creeps towards a median that is a data point, and divides by
-    zero on one. Both cases use the optimality test of Vardi & Zhang. Let :math:`y` be a data point,
-    with the points within :math:`\epsilon s` of it (total weight :math:`\eta`), where
-    :math:`s = \max_i \lVert x_i - \bar x \rVert` is the spread. Then :math:`y` is the median iff the pull
-    of the other points, :math:`r = \lVert \sum_j w_j (x_j - y) / \lVert x_j - y \rVert \rVert`, is at
-    most :math:`\eta`. Only the data point with the smallest objective can be the median: it is tested
-    first, and when it fails, its step :math:`y + (1 - \eta / r)(T - y)` towards the Weiszfeld point
-    :math:`T` of the others starts the iteration if it beats the mean. Later, the data point nearest the
+    zero on one. Both cases use the optimality test of Vardi & Zhang. Let $y$ be a data point,
+    with the points within $\epsilon s$ of it (total weight $\eta$), where
+    $s = \max_i \lVert x_i - \bar x \rVert$ is the spread. Then $y$ is the median iff the pull
+    of the other points, $r = \lVert \sum_j w_j (x_j - y) / \lVert x_j - y \rVert \rVert$, is at
+    most $\eta$. Only the data point with the smallest objective can be the median: it is tested
+    first, and when it fails, its step $y + (1 - \eta / r)(T - y)$ towards the Weiszfeld point
+    $T$ of the others starts the iteration if it beats the mean. Later, the data point nearest the
     iterate is tested whenever Newton's step fails (next to a kink of the objective) and whenever the
-    iterate comes within :math:`\epsilon s` of it (which then takes that step). A data point that passes
+    iterate comes within $\epsilon s$ of it (which then takes that step). A data point that passes
     is returned exactly.
 
-    **Cost and synchronisation.** The points are copied once to float64 on their device (``b x D``;
+    **Cost and synchronisation.** The points are copied once to float64 on their device (`b x D`;
     float64 inputs are also divided by their largest magnitude, so no square can overflow). One
-    ``O(b^2 D)`` pass computes :math:`G`, and the end forms :math:`z = \bar x + C^\top \lambda`.
-    Nothing else touches ``D``-sized data. The ``b x b`` loop runs **on the host** in float64 (compiled), after
-    **one** device-to-host transfer of :math:`G`, :math:`C \bar x` and :math:`\lVert \bar x \rVert^2`.
+    `O(b^2 D)` pass computes $G$, and the end forms $z = \bar x + C^\top \lambda$.
+    Nothing else touches `D`-sized data. The `b x b` loop runs **on the host** in float64 (compiled), after
+    **one** device-to-host transfer of $G$, $C \bar x$ and $\lVert \bar x \rVert^2$.
     The same transfer reveals NaN/Inf in the points. On CUDA this is the only host synchronisation (plus
-    one more if ``weights`` is a CUDA tensor: weights are validated on the host); the two small
-    host-to-device copies (weights, :math:`\lambda`) are non-blocking, and nothing syncs per iteration.
-    ``info.iterations`` and ``info.converged`` are then plain Python values, free to read.
+    one more if `weights` is a CUDA tensor: weights are validated on the host); the two small
+    host-to-device copies (weights, $\lambda$) are non-blocking, and nothing syncs per iteration.
+    `info.iterations` and `info.converged` are then plain Python values, free to read.
 
     Args:
-        points: ``(b, D)`` tensor, or ``(b, *shape)``, or a list/tuple of ``b`` tensors of the same shape.
-            Must be floating point, finite, with ``b >= 1`` and ``D >= 1``.
-        weights: Optional ``(b,)`` non-negative weights :math:`w`, not all zero (a tensor, sequence or
+        points: `(b, D)` tensor, or `(b, *shape)`, or a list/tuple of `b` tensors of the same shape.
+            Must be floating point, finite, with `b >= 1` and `D >= 1`.
+        weights: Optional `(b,)` non-negative weights $w$, not all zero (a tensor, sequence or
             array). The default gives every point weight 1.
         max_iter: Most iterations (the paper runs 100 Weiszfeld iterations). Must be at least 1.
         tol: Relative step-size tolerance, at least 0. The default 1e-7 is float32 resolution: the answer
-            is then accurate to about 1e-7 relative (typically 2-6 iterations for ``b = 8``). For float64
-            inputs that need more, pass a smaller ``tol``, down to about 1e-13 (the float64 noise floor of
-            the Gram iteration). ``tol=0`` stops only at an exact fixed point; ``info.converged`` tells
+            is then accurate to about 1e-7 relative (typically 2-6 iterations for `b = 8`). For float64
+            inputs that need more, pass a smaller `tol`, down to about 1e-13 (the float64 noise floor of
+            the Gram iteration). `tol=0` stops only at an exact fixed point; `info.converged` tells
             whether the tolerance was met.
-        eps: Relative distance (times the spread :math:`s`) below which the iterate counts as sitting on
+        eps: Relative distance (times the spread $s$) below which the iterate counts as sitting on
             a data point, in (0, 1). The default 1e-7 is float32 resolution. That is well above the noise
-            of distances computed from :math:`G` (about 1e-8 s), so a point under the iterate is always
+            of distances computed from $G$ (about 1e-8 s), so a point under the iterate is always
             recognised. A median within 1e-7 s of a data point may come back as that point.
-        return_info: Also return a :class:`GeometricMedianInfo`.
+        return_info: Also return a `GeometricMedianInfo`.
 
     Returns:
         The geometric median, with the shape of one point and the input's dtype and device. If
-        ``return_info`` is set, a tuple ``(median, info)``. The result is not differentiable.
+        `return_info` is set, a tuple `(median, info)`. The result is not differentiable.
 
     Raises:
-        TypeError: ``points`` is not a floating-point tensor or a list/tuple of tensors, or the list mixes
+        TypeError: `points` is not a floating-point tensor or a list/tuple of tensors, or the list mixes
             dtypes or devices.
-        ValueError: Empty or 0-/1-D ``points``, mismatched shapes in a list, NaN/Inf values, bad
-            ``weights``, ``max_iter < 1``, ``tol < 0`` or ``eps`` outside (0, 1).
+        ValueError: Empty or 0-/1-D `points`, mismatched shapes in a list, NaN/Inf values, bad
+            `weights`, `max_iter < 1`, `tol < 0` or `eps` outside (0, 1).
 
     Examples:
         >>> import torch
@@ -314,27 +314,27 @@ def geometric_median_weights(
 ) -> GeometricMedianInfo:
     r"""Weiszfeld on a Gram matrix alone: the geometric median as convex weights of points never formed.
 
-    For callers that hold the ``b x b`` Gram matrix :math:`K_{ij} = \langle x_i, x_j\rangle` but not the
+    For callers that hold the `b x b` Gram matrix $K_{ij} = \langle x_i, x_j\rangle$ but not the
     points (GMOMOptimizer gets the Gram matrix of block gradients from one backward, App. C, Alg. 3):
-    the same iteration and stopping rule as :func:`geometric_median`, on the weights
-    :math:`\lambda` of :math:`z = \sum_j \lambda_j x_j`. With :math:`\bar x = \sum_j w_j x_j`, the centred
-    quantities follow from :math:`K`: :math:`C C^\top = (I - \mathbf 1 w^\top) K (I - w \mathbf 1^\top)`,
-    :math:`C \bar x = (I - \mathbf 1 w^\top) K w`, :math:`\lVert \bar x\rVert^2 = w^\top K w`.
+    the same iteration and stopping rule as [`geometric_median`][robustgrad.median.geometric_median], on the weights
+    $\lambda$ of $z = \sum_j \lambda_j x_j$. With $\bar x = \sum_j w_j x_j$, the centred
+    quantities follow from $K$: $C C^\top = (I - \mathbf 1 w^\top) K (I - w \mathbf 1^\top)$,
+    $C \bar x = (I - \mathbf 1 w^\top) K w$, $\lVert \bar x\rVert^2 = w^\top K w$.
 
     Args:
-        gram: ``(b, b)`` symmetric positive semi-definite Gram matrix (any device; read once on the host).
-        weights: Optional ``(b,)`` non-negative point weights, not all zero.
+        gram: `(b, b)` symmetric positive semi-definite Gram matrix (any device; read once on the host).
+        weights: Optional `(b,)` non-negative point weights, not all zero.
         max_iter: iterations at most.
-        tol: Relative step-size tolerance (the stopping rule of :func:`geometric_median`).
+        tol: Relative step-size tolerance (the stopping rule of [`geometric_median`][robustgrad.median.geometric_median]).
         eps: Relative distance floor, in (0, 1).
 
     Returns:
-        :class:`GeometricMedianInfo` with the ``(b,)`` float64 weights (on the host), iterations and
+        `GeometricMedianInfo` with the `(b,)` float64 weights (on the host), iterations and
         convergence.
 
     Raises:
-        ValueError: ``gram`` is not square, is empty or holds NaN/Inf; bad ``weights``, ``max_iter``,
-            ``tol`` or ``eps``.
+        ValueError: `gram` is not square, is empty or holds NaN/Inf; bad `weights`, `max_iter`,
+            `tol` or `eps`.
 
     Examples:
         >>> import torch
@@ -360,7 +360,7 @@ def geometric_median_weights(
 
 
 def _as_matrix(points: Points) -> tuple[torch.Tensor, torch.Size]:
-    """Return the points as a ``(b, D)`` tensor, plus the shape of one point."""
+    """Return the points as a `(b, D)` tensor, plus the shape of one point."""
     if isinstance(points, torch.Tensor):
         if points.dim() < 2:
             raise ValueError(
@@ -420,7 +420,7 @@ def _check_eps(eps: float) -> None:
 
 
 def _normalised_weights(weights: Weights | None, b: int) -> torch.Tensor:
-    """Validate ``weights`` on the host; return them as a float64 CPU tensor summing to 1."""
+    """Validate `weights` on the host; return them as a float64 CPU tensor summing to 1."""
     if weights is None:
         return torch.full((b,), 1.0 / b, dtype=torch.float64)
     if isinstance(weights, torch.Tensor):

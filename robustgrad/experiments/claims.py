@@ -1,5 +1,5 @@
 """docs/RESULTS.md's tables of the paper's claims C1–C7 (Sec. 3–5, App. E), and the claims table that gives each
-claim's quantities as a family mean (conventions: :mod:`~robustgrad.experiments.tables`)."""
+claim's quantities as a family mean (conventions: `tables`)."""
 
 from __future__ import annotations
 
@@ -87,8 +87,8 @@ def table_c4(data: Runs) -> str:
 
 
 def _heuristic_kurtosis(runs: Sequence[Run], network: str, variant: str, last_epoch: bool = False) -> float:
-    """Mean off-policy κ^¼ of ``network`` under ``variant`` over every step of the stages, or over each phase's last
-    epoch (its last ``num_minibatches`` steps) only; NaN without such records."""
+    """Mean off-policy κ^¼ of `network` under `variant` over every step of the stages, or over each phase's last
+    epoch (its last `num_minibatches` steps) only; NaN without such records."""
     ks = []
     for run in runs:
         epochs = run.config["policy_epochs" if network == "actor" else "value_epochs"]
@@ -196,7 +196,7 @@ def _offpolicy_change(network: str, key: str) -> Callable[[Run], float]:
 
 
 def _heuristic_gap(network: str, variant: str, last_epoch: bool = False) -> Callable[[Run], float]:
-    """A run's mean off-policy κ^¼ (all stages' steps, or their last epochs) with ``variant``'s heuristics minus that
+    """A run's mean off-policy κ^¼ (all stages' steps, or their last epochs) with `variant`'s heuristics minus that
     without."""
     return lambda run: (_heuristic_kurtosis([run], network, variant, last_epoch)
                         - _heuristic_kurtosis([run], network, "update", last_epoch))

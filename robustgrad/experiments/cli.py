@@ -1,8 +1,8 @@
-"""``robustgrad-plot``: figures and tables from run directories or the results store (the experiments layer's
-console script; ``robustgrad-sweep`` is :mod:`robustgrad.experiments.sweep`'s). Nothing here imports torch:
+"""`robustgrad-plot`: figures and tables from run directories or the results store (the experiments layer's
+console script; `robustgrad-sweep` is `robustgrad.experiments.sweep`'s). Nothing here imports torch:
 reading results needs numpy and matplotlib only.
 
-Bad input ends with a one-line ``<prog>: error: ...`` on stderr and exit status 2.
+Bad input ends with a one-line `<prog>: error: ...` on stderr and exit status 2.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ __all__ = ["plot_main"]
 
 
 def _paper_main(argv: list[str]) -> None:
-    """``robustgrad-plot paper RUN_DIR... --out DIR``: the paper's figures (robustgrad.experiments.figures)."""
+    """`robustgrad-plot paper RUN_DIR... --out DIR`: the paper's figures (robustgrad.experiments.figures)."""
     parser = argparse.ArgumentParser(prog="robustgrad-plot paper", description=help_text(_paper_main.__doc__))
     parser.add_argument("run_dirs", nargs="+", help="run directories written by robustgrad-ppo or robustgrad-sweep")
     parser.add_argument("--out", required=True, help="directory for the PNG files")
@@ -42,7 +42,7 @@ def _paper_main(argv: list[str]) -> None:
 
 
 def _results_main(argv: list[str]) -> None:
-    """``robustgrad-plot results STORE --out DIR [--results FILE]``: docs/RESULTS.md's figures and tables from the
+    """`robustgrad-plot results STORE --out DIR [--results FILE]`: docs/RESULTS.md's figures and tables from the
     results store alone (robustgrad.experiments.tables)."""
     parser = argparse.ArgumentParser(prog="robustgrad-plot results", description=help_text(_results_main.__doc__))
     parser.add_argument("store", help="results store (docs/results): *.json.gz records and random_returns.json")
@@ -58,7 +58,7 @@ def _results_main(argv: list[str]) -> None:
 
 
 def _random_returns_main(argv: list[str]) -> None:
-    """``robustgrad-plot random-returns --envs ENV... --out FILE``: random-agent returns for normalised rewards."""
+    """`robustgrad-plot random-returns --envs ENV... --out FILE`: random-agent returns for normalised rewards."""
     parser = argparse.ArgumentParser(prog="robustgrad-plot random-returns",
                                      description=help_text(_random_returns_main.__doc__))
     parser.add_argument("--envs", nargs="+", required=True, help="environment ids")
@@ -77,11 +77,11 @@ def _random_returns_main(argv: list[str]) -> None:
 
 
 def plot_main(argv: Optional[list[str]] = None) -> None:
-    """``robustgrad-plot RUN_DIR... --out DIR``: reward, KL and kurtosis figures (PNG).
+    """`robustgrad-plot RUN_DIR... --out DIR`: reward, KL and kurtosis figures (PNG).
 
-    Sub-commands: ``robustgrad-plot paper RUN_DIR... --out DIR`` (the paper's figures),
-    ``robustgrad-plot results STORE --out DIR --results FILE`` (docs/RESULTS.md from the results store) and
-    ``robustgrad-plot random-returns --envs ENV... --out FILE`` (random-agent returns).
+    Sub-commands: `robustgrad-plot paper RUN_DIR... --out DIR` (the paper's figures),
+    `robustgrad-plot results STORE --out DIR --results FILE` (docs/RESULTS.md from the results store) and
+    `robustgrad-plot random-returns --envs ENV... --out FILE` (random-agent returns).
     """
     argv = sys.argv[1:] if argv is None else argv
     commands = {"paper": ("robustgrad-plot paper", _paper_main),

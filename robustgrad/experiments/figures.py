@@ -1,32 +1,32 @@
 """The paper's figures, and the numbers behind docs/RESULTS.md, from run directories or store records.
 
-Every figure function takes loaded runs (:func:`load_runs` for run directories, :func:`load_records`
-for the results store) and returns a matplotlib ``Figure``; :func:`paper_figures` writes them all as
-``fig_*.png``. Runs are grouped by their config: the algo preset, plus ``(N epochs)`` when the policy
-epochs differ from the preset's and ``(annealed lr)`` with ``--anneal-lr``. Curves are the mean over
+Every figure function takes loaded runs (`load_runs` for run directories, `load_records`
+for the results store) and returns a matplotlib `Figure`; `paper_figures` writes them all as
+`fig_*.png`. Runs are grouped by their config: the algo preset, plus `(N epochs)` when the policy
+epochs differ from the preset's and `(annealed lr)` with `--anneal-lr`. Curves are the mean over
 the runs of a group (all envs given, as the paper aggregates over its 8 tasks) with a ±1 std band.
-Off-policy records are grouped by their stage (``init``, ``half``, ``max``: the off-policy protocol
-run after training, offpolicy.py) or, for ``--probe-offpolicy-at`` records, by their iteration.
+Off-policy records are grouped by their stage (`init`, `half`, `max`: the off-policy protocol
+run after training, offpolicy.py) or, for `--probe-offpolicy-at` records, by their iteration.
 
 =====================  ===========================================================================
 function               paper figure (records of tails.jsonl / metrics.jsonl it reads)
 =====================  ===========================================================================
-:func:`fig1_onpolicy`  Fig. 1: on-policy κ^¼ vs iteration; (a) A2C vs PPO gradients, (b) PPO actor,
+`fig1_onpolicy`  Fig. 1: on-policy κ^¼ vs iteration; (a) A2C vs PPO gradients, (b) PPO actor,
                        advantages, actor/Â, (c) PPO critic, advantages, critic/Â
-:func:`fig2_offpolicy` Fig. 2: off-policy κ^¼ vs step within an iteration, one panel per stage:
+`fig2_offpolicy` Fig. 2: off-policy κ^¼ vs step within an iteration, one panel per stage:
                        actor, critic, ratios, actor/ratio (PPO-NoClip)
-:func:`fig3_ablations` Fig. 3: (a) advantage κ^¼, PPO vs PPO-AdvClip; (b) ratio κ^¼ vs fraction of
+`fig3_ablations` Fig. 3: (a) advantage κ^¼, PPO vs PPO-AdvClip; (b) ratio κ^¼ vs fraction of
                        off-policy steps for 10/20/30 epochs; (c) normalised final reward
-:func:`fig4_heuristics` Fig. 4: PPO-NoClip off-policy with PPO's heuristics added one at a time
-:func:`fig5_rewards`   Fig. 5: normalised reward (R − R_random)/(R_PPO,max − R_random) vs steps
-:func:`kl_curves`      App. E: mean KL(π₀ ‖ π) per iteration
-:func:`advantage_signs` App. F: κ^¼ of the advantages and of the gradient norms split by the sign of Â
-:func:`advantage_histograms` App. G: histograms of log|Â| by sign at iterations across training
+`fig4_heuristics` Fig. 4: PPO-NoClip off-policy with PPO's heuristics added one at a time
+`fig5_rewards`   Fig. 5: normalised reward (R − R_random)/(R_PPO,max − R_random) vs steps
+`kl_curves`      App. E: mean KL(π₀ ‖ π) per iteration
+`advantage_signs` App. F: κ^¼ of the advantages and of the gradient norms split by the sign of Â
+`advantage_histograms` App. G: histograms of log|Â| by sign at iterations across training
                        (advantages.jsonl's batch advantages at each probed iteration, binned)
 =====================  ===========================================================================
 
-:func:`fig1_onpolicy` and :func:`fig2_offpolicy` also take ``estimator="alpha"`` or
-``"gaussian_fraction"`` (App. G): the probe computes those on the gradients only, so those variants
+`fig1_onpolicy` and `fig2_offpolicy` also take `estimator="alpha"` or
+`"gaussian_fraction"` (App. G): the probe computes those on the gradients only, so those variants
 draw the gradient curves without the scalar decompositions. Reference lines: Gaussian κ^¼ = 3^¼ ≈
 1.316, α = 2, Gaussian fraction 0.95 (the Anderson-Darling test's 5% level).
 """
@@ -133,7 +133,7 @@ _STAGE_ORDER = {"init": 0, "half": 1, "max": 2}
 
 
 def _stage(record: dict[str, Any]) -> str:
-    """An off-policy record's stage: its ``stage`` name, or ``iteration K`` for an in-run probe."""
+    """An off-policy record's stage: its `stage` name, or `iteration K` for an in-run probe."""
     return record.get("stage") or f"iteration {record['iteration']}"
 
 
@@ -239,7 +239,7 @@ def fig5_rewards(runs: Sequence[Run], random: dict[str, float],
 
 def kl_curves(runs: Sequence[Run]) -> Any:
     """App. E: mean KL(π₀ ‖ π_new) per iteration, one panel per task and one line per group, on a log scale:
-    each run's log KL averaged over :data:`KL_SMOOTH` iterations, then the mean over runs with a ±1 std band
+    each run's log KL averaged over `KL_SMOOTH` iterations, then the mean over runs with a ±1 std band
     (a geometric mean and its spread; a linear band would reach below 0)."""
     plt = pyplot()
     envs = sorted({run.env for run in runs})
@@ -287,11 +287,11 @@ def advantage_signs(runs: Sequence[Run], group: str = "ppo") -> Any:
 def advantage_histograms(runs: Sequence[Run], group: str = "ppo", panels: int = 4) -> Any:
     """App. G: histograms of log|Â| for negative and positive advantages at iterations across training.
 
-    Draws the binned advantages (:func:`robustgrad.experiments.records.advantage_histograms`) of the first run of
-    ``group`` that recorded them, at ``panels`` probed iterations spread over the run.
+    Draws the binned advantages (`robustgrad.experiments.records.advantage_histograms`) of the first run of
+    `group` that recorded them, at `panels` probed iterations spread over the run.
 
     Raises:
-        ValueError: no run of ``group`` recorded advantages (train with ``--probe``).
+        ValueError: no run of `group` recorded advantages (train with `--probe`).
     """
     run = next((r for r in runs if r.group == group and r.advantages["iterations"]), None)
     if run is None:
@@ -319,7 +319,7 @@ def advantage_histograms(runs: Sequence[Run], group: str = "ppo", panels: int = 
 
 
 def random_returns(env_id: str, episodes: int = 10, seed: int = 0) -> float:
-    """Mean undiscounted return of uniformly random actions over ``episodes`` episodes (raw rewards)."""
+    """Mean undiscounted return of uniformly random actions over `episodes` episodes (raw rewards)."""
     import integrations
 
     env = integrations.make_env(integrations.resolve_env_id(env_id), seed=seed, normalize_obs=False,
@@ -346,7 +346,7 @@ def _window(values: Sequence[float], first: bool, size: int) -> float:
 
 
 def summarise(runs: Sequence[Run], random: dict[str, float]) -> dict[str, Any]:
-    """The numbers of the first, reduced-scale reproduction (docs/early/README.md, ``--summary``) per env and group:
+    """The numbers of the first, reduced-scale reproduction (docs/early/README.md, `--summary`) per env and group:
     on-policy statistics at the first two and the last
     two probed iterations; off-policy ratio/actor/actor-ratio κ^¼ over the first and the last 32 steps of each
     probed iteration; heuristics' mean off-policy κ^¼; final and max return, normalised final return."""
@@ -395,7 +395,7 @@ def summarise(runs: Sequence[Run], random: dict[str, float]) -> dict[str, Any]:
 
 
 def save(fig: Any, path: Path, dpi: int) -> Path:
-    """Write ``fig`` as PNG at ``dpi`` and close it; returns ``path``."""
+    """Write `fig` as PNG at `dpi` and close it; returns `path`."""
     fig.savefig(path, dpi=dpi)
     pyplot().close(fig)
     return path
@@ -403,13 +403,13 @@ def save(fig: Any, path: Path, dpi: int) -> Path:
 
 def write_figures(runs: Sequence[Run], out_dir: str | Path, random: Optional[dict[str, float]] = None,
                   dpi: int = 80, family: Optional[str] = None) -> list[Path]:
-    """Write every figure as ``fig_<name>_<env>.png`` for ``runs`` into ``out_dir``; return the paths.
+    """Write every figure as `fig_<name>_<env>.png` for `runs` into `out_dir`; return the paths.
 
-    With ``family``, one set of figures over all the runs instead (the paper's mean over a family's tasks; each
-    run's reward normalised with its own task's PPO and random returns), named ``fig_<name>_<family>.png``.
+    With `family`, one set of figures over all the runs instead (the paper's mean over a family's tasks; each
+    run's reward normalised with its own task's PPO and random returns), named `fig_<name>_<family>.png`.
 
-    Fig. 3 and Fig. 5 need ``random`` (env id → random-agent return, :func:`random_returns`) and are left
-    out without it; Fig. 3 also without an ablation run (``ppo-advclip``, or PPO-NoClip at other policy epochs),
+    Fig. 3 and Fig. 5 need `random` (env id → random-agent return, `random_returns`) and are left
+    out without it; Fig. 3 also without an ablation run (`ppo-advclip`, or PPO-NoClip at other policy epochs),
     whose panels would be empty. Figures whose runs are missing (e.g. no A2C run for Fig. 1) draw the curves that
     exist.
 
@@ -448,7 +448,7 @@ def write_figures(runs: Sequence[Run], out_dir: str | Path, random: Optional[dic
 
 def paper_figures(run_dirs: Iterable[str | Path], out_dir: str | Path, random: Optional[dict[str, float]] = None,
                   dpi: int = 80, family: Optional[str] = None) -> list[Path]:
-    """:func:`write_figures` of the runs in ``run_dirs``.
+    """`write_figures` of the runs in `run_dirs`.
 
     Raises:
         ValueError: no run directory given.

@@ -1,20 +1,20 @@
 """docs/RESULTS.md's "Which Robust-PPO-NoClip the paper ran": C6 under each reading of the paper's Algorithm 1 and
-Table 1 (conventions: :mod:`~robustgrad.experiments.tables`).
+Table 1 (conventions: `tables`).
 
 The paper gives no lr for its block SGD (Sec. 5). Read as lr 1 (the preset), Adam sees the median itself; read as
 the model's lr 8e-5, Adam sees 8e-5 × the median, and since Adam(k·g, ε) = Adam(g, ε/k) its ε = 1e-5 acts as 0.125.
 The control puts that ε on the plain mean. The paper also tuned the lr per method (Table 1's caption): the
 screening runs both unclipped variants at 2.5e-5 and 5e-5 besides Table 1's 8e-5.
 
-- ``paper-returns``: the final return per task and reading, beside PPO and PPO-NoClip;
-- ``paper-kl``: per family and reading, the median KL per iteration in each window of
-  :data:`~robustgrad.experiments.tamed.KL_WINDOWS` and the final action std;
-- ``paper-family``: per family (MuJoCo also without Hopper, the paper's stated exception) and reading, at each lr
+- `paper-returns`: the final return per task and reading, beside PPO and PPO-NoClip;
+- `paper-kl`: per family and reading, the median KL per iteration in each window of
+  `KL_WINDOWS` and the final action std;
+- `paper-family`: per family (MuJoCo also without Hopper, the paper's stated exception) and reading, at each lr
   schedule, the IQM and P(> PPO-NoClip), P(> PPO) on the same schedule, over every run of every task;
-- ``paper-lr``: the lr screening, final return per task, algo and lr, each algo's best lr, and whether
+- `paper-lr`: the lr screening, final return per task, algo and lr, each algo's best lr, and whether
   Robust-PPO-NoClip at its best beats PPO-NoClip at its best on every screened task (the rule that sends both best
   lrs to all five tasks);
-- ``paper-adam-eps``: from ``paper/adam-eps.json`` (``examples/adam_eps_share.py`` on the readings' snapshots): the
+- `paper-adam-eps`: from `paper/adam-eps.json` (`examples/adam_eps_share.py` on the readings' snapshots): the
   share of Adam's coordinates with √v̂ < ε, per layer, in each window of training.
 """
 
@@ -94,7 +94,7 @@ def table_paper_family(data: Runs) -> str:
 
 
 def lr_group(algo: str, lr: float) -> str:
-    """The group of ``algo``'s runs at ``lr`` (Table 1's lr is the preset's own group)."""
+    """The group of `algo`'s runs at `lr` (Table 1's lr is the preset's own group)."""
     return algo if lr == LRS[-1] else f"{algo} (lr {lr:g})"
 
 
@@ -105,7 +105,7 @@ def _screened(data: Runs) -> list[str]:
 
 
 def _best(data: Runs, env: str, algo: str) -> Optional[tuple[float, float]]:
-    """(lr, mean final return) of ``algo``'s best lr on ``env`` among those with runs (None: no run)."""
+    """(lr, mean final return) of `algo`'s best lr on `env` among those with runs (None: no run)."""
     means = {lr: np.nanmean([run.final_return() for run in data.of(env, lr_group(algo, lr))])
              for lr in LRS if data.of(env, lr_group(algo, lr))}
     if not means:

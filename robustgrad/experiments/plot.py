@@ -3,13 +3,13 @@
 Runs are grouped by (env, algo) from their config.json; each group is drawn as the mean over its
 runs with a ±1 std band. Per env:
 
-- ``reward_<env>.png``: episodic return vs environment steps (an iteration where no episode
+- `reward_<env>.png`: episodic return vs environment steps (an iteration where no episode
   finished carries the last value forward);
-- ``kl_<env>.png``: mean KL(π₀ ‖ π_new) per iteration (App. F);
-- ``kurtosis_<env>_<algo>.png`` (runs with on-policy tail reports): κ^¼ vs iteration, one panel
+- `kl_<env>.png`: mean KL(π₀ ‖ π_new) per iteration (App. F);
+- `kurtosis_<env>_<algo>.png` (runs with on-policy tail reports): κ^¼ vs iteration, one panel
   per network, a line per kurtosis field of the reports (gradient norms, advantage, ratio,
   gradient/scalar), with the Gaussian value 3^¼ ≈ 1.316 dotted (Fig. 1);
-- ``kurtosis_offpolicy_<env>_<algo>_it<I>.png`` (off-policy reports): κ^¼ vs step within
+- `kurtosis_offpolicy_<env>_<algo>_it<I>.png` (off-policy reports): κ^¼ vs step within
   iteration I (Fig. 2).
 """
 
@@ -79,13 +79,13 @@ def _kurtosis_figure(plt: Any, records: list[dict[str, Any]], x_key: str, title:
 
 
 def plot_runs(run_dirs: Iterable[str | Path], out_dir: str | Path) -> list[Path]:
-    """Write the figures of the module docstring for ``run_dirs`` into ``out_dir``; return their paths.
+    """Write the figures of the module docstring for `run_dirs` into `out_dir`; return their paths.
 
     Runs without a finished iteration are left out of the figures.
 
     Raises:
         RunDirError: a directory holds no run.
-        ValueError: no run directory was given, no run has a finished iteration, or ``out_dir`` is a file.
+        ValueError: no run directory was given, no run has a finished iteration, or `out_dir` is a file.
     """
     import matplotlib
 

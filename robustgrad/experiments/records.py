@@ -1,4 +1,4 @@
-"""The results store: one compact record per finished run, kept in the repository (``docs/results/``).
+"""The results store: one compact record per finished run, kept in the repository (`docs/results/`).
 
 Run directories are large (checkpoints, snapshots, TensorBoard) and live on one machine; a record holds
 what the figures, tables and docs/RESULTS.md are made of, in ~0.1–0.3 MB of gzipped JSON::
@@ -11,8 +11,8 @@ what the figures, tables and docs/RESULTS.md are made of, in ~0.1–0.3 MB of gz
      "stages": {"init": 1, "half": K, "max": K'},
      "advantage_histograms": {"edges": [...], "iterations": [...], "neg": [[...]], "pos": [[...]]}}
 
-Floats keep :data:`DIGITS` significant digits. :func:`export_run` writes a record from a run directory,
-:func:`read_record` reads one back as rows, as the run directory's files hold them.
+Floats keep `DIGITS` significant digits. `export_run` writes a record from a run directory,
+`read_record` reads one back as rows, as the run directory's files hold them.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ class StoreError(ValueError):
 
 
 def record_path(store: str | Path, name: str) -> Path:
-    """The record of run ``name`` in ``store``."""
+    """The record of run `name` in `store`."""
     return Path(store) / f"{name}.json.gz"
 
 
@@ -70,19 +70,19 @@ def _compact(value: Any) -> Any:
 
 
 def _columns(records: list[dict[str, Any]], keys: Optional[Iterable[str]] = None) -> dict[str, list[Any]]:
-    """Rows → ``{key: [value per row]}`` (None where a row lacks the key), floats compacted."""
+    """Rows → `{key: [value per row]}` (None where a row lacks the key), floats compacted."""
     names = list(keys) if keys is not None else sorted({key for record in records for key in record})
     return {name: [_compact(record.get(name)) for record in records] for name in names}
 
 
 def _rows(columns: dict[str, list[Any]]) -> list[dict[str, Any]]:
-    """The inverse of :func:`_columns`: rows without the keys that were None."""
+    """The inverse of `_columns`: rows without the keys that were None."""
     count = len(next(iter(columns.values()), []))
     return [{key: values[i] for key, values in columns.items() if values[i] is not None} for i in range(count)]
 
 
 def advantage_histograms(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """Counts of log|Â| by sign over :data:`HISTOGRAM_EDGES`, per record of advantages.jsonl (App. G)."""
+    """Counts of log|Â| by sign over `HISTOGRAM_EDGES`, per record of advantages.jsonl (App. G)."""
     neg, pos = [], []
     for record in records:
         adv = np.asarray(record["advantages"], dtype=np.float64)
@@ -110,10 +110,10 @@ def _code() -> dict[str, Any]:
 
 
 def export_run(run_dir: str | Path, target: str | Path) -> Path:
-    """Write the record of the run in ``run_dir`` to ``target`` (atomically); returns ``target``.
+    """Write the record of the run in `run_dir` to `target` (atomically); returns `target`.
 
     Raises:
-        RunDirError: no run in ``run_dir``. StoreError: the run has no finished iteration.
+        RunDirError: no run in `run_dir`. StoreError: the run has no finished iteration.
     """
     run_dir, target = Path(run_dir), Path(target)
     metrics = rundir.read_jsonl(run_dir / rundir.METRICS)
@@ -139,7 +139,7 @@ def export_run(run_dir: str | Path, target: str | Path) -> Path:
 
 
 def read_record(path: str | Path) -> dict[str, Any]:
-    """A record with its columns turned back into rows: ``metrics``, ``tails`` and ``offpolicy`` are lists of dicts.
+    """A record with its columns turned back into rows: `metrics`, `tails` and `offpolicy` are lists of dicts.
 
     Raises:
         StoreError: the file is missing, not a gzipped JSON record, or of another format.
@@ -160,17 +160,17 @@ def read_record(path: str | Path) -> dict[str, Any]:
 
 FINAL = 10
 """The final return of a run is the mean of its carried-forward episodic returns over its last this-many
-iterations (:func:`final_return`); a final score likewise of its normalised curve."""
+iterations (`final_return`); a final score likewise of its normalised curve."""
 
 
 def tail_mean(values: Sequence[float], last: int = FINAL) -> float:
-    """The mean of the finite values among the last ``last`` (NaN if none is finite)."""
+    """The mean of the finite values among the last `last` (NaN if none is finite)."""
     tail = np.asarray(values, dtype=np.float64)[-last:]
     return float(np.nanmean(tail)) if np.isfinite(tail).any() else float("nan")
 
 
 def final_return(metrics: Sequence[dict[str, Any]], last: int = FINAL) -> float:
-    """A run's final return from its metrics rows: :func:`tail_mean` of :func:`carried_returns` (NaN when no
+    """A run's final return from its metrics rows: `tail_mean` of `carried_returns` (NaN when no
     episode finished). The one definition: the sweep's summary and docs/RESULTS.md print this number."""
     return tail_mean(carried_returns(metrics), last)
 
@@ -181,8 +181,8 @@ class Run:
 
     Attributes:
         source: the run directory or the store record it was read from.
-        advantages: :func:`advantage_histograms` of its probed iterations (empty
-            ``iterations`` when it recorded none).
+        advantages: `advantage_histograms` of its probed iterations (empty
+            `iterations` when it recorded none).
     """
 
     source: Path
@@ -198,10 +198,10 @@ class Run:
 
     @property
     def group(self) -> str:
-        """``algo``, with ``(N epochs)`` when the policy epochs differ from the preset's, ``[aggregator]`` when the
-        aggregator differs from the preset's or the log-std takes the mean (``[gmom, log-std mean]``), the
-        optimiser's settings that differ from the preset's (``(lr 5e-05)``, ``(inner lr 8e-05)``,
-        ``(Adam ε 0.125)``), and ``(annealed lr)``."""
+        """`algo`, with `(N epochs)` when the policy epochs differ from the preset's, `[aggregator]` when the
+        aggregator differs from the preset's or the log-std takes the mean (`[gmom, log-std mean]`), the
+        optimiser's settings that differ from the preset's (`(lr 5e-05)`, `(inner lr 8e-05)`,
+        `(Adam ε 0.125)`), and `(annealed lr)`."""
         algo = self.config["algo"]
         epochs = self.config["policy_epochs"]
         group = algo if epochs == PRESETS[algo].policy_epochs else f"{algo} ({epochs} epochs)"
@@ -220,7 +220,7 @@ class Run:
 
     @property
     def custom_settings(self) -> list[str]:
-        """The optimiser's settings of :data:`SETTINGS` that differ from the run's preset, as ``"label value"``."""
+        """The optimiser's settings of `SETTINGS` that differ from the run's preset, as `"label value"`."""
         preset = PRESETS[self.config["algo"]]
         return [f"{label} {self.config[key]:g}" for key, label in SETTINGS.items()
                 if self.config.get(key, getattr(preset, key)) != getattr(preset, key)]
@@ -232,7 +232,7 @@ class Run:
 
     @property
     def aggregator(self) -> str:
-        """The aggregator with its parameter (``clipped-mean c=2``, ``trimmed-mean t=1``) and ``, log-std mean``
+        """The aggregator with its parameter (`clipped-mean c=2`, `trimmed-mean t=1`) and `, log-std mean`
         when the log-std takes the mean (records written before these options existed: the defaults)."""
         name = self.config.get("aggregator", PRESETS[self.config["algo"]].aggregator)
         if name == "clipped-mean":
@@ -246,19 +246,19 @@ class Run:
         return carried_returns(self.metrics)
 
     def final_return(self, step: Optional[int] = None) -> float:
-        """:func:`final_return` of the run (up to ``step`` environment steps if given)."""
+        """`final_return` of the run (up to `step` environment steps if given)."""
         metrics = self.metrics if step is None else self.metrics[: step // self.config["steps_per_iteration"]]
         return final_return(metrics)
 
 
 def _by_stage(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One record per stage: a record that serves several (``"half+max"``) is repeated for each."""
+    """One record per stage: a record that serves several (`"half+max"`) is repeated for each."""
     return [{**record, "stage": stage} if "stage" in record else record
             for record in records for stage in record.get("stage", "").split("+")]
 
 
 def load_runs(run_dirs: Iterable[str | Path]) -> list[Run]:
-    """Read the run directories (:class:`~robustgrad.ppo.rundir.RunDirError` for one that holds no run)."""
+    """Read the run directories (`RunDirError` for one that holds no run)."""
     runs = []
     for run_dir in map(Path, run_dirs):
         tails = rundir.read_jsonl(run_dir / rundir.TAILS) + _by_stage(rundir.read_jsonl(run_dir / OFFPOLICY))
@@ -268,7 +268,7 @@ def load_runs(run_dirs: Iterable[str | Path]) -> list[Run]:
 
 
 def load_records(paths: Iterable[str | Path]) -> list[Run]:
-    """Read results-store records (:class:`StoreError` for one that is not a record)."""
+    """Read results-store records (`StoreError` for one that is not a record)."""
     runs = []
     for path in map(Path, paths):
         record = read_record(path)
@@ -278,7 +278,7 @@ def load_records(paths: Iterable[str | Path]) -> list[Run]:
 
 
 def select(runs: Iterable[Run], group: Optional[str] = None, **where: Any) -> list[dict[str, Any]]:
-    """Tail records of the runs (of ``group``) whose fields equal ``where``, each tagged with its run index."""
+    """Tail records of the runs (of `group`) whose fields equal `where`, each tagged with its run index."""
     records = []
     for index, run in enumerate(runs):
         if group is not None and run.group != group:

@@ -4,12 +4,12 @@
 
     robustgrad-plot results docs/results --out docs --results docs/RESULTS.md
 
-reads every record under the store (:mod:`robustgrad.experiments.records`; ``main/``, ``anneal/``, ``tamed/``,
-``paper/``) and
-its ``random_returns.json``, draws the paper's figures for each family of tasks (MuJoCo, dm-control: the mean over
-the family's tasks, as the paper aggregates) into ``--out``, and rewrites each generated table of the results
-file in place: a table sits between ``<!-- begin NAME -->`` and ``<!-- end NAME -->`` lines, and the prose
-around it is left as it is. :data:`TABLES` lists the names.
+reads every record under the store (`robustgrad.experiments.records`; `main/`, `anneal/`, `tamed/`,
+`paper/`) and
+its `random_returns.json`, draws the paper's figures for each family of tasks (MuJoCo, dm-control: the mean over
+the family's tasks, as the paper aggregates) into `--out`, and rewrites each generated table of the results
+file in place: a table sits between `<!-- begin NAME -->` and `<!-- end NAME -->` lines, and the prose
+around it is left as it is. `TABLES` lists the names.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ _BLOCK = re.compile(r"(<!-- begin (?P<name>[a-z0-9-]+) -->\n).*?(<!-- end (?P=na
 
 
 def load_store(store: str | Path) -> list[Run]:
-    """Every record under ``store`` (recursively), in name order."""
+    """Every record under `store` (recursively), in name order."""
     return records.load_records(sorted(Path(store).rglob("*.json.gz")))
 
 
@@ -41,13 +41,13 @@ ROW_FILES = (tamed.MECHANISM, tamed.REPLAYS, paper.ADAM_EPS)
 
 def tables(runs: Sequence[Run], random: dict[str, float],
            rows: Optional[dict[str, Sequence[dict[str, Any]]]] = None) -> dict[str, str]:
-    """Every table of :data:`TABLES` as Markdown (``rows``: the store's :data:`ROW_FILES`, name → rows)."""
+    """Every table of `TABLES` as Markdown (`rows`: the store's `ROW_FILES`, name → rows)."""
     data = Runs(runs, random, rows)
     return {name: make(data) for name, make in TABLES.items()}
 
 
 def update_results(path: str | Path, generated: dict[str, str]) -> list[str]:
-    """Rewrite the generated blocks of the Markdown file at ``path``; return the names of the blocks replaced.
+    """Rewrite the generated blocks of the Markdown file at `path`; return the names of the blocks replaced.
 
     Raises:
         ValueError: a block names a table that does not exist.
@@ -68,7 +68,7 @@ def update_results(path: str | Path, generated: dict[str, str]) -> list[str]:
 
 
 def build(store: str | Path, out_dir: str | Path, results: Optional[str | Path] = None, dpi: int = 110) -> list[Path]:
-    """Figures per family into ``out_dir`` and, with ``results``, its tables rewritten; returns the files written.
+    """Figures per family into `out_dir` and, with `results`, its tables rewritten; returns the files written.
 
     Raises:
         ValueError: the store holds no record.

@@ -1,17 +1,17 @@
 """Statistics over runs, as Agarwal et al. (NeurIPS 2021, "Deep RL at the Edge of the Statistical Precipice")
-recommend for a handful of seeds, computed with their package rliable (the checkout's ``analysis`` extra).
+recommend for a handful of seeds, computed with their package rliable (the checkout's `analysis` extra).
 
 - **Per task**: the mean of the runs' scores with a 95 % percentile-bootstrap confidence interval over
-  runs (:func:`task_mean`).
-- **Scores** of a family are a ``[runs, tasks]`` matrix, or a mapping task → its runs' scores, whose counts may
+  runs (`task_mean`).
+- **Scores** of a family are a `[runs, tasks]` matrix, or a mapping task → its runs' scores, whose counts may
   differ: then every run enters (a pooled statistic weighs each task by its runs) and the stratified bootstrap,
-  which rliable runs only on a matrix, runs here in NumPy the same way (each task's ``n`` runs resampled with
-  replacement, ``n`` of them; percentile interval); equal counts go to rliable.
-- **Across tasks**, on any per-run value ``[runs, tasks]`` (a change of kurtosis over training, a
-  difference between two groups of samples): its mean with a stratified-bootstrap CI (:func:`family_mean`).
-- **Across tasks**, on normalised scores ``[runs, tasks]``: the interquartile mean (the mean of the middle
-  50 % of all run-task scores, :func:`iqm`) with a stratified-bootstrap CI (runs resampled within each
-  task), and the probability of improvement P(X > Y) (:func:`probability_of_improvement`): for each task
+  which rliable runs only on a matrix, runs here in NumPy the same way (each task's `n` runs resampled with
+  replacement, `n` of them; percentile interval); equal counts go to rliable.
+- **Across tasks**, on any per-run value `[runs, tasks]` (a change of kurtosis over training, a
+  difference between two groups of samples): its mean with a stratified-bootstrap CI (`family_mean`).
+- **Across tasks**, on normalised scores `[runs, tasks]`: the interquartile mean (the mean of the middle
+  50 % of all run-task scores, `iqm`) with a stratified-bootstrap CI (runs resampled within each
+  task), and the probability of improvement P(X > Y) (`probability_of_improvement`): for each task
   the probability that a run of X scores above a run of Y (ties count ½, the Mann-Whitney U statistic
   over m·n), averaged over tasks, with its CI (X's and Y's runs resampled independently).
 
@@ -82,7 +82,7 @@ def _check_finite(array: np.ndarray, name: str) -> None:
 
 
 def _tasks(scores: Any, name: str) -> list[np.ndarray]:
-    """Per task, its runs' scores: the columns of a ``[runs, tasks]`` matrix, or the values of a mapping
+    """Per task, its runs' scores: the columns of a `[runs, tasks]` matrix, or the values of a mapping
     task → scores."""
     if not isinstance(scores, Mapping):
         return list(_matrix(scores, name).T)
@@ -100,8 +100,8 @@ def _balanced(*groups: list[np.ndarray]) -> bool:
 
 
 def _estimate(data: Any, func: Callable[..., float], reps: Optional[int], seed: int) -> Estimate:
-    """rliable's stratified bootstrap of ``func``. Its stratified resampling draws from NumPy's global RNG
-    (``np.random.choice``) whatever ``random_state`` says, so the global RNG is seeded for the call and
+    """rliable's stratified bootstrap of `func`. Its stratified resampling draws from NumPy's global RNG
+    (`np.random.choice`) whatever `random_state` says, so the global RNG is seeded for the call and
     restored after it: the same seed gives the same interval, and the caller's stream is untouched."""
     library, _ = _rliable()
     state = np.random.get_state()
@@ -120,8 +120,8 @@ def _estimate(data: Any, func: Callable[..., float], reps: Optional[int], seed: 
 def _ragged_estimate(groups: Sequence[list[np.ndarray]], statistic: Callable[..., np.ndarray],
                      reps: Optional[int], seed: int) -> Estimate:
     """The stratified bootstrap of rliable for tasks with different run counts: each task's runs (of each group)
-    resampled with replacement, as many as it has, ``reps`` times; ``statistic`` takes per group a list of
-    ``[replicates, runs]`` arrays, one per task, and returns one value per replicate; percentile interval."""
+    resampled with replacement, as many as it has, `reps` times; `statistic` takes per group a list of
+    `[replicates, runs]` arrays, one per task, and returns one value per replicate; percentile interval."""
     rng = np.random.default_rng(seed)
     point = statistic(*([column[None, :] for column in columns] for columns in groups))
     draws = statistic(*([column[rng.integers(0, len(column), (reps or REPS, len(column)))] for column in columns]
@@ -132,7 +132,7 @@ def _ragged_estimate(groups: Sequence[list[np.ndarray]], statistic: Callable[...
 
 
 def _pooled(statistic: Callable[[np.ndarray], np.ndarray]) -> Callable[[list[np.ndarray]], np.ndarray]:
-    """``statistic`` over every run of every task, per replicate (the last axis)."""
+    """`statistic` over every run of every task, per replicate (the last axis)."""
     return lambda columns: statistic(np.concatenate(columns, axis=-1))
 
 
@@ -148,7 +148,7 @@ def task_mean(scores: Sequence[float], *, reps: Optional[int] = None, seed: int 
 
 
 def family_mean(values: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
-    """Mean of per-run values (``[runs, tasks]``, or task → values) over a family's tasks and runs, with a
+    """Mean of per-run values (`[runs, tasks]`, or task → values) over a family's tasks and runs, with a
     stratified-bootstrap 95 % CI (runs resampled within each task).
 
     Examples:
@@ -162,7 +162,7 @@ def family_mean(values: Any, *, reps: Optional[int] = None, seed: int = 0) -> Es
 
 
 def iqm(scores: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
-    """Interquartile mean (the 25 % trimmed mean of all run-task scores) of normalised scores (``[runs, tasks]``,
+    """Interquartile mean (the 25 % trimmed mean of all run-task scores) of normalised scores (`[runs, tasks]`,
     or task → scores) with a stratified-bootstrap 95 % CI.
 
     Examples:
@@ -180,7 +180,7 @@ def iqm(scores: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
 
 
 def probability_of_improvement(scores_x: Any, scores_y: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
-    """P(X > Y) averaged over tasks, for scores ``[runs_x, tasks]`` and ``[runs_y, tasks]`` (or task → scores,
+    """P(X > Y) averaged over tasks, for scores `[runs_x, tasks]` and `[runs_y, tasks]` (or task → scores,
     the same tasks in the same order), with a 95 % CI.
 
     Examples:
@@ -201,21 +201,21 @@ def probability_of_improvement(scores_x: Any, scores_y: Any, *, reps: Optional[i
 
 def improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
     """P(X > Y) + ½ P(X = Y) over all run pairs of each task, averaged over tasks: rliable's
-    ``metrics.probability_of_improvement`` (U / m·n per task) in one vectorised comparison instead of a
+    `metrics.probability_of_improvement` (U / m·n per task) in one vectorised comparison instead of a
     Mann-Whitney call per task, which makes its bootstrap ~100× faster."""
     return float(np.mean(_wins(scores_x.T, scores_y.T)))
 
 
 def _wins(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """P(X > Y) + ½ P(X = Y) over the run pairs of ``x [..., m]`` and ``y [..., n]`` (the last axis: runs)."""
+    """P(X > Y) + ½ P(X = Y) over the run pairs of `x [..., m]` and `y [..., n]` (the last axis: runs)."""
     a, b = x[..., :, None], y[..., None, :]
     return (a > b).mean(axis=(-2, -1)) + 0.5 * (a == b).mean(axis=(-2, -1))
 
 
 def mean_curve(records: Sequence[dict[str, Any]], x_key: str, key: str,
            smooth: int = 1) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(x, mean, std) of ``key`` over the runs: each run's value per x, then mean and std across runs; with
-    ``smooth``, each run's moving average over that many x first (over all its x if it has fewer)."""
+    """(x, mean, std) of `key` over the runs: each run's value per x, then mean and std across runs; with
+    `smooth`, each run's moving average over that many x first (over all its x if it has fewer)."""
     per_run: dict[int, dict[int, float]] = defaultdict(dict)
     for record in records:
         value = record.get(key)
@@ -240,7 +240,7 @@ def mean_curve(records: Sequence[dict[str, Any]], x_key: str, key: str,
 @contextmanager
 def _empty_slices_quiet() -> Iterator[None]:
     """numpy's NaN-aware reductions give NaN over a column with no finite value (iterations before a run's first
-    episode) and warn ("Mean of empty slice", "All-NaN slice encountered"); ``np.errstate`` does not reach those
+    episode) and warn ("Mean of empty slice", "All-NaN slice encountered"); `np.errstate` does not reach those
     warnings."""
     with warnings.catch_warnings(), np.errstate(all="ignore"):
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -248,14 +248,14 @@ def _empty_slices_quiet() -> Iterator[None]:
 
 
 def nan_mean_std(table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per column of ``[runs, x]``, the mean and std over the runs' finite values (NaN where there is none)."""
+    """Per column of `[runs, x]`, the mean and std over the runs' finite values (NaN where there is none)."""
     with _empty_slices_quiet():
         return np.nanmean(table, axis=0), np.nanstd(table, axis=0)
 
 
 def normalised_returns(runs: Sequence["Run"], random: dict[str, float]) -> dict[int, np.ndarray]:
     """Per run index, (R − R_random)/(R_PPO,max − R_random) per iteration, with R_PPO,max the largest
-    seed-averaged per-iteration return of the env's ``ppo`` runs (runs of an env without PPO runs or
+    seed-averaged per-iteration return of the env's `ppo` runs (runs of an env without PPO runs or
     without a random return are left out)."""
     ppo_max: dict[str, float] = {}
     for env in {run.env for run in runs}:

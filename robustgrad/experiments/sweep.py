@@ -1,37 +1,37 @@
-"""``robustgrad-sweep``: a grid of reference-PPO runs, one run directory per grid point, resumable.
+"""`robustgrad-sweep`: a grid of reference-PPO runs, one run directory per grid point, resumable.
 
 ::
 
     robustgrad-sweep --envs Hopper-v5 dm_control/cheetah-run-v0 --algos ppo ppo-noclip \\
         --seeds 1 2 3 --total-steps 1000000 --learning-rate 8e-5 1e-4 --out runs/sweep
 
-The grid is the product of ``--envs``, ``--algos``, ``--seeds`` and every extra ``--<field> v1 v2 ...``
-where ``<field>`` is an option of :class:`~robustgrad.ppo.config.Args` (``robustgrad-ppo --help``); a
-field given one value (or a bare boolean flag such as ``--probe``) is passed to every run. Each value
-is parsed exactly as ``robustgrad-ppo`` parses it, and the algo's preset supplies everything not given.
+The grid is the product of `--envs`, `--algos`, `--seeds` and every extra `--<field> v1 v2 ...`
+where `<field>` is an option of `Args` (`robustgrad-ppo --help`); a
+field given one value (or a bare boolean flag such as `--probe`) is passed to every run. Each value
+is parsed exactly as `robustgrad-ppo` parses it, and the algo's preset supplies everything not given.
 
-Run directories are named from the grid point's values: ``<env>__<algo>[__<field>=<value>...]__s<seed>``
-with the swept fields (those given two or more values) in name order, ``/`` and other unsafe
-characters replaced by ``-``. The same command therefore always maps a point to the same directory:
+Run directories are named from the grid point's values: `<env>__<algo>[__<field>=<value>...]__s<seed>`
+with the swept fields (those given two or more values) in name order, `/` and other unsafe
+characters replaced by `-`. The same command therefore always maps a point to the same directory:
 
-- a run whose checkpoint holds all its planned iterations (``total_steps // steps_per_iteration``)
+- a run whose checkpoint holds all its planned iterations (`total_steps // steps_per_iteration`)
   is skipped;
-- any other run is started, or continued from its checkpoint with the PPO's ``--resume``;
+- any other run is started, or continued from its checkpoint with the PPO's `--resume`;
 - a run that fails is reported with its error; the other runs go on, and the exit status is 1.
 
-With ``--store DIR`` (the results store, :mod:`robustgrad.experiments.records`), a point whose record is in DIR
+With `--store DIR` (the results store, `robustgrad.experiments.records`), a point whose record is in DIR
 is skipped without looking at its run directory, and a run that finishes is turned into a record there:
-first, if it kept snapshots (``--snapshot-every``), the off-policy protocol at the stages chosen from
-its returns (:func:`robustgrad.ppo.offpolicy.measure_stages`), then :func:`robustgrad.experiments.records.export_run`.
+first, if it kept snapshots (`--snapshot-every`), the off-policy protocol at the stages chosen from
+its returns (`robustgrad.ppo.offpolicy.measure_stages`), then `robustgrad.experiments.records.export_run`.
 A store committed as runs finish lets another machine continue the sweep without repeating one.
 
-Backends: ``local`` (a process pool of ``--workers`` processes, default the number of cores, one
-torch thread per run) and ``ray`` (one Ray task per run, ``num_cpus=1``; ``--address`` connects to a
-running cluster, otherwise Ray starts a local one; needs the checkout's ``ray`` extra). On a
-cluster, ``--out`` must be a directory that every node sees (a shared file system).
+Backends: `local` (a process pool of `--workers` processes, default the number of cores, one
+torch thread per run) and `ray` (one Ray task per run, `num_cpus=1`; `--address` connects to a
+running cluster, otherwise Ray starts a local one; needs the checkout's `ray` extra). On a
+cluster, `--out` must be a directory that every node sees (a shared file system).
 
 The sweep ends with a summary table: mean ± std over seeds of each run's final return
-(:func:`robustgrad.experiments.records.final_return`, the number docs/RESULTS.md prints) per env, algo and swept
+(`robustgrad.experiments.records.final_return`, the number docs/RESULTS.md prints) per env, algo and swept
 field.
 """
 
@@ -75,7 +75,7 @@ __all__ = [
 
 
 _GRID_AXES = ("env", "algo", "seed")
-"""Fields that have their own sweep options (``--envs``, ``--algos``, ``--seeds``)."""
+"""Fields that have their own sweep options (`--envs`, `--algos`, `--seeds`)."""
 _RESERVED = ("run_dir", "resume")
 """Fields the sweep sets itself."""
 _UNSAFE = re.compile(r"[^A-Za-z0-9._+=-]+")
@@ -94,9 +94,9 @@ class GridPoint:
         env: environment id.
         algo: preset name.
         seed: the run's seed.
-        fields: the other options of this point as ``(field, value tokens)`` pairs, in name order;
-            the tokens are what ``robustgrad-ppo`` would be given (``()`` for a bare boolean flag).
-        swept: the field names that vary across the grid (they appear in :attr:`name`).
+        fields: the other options of this point as `(field, value tokens)` pairs, in name order;
+            the tokens are what `robustgrad-ppo` would be given (`()` for a bare boolean flag).
+        swept: the field names that vary across the grid (they appear in `name`).
     """
 
     env: str
@@ -114,7 +114,7 @@ class GridPoint:
         return "__".join(_UNSAFE.sub("-", part) for part in parts)
 
     def argv(self, run_dir: Path) -> list[str]:
-        """The ``robustgrad-ppo`` command line of this point (always with ``--resume``)."""
+        """The `robustgrad-ppo` command line of this point (always with `--resume`)."""
         argv = ["--env", self.env, "--algo", self.algo, "--seed", str(self.seed),
                 "--run-dir", str(run_dir), "--resume"]
         for name, tokens in self.fields:
@@ -122,7 +122,7 @@ class GridPoint:
         return argv
 
     def label(self) -> str:
-        """``env algo field=value ...`` without the seed (the summary table's row key)."""
+        """`env algo field=value ...` without the seed (the summary table's row key)."""
         parts = [self.env, self.algo]
         parts += [f"{name}={' '.join(tokens)}" for name, tokens in self.fields if name in self.swept]
         return " ".join(parts)
@@ -134,11 +134,11 @@ class RunResult:
 
     Attributes:
         name: the run directory's name.
-        status: ``"skipped"`` (already finished), ``"finished"`` (ran to the end now) or ``"failed"``.
+        status: `"skipped"` (already finished), `"finished"` (ran to the end now) or `"failed"`.
         iterations: iterations in the checkpoint at the end (in the record, for a point the store holds).
-        final_return: :func:`final_return` of the run, or of its record (None without any finished episode).
+        final_return: `final_return` of the run, or of its record (None without any finished episode).
         wall_s: seconds this sweep spent on the run.
-        error: the failure's last traceback line (``"failed"`` only).
+        error: the failure's last traceback line (`"failed"` only).
     """
 
     name: str
@@ -151,7 +151,7 @@ class RunResult:
 
 @dataclass
 class SweepSpec:
-    """A parsed ``robustgrad-sweep`` command line."""
+    """A parsed `robustgrad-sweep` command line."""
 
     points: list[GridPoint]
     out: Path
@@ -163,7 +163,7 @@ class SweepSpec:
 
 
 def _flag(name: str, tokens: tuple[str, ...]) -> str:
-    """``--name``; for a boolean field given ``false``, ``--no-name`` (tyro's flag pair)."""
+    """`--name`; for a boolean field given `false`, `--no-name` (tyro's flag pair)."""
     flag = name.replace("_", "-")
     if _is_bool(name) and tokens and tokens[0].lower() in ("false", "0", "no"):
         return f"--no-{flag}"
@@ -179,7 +179,7 @@ def _is_bool(name: str) -> bool:
 
 
 def _field_name(flag: str) -> str:
-    """The Args field of ``--flag`` (dashes or underscores); :class:`SweepError` naming the closest one."""
+    """The Args field of `--flag` (dashes or underscores); `SweepError` naming the closest one."""
     name = flag.lstrip("-").replace("-", "_")
     if name in _FIELDS and name not in _RESERVED and name not in _GRID_AXES:
         return name
@@ -194,10 +194,10 @@ def _field_name(flag: str) -> str:
 
 
 def _split_fields(tokens: Sequence[str]) -> dict[str, list[tuple[str, ...]]]:
-    """``--field v1 v2 --flag --other v`` → ``{field: [(v1,), (v2,)], flag: [()], other: [(v,)]}``.
+    """`--field v1 v2 --flag --other v` → `{field: [(v1,), (v2,)], flag: [()], other: [(v,)]}`.
 
-    Each value is a one-token value of the field, except for tuple fields (``--probe-offpolicy-at``),
-    whose values are single comma lists too; a boolean flag without values is one point ``()``.
+    Each value is a one-token value of the field, except for tuple fields (`--probe-offpolicy-at`),
+    whose values are single comma lists too; a boolean flag without values is one point `()`.
     """
     fields: dict[str, list[tuple[str, ...]]] = {}
     current: Optional[str] = None
@@ -252,7 +252,7 @@ def expand_grid(envs: Sequence[str], algos: Sequence[str], seeds: Sequence[int],
 
 
 def parse_sweep_args(argv: Sequence[str]) -> SweepSpec:
-    """Parse a ``robustgrad-sweep`` command line (module docstring); :class:`SweepError` on bad input."""
+    """Parse a `robustgrad-sweep` command line (module docstring); `SweepError` on bad input."""
     parser = argparse.ArgumentParser(
         prog="robustgrad-sweep",
         allow_abbrev=False,
@@ -294,12 +294,12 @@ def _checkpoint_iteration(run_dir: Path) -> int:
 
 
 def is_finished(run_dir: Path, args: Args) -> bool:
-    """Whether ``run_dir`` holds a checkpoint of all of ``args``' planned iterations."""
+    """Whether `run_dir` holds a checkpoint of all of `args`' planned iterations."""
     return _checkpoint_iteration(run_dir) >= _planned_iterations(args)
 
 
 def final_return(run_dir: Path) -> Optional[float]:
-    """The run's :func:`robustgrad.experiments.records.final_return` (None if no episode finished)."""
+    """The run's `robustgrad.experiments.records.final_return` (None if no episode finished)."""
     return _final_return(rundir.read_jsonl(run_dir / rundir.METRICS))
 
 
@@ -309,8 +309,8 @@ def _final_return(metrics: list[dict]) -> Optional[float]:
 
 
 def run_point(point: GridPoint, out: str, store: Optional[str] = None) -> RunResult:
-    """Run (or resume, or skip) one grid point under ``out``, and record it in ``store`` if given (module
-    docstring); never raises: a failure is a ``"failed"`` result."""
+    """Run (or resume, or skip) one grid point under `out`, and record it in `store` if given (module
+    docstring); never raises: a failure is a `"failed"` result."""
     start = time.perf_counter()
     run_dir = Path(out) / point.name
     try:
@@ -412,8 +412,8 @@ def run_sweep(points: list[GridPoint], out: str | Path, *, backend: str = "local
     """Run every point (module docstring) and return their results in grid order.
 
     Raises:
-        SweepError: a point whose options ``robustgrad-ppo`` rejects (checked before anything runs),
-            or ``backend="ray"`` without Ray installed.
+        SweepError: a point whose options `robustgrad-ppo` rejects (checked before anything runs),
+            or `backend="ray"` without Ray installed.
     """
     out = Path(out)
     _check_points(points, out)
@@ -443,7 +443,7 @@ def summary_table(points: Sequence[GridPoint], results: Sequence[RunResult]) -> 
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
-    """``robustgrad-sweep`` (module docstring): exit 0 when every run finished, 1 if any failed, 2 on bad input."""
+    """`robustgrad-sweep` (module docstring): exit 0 when every run finished, 1 if any failed, 2 on bad input."""
     argv = sys.argv[1:] if argv is None else argv
     try:
         spec = parse_sweep_args(argv)

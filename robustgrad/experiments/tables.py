@@ -1,18 +1,18 @@
-"""docs/RESULTS.md's tables: the store's runs indexed (:class:`Runs`), the cells' formats, and the tables of the
-runs as a whole (compute, returns, scores, stages); the claims' tables are :mod:`~robustgrad.experiments.claims`',
-the aggregators' :mod:`~robustgrad.experiments.tamed`'s, and :mod:`~robustgrad.experiments.results` builds them all.
+"""docs/RESULTS.md's tables: the store's runs indexed (`Runs`), the cells' formats, and the tables of the
+runs as a whole (compute, returns, scores, stages); the claims' tables are `claims`',
+the aggregators' `tamed`'s, and `results` builds them all.
 
 Conventions (stated once, used by every table):
 
-- the **final return** of a run is the mean episodic return of its last :data:`~robustgrad.experiments.records.FINAL` iterations (returns
-  carried forward over iterations that finish no episode); ``early`` is the same at 150k steps;
+- the **final return** of a run is the mean episodic return of its last `FINAL` iterations (returns
+  carried forward over iterations that finish no episode); `early` is the same at 150k steps;
 - the **normalised score** is (R − R_random) / (R_PPO,max − R_random), R_PPO,max the largest seed-averaged
-  per-iteration return of the ``ppo`` runs on that task (the paper's Fig. 5 reference);
-- per task: mean over runs [min…max] (n runs) up to :data:`SEED_RANGE` runs, mean [95 % bootstrap CI] beyond;
+  per-iteration return of the `ppo` runs on that task (the paper's Fig. 5 reference);
+- per task: mean over runs [min…max] (n runs) up to `SEED_RANGE` runs, mean [95 % bootstrap CI] beyond;
   across a family's tasks: the IQM and the probability
-  of improvement with stratified-bootstrap 95 % CIs over every run of every task (:mod:`robustgrad.experiments.stats`;
+  of improvement with stratified-bootstrap 95 % CIs over every run of every task (`robustgrad.experiments.stats`;
   "(3×3)": 3 runs on each of 3 tasks, "(5+5+3)": counts that differ);
-- on-policy statistics "a → b": mean over runs of the first :data:`WINDOW` probed iterations → the last ones;
+- on-policy statistics "a → b": mean over runs of the first `WINDOW` probed iterations → the last ones;
   off-policy "a → b": the first → the last epoch (32 steps) of the 320 steps at a stage.
 """
 
@@ -41,7 +41,7 @@ WINDOW = 5
 ALGOS = ("ppo", "ppo-noclip", "robust-ppo-noclip", "a2c")
 FAMILIES = {"mujoco": "MuJoCo", "dm_control": "dm-control"}
 CLEANRL_V4 = {"HalfCheetah-v4": (1442.64, 46.03), "Walker2d-v4": (2287.95, 571.78), "Hopper-v4": (2382.86, 271.74)}
-"""CleanRL's ``ppo_continuous_action.py`` at 1M steps on the v4 tasks, mean ± std over 3 seeds: its docs'
+"""CleanRL's `ppo_continuous_action.py` at 1M steps on the v4 tasks, mean ± std over 3 seeds: its docs'
 benchmark table (docs.cleanrl.dev, rl-algorithms/ppo, "Experiment results", tag pr-424)."""
 
 
@@ -63,7 +63,7 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 class Runs:
     """The store's runs, indexed the ways the tables need them, and the store's other rows the tables read
-    (``rows``: file in the store → its rows, :func:`load_rows`; a file the store lacks has none)."""
+    (`rows`: file in the store → its rows, `load_rows`; a file the store lacks has none)."""
 
     def __init__(self, runs: Sequence[Run], random: dict[str, float],
                  rows: Optional[Mapping[str, Sequence[dict[str, Any]]]] = None) -> None:
@@ -92,13 +92,13 @@ class Runs:
 
     def matrix(self, family: str, group: str, step: Optional[int] = None,
                envs: Optional[Sequence[str]] = None) -> Optional[dict[str, np.ndarray]]:
-        """Normalised scores, task → runs, of ``group`` on the family's tasks (see :meth:`values`)."""
+        """Normalised scores, task → runs, of `group` on the family's tasks (see `values`)."""
         return self.values(family, group, lambda run: self.score(run, step), envs)
 
     def values(self, family: str, group: str, value: Callable[[Run], float],
                envs: Optional[Sequence[str]] = None) -> Optional[dict[str, np.ndarray]]:
-        """``value`` of each run of ``group`` with a finite one, task → runs in seed order, on the family's tasks
-        (or on ``envs``): every run, however many each task has; None if a task has none."""
+        """`value` of each run of `group` with a finite one, task → runs in seed order, on the family's tasks
+        (or on `envs`): every run, however many each task has; None if a task has none."""
         scores = {}
         for env in self.envs(family) if envs is None else envs:
             runs = sorted(self.of(env, group), key=lambda run: run.config["seed"])
@@ -109,7 +109,7 @@ class Runs:
 
 
 def shape(scores: Optional[dict[str, np.ndarray]]) -> str:
-    """The runs behind a family's statistic: ``" (3×3)"`` (runs × tasks), ``" (5+5+3)"`` when the counts differ."""
+    """The runs behind a family's statistic: `" (3×3)"` (runs × tasks), `" (5+5+3)"` when the counts differ."""
     if scores is None:
         return ""
     counts = [len(column) for column in scores.values()]
@@ -119,14 +119,14 @@ def shape(scores: Optional[dict[str, np.ndarray]]) -> str:
 
 
 SEED_RANGE = 3
-"""Up to this many runs a task, a per-task interval is the runs' range ``[min…max]``: a 95 % percentile bootstrap
+"""Up to this many runs a task, a per-task interval is the runs' range `[min…max]`: a 95 % percentile bootstrap
 of the mean of 2 or 3 runs returns exactly that range, which covers the true mean only about half (2 runs) or
 three quarters (3 runs) of the time, so it is not printed as a CI."""
 
 
 def spread(values: Sequence[float], digits: int = 2) -> str:
-    """One task's runs: ``mean [min…max]`` up to :data:`SEED_RANGE` runs (one run: its value alone), else
-    ``mean [95 % bootstrap CI]``."""
+    """One task's runs: `mean [min…max]` up to `SEED_RANGE` runs (one run: its value alone), else
+    `mean [95 % bootstrap CI]`."""
     if len(values) == 1:
         return f"{values[0]:.{digits}f}"
     if len(values) <= SEED_RANGE:
@@ -135,15 +135,15 @@ def spread(values: Sequence[float], digits: int = 2) -> str:
 
 
 def load_rows(store: str | Path, name: str) -> list[dict[str, Any]]:
-    """The ``rows`` of the JSON file ``name`` in the store (none if the store has no such file): the outputs of the
-    examples that measure snapshots (``tamed/mechanism.json``, ``tamed/replay-states.json``,
-    ``paper/adam-eps.json``)."""
+    """The `rows` of the JSON file `name` in the store (none if the store has no such file): the outputs of the
+    examples that measure snapshots (`tamed/mechanism.json`, `tamed/replay-states.json`,
+    `paper/adam-eps.json`)."""
     path = Path(store) / name
     return json.loads(path.read_text())["rows"] if path.exists() else []
 
 
 def cell(runs: Sequence[Run], value: Callable[[Run], float], digits: int) -> str:
-    """``value`` of each run with a finite one: :func:`spread` (runs)."""
+    """`value` of each run with a finite one: `spread` (runs)."""
     values = [v for v in (value(run) for run in runs) if np.isfinite(v)]
     return f"{spread(values, digits)} ({len(values)})" if values else "n/a"
 
@@ -233,7 +233,7 @@ def table_improvement(data: Runs) -> str:
 
 
 def table_baseline(data: Runs) -> str:
-    """The ``ppo`` preset's final return at 1M steps (v5) next to CleanRL's published 1M-step table (v4)."""
+    """The `ppo` preset's final return at 1M steps (v5) next to CleanRL's published 1M-step table (v4)."""
     rows = []
     for env_v4, (mean, std) in CLEANRL_V4.items():
         env = env_v4.replace("-v4", "-v5")
@@ -268,13 +268,13 @@ def final_std(runs: Sequence[Run]) -> str:
 
 
 def window_median(run: Run, key: str, first: int, last: int) -> float:
-    """A run's median ``key`` over iterations ``first``–``last`` (NaN if it logged none there)."""
+    """A run's median `key` over iterations `first`–`last` (NaN if it logged none there)."""
     values = [m[key] for m in run.metrics if first <= m["iteration"] <= last and isinstance(m.get(key), (int, float))]
     return float(np.median(values)) if values else float("nan")
 
 
 def median_kl(first: int, last: int) -> Callable[[Run], float]:
-    """A run's median KL per iteration over iterations ``first``–``last`` (NaN if it logged none there)."""
+    """A run's median KL per iteration over iterations `first`–`last` (NaN if it logged none there)."""
     return lambda run: window_median(run, "approx_kl", first, last)
 
 

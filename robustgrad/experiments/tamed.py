@@ -1,17 +1,17 @@
-"""docs/RESULTS.md's "Which aggregator tames PPO-NoClip": the robust estimators of :class:`robustgrad.RobustOptimizer`
+"""docs/RESULTS.md's "Which aggregator tames PPO-NoClip": the robust estimators of [`robustgrad.RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer]
 at 1M steps against the plain mean, and the mechanism sample by sample (conventions:
-:mod:`~robustgrad.experiments.tables`).
+`tables`).
 
-- ``tamed``: per family and aggregator, the IQM of the normalised final score, P(> PPO-NoClip), P(> PPO) (each
+- `tamed`: per family and aggregator, the IQM of the normalised final score, P(> PPO-NoClip), P(> PPO) (each
   with its stratified-bootstrap CI), the final action std and the median KL per iteration;
-- ``tamed-returns``: the final return per task and aggregator;
-- ``tamed-kl``: per family and aggregator, the median KL per iteration in each window of :data:`KL_WINDOWS` (when in
+- `tamed-returns`: the final return per task and aggregator;
+- `tamed-kl`: per family and aggregator, the median KL per iteration in each window of `KL_WINDOWS` (when in
   training the steps grow);
-- ``tamed-kl-split``: in the same windows, each aggregator's KL against PPO-NoClip's run of the same task and seed,
+- `tamed-kl-split`: in the same windows, each aggregator's KL against PPO-NoClip's run of the same task and seed,
   split into the part of its smaller action std and the rest (the action mean's larger steps);
-- ``tamed-replay``: from ``tamed/replay-states.json``, the replays of "The step or the state?" as ratios, robust
+- `tamed-replay`: from `tamed/replay-states.json`, the replays of "The step or the state?" as ratios, robust
   run's state against PPO-NoClip's;
-- ``tamed-mechanism``: from ``tamed/mechanism.json`` (``examples/estimators_on_snapshots.py`` on PPO-NoClip
+- `tamed-mechanism`: from `tamed/mechanism.json` (`examples/estimators_on_snapshots.py` on PPO-NoClip
   snapshots): per estimator, its update minus the mean's in units of the mean's standard error, for the log-std
   (signed: below 0 lowers σ) and the network's weights (median |gap|), and the skewness of the per-sample updates.
 """
@@ -45,7 +45,7 @@ STAGES = ("first", "middle", "last")
 STD = "policy/action_std"
 """The metric of the policy's action std (after each update)."""
 KL_WINDOWS = ((1, 16), (17, 64), (65, 192), (193, 488))
-"""The iteration windows (first, last; inclusive) of ``tamed-kl``: each 4× the last one's end (of 488 at 1M steps)."""
+"""The iteration windows (first, last; inclusive) of `tamed-kl`: each 4× the last one's end (of 488 at 1M steps)."""
 
 
 def _present(data: Runs, family: Optional[str] = None) -> list[str]:
@@ -82,7 +82,7 @@ def table_tamed_returns(data: Runs) -> str:
 
 
 def table_tamed_kl(data: Runs) -> str:
-    """Per family and aggregator: in each window of :data:`KL_WINDOWS`, the median KL per iteration (mean over the
+    """Per family and aggregator: in each window of `KL_WINDOWS`, the median KL per iteration (mean over the
     runs of every task [CI] (runs))."""
     rows = [[name, group, *(cell([run for env in data.envs(family) for run in data.of(env, group)],
                                  median_kl(first, last), 3) for first, last in KL_WINDOWS)]
@@ -92,8 +92,8 @@ def table_tamed_kl(data: Runs) -> str:
 
 
 def _kl_split(pairs: Sequence[tuple[Run, Run]], first: int, last: int) -> str:
-    """Over (run, twin) pairs, in iterations ``first``–``last``: the geometric means of the median-KL ratio and of
-    σ's part (σ_twin / σ)², and the rest (their quotient): ``"ratio× = σ's part · rest (pairs)"``."""
+    """Over (run, twin) pairs, in iterations `first`–`last`: the geometric means of the median-KL ratio and of
+    σ's part (σ_twin / σ)², and the rest (their quotient): `"ratio× = σ's part · rest (pairs)"`."""
     logs = []
     for run, twin in pairs:
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -109,7 +109,7 @@ def _kl_split(pairs: Sequence[tuple[Run, Run]], first: int, last: int) -> str:
 
 def table_tamed_kl_split(data: Runs) -> str:
     """Per family and aggregator, against PPO-NoClip's run of the same task, seed and lr schedule: in each window of
-    :data:`KL_WINDOWS`, the ratio of the median KL per iteration split into σ's part, (σ_NoClip / σ)² with σ the
+    `KL_WINDOWS`, the ratio of the median KL per iteration split into σ's part, (σ_NoClip / σ)² with σ the
     median action std after the update, and the rest (geometric means over the pairs (pairs)). With one σ in every
     action dimension KL(π₀ ‖ π) ≈ E‖Δμ‖² / 2σ²: the rest is then the ratio of the squared step of the action mean."""
     rows = []
@@ -175,7 +175,7 @@ def table_tamed_mechanism(data: Runs) -> str:
 
 
 def table_tamed_replay(data: Runs) -> str:
-    """From ``REPLAYS`` (``examples/aggregator_from_snapshot.py`` on a PPO-NoClip and a Robust-PPO-NoClip run of each
+    """From `REPLAYS` (`examples/aggregator_from_snapshot.py` on a PPO-NoClip and a Robust-PPO-NoClip run of each
     task, same seed): per task and snapshot, the mean's replayed phase from the robust run's state against from
     PPO-NoClip's, as ratios: its KL, split into σ's part (σ_NoClip / σ)² (the runs' action std after that iteration)
     and the squared step of the action mean, that step split into the parameter step ‖Δθ‖² and the sensitivity

@@ -1,16 +1,16 @@
 """Robust gradient estimation around any torch optimizer (Garg et al. 2021, Sec. 5).
 
-- :mod:`~robustgrad.gmom.names`: the estimators' names and defaults (no torch needed);
-- :mod:`~robustgrad.gmom.estimators`: the estimators as pure functions (coordinate median, trimmed mean, clip
-  weights); the geometric median itself is :mod:`robustgrad.median`'s;
-- :mod:`~robustgrad.gmom.routes`: from pending block gradients to the block estimators' estimates, one pure
+- `names`: the estimators' names and defaults (no torch needed);
+- [`estimators`][robustgrad.gmom.estimators]: the estimators as pure functions (coordinate median, trimmed mean, clip
+  weights); the geometric median itself is `robustgrad.median`'s;
+- `routes`: from pending block gradients to the block estimators' estimates, one pure
   function per route (compiled, gram, dense);
-- :mod:`~robustgrad.gmom.inner`: the per-block inner optimizers (Alg. 1, line 3);
-- :mod:`~robustgrad.gmom.optimizer`: :class:`RobustOptimizer`, one estimator per parameter group, and
-  :class:`GMOMOptimizer`, its Block-GMOM preset (Alg. 1): the torch API and state; it gathers tensors and writes
-  ``p.grad``.
+- `inner`: the per-block inner optimizers (Alg. 1, line 3);
+- `optimizer`: [`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer], one estimator per parameter group, and
+  [`GMOMOptimizer`][robustgrad.gmom.optimizer.GMOMOptimizer], its Block-GMOM preset (Alg. 1): the torch API and state; it gathers tensors and writes
+  `p.grad`.
 
-The classes load lazily: importing :mod:`robustgrad.gmom.names` imports no torch.
+The classes load lazily: importing `robustgrad.gmom.names` imports no torch.
 """
 
 from __future__ import annotations

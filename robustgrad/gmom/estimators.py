@@ -1,19 +1,19 @@
 r"""Robust estimators of a minibatch gradient: pure functions on block means or per-sample norms.
 
-:class:`~robustgrad.gmom.RobustOptimizer` picks one per parameter group by name (:data:`ESTIMATORS`):
+[`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer] picks one per parameter group by name ([`ESTIMATORS`][robustgrad.gmom.estimators.ESTIMATORS]):
 
 ======================  ===================================================================================
 name                    the gradient handed to the outer optimizer
 ======================  ===================================================================================
-``"mean"``              the minibatch mean :math:`\frac1N\sum_n g_n` (the reference)
-``"gmom"``              the geometric median of the ``b`` block means (Sec. 5, Alg. 1; :mod:`robustgrad.median`)
-``"coordinate-median"`` :func:`coordinate_median` of the block means
-``"trimmed-mean"``      :func:`trimmed_mean` of the block means
-``"clipped-mean"``      :math:`\frac1N\sum_n w_n g_n` with :func:`clip_weights` of the per-sample norms
+`"mean"`              the minibatch mean $\frac1N\sum_n g_n$ (the reference)
+`"gmom"`              the geometric median of the `b` block means (Sec. 5, Alg. 1; `robustgrad.median`)
+`"coordinate-median"` [`coordinate_median`][robustgrad.gmom.estimators.coordinate_median] of the block means
+`"trimmed-mean"`      [`trimmed_mean`][robustgrad.gmom.estimators.trimmed_mean] of the block means
+`"clipped-mean"`      $\frac1N\sum_n w_n g_n$ with [`clip_weights`][robustgrad.gmom.estimators.clip_weights] of the per-sample norms
 ======================  ===================================================================================
 
-The block estimators (:data:`BLOCK_ESTIMATORS`) take the ``b`` block means of contiguous blocks split like
-:func:`torch.tensor_split`; the coordinate-wise ones act on each coordinate alone, so they equal each
+The block estimators ([`BLOCK_ESTIMATORS`][robustgrad.gmom.estimators.BLOCK_ESTIMATORS]) take the `b` block means of contiguous blocks split like
+`torch.tensor_split`; the coordinate-wise ones act on each coordinate alone, so they equal each
 other whatever the grouping of coordinates. Every function here is pure and records no autograd history.
 
 References:
@@ -32,32 +32,36 @@ from robustgrad.gmom.names import BLOCK_ESTIMATORS, DEFAULT_CLIP_FACTOR, ESTIMAT
 
 __all__ = [
     "BLOCK_ESTIMATORS", "DEFAULT_CLIP_FACTOR", "ESTIMATORS", "Estimator", "check_clip_factor", "check_estimator",
-    "check_trim", "clip_weights", "coordinate_median", "middle", "trimmed_mean",
+    "coordinate_median", "trimmed_mean",
 ]
 
 def middle(x: Tensor) -> Tensor:
-    """The median along dim 0 of ``x`` ``[n, ...]``; even ``n``: the mean of the two middle values."""
+    """The median along dim 0 of `x` `[n, ...]`; even `n`: the mean of the two middle values."""
     n = x.shape[0]
     ordered = x.sort(dim=0).values
     return ordered[(n - 1) // 2:n // 2 + 1].mean(0)
 
 
 def coordinate_median(blocks: Tensor) -> Tensor:
-    r"""Coordinate-wise median of the block means ``blocks`` ``[b, D]`` → ``[D]``.
+    r"""Coordinate-wise median of the block means `blocks` `[b, D]` → `[D]`.
 
-    .. math:: \hat\mu_j = \mathrm{median}(\hat\mu_{1j}, \dots, \hat\mu_{bj})
+    $$
+    \hat\mu_j = \mathrm{median}(\hat\mu_{1j}, \dots, \hat\mu_{bj})
+    $$
 
-    Even ``b``: the mean of the two middle values.
+    Even `b`: the mean of the two middle values.
     """
     return middle(blocks)
 
 
 def trimmed_mean(blocks: Tensor, trim: int) -> Tensor:
-    r"""Coordinate-wise trimmed mean of the block means ``blocks`` ``[b, D]`` → ``[D]``.
+    r"""Coordinate-wise trimmed mean of the block means `blocks` `[b, D]` → `[D]`.
 
-    .. math:: \hat\mu_j = \frac{1}{b - 2t}\sum_{i=t+1}^{b-t} \hat\mu_{(i)j}
+    $$
+    \hat\mu_j = \frac{1}{b - 2t}\sum_{i=t+1}^{b-t} \hat\mu_{(i)j}
+    $$
 
-    :math:`\hat\mu_{(i)j}` the ``i``-th smallest of coordinate ``j``, ``t = trim`` (``2 t < b``).
+    $\hat\mu_{(i)j}$ the `i`-th smallest of coordinate `j`, `t = trim` (`2 t < b`).
     """
     b = blocks.shape[0]
     check_trim(trim, b)
@@ -65,26 +69,28 @@ def trimmed_mean(blocks: Tensor, trim: int) -> Tensor:
 
 
 def clip_weights(norms: Tensor, clip_factor: float) -> Tensor:
-    r"""Per-sample weights of the clipped mean from the per-sample gradient norms ``norms`` ``[N]``.
+    r"""Per-sample weights of the clipped mean from the per-sample gradient norms `norms` `[N]`.
 
-    .. math:: w_n = \min\Big(1, \frac{c}{\lVert g_n\rVert}\Big), \qquad c = \text{clip\_factor}\cdot
-              \mathrm{median}(\lVert g_1\rVert, \dots, \lVert g_N\rVert)
+    $$
+    w_n = \min\Big(1, \frac{c}{\lVert g_n\rVert}\Big), \qquad c = \text{clip\_factor}\cdot
+          \mathrm{median}(\lVert g_1\rVert, \dots, \lVert g_N\rVert)
+    $$
 
-    so that :math:`w_n g_n` has norm at most ``c``; a zero gradient keeps weight 1.
+    so that $w_n g_n$ has norm at most `c`; a zero gradient keeps weight 1.
     """
     c = clip_factor * middle(norms)
     return torch.where(norms > c, c / norms, torch.ones_like(norms))
 
 
 def check_estimator(name: object, where: str = "estimator") -> str:
-    """``name`` if it is one of :data:`ESTIMATORS`, else ``ValueError`` naming the choices."""
+    """`name` if it is one of [`ESTIMATORS`][robustgrad.gmom.estimators.ESTIMATORS], else `ValueError` naming the choices."""
     if not isinstance(name, str) or name not in ESTIMATORS:
         raise ValueError(f"{where} must be one of {', '.join(map(repr, ESTIMATORS))}, got {name!r}")
     return name
 
 
 def check_trim(trim: object, num_blocks: int) -> int:
-    """``trim`` if it is an integer with ``0 <= trim < num_blocks / 2``, else ``ValueError`` saying what fits."""
+    """`trim` if it is an integer with `0 <= trim < num_blocks / 2`, else `ValueError` saying what fits."""
     if isinstance(trim, bool) or not isinstance(trim, int) or trim < 0 or 2 * trim >= num_blocks:
         raise ValueError(
             f"trim must be an integer with 0 <= trim < num_blocks / 2 (num_blocks={num_blocks}: at most "
@@ -94,7 +100,7 @@ def check_trim(trim: object, num_blocks: int) -> int:
 
 
 def check_clip_factor(clip_factor: object) -> float:
-    """``clip_factor`` as a float if it is a finite number > 0, else ``ValueError``."""
+    """`clip_factor` as a float if it is a finite number > 0, else `ValueError`."""
     if isinstance(clip_factor, bool) or not isinstance(clip_factor, (int, float)) or not (
         math.isfinite(clip_factor) and clip_factor > 0
     ):

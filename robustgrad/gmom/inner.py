@@ -1,6 +1,6 @@
-r"""The per-block inner optimizers :math:`\mathcal{O}_B^{(i)}` of Alg. 1, line 3.
+r"""The per-block inner optimizers $\mathcal{O}_B^{(i)}$ of Alg. 1, line 3.
 
-Each of the ``b`` inner optimizers steps on zero-valued stand-ins of the parameters whose gradient is its block's,
+Each of the `b` inner optimizers steps on zero-valued stand-ins of the parameters whose gradient is its block's,
 so that its update (sign removed) is the block's direction and the model is never touched by it.
 """
 
@@ -18,11 +18,11 @@ InnerFactory = Callable[[list[dict[str, Any]]], Optimizer]
 
 
 class InnerOptimizers:
-    """The ``b`` inner optimizers of a wrapper, built on first use from ``factory`` (None: the identity).
+    """The `b` inner optimizers of a wrapper, built on first use from `factory` (None: the identity).
 
     Args:
         factory: class or factory of the per-block optimizer, called with a list of parameter-group dicts.
-        num_blocks: ``b``.
+        num_blocks: `b`.
     """
 
     def __init__(self, factory: Optional[Union[type[Optimizer], InnerFactory]], num_blocks: int) -> None:
@@ -32,7 +32,7 @@ class InnerOptimizers:
         self._stand_ins: dict[Tensor, list[Tensor]] = {}
 
     def stand_in(self, p: Tensor, block: int) -> Tensor:
-        """Zero-valued stand-in of ``p`` for block ``block``'s inner optimizer."""
+        """Zero-valued stand-in of `p` for block `block`'s inner optimizer."""
         stand_ins = self._stand_ins.setdefault(p, [])
         while len(stand_ins) <= block:
             stand_ins.append(torch.zeros_like(p, memory_format=torch.preserve_format))
@@ -55,7 +55,7 @@ class InnerOptimizers:
 
     def rescales(self, num_groups: int) -> Optional[tuple[float, ...]]:
         """Per-group factor if each block's inner step is a pure rescale (identity, or momentum-free,
-        decay-free SGD with the same lr in every block); ``None`` for stateful inner optimizers."""
+        decay-free SGD with the same lr in every block); `None` for stateful inner optimizers."""
         if self.factory is None:
             return (1.0,) * num_groups
         lrs = None
@@ -73,8 +73,8 @@ class InnerOptimizers:
 
     def directions(self, grads: dict[Tensor, Tensor], keep: Optional[Tensor],
                    param_groups: list[dict[str, Any]]) -> dict[Tensor, Tensor]:
-        """Alg. 1 line 3: block ``i``'s direction is ``O_B^(i)``'s update of its gradient ``grads[p][i]`` (the blocks
-        in ``keep`` only, None for all; the others' directions are zero and their inner optimizers do not step)."""
+        """Alg. 1 line 3: block `i`'s direction is `O_B^(i)`'s update of its gradient `grads[p][i]` (the blocks
+        in `keep` only, None for all; the others' directions are zero and their inner optimizers do not step)."""
         lrs = self.rescales(len(param_groups))
         if lrs is not None:  # every block estimator commutes with this rescaling
             return {
@@ -103,10 +103,10 @@ class InnerOptimizers:
         return [inner.state_dict() for inner in self.optimizers]
 
     def check_states(self, states: list[dict[str, Any]], param_groups: list[dict[str, Any]]) -> None:
-        """Build the inner optimizers if ``states`` (:meth:`state_dicts`'s output) holds any, and check they fit.
+        """Build the inner optimizers if `states` (`state_dicts`'s output) holds any, and check they fit.
 
         Raises:
-            ValueError: states for an identity inner step, or a number of states other than ``b``.
+            ValueError: states for an identity inner step, or a number of states other than `b`.
         """
         if not states:
             return
@@ -117,6 +117,6 @@ class InnerOptimizers:
             raise ValueError(f"state_dict holds {len(states)} inner states, expected {self.num_blocks}")
 
     def load_states(self, states: list[dict[str, Any]]) -> None:
-        """Restore every inner optimizer from states that :meth:`check_states` accepted."""
+        """Restore every inner optimizer from states that `check_states` accepted."""
         for inner, state in zip(self.optimizers, states):
             inner.load_state_dict(state)

@@ -28,82 +28,82 @@ _ON_NONFINITE = ("raise", "skip")
 class RobustOptimizer(Optimizer):
     r"""A robust estimator of the minibatch gradient around any optimizer (Garg et al. 2021, Sec. 5).
 
-    Each step turns a per-sample loss ``[N]`` into one gradient per parameter group, by that group's estimator
-    (:mod:`robustgrad.gmom.estimators`): the group's own ``"estimator"`` key, as ``lr`` is read from a group in
-    torch, else ``estimator``. Then the wrapped optimizer :math:`\mathcal{O}_G` steps on it.
+    Each step turns a per-sample loss `[N]` into one gradient per parameter group, by that group's estimator
+    ([`robustgrad.gmom.estimators`][robustgrad.gmom.estimators]): the group's own `"estimator"` key, as `lr` is read from a group in
+    torch, else `estimator`. Then the wrapped optimizer $\mathcal{O}_G$ steps on it.
 
-    - ``"mean"``: the minibatch mean :math:`\frac1N\sum_n \nabla\ell_n` (the reference).
-    - The block estimators split the ``N`` samples into ``b`` contiguous blocks like :func:`torch.tensor_split`
-      (the first ``N % b`` blocks hold one sample more), take the gradient of each block-mean loss through that
-      block's own inner optimizer :math:`\mathcal{O}_B^{(i)}`, and aggregate the ``b`` results:
+    - `"mean"`: the minibatch mean $\frac1N\sum_n \nabla\ell_n$ (the reference).
+    - The block estimators split the `N` samples into `b` contiguous blocks like `torch.tensor_split`
+        (the first `N % b` blocks hold one sample more), take the gradient of each block-mean loss through that
+        block's own inner optimizer $\mathcal{O}_B^{(i)}$, and aggregate the `b` results:
 
-      .. math::
-          \hat\mu_i = \mathcal{O}_B^{(i)}\Big(\tfrac{1}{|B_i|}\sum_{x_j \in B_i} \nabla_\theta \ell(f_\theta, x_j)\Big),
-          \qquad \theta \leftarrow \mathcal{O}_G\big(\mathrm{agg}(\hat\mu_1, \dots, \hat\mu_b)\big)
+        $$
+        \hat\mu_i = \mathcal{O}_B^{(i)}\Big(\tfrac{1}{|B_i|}\sum_{x_j \in B_i} \nabla_\theta \ell(f_\theta, x_j)\Big),
+        \qquad \theta \leftarrow \mathcal{O}_G\big(\mathrm{agg}(\hat\mu_1, \dots, \hat\mu_b)\big)
+        $$
 
-      with agg the geometric median (``"gmom"``, Block-GMOM, Alg. 1; Weiszfeld, App. C), the coordinate-wise
-      median (``"coordinate-median"``; even ``b``: the mean of the two middle values) or the coordinate-wise mean
-      after dropping the ``trim`` smallest and largest (``"trimmed-mean"``).
-    - ``"clipped-mean"``: :math:`\frac1N\sum_n g_n\min(1, c/\lVert g_n\rVert)`, :math:`\lVert g_n\rVert` the
-      norm of sample ``n``'s gradient over the group's parameters and ``c = clip_factor`` times the median of
-      the ``N`` norms: the norms from one backward (:meth:`GroupGradients.per_sample_sq_norms
-      <robustgrad.grad_sample.GroupGradients.per_sample_sq_norms>`), the clipped mean from a second, weighted one.
+        with agg the geometric median (`"gmom"`, Block-GMOM, Alg. 1; Weiszfeld, App. C), the coordinate-wise
+        median (`"coordinate-median"`; even `b`: the mean of the two middle values) or the coordinate-wise mean
+        after dropping the `trim` smallest and largest (`"trimmed-mean"`).
+    - `"clipped-mean"`: $\frac1N\sum_n g_n\min(1, c/\lVert g_n\rVert)$, $\lVert g_n\rVert$ the
+      norm of sample `n`'s gradient over the group's parameters and `c = clip_factor` times the median of
+      the `N` norms: the norms from one backward (`GroupGradients.per_sample_sq_norms`), the clipped mean from a second, weighted one.
 
-    ``backward(per_sample_loss)`` computes these gradients (the block gradients from one forward graph and one
-    backward, see :mod:`robustgrad.grad_sample`); ``step()`` runs **inner updates** -> **aggregation** -> **write
+    `backward(per_sample_loss)` computes these gradients (the block gradients from one forward graph and one
+    backward, see `robustgrad.grad_sample`); `step()` runs **inner updates** -> **aggregation** -> **write
     p.grad** -> **outer step**.
 
-    The wrapper is a genuine :class:`torch.optim.Optimizer`: ``param_groups``, ``state`` and
-    ``defaults`` are the wrapped optimizer's own objects, so lr schedulers and step hooks work on it.
+    The wrapper is a genuine `torch.optim.Optimizer`: `param_groups`, `state` and
+    `defaults` are the wrapped optimizer's own objects, so lr schedulers and step hooks work on it.
 
     Inner optimizers see zero-valued stand-ins for the parameters, so their update (minus sign removed) is the
     block's direction and the model is never touched by them; weight decay in an inner optimizer therefore has no
     effect. Identity and plain SGD (no momentum, no weight decay) only rescale, and every block estimator commutes
-    with a positive rescaling: then no inner step runs. For ``"gmom"`` the median iteration then runs on the
-    blocks' ``b x b`` Gram matrix, which one backward gives layer by layer (from per-sample factors for wide
+    with a positive rescaling: then no inner step runs. For `"gmom"` the median iteration then runs on the
+    blocks' `b x b` Gram matrix, which one backward gives layer by layer (from per-sample factors for wide
     layers, whose block gradients are never formed), and only the median's combination of the blocks is built
-    (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`). On the CPU, when the loss reaches only Linear
+    (`group_grams`). On the CPU, when the loss reaches only Linear
     layers and broadcast parameters (an MLP policy and its log-std) and one median covers them all, block
-    gradients, Gram matrix, median and combination run in one compiled call (:mod:`robustgrad._kernels`; numba
+    gradients, Gram matrix, median and combination run in one compiled call (`robustgrad._kernels`; numba
     compiles it once per installation, ~20 s, then loads it in ~1 s).
 
-    **The inner lr is Adam's ε in disguise.** With ``inner=SGD(lr=k)`` every block direction is ``k`` times the
-    block mean, so the estimate is ``k`` times the estimate at ``lr=1``. Adam ignores the scale of its gradient
-    except through ε, exactly: :math:`\mathrm{Adam}(k g, \varepsilon) = \mathrm{Adam}(g, \varepsilon / k)`. An
-    inner ``SGD(lr=k)`` under ``Adam(eps=ε)`` therefore takes the steps of an inner ``SGD(lr=1)`` under
-    ``Adam(eps=ε / k)``: at ``k = 8e-5`` (the paper's model lr) and torch's ``ε = 1e-5``, ε acts as 0.125 on the
+    **The inner lr is Adam's ε in disguise.** With `inner=SGD(lr=k)` every block direction is `k` times the
+    block mean, so the estimate is `k` times the estimate at `lr=1`. Adam ignores the scale of its gradient
+    except through ε, exactly: $\mathrm{Adam}(k g, \varepsilon) = \mathrm{Adam}(g, \varepsilon / k)$. An
+    inner `SGD(lr=k)` under `Adam(eps=ε)` therefore takes the steps of an inner `SGD(lr=1)` under
+    `Adam(eps=ε / k)`: at `k = 8e-5` (the paper's model lr) and torch's `ε = 1e-5`, ε acts as 0.125 on the
     raw gradient and damps every coordinate whose gradient's RMS is below it. The paper (Sec. 5) gives no lr for
     its block SGD; docs/RESULTS.md, "Which Robust-PPO-NoClip the paper ran", runs both readings and the control
     with that ε on the plain mean.
 
-    Gradients accumulate as with ``Tensor.backward``: ``step()`` *adds* the estimate to whatever ``p.grad`` holds
-    (an L2 term or an auxiliary loss backpropagated before or after ``backward``), so call ``zero_grad()`` before
-    each ``backward`` as usual. ``state_dict()`` holds ``{"outer": ..., "inner": [per block], "num_blocks": b}``;
-    ``copy.deepcopy`` and ``pickle`` work as for the wrapped optimizer (between ``backward`` and ``step`` they
+    Gradients accumulate as with `Tensor.backward`: `step()` *adds* the estimate to whatever `p.grad` holds
+    (an L2 term or an auxiliary loss backpropagated before or after `backward`), so call `zero_grad()` before
+    each `backward` as usual. `state_dict()` holds `{"outer": ..., "inner": [per block], "num_blocks": b}`;
+    `copy.deepcopy` and `pickle` work as for the wrapped optimizer (between `backward` and `step` they
     raise: the pending gradients are not copied).
 
     Args:
-        optimizer: the outer optimizer :math:`\mathcal{O}_G`, already built on the parameters; a group's
-            ``"estimator"`` key overrides ``estimator`` for that group.
-        estimator: one of :data:`~robustgrad.gmom.estimators.ESTIMATORS`.
-        num_blocks: ``b``, the number of blocks of the block estimators (paper: 8).
-        inner: class or factory of the per-block optimizer :math:`\mathcal{O}_B` (called with a
-            list of parameter-group dicts), e.g. ``functools.partial(torch.optim.SGD, lr=1.0)``;
-            ``None`` is the identity.
+        optimizer: the outer optimizer $\mathcal{O}_G$, already built on the parameters; a group's
+            `"estimator"` key overrides `estimator` for that group.
+        estimator: one of [`ESTIMATORS`][robustgrad.gmom.estimators.ESTIMATORS].
+        num_blocks: `b`, the number of blocks of the block estimators (paper: 8).
+        inner: class or factory of the per-block optimizer $\mathcal{O}_B$ (called with a
+            list of parameter-group dicts), e.g. `functools.partial(torch.optim.SGD, lr=1.0)`;
+            `None` is the identity.
         max_iter: geometric-median iterations at most (paper: 100 Weiszfeld iterations).
-        tol: the median iteration stops when a step is below ``tol`` relative to the iterate;
-            ``None`` keeps :func:`~robustgrad.median.geometric_median`'s default.
-        trim: ``"trimmed-mean"``: block means dropped at each end (``0 <= trim < num_blocks / 2``).
-        clip_factor: ``"clipped-mean"``: the clip norm as a multiple of the median per-sample norm (> 0).
-        scope: ``"gmom"``: one geometric median per parameter ``"group"`` (default; the paper's actor and
-            critic as two groups or two wrappers), over ``"all"`` its groups' parameters, or per ``"tensor"``.
-        on_nonfinite: ``"raise"`` (default) stops before any parameter changes when the loss or a
-            gradient holds NaN/Inf; ``"skip"`` drops such blocks from a block estimator (and their
+        tol: the median iteration stops when a step is below `tol` relative to the iterate;
+            `None` keeps [`geometric_median`][robustgrad.median.geometric_median]'s default.
+        trim: `"trimmed-mean"`: block means dropped at each end (`0 <= trim < num_blocks / 2`).
+        clip_factor: `"clipped-mean"`: the clip norm as a multiple of the median per-sample norm (> 0).
+        scope: `"gmom"`: one geometric median per parameter `"group"` (default; the paper's actor and
+            critic as two groups or two wrappers), over `"all"` its groups' parameters, or per `"tensor"`.
+        on_nonfinite: `"raise"` (default) stops before any parameter changes when the loss or a
+            gradient holds NaN/Inf; `"skip"` drops such blocks from a block estimator (and their
             inner optimizers do not step), raising only when every block is bad (or, for the coordinate-wise
-            estimators, when too few are left); ``"mean"`` and ``"clipped-mean"`` raise in either mode.
+            estimators, when too few are left); `"mean"` and `"clipped-mean"` raise in either mode.
         exact: compute block gradients and per-sample norms with batched autograd only (for models that
             mix samples).
-        diagnostics: record :class:`GMOMStepInfo` of every geometric median in ``last_step`` after ``step()``.
+        diagnostics: record [`GMOMStepInfo`][robustgrad.gmom.routes.GMOMStepInfo] of every geometric median in `last_step` after `step()`.
         modules: the model (or models) whose parameters the optimizer holds. Given, only their layers
             are watched in forwards; by default one global module forward hook watches every module
             call in the process (also in no-grad rollouts, where it costs ~2 µs per call).
@@ -217,7 +217,7 @@ class RobustOptimizer(Optimizer):
         return [p for group in self.optimizer.param_groups for p in group["params"]]
 
     def _estimators(self) -> tuple[str, ...]:
-        """Each parameter group's estimator: its own ``"estimator"`` key, else the default (checked)."""
+        """Each parameter group's estimator: its own `"estimator"` key, else the default (checked)."""
         names = tuple(
             estimators.check_estimator(group.get("estimator", self.estimator), f"param group {i}'s 'estimator'")
             for i, group in enumerate(self.optimizer.param_groups)
@@ -227,13 +227,13 @@ class RobustOptimizer(Optimizer):
         return names
 
     def _params_of(self, wanted: Iterable[str]) -> list[Tensor]:
-        """The parameters of the groups whose estimator is one of ``wanted``."""
+        """The parameters of the groups whose estimator is one of `wanted`."""
         wanted = tuple(wanted)
         return [p for g, name in zip(self.optimizer.param_groups, self._assignment) if name in wanted for p in g["params"]]
 
     def _open_engines(self) -> None:
         """The engines of the groups' estimators, (re)built when that assignment changes: one over the block
-        estimators' parameters (block gradients), one over the ``"clipped-mean"`` groups' (per-sample norms)."""
+        estimators' parameters (block gradients), one over the `"clipped-mean"` groups' (per-sample norms)."""
         assignment = self._estimators()
         if assignment == self._assignment:
             return
@@ -256,7 +256,7 @@ class RobustOptimizer(Optimizer):
         self._inner.add_group(new)
 
     def zero_grad(self, set_to_none: bool = True) -> None:
-        """Clear the wrapped optimizer's gradients and any gradients not yet used by ``step``."""
+        """Clear the wrapped optimizer's gradients and any gradients not yet used by `step`."""
         self.optimizer.zero_grad(set_to_none=set_to_none)
         self._pending = None
         self._pending_direct = None
@@ -266,21 +266,21 @@ class RobustOptimizer(Optimizer):
     # ------------------------------------------------------------------------------------------
 
     def backward(self, per_sample_loss: Tensor) -> None:
-        """The gradients of a per-sample loss ``[N]`` that :meth:`step` aggregates; accumulates like
-        ``Tensor.backward``.
+        """The gradients of a per-sample loss `[N]` that [`step`][robustgrad.gmom.optimizer.RobustOptimizer.step] aggregates; accumulates like
+        `Tensor.backward`.
 
-        ``"mean"`` and ``"clipped-mean"`` groups get their gradients here; the block estimators their block
-        gradients (Alg. 1, lines 1–2). With ``"gmom"`` alone and a rescaling inner step (identity, plain SGD)
-        the block gradients are kept in factored form (:meth:`~robustgrad.grad_sample.GroupGradients.group_grams`)
-        and checked for NaN/Inf by :meth:`step`, before any parameter changes; otherwise they are formed and
+        `"mean"` and `"clipped-mean"` groups get their gradients here; the block estimators their block
+        gradients (Alg. 1, lines 1–2). With `"gmom"` alone and a rescaling inner step (identity, plain SGD)
+        the block gradients are kept in factored form (`group_grams`)
+        and checked for NaN/Inf by [`step`][robustgrad.gmom.optimizer.RobustOptimizer.step], before any parameter changes; otherwise they are formed and
         checked here.
 
         Raises:
             TypeError: if the loss is not a tensor.
-            ValueError: if it is not 1-D, has fewer than ``num_blocks`` samples (with a block estimator), is not
-                attached to the parameters, or (with ``on_nonfinite="raise"``, or for ``"mean"`` and
-                ``"clipped-mean"`` groups) holds NaN/Inf or yields a non-finite gradient; if a group's
-                estimator or ``trim`` is invalid. Nothing is changed when it raises.
+            ValueError: if it is not 1-D, has fewer than `num_blocks` samples (with a block estimator), is not
+                attached to the parameters, or (with `on_nonfinite="raise"`, or for `"mean"` and
+                `"clipped-mean"` groups) holds NaN/Inf or yields a non-finite gradient; if a group's
+                estimator or `trim` is invalid. Nothing is changed when it raises.
         """
         self._open_engines()
         loss = self._check_loss(per_sample_loss)
@@ -292,7 +292,7 @@ class RobustOptimizer(Optimizer):
             self._pending_direct = {p: pending[p] + g if p in pending.keys() else g for p, g in direct.items()}
 
     def _direct_gradients(self, loss: Tensor) -> dict[Tensor, Tensor]:
-        """The ``"mean"`` and ``"clipped-mean"`` groups' gradients (the graph is kept for the block gradients)."""
+        """The `"mean"` and `"clipped-mean"` groups' gradients (the graph is kept for the block gradients)."""
         mean = self._params_of(("mean",))
         grads = _grads(loss.mean(), mean) if mean else {}
         for group, name in zip(self.optimizer.param_groups, self._assignment):
@@ -306,10 +306,10 @@ class RobustOptimizer(Optimizer):
         return grads
 
     def _clipped_mean(self, loss: Tensor, params: list[Tensor]) -> dict[Tensor, Tensor]:
-        """``"clipped-mean"`` of one group from ONE backward (Opacus's ghost clipping): the per-sample norms over the
-        group's parameters, then only the weighted sum ``sum_n w_n g_n / N`` from the factors that backward left
-        (:meth:`GroupGradients.per_sample_sums <robustgrad.grad_sample.GroupGradients.per_sample_sums>`,
-        :func:`~robustgrad.gmom.estimators.clip_weights`)."""
+        """`"clipped-mean"` of one group from ONE backward (Opacus's ghost clipping): the per-sample norms over the
+        group's parameters, then only the weighted sum `sum_n w_n g_n / N` from the factors that backward left
+        (`GroupGradients.per_sample_sums`,
+        [`clip_weights`][robustgrad.gmom.estimators.clip_weights])."""
         sums = self._sample_engine.per_sample_sums(loss, retain_graph=True)
         ids = {id(p) for p in params}
         reached = [p for p in sums.sq_norms if id(p) in ids]
@@ -320,8 +320,8 @@ class RobustOptimizer(Optimizer):
         return sums.weighted(weights, reached)
 
     def _block_gradients(self, loss: Tensor) -> None:
-        """Alg. 1, lines 1–2: the block gradients of the block estimators' parameters, pending for :meth:`step` with
-        the route they take (:mod:`robustgrad.gmom.routes`)."""
+        """Alg. 1, lines 1–2: the block gradients of the block estimators' parameters, pending for [`step`][robustgrad.gmom.optimizer.RobustOptimizer.step] with
+        the route they take (`robustgrad.gmom.routes`)."""
         groups = SampleGroups(loss.shape[0], self.num_blocks)
         self._inner.build(self.optimizer.param_groups)
         only_gmom = all(name == "gmom" for name in self._assignment if name in BLOCK_ESTIMATORS)
@@ -369,14 +369,14 @@ class RobustOptimizer(Optimizer):
 
     @hooked_step
     def step(self, closure: Optional[Callable[[], Tensor]] = None) -> Optional[Tensor]:  # type: ignore[override]
-        """One step: inner updates -> aggregation -> write p.grad -> outer step (Alg. 1, lines 3–5, for ``"gmom"``).
+        """One step: inner updates -> aggregation -> write p.grad -> outer step (Alg. 1, lines 3–5, for `"gmom"`).
 
         Args:
-            closure: optional callable returning the per-sample loss ``[N]``; it is passed to
-                :meth:`backward` first.
+            closure: optional callable returning the per-sample loss `[N]`; it is passed to
+                [`backward`][robustgrad.gmom.optimizer.RobustOptimizer.backward] first.
 
         Returns:
-            The closure's per-sample loss, or ``None``.
+            The closure's per-sample loss, or `None`.
         """
         loss = None
         if closure is not None:
@@ -398,7 +398,7 @@ class RobustOptimizer(Optimizer):
         return loss
 
     def _aggregate(self, pending: Pending) -> dict[Tensor, Tensor]:
-        """The block estimators' estimates: the route's function (:mod:`robustgrad.gmom.routes`) on the pending
+        """The block estimators' estimates: the route's function (`robustgrad.gmom.routes`) on the pending
         block gradients (the compiled route hands a block gradient with NaN/Inf to the gram route)."""
         settings = routes.Median(self.max_iter, self.tol, self.num_blocks, self.trim, self.diagnostics)
         infos: list[GMOMStepInfo] = []
@@ -419,8 +419,8 @@ class RobustOptimizer(Optimizer):
         return estimates
 
     def _units(self, present: Iterable[Tensor]) -> list[routes.Unit]:
-        """The block estimators' units among ``present``: the ``"gmom"`` groups' parameters, one unit per geometric
-        median (``scope``), then each coordinate-wise group."""
+        """The block estimators' units among `present`: the `"gmom"` groups' parameters, one unit per geometric
+        median (`scope`), then each coordinate-wise group."""
         present = set(id(p) for p in present)
         groups = [(name, [p for p in g["params"] if id(p) in present])
                   for g, name in zip(self.optimizer.param_groups, self._assignment) if name in BLOCK_ESTIMATORS]
@@ -433,7 +433,7 @@ class RobustOptimizer(Optimizer):
         return [(name, unit) for name, unit in units if unit]
 
     def _write_grads(self, estimates: dict[Tensor, Tensor]) -> None:
-        """The estimates into ``p.grad``, added to what it holds (as ``Tensor.backward`` accumulates)."""
+        """The estimates into `p.grad`, added to what it holds (as `Tensor.backward` accumulates)."""
         for p, estimate in estimates.items():
             estimate = estimate if estimate.dtype == p.dtype else estimate.to(p.dtype)
             if p.grad is None:
@@ -446,8 +446,7 @@ class RobustOptimizer(Optimizer):
     # ------------------------------------------------------------------------------------------
 
     def __getstate__(self) -> dict[str, Any]:
-        """Everything but the engines (hooks and weak references: rebuilt by ``__setstate__``); for
-        ``copy.deepcopy`` and ``pickle``."""
+        # everything but the engines (hooks and weak references: rebuilt by __setstate__), for deepcopy and pickle
         if self._pending is not None or self._pending_direct is not None:
             raise RuntimeError(
                 f"cannot copy or pickle a {type(self).__name__} between backward() and step(): its pending "
@@ -464,7 +463,7 @@ class RobustOptimizer(Optimizer):
         self._open_engines()
 
     def state_dict(self) -> dict[str, Any]:  # type: ignore[override]
-        """``{"outer": wrapped state_dict, "inner": [inner state_dict per block], "num_blocks": b}``."""
+        """`{"outer": wrapped state_dict, "inner": [inner state_dict per block], "num_blocks": b}`."""
         return {
             "outer": self.optimizer.state_dict(),
             "inner": self._inner.state_dicts(),
@@ -472,7 +471,7 @@ class RobustOptimizer(Optimizer):
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:  # type: ignore[override]
-        """Restore the outer and every inner optimizer from :meth:`state_dict`'s output."""
+        """Restore the outer and every inner optimizer from [`state_dict`][robustgrad.gmom.optimizer.RobustOptimizer.state_dict]'s output."""
         if not isinstance(state_dict, dict) or not {"outer", "inner", "num_blocks"} <= state_dict.keys():
             raise ValueError(
                 f"not a {type(self).__name__} state_dict (expected keys 'outer', 'inner', 'num_blocks'); to load a "
@@ -488,26 +487,41 @@ class RobustOptimizer(Optimizer):
         self._inner.load_states(state_dict["inner"])
 
 def _grads(loss: Tensor, params: list[Tensor]) -> dict[Tensor, Tensor]:
-    """``{p: d loss / d p}`` for the trainable ``params`` that ``loss`` reaches (the graph is kept)."""
+    """`{p: d loss / d p}` for the trainable `params` that `loss` reaches (the graph is kept)."""
     params = [p for p in params if p.requires_grad]
     grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True) if params else ()
     return {p: g for p, g in zip(params, grads) if g is not None}
 
 
 class GMOMOptimizer(RobustOptimizer):
-    r"""Block-GMOM around any optimizer (Garg et al. 2021, Sec. 5, Alg. 1): :class:`RobustOptimizer` with
-    ``estimator="gmom"`` (a group's own ``"estimator"`` key still overrides it), the same numbers.
+    r"""Block-GMOM around any optimizer (Garg et al. 2021, Sec. 5, Alg. 1): [`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer] with
+    `estimator="gmom"` (a group's own `"estimator"` key still overrides it), the same numbers.
 
-    Each step splits the per-sample loss of a batch into ``b`` contiguous blocks and, per block
-    :math:`B_i`, takes the gradient of the block-mean loss through that block's own inner optimizer
-    :math:`\mathcal{O}_B^{(i)}`; the geometric median of the ``b`` results (Weiszfeld, App. C) is
-    the gradient handed to the wrapped optimizer :math:`\mathcal{O}_G`:
+    Each step splits the per-sample loss of a batch into `b` contiguous blocks and, per block
+    $B_i$, takes the gradient of the block-mean loss through that block's own inner optimizer
+    $\mathcal{O}_B^{(i)}$; the geometric median of the `b` results (Weiszfeld, App. C) is
+    the gradient handed to the wrapped optimizer $\mathcal{O}_G$:
 
-    .. math::
-        \hat\mu_i = \mathcal{O}_B^{(i)}\Big(\tfrac{1}{|B_i|}\sum_{x_j \in B_i} \nabla_\theta \ell(f_\theta, x_j)\Big),
-        \qquad \theta \leftarrow \mathcal{O}_G\big(\mathrm{Weiszfeld}(\hat\mu_1, \dots, \hat\mu_b)\big).
+    $$
+    \hat\mu_i = \mathcal{O}_B^{(i)}\Big(\tfrac{1}{|B_i|}\sum_{x_j \in B_i} \nabla_\theta \ell(f_\theta, x_j)\Big),
+    \qquad \theta \leftarrow \mathcal{O}_G\big(\mathrm{Weiszfeld}(\hat\mu_1, \dots, \hat\mu_b)\big).
+    $$
 
-    Args: those of :class:`RobustOptimizer`, without ``estimator``, ``trim`` and ``clip_factor``.
+    Args:
+        optimizer: the outer optimizer $\mathcal{O}_G$, already built on the parameters (paper: Adam).
+        num_blocks: $b$, the number of blocks (paper: 8); a minibatch needs at least that many samples.
+        inner: class or factory of the per-block optimizer $\mathcal{O}_B$ (paper: SGD; e.g.
+            `functools.partial(torch.optim.SGD, lr=1.0)`); `None` is the identity. Its lr reaches Adam's update
+            only through ε ([`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer], "The inner lr").
+        max_iter: Weiszfeld iterations at most (paper: 100).
+        tol: the median iteration stops when a step is below `tol` relative to the iterate; `None` keeps
+            [`geometric_median`][robustgrad.median.geometric_median]'s default.
+        scope: one geometric median per parameter `"group"` (default), over `"all"` groups, or per `"tensor"`.
+        on_nonfinite: `"raise"` (default) stops before any parameter changes on a NaN/Inf loss or gradient;
+            `"skip"` drops such blocks.
+        exact: block gradients with batched autograd only (for models that mix samples).
+        diagnostics: record the median's [`GMOMStepInfo`][robustgrad.gmom.routes.GMOMStepInfo] in `last_step`.
+        modules: the model(s) whose parameters the optimizer holds; given, only their layers are watched.
 
     Examples:
         >>> import functools

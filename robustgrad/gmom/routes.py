@@ -1,16 +1,16 @@
 r"""From the pending block gradients to the block estimators' estimates: one pure function per route.
 
-:meth:`RobustOptimizer.backward <robustgrad.gmom.RobustOptimizer.backward>` chooses the route once, as a
-:class:`Pending` value; :meth:`~robustgrad.gmom.RobustOptimizer.step` hands it to the route's function:
+[`RobustOptimizer.backward`][robustgrad.gmom.optimizer.RobustOptimizer.backward] chooses the route once, as a
+`Pending` value; [`step`][robustgrad.gmom.optimizer.RobustOptimizer.step] hands it to the route's function:
 
-- :func:`compiled`: Linear layers and broadcasts on the CPU, one geometric median of every parameter: block
-  gradients, Gram matrix, Weiszfeld and the median's combination in one compiled call (:mod:`robustgrad._kernels`);
-- :func:`gram`: the geometric medians on the blocks' ``b x b`` Gram matrices (:class:`GroupGrams`), then only their
+- `compiled`: Linear layers and broadcasts on the CPU, one geometric median of every parameter: block
+  gradients, Gram matrix, Weiszfeld and the median's combination in one compiled call (`robustgrad._kernels`);
+- `gram`: the geometric medians on the blocks' `b x b` Gram matrices (`GroupGrams`), then only their
   combinations of the block gradients are formed;
-- :func:`dense`: formed block directions ``[b, *shape]`` (a stateful inner optimizer, a coordinate-wise estimator,
-  or blocks dropped by ``on_nonfinite="skip"``).
+- `dense`: formed block directions `[b, *shape]` (a stateful inner optimizer, a coordinate-wise estimator,
+  or blocks dropped by `on_nonfinite="skip"`).
 
-Each returns ``{param: estimate}`` and the :class:`GMOMStepInfo` of its geometric medians (empty unless asked).
+Each returns `{param: estimate}` and the [`GMOMStepInfo`][robustgrad.gmom.routes.GMOMStepInfo] of its geometric medians (empty unless asked).
 """
 
 from __future__ import annotations
@@ -46,18 +46,18 @@ take each coordinate alone whatever the unit)."""
 
 @dataclass(frozen=True)
 class GMOMStepInfo:
-    """Diagnostics of one median (one per scope unit), exposed by ``RobustOptimizer.last_step``.
+    """Diagnostics of one median (one per scope unit), exposed by `RobustOptimizer.last_step`.
 
     Attributes:
-        block_grad_norms: ``[b]`` L2 norms of the block update directions (NaN for skipped blocks).
-        weights: ``[b]`` the median as a convex combination of the directions (0 for skipped blocks).
+        block_grad_norms: `[b]` L2 norms of the block update directions (NaN for skipped blocks).
+        weights: `[b]` the median as a convex combination of the directions (0 for skipped blocks).
         iterations: geometric-median iterations used.
-        converged: whether the step-size criterion was met before ``max_iter``.
-        mean_median_distance: ``|mean - median|`` of the directions, 0-dim tensor.
-        path: how the step aggregated: ``"compiled"`` (block gradients, Gram matrix, median and combination in one
-            compiled call), ``"gram"`` (the median on the blocks' Gram matrix, only its combination formed) or
-            ``"dense"`` (block directions formed: a stateful inner optimizer, a coordinate-wise estimator beside
-            it, or blocks dropped by ``on_nonfinite="skip"``).
+        converged: whether the step-size criterion was met before `max_iter`.
+        mean_median_distance: `|mean - median|` of the directions, 0-dim tensor.
+        path: how the step aggregated: `"compiled"` (block gradients, Gram matrix, median and combination in one
+            compiled call), `"gram"` (the median on the blocks' Gram matrix, only its combination formed) or
+            `"dense"` (block directions formed: a stateful inner optimizer, a coordinate-wise estimator beside
+            it, or blocks dropped by `on_nonfinite="skip"`).
     """
 
     block_grad_norms: Tensor
@@ -70,8 +70,8 @@ class GMOMStepInfo:
 
 @dataclass(frozen=True)
 class Median:
-    """The settings every route needs: the geometric median's ``max_iter`` and ``tol`` (None: the median's
-    default), the number of blocks ``b``, ``trim`` of the trimmed mean, and whether to record diagnostics."""
+    """The settings every route needs: the geometric median's `max_iter` and `tol` (None: the median's
+    default), the number of blocks `b`, `trim` of the trimmed mean, and whether to record diagnostics."""
 
     max_iter: int
     tol: Optional[float]
@@ -86,12 +86,12 @@ class Median:
 
 @dataclass
 class Pending:
-    """The block gradients :meth:`~robustgrad.gmom.RobustOptimizer.backward` left for ``step``, and their route.
+    """The block gradients [`backward`][robustgrad.gmom.optimizer.RobustOptimizer.backward] left for `step`, and their route.
 
     Attributes:
         route: the route chosen for them.
-        blocks: :class:`GroupGrams` (``"compiled"``, ``"gram"``) or formed gradients ``{param: [b, *shape]}``.
-        scales: each parameter group's rescaling by its inner step (the ``"compiled"``/``"gram"`` routes: plain SGD
+        blocks: `GroupGrams` (`"compiled"`, `"gram"`) or formed gradients `{param: [b, *shape]}`.
+        scales: each parameter group's rescaling by its inner step (the `"compiled"`/`"gram"` routes: plain SGD
             or the identity, with which the median commutes).
     """
 
@@ -102,7 +102,7 @@ class Pending:
 
 @functools.lru_cache(maxsize=16)
 def _uniform(b: int) -> np.ndarray:
-    """``(b,)`` float64 weights ``1 / b``, read-only."""
+    """`(b,)` float64 weights `1 / b`, read-only."""
     weights = np.full(b, 1.0 / b)
     weights.flags.writeable = False
     return weights
@@ -114,12 +114,12 @@ def all_finite(tensors: dict[Tensor, Tensor]) -> bool:
 
 
 def finite_blocks(grads: dict[Tensor, Tensor]) -> Tensor:
-    """``[b]`` bool: blocks whose gradient is finite in every parameter."""
+    """`[b]` bool: blocks whose gradient is finite in every parameter."""
     return torch.stack([torch.isfinite(g.flatten(1)).all(1) for g in grads.values()]).all(0)
 
 
 def raise_nonfinite(finite: Tensor) -> None:
-    """``ValueError`` naming the blocks that are not ``finite``, if any."""
+    """`ValueError` naming the blocks that are not `finite`, if any."""
     bad = torch.nonzero(~finite).flatten().tolist()
     if bad:
         raise ValueError(
@@ -129,7 +129,7 @@ def raise_nonfinite(finite: Tensor) -> None:
 
 
 def kept_blocks(grads: dict[Tensor, Tensor], on_nonfinite: str) -> Optional[Tensor]:
-    """Indices of the blocks entering the estimate; ``None`` means all (the common case)."""
+    """Indices of the blocks entering the estimate; `None` means all (the common case)."""
     if on_nonfinite == "raise" or all_finite(grads):
         return None
     finite = finite_blocks(grads)
@@ -143,10 +143,10 @@ def kept_blocks(grads: dict[Tensor, Tensor], on_nonfinite: str) -> Optional[Tens
 def compiled(grams: GroupGrams, scale: float, median: Median,
              workspace: Optional[np.ndarray]) -> tuple[Optional[dict[Tensor, Tensor]], list[GMOMStepInfo], np.ndarray]:
     """Alg. 1 lines 2–5 for Linear layers and broadcasts on the CPU, one median of every parameter: block
-    gradients, Gram matrix, Weiszfeld and the combination in one compiled call (:mod:`robustgrad._kernels`).
+    gradients, Gram matrix, Weiszfeld and the combination in one compiled call (`robustgrad._kernels`).
 
-    Returns the estimates (None, with nothing changed, if a block gradient holds NaN/Inf: the :func:`gram` route
-    then deals with it), the diagnostics, and the workspace for the block gradients (``workspace`` reused if it
+    Returns the estimates (None, with nothing changed, if a block gradient holds NaN/Inf: the `gram` route
+    then deals with it), the diagnostics, and the workspace for the block gradients (`workspace` reused if it
     fits: the caller keeps it from step to step)."""
     factors, groups = grams.packed, grams.groups
     shape, dtype = (groups.num_groups, factors.width), factors.deltas.dtype
@@ -172,7 +172,7 @@ def compiled(grams: GroupGrams, scale: float, median: Median,
 def gram(grams: GroupGrams, units: list[list[Tensor]], scale_of: dict[int, float], median: Median,
          on_nonfinite: str) -> tuple[dict[Tensor, Tensor], list[GMOMStepInfo]]:
     """Alg. 1 lines 3–5 for rescaling inner steps: Weiszfeld on each unit's Gram matrix of the blocks, then only
-    the median's combination of the block gradients is formed (``scale_of``: each parameter's rescaling, by id)."""
+    the median's combination of the block gradients is formed (`scale_of`: each parameter's rescaling, by id)."""
     scales = {p: scale_of[id(p)] for p in grams.params}
     unit_grams = [grams.gram(unit, scales).cpu().numpy() for unit in units]  # read on the host by the median
     keep = None
@@ -199,8 +199,8 @@ def gram(grams: GroupGrams, units: list[list[Tensor]], scale_of: dict[int, float
 
 def dense(directions: dict[Tensor, Tensor], units: list[Unit], keep: Optional[Tensor],
           median: Median) -> tuple[dict[Tensor, Tensor], list[GMOMStepInfo]]:
-    """Alg. 1 line 5 and its coordinate-wise counterparts on formed block directions ``{param: [b, *shape]}``
-    (``keep``: the blocks that enter, None for all): one estimate per unit."""
+    """Alg. 1 line 5 and its coordinate-wise counterparts on formed block directions `{param: [b, *shape]}`
+    (`keep`: the blocks that enter, None for all): one estimate per unit."""
     estimates: dict[Tensor, Tensor] = {}
     infos: list[GMOMStepInfo] = []
     kept = median.num_blocks if keep is None else len(keep)

@@ -1,7 +1,7 @@
 """GroupGradients: gradients of groups of samples, their Gram matrices and per-sample norms from one backward.
 
-Every request runs one pipeline (:meth:`GroupGradients._pipeline`): one backward to the recorded layer calls and
-broadcasts (:mod:`~robustgrad.grad_sample.graph`), then per call a shortcut rule where the request has one (a
+Every request runs one pipeline (`GroupGradients._pipeline`): one backward to the recorded layer calls and
+broadcasts (`graph`), then per call a shortcut rule where the request has one (a
 norm or Gram rule that forms no per-sample tensor), else the layer's gradient rule; the broadcast path; and the
 exact path (batched autograd) for the parameters left.
 """
@@ -35,9 +35,9 @@ class GroupGradients:
     """Per-group gradients of a per-sample loss for a fixed set of parameters.
 
     Creating the engine opens it: a global module forward hook (shared by all open engines) sees the
-    layer calls until :meth:`close` or garbage collection; given ``modules``, their layers alone are watched
+    layer calls until `close` or garbage collection; given `modules`, their layers alone are watched
     (other modules' calls then cost nothing), their Linear layers through the graph itself, without a hook.
-    While grad mode is on and :attr:`recording` is true, each call of a hooked layer leaves its input on the
+    While grad mode is on and `recording` is true, each call of a hooked layer leaves its input on the
     autograd node of its output.
     The record lives on the graph, so it is freed with the graph: nothing accumulates across
     training steps, and several measurements of one graph (e.g. two losses built from one forward) all
@@ -49,18 +49,18 @@ class GroupGradients:
     Args:
         params: the parameters whose gradients are wanted.
         exact: skip the fast path and use batched autograd for every parameter.
-        modules: the model (or models) holding ``params``, if known: only their layers of registered
+        modules: the model (or models) holding `params`, if known: only their layers of registered
             types (and BatchNorms) are watched: Linear layers through the graph (no hook), the others through
             hooks that a call of the model attaches when grad is enabled and detaches when not (no-grad
             forwards then cost ~1 µs, not a hook call per layer); layers outside them, or registered later,
             take the exact path.
 
     Attributes:
-        last_routes: ``{param: route}`` of the last request: ``"rule"`` (a layer's norm or Gram rule, no per-sample
-            tensor), ``"layer"`` (a layer's gradient rule), ``"broadcast"``, ``"factors"`` (Linear factors for GMOM's
-            compiled path) or ``"exact"`` (batched autograd: a slow path).
-        recording: record layer calls in forwards (default ``True``); a caller that measures only some
-            steps, or runs forwards that no measurement uses, turns it off in between: given ``modules``, those
+        last_routes: `{param: route}` of the last request: `"rule"` (a layer's norm or Gram rule, no per-sample
+            tensor), `"layer"` (a layer's gradient rule), `"broadcast"`, `"factors"` (Linear factors for GMOM's
+            compiled path) or `"exact"` (batched autograd: a slow path).
+        recording: record layer calls in forwards (default `True`); a caller that measures only some
+            steps, or runs forwards that no measurement uses, turns it off in between: given `modules`, those
             then carry no hook at all.
 
     Examples:
@@ -99,7 +99,7 @@ class GroupGradients:
 
     @property
     def last_routes(self) -> dict[Tensor, Route]:
-        """``{param: route}`` of the last request (see the class doc), in tracking order."""
+        """`{param: route}` of the last request (see the class doc), in tracking order."""
         table = {p: route for route, params in self._routes for p in params}
         return {p: table[p] for p in self.params if p in table.keys()}
 
@@ -140,9 +140,9 @@ class GroupGradients:
         return owned
 
     def _backprops(self, loss: Tensor, groups: SampleGroups) -> tuple[Calls, Broadcasts]:
-        """One backward of ``sum_n w_n l_n`` (``w_n = 1 / |B_g|``, the block-mean weights) to the outputs of the
+        """One backward of `sum_n w_n l_n` (`w_n = 1 / |B_g|`, the block-mean weights) to the outputs of the
         recorded calls of layers owning tracked parameters and to the broadcasts of the other tracked parameters:
-        their gradients, sample ``n``'s already times ``w_n``. Nothing when the graph holds a train-mode BatchNorm
+        their gradients, sample `n`'s already times `w_n`. Nothing when the graph holds a train-mode BatchNorm
         (samples mix)."""
         if self.exact or self._closed or loss.grad_fn is None:
             return [], []
@@ -180,12 +180,12 @@ class GroupGradients:
         self, loss: Tensor, groups: SampleGroups, backprops: tuple[Calls, Broadcasts], shortcut: Optional[Shortcut],
         retain_graph: bool,
     ) -> tuple[dict[Tensor, Tensor], list[tuple[Record, Tensor, list[Tensor]]], dict[Tensor, Tensor]]:
-        """The one pipeline of every request: per recorded call, ``shortcut`` where it applies, else the layer's
+        """The one pipeline of every request: per recorded call, `shortcut` where it applies, else the layer's
         gradient rule; then the broadcast path; then the exact path for the trainable tracked parameters left.
 
         Returns:
-            the shortcut's results ``{param: value}``, the calls it took ``(record, delta, params)``, and the group
-            gradients formed ``{param: [G, *shape]}``; :attr:`last_routes` says which route each parameter took.
+            the shortcut's results `{param: value}`, the calls it took `(record, delta, params)`, and the group
+            gradients formed `{param: [G, *shape]}`; `last_routes` says which route each parameter took.
         """
         pairs, broadcasts = backprops
         reduced: dict[Tensor, Tensor] = {}
@@ -217,7 +217,7 @@ class GroupGradients:
     def _exact_gradients(
         self, loss: Tensor, params: list[Tensor], groups: SampleGroups, retain_graph: bool
     ) -> dict[Tensor, Tensor]:
-        """Batched autograd over the graph from ``loss`` to ``params``: rows of ``M @ l`` (see the package doc);
+        """Batched autograd over the graph from `loss` to `params`: rows of `M @ l` (see the package doc);
         parameters the loss does not reach are left out."""
         if not params:
             return {}
@@ -228,7 +228,7 @@ class GroupGradients:
         return {p: g for p, g in zip(params, grads) if g is not None}
 
     def _remaining(self, *done: dict[Tensor, Tensor]) -> list[Tensor]:
-        """The trainable tracked parameters in none of ``done`` (by identity: tensors hash in Python)."""
+        """The trainable tracked parameters in none of `done` (by identity: tensors hash in Python)."""
         ids = {id(p) for d in done for p in d}
         return [p for p in self.params if p.requires_grad and id(p) not in ids]
 
@@ -236,17 +236,17 @@ class GroupGradients:
         return {p: result[p] for p in self.params if p in result.keys()}
 
     def group_gradients(self, loss: Tensor, groups: SampleGroups, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
-        """Gradients of the group-mean losses ``(1/|B_g|) sum_{n in B_g} l_n``.
+        """Gradients of the group-mean losses `(1/|B_g|) sum_{n in B_g} l_n`.
 
         Args:
-            loss: per-sample loss ``[N]`` attached to the parameters' graph.
-            groups: how the ``N`` samples are grouped.
-            retain_graph: keep the graph of ``loss`` for a later backward (like ``Tensor.backward``).
+            loss: per-sample loss `[N]` attached to the parameters' graph.
+            groups: how the `N` samples are grouped.
+            retain_graph: keep the graph of `loss` for a later backward (like `Tensor.backward`).
 
         Returns:
-            ``{param: [G, *param.shape]}`` for every tracked parameter that requires grad, in
+            `{param: [G, *param.shape]}` for every tracked parameter that requires grad, in
             tracking order; parameters the loss does not reach are left out (as autograd leaves
-            their ``.grad`` at ``None``).
+            their `.grad` at `None`).
 
         Raises:
             ValueError: if the loss does not depend on any tracked parameter.
@@ -259,20 +259,20 @@ class GroupGradients:
     def group_grams(self, loss: Tensor, groups: SampleGroups) -> GroupGrams:
         """Gram matrices of the group-mean gradients, without forming those gradients where a layer rule applies.
 
-        On the CPU, when the loss reaches only Linear layers (each called once on ``[N, in]`` inputs) and
+        On the CPU, when the loss reaches only Linear layers (each called once on `[N, in]` inputs) and
         broadcast parameters, nothing is formed: the result holds their per-sample factors
-        (:attr:`GroupGrams.packed`, for GMOM's compiled path), unless a layer is so wide that the factored route
+        (`GroupGrams.packed`, for GMOM's compiled path), unless a layer is so wide that the factored route
         below is twice cheaper. Otherwise: for a Linear layer the per-sample Gram matrix is
-        ``K^(n) = (Delta Delta^T) * (A A^T)`` from one backward, and the group Gram matrix is ``M K^(n) M^T``
-        with ``M`` the block-mean matrix; this factored route is taken where it needs fewer multiplications
+        `K^(n) = (Delta Delta^T) * (A A^T)` from one backward, and the group Gram matrix is `M K^(n) M^T`
+        with `M` the block-mean matrix; this factored route is taken where it needs fewer multiplications
         than forming the layer's group gradients (wide layers). The other parameters are formed as group
-        gradients ``X`` (fast path, then exact) and give ``X X^T``. :meth:`GroupGrams.combine` then forms only
-        the weighted sum ``sum_g c_g grad_g`` that an aggregator needs: one weighted weight-gradient per
+        gradients `X` (fast path, then exact) and give `X X^T`. `GroupGrams.combine` then forms only
+        the weighted sum `sum_g c_g grad_g` that an aggregator needs: one weighted weight-gradient per
         factored layer.
 
         Args:
-            loss: per-sample loss ``[N]`` attached to the parameters' graph.
-            groups: how the ``N`` samples are grouped.
+            loss: per-sample loss `[N]` attached to the parameters' graph.
+            groups: how the `N` samples are grouped.
 
         Raises:
             ValueError: if the loss does not depend on any tracked parameter.
@@ -301,17 +301,17 @@ class GroupGradients:
         return GroupGrams(params, groups, per_sample, factored, dense)
 
     def per_sample_sq_norms(self, loss: Tensor, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
-        """Squared norms ``|nabla_p l_n|^2`` ``[N]`` per tracked parameter.
+        """Squared norms `|nabla_p l_n|^2` `[N]` per tracked parameter.
 
         Layers with a registered norm rule, called once in the graph, give the norms without any
         per-sample tensor; the others fall back to per-sample gradients (fast path, then exact).
 
         Args:
-            loss: per-sample loss ``[N]`` attached to the parameters' graph.
-            retain_graph: keep the graph of ``loss`` for a later backward (like ``Tensor.backward``).
+            loss: per-sample loss `[N]` attached to the parameters' graph.
+            retain_graph: keep the graph of `loss` for a later backward (like `Tensor.backward`).
 
         Returns:
-            ``{param: [N]}`` for every tracked parameter the loss reaches, in tracking order.
+            `{param: [N]}` for every tracked parameter the loss reaches, in tracking order.
 
         Raises:
             ValueError: if the loss does not depend on any tracked parameter.
@@ -319,14 +319,14 @@ class GroupGradients:
         return self.per_sample_sums(loss, retain_graph=retain_graph).sq_norms
 
     def per_sample_sums(self, loss: Tensor, *, retain_graph: bool = False) -> SampleSums:
-        """Per-sample squared norms (as :meth:`per_sample_sq_norms`, from the same one backward) and what forms
-        weighted sums ``sum_n w_n nabla_p l_n`` afterwards without a second backward (:class:`SampleSums`: a
-        Linear layer's is ``(w * Delta)^T A``, from the output gradients and inputs that backward left): clipped
+        """Per-sample squared norms (as `per_sample_sq_norms`, from the same one backward) and what forms
+        weighted sums `sum_n w_n nabla_p l_n` afterwards without a second backward (`SampleSums`: a
+        Linear layer's is `(w * Delta)^T A`, from the output gradients and inputs that backward left): clipped
         per-sample means, as Opacus's ghost clipping.
 
         Args:
-            loss: per-sample loss ``[N]`` attached to the parameters' graph.
-            retain_graph: keep the graph of ``loss`` for a later backward (like ``Tensor.backward``).
+            loss: per-sample loss `[N]` attached to the parameters' graph.
+            retain_graph: keep the graph of `loss` for a later backward (like `Tensor.backward`).
 
         Raises:
             ValueError: if the loss does not depend on any tracked parameter.
@@ -344,19 +344,19 @@ class GroupGradients:
         return SampleSums(self._in_order(reduced), taken, grads)
 
     def per_sample_grams(self, loss: Tensor, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
-        """Gram matrices ``K[n, m] = <nabla_p l_n, nabla_p l_m>`` ``[N, N]`` per tracked parameter.
+        """Gram matrices `K[n, m] = <nabla_p l_n, nabla_p l_m>` `[N, N]` per tracked parameter.
 
-        The sufficient statistic of random projections: for ``u ~ N(0, I)``, the projections
-        ``(g_n . u)_n`` of the per-sample gradients are ``N(0, K)``. A Linear layer gives
-        ``K = (Delta Delta^T) * (A A^T)`` from one backward, without per-sample tensors; other layers
-        fall back to per-sample gradients ``G`` (fast path, then exact) and ``G G^T``.
+        The sufficient statistic of random projections: for `u ~ N(0, I)`, the projections
+        `(g_n . u)_n` of the per-sample gradients are `N(0, K)`. A Linear layer gives
+        `K = (Delta Delta^T) * (A A^T)` from one backward, without per-sample tensors; other layers
+        fall back to per-sample gradients `G` (fast path, then exact) and `G G^T`.
 
         Args:
-            loss: per-sample loss ``[N]`` attached to the parameters' graph.
-            retain_graph: keep the graph of ``loss`` for a later backward (like ``Tensor.backward``).
+            loss: per-sample loss `[N]` attached to the parameters' graph.
+            retain_graph: keep the graph of `loss` for a later backward (like `Tensor.backward`).
 
         Returns:
-            ``{param: [N, N]}`` for every tracked parameter the loss reaches, in tracking order.
+            `{param: [N, N]}` for every tracked parameter the loss reaches, in tracking order.
 
         Raises:
             ValueError: if the loss does not depend on any tracked parameter.
@@ -371,7 +371,7 @@ class GroupGradients:
         retain_graph: bool,
     ) -> dict[Tensor, Tensor]:
         """Per-parameter reductions of the per-sample gradients: a layer's rule where one applies (a layer
-        called once in the graph, input intact), else ``reduce`` of the per-sample gradients."""
+        called once in the graph, input intact), else `reduce` of the per-sample gradients."""
         if not loss.requires_grad:
             raise ValueError(NOT_ATTACHED)
 
@@ -386,23 +386,23 @@ class GroupGradients:
 
 
 def _sq_norms(g: Tensor) -> Tensor:
-    """``[N, D] -> [N]``: squared row norms."""
+    """`[N, D] -> [N]`: squared row norms."""
     return g.pow(2).sum(1)
 
 
 def _grams(g: Tensor) -> Tensor:
-    """``[N, D] -> [N, N]``: inner products of the rows."""
+    """`[N, D] -> [N, N]`: inner products of the rows."""
     return g @ g.T
 
 
 def formed_gradients(pairs: Calls, broadcasts: Broadcasts, groups: SampleGroups,
                      ids: frozenset[int]) -> dict[Tensor, Tensor]:
-    """Group gradients by the layer rules and the broadcast path (of the parameters with ``ids``)."""
+    """Group gradients by the layer rules and the broadcast path (of the parameters with `ids`)."""
     return {**layer_gradients(pairs, groups, ids), **broadcast_gradients(broadcasts, groups)}
 
 
 def broadcast_gradients(broadcasts: Broadcasts, groups: SampleGroups) -> dict[Tensor, Tensor]:
-    """Broadcast-path gradients ``[G, *p.shape]``, summed over a parameter's expands; a parameter with an
+    """Broadcast-path gradients `[G, *p.shape]`, summed over a parameter's expands; a parameter with an
     expand that does not add the batch dimension is left out (to the exact path)."""
     summed, failed = broadcast_per_sample(broadcasts, groups.num_samples)
     return {
@@ -413,7 +413,7 @@ def broadcast_gradients(broadcasts: Broadcasts, groups: SampleGroups) -> dict[Te
 
 
 def layer_gradients(pairs: Calls, groups: SampleGroups, ids: Iterable[int]) -> dict[Tensor, Tensor]:
-    """Fast-path gradients of the trainable parameters with ``ids``, summed over a layer's calls; a layer with
+    """Fast-path gradients of the trainable parameters with `ids`, summed over a layer's calls; a layer with
     any unusable record is left out."""
     ids = ids if isinstance(ids, (set, frozenset)) else set(ids)
     by_module: dict[int, Calls] = {}

@@ -1,5 +1,5 @@
 """The Gram matrices of group gradients, and the per-sample factors of Linear layers that GMOM's compiled path
-takes: :meth:`GroupGradients.group_grams <robustgrad.grad_sample.GroupGradients.group_grams>` returns them."""
+takes: `GroupGradients.group_grams` returns them."""
 
 from __future__ import annotations
 
@@ -21,14 +21,14 @@ __all__ = ["GroupGrams", "LinearFactors", "FactorLayout", "FactorPacker", "Sampl
 
 
 class GroupGrams:
-    """What :meth:`GroupGradients.group_grams` returns: the group gradients, held as per-sample Gram factors
-    (wide layers) or formed, side by side in one ``[G, D]`` matrix; or, when Linear layers and broadcasts are all
-    the loss reaches on the CPU, as their per-sample factors (``packed``), formed only if a method needs them.
+    """What `GroupGradients.group_grams` returns: the group gradients, held as per-sample Gram factors
+    (wide layers) or formed, side by side in one `[G, D]` matrix; or, when Linear layers and broadcasts are all
+    the loss reaches on the CPU, as their per-sample factors (`packed`), formed only if a method needs them.
 
     Attributes:
         params: the parameters the loss reaches, in tracking order.
         groups: the grouping of the samples.
-        packed: the :class:`LinearFactors`, or None.
+        packed: the `LinearFactors`, or None.
     """
 
     def __init__(
@@ -49,7 +49,7 @@ class GroupGrams:
 
     @cached_property
     def _formed(self) -> tuple[Optional[Tensor], dict[int, tuple[int, int]]]:
-        """The formed group gradients side by side, ``[G, D]``, and each parameter's columns (built on first use)."""
+        """The formed group gradients side by side, `[G, D]`, and each parameter's columns (built on first use)."""
         dense = self._dense() if callable(self._dense) else self._dense
         by_id = {id(p): g for p, g in dense.items()}
         formed = [p for p in self.params if id(p) in by_id]
@@ -70,7 +70,7 @@ class GroupGrams:
         return self._formed[1]
 
     def _runs(self, params: Iterable[Tensor], key: Callable[[Tensor], object]) -> list[tuple[int, int, list[Tensor]]]:
-        """The formed ``params`` as runs ``(start, stop, params)`` of adjacent columns with equal ``key``."""
+        """The formed `params` as runs `(start, stop, params)` of adjacent columns with equal `key`."""
         runs: list[tuple[int, int, list[Tensor]]] = []
         for p in params:
             columns = self._columns.get(id(p))
@@ -83,8 +83,8 @@ class GroupGrams:
         return runs
 
     def gram(self, params: Iterable[Tensor], scales: Optional[dict[Tensor, float]] = None) -> Tensor:
-        """``[G, G]`` float64 Gram matrix of the group gradients of ``params`` (concatenated), each
-        parameter's gradient multiplied by ``scales[p]`` if given."""
+        """`[G, G]` float64 Gram matrix of the group gradients of `params` (concatenated), each
+        parameter's gradient multiplied by `scales[p]` if given."""
         params = list(params)
         scale_of = None if scales is None else {id(p): s for p, s in scales.items()}
 
@@ -101,8 +101,8 @@ class GroupGrams:
         return total
 
     def combine(self, coefficients: dict[Tensor, Tensor]) -> dict[Tensor, Tensor]:
-        """``{param: sum_g c_g grad_g}`` for ``{param: c [G]}`` (parameters sharing one ``c`` tensor share
-        the work); the rows of groups with ``c_g = 0`` are ignored even if they hold NaN/Inf."""
+        """`{param: sum_g c_g grad_g}` for `{param: c [G]}` (parameters sharing one `c` tensor share
+        the work); the rows of groups with `c_g = 0` are ignored even if they hold NaN/Inf."""
         result: dict[Tensor, Tensor] = {}
         everything = SampleGroups(self.groups.num_samples, 1)
         coefficient_of = {id(p): c for p, c in coefficients.items()}
@@ -138,7 +138,7 @@ class GroupGrams:
         return result
 
     def dense(self) -> dict[Tensor, Tensor]:
-        """The group gradients themselves, ``{param: [G, *shape]}`` (for stateful aggregators)."""
+        """The group gradients themselves, `{param: [G, *shape]}` (for stateful aggregators)."""
         g = self.groups.num_groups
         eye = torch.eye(g, dtype=torch.float64)
         rows = [self.combine({p: eye[i] for p in self.params if id(p) in self._per_sample}) for i in range(g)]
@@ -153,12 +153,12 @@ class GroupGrams:
 
 
 class SampleSums:
-    """What :meth:`GroupGradients.per_sample_sums <robustgrad.grad_sample.GroupGradients.per_sample_sums>` returns:
-    the per-sample squared norms, and :meth:`weighted` sums of the per-sample gradients from the factors that one
+    """What `GroupGradients.per_sample_sums` returns:
+    the per-sample squared norms, and `weighted` sums of the per-sample gradients from the factors that one
     backward left (no per-sample tensor of a Linear layer is formed).
 
     Attributes:
-        sq_norms: ``{param: [N]}``, in tracking order.
+        sq_norms: `{param: [N]}`, in tracking order.
     """
 
     def __init__(self, sq_norms: dict[Tensor, Tensor], factored: list[tuple[Record, Tensor, list[Tensor]]],
@@ -168,7 +168,7 @@ class SampleSums:
         self._formed = formed
 
     def weighted(self, weights: Tensor, params: Iterable[Tensor]) -> dict[Tensor, Tensor]:
-        """``{p: sum_n weights[n] * nabla_p l_n}`` for ``params`` (those the loss reaches); ``weights`` ``[N]``."""
+        """`{p: sum_n weights[n] * nabla_p l_n}` for `params` (those the loss reaches); `weights` `[N]`."""
         wanted = {id(p) for p in params}
         everything = SampleGroups(weights.shape[0], 1)
         result: dict[Tensor, Tensor] = {}
@@ -186,9 +186,9 @@ class SampleSums:
 
 @dataclass(frozen=True, eq=False)
 class FactorLayout:
-    """Where the factors of a sequence of Linear layers and broadcast parameters go in :class:`LinearFactors`, and
-    their parameters in the group-gradient layout; built once per sequence (``key``: ``N`` and ``G``, then the
-    parameters' ids, ``-1`` after each layer's; the parameters are held in ``columns``, so no id in it is reused)."""
+    """Where the factors of a sequence of Linear layers and broadcast parameters go in `LinearFactors`, and
+    their parameters in the group-gradient layout; built once per sequence (`key`: `N` and `G`, then the
+    parameters' ids, `-1` after each layer's; the parameters are held in `columns`, so no id in it is reused)."""
 
     key: list[int]
     layers: np.ndarray
@@ -201,7 +201,7 @@ class FactorLayout:
     def of(
         key: list[int], linears: list[tuple[Tensor, ...]], broadcast: list[Tensor], groups: SampleGroups
     ) -> "FactorLayout":
-        """The layout of Linear layers ``(weight, bias)`` or ``(weight,)`` then broadcast parameters (a bias alone:
+        """The layout of Linear layers `(weight, bias)` or `(weight,)` then broadcast parameters (a bias alone:
         no inputs)."""
         n = groups.num_samples
         rows: list[tuple[int, int, int, int, bool, int]] = []
@@ -229,12 +229,12 @@ class FactorLayout:
 @dataclass(eq=False)
 class LinearFactors:
     """The per-sample factors of the group gradients of Linear layers and broadcast parameters, side by side: the
-    input of :func:`robustgrad._kernels.block_median`, which forms those gradients itself.
+    input of `robustgrad._kernels.block_median`, which forms those gradients itself.
 
     Attributes:
-        acts: the layers' ``(N, inputs)`` inputs, flattened one after the other (float32 or float64).
-        deltas: the layers' ``(N, outputs)`` output gradients (times ``1 / |B_g|``), then the broadcast parameters'
-            ``(N, numel)`` per-sample gradients, flattened one after the other.
+        acts: the layers' `(N, inputs)` inputs, flattened one after the other (float32 or float64).
+        deltas: the layers' `(N, outputs)` output gradients (times `1 / |B_g|`), then the broadcast parameters'
+            `(N, numel)` per-sample gradients, flattened one after the other.
     """
 
     acts: np.ndarray
@@ -243,12 +243,12 @@ class LinearFactors:
 
     @property
     def layers(self) -> np.ndarray:
-        """``(L, 6)`` int64 table of the layers (:data:`robustgrad._kernels.LAYER_COLUMNS`), read-only."""
+        """`(L, 6)` int64 table of the layers (`robustgrad._kernels.LAYER_COLUMNS`), read-only."""
         return self._layout.layers
 
     @property
     def width(self) -> int:
-        """The length ``D`` of the group-gradient layout."""
+        """The length `D` of the group-gradient layout."""
         return self._layout.width
 
     @property
@@ -257,13 +257,13 @@ class LinearFactors:
         return self._layout.covered
 
     def split(self, flat: np.ndarray) -> dict[Tensor, Tensor]:
-        """A ``(D,)`` array in the group-gradient layout as ``{param: tensor of its part, shaped like param}``
-        (sharing ``flat``'s memory)."""
+        """A `(D,)` array in the group-gradient layout as `{param: tensor of its part, shaped like param}`
+        (sharing `flat`'s memory)."""
         return {p: torch.from_numpy(flat[start:stop].reshape(shape)) for p, start, stop, shape in self._layout.columns}
 
 
 class FactorPacker:
-    """Packs an engine's recorded Linear calls and broadcasts as :class:`LinearFactors` (GMOM's compiled path), the
+    """Packs an engine's recorded Linear calls and broadcasts as `LinearFactors` (GMOM's compiled path), the
     layout built once per sequence of layers (a new packer for new tracked parameters)."""
 
     def __init__(self) -> None:
@@ -271,7 +271,7 @@ class FactorPacker:
         self._layout: Optional[FactorLayout] = None  # of the last LinearFactors
 
     def _linear_params(self, module: nn.Module, owned: Callable[[], tuple[Tensor, ...]]) -> Optional[tuple[Tensor, ...]]:
-        """``(weight, bias)`` or ``(weight,)`` of an ``nn.Linear`` whose parameters are all tracked (``owned()``: those
+        """`(weight, bias)` or `(weight,)` of an `nn.Linear` whose parameters are all tracked (`owned()`: those
         it holds), else None."""
         params = self._linears.get(module, False)
         if params is False:
@@ -284,10 +284,10 @@ class FactorPacker:
         self, pairs: list[tuple[Record, Tensor]], broadcasts: list[tuple[Broadcast, Tensor]], groups: SampleGroups,
         tracked: list[Tensor], owned_by: Callable[[nn.Module], tuple[Tensor, ...]],
     ) -> Optional[LinearFactors]:
-        """``pairs`` and ``broadcasts`` side by side on the CPU, if they are all there is of the ``tracked``
-        parameters: single calls of Linear layers on ``[N, in]`` inputs, with every parameter tracked, and broadcast
-        parameters (``owned_by``: the tracked parameters a layer holds itself); else None. None too
-        when some layer is so wide that its factored Gram matrix is twice cheaper (:func:`factoring_is_cheaper`)."""
+        """`pairs` and `broadcasts` side by side on the CPU, if they are all there is of the `tracked`
+        parameters: single calls of Linear layers on `[N, in]` inputs, with every parameter tracked, and broadcast
+        parameters (`owned_by`: the tracked parameters a layer holds itself); else None. None too
+        when some layer is so wide that its factored Gram matrix is twice cheaper (`factoring_is_cheaper`)."""
         dtype = pairs[0][1].dtype if pairs else broadcasts[0][1].dtype if broadcasts else None
         if dtype not in (torch.float32, torch.float64):
             return None
@@ -316,21 +316,21 @@ class FactorPacker:
 
 
 def _on_cpu(dtype: torch.dtype, a: Tensor, b: Optional[Tensor] = None) -> bool:
-    """``a`` (and ``b``) are CPU tensors of ``dtype``."""
+    """`a` (and `b`) are CPU tensors of `dtype`."""
     return a.is_cpu and a.dtype == dtype and (b is None or (b.is_cpu and b.dtype == dtype))
 
 
 def factoring_is_cheaper(n: int, d_in: int, d_out: int, groups: SampleGroups, by: float = 1.0) -> bool:
-    """Whether a layer's group Gram matrix costs ``by`` times fewer multiplications from its two ``N x N``
-    per-sample factors, ``N^2 (d_in + d_out)``, than from its ``G`` group gradients, ``(N + G^2) d_in d_out`` (at
-    ``N = 64, G = 8``: wide layers take the factors, 64-wide ones the group gradients; the compiled path, which
+    """Whether a layer's group Gram matrix costs `by` times fewer multiplications from its two `N x N`
+    per-sample factors, `N^2 (d_in + d_out)`, than from its `G` group gradients, `(N + G^2) d_in d_out` (at
+    `N = 64, G = 8`: wide layers take the factors, 64-wide ones the group gradients; the compiled path, which
     forms them all, is taken unless some layer's factors are twice cheaper)."""
     return by * n * n * (d_in + d_out) < (n + groups.num_groups**2) * d_in * d_out
 
 
 def _row_gram(x: Tensor) -> Tensor:
-    """``x x^T`` in float64. On the CPU through BLAS's ``gemm`` of the column-major transpose: for a few long
-    rows (8 x 5,700 here) 3x faster than ``x @ x.T``, which BLAS runs as ``syrk``."""
+    """`x x^T` in float64. On the CPU through BLAS's `gemm` of the column-major transpose: for a few long
+    rows (8 x 5,700 here) 3x faster than `x @ x.T`, which BLAS runs as `syrk`."""
     x = x.detach().double()
     if x.device.type != "cpu":
         return x @ x.T
@@ -339,7 +339,7 @@ def _row_gram(x: Tensor) -> Tensor:
 
 
 def _block_sums(k: Tensor, groups: SampleGroups) -> Tensor:
-    """``[G, G]`` sums of ``K [N, N]`` within pairs of groups (``M K M^T`` of the groups' indicators): NaN in one
+    """`[G, G]` sums of `K [N, N]` within pairs of groups (`M K M^T` of the groups' indicators): NaN in one
     sample's row stays in its group."""
     g, m = groups.num_groups, groups.max_size
     if groups.num_samples == g * m:

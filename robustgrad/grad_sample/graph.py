@@ -1,9 +1,9 @@
 """The walk of a loss's autograd graph: the recorded calls of watched layers, and the broadcasts of bare parameters.
 
-A forward hook leaves each watched layer call's input on the autograd node of its output (:func:`record_call`); a
-watched ``nn.Linear``'s call is read off its ``addmm``/``mm`` node instead, which saved the input for the weight's
+A forward hook leaves each watched layer call's input on the autograd node of its output (`record_call`); a
+watched `nn.Linear`'s call is read off its `addmm`/`mm` node instead, which saved the input for the weight's
 gradient. A parameter that no layer owns (a state-independent log-std) is found where it meets the batch through an
-``expand`` of an elementwise function of it (:class:`Broadcast`).
+`expand` of an elementwise function of it (`Broadcast`).
 """
 
 from __future__ import annotations
@@ -44,10 +44,10 @@ class Record:
         return _compat.version(self.activations) == self.version
 
     def unflattened(self, delta: Tensor) -> Optional[tuple[Record, Tensor]]:
-        """A flat record and the gradient ``delta`` of the view over its matmul, shaped for the layer rules: a
-        sequence call ``[N·T, in]`` with ``delta`` ``[N, T, out]`` (F.linear keeps the sample-major order of the
-        rows) gets its input viewed as ``[N, T, in]``; a 2-D call ``[N, in]`` whose output was viewed afterwards
-        keeps its input and gets ``delta`` as ``[N, out]``. None if neither fits."""
+        """A flat record and the gradient `delta` of the view over its matmul, shaped for the layer rules: a
+        sequence call `[N·T, in]` with `delta` `[N, T, out]` (F.linear keeps the sample-major order of the
+        rows) gets its input viewed as `[N, T, in]`; a 2-D call `[N, in]` whose output was viewed afterwards
+        keeps its input and gets `delta` as `[N, out]`. None if neither fits."""
         a = self.activations
         if delta.shape[0] == a.shape[0]:
             return Record(self.module, a, self.version, self.sources), delta.reshape(a.shape[0], -1)
@@ -56,7 +56,7 @@ class Record:
         return Record(self.module, a.view(*delta.shape[:-1], a.shape[-1]), self.version, self.sources), delta
 
     def in_common_dtype(self, delta: Tensor) -> tuple[Record, Tensor]:
-        """The record and ``delta`` in one dtype, at least the layer's parameters': under ``torch.autocast`` a
+        """The record and `delta` in one dtype, at least the layer's parameters': under `torch.autocast` a
         layer's float32 parameters meet bfloat16 inputs and output gradients, and the rules then compute the
         gradients in float32, the dtype autograd gives them. Integer inputs (Embedding's indices) are kept, and
         a record whose input was modified in place is returned as it is (not intact)."""
@@ -76,7 +76,7 @@ def record_call(module: nn.Module, inputs: tuple, output: object) -> None:
     train-mode BatchNorm's), where a walk of the loss's graph finds it; the record is freed with the graph.
 
     The node is the layer's own result even if the output is later modified in place, so the gradient
-    flowing into it is the ``delta`` the layer rules need."""
+    flowing into it is the `delta` the layer rules need."""
     if not isinstance(output, Tensor) or output.grad_fn is None:  # no graph: no-grad mode, or no parameter
         return
     if type(module) not in GRAD_SAMPLERS:
@@ -118,7 +118,7 @@ _KINDS: dict[tuple[type, frozenset[str]], bool] = {}
 
 
 def _one_of(node: Node, names: frozenset[str]) -> bool:
-    """Whether ``node`` is one of the autograd functions ``names``, decided once per node class (``name()`` builds a
+    """Whether `node` is one of the autograd functions `names`, decided once per node class (`name()` builds a
     string at every call, on the walk's hot path)."""
     key = (type(node), names)
     kind = _KINDS.get(key)
@@ -129,17 +129,17 @@ def _one_of(node: Node, names: frozenset[str]) -> bool:
 
 @dataclass(eq=False)
 class Broadcast:
-    """Where a leaf ``p`` reaches the batch: an ``expand`` of ``h(p)``, or a product ``factor * h(p)`` that
-    broadcasts it (``h`` elementwise); ``chain`` is the edge of ``h(p)``, ``None`` when ``h`` is the identity;
-    ``factor`` the product's other operand (``None`` for an expand)."""
+    """Where a leaf `p` reaches the batch: an `expand` of `h(p)`, or a product `factor * h(p)` that
+    broadcasts it (`h` elementwise); `chain` is the edge of `h(p)`, `None` when `h` is the identity;
+    `factor` the product's other operand (`None` for an expand)."""
 
     param: Tensor
     chain: Optional[GradientEdge]
     factor: Optional[Tensor] = None
 
     def per_sample(self, delta: Tensor) -> Optional[Tensor]:
-        """``[N, *p.shape]``: the gradients w.r.t. ``h(p)`` of each sample, from the gradient ``delta`` of
-        the expand's (or product's) output; ``None`` if that output's dim 0 is not a new (batch) dimension."""
+        """`[N, *p.shape]`: the gradients w.r.t. `h(p)` of each sample, from the gradient `delta` of
+        the expand's (or product's) output; `None` if that output's dim 0 is not a new (batch) dimension."""
         if self.factor is not None:
             if self.factor.shape[:1] not in ((delta.shape[0],), (1,)) or self.factor.dim() != delta.dim():
                 return None
@@ -155,7 +155,7 @@ class Broadcast:
         return delta.sum_to_size((delta.shape[0], *per_row)).reshape(delta.shape[0], *self.param.shape)
 
     def derivative(self) -> Optional[Tensor]:
-        """``h'(p)``, the diagonal of the chain's Jacobian (``None`` for the identity); needs the graph."""
+        """`h'(p)`, the diagonal of the chain's Jacobian (`None` for the identity); needs the graph."""
         if self.chain is None:
             return None
         return torch.autograd.grad([self.chain], [self.param], [torch.ones_like(self.param)], retain_graph=True)[0]
@@ -163,7 +163,7 @@ class Broadcast:
 
 @functools.cache
 def _node_types() -> tuple[type, type, type]:
-    """The classes of autograd's ``ExpandBackward0``, ``AccumulateGrad`` (leaf) and ``MulBackward0`` nodes."""
+    """The classes of autograd's `ExpandBackward0`, `AccumulateGrad` (leaf) and `MulBackward0` nodes."""
     leaf = torch.zeros(1, requires_grad=True)
     expand = leaf.expand(2).grad_fn
     return type(expand), type(expand.next_functions[0][0]), type((torch.ones(2) * leaf).grad_fn)
@@ -171,9 +171,9 @@ def _node_types() -> tuple[type, type, type]:
 
 @functools.cache
 def _linear_node_types() -> tuple[type, type, type, type, type]:
-    """The classes of autograd's ``AddmmBackward0`` and ``MmBackward0`` (``F.linear`` on a 2-D input, with and
-    without bias), of the ``TBackward0`` of the weight's transpose, and of the ``ViewBackward0`` and
-    ``UnsafeViewBackward0`` that shape F.linear's output back on a sequence input (with and without bias)."""
+    """The classes of autograd's `AddmmBackward0` and `MmBackward0` (`F.linear` on a 2-D input, with and
+    without bias), of the `TBackward0` of the weight's transpose, and of the `ViewBackward0` and
+    `UnsafeViewBackward0` that shape F.linear's output back on a sequence input (with and without bias)."""
     x, w, b = torch.zeros(1, 1), torch.zeros(1, 1, requires_grad=True), torch.zeros(1, requires_grad=True)
     sequence = torch.zeros(1, 2, 1)
     return (type(F.linear(x, w, b).grad_fn), type(F.linear(x, w).grad_fn), type(w.t().grad_fn),
@@ -182,12 +182,12 @@ def _linear_node_types() -> tuple[type, type, type, type, type]:
 
 @functools.cache
 def _cast_node_type() -> type:
-    """The class of autograd's ``ToCopyBackward0``: ``torch.autocast`` casts a Linear's weight and bias with it."""
+    """The class of autograd's `ToCopyBackward0`: `torch.autocast` casts a Linear's weight and bias with it."""
     return type(torch.zeros(1, requires_grad=True).to(torch.float64).grad_fn)
 
 
 def _leaf_variable(node: Optional[Node]) -> Optional[Tensor]:
-    """The leaf tensor of an ``AccumulateGrad`` node, also seen through one cast (autocast); None otherwise."""
+    """The leaf tensor of an `AccumulateGrad` node, also seen through one cast (autocast); None otherwise."""
     variable = getattr(node, "variable", None)
     if variable is None and type(node) is _cast_node_type():
         return getattr(node.next_functions[0][0], "variable", None)
@@ -197,8 +197,8 @@ def _leaf_variable(node: Optional[Node]) -> Optional[Tensor]:
 def _linear_call(
     node: Node, children: tuple[tuple[Optional[Node], int], ...], linears: dict[int, tuple[nn.Linear, Optional[Tensor]]]
 ) -> Optional[Record]:
-    """The record of a watched ``nn.Linear``'s call on a 2-D input, read off its ``addmm``/``mm`` node (whose
-    ``next_functions`` are ``children``): the input that the node saved for the weight's gradient (no forward hook
+    """The record of a watched `nn.Linear`'s call on a 2-D input, read off its `addmm`/`mm` node (whose
+    `next_functions` are `children`): the input that the node saved for the weight's gradient (no forward hook
     needed). None if the node is no such call (a walk then goes through it: a weight used some other way is a use
     outside its layer)."""
     addmm, _, transpose_type, _, _ = _linear_node_types()
@@ -221,8 +221,8 @@ def _linear_call(
 
 def _sequence_linear_call(view: Node, linears: dict[int, tuple[nn.Linear, Optional[Tensor]]], seen: set[Node],
                           inner: dict[Node, list[int]], graph: Graph) -> Optional[Record]:
-    """The flat record of a watched ``nn.Linear``'s call on a sequence input ``[N, T, in]``, read through the view
-    that shapes F.linear's ``[N·T, out]`` matmul back to ``[N, T, out]`` (the gradient is taken at the view, so its
+    """The flat record of a watched `nn.Linear`'s call on a sequence input `[N, T, in]`, read through the view
+    that shapes F.linear's `[N·T, out]` matmul back to `[N, T, out]` (the gradient is taken at the view, so its
     samples are on dim 0). Should that matmul be met again in the walk (its result used outside the view), the
     layer's parameters count as used elsewhere: the exact path."""
     matmul = view.next_functions[0][0]
@@ -240,8 +240,8 @@ def _sequence_linear_call(view: Node, linears: dict[int, tuple[nn.Linear, Option
 
 
 def _leaf_below(node: Optional[Node], kinds: frozenset[str]) -> Optional[Node]:
-    """The leaf (``AccumulateGrad``) node that ``node`` reaches through a chain of one-input nodes of ``kinds``
-    (``node`` itself if it is a leaf); None if the chain leaves those kinds or branches."""
+    """The leaf (`AccumulateGrad`) node that `node` reaches through a chain of one-input nodes of `kinds`
+    (`node` itself if it is a leaf); None if the chain leaves those kinds or branches."""
     leaf_type = _node_types()[1]
     while node is not None and type(node) is not leaf_type:
         if not _one_of(node, kinds):
@@ -256,7 +256,7 @@ def _leaf_below(node: Optional[Node], kinds: frozenset[str]) -> Optional[Node]:
 
 
 def _as_broadcast(expand: Node) -> Optional[Broadcast]:
-    """The :class:`Broadcast` of an ``ExpandBackward0`` node, if its input is an elementwise function of one leaf."""
+    """The `Broadcast` of an `ExpandBackward0` node, if its input is an elementwise function of one leaf."""
     edge = expand.next_functions[0]
     node = _leaf_below(edge[0], _ELEMENTWISE)
     if node is None:
@@ -269,8 +269,8 @@ def _as_broadcast(expand: Node) -> Optional[Broadcast]:
 
 
 def _as_product_broadcast(product: Node) -> Optional[Broadcast]:
-    """The :class:`Broadcast` of a ``MulBackward0`` node ``factor * h(p)`` (either order) whose ``factor`` needs no
-    gradient and whose other operand is a shape-preserving function of one leaf ``p``."""
+    """The `Broadcast` of a `MulBackward0` node `factor * h(p)` (either order) whose `factor` needs no
+    gradient and whose other operand is a shape-preserving function of one leaf `p`."""
     edges = product.next_functions
     (left, _), (right, _) = edges  # a tensor-tensor product: two operands
     if (left is None) == (right is None):
@@ -299,8 +299,8 @@ class Graph:
 def walk(
     root: Node, linears: Optional[dict[int, tuple[nn.Linear, Optional[Tensor]]]] = None, hooked: bool = True
 ) -> Graph:
-    """Every node below ``root`` once: layer calls (of ``linears``, the watched Linear layers and their biases by
-    weight, read off their nodes; and, if ``hooked``, those that forward hooks left in the nodes' metadata),
+    """Every node below `root` once: layer calls (of `linears`, the watched Linear layers and their biases by
+    weight, read off their nodes; and, if `hooked`, those that forward hooks left in the nodes' metadata),
     broadcasts of leaves, other uses of leaves. Below a call the walk goes on from the layer's input: the nodes in
     between are the layer's own, and a parameter of it met anywhere else is another use. Unhooked, no metadata is
     read: reading it creates a dict on each node."""
@@ -353,7 +353,7 @@ def walk(
 def broadcast_per_sample(
     broadcasts: list[tuple[Broadcast, Tensor]], n: int
 ) -> tuple[dict[int, tuple[Tensor, Tensor]], set[int]]:
-    """``{id(p): (p, [N, *p.shape])}``: each broadcast parameter's per-sample gradients, summed over its expands;
+    """`{id(p): (p, [N, *p.shape])}`: each broadcast parameter's per-sample gradients, summed over its expands;
     and the ids of the parameters with an expand that does not add the batch dimension."""
     summed: dict[int, tuple[Tensor, Tensor]] = {}
     failed: set[int] = set()

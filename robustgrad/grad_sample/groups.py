@@ -16,10 +16,10 @@ __all__ = ["SampleGroups", "check_per_sample_loss", "NOT_ATTACHED"]
 
 @dataclass(frozen=True)
 class SampleGroups:
-    """``N`` samples split into ``G`` contiguous near-equal groups.
+    """`N` samples split into `G` contiguous near-equal groups.
 
-    Like :func:`torch.tensor_split`: the first ``N % G`` groups hold ``ceil(N / G)`` samples, the
-    others ``floor(N / G)``. ``SampleGroups(N, N)`` is one group per sample.
+    Like `torch.tensor_split`: the first `N % G` groups hold `ceil(N / G)` samples, the
+    others `floor(N / G)`. `SampleGroups(N, N)` is one group per sample.
     """
 
     num_samples: int
@@ -49,7 +49,7 @@ class SampleGroups:
         return self.num_groups == self.num_samples
 
     def stack(self, x: Tensor) -> Tensor:
-        """``[N, ...] -> [G, max_size, ...]``, the shorter groups padded with zero rows."""
+        """`[N, ...] -> [G, max_size, ...]`, the shorter groups padded with zero rows."""
         n, g, m = self.num_samples, self.num_groups, self.max_size
         if n == g * m:
             return x.reshape(g, m, *x.shape[1:])
@@ -60,19 +60,19 @@ class SampleGroups:
         return torch.cat([head, tail], dim=0)
 
     def bounds(self) -> np.ndarray:
-        """``(G + 1,)`` int64, read-only: group ``g`` is samples ``bounds[g]:bounds[g + 1]``."""
+        """`(G + 1,)` int64, read-only: group `g` is samples `bounds[g]:bounds[g + 1]`."""
         return _bounds(self.num_samples, self.num_groups)
 
     def sample_weights(self, like: Tensor) -> Tensor:
-        """``[N]``: ``1 / |B_g|`` of each sample's group (the block-mean weights)."""
+        """`[N]`: `1 / |B_g|` of each sample's group (the block-mean weights)."""
         return _sample_weights(self.num_samples, self.num_groups, like.dtype, like.device)
 
     def group_index(self, like: Tensor) -> Tensor:
-        """``[N]``: the group of each sample."""
+        """`[N]`: the group of each sample."""
         return _group_index(self.num_samples, self.num_groups, like.device)
 
     def mean_matrix(self, like: Tensor) -> Tensor:
-        """``[G, N]`` with ``M[g, n] = 1/|B_g|`` for ``n`` in group ``g``: block means as ``M @ l``."""
+        """`[G, N]` with `M[g, n] = 1/|B_g|` for `n` in group `g`: block means as `M @ l`."""
         return _mean_matrix(self.num_samples, self.num_groups, like.dtype, like.device)
 
 
@@ -107,16 +107,16 @@ NOT_ATTACHED = (
 
 
 def check_per_sample_loss(loss: object, *, min_samples: int, why: str) -> Tensor:
-    """Validate a per-sample loss ``[N]`` on a graph (GMOMOptimizer and GradientTailProbe take one).
+    """Validate a per-sample loss `[N]` on a graph (GMOMOptimizer and GradientTailProbe take one).
 
     Args:
         loss: the candidate.
         min_samples: the smallest N the caller can use.
-        why: what needs ``min_samples`` samples and what to do, for the error message.
+        why: what needs `min_samples` samples and what to do, for the error message.
 
     Raises:
-        TypeError: not a tensor. ValueError: not 1-D, fewer than ``min_samples`` samples, or not
-        attached to a graph (``requires_grad=False``).
+        TypeError: not a tensor. ValueError: not 1-D, fewer than `min_samples` samples, or not
+        attached to a graph (`requires_grad=False`).
     """
     if not isinstance(loss, Tensor):
         raise TypeError(f"per_sample_loss must be a torch.Tensor of shape [N], got {type(loss).__name__}")

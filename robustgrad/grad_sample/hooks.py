@@ -16,7 +16,7 @@ from robustgrad.grad_sample.graph import record_call, watched
 
 
 class Recorder(Protocol):
-    """What the hooks need of an engine (:class:`~robustgrad.grad_sample.GroupGradients`): whether it records."""
+    """What the hooks need of an engine (`GroupGradients`): whether it records."""
 
     recording: bool
 
@@ -78,7 +78,7 @@ def _remove_all(handles: list[torch.utils.hooks.RemovableHandle]) -> None:
 
 
 class Watch:
-    """What watches given models: their ``nn.Linear`` layers by weight (their calls are read off the graph, no
+    """What watches given models: their `nn.Linear` layers by weight (their calls are read off the graph, no
     hook), and forward hooks on the other watched layers, attached only while the models run with grad enabled
     and the engine records: a forward pre-hook on each model (if it has such layers) switches them. A no-grad
     forward (a rollout, an evaluation) then costs one check per model call; paused, nothing. Holds its engine

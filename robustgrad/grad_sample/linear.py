@@ -1,5 +1,5 @@
 """nn.Linear: group gradients as one batched matmul, per-sample norms and Grams from one backward (no
-per-sample tensor: ``|delta_n a_n^T|^2 = |a_n|^2 |delta_n|^2``)."""
+per-sample tensor: `|delta_n a_n^T|^2 = |a_n|^2 |delta_n|^2`)."""
 
 from __future__ import annotations
 
@@ -65,10 +65,10 @@ def _linear_grams(layer: nn.Linear, a: Tensor, delta: Tensor) -> Optional[dict[n
 
 
 def _weight_and_bias(layer: nn.Linear) -> tuple[nn.Parameter, Optional[nn.Parameter]]:
-    """The layer's parameters, read without ``nn.Module.__getattr__`` (the hot path: see :mod:`robustgrad._compat`)."""
+    """The layer's parameters, read without `nn.Module.__getattr__` (the hot path: see `robustgrad._compat`)."""
     return _compat.own_parameter(layer, "weight"), _compat.own_parameter(layer, "bias")
 
 
 def _flat_batch(x: Tensor, features: int) -> Tensor:
-    """``[N, *, features] -> [N, T, features]``."""
+    """`[N, *, features] -> [N, T, features]`."""
     return x.reshape(x.shape[0], -1, features)

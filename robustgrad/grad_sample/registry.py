@@ -44,15 +44,15 @@ def _registrar(table: dict[type[nn.Module], Callable], layer_types: tuple[type[n
 
 
 def register_per_sample_grad(*layer_types: type[nn.Module]) -> Callable[[GradSampler], GradSampler]:
-    """Register ``fn(layer, activations, backprops, groups) -> {param: grads [G, *shape]}`` for layer types."""
+    """Register `fn(layer, activations, backprops, groups) -> {param: grads [G, *shape]}` for layer types."""
     return _registrar(GRAD_SAMPLERS, layer_types)
 
 
 def register_per_sample_sq_norm(*layer_types: type[nn.Module]) -> Callable[[SqNormSampler], SqNormSampler]:
-    """Register ``fn(layer, activations, backprops) -> {param: squared per-sample norms [N]}`` for layer types."""
+    """Register `fn(layer, activations, backprops) -> {param: squared per-sample norms [N]}` for layer types."""
     return _registrar(SQ_NORM_SAMPLERS, layer_types)
 
 
 def register_per_sample_gram(*layer_types: type[nn.Module]) -> Callable[[GramSampler], GramSampler]:
-    """Register ``fn(layer, activations, backprops) -> {param: Gram matrix [N, N]}`` for layer types."""
+    """Register `fn(layer, activations, backprops) -> {param: Gram matrix [N, N]}` for layer types."""
     return _registrar(GRAM_SAMPLERS, layer_types)

@@ -5,10 +5,10 @@ Critic: obs → 64 → tanh → 64 → tanh → V(s). Orthogonal initialisation 
 layers, 0.01 for the actor's head (near-zero initial means) and 1.0 for the critic's head.
 
 The Gaussian log-density, entropy and KL are written out instead of going through
-``torch.distributions.Normal``: it keeps the rollout's per-step work to one forward pass and
+`torch.distributions.Normal`: it keeps the rollout's per-step work to one forward pass and
 avoids building distribution objects in the hot path.
 
-The rollout reads the frozen policy through :func:`numpy_mean`: μ(s) in NumPy on a copy of the
+The rollout reads the frozen policy through `numpy_mean`: μ(s) in NumPy on a copy of the
 weights taken once per iteration, a fifth of the cost of a torch forward for one observation.
 """
 
@@ -34,7 +34,7 @@ _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 def layer_init(layer: nn.Linear, gain: float = HIDDEN_GAIN) -> nn.Linear:
-    """Orthogonal weights with ``gain``, zero bias; returns the layer."""
+    """Orthogonal weights with `gain`, zero bias; returns the layer."""
     nn.init.orthogonal_(layer.weight, gain)
     nn.init.zeros_(layer.bias)
     return layer
@@ -51,7 +51,7 @@ def _mlp(in_dim: int, out_dim: int, hidden: int, head_gain: float) -> nn.Sequent
 
 
 def _linear_layers(mlp: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``(Wᵀ, b)`` copies of the Linear layers of an :func:`_mlp` (its other layers are its tanh)."""
+    """`(Wᵀ, b)` copies of the Linear layers of an `_mlp` (its other layers are its tanh)."""
     kinds = [type(layer) for layer in mlp]
     if kinds[1::2] != [nn.Tanh] * (len(mlp) // 2) or any(kind is not nn.Linear for kind in kinds[::2]):
         raise TypeError(f"expected Linear layers with Tanh between them, got {[kind.__name__ for kind in kinds]}")
@@ -59,10 +59,10 @@ def _linear_layers(mlp: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def numpy_mean(actor: "Actor") -> Callable[[np.ndarray], np.ndarray]:
-    """μ(s) of the actor's current weights as a NumPy function ``[E, obs_dim] → [E, act_dim]``.
+    """μ(s) of the actor's current weights as a NumPy function `[E, obs_dim] → [E, act_dim]`.
 
     The weights are copied now: later updates of the actor do not reach the function (the rollout's
-    sampling policy π₀ is frozen). float32 in, float32 out; equal to ``actor(obs)`` up to rounding.
+    sampling policy π₀ is frozen). float32 in, float32 out; equal to `actor(obs)` up to rounding.
     """
     *hidden, (w_out, b_out) = _linear_layers(actor.mean)
 
@@ -89,7 +89,7 @@ class Actor(nn.Module):
         self.log_std = nn.Parameter(torch.zeros(act_dim))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """Action means μ(s): ``[N, obs_dim] → [N, act_dim]``."""
+        """Action means μ(s): `[N, obs_dim] → [N, act_dim]`."""
         return self.mean(obs)
 
 
@@ -106,15 +106,17 @@ class Critic(nn.Module):
         self.value = _mlp(obs_dim, 1, hidden, CRITIC_HEAD_GAIN)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """Values: ``[N, obs_dim] → [N]``."""
+        """Values: `[N, obs_dim] → [N]`."""
         return self.value(obs).squeeze(-1)
 
 
 def gaussian_log_prob(action: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
-    r"""Log-density of a diagonal Gaussian, summed over action dimensions: ``[N, A] → [N]``.
+    r"""Log-density of a diagonal Gaussian, summed over action dimensions: `[N, A] → [N]`.
 
-    .. math:: \log \pi(a|s) = -\sum_j \Big[ \tfrac12 \big(\tfrac{a_j - \mu_j}{\sigma_j}\big)^2
-              + \log \sigma_j + \tfrac12 \log 2\pi \Big]
+    $$
+    \log \pi(a|s) = -\sum_j \Big[ \tfrac12 \big(\tfrac{a_j - \mu_j}{\sigma_j}\big)^2
+          + \log \sigma_j + \tfrac12 \log 2\pi \Big]
+    $$
     """
     log_std = log_std.expand_as(mean)  # one expand: per-sample log-std gradients from one backward (grad_sample)
     z = (action - mean) * torch.exp(-log_std)
@@ -122,9 +124,11 @@ def gaussian_log_prob(action: torch.Tensor, mean: torch.Tensor, log_std: torch.T
 
 
 def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
-    r"""Entropy of a diagonal Gaussian: log-std ``[A]`` → a scalar, or ``[N, A]`` → ``[N]`` (per state).
+    r"""Entropy of a diagonal Gaussian: log-std `[A]` → a scalar, or `[N, A]` → `[N]` (per state).
 
-    .. math:: H = \sum_j \big(\log \sigma_j + \tfrac12 + \tfrac12 \log 2\pi\big)
+    $$
+    H = \sum_j \big(\log \sigma_j + \tfrac12 + \tfrac12 \log 2\pi\big)
+    $$
     """
     return (log_std + 0.5 + _LOG_SQRT_2PI).sum(-1)
 
@@ -132,10 +136,12 @@ def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
 def gaussian_kl(
     mean_p: torch.Tensor, log_std_p: torch.Tensor, mean_q: torch.Tensor, log_std_q: torch.Tensor
 ) -> torch.Tensor:
-    r"""KL(p ‖ q) of two diagonal Gaussians per state: means ``[N, A]``, log-stds ``[A]`` → ``[N]``.
+    r"""KL(p ‖ q) of two diagonal Gaussians per state: means `[N, A]`, log-stds `[A]` → `[N]`.
 
-    .. math:: \mathrm{KL}(p\|q) = \sum_j \Big[ \log\tfrac{\sigma_{q,j}}{\sigma_{p,j}}
-              + \frac{\sigma_{p,j}^2 + (\mu_{p,j} - \mu_{q,j})^2}{2\sigma_{q,j}^2} - \tfrac12 \Big]
+    $$
+    \mathrm{KL}(p\|q) = \sum_j \Big[ \log\tfrac{\sigma_{q,j}}{\sigma_{p,j}}
+          + \frac{\sigma_{p,j}^2 + (\mu_{p,j} - \mu_{q,j})^2}{2\sigma_{q,j}^2} - \tfrac12 \Big]
+    $$
     """
     var_p, var_q = torch.exp(2.0 * log_std_p), torch.exp(2.0 * log_std_q)
     return (log_std_q - log_std_p + (var_p + (mean_p - mean_q).square()) / (2.0 * var_q) - 0.5).sum(-1)

@@ -1,24 +1,24 @@
 """The gradient-distribution analysis of App. E, recorded inside the PPO loop.
 
-- **On-policy** (``--probe``): every ``probe_every``-th iteration, before any update, on the first
+- **On-policy** (`--probe`): every `probe_every`-th iteration, before any update, on the first
   minibatch (64 samples) with both networks frozen: a tail report of the actor's per-sample loss
   (scalars: advantage, ratio) and of the critic's (scalar: the raw advantage R̂ - V). The probe splits each
   scalar by sign, which gives the paper's negative vs positive advantages.
-- **Off-policy** (``--probe-offpolicy-at I1,I2,...``): at those iterations, a report before every
-  one of the ``epochs × minibatches`` (320) critic steps and actor steps, on that step's minibatch.
+- **Off-policy** (`--probe-offpolicy-at I1,I2,...`): at those iterations, a report before every
+  one of the `epochs × minibatches` (320) critic steps and actor steps, on that step's minibatch.
 - **Progressive heuristics** (Sec. 4.3): in an unclipped configuration (PPO-NoClip, or
   Robust-PPO-NoClip), each off-policy step also records the gradients recomputed with PPO's
-  heuristics added one at a time, using the ``ppo`` preset's values: ratio clipping (actor, Eq. 2,
+  heuristics added one at a time, using the `ppo` preset's values: ratio clipping (actor, Eq. 2,
   ε = 0.2) or value clipping (critic, Eq. 4, ε = 0.2), then gradient clipping on top (norm 0.5).
   Gradient clipping is applied to each sample's gradient: clipping the minibatch mean would scale
   every sample alike and leave the tail statistics unchanged. The update itself still uses the
   unclipped loss.
 
-Each report is one line of tails.jsonl: ``iteration``, ``phase`` (``"on-policy"`` /
-``"off-policy"``), ``step`` (index of the network's optimizer step in that iteration, 0 for
-on-policy), ``network`` (``"actor"`` / ``"critic"``), ``variant`` (``"update"`` for the loss the run
-optimises; ``"ratio-clip"``, ``"value-clip"``, ``"ratio-clip+grad-clip"``, ``"value-clip+grad-clip"``
-for the progressive analysis), then the probe's ``TailReport.to_dict()`` fields.
+Each report is one line of tails.jsonl: `iteration`, `phase` (`"on-policy"` /
+`"off-policy"`), `step` (index of the network's optimizer step in that iteration, 0 for
+on-policy), `network` (`"actor"` / `"critic"`), `variant` (`"update"` for the loss the run
+optimises; `"ratio-clip"`, `"value-clip"`, `"ratio-clip+grad-clip"`, `"value-clip+grad-clip"`
+for the progressive analysis), then the probe's `TailReport.to_dict()` fields.
 """
 
 from __future__ import annotations
@@ -64,8 +64,8 @@ class TailProtocol:
     # --- the loop's hooks: the training loop calls them at every iteration and step; they measure when due ---
 
     def begin(self, iteration: int, *, on_policy: Optional[bool] = None, off_policy: Optional[bool] = None) -> None:
-        """Start ``iteration``: on-policy reports are due every ``probe_every``-th iteration with ``--probe``,
-        off-policy ones at ``--probe-offpolicy-at`` (or as given)."""
+        """Start `iteration`: on-policy reports are due every `probe_every`-th iteration with `--probe`,
+        off-policy ones at `--probe-offpolicy-at` (or as given)."""
         self.iteration = iteration
         self.on_policy_due = (self.args.probe and (iteration - 1) % self.args.probe_every == 0
                               if on_policy is None else on_policy)
@@ -73,8 +73,8 @@ class TailProtocol:
         self._records = []
 
     def before_value_epoch(self, epoch: int, first: torch.Tensor, batch: Any) -> None:
-        """The on-policy reports, before the first critic step (``first``: the indices of epoch 0's first
-        minibatch; ``batch``: the iteration's :class:`~robustgrad.ppo.train.Batch`)."""
+        """The on-policy reports, before the first critic step (`first`: the indices of epoch 0's first
+        minibatch; `batch`: the iteration's `Batch`)."""
         if epoch == 0 and self.on_policy_due:
             self._records += self.on_policy(self.iteration, batch.obs[first], batch.actions[first],
                                             batch.old_log_prob[first], batch.advantages[first], batch.values[first],
@@ -99,7 +99,7 @@ class TailProtocol:
     # --- the reports ---
 
     def _probes(self) -> tuple[GradientTailProbe, GradientTailProbe]:
-        """The two probes, built on first use after :meth:`release` (their directions are seeded, so a
+        """The two probes, built on first use after `release` (their directions are seeded, so a
         rebuilt probe tests the same ones)."""
         if self._actor_probe is None or self._critic_probe is None:
             self._actor_probe = GradientTailProbe(self.actor)
@@ -117,8 +117,8 @@ class TailProtocol:
     def _reports(self, probe: GradientTailProbe, network: str, where: tuple[int, str, int],
                  update_loss: Callable[[], torch.Tensor], heuristic: Optional[tuple[str, Callable[[], torch.Tensor]]],
                  scalars: dict[str, torch.Tensor]) -> list[dict[str, Any]]:
-        """Report of the update loss; with ``heuristic = (name, loss)``, also of that clipped loss, then of it
-        with each sample's gradient clipped to PPO's norm (the probe's ``max_grad_norm``)."""
+        """Report of the update loss; with `heuristic = (name, loss)`, also of that clipped loss, then of it
+        with each sample's gradient clipped to PPO's norm (the probe's `max_grad_norm`)."""
         iteration, phase, step = where
 
         def record(report: Any, variant: str) -> dict[str, Any]:
@@ -174,7 +174,7 @@ class TailProtocol:
 
     def on_policy(self, iteration: int, obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor,
                   advantages: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor) -> list[dict[str, Any]]:
-        """Actor and critic reports on one minibatch before the iteration's first update (then :meth:`release`)."""
+        """Actor and critic reports on one minibatch before the iteration's first update (then `release`)."""
         where = (iteration, "on-policy", 0)
         records = (self._actor_reports(where, obs, actions, old_log_prob, advantages)
                    + self._critic_reports(where, obs, old_values, returns))
@@ -183,10 +183,10 @@ class TailProtocol:
 
     def actor_step(self, iteration: int, step: int, obs: torch.Tensor, actions: torch.Tensor,
                    old_log_prob: torch.Tensor, advantages: torch.Tensor) -> list[dict[str, Any]]:
-        """Actor reports before policy-phase step ``step`` (off-policy; :meth:`release` after the iteration)."""
+        """Actor reports before policy-phase step `step` (off-policy; `release` after the iteration)."""
         return self._actor_reports((iteration, "off-policy", step), obs, actions, old_log_prob, advantages)
 
     def critic_step(self, iteration: int, step: int, obs: torch.Tensor, old_values: torch.Tensor,
                     returns: torch.Tensor) -> list[dict[str, Any]]:
-        """Critic reports before value-phase step ``step`` (off-policy; :meth:`release` after the iteration)."""
+        """Critic reports before value-phase step `step` (off-policy; `release` after the iteration)."""
         return self._critic_reports((iteration, "off-policy", step), obs, old_values, returns)

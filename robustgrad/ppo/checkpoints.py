@@ -1,6 +1,6 @@
-"""Checkpoints of a run (``RUN_DIR/checkpoint.pt``) and the state they hold: networks, optimizers, the envs'
-normalisation statistics, the RNG states. Written atomically (:func:`~robustgrad.ppo.rundir.atomic_write`), read
-with ``weights_only=True`` (a foreign file runs no code)."""
+"""Checkpoints of a run (`RUN_DIR/checkpoint.pt`) and the state they hold: networks, optimizers, the envs'
+normalisation statistics, the RNG states. Written atomically (`atomic_write`), read
+with `weights_only=True` (a foreign file runs no code)."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ __all__ = [
 ]
 
 CHECKPOINT_FORMAT = 1
-"""Version of the checkpoint layout (``checkpoint["format"]``)."""
+"""Version of the checkpoint layout (`checkpoint["format"]`)."""
 CHECKPOINT_KEYS = frozenset(
     {"format", "iteration", "global_step", "config", "actor", "critic", "actor_optimizer",
      "critic_optimizer", "normalization", "rng"}
@@ -35,12 +35,12 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    """``torch.save`` to a temporary file, fsync, ``os.replace``: the old or the new file, never half of one."""
+    """`torch.save` to a temporary file, fsync, `os.replace`: the old or the new file, never half of one."""
     atomic_write(path, lambda file: torch.save(state, file))
 
 
 def load_checkpoint(path: Path) -> dict[str, Any] | None:
-    """The checkpoint at ``path`` (``weights_only=True``: a foreign file runs no code), or None if absent.
+    """The checkpoint at `path` (`weights_only=True`: a foreign file runs no code), or None if absent.
 
     Raises:
         CheckpointError: the file is unreadable, not a checkpoint, or of another layout.
@@ -74,7 +74,7 @@ def rng_state() -> dict[str, Any]:
 
 
 def set_rng_state(state: dict[str, Any]) -> None:
-    """Restore :func:`rng_state`'s output."""
+    """Restore `rng_state`'s output."""
     torch.set_rng_state(state["torch"])
     numpy_state = state["numpy"]
     np.random.set_state((numpy_state["kind"], numpy_state["keys"].numpy().astype(np.uint32), numpy_state["pos"],
@@ -84,9 +84,9 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 def run_state(args: Args, iteration: int, global_step: int, networks: dict[str, torch.nn.Module],
               optimizers: dict[str, torch.optim.Optimizer], envs: Any) -> dict[str, Any]:
-    """The checkpoint after ``iteration``: networks, optimizers (GMOM's inner state included), the envs'
-    normalisation statistics, the RNG states and the progress (``networks``: ``actor``, ``critic``;
-    ``optimizers``: ``actor_optimizer``, ``critic_optimizer``)."""
+    """The checkpoint after `iteration`: networks, optimizers (GMOM's inner state included), the envs'
+    normalisation statistics, the RNG states and the progress (`networks`: `actor`, `critic`;
+    `optimizers`: `actor_optimizer`, `critic_optimizer`)."""
     return {
         "format": CHECKPOINT_FORMAT,
         "iteration": iteration,
@@ -101,7 +101,7 @@ def run_state(args: Args, iteration: int, global_step: int, networks: dict[str, 
 
 def restore_run_state(checkpoint: dict[str, Any], networks: dict[str, torch.nn.Module],
                       optimizers: dict[str, torch.optim.Optimizer], envs: Any) -> tuple[int, int]:
-    """Load :func:`run_state`'s checkpoint into the run's objects; returns its ``(iteration, global_step)``."""
+    """Load `run_state`'s checkpoint into the run's objects; returns its `(iteration, global_step)`."""
     for name, module in {**networks, **optimizers}.items():
         module.load_state_dict(checkpoint[name])
     for env, state in zip(envs.envs, checkpoint["normalization"]):
@@ -120,7 +120,7 @@ def to_tensors(tree: Any) -> Any:
 
 
 def to_arrays(tree: Any) -> Any:
-    """tensors → numpy arrays, recursively through dicts (the inverse of :func:`to_tensors`)."""
+    """tensors → numpy arrays, recursively through dicts (the inverse of `to_tensors`)."""
     if isinstance(tree, dict):
         return {key: to_arrays(value) for key, value in tree.items()}
     if isinstance(tree, torch.Tensor):

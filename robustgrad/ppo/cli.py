@@ -1,9 +1,9 @@
-"""Console scripts of the reference PPO: ``robustgrad-ppo`` (train), ``robustgrad-eval`` (evaluate a run),
-``robustgrad-offpolicy`` (the off-policy protocol from a run's snapshots). ``robustgrad-plot`` and ``robustgrad-sweep``
-are the experiments layer's (:mod:`robustgrad.experiments.cli`, :mod:`robustgrad.experiments.sweep`).
+"""Console scripts of the reference PPO: `robustgrad-ppo` (train), `robustgrad-eval` (evaluate a run),
+`robustgrad-offpolicy` (the off-policy protocol from a run's snapshots). `robustgrad-plot` and `robustgrad-sweep`
+are the experiments layer's (`robustgrad.experiments.cli`, `robustgrad.experiments.sweep`).
 
 Bad input (unknown env id or algo, non-positive steps, a run directory that holds another run, a
-corrupt checkpoint, ...) ends with a one-line ``<prog>: error: ...`` on stderr and exit status 2.
+corrupt checkpoint, ...) ends with a one-line `<prog>: error: ...` on stderr and exit status 2.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ __all__ = ["eval_main", "fail", "parse_train_args", "offpolicy_main", "train_mai
 
 def _user_errors() -> tuple[type[Exception], ...]:
     """The errors that end in one line: a bad config, env id, run directory or checkpoint (imported when one is
-    raised, so that ``--help`` answers without importing torch or the env factories)."""
+    raised, so that `--help` answers without importing torch or the env factories)."""
     from integrations import UnknownEnvError
     from robustgrad.ppo.checkpoints import CheckpointError
 
@@ -40,23 +40,23 @@ _WRITE_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM
 
 
 def help_text(doc: Optional[str]) -> str:
-    """A docstring as ``--help`` shows it: without reStructuredText's double backticks."""
+    """A docstring as `--help` shows it: without reStructuredText's double backticks."""
     return (doc or "").replace("``", "")
 
 
 def fail(prog: str, exc: BaseException | str) -> NoReturn:
-    """End the command with one line ``<prog>: error: ...`` on stderr and exit status 2."""
+    """End the command with one line `<prog>: error: ...` on stderr and exit status 2."""
     message = " ".join(str(exc).split())
     print(f"{prog}: error: {message}", file=sys.stderr)
     sys.exit(2)
 
 
 def parse_train_args(argv: list[str]) -> Args:
-    """Args from a command line: ``--algo`` picks the preset whose values are the defaults.
+    """Args from a command line: `--algo` picks the preset whose values are the defaults.
 
-    With ``--resume`` and a run directory that holds a run, the stored config is the default
-    instead, so ``--run-dir DIR --resume`` alone continues the run; a flag that contradicts the
-    stored config is reported by :func:`~robustgrad.ppo.rundir.prepare_run_dir`.
+    With `--resume` and a run directory that holds a run, the stored config is the default
+    instead, so `--run-dir DIR --resume` alone continues the run; a flag that contradicts the
+    stored config is reported by `prepare_run_dir`.
     """
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--algo", default="ppo")
@@ -105,7 +105,7 @@ COMPILE_NOTICE_S = 3.0
 
 def _warm_up_kernels() -> None:
     """Compile (or load from numba's cache) the median kernels before training, saying so when that takes a while:
-    the first run of a fresh install that skipped ``scripts/setup.sh``'s warm-up, or a machine with no writable
+    the first run of a fresh install that skipped `scripts/setup.sh`'s warm-up, or a machine with no writable
     cache."""
     from robustgrad import _kernels
 
@@ -120,9 +120,9 @@ def _warm_up_kernels() -> None:
 
 
 def _check_resumable(run_dir: Path) -> None:
-    """``--resume`` needs a run to continue: a missing or empty directory (a typo, most often) is an error here, where a
-    fresh run with every default would otherwise start in silence (``robustgrad-sweep`` passes ``--resume`` to start
-    or continue each point, through :func:`parse_train_args`, and is not affected)."""
+    """`--resume` needs a run to continue: a missing or empty directory (a typo, most often) is an error here, where a
+    fresh run with every default would otherwise start in silence (`robustgrad-sweep` passes `--resume` to start
+    or continue each point, through `parse_train_args`, and is not affected)."""
     if not (run_dir / rundir.CONFIG).exists():
         state = "does not exist" if not run_dir.exists() else "holds no run"
         raise rundir.RunDirError(f"--resume: {run_dir} {state}; give the --run-dir of an existing run, or drop "
@@ -138,7 +138,7 @@ def _finished(args: Args) -> bool:
 
 
 def train_main(argv: Optional[list[str]] = None) -> None:
-    """``robustgrad-ppo``: train a preset (``--help``: every option; ``--list-envs``: MuJoCo and dm-control tasks)."""
+    """`robustgrad-ppo`: train a preset (`--help`: every option; `--list-envs`: MuJoCo and dm-control tasks)."""
     argv = sys.argv[1:] if argv is None else argv
     if "--list-envs" in argv:
         from integrations import list_envs
@@ -174,7 +174,7 @@ def train_main(argv: Optional[list[str]] = None) -> None:
 
 
 def eval_main(argv: Optional[list[str]] = None) -> None:
-    """``robustgrad-eval RUN_DIR [--episodes N] [--seed S]``: prints one line per episode, then the JSON summary."""
+    """`robustgrad-eval RUN_DIR [--episodes N] [--seed S]`: prints one line per episode, then the JSON summary."""
     parser = argparse.ArgumentParser(prog="robustgrad-eval", description=help_text(eval_main.__doc__))
     parser.add_argument("run_dir", help="run directory written by robustgrad-ppo")
     parser.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
@@ -195,7 +195,7 @@ def eval_main(argv: Optional[list[str]] = None) -> None:
 
 
 def offpolicy_main(argv: Optional[list[str]] = None) -> None:
-    """``robustgrad-offpolicy RUN_DIR [--iteration K ...]``: the off-policy protocol (App. E) replayed from the run's
+    """`robustgrad-offpolicy RUN_DIR [--iteration K ...]`: the off-policy protocol (App. E) replayed from the run's
     snapshots, at the stages chosen from its returns (init, ~50 % and max return) or at the given iterations,
     written to RUN_DIR/offpolicy.jsonl; prints the stages."""
     parser = argparse.ArgumentParser(prog="robustgrad-offpolicy", description=help_text(offpolicy_main.__doc__))

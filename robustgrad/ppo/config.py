@@ -1,19 +1,19 @@
 """The one configuration of the reference PPO, and its presets.
 
-Every variant of the paper is a preset of :class:`Args` (never a copy of the training loop):
+Every variant of the paper is a preset of `Args` (never a copy of the training loop):
 
 =====================  ==========================================================================
-preset                 what differs from ``ppo`` (paper Table 1)
+preset                 what differs from `ppo` (paper Table 1)
 =====================  ==========================================================================
-``ppo``                ratio clip 0.2 (Eq. 2), value clip 0.2 (Eq. 4), grad-norm clip 0.5, lr 3e-4
-``ppo-noclip``         none of the three clippings (Eq. 1 and Eq. 3), lr 8e-5
-``robust-ppo-noclip``  ``ppo-noclip`` with Block-GMOM (Alg. 1) on the actor and on the critic,
+`ppo`                ratio clip 0.2 (Eq. 2), value clip 0.2 (Eq. 4), grad-norm clip 0.5, lr 3e-4
+`ppo-noclip`         none of the three clippings (Eq. 1 and Eq. 3), lr 8e-5
+`robust-ppo-noclip`  `ppo-noclip` with Block-GMOM (Alg. 1) on the actor and on the critic,
                        SGD (lr 1) per block, Adam outside, 8 blocks, 100 Weiszfeld iterations
-``a2c``                actor-critic loss −log π(a|s)·Â (App. A), no importance ratio, one pass:
+`a2c`                actor-critic loss −log π(a|s)·Â (App. A), no importance ratio, one pass:
                        one epoch of the batch in 32 minibatches per network, so that every sample
                        is used exactly once and the probe sees 64-sample minibatches like PPO's;
                        lr 3e-4 and grad-norm clip 0.5 (OpenAI Baselines' A2C; the paper gives none)
-``ppo-advclip``        ``ppo`` with advantage clipping (Sec. 4.1), automatic lower threshold
+`ppo-advclip`        `ppo` with advantage clipping (Sec. 4.1), automatic lower threshold
 =====================  ==========================================================================
 
 All presets: 2048 steps per iteration, 32 minibatches (64 samples), 10 value epochs and 10 policy
@@ -158,7 +158,7 @@ PRESETS: dict[str, Args] = {
     ),
     "ppo-advclip": Args(algo="ppo-advclip", adv_clip_lower="auto"),
 }
-"""The paper's variants, keyed by ``--algo``."""
+"""The paper's variants, keyed by `--algo`."""
 
 ALGOS: tuple[str, ...] = tuple(PRESETS)
 
@@ -168,7 +168,7 @@ class ConfigError(ValueError):
 
 
 def preset(algo: str, **overrides: Any) -> Args:
-    """A fresh copy of preset ``algo`` with ``overrides`` applied.
+    """A fresh copy of preset `algo` with `overrides` applied.
 
     Examples:
         >>> preset("ppo-noclip", env="Hopper-v5").learning_rate
@@ -180,7 +180,7 @@ def preset(algo: str, **overrides: Any) -> Args:
 
 
 def validate(args: Args) -> None:
-    """Raise :class:`ConfigError` (one line, naming the option and its value) for a configuration that cannot run."""
+    """Raise `ConfigError` (one line, naming the option and its value) for a configuration that cannot run."""
     if args.algo not in PRESETS:
         raise ConfigError(f"unknown algo {args.algo!r}; choose one of {', '.join(ALGOS)}")
     positive = ("total_steps", "steps_per_iteration", "num_envs", "num_minibatches", "torch_threads",

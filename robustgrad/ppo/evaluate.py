@@ -23,11 +23,11 @@ def evaluate(
     seed: Optional[int] = None,
     progress: Optional[Callable[[int, float, int], None]] = None,
 ) -> dict[str, Any]:
-    """Run ``episodes`` episodes of the checkpoint's policy mean μ(s) and return their returns.
+    """Run `episodes` episodes of the checkpoint's policy mean μ(s) and return their returns.
 
     The environment has the run's wrapper stack, with the observation statistics of the first
     training copy loaded from the checkpoint and frozen; returns are the task's own
-    (``RecordEpisodeStatistics``, before reward scaling).
+    (`RecordEpisodeStatistics`, before reward scaling).
 
     Args:
         run_dir: a run directory with config.json and checkpoint.pt.
@@ -36,11 +36,11 @@ def evaluate(
         progress: called with (episode index, return, length) after each episode.
 
     Returns:
-        ``{"mean_return", "std_return", "episodes", "returns"}``.
+        `{"mean_return", "std_return", "episodes", "returns"}`.
 
     Raises:
-        RunDirError: ``run_dir`` holds no run. CheckpointError: no or a corrupt checkpoint.
-        ValueError: ``episodes`` is not positive.
+        RunDirError: `run_dir` holds no run. CheckpointError: no or a corrupt checkpoint.
+        ValueError: `episodes` is not positive.
     """
     if episodes < 1:
         raise ValueError(f"--episodes must be positive, got {episodes}")

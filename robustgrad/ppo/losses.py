@@ -1,7 +1,7 @@
-"""Per-sample losses of the paper (Sec. 2, App. A): each returns a ``[N]`` vector, not reduced.
+"""Per-sample losses of the paper (Sec. 2, App. A): each returns a `[N]` vector, not reduced.
 
 Both aggregators share them: the plain presets average the vector and backpropagate, Block-GMOM
-(``GMOMOptimizer.backward``) takes the vector itself. Objectives that the paper maximises are
+(`GMOMOptimizer.backward`) takes the vector itself. Objectives that the paper maximises are
 negated here so that every function is a loss to minimise.
 """
 
@@ -25,7 +25,7 @@ __all__ = [
 def ratio_surrogate_loss(ratio: torch.Tensor, advantages: torch.Tensor) -> torch.Tensor:
     r"""Importance-weighted surrogate of PPO-NoClip, negated.
 
-    Eq. 1:  :math:`\ell_i = -\rho_i \hat A_i`, with :math:`\rho_i = \pi_\theta(a_i|s_i) / \pi_0(a_i|s_i)`.
+    Eq. 1:  $\ell_i = -\rho_i \hat A_i$, with $\rho_i = \pi_\theta(a_i|s_i) / \pi_0(a_i|s_i)$.
     """
     return -(ratio * advantages)
 
@@ -33,7 +33,7 @@ def ratio_surrogate_loss(ratio: torch.Tensor, advantages: torch.Tensor) -> torch
 def clipped_surrogate_loss(ratio: torch.Tensor, advantages: torch.Tensor, epsilon: float) -> torch.Tensor:
     r"""PPO's clipped surrogate, negated.
 
-    Eq. 2:  :math:`\ell_i = -\min\big(\rho_i \hat A_i,\ \mathrm{clip}(\rho_i, 1-\epsilon, 1+\epsilon)\, \hat A_i\big)`.
+    Eq. 2:  $\ell_i = -\min\big(\rho_i \hat A_i,\ \mathrm{clip}(\rho_i, 1-\epsilon, 1+\epsilon)\, \hat A_i\big)$.
     """
     return -torch.min(ratio * advantages, torch.clamp(ratio, 1.0 - epsilon, 1.0 + epsilon) * advantages)
 
@@ -41,7 +41,7 @@ def clipped_surrogate_loss(ratio: torch.Tensor, advantages: torch.Tensor, epsilo
 def a2c_policy_loss(log_prob: torch.Tensor, advantages: torch.Tensor) -> torch.Tensor:
     r"""The naive actor-critic (A2C) objective, negated: no importance ratio.
 
-    App. A, Eq. (aA2C):  :math:`\ell_i = -\log \pi_\theta(a_i|s_i)\, \hat A_i`.
+    App. A, Eq. (aA2C):  $\ell_i = -\log \pi_\theta(a_i|s_i)\, \hat A_i$.
     """
     return -(log_prob * advantages)
 
@@ -49,7 +49,7 @@ def a2c_policy_loss(log_prob: torch.Tensor, advantages: torch.Tensor) -> torch.T
 def value_regression_loss(values: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     r"""Regression of the critic to its targets.
 
-    Eq. 3:  :math:`\ell_i = \big(V_\theta(s_i) - V_{trg}(s_i)\big)^2`.
+    Eq. 3:  $\ell_i = \big(V_\theta(s_i) - V_{trg}(s_i)\big)^2$.
     """
     return (values - targets).square()
 
@@ -57,11 +57,11 @@ def value_regression_loss(values: torch.Tensor, targets: torch.Tensor) -> torch.
 def clipped_value_loss(
     values: torch.Tensor, old_values: torch.Tensor, targets: torch.Tensor, epsilon: float
 ) -> torch.Tensor:
-    r"""PPO's clipped value objective around the sampling-time values :math:`V_{\theta_{t-1}}`.
+    r"""PPO's clipped value objective around the sampling-time values $V_{\theta_{t-1}}$.
 
-    Eq. 4:  :math:`\ell_i = \max\Big\{\big(V_\theta(s_i) - V_{trg}\big)^2,\
+    Eq. 4:  $\ell_i = \max\Big\{\big(V_\theta(s_i) - V_{trg}\big)^2,\
     \big(\mathrm{clip}(V_\theta(s_i), V_{\theta_{t-1}}(s_i) - \epsilon, V_{\theta_{t-1}}(s_i) + \epsilon)
-    - V_{trg}\big)^2\Big\}`.
+    - V_{trg}\big)^2\Big\}$.
     """
     clipped = old_values + torch.clamp(values - old_values, -epsilon, epsilon)
     return torch.max((values - targets).square(), (clipped - targets).square())
@@ -76,9 +76,9 @@ def policy_loss(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The configured actor loss per sample, and the likelihood ratios ρ.
 
-    ``args.policy_objective`` picks Eq. 1/2 (``"ratio"``; Eq. 2 when ``args.ratio_clip`` is set) or
-    the A2C objective (``"log-prob"``); the entropy bonus ``args.ent_coef · H`` is subtracted
-    (``entropy``: a scalar, or ``[N]`` per state).
+    `args.policy_objective` picks Eq. 1/2 (`"ratio"`; Eq. 2 when `args.ratio_clip` is set) or
+    the A2C objective (`"log-prob"`); the entropy bonus `args.ent_coef · H` is subtracted
+    (`entropy`: a scalar, or `[N]` per state).
     """
     ratio = torch.exp(log_prob - old_log_prob)
     if args.policy_objective == "log-prob":
@@ -92,7 +92,7 @@ def policy_loss(
 
 def value_loss(args: Args, values: torch.Tensor, old_values: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """The configured critic loss per sample, times the value-loss coefficient c (Eq. 3, or Eq. 4 when
-    ``args.value_clip`` is set)."""
+    `args.value_clip` is set)."""
     if args.value_clip is None:
         loss = value_regression_loss(values, targets)
     else:

@@ -3,17 +3,17 @@
 The paper measures the per-sample gradients at every value and policy step of one iteration at three
 stages of training: initialisation, the iteration where the agent reaches ~50 % of its maximum return,
 and its maximum return. The last two are known only once the run is over, so a run trained with
-``--snapshot-every P`` keeps the state its updates start from (:mod:`robustgrad.ppo.snapshots`), and
+`--snapshot-every P` keeps the state its updates start from (`robustgrad.ppo.snapshots`), and
 
-- :func:`stages` picks the three iterations from the run's returns (below);
-- :func:`replay` replays a snapshot's value and policy phases with the probe on. The records equal,
-  bit for bit, those that ``--probe-offpolicy-at K`` writes during the run: same networks, optimizer
+- `stages` picks the three iterations from the run's returns (below);
+- `replay` replays a snapshot's value and policy phases with the probe on. The records equal,
+  bit for bit, those that `--probe-offpolicy-at K` writes during the run: same networks, optimizer
   states, batch and minibatch permutations, and the probe's seeded directions;
-- :func:`measure_stages` does both and writes ``RUN_DIR/offpolicy.jsonl`` (``robustgrad-offpolicy``).
+- `measure_stages` does both and writes `RUN_DIR/offpolicy.jsonl` (`robustgrad-offpolicy`).
 
 **Stages.** R_t is the mean episodic return of iteration t (carried forward over iterations that finish no
-episode), smoothed by a centred moving mean over :data:`SMOOTH` iterations. ``init`` is iteration 1;
-``max`` is the iteration of the largest smoothed return; ``half`` is the first iteration whose smoothed
+episode), smoothed by a centred moving mean over `SMOOTH` iterations. `init` is iteration 1;
+`max` is the iteration of the largest smoothed return; `half` is the first iteration whose smoothed
 return has covered half the way from the start to that maximum, R_t ≥ R_1 + ½ (R_max − R_1) (the paper's
 "50 % of maximum reward", measured from where the run starts, since MuJoCo returns can be negative).
 Each is then moved to the nearest iteration that has a snapshot (the earlier on a tie).
@@ -56,7 +56,7 @@ def _smoothed(returns: Sequence[Optional[float]]) -> np.ndarray:
 
 
 def stages(returns: Sequence[Optional[float]], available: Sequence[int]) -> dict[str, int]:
-    """The iterations of the three stages (module docstring) for per-iteration ``returns`` (iteration 1 first).
+    """The iterations of the three stages (module docstring) for per-iteration `returns` (iteration 1 first).
 
     Examples:
         >>> stages([0.0] * 10 + [10.0] * 10 + [20.0] * 30, available=range(1, 51, 4))
@@ -79,13 +79,13 @@ def stages(returns: Sequence[Optional[float]], available: Sequence[int]) -> dict
 
 
 def replay(run_dir: str | Path, iteration: int) -> list[dict[str, Any]]:
-    """Replay the update of ``iteration`` from its snapshot with the off-policy probe on; return the records.
+    """Replay the update of `iteration` from its snapshot with the off-policy probe on; return the records.
 
-    Runs in the calling process's torch settings (the run's ``torch_threads``, 1 by default, gives the
+    Runs in the calling process's torch settings (the run's `torch_threads`, 1 by default, gives the
     run's numbers). The run directory is only read.
 
     Raises:
-        SnapshotError: the iteration has no snapshot. RunDirError: no run in ``run_dir``.
+        SnapshotError: the iteration has no snapshot. RunDirError: no run in `run_dir`.
     """
     run_dir = Path(run_dir)
     args = rundir.config_from_dict(rundir.read_config(run_dir))
@@ -111,14 +111,14 @@ def replay(run_dir: str | Path, iteration: int) -> list[dict[str, Any]]:
 
 
 def measure_stages(run_dir: str | Path, chosen: Optional[dict[str, int]] = None) -> dict[str, int]:
-    """Probe the stages of a finished run and write their records to ``offpolicy.jsonl`` (replacing it).
+    """Probe the stages of a finished run and write their records to `offpolicy.jsonl` (replacing it).
 
     Args:
-        run_dir: a run trained with ``--snapshot-every``.
-        chosen: ``{stage name: iteration}``; default :func:`stages` of the run's returns.
+        run_dir: a run trained with `--snapshot-every`.
+        chosen: `{stage name: iteration}`; default `stages` of the run's returns.
 
-    Returns ``chosen``. An iteration that serves two stages (a run whose best return comes early) is
-    probed once; its records' ``stage`` names both (``"half+max"``).
+    Returns `chosen`. An iteration that serves two stages (a run whose best return comes early) is
+    probed once; its records' `stage` names both (`"half+max"`).
 
     Raises:
         SnapshotError: the run kept no snapshots, or none of a chosen iteration. RunDirError: no run.

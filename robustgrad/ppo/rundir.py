@@ -5,14 +5,14 @@
     RUN_DIR/
       config.json      the Args of the run (atomically; one option per line, sorted: two runs diff line by line)
       metrics.jsonl    one JSON object per finished iteration, iteration 1, 2, ...
-      tails.jsonl      gradient tail reports of the probe (``--probe``, ``--probe-offpolicy-at``)
-      checkpoint.pt    the state after the last finished iteration (:mod:`~robustgrad.ppo.checkpoints`)
+      tails.jsonl      gradient tail reports of the probe (`--probe`, `--probe-offpolicy-at`)
+      checkpoint.pt    the state after the last finished iteration (`checkpoints`)
       tb/              TensorBoard events
       offpolicy.jsonl  off-policy tail reports at the stages chosen after the run (robustgrad-offpolicy)
 
 Order of writes at the end of iteration k: metrics line (flushed, fsynced), tail lines, then the
-checkpoint (temporary file, fsync, ``os.replace``). A SIGKILL at any moment therefore leaves a
-checkpoint of some iteration j ≤ k and logs with at least j iterations; ``--resume`` truncates the
+checkpoint (temporary file, fsync, `os.replace`). A SIGKILL at any moment therefore leaves a
+checkpoint of some iteration j ≤ k and logs with at least j iterations; `--resume` truncates the
 logs back to iteration j (dropping any half-written line) and repeats iteration j + 1, so
 metrics.jsonl never has a gap or a duplicate.
 """
@@ -60,8 +60,8 @@ ADVANTAGES = "advantages.jsonl"
 CHECKPOINT = "checkpoint.pt"
 TENSORBOARD = "tb"
 OFFPOLICY = "offpolicy.jsonl"
-"""The file of off-policy records at the stages chosen after the run (:mod:`~robustgrad.ppo.offpolicy`; each
-record has a ``stage`` key, one of :data:`STAGES` or several joined by ``+``)."""
+"""The file of off-policy records at the stages chosen after the run (`offpolicy`; each
+record has a `stage` key, one of `STAGES` or several joined by `+`)."""
 STAGES = ("init", "half", "max")
 """The off-policy stages (App. E): initialisation, ~50 % of the maximum return, the maximum return."""
 
@@ -74,7 +74,7 @@ class RunDirError(ValueError):
 
 
 def resolve_run_dir(args: Args) -> Path:
-    """``args.run_dir``, or ``runs/<env>__<algo>__<seed>`` (``/`` in the env id becomes ``-``)."""
+    """`args.run_dir`, or `runs/<env>__<algo>__<seed>` (`/` in the env id becomes `-`)."""
     if args.run_dir is not None:
         return Path(args.run_dir)
     return Path("runs") / f"{args.env.replace('/', '-')}__{args.algo}__{args.seed}"
@@ -86,7 +86,7 @@ def config_to_dict(args: Args) -> dict[str, Any]:
 
 
 def config_from_dict(config: dict[str, Any]) -> Args:
-    """Rebuild Args from :func:`config_to_dict`'s output; unknown keys raise :class:`RunDirError`."""
+    """Rebuild Args from `config_to_dict`'s output; unknown keys raise `RunDirError`."""
     fields = {field.name for field in dataclasses.fields(Args)}
     unknown = sorted(set(config) - fields)
     if unknown:
@@ -105,7 +105,7 @@ def _fsync_dir(path: Path) -> None:
 
 
 def atomic_write(path: Path, write: Any) -> None:
-    """Call ``write(file)`` on a temporary file beside ``path``, fsync it, then ``os.replace`` it."""
+    """Call `write(file)` on a temporary file beside `path`, fsync it, then `os.replace` it."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as file:
@@ -120,7 +120,7 @@ def atomic_write(path: Path, write: Any) -> None:
 
 
 def read_config(run_dir: Path) -> dict[str, Any]:
-    """The stored config.json of a run directory; :class:`RunDirError` if there is none or it is unreadable."""
+    """The stored config.json of a run directory; `RunDirError` if there is none or it is unreadable."""
     path = run_dir / CONFIG
     try:
         config = json.loads(path.read_text())
@@ -134,14 +134,14 @@ def read_config(run_dir: Path) -> dict[str, Any]:
 
 
 def prepare_run_dir(args: Args) -> Path:
-    """Create or reopen the run directory of ``args``; a new run's config.json is written here.
+    """Create or reopen the run directory of `args`; a new run's config.json is written here.
 
-    With ``args.resume``, ``total_steps`` may differ from the stored run's: the run continues to the new total
-    (as SB3's ``learn(..., reset_num_timesteps=False)``); config.json records it through :func:`record_total`,
+    With `args.resume`, `total_steps` may differ from the stored run's: the run continues to the new total
+    (as SB3's `learn(..., reset_num_timesteps=False)`); config.json records it through `record_total`,
     once the caller has checked the new total against the steps the run holds.
 
     Raises:
-        RunDirError: the directory holds a run and ``args.resume`` is false; it holds a run with
+        RunDirError: the directory holds a run and `args.resume` is false; it holds a run with
             another configuration; or it is a non-empty directory that holds no run.
     """
     run_dir = resolve_run_dir(args)
@@ -168,7 +168,7 @@ def prepare_run_dir(args: Args) -> Path:
 
 
 def record_total(run_dir: Path, args: Args) -> None:
-    """A resumed run's config.json takes ``args.total_steps`` (``--total-steps``: continued to a new total); left
+    """A resumed run's config.json takes `args.total_steps` (`--total-steps`: continued to a new total); left
     as it is when the total is unchanged."""
     if read_config(run_dir).get("total_steps") != args.total_steps:
         _write_config(run_dir, config_to_dict(args))
@@ -190,7 +190,7 @@ def append_jsonl(path: Path, records: list[dict[str, Any]]) -> None:
 
 
 def read_jsonl(path: Path) -> list[dict[str, Any]]:
-    """All complete JSON lines of ``path`` (a torn last line is skipped); ``[]`` if it does not exist."""
+    """All complete JSON lines of `path` (a torn last line is skipped); `[]` if it does not exist."""
     if not path.exists():
         return []
     records = []
@@ -205,20 +205,20 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
 
 
 def write_jsonl(path: Path, records: list[dict[str, Any]]) -> None:
-    """Replace ``path`` with one JSON line per record (atomically: the old file or the new one, never half)."""
+    """Replace `path` with one JSON line per record (atomically: the old file or the new one, never half)."""
     text = "".join(json.dumps(record) + "\n" for record in records)
     atomic_write(path, lambda file: file.write(text.encode()))
 
 
 def truncate_jsonl(path: Path, last_iteration: int) -> None:
-    """Keep only the records with ``iteration ≤ last_iteration``, a record without one counting as iteration 0
+    """Keep only the records with `iteration ≤ last_iteration`, a record without one counting as iteration 0
     (atomic rewrite; no-op if absent)."""
     if path.exists():
         write_jsonl(path, [record for record in read_jsonl(path) if record.get("iteration", 0) <= last_iteration])
 
 
 def carried_returns(metrics: list[dict[str, Any]]) -> np.ndarray:
-    """The ``episodic_return`` of each metrics row, the last one carried forward over iterations that finished no
+    """The `episodic_return` of each metrics row, the last one carried forward over iterations that finished no
     episode (NaN before the first): the one definition of a run's per-iteration return."""
     out, last = np.full(len(metrics), np.nan), np.nan
     for i, record in enumerate(metrics):

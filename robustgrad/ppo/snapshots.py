@@ -1,4 +1,4 @@
-"""Snapshots of the state an iteration's update starts from (``--snapshot-every P``).
+"""Snapshots of the state an iteration's update starts from (`--snapshot-every P`).
 
 At iterations 1, 1 + P, 1 + 2P, ... the loop keeps everything that iteration's value and policy
 phases depend on, right after its batch is made::
@@ -8,7 +8,7 @@ phases depend on, right after its batch is made::
                                             permutations), and the batch (obs, actions, log π₀,
                                             Â, V_old, V_trg)
 
-so that the update can be replayed later, exactly, with the probe on (:mod:`robustgrad.ppo.offpolicy`).
+so that the update can be replayed later, exactly, with the probe on (`robustgrad.ppo.offpolicy`).
 A snapshot of PPO's 17-64-64-6 networks with a 2048-step batch is ~0.4 MB.
 """
 
@@ -26,7 +26,7 @@ __all__ = ["DIRECTORY", "SNAPSHOT_FORMAT", "SnapshotError", "iterations", "load"
 
 DIRECTORY = "snapshots"
 SNAPSHOT_FORMAT = 1
-"""Version of the snapshot layout (``snapshot["format"]``)."""
+"""Version of the snapshot layout (`snapshot["format"]`)."""
 BATCH_FIELDS = ("obs", "actions", "old_log_prob", "advantages", "values", "returns")
 _KEYS = frozenset({"format", "iteration", "config", "actor", "critic", "actor_optimizer", "critic_optimizer",
                    "torch_rng", "batch"})
@@ -37,7 +37,7 @@ class SnapshotError(ValueError):
 
 
 def path(run_dir: Path, iteration: int) -> Path:
-    """Where the snapshot of ``iteration`` lives."""
+    """Where the snapshot of `iteration` lives."""
     return Path(run_dir) / DIRECTORY / f"iteration_{iteration:06d}.pt"
 
 
@@ -51,7 +51,7 @@ def iterations(run_dir: Path) -> list[int]:
 
 def save(run_dir: Path, iteration: int, args: Args, actor: torch.nn.Module, critic: torch.nn.Module,
          actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer, batch: Any) -> Path:
-    """Write the snapshot of ``iteration`` (atomically) with torch's RNG state as it is now; returns its path."""
+    """Write the snapshot of `iteration` (atomically) with torch's RNG state as it is now; returns its path."""
     target = path(run_dir, iteration)
     target.parent.mkdir(exist_ok=True)
     checkpoints.save_checkpoint(target, {
@@ -69,7 +69,7 @@ def save(run_dir: Path, iteration: int, args: Args, actor: torch.nn.Module, crit
 
 
 def load(run_dir: Path, iteration: int) -> dict[str, Any]:
-    """The snapshot of ``iteration`` (``torch.load(weights_only=True)``).
+    """The snapshot of `iteration` (`torch.load(weights_only=True)`).
 
     Raises:
         SnapshotError: there is none (the message lists the iterations that have one), or it is unreadable.

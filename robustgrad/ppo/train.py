@@ -2,24 +2,24 @@
 
 One iteration:
 
-1. **rollout** of ``steps_per_iteration`` steps with the sampling policy π₀ (Gymnasium 1.x vector
-   API, autoreset ``SAME_STEP``: an episode's final observation is in ``infos["final_obs"]``, so
-   every stored step is a real transition), after the learning rate's annealing (``--anneal-lr``);
+1. **rollout** of `steps_per_iteration` steps with the sampling policy π₀ (Gymnasium 1.x vector
+   API, autoreset `SAME_STEP`: an episode's final observation is in `infos["final_obs"]`, so
+   every stored step is a real transition), after the learning rate's annealing (`--anneal-lr`);
 2. **advantages**: V(s_t) for the whole batch in one critic pass, V(s_{t+1}) from the next stored
    step, V(final obs) at truncations (termination is not bootstrapped), GAE(γ, λ), value targets
-   ``V_trg = Â + V``, optional advantage clipping (Sec. 4.1), batch normalisation of Â; at
-   ``--snapshot-every`` iterations, a snapshot of the state the update starts from (snapshots.py);
-3. **probe** (``--probe``, every ``probe_every`` iterations; App. E): tail reports on the first
+   `V_trg = Â + V`, optional advantage clipping (Sec. 4.1), batch normalisation of Â; at
+   `--snapshot-every` iterations, a snapshot of the state the update starts from (snapshots.py);
+3. **probe** (`--probe`, every `probe_every` iterations; App. E): tail reports on the first
    minibatch with both networks frozen;
-4. **value phase**: ``value_epochs`` × ``num_minibatches`` critic steps (Eq. 3 or Eq. 4);
-5. **policy phase**: ``policy_epochs`` × ``num_minibatches`` actor steps (Eq. 1, Eq. 2 or A2C);
+4. **value phase**: `value_epochs` × `num_minibatches` critic steps (Eq. 3 or Eq. 4);
+5. **policy phase**: `policy_epochs` × `num_minibatches` actor steps (Eq. 1, Eq. 2 or A2C);
 6. **KL** between π₀ and the updated policy on the batch's states (App. F);
 7. **log and checkpoint**: metrics.jsonl, tails.jsonl (and, at probed iterations, the batch's
    advantages in advantages.jsonl), TensorBoard, checkpoint.pt (rundir.py).
 
-Each network has its own optimizer; each step turns a per-sample loss ``[64]`` into an update
-through :func:`update`: the mean (optionally with gradient-norm clipping) or a robust estimator (Block-GMOM
-or another of :class:`~robustgrad.gmom.RobustOptimizer`'s).
+Each network has its own optimizer; each step turns a per-sample loss `[64]` into an update
+through `update`: the mean (optionally with gradient-norm clipping) or a robust estimator (Block-GMOM
+or another of [`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer]'s).
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ TIMING_KEYS = ("wall_s", "sps", "time/rollout_s", "time/update_s")
 
 
 def env_options(args: Args) -> dict[str, Any]:
-    """The options of :func:`integrations.make_env` that the run's config sets."""
+    """The options of `integrations.make_env` that the run's config sets."""
     return dict(
         normalize_obs=args.normalize_obs,
         normalize_reward=args.normalize_reward,
@@ -74,8 +74,8 @@ def env_options(args: Args) -> dict[str, Any]:
 
 
 def make_optimizer(args: Args, network: torch.nn.Module) -> torch.optim.Optimizer:
-    """Adam on ``network``'s parameters; for a robust ``--aggregator``, wrapped in a RobustOptimizer (SGD per block,
-    Alg. 1) that watches that network's layers only. ``--log-std-aggregator mean`` puts the actor's log-std in a
+    """Adam on `network`'s parameters; for a robust `--aggregator`, wrapped in a RobustOptimizer (SGD per block,
+    Alg. 1) that watches that network's layers only. `--log-std-aggregator mean` puts the actor's log-std in a
     parameter group of its own that takes the plain mean.
 
     Adam is torch's fused CPU kernel: ~10% faster on these small networks than the per-tensor loop.
@@ -101,7 +101,7 @@ def make_optimizer(args: Args, network: torch.nn.Module) -> torch.optim.Optimize
 def update(
     args: Args, optimizer: torch.optim.Optimizer, params: list[torch.nn.Parameter], per_sample_loss: torch.Tensor
 ) -> None:
-    """One optimizer step on a per-sample loss ``[N]``: the mean (+ grad-norm clip) or a robust estimate."""
+    """One optimizer step on a per-sample loss `[N]`: the mean (+ grad-norm clip) or a robust estimate."""
     optimizer.zero_grad()
     if args.aggregator != "mean":
         optimizer.backward(per_sample_loss)
@@ -115,7 +115,7 @@ def update(
 def minibatches(
     permutation: torch.Tensor, num_minibatches: int, *tensors: torch.Tensor
 ) -> Iterator[tuple[torch.Tensor, ...]]:
-    """One epoch: gather each tensor once in the order of ``permutation``, then yield contiguous slices."""
+    """One epoch: gather each tensor once in the order of `permutation`, then yield contiguous slices."""
     shuffled = [tensor[permutation] for tensor in tensors]
     size = permutation.shape[0] // num_minibatches
     for k in range(num_minibatches):
@@ -123,7 +123,7 @@ def minibatches(
 
 
 def resume_seed(seed: int, iteration: int) -> int:
-    """Seed of the environments' reset when a run resumes after ``iteration``.
+    """Seed of the environments' reset when a run resumes after `iteration`.
 
     Environment state (MuJoCo's simulator, the time limit, in-flight episode statistics) is not in
     the checkpoint, so a resumed run starts new episodes, from a seed derived from the run's seed and
@@ -138,9 +138,9 @@ def resume_seed(seed: int, iteration: int) -> int:
 
 
 class Rollout:
-    """Pre-allocated, time-major storage of one iteration: ``[T, E, ...]``.
+    """Pre-allocated, time-major storage of one iteration: `[T, E, ...]`.
 
-    ``final_obs`` lists ``(t, env, observation)`` for episodes truncated at step t (time limit):
+    `final_obs` lists `(t, env, observation)` for episodes truncated at step t (time limit):
     their bootstrap value is V(final obs), not V of the next stored (reset) observation.
     """
 
@@ -156,11 +156,11 @@ class Rollout:
 
 
 def collect_rollout(envs: gym.vector.VectorEnv, actor: Actor, obs: np.ndarray, buf: Rollout) -> np.ndarray:
-    """Fill ``buf`` with ``T`` steps of the sampling policy from observation ``obs``; return the next observation.
+    """Fill `buf` with `T` steps of the sampling policy from observation `obs`; return the next observation.
 
     π₀ is frozen for the whole rollout, so it runs without torch: the means come from
-    :func:`~robustgrad.ppo.agent.numpy_mean` (weights copied once), and the Gaussian noise of all T
-    steps is one ``torch.randn`` draw at the start (torch's RNG, so the run stays reproducible from its
+    `numpy_mean` (weights copied once), and the Gaussian noise of all T
+    steps is one `torch.randn` draw at the start (torch's RNG, so the run stays reproducible from its
     seed and checkpoint). The log-probabilities of the actions are computed afterwards on the whole
     batch, by the torch actor.
     """
@@ -191,9 +191,9 @@ def collect_rollout(envs: gym.vector.VectorEnv, actor: Actor, obs: np.ndarray, b
 def bootstrap_values(
     critic: Callable[[torch.Tensor], torch.Tensor], buf: Rollout, next_obs: np.ndarray
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """V(s_t) and V(s_{t+1}) ``[T, E]`` for GAE, from one critic pass over the batch.
+    """V(s_t) and V(s_{t+1}) `[T, E]` for GAE, from one critic pass over the batch.
 
-    V(s_{t+1}) is the next stored step's value, V(``next_obs``) after the last step, and
+    V(s_{t+1}) is the next stored step's value, V(`next_obs`) after the last step, and
     V(final obs) where the episode was truncated at step t; at terminations it is not used by GAE.
     """
     num_steps, num_envs, obs_dim = buf.obs.shape
@@ -212,12 +212,12 @@ class Batch:
     """One iteration's training data (step 2), flat over time and envs: N = steps_per_iteration.
 
     Attributes:
-        obs: ``[N, obs_dim]`` states s.
-        actions: ``[N, act_dim]`` actions a ~ π₀(·|s).
-        old_log_prob: ``[N]`` log π₀(a|s).
-        advantages: ``[N]`` Â (GAE; clipped and normalised as configured).
-        values: ``[N]`` V_old(s), the critic's values at sampling time.
-        returns: ``[N]`` value targets V_trg = A + V_old (unclipped advantages).
+        obs: `[N, obs_dim]` states s.
+        actions: `[N, act_dim]` actions a ~ π₀(·|s).
+        old_log_prob: `[N]` log π₀(a|s).
+        advantages: `[N]` Â (GAE; clipped and normalised as configured).
+        values: `[N]` V_old(s), the critic's values at sampling time.
+        returns: `[N]` value targets V_trg = A + V_old (unclipped advantages).
     """
 
     obs: torch.Tensor
@@ -231,7 +231,7 @@ class Batch:
 def make_batch(args: Args, actor: Actor, critic: Critic, buf: Rollout, next_obs: np.ndarray,
                advantage_clipping: Optional[AdvantageClipping]) -> tuple[Batch, torch.Tensor]:
     """Step 2: values, GAE advantages (optionally clipped, Sec. 4.1), value targets and log π₀ of the rollout;
-    returns the batch and π₀'s means ``[N, act_dim]`` (for the KL of step 6)."""
+    returns the batch and π₀'s means `[N, act_dim]` (for the KL of step 6)."""
     num_steps, num_envs, obs_dim = buf.obs.shape
     batch_size = num_steps * num_envs
     b_obs = buf.obs.reshape(batch_size, obs_dim)
@@ -257,7 +257,7 @@ def make_batch(args: Args, actor: Actor, critic: Critic, buf: Rollout, next_obs:
 
 def anneal_learning_rate(args: Args, optimizers: Iterable[torch.optim.Optimizer], iteration: int,
                          num_iterations: int) -> None:
-    """``--anneal-lr``: lr·(1 − (iteration − 1)/iterations) in every parameter group, set before the rollout."""
+    """`--anneal-lr`: lr·(1 − (iteration − 1)/iterations) in every parameter group, set before the rollout."""
     lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
     for optimizer in optimizers:
         for group in optimizer.param_groups:
@@ -266,7 +266,7 @@ def anneal_learning_rate(args: Args, optimizers: Iterable[torch.optim.Optimizer]
 
 def value_phase(args: Args, critic: Critic, optimizer: torch.optim.Optimizer, batch: Batch,
                 prober: TailProtocol) -> list[torch.Tensor]:
-    """Steps 3 and 4: ``value_epochs × num_minibatches`` critic steps, Eq. 3 (or Eq. 4 with value clipping).
+    """Steps 3 and 4: `value_epochs × num_minibatches` critic steps, Eq. 3 (or Eq. 4 with value clipping).
 
     The prober's hooks run before epoch 0 (the on-policy probe, App. E: the first minibatch, both networks still
     frozen) and before every step (the off-policy probe); they measure only when due. Returns the steps' mean
@@ -290,7 +290,7 @@ def value_phase(args: Args, critic: Critic, optimizer: torch.optim.Optimizer, ba
 
 def policy_phase(args: Args, actor: Actor, optimizer: torch.optim.Optimizer, batch: Batch,
                  prober: TailProtocol) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-    """Step 5: ``policy_epochs × num_minibatches`` actor steps, Eq. 1, Eq. 2 or the A2C objective.
+    """Step 5: `policy_epochs × num_minibatches` actor steps, Eq. 1, Eq. 2 or the A2C objective.
 
     The prober's hook runs before every step (the off-policy probe, App. E, when due). Returns the steps' mean
     losses and their ratio-clip fractions (PPO only).
@@ -323,21 +323,21 @@ def policy_phase(args: Args, actor: Actor, optimizer: torch.optim.Optimizer, bat
 
 
 def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = None) -> Path:
-    """Train ``args`` into its run directory and return that directory.
+    """Train `args` into its run directory and return that directory.
 
     One function on purpose, like CleanRL's single file: it reads top to bottom as the module docstring's seven
-    steps, each a call or a few lines (restore and checkpoint in :mod:`~robustgrad.ppo.rundir`, the probes
+    steps, each a call or a few lines (restore and checkpoint in `rundir`, the probes
     behind the prober's hooks).
 
     Args:
-        args: the configuration (a preset of :class:`~robustgrad.ppo.config.Args`).
+        args: the configuration (a preset of `Args`).
         progress: called with each iteration's metrics record (the CLI prints a line); the library
             itself writes nothing to stdout.
 
     Raises:
         ConfigError: a configuration that cannot run. UnknownEnvError: an unknown env id.
-        RunDirError: a run directory that holds another run, or a run already past ``total_steps``.
-        CheckpointError: a corrupt checkpoint. (All four are ``ValueError``s with a one-line message.)
+        RunDirError: a run directory that holds another run, or a run already past `total_steps`.
+        CheckpointError: a corrupt checkpoint. (All four are `ValueError`s with a one-line message.)
     """
     validate(args)
     env_id = integrations.resolve_env_id(args.env)

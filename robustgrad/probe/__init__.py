@@ -1,10 +1,10 @@
 """The gradient-tail probe (Garg et al. 2021, Sec. 3, App. B, D, F), in three rooms.
 
-- :mod:`~robustgrad.probe.probe`: :class:`GradientTailProbe`, which measures: per-sample gradients of a per-sample
-  loss, from one backward where the layers allow (:mod:`robustgrad.grad_sample`), into a :class:`TailReport`;
-- :mod:`~robustgrad.probe.report`: :class:`TailReport` and the statistics of the norms it holds;
-- :mod:`~robustgrad.probe.schedule`: when it measures (``attach``, ``observe``: every ``every``-th step);
-- :mod:`~robustgrad.probe.log`: where the measurements go (``history``, JSON lines, TensorBoard).
+- `probe`: [`GradientTailProbe`][robustgrad.probe.probe.GradientTailProbe], which measures: per-sample gradients of a per-sample
+  loss, from one backward where the layers allow (`robustgrad.grad_sample`), into a [`TailReport`][robustgrad.probe.report.TailReport];
+- `report`: [`TailReport`][robustgrad.probe.report.TailReport] and the statistics of the norms it holds;
+- `schedule`: when it measures (`attach`, `observe`: every `every`-th step);
+- `log`: where the measurements go (`history`, JSON lines, TensorBoard).
 """
 
 from robustgrad.probe.probe import GradientTailProbe

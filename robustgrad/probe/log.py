@@ -18,7 +18,7 @@ _RESERVED_TAGS = ("step", "group")
 
 
 def check_tags(tags: Optional[Mapping[str, TagValue]]) -> dict[str, TagValue]:
-    """``tags`` as a dict if they are JSON-able labels (not named ``step`` or ``group``), else an error."""
+    """`tags` as a dict if they are JSON-able labels (not named `step` or `group`), else an error."""
     if tags is None:
         return {}
     if not isinstance(tags, Mapping):
@@ -34,11 +34,11 @@ def check_tags(tags: Optional[Mapping[str, TagValue]]) -> dict[str, TagValue]:
 
 
 class ProbeLog:
-    """The records of a probe's measurements: one per group and measurement, in :attr:`history`, and written to
-    ``writer`` (TensorBoard) as scalars ``"<tag_prefix>/<str tags>/<group>/<statistic>"``.
+    """The records of a probe's measurements: one per group and measurement, in `history`, and written to
+    `writer` (TensorBoard) as scalars `"<tag_prefix>/<str tags>/<group>/<statistic>"`.
 
     Args:
-        writer: a ``torch.utils.tensorboard.SummaryWriter`` (anything with ``add_scalar``), or None.
+        writer: a `torch.utils.tensorboard.SummaryWriter` (anything with `add_scalar`), or None.
         tag_prefix: first component of the TensorBoard tags.
     """
 
@@ -54,7 +54,7 @@ class ProbeLog:
         self.measurements = 0
 
     def record(self, reports: dict[Optional[str], TailReport], tags: dict[str, TagValue], step: int) -> None:
-        """Append one record per group to :attr:`history` and write it to TensorBoard."""
+        """Append one record per group to `history` and write it to TensorBoard."""
         step = operator.index(step)
         stats = {name: report.to_dict() for name, report in reports.items()}
         clash = sorted({k for flat in stats.values() for k in tags if k in flat})
@@ -74,7 +74,7 @@ class ProbeLog:
                     self.writer.add_scalar(f"{path}/{key}", value, step)
 
     def to_jsonl(self, path: Union[str, pathlib.Path]) -> pathlib.Path:
-        """Write :attr:`history`, one JSON object per line (overwrites ``path``); returns the path."""
+        """Write `history`, one JSON object per line (overwrites `path`); returns the path."""
         path = pathlib.Path(path)
         with path.open("w") as f:
             for record in self.history:

@@ -10,16 +10,16 @@ and the advantages split by sign (App. F, "Trends with advantages").
 Appendix letters follow the paper's source order (A background, B estimators, C GMOM, D setup,
 E KL, F advantages, G other estimators).
 
-:class:`GradientTailProbe` measures a per-sample loss ``[N]`` of any model with the shared engine of
-:mod:`robustgrad.grad_sample` (one backward for the norms of Linear/Conv/LayerNorm/Embedding layers and of
-a bare log-std ``nn.Parameter`` broadcast by an expand, batched autograd for everything else) and returns a
-:class:`TailReport`. It never writes ``.grad``, parameters, optimizer state or the train/eval mode
+[`GradientTailProbe`][robustgrad.probe.probe.GradientTailProbe] measures a per-sample loss `[N]` of any model with the shared engine of
+`robustgrad.grad_sample` (one backward for the norms of Linear/Conv/LayerNorm/Embedding layers and of
+a bare log-std `nn.Parameter` broadcast by an expand, batched autograd for everything else) and returns a
+[`TailReport`][robustgrad.probe.report.TailReport]. It never writes `.grad`, parameters, optimizer state or the train/eval mode
 ("both networks frozen", App. D), and leaves the graph intact for the caller's own backward.
 
-Hook style: :meth:`GradientTailProbe.attach` counts optimizer steps (or model forwards) and
-:meth:`GradientTailProbe.observe` measures every ``every``-th one (:mod:`~robustgrad.probe.schedule`), keeping
-:attr:`~GradientTailProbe.history`, JSON lines (:meth:`~GradientTailProbe.to_jsonl`) and TensorBoard scalars
-(:mod:`~robustgrad.probe.log`).
+Hook style: [`GradientTailProbe.attach`][robustgrad.probe.probe.GradientTailProbe.attach] counts optimizer steps (or model forwards) and
+[`GradientTailProbe.observe`][robustgrad.probe.probe.GradientTailProbe.observe] measures every `every`-th one (`schedule`), keeping
+[`history`][robustgrad.probe.probe.GradientTailProbe.history], JSON lines ([`to_jsonl`][robustgrad.probe.probe.GradientTailProbe.to_jsonl]) and TensorBoard scalars
+(`log`).
 """
 
 from __future__ import annotations
@@ -60,56 +60,56 @@ ModelSpec = Union[ParamSource, Mapping[str, ParamSource]]
 class GradientTailProbe:
     r"""Per-sample gradients of a model and their heavy-tail statistics (Garg et al. 2021, Sec. 3, App. B, D, F).
 
-    ``measure(per_sample_loss)`` takes the loss of each of N samples (not reduced) and computes the
-    per-sample gradients :math:`g_i = \nabla_\theta \ell_i` of every parameter of the model,
-    including bare ``nn.Parameter``\ s such as a state-independent log-std, then a
-    :class:`TailReport` per parameter group. Norms come from ONE backward for Linear layers
-    (:math:`\|g_i\|^2 = \|a_i\|^2\|\delta_i\|^2`, no per-sample tensors); the full report also
-    projects :math:`g_i - \bar g` on ``n_directions`` random Gaussian directions (App. D: 100) for
+    `measure(per_sample_loss)` takes the loss of each of N samples (not reduced) and computes the
+    per-sample gradients $g_i = \nabla_\theta \ell_i$ of every parameter of the model,
+    including bare `nn.Parameter`s such as a state-independent log-std, then a
+    [`TailReport`][robustgrad.probe.report.TailReport] per parameter group. Norms come from ONE backward for Linear layers
+    ($\|g_i\|^2 = \|a_i\|^2\|\delta_i\|^2$, no per-sample tensors); the full report also
+    projects $g_i - \bar g$ on `n_directions` random Gaussian directions (App. D: 100) for
     the Gaussian fraction.
 
-    Projections without directions: for :math:`u \sim \mathcal N(0, I_D)` the projections
-    :math:`(g_i \cdot u)_i` are :math:`\mathcal N(0, K)` with :math:`K = G G^\top` the ``[N, N]`` Gram
-    matrix of the per-sample gradients, so :func:`robustgrad.tails.gaussian_fraction_gram` draws M of
+    Projections without directions: for $u \sim \mathcal N(0, I_D)$ the projections
+    $(g_i \cdot u)_i$ are $\mathcal N(0, K)$ with $K = G G^\top$ the `[N, N]` Gram
+    matrix of the per-sample gradients, so [`robustgrad.tails.gaussian_fraction_gram`][robustgrad.tails.gaussianity.gaussian_fraction_gram] draws M of
     them exactly in distribution from K alone. For a Linear layer
-    :math:`K = (\Delta\Delta^\top) \odot (A A^\top)` comes from the same backward as the norms:
-    the full report costs :math:`O(N^2 (d_\mathrm{in} + d_\mathrm{out}))` per layer and
-    :math:`O(N^3 + N^2 M)` for the projections, not :math:`O(N D M)`, and never holds a per-sample
-    gradient of a Linear layer. Memory: :math:`O(N^2)` per parameter (plus the per-sample gradients
+    $K = (\Delta\Delta^\top) \odot (A A^\top)$ comes from the same backward as the norms:
+    the full report costs $O(N^2 (d_\mathrm{in} + d_\mathrm{out}))$ per layer and
+    $O(N^3 + N^2 M)$ for the projections, not $O(N D M)$, and never holds a per-sample
+    gradient of a Linear layer. Memory: $O(N^2)$ per parameter (plus the per-sample gradients
     of parameters without a layer rule, e.g. a log-std). Fresh directions are drawn at every report
-    from the probe's generator (``seed``), so a probe's sequence of reports is reproducible.
+    from the probe's generator (`seed`), so a probe's sequence of reports is reproducible.
 
-    Measuring changes nothing: no ``.grad``, parameter, optimizer state or train/eval mode is
+    Measuring changes nothing: no `.grad`, parameter, optimizer state or train/eval mode is
     touched (the paper's frozen networks, App. D) and the graph stays usable for the caller's own
     backward. Models whose samples interact (train-mode BatchNorm is detected) take the exact path.
-    Layer types with a one-backward rule are those registered in :mod:`robustgrad.grad_sample`
-    (``GRAD_SAMPLERS``: Linear, LayerNorm, Embedding, Conv2d; add yours with
-    ``register_per_sample_grad``); a bare parameter broadcast to the batch by an ``expand`` (a log-std in
-    CleanRL's ``expand_as``, or in ``torch.distributions.Normal``) takes the same backward; every other
+    Layer types with a one-backward rule are those registered in `robustgrad.grad_sample`
+    (`GRAD_SAMPLERS`: Linear, LayerNorm, Embedding, Conv2d; add yours with
+    `register_per_sample_grad`); a bare parameter broadcast to the batch by an `expand` (a log-std in
+    CleanRL's `expand_as`, or in `torch.distributions.Normal`) takes the same backward; every other
     parameter takes batched autograd. A probe built on modules watches only their layers' calls; one
     built on parameters watches every module call through a global forward hook.
 
     Args:
-        model: an ``nn.Module``, parameters (a tensor or an iterable of tensors), or a mapping
-            ``name -> module / parameters`` for one report per group (e.g. ``{"actor": actor,
-            "critic": critic}``); parameters with ``requires_grad=False`` are left out.
+        model: an `nn.Module`, parameters (a tensor or an iterable of tensors), or a mapping
+            `name -> module / parameters` for one report per group (e.g. `{"actor": actor,
+            "critic": critic}`); parameters with `requires_grad=False` are left out.
         n_directions: number of random directions M for the Gaussian fraction.
         level: significance level of each Anderson-Darling test: 0.15, 0.10, 0.05, 0.025 or 0.01.
-        seed: seed of the probe's generator for the random directions; ``None`` uses torch's
+        seed: seed of the probe's generator for the random directions; `None` uses torch's
             global RNG.
-        full: default of :meth:`measure`'s ``full``: also the projections and Gaussian fraction
-            (``True``), or norm statistics only (``False``, cheaper).
+        full: default of [`measure`][robustgrad.probe.probe.GradientTailProbe.measure]'s `full`: also the projections and Gaussian fraction
+            (`True`), or norm statistics only (`False`, cheaper).
         exact: batched autograd for every parameter (the general path; for models that mix samples
             in ways the engine cannot detect).
-        writer: a ``torch.utils.tensorboard.SummaryWriter`` (anything with ``add_scalar``); every
-            measurement is written as scalars ``"<tag_prefix>/<str tags>/<group>/<statistic>"``.
+        writer: a `torch.utils.tensorboard.SummaryWriter` (anything with `add_scalar`); every
+            measurement is written as scalars `"<tag_prefix>/<str tags>/<group>/<statistic>"`.
         tag_prefix: first component of the TensorBoard tags.
 
     Raises:
-        TypeError: ``model`` holds something that is not a module or tensor, or ``writer`` has no
-            ``add_scalar``.
+        TypeError: `model` holds something that is not a module or tensor, or `writer` has no
+            `add_scalar`.
         ValueError: a group has no trainable parameter, a parameter is in two groups, or
-            ``n_directions`` / ``level`` is out of range.
+            `n_directions` / `level` is out of range.
 
     Examples:
         >>> import torch
@@ -230,28 +230,28 @@ class GradientTailProbe:
         max_grad_norm: Optional[float] = None,
         step: Optional[int] = None,
     ) -> Union[TailReport, dict[str, TailReport]]:
-        r"""Tail report of the per-sample gradients of ``per_sample_loss``, appended to :attr:`history`.
+        r"""Tail report of the per-sample gradients of `per_sample_loss`, appended to [`history`][robustgrad.probe.probe.GradientTailProbe.history].
 
         Args:
-            per_sample_loss: ``[N]``, one loss per sample (the mean of it is what training minimises),
-                N >= :data:`MIN_SAMPLES`, computed from the model with grad enabled.
-            scalars: ``name -> [N]`` values that multiply each sample's gradient, e.g.
-                ``{"advantage": adv, "ratio": ratio}`` (tensors, arrays or sequences of reals).
-            tags: JSON-able labels stored with the record, e.g. ``{"phase": "off-policy"}``; string
+            per_sample_loss: `[N]`, one loss per sample (the mean of it is what training minimises),
+                N >= `MIN_SAMPLES`, computed from the model with grad enabled.
+            scalars: `name -> [N]` values that multiply each sample's gradient, e.g.
+                `{"advantage": adv, "ratio": ratio}` (tensors, arrays or sequences of reals).
+            tags: JSON-able labels stored with the record, e.g. `{"phase": "off-policy"}`; string
                 values also name the TensorBoard series.
-            full: override the probe's ``full`` for this call.
+            full: override the probe's `full` for this call.
             max_grad_norm: clip each sample's gradient to this L2 norm per group first (what a
-                per-sample loop with ``torch.nn.utils.clip_grad_norm_`` gives; Sec. 4.3's "-gradclip").
-            step: the record's step; default: optimizer steps (or forwards) counted by :meth:`attach`,
+                per-sample loop with `torch.nn.utils.clip_grad_norm_` gives; Sec. 4.3's "-gradclip").
+            step: the record's step; default: optimizer steps (or forwards) counted by [`attach`][robustgrad.probe.probe.GradientTailProbe.attach],
                 else the number of measurements so far.
 
         Returns:
-            A :class:`TailReport`, or ``{group: TailReport}`` for a probe built on a mapping (groups the
+            A [`TailReport`][robustgrad.probe.report.TailReport], or `{group: TailReport}` for a probe built on a mapping (groups the
             loss does not reach are left out).
 
         Raises:
             RuntimeError: the loss's graph was already freed by a backward.
-            TypeError: ``per_sample_loss`` is not a tensor, or a scalar is not real-valued.
+            TypeError: `per_sample_loss` is not a tensor, or a scalar is not real-valued.
             ValueError: the loss is not 1-D, has N < 4, does not depend on the model, or holds NaN/Inf;
                 a scalar has the wrong length or NaN/Inf; a per-sample gradient is not finite; a tag
                 is not JSON-able or clashes with a statistic.
@@ -346,7 +346,7 @@ class GradientTailProbe:
 
     @property
     def history(self) -> list[dict[str, Any]]:
-        """One record per group and measurement: ``step``, the tags, ``group`` and the statistics (:class:`ProbeLog`)."""
+        """One record per group and measurement: `step`, the tags, `group` and the statistics (`ProbeLog`)."""
         return self.log.history
 
     @property
@@ -354,17 +354,17 @@ class GradientTailProbe:
         return self.log.writer
 
     def to_jsonl(self, path: Union[str, pathlib.Path]) -> pathlib.Path:
-        """Write :attr:`history`, one JSON object per line (overwrites ``path``); returns the path."""
+        """Write [`history`][robustgrad.probe.probe.GradientTailProbe.history], one JSON object per line (overwrites `path`); returns the path."""
         return self.log.to_jsonl(path)
 
     @property
     def attached(self) -> bool:
-        """Whether :meth:`attach` is in effect."""
+        """Whether [`attach`][robustgrad.probe.probe.GradientTailProbe.attach] is in effect."""
         return self.schedule.attached
 
     @property
     def due(self) -> bool:
-        """Whether :meth:`observe` measures now: always when detached, else every ``every``-th step."""
+        """Whether [`observe`][robustgrad.probe.probe.GradientTailProbe.observe] measures now: always when detached, else every `every`-th step."""
         return self.schedule.due
 
     @property
@@ -373,18 +373,18 @@ class GradientTailProbe:
 
     @property
     def step(self) -> int:
-        """The steps counted since :meth:`attach`."""
+        """The steps counted since [`attach`][robustgrad.probe.probe.GradientTailProbe.attach]."""
         return self.schedule.step
 
     def attach(self, target: Union[Optimizer, nn.Module], every: int = 10) -> ProbeHandle:
-        """Count steps and let :meth:`observe` measure every ``every``-th one (App. D: every 10th iteration).
+        """Count steps and let [`observe`][robustgrad.probe.probe.GradientTailProbe.observe] measure every `every`-th one (App. D: every 10th iteration).
 
-        With an optimizer, a step is one ``optimizer.step()``; with a module, one forward of it in
-        grad mode. Steps count from 0 at ``attach`` and step 0 is measured. Between measured steps
+        With an optimizer, a step is one `optimizer.step()`; with a module, one forward of it in
+        grad mode. Steps count from 0 at `attach` and step 0 is measured. Between measured steps
         the forwards are not recorded (no per-layer hook), so probing costs nothing there (a direct
-        :meth:`measure` on such a step still works, through batched autograd).
+        [`measure`][robustgrad.probe.probe.GradientTailProbe.measure] on such a step still works, through batched autograd).
 
-        Typical loop (one extra line, ``observe``)::
+        Typical loop (one extra line, `observe`)::
 
             probe.attach(optimizer, every=10)
             for obs, target in loader:
@@ -395,21 +395,21 @@ class GradientTailProbe:
                 optimizer.step()
 
         Args:
-            target: a ``torch.optim.Optimizer`` or an ``nn.Module``.
-            every: measure every ``every``-th step (>= 1).
+            target: a `torch.optim.Optimizer` or an `nn.Module`.
+            every: measure every `every`-th step (>= 1).
 
         Returns:
-            A :class:`ProbeHandle`; ``handle.remove()`` or :meth:`detach` stops counting.
+            A `ProbeHandle`; `handle.remove()` or [`detach`][robustgrad.probe.probe.GradientTailProbe.detach] stops counting.
 
         Raises:
             RuntimeError: already attached.
-            TypeError, ValueError: bad ``target`` or ``every``.
+            TypeError, ValueError: bad `target` or `every`.
         """
         self.schedule.attach(target, every)
         return ProbeHandle(self.schedule)
 
     def detach(self) -> None:
-        """Stop counting steps; :meth:`observe` then measures on every call. No-op if not attached."""
+        """Stop counting steps; [`observe`][robustgrad.probe.probe.GradientTailProbe.observe] then measures on every call. No-op if not attached."""
         self.schedule.detach()
 
     def _set_recording(self, on: bool) -> None:
@@ -418,15 +418,15 @@ class GradientTailProbe:
     def observe(
         self, per_sample_loss: Tensor, scalars: Optional[Mapping[str, Any]] = None, **options: Any
     ) -> Optional[Union[TailReport, dict[str, TailReport]]]:
-        """:meth:`measure` if :attr:`due`, else nothing; the one line a training loop adds.
+        """[`measure`][robustgrad.probe.probe.GradientTailProbe.measure] if [`due`][robustgrad.probe.probe.GradientTailProbe.due], else nothing; the one line a training loop adds.
 
         Args:
-            per_sample_loss: as in :meth:`measure`.
-            scalars: as in :meth:`measure`.
-            **options: ``tags``, ``full``, ``max_grad_norm``, ``step`` of :meth:`measure`.
+            per_sample_loss: as in [`measure`][robustgrad.probe.probe.GradientTailProbe.measure].
+            scalars: as in [`measure`][robustgrad.probe.probe.GradientTailProbe.measure].
+            **options: `tags`, `full`, `max_grad_norm`, `step` of [`measure`][robustgrad.probe.probe.GradientTailProbe.measure].
 
         Returns:
-            The report(s) when measured, else ``None``.
+            The report(s) when measured, else `None`.
         """
         if not self.due:
             return None

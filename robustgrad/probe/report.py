@@ -1,5 +1,5 @@
-"""What the probe measures: :class:`TailReport`, and the statistics of per-sample gradient norms it holds (pure
-functions of tensors; :mod:`robustgrad.tails` does the estimating)."""
+"""What the probe measures: [`TailReport`][robustgrad.probe.report.TailReport], and the statistics of per-sample gradient norms it holds (pure
+functions of tensors; [`robustgrad.tails`][robustgrad.tails] does the estimating)."""
 
 from __future__ import annotations
 
@@ -28,31 +28,31 @@ class TailReport:
     r"""Tail statistics of the per-sample gradients of one parameter group on one batch.
 
     Statistics that are undefined on this batch (a constant sample, a sign group with fewer than
-    :data:`MIN_SAMPLES` samples, a Gaussian fraction with N < 8 or not requested) are ``None`` and left
-    out of :meth:`to_dict`.
+    `MIN_SAMPLES` samples, a Gaussian fraction with N < 8 or not requested) are `None` and left
+    out of [`to_dict`][robustgrad.probe.report.TailReport.to_dict].
 
     Attributes:
-        grad_norms: ``[N]`` L2 norms :math:`\|g_i\|` of the per-sample gradients (after per-sample
-            clipping when ``max_grad_norm`` was given).
-        kurtosis: :math:`\kappa^{1/4}` of ``grad_norms`` (Sec. 2.1: :math:`\kappa = m_4/m_2^2`;
-            Gaussian 1.316), :func:`robustgrad.tails.kurtosis`.
-        alpha: alpha-index of ``grad_norms`` (App. B, Mohammadi et al. 2015; Gaussian 2, Cauchy 1),
-            :func:`robustgrad.tails.alpha_index`. For a prime N the last sample is left out (the
-            estimator needs N = K1·K2). ``None`` (like every statistic) when undefined, e.g.
+        grad_norms: `[N]` L2 norms $\|g_i\|$ of the per-sample gradients (after per-sample
+            clipping when `max_grad_norm` was given).
+        kurtosis: $\kappa^{1/4}$ of `grad_norms` (Sec. 2.1: $\kappa = m_4/m_2^2$;
+            Gaussian 1.316), [`robustgrad.tails.kurtosis`][robustgrad.tails.moments.kurtosis].
+        alpha: alpha-index of `grad_norms` (App. B, Mohammadi et al. 2015; Gaussian 2, Cauchy 1),
+            [`robustgrad.tails.alpha_index`][robustgrad.tails.tail_index.alpha_index]. For a prime N the last sample is left out (the
+            estimator needs N = K1·K2). `None` (like every statistic) when undefined, e.g.
             constant norms, or infinite (norms that are almost all equal).
-        gaussian_fraction: fraction of ``n_directions`` random projections of the gradient noise
-            :math:`g_i - \bar g` accepted as Gaussian by Anderson-Darling (App. B, Panigrahi et al.
-            2019): :func:`robustgrad.tails.gaussian_fraction_gram` of the per-sample gradients' Gram
-            matrix, the same test as :func:`robustgrad.tails.gaussian_fraction` on the gradients
-            themselves (see :class:`GradientTailProbe`); ``None`` for norm-only reports.
-        scalars: per named scalar :math:`c_i` (e.g. advantages :math:`\hat A_i`, ratios
-            :math:`\rho_i`): ``"kurtosis"`` (of :math:`c_i`), ``"grad_over_scalar_kurtosis"`` (of
-            :math:`\|g_i\|/|c_i|` over :math:`c_i \ne 0`: the paper's "actor/Â", "critic/Â",
-            "actor/ratios", Sec. 3), and, for a scalar with some :math:`c_i < 0` (advantages), ``"neg"`` /
-            ``"pos"``: the samples with :math:`c_i < 0` / :math:`c_i > 0` (App. F), each ``{"count", "kurtosis",
-            "grad_kurtosis", "grad_over_scalar_kurtosis"}`` (``grad_kurtosis``: of :math:`\|g_i\|` in that
+        gaussian_fraction: fraction of `n_directions` random projections of the gradient noise
+            $g_i - \bar g$ accepted as Gaussian by Anderson-Darling (App. B, Panigrahi et al.
+            2019): [`robustgrad.tails.gaussian_fraction_gram`][robustgrad.tails.gaussianity.gaussian_fraction_gram] of the per-sample gradients' Gram
+            matrix, the same test as [`robustgrad.tails.gaussian_fraction`][robustgrad.tails.gaussianity.gaussian_fraction] on the gradients
+            themselves (see `GradientTailProbe`); `None` for norm-only reports.
+        scalars: per named scalar $c_i$ (e.g. advantages $\hat A_i$, ratios
+            $\rho_i$): `"kurtosis"` (of $c_i$), `"grad_over_scalar_kurtosis"` (of
+            $\|g_i\|/|c_i|$ over $c_i \ne 0$: the paper's "actor/Â", "critic/Â",
+            "actor/ratios", Sec. 3), and, for a scalar with some $c_i < 0$ (advantages), `"neg"` /
+            `"pos"`: the samples with $c_i < 0$ / $c_i > 0$ (App. F), each `{"count", "kurtosis",
+            "grad_kurtosis", "grad_over_scalar_kurtosis"}` (`grad_kurtosis`: of $\|g_i\|$ in that
             group); a scalar that is never negative on the batch (a likelihood ratio) has no sign split, whose
-            ``"neg"`` group would be empty.
+            `"neg"` group would be empty.
 
     Examples:
         >>> import torch
@@ -81,9 +81,9 @@ class TailReport:
         return self.grad_norms.shape[0]
 
     def to_dict(self) -> dict[str, float]:
-        """Flat, JSON-able statistics: ``"n"``, ``"kurtosis"``, ``"alpha"``, ``"gaussian_fraction"``,
-        ``"<scalar>/kurtosis"``, ``"<scalar>/grad_over_scalar_kurtosis"``, ``"<scalar>/neg/count"``,
-        ``"<scalar>/neg/kurtosis"``, ... (``None`` statistics left out; counts are ints)."""
+        """Flat, JSON-able statistics: `"n"`, `"kurtosis"`, `"alpha"`, `"gaussian_fraction"`,
+        `"<scalar>/kurtosis"`, `"<scalar>/grad_over_scalar_kurtosis"`, `"<scalar>/neg/count"`,
+        `"<scalar>/neg/kurtosis"`, ... (`None` statistics left out; counts are ints)."""
         flat: dict[str, float] = {"n": self.num_samples}
         for key in ("kurtosis", "alpha", "gaussian_fraction"):
             value = getattr(self, key)
@@ -110,19 +110,19 @@ class TailReport:
 
 
 def _masked_kurtoses(x: Tensor, mask: Tensor) -> Tensor:
-    r""":math:`\kappa^{1/4}` (Sec. 2.1) of the masked entries of every column, in one vectorised pass.
+    r"""$\kappa^{1/4}$ (Sec. 2.1) of the masked entries of every column, in one vectorised pass.
 
-    Column ``k`` gives ``tails.kurtosis(x[mask[:, k], k])`` (biased moments, :math:`\kappa = m_4 /
-    m_2^2`, computed on values rescaled by their largest magnitude as there), or NaN where fewer than
-    :data:`MIN_SAMPLES` entries are selected or they are constant. One pass instead of one
-    :func:`tails.kurtosis` call per subset keeps the sign split (App. F) cheap.
+    Column `k` gives `tails.kurtosis(x[mask[:, k], k])` (biased moments, $\kappa = m_4 /
+    m_2^2$, computed on values rescaled by their largest magnitude as there), or NaN where fewer than
+    `MIN_SAMPLES` entries are selected or they are constant. One pass instead of one
+    [`tails.kurtosis`][robustgrad.tails.moments.kurtosis] call per subset keeps the sign split (App. F) cheap.
 
     Args:
-        x: ``[N, K]`` float64 samples; entries outside the mask may be anything, even infinite.
-        mask: ``[N, K]`` bool, the entries of each column that form its sample.
+        x: `[N, K]` float64 samples; entries outside the mask may be anything, even infinite.
+        mask: `[N, K]` bool, the entries of each column that form its sample.
 
     Returns:
-        ``[K]`` float64.
+        `[K]` float64.
     """
     count = mask.sum(0)
     u = torch.where(mask, x, 0.0)
@@ -145,7 +145,7 @@ def _is_prime(n: int) -> bool:
 
 
 def _alpha(norms: Tensor) -> Optional[float]:
-    """Alpha-index (App. B) of finite float64 norms, ``None`` if they are constant; a prime N drops the last sample."""
+    """Alpha-index (App. B) of finite float64 norms, `None` if they are constant; a prime N drops the last sample."""
     g = norms[:-1] if _is_prime(norms.shape[0]) else norms
     alpha = tail_index.raw_alpha_index(g, tail_index.largest_divisor_up_to_sqrt(g.shape[0]), 0, "median")  # None: constant
     return None if alpha is None else _optional(float(alpha))
@@ -153,7 +153,7 @@ def _alpha(norms: Tensor) -> Optional[float]:
 
 def gaussian_fraction(gram: Optional[Tensor], n_directions: int, level: float,
                        generator: Optional[torch.Generator]) -> Optional[float]:
-    """:func:`tails.gaussian_fraction_gram` of the ``[N, N]`` Gram matrix; ``None`` when not requested,
+    """[`tails.gaussian_fraction_gram`][robustgrad.tails.gaussianity.gaussian_fraction_gram] of the `[N, N]` Gram matrix; `None` when not requested,
     N < 8, or all per-sample gradients are identical (a constant Gram matrix)."""
     if gram is None or gram.shape[0] < MIN_GAUSSIAN_FRACTION:
         return None
@@ -165,7 +165,7 @@ def gaussian_fraction(gram: Optional[Tensor], n_directions: int, level: float,
 
 
 def _optional(value: float) -> Optional[float]:
-    """``None`` for an undefined (NaN) or infinite statistic: reports stay JSON-able."""
+    """`None` for an undefined (NaN) or infinite statistic: reports stay JSON-able."""
     return value if math.isfinite(value) else None
 
 
@@ -199,7 +199,7 @@ def _scalar_statistics(g: Tensor, scalars: dict[str, Tensor]) -> dict[str, dict[
 
 
 def statistics(norms: Tensor, scalars: dict[str, Tensor], gaussian_fraction: Optional[float]) -> TailReport:
-    """The :class:`TailReport` of one group from its norms ``[N]``, scalars ``name -> [N]`` and Gaussian fraction."""
+    """The [`TailReport`][robustgrad.probe.report.TailReport] of one group from its norms `[N]`, scalars `name -> [N]` and Gaussian fraction."""
     g = norms.double()
     return TailReport(
         grad_norms=norms,

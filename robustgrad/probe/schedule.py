@@ -1,5 +1,5 @@
-"""When the probe measures: counting optimizer steps (or model forwards) so that ``observe`` measures every
-``every``-th one (App. D: every 10th iteration), and keeping the engine from recording forwards in between."""
+"""When the probe measures: counting optimizer steps (or model forwards) so that `observe` measures every
+`every`-th one (App. D: every 10th iteration), and keeping the engine from recording forwards in between."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ __all__ = ["ProbeHandle", "Schedule"]
 
 
 class Schedule:
-    """The step counter of a probe (:meth:`GradientTailProbe.attach <robustgrad.GradientTailProbe.attach>`).
+    """The step counter of a probe ([`GradientTailProbe.attach`][robustgrad.probe.probe.GradientTailProbe.attach]).
 
     Args:
         set_recording: called with whether the forwards from now on may be measured (the engine records layer
@@ -29,19 +29,19 @@ class Schedule:
 
     @property
     def attached(self) -> bool:
-        """Whether :meth:`attach` is in effect."""
+        """Whether `attach` is in effect."""
         return self._hook is not None
 
     @property
     def due(self) -> bool:
-        """Whether a measurement is due now: always when detached, else every ``every``-th step."""
+        """Whether a measurement is due now: always when detached, else every `every`-th step."""
         return self.every is None or self.step % self.every == 0
 
     def attach(self, target: Union[Optimizer, nn.Module], every: int) -> None:
-        """Count ``target``'s steps (``optimizer.step()`` calls, or forwards of a module in grad mode) from 0.
+        """Count `target`'s steps (`optimizer.step()` calls, or forwards of a module in grad mode) from 0.
 
         Raises:
-            RuntimeError: already attached. TypeError, ValueError: bad ``target`` or ``every``.
+            RuntimeError: already attached. TypeError, ValueError: bad `target` or `every`.
         """
         if self.attached:
             raise RuntimeError("the probe is already attached: call probe.detach() (or handle.remove()) first")
@@ -78,7 +78,7 @@ class Schedule:
 
 
 class ProbeHandle:
-    """What :meth:`GradientTailProbe.attach <robustgrad.GradientTailProbe.attach>` returns: ``remove()`` detaches;
+    """What [`GradientTailProbe.attach`][robustgrad.probe.probe.GradientTailProbe.attach] returns: `remove()` detaches;
     also a context manager.
 
     Examples:
@@ -96,7 +96,7 @@ class ProbeHandle:
         self._schedule = schedule
 
     def remove(self) -> None:
-        """Detach the probe (same as :meth:`GradientTailProbe.detach <robustgrad.GradientTailProbe.detach>`)."""
+        """Detach the probe (same as [`GradientTailProbe.detach`][robustgrad.probe.probe.GradientTailProbe.detach])."""
         self._schedule.detach()
 
     def __enter__(self) -> ProbeHandle:

@@ -1,4 +1,4 @@
-"""Input checks and sample-size limits shared by the tail statistics (the conventions of :mod:`robustgrad.tails`)."""
+"""Input checks and sample-size limits shared by the tail statistics (the conventions of [`robustgrad.tails`][robustgrad.tails])."""
 
 from __future__ import annotations
 
@@ -76,7 +76,7 @@ def _check_not_constant(x: torch.Tensor, dim: int, fn: str) -> None:
 
 
 def _raise_if_constant(constant: torch.Tensor, dim: int, fn: str) -> None:
-    """Raises if any slice is constant; ``constant`` holds one flag per slice of the input along ``dim``."""
+    """Raises if any slice is constant; `constant` holds one flag per slice of the input along `dim`."""
     n_constant = int(constant.sum())
     if n_constant:
         where = ""
@@ -90,7 +90,7 @@ def _raise_if_constant(constant: torch.Tensor, dim: int, fn: str) -> None:
 
 
 def _unit_scale(x: torch.Tensor, dim: Optional[int] = None) -> torch.Tensor:
-    """Divides by max |x| (along ``dim``, or overall): the statistics here are scale-free, and this keeps sums and
+    """Divides by max |x| (along `dim`, or overall): the statistics here are scale-free, and this keeps sums and
     fourth powers of huge values from overflowing. Call it after the constant check (all-zero slices are constant)."""
     peak = x.abs().amax() if dim is None else x.abs().amax(dim, keepdim=True)
     return x / peak

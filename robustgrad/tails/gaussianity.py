@@ -13,7 +13,7 @@ from robustgrad.tails._inputs import ArrayLike, _AD_ASYMPTOTIC_CRITICAL, _DIRECT
 
 
 def _anderson_darling(x: torch.Tensor, dim: int, fn: str) -> torch.Tensor:
-    """A^2 along ``dim`` of a validated float64 tensor."""
+    """A^2 along `dim` of a validated float64 tensor."""
     dim = _normalize_dim(x, dim, fn)
     n = x.shape[dim]
     _check_sample_size(n, _MIN_N_ANDERSON_DARLING, fn, dim, "the finite-n critical values are tabulated for n >= 8")
@@ -35,31 +35,31 @@ def _anderson_darling(x: torch.Tensor, dim: int, fn: str) -> torch.Tensor:
 
 
 def anderson_darling(x: ArrayLike, dim: int = 0) -> torch.Tensor:
-    r"""Anderson-Darling statistic :math:`A^2` for normality, mean and variance estimated, along ``dim``.
+    r"""Anderson-Darling statistic $A^2$ for normality, mean and variance estimated, along `dim`.
 
-    With the sorted sample :math:`X_{(1)} \le \dots \le X_{(N)}` standardised as
-    :math:`w_{(i)} = (X_{(i)} - \bar X)/s` (:math:`s` with ``ddof = 1``) and :math:`\Phi` the standard
+    With the sorted sample $X_{(1)} \le \dots \le X_{(N)}$ standardised as
+    $w_{(i)} = (X_{(i)} - \bar X)/s$ ($s$ with `ddof = 1`) and $\Phi$ the standard
     normal CDF,
 
-    .. math::
+    $$
+    A^2 = -N - \frac{1}{N}\sum_{i=1}^{N}(2i - 1)
+          \left[\log\Phi(w_{(i)}) + \log\left(1 - \Phi(w_{(N+1-i)})\right)\right].
+    $$
 
-        A^2 = -N - \frac{1}{N}\sum_{i=1}^{N}(2i - 1)
-              \left[\log\Phi(w_{(i)}) + \log\left(1 - \Phi(w_{(N+1-i)})\right)\right].
-
-    Equal to ``scipy.stats.anderson(column, dist='norm').statistic`` per column (to ~1e-12), vectorised.
-    Reject normality at level :math:`a` when :math:`A^2` exceeds ``anderson_darling_critical(N, a)``.
+    Equal to `scipy.stats.anderson(column, dist='norm').statistic` per column (to ~1e-12), vectorised.
+    Reject normality at level $a$ when $A^2$ exceeds `anderson_darling_critical(N, a)`.
 
     Args:
       x: samples, any shape; a tensor or numpy array of a floating dtype.
       dim: the sample dimension, reduced away.
 
     Returns:
-      float64 tensor of shape ``x.shape`` without ``dim``, on ``x``'s device.
+      float64 tensor of shape `x.shape` without `dim`, on `x`'s device.
 
     Raises:
-      TypeError: ``x`` is not a floating tensor/array.
-      ValueError: ``x`` is empty, 0-dim, has NaN/Inf, has N < 8 along ``dim`` (the critical values are
-        tabulated for n >= 8, as in R's ``nortest::ad.test``), or is constant along ``dim``.
+      TypeError: `x` is not a floating tensor/array.
+      ValueError: `x` is empty, 0-dim, has NaN/Inf, has N < 8 along `dim` (the critical values are
+        tabulated for n >= 8, as in R's `nortest::ad.test`), or is constant along `dim`.
 
     Examples:
       >>> import torch
@@ -82,14 +82,14 @@ def anderson_darling(x: ArrayLike, dim: int = 0) -> torch.Tensor:
 
 
 def anderson_darling_critical(n: int, level: float = 0.05) -> float:
-    r"""Critical value of :math:`A^2` (normal, mean and variance estimated) at significance ``level``.
+    r"""Critical value of $A^2$ (normal, mean and variance estimated) at significance `level`.
 
-    .. math::
+    $$
+    A^2_{\mathrm{crit}}(n, a) = \frac{A^2_\infty(a)}{1 + 0.75/n + 2.25/n^2},
+    $$
 
-        A^2_{\mathrm{crit}}(n, a) = \frac{A^2_\infty(a)}{1 + 0.75/n + 2.25/n^2},
-
-    with :math:`A^2_\infty` = 0.561, 0.631, 0.752, 0.873, 1.035 for :math:`a` = 0.15, 0.10, 0.05, 0.025,
-    0.01 (Stephens, 1986, Table 4.7; the same table as ``scipy.stats.anderson``, which rounds the result
+    with $A^2_\infty$ = 0.561, 0.631, 0.752, 0.873, 1.035 for $a$ = 0.15, 0.10, 0.05, 0.025,
+    0.01 (Stephens, 1986, Table 4.7; the same table as `scipy.stats.anderson`, which rounds the result
     to three decimals). At n = 64 and the 5% level: 0.743.
 
     Args:
@@ -100,8 +100,8 @@ def anderson_darling_critical(n: int, level: float = 0.05) -> float:
       The critical value as a float.
 
     Raises:
-      TypeError: ``n`` is not an int.
-      ValueError: ``n`` < 8, or ``level`` is not in the table.
+      TypeError: `n` is not an int.
+      ValueError: `n` < 8, or `level` is not in the table.
 
     Examples:
       >>> from robustgrad.tails import anderson_darling_critical
@@ -129,35 +129,35 @@ def gaussian_fraction(
     level: float = 0.05,
     generator: Optional[torch.Generator] = None,
 ) -> float:
-    r"""Fraction of random 1-D projections of ``samples`` that pass the Anderson-Darling normality test.
+    r"""Fraction of random 1-D projections of `samples` that pass the Anderson-Darling normality test.
 
     The Gaussianity test of Panigrahi et al. (2019) as the paper uses it (App. B): centre the samples
-    :math:`G \in \mathbb{R}^{N \times D}` (e.g. N per-sample gradients of D parameters), draw
-    :math:`M` = ``n_directions`` directions :math:`u_k` uniformly on the unit sphere, and report
+    $G \in \mathbb{R}^{N \times D}$ (e.g. N per-sample gradients of D parameters), draw
+    $M$ = `n_directions` directions $u_k$ uniformly on the unit sphere, and report
 
-    .. math::
+    $$
+    \frac{1}{M}\sum_{k=1}^{M} \mathbb{1}\left[A^2\big((G - \bar G)\,u_k\big) < A^2_{\mathrm{crit}}(N, a)\right].
+    $$
 
-        \frac{1}{M}\sum_{k=1}^{M} \mathbb{1}\left[A^2\big((G - \bar G)\,u_k\big) < A^2_{\mathrm{crit}}(N, a)\right].
-
-    Gaussian noise gives about :math:`1 - a`; heavy-tailed noise gives less. One matmul
-    ``[N, D] @ [D, M]`` and the vectorised :math:`A^2` over the M columns; memory is
-    :math:`O((N + M) D)` float64.
+    Gaussian noise gives about $1 - a$; heavy-tailed noise gives less. One matmul
+    `[N, D] @ [D, M]` and the vectorised $A^2$ over the M columns; memory is
+    $O((N + M) D)$ float64.
 
     Args:
-      samples: tensor or numpy array of shape ``[N, D]``, floating dtype, N >= 8.
+      samples: tensor or numpy array of shape `[N, D]`, floating dtype, N >= 8.
       n_directions: number of random directions M (Panigrahi et al. use 1000).
       level: significance level of each test, one of 0.15, 0.10, 0.05, 0.025, 0.01.
-      generator: ``torch.Generator`` for the directions (seed it for reproducible fractions). The
-        directions are ``torch.randn(D, M, generator=generator)`` (float32 draws, used in float64), made
-        on the generator's device and moved to ``samples``' device; ``None`` uses the global RNG of
-        ``samples``' device.
+      generator: `torch.Generator` for the directions (seed it for reproducible fractions). The
+        directions are `torch.randn(D, M, generator=generator)` (float32 draws, used in float64), made
+        on the generator's device and moved to `samples`' device; `None` uses the global RNG of
+        `samples`' device.
 
     Returns:
       The fraction of accepted directions, a Python float in [0, 1].
 
     Raises:
-      TypeError: ``samples`` is not a floating tensor/array, or ``generator`` is not a ``torch.Generator``.
-      ValueError: ``samples`` is not 2-D, is empty or has NaN/Inf, N < 8, ``n_directions`` < 1, ``level``
+      TypeError: `samples` is not a floating tensor/array, or `generator` is not a `torch.Generator`.
+      ValueError: `samples` is not 2-D, is empty or has NaN/Inf, N < 8, `n_directions` < 1, `level`
         is not tabulated, or all N samples are identical (every projection constant).
 
     Examples:
@@ -207,28 +207,28 @@ def gaussian_fraction_gram(
     level: float = 0.05,
     generator: Optional[torch.Generator] = None,
 ) -> float:
-    r""":func:`gaussian_fraction` from the ``N x N`` Gram matrix of the samples, with no ``D``-sized draw.
+    r"""[`gaussian_fraction`][robustgrad.tails.gaussianity.gaussian_fraction] from the `N x N` Gram matrix of the samples, with no `D`-sized draw.
 
-    For a Gaussian direction :math:`u \sim \mathcal N(0, I_D)` the projections of the centred samples
-    :math:`C = G - \bar G` are :math:`Cu \sim \mathcal N(0, CC^\top)`. So drawing
-    :math:`L z` with :math:`LL^\top = CC^\top = HKH` (:math:`K = GG^\top`, :math:`H = I - \tfrac{1}{N}\mathbf 1\mathbf 1^\top`)
-    and :math:`z \sim \mathcal N(0, I_N)` gives projections with exactly the law of Panigrahi et al.'s
-    test (App. B) — the same test, at ``O(N^3 + N^2 M)`` instead of ``O(NDM)`` once ``K`` is known.
-    :class:`~robustgrad.GradientTailProbe` gets ``K`` of per-sample gradients layer by layer without
+    For a Gaussian direction $u \sim \mathcal N(0, I_D)$ the projections of the centred samples
+    $C = G - \bar G$ are $Cu \sim \mathcal N(0, CC^\top)$. So drawing
+    $L z$ with $LL^\top = CC^\top = HKH$ ($K = GG^\top$, $H = I - \tfrac{1}{N}\mathbf 1\mathbf 1^\top$)
+    and $z \sim \mathcal N(0, I_N)$ gives projections with exactly the law of Panigrahi et al.'s
+    test (App. B) — the same test, at `O(N^3 + N^2 M)` instead of `O(NDM)` once `K` is known.
+    [`GradientTailProbe`][robustgrad.probe.probe.GradientTailProbe] gets `K` of per-sample gradients layer by layer without
     forming them.
 
     Args:
-      gram: ``[N, N]`` symmetric positive semi-definite matrix ``K = G G^T`` of the (uncentred) samples.
+      gram: `[N, N]` symmetric positive semi-definite matrix `K = G G^T` of the (uncentred) samples.
       n_directions: number of random directions M.
-      level: significance level of each test (as :func:`anderson_darling_critical`).
-      generator: ``torch.Generator`` for the draws (on ``gram``'s device, or ``None``).
+      level: significance level of each test (as [`anderson_darling_critical`][robustgrad.tails.gaussianity.anderson_darling_critical]).
+      generator: `torch.Generator` for the draws (on `gram`'s device, or `None`).
 
     Returns:
       The fraction of accepted directions, a Python float in [0, 1].
 
     Raises:
-      TypeError: ``gram`` is not a floating tensor/array.
-      ValueError: ``gram`` is not square, N < 8, has NaN/Inf, or is constant after centring (identical samples).
+      TypeError: `gram` is not a floating tensor/array.
+      ValueError: `gram` is not square, N < 8, has NaN/Inf, or is constant after centring (identical samples).
 
     Examples:
       >>> import torch

@@ -8,30 +8,30 @@ from robustgrad.tails._inputs import ArrayLike, _MIN_N_KURTOSIS, _as_float64, _c
 
 
 def kurtosis(x: ArrayLike, dim: int = 0, root: bool = True) -> torch.Tensor:
-    r"""Kurtosis (fourth standardised moment) of samples along ``dim``, the paper's heavy-tail measure.
+    r"""Kurtosis (fourth standardised moment) of samples along `dim`, the paper's heavy-tail measure.
 
-    .. math::
+    $$
+    \kappa = \frac{m_4}{m_2^2}, \qquad m_k = \frac{1}{N}\sum_{i=1}^N (X_i - \bar X)^k,
+    $$
 
-        \kappa = \frac{m_4}{m_2^2}, \qquad m_k = \frac{1}{N}\sum_{i=1}^N (X_i - \bar X)^k,
-
-    the biased (1/N) central moments, with no ``- 3`` (not excess kurtosis), where :math:`X_i` runs over
-    ``dim``. With ``root=True`` the function returns :math:`\kappa^{1/4}`, which the paper also calls
-    kurtosis: a Gaussian gives :math:`3^{1/4} \approx 1.316`; a sample of size N cannot exceed
-    :math:`(N - 2 + 1/(N - 1))^{1/4}` (2.806 at N = 64, one outlier). The paper applies it to per-sample
+    the biased (1/N) central moments, with no `- 3` (not excess kurtosis), where $X_i$ runs over
+    `dim`. With `root=True` the function returns $\kappa^{1/4}$, which the paper also calls
+    kurtosis: a Gaussian gives $3^{1/4} \approx 1.316$; a sample of size N cannot exceed
+    $(N - 2 + 1/(N - 1))^{1/4}$ (2.806 at N = 64, one outlier). The paper applies it to per-sample
     gradient norms.
 
     Args:
       x: samples, any shape; a tensor or numpy array of a floating dtype.
       dim: the sample dimension, reduced away.
-      root: return :math:`\kappa^{1/4}` (the paper's convention) instead of :math:`\kappa`.
+      root: return $\kappa^{1/4}$ (the paper's convention) instead of $\kappa$.
 
     Returns:
-      float64 tensor of shape ``x.shape`` without ``dim`` (0-dim for 1-D input), on ``x``'s device.
+      float64 tensor of shape `x.shape` without `dim` (0-dim for 1-D input), on `x`'s device.
 
     Raises:
-      TypeError: ``x`` is not a floating tensor/array.
-      ValueError: ``x`` is empty, 0-dim, has NaN/Inf, has N < 2 along ``dim`` (one value has no spread),
-        or is constant along ``dim``.
+      TypeError: `x` is not a floating tensor/array.
+      ValueError: `x` is empty, 0-dim, has NaN/Inf, has N < 2 along `dim` (one value has no spread),
+        or is constant along `dim`.
 
     Examples:
       >>> import torch
@@ -53,7 +53,7 @@ def kurtosis(x: ArrayLike, dim: int = 0, root: bool = True) -> torch.Tensor:
 
 
 def raw_kurtosis(x: torch.Tensor, dim: int, root: bool) -> torch.Tensor:
-    """:func:`kurtosis` of a sample already validated (float64, finite, N >= 2); NaN where it is constant."""
+    """[`kurtosis`][robustgrad.tails.moments.kurtosis] of a sample already validated (float64, finite, N >= 2); NaN where it is constant."""
     # Sec. 2.1 / App. B (kurtosis): kappa = m4 / m2^2, on rescaled values (kappa is scale-free), so that 4th powers
     # neither overflow (huge values) nor underflow (tiny ones).
     u = _unit_scale(x, dim)

@@ -11,7 +11,7 @@ from robustgrad.tails._inputs import ArrayLike, _CENTERS, _MIN_N_ALPHA_INDEX, _M
 
 
 def largest_divisor_up_to_sqrt(n: int) -> int:
-    """The largest divisor of ``n`` not above √n: the default block size K1 of :func:`alpha_index`."""
+    """The largest divisor of `n` not above √n: the default block size K1 of [`alpha_index`][robustgrad.tails.tail_index.alpha_index]."""
     return max(d for d in range(1, math.isqrt(n) + 1) if n % d == 0)
 
 
@@ -29,49 +29,49 @@ def alpha_index(
     dim: int = 0,
     center: Literal["median", "mean", None] = "median",
 ) -> torch.Tensor:
-    r"""Tail index :math:`\alpha` of a symmetric :math:`\alpha`-stable sample (Mohammadi et al., 2015).
+    r"""Tail index $\alpha$ of a symmetric $\alpha$-stable sample (Mohammadi et al., 2015).
 
     The estimator used by Simsekli et al. (2019) and in the paper's App. B. Split the N centred samples
-    :math:`X_1, \dots, X_N` along ``dim`` into :math:`K_2` consecutive blocks of :math:`K_1` (so
-    :math:`N = K_1 K_2`) with block sums :math:`Y_i = \sum_{j=1}^{K_1} X_{j + (i-1) K_1}`; then
+    $X_1, \dots, X_N$ along `dim` into $K_2$ consecutive blocks of $K_1$ (so
+    $N = K_1 K_2$) with block sums $Y_i = \sum_{j=1}^{K_1} X_{j + (i-1) K_1}$; then
 
-    .. math::
+    $$
+    \frac{1}{\hat\alpha} = \frac{1}{\log K_1}\left(\frac{1}{K_2}\sum_{i=1}^{K_2}\log|Y_i|
+        - \frac{1}{N}\sum_{j=1}^{N}\log|X_j|\right),
+    $$
 
-        \frac{1}{\hat\alpha} = \frac{1}{\log K_1}\left(\frac{1}{K_2}\sum_{i=1}^{K_2}\log|Y_i|
-            - \frac{1}{N}\sum_{j=1}^{N}\log|X_j|\right),
-
-    because a sum of :math:`K_1` i.i.d. stable variables is :math:`K_1^{1/\alpha}` times one of them.
-    (App. B prints :math:`1/n` before the second sum; the average over all N samples is meant.)
+    because a sum of $K_1$ i.i.d. stable variables is $K_1^{1/\alpha}$ times one of them.
+    (App. B prints $1/n$ before the second sum; the average over all N samples is meant.)
     Gaussian samples give about 2, Cauchy about 1; the paper applies it to per-sample gradient norms. The
-    value is not clipped to :math:`(0, 2]`: values outside it (even negative or infinite) mean the sample
+    value is not clipped to $(0, 2]$: values outside it (even negative or infinite) mean the sample
     is far from the stable model.
 
     Choices:
-      * ``k1`` defaults to the largest divisor of N not above :math:`\sqrt N` (N = 64: 8 x 8;
-        N = 64,000: 250 x 256). A prime N has no such split with :math:`K_1 \ge 2` and raises.
-      * ``center="median"`` (default) subtracts the sample median (mean of the two middle values for even
+      * `k1` defaults to the largest divisor of N not above $\sqrt N$ (N = 64: 8 x 8;
+        N = 64,000: 250 x 256). A prime N has no such split with $K_1 \ge 2$ and raises.
+      * `center="median"` (default) subtracts the sample median (mean of the two middle values for even
         N). The paper centres the samples; Simsekli et al. subtract the mean gradient, but the mean of an
-        :math:`\alpha`-stable sample does not converge for :math:`\alpha \le 1` (at N = 64,000,
-        mean-centring reports 0.97 for :math:`\alpha = 0.7` and 0.99 for 0.5; median-centring 0.70 and
-        0.50). ``"mean"`` reproduces Simsekli et al.; ``None`` uses ``x`` as given.
-      * Exact zeros carry no scale information and have :math:`\log 0 = -\infty`; they are left out of
+        $\alpha$-stable sample does not converge for $\alpha \le 1$ (at N = 64,000,
+        mean-centring reports 0.97 for $\alpha = 0.7$ and 0.99 for 0.5; median-centring 0.70 and
+        0.50). `"mean"` reproduces Simsekli et al.; `None` uses `x` as given.
+      * Exact zeros carry no scale information and have $\log 0 = -\infty$; they are left out of
         the averages (median-centring an odd-N sample makes its median exactly zero).
 
     Args:
       x: samples, any shape; a tensor or numpy array of a floating dtype.
-      k1: block length :math:`K_1`, a divisor of N with :math:`2 \le K_1 \le N`; ``None`` picks the
+      k1: block length $K_1$, a divisor of N with $2 \le K_1 \le N$; `None` picks the
         default above.
       dim: the sample dimension, reduced away; blocks are consecutive along it.
-      center: ``"median"``, ``"mean"`` or ``None``, see above.
+      center: `"median"`, `"mean"` or `None`, see above.
 
     Returns:
-      float64 tensor :math:`\hat\alpha` of shape ``x.shape`` without ``dim``, on ``x``'s device.
+      float64 tensor $\hat\alpha$ of shape `x.shape` without `dim`, on `x`'s device.
 
     Raises:
-      TypeError: ``x`` is not a floating tensor/array, or ``k1`` is not an int.
-      ValueError: ``x`` is empty, 0-dim, has NaN/Inf, has N < 4 along ``dim`` (the smallest split with
-        :math:`K_1, K_2 \ge 2`), N is prime and ``k1`` is not given, ``k1`` does not divide N, ``center``
-        is unknown, ``x`` is constant along ``dim``, or every block sum is exactly zero.
+      TypeError: `x` is not a floating tensor/array, or `k1` is not an int.
+      ValueError: `x` is empty, 0-dim, has NaN/Inf, has N < 4 along `dim` (the smallest split with
+        $K_1, K_2 \ge 2$), N is prime and `k1` is not given, `k1` does not divide N, `center`
+        is unknown, `x` is constant along `dim`, or every block sum is exactly zero.
 
     Examples:
       >>> import torch
@@ -118,7 +118,7 @@ def alpha_index(
 
 
 def raw_alpha_index(x: torch.Tensor, k1: int, dim: int, center: Literal["median", "mean", None]) -> Optional[torch.Tensor]:
-    """:func:`alpha_index` of a sample already validated (float64, finite, ``k1`` divides N); ``None`` when
+    """[`alpha_index`][robustgrad.tails.tail_index.alpha_index] of a sample already validated (float64, finite, `k1` divides N); `None` when
     every block sum is exactly zero (as for a constant sample)."""
     n = x.shape[dim]
     samples = _unit_scale(x.movedim(dim, -1), -1)  # the estimate is scale-free; this avoids overflow in the sums
@@ -139,32 +139,32 @@ def raw_alpha_index(x: torch.Tensor, k1: int, dim: int, center: Literal["median"
 
 
 def hill(x: ArrayLike, k: Optional[int] = None, dim: int = 0) -> torch.Tensor:
-    r"""Hill estimator of the tail index of :math:`|X|` from its ``k`` largest values along ``dim``.
+    r"""Hill estimator of the tail index of $|X|$ from its `k` largest values along `dim`.
 
-    With the order statistics :math:`|X|_{(1)} \ge |X|_{(2)} \ge \dots \ge |X|_{(N)}`,
+    With the order statistics $|X|_{(1)} \ge |X|_{(2)} \ge \dots \ge |X|_{(N)}$,
 
-    .. math::
+    $$
+    \hat\alpha = \left(\frac{1}{k}\sum_{i=1}^{k}\log|X|_{(i)} - \log|X|_{(k+1)}\right)^{-1},
+    $$
 
-        \hat\alpha = \left(\frac{1}{k}\sum_{i=1}^{k}\log|X|_{(i)} - \log|X|_{(k+1)}\right)^{-1},
-
-    the maximum-likelihood estimate of :math:`\alpha` for :math:`P(|X| > t) \propto t^{-\alpha}` above
-    :math:`|X|_{(k+1)}`. Unlike the alpha-index it assumes no stability or symmetry (only a power-law
+    the maximum-likelihood estimate of $\alpha$ for $P(|X| > t) \propto t^{-\alpha}$ above
+    $|X|_{(k+1)}$. Unlike the alpha-index it assumes no stability or symmetry (only a power-law
     tail); the samples are not centred (it is meant for magnitudes such as gradient norms). The choice
-    of k trades bias (k too large reaches into the body) against variance (:math:`\approx \alpha/\sqrt k`).
+    of k trades bias (k too large reaches into the body) against variance ($\approx \alpha/\sqrt k$).
 
     Args:
       x: samples, any shape; a tensor or numpy array of a floating dtype.
-      k: number of upper order statistics, ``1 <= k <= N - 1``; ``None`` uses
-        :math:`\lfloor\sqrt N\rfloor`, a common rule of thumb.
+      k: number of upper order statistics, `1 <= k <= N - 1`; `None` uses
+        $\lfloor\sqrt N\rfloor$, a common rule of thumb.
       dim: the sample dimension, reduced away.
 
     Returns:
-      float64 tensor of shape ``x.shape`` without ``dim``, on ``x``'s device.
+      float64 tensor of shape `x.shape` without `dim`, on `x`'s device.
 
     Raises:
-      TypeError: ``x`` is not a floating tensor/array, or ``k`` is not an int.
-      ValueError: ``x`` is empty, 0-dim, has NaN/Inf, N < 2, ``k`` is out of range,
-        :math:`|X|_{(k+1)} = 0` (fewer than k + 1 non-zero values), or the k + 1 largest :math:`|X|`
+      TypeError: `x` is not a floating tensor/array, or `k` is not an int.
+      ValueError: `x` is empty, 0-dim, has NaN/Inf, N < 2, `k` is out of range,
+        $|X|_{(k+1)} = 0$ (fewer than k + 1 non-zero values), or the k + 1 largest $|X|$
         are all equal (no tail to fit).
 
     Examples:

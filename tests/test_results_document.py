@@ -48,3 +48,26 @@ def test_every_figure_is_linked_and_every_linked_figure_exists():
     drawn = {path.resolve() for path in DOCS.glob("fig*.png")}
     assert not drawn - linked, f"drawn, never linked: {sorted(path.name for path in drawn - linked)}"
     assert all(path.exists() for path in linked), f"linked, not drawn: {sorted(p for p in linked if not p.exists())}"
+
+
+def test_every_example_has_its_entry_on_the_examples_page():
+    page = (DOCS / "examples.md").read_text(encoding="utf-8")
+    examples = sorted(path.name for path in (DOCS.parent / "examples").glob("*.py"))
+    assert examples and [name for name in examples if f"`examples/{name}" not in page] == []
+
+
+def test_the_install_path_is_the_checkout_with_its_extras_everywhere():
+    pages = {name: (DOCS.parent / name).read_text(encoding="utf-8")
+             for name in ("README.md", "docs/index.md", "docs/sb3.md", "docs/getting-started.md")}
+    for name, text in pages.items():
+        assert "pip install robustgrad[" not in text and "pip install 'robustgrad[" not in text, name
+        assert './robustgrad[sb3]' in text, name  # no index serves robustgrad: the checkout with its extras
+
+
+def test_the_guides_explain_the_numbers_a_user_sees():
+    probe = (DOCS / "guide" / "probe.md").read_text(encoding="utf-8")
+    for needle in ("3^¼ = 1.316", "alpha", "gaussian_fraction", "attach", "observe", "to_jsonl", "max_grad_norm"):
+        assert needle in probe, needle
+    advantages = (DOCS / "guide" / "advantages.md").read_text(encoding="utf-8")
+    for needle in ("1.4826", "last_clip_fraction", "clip_advantages", "MAD = 0"):
+        assert needle in advantages, needle

@@ -570,3 +570,14 @@ def test_gram_weights_accept_the_boundary_arguments():
     points = torch.randn(4, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     exact = geometric_median_weights(points @ points.T, tol=0.0)  # tol 0: run until the step vanishes
     torch.testing.assert_close(exact.weights @ points, geometric_median(points, tol=1e-12), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [1e-3, 7.5, 1e4])
+def test_the_plain_loop_ignores_the_scale_of_unnormalised_weights(scale):
+    # the weights enter as w_j / d_j in both the numerator and the denominator: any common factor cancels
+    points = random_points(7, 4, seed=50)
+    weights = torch.tensor([0.5, 3.0, 1.0, 2.0, 0.25, 1.5, 4.0], dtype=torch.float64)
+    plain = weiszfeld(points, weights=weights, max_iter=500)
+    assert torch.allclose(weiszfeld(points, weights=scale * weights, max_iter=500), plain, rtol=1e-10, atol=1e-12)
+    assert relative_error(plain, reference_median(points, weights.numpy())) <= 1e-5
+    assert torch.allclose(geometric_median(points, weights=scale * weights), plain, rtol=1e-5)

@@ -695,3 +695,30 @@ def test_robust_ppo_fine_tunes_a_stock_ppo_model(tmp_path):
     before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(2 * 128, reset_num_timesteps=False)
     assert all(not torch.equal(p, q) for p, q in zip(model.policy.parameters(), before))
+
+
+def test_the_off_policy_report_takes_the_clip_schedules_value_at_the_trained_rollouts_progress():
+    """Schedules that move (SB3 calls them with the progress remaining, 1 → 0): after rollout k of 2, train() ran at
+    progress 1 − k/2 and the off-policy report must clip at the schedules' values there (0.12 and 0.055, then
+    0.02 and 0.005), not at their start."""
+    def clip(progress):
+        return 0.02 + 0.2 * progress
+
+    def clip_vf(progress):
+        return 0.005 + 0.1 * progress
+
+    model = make_ppo(n_epochs=4, clip_range=clip, clip_range_vf=clip_vf)
+    callback = GradientTailCallback(every=1, batch_size=48, n_directions=20, seed=0)
+    snapshot = Snapshot(callback)
+    model.learn(2 * 128, callback=CallbackList([snapshot, callback]))
+    for rollout, progress in ((1, 0.5), (2, 0.0)):
+        reports = reference_reports(snapshot.states[rollout - 1], 48, rollout, 20, trained=snapshot.trained[rollout - 1],
+                                    eps=clip(progress), eps_vf=clip_vf(progress))
+        start = reference_reports(snapshot.states[rollout - 1], 48, rollout, 20, trained=snapshot.trained[rollout - 1],
+                                  eps=clip(1.0), eps_vf=clip_vf(1.0))
+        for network, report in reports.items():
+            (got,) = [r for r in callback.history
+                      if r["rollout"] == rollout and r["network"] == network and r["phase"] == "off-policy"]
+            for key, value in report.to_dict().items():
+                assert got[key] == pytest.approx(value, rel=1e-9, abs=1e-12), (rollout, network, key)
+        assert start["actor"].kurtosis != pytest.approx(reports["actor"].kurtosis, rel=1e-6)  # the test can tell

@@ -670,3 +670,18 @@ def test_degenerate_norms_give_none_statistics_and_a_json_record(tmp_path):
     assert report.alpha is None and report.kurtosis is not None
     probe.to_jsonl(tmp_path / "tails.jsonl")
     assert "alpha" not in (tmp_path / "tails.jsonl").read_text()
+
+
+def test_the_gaussian_fraction_under_max_grad_norm_is_the_clipped_gradients_one():
+    """The "-gradclip" probes of the PPO use the Gram matrix of the *clipped* per-sample gradients: the same test as
+    tails.gaussian_fraction_gram on explicitly clipped loop gradients (the same seed), and not the unclipped one."""
+    spec, loss_fn = make_case("mlp", torch.float64)
+    params = group_params(spec)[None]
+    grads = loop_gradients(loss_fn, params)
+    norms = grads.norm(dim=1, keepdim=True)
+    clipped = grads * (0.5 / (norms + 1e-6)).clamp(max=1.0)  # clip_grad_norm_'s factor, sample by sample
+    report = GradientTailProbe(spec, seed=3, n_directions=200).measure(loss_fn(), max_grad_norm=0.5)
+    expected = tails.gaussian_fraction_gram(clipped @ clipped.T, 200, 0.05, torch.Generator().manual_seed(3))
+    unclipped = tails.gaussian_fraction_gram(grads @ grads.T, 200, 0.05, torch.Generator().manual_seed(3))
+    assert report.gaussian_fraction == pytest.approx(expected, abs=1e-12)
+    assert unclipped != pytest.approx(expected, abs=1e-12)  # the clip changes the answer: the test can tell

@@ -210,3 +210,24 @@ def test_the_patcher_refuses_a_patched_file_and_a_file_that_is_not_utf8(tmp_path
     assert result.stderr.strip() == (f"python -m integrations.cleanrl: error: {binary} is not UTF-8 text (byte 0xff at "
                                      f"offset {SHAPE.read_bytes().index(b'import json') + 15}): give a copy of CleanRL's "
                                      f"ppo_continuous_action.py")
+
+
+@pytest.mark.parametrize("vloss", ["--clip-vloss", "--no-clip-vloss"])
+def test_the_patched_per_sample_loss_averages_to_the_scripts_loss_in_its_own_loop(tmp_path, vloss):
+    """The lines the patcher inserts, run inside the patched script's own update (both value-loss branches, a value
+    coefficient other than 1 and an entropy bonus): every minibatch's per_sample_loss.mean() is its loss."""
+    from integrations.cleanrl import patch
+
+    anchor = "  # its mean is `loss`\n"
+    source = patch(SHAPE.read_text(), probe=True)
+    assert source.count(anchor) == 1
+    check = ("                assert torch.allclose(per_sample_loss.mean(), loss, rtol=1e-6, atol=1e-7), "
+             "(per_sample_loss.mean().item(), loss.item())\n                checked.append(1)\n")
+    source = source.replace(anchor, anchor + check).replace("import json\n", "import json\nchecked = []\n", 1)
+    source += "\nassert len(checked) == 11 * 2 * 4, len(checked)  # every minibatch of every epoch and iteration\n"
+    script = tmp_path / "checked.py"
+    script.write_text(source)
+    result = subprocess.run([sys.executable, str(script), "--out", str(tmp_path / "x.json"), "--vf-coef", "0.7",
+                             "--ent-coef", "0.01", vloss], capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "MUJOCO_GL": "disable", "OMP_NUM_THREADS": "1"})
+    assert result.returncode == 0, result.stderr[-2000:]

@@ -130,11 +130,12 @@ def _check_resumable(run_dir: Path) -> None:
 
 
 def _finished(args: Args) -> bool:
-    """Whether the run's checkpoint holds all of its planned iterations."""
+    """Whether the run's checkpoint holds exactly its planned iterations (more: `train` says the total is too
+    small)."""
     from robustgrad.ppo.checkpoints import load_checkpoint
 
     state = load_checkpoint(rundir.resolve_run_dir(args) / rundir.CHECKPOINT)
-    return state is not None and int(state["iteration"]) >= args.total_steps // args.steps_per_iteration
+    return state is not None and int(state["iteration"]) == args.total_steps // args.steps_per_iteration
 
 
 def train_main(argv: Optional[list[str]] = None) -> None:
@@ -149,6 +150,7 @@ def train_main(argv: Optional[list[str]] = None) -> None:
         args = parse_train_args(argv)
         if args.resume:
             _check_resumable(rundir.resolve_run_dir(args))
+            rundir.prepare_run_dir(args)  # a resumed run's config must match the stored one (it writes nothing)
     except (ConfigError, rundir.RunDirError) as exc:
         fail("robustgrad-ppo", exc)
     try:

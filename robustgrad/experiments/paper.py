@@ -45,17 +45,13 @@ ADAM_EPS = "paper/adam-eps.json"
 """Where in the store the Adam-ε rows are."""
 
 
-def _present(data: Runs, groups: Sequence[str], envs: Sequence[str]) -> list[str]:
-    return [group for group in groups if any(run.group == group and run.env in envs for run in data.runs)]
-
-
 def _runs(data: Runs, envs: Sequence[str], group: str) -> list[Run]:
     return [run for env in envs for run in data.of(env, group)]
 
 
 def table_paper_returns(data: Runs) -> str:
     """Final return per task and reading: mean [range or CI] (runs)."""
-    groups = _present(data, READINGS, data.envs())
+    groups = data.present(READINGS, data.envs())
     rows = [[env, *(cell_final(data.of(env, group)) for group in groups)] for env in data.envs()]
     return markdown_table(["task", *groups], rows)
 
@@ -66,7 +62,7 @@ def table_paper_kl(data: Runs) -> str:
     rows = []
     for name, family, _ in SCOPES[::2]:
         envs = data.envs(family)
-        for group in _present(data, READINGS, envs):
+        for group in data.present(READINGS, envs):
             runs = _runs(data, envs, group)
             rows.append([name, group, *(cell(runs, median_kl(first, last), 3) for first, last in KL_WINDOWS),
                          final_std(runs)])
@@ -83,7 +79,7 @@ def table_paper_family(data: Runs) -> str:
         for groups, schedule in ((READINGS, ""), (ANNEALED, " (annealed lr)")):
             references = {reference: data.matrix(family, reference + schedule, envs=envs)
                           for reference in ("ppo-noclip", "ppo")}
-            for group in _present(data, groups, envs):
+            for group in data.present(groups, envs):
                 scores = data.matrix(family, group, envs=envs)
                 iqm = "n/a" if scores is None else f"{fmt(stats.iqm(scores))}{shape(scores)}"
                 better = [fmt(None if scores is None or other is None or group == reference + schedule

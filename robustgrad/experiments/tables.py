@@ -77,6 +77,10 @@ class Runs:
     def of(self, env: str, group: str) -> list[Run]:
         return [run for run in self.runs if run.env == env and run.group == group]
 
+    def present(self, groups: Sequence[str], envs: Sequence[str]) -> list[str]:
+        """The ``groups`` (in their order) that have a run on one of ``envs``."""
+        return [group for group in groups if any(run.group == group and run.env in envs for run in self.runs)]
+
     def envs(self, family: Optional[str] = None) -> list[str]:
         envs = sorted({run.env for run in self.main}, key=lambda env: (family_of(env) != "mujoco", env))
         return [env for env in envs if family is None or family_of(env) == family]

@@ -49,8 +49,7 @@ KL_WINDOWS = ((1, 16), (17, 64), (65, 192), (193, 488))
 
 
 def _present(data: Runs, family: Optional[str] = None) -> list[str]:
-    envs = set(data.envs(family))
-    return [g for g in GROUPS if any(run.group == g and run.env in envs for run in data.runs)]
+    return data.present(GROUPS, data.envs(family))
 
 
 def table_tamed(data: Runs) -> str:

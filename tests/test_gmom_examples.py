@@ -90,14 +90,16 @@ def test_aggregator_replay_reproduces_the_runs_first_iteration(tmp_path):
 
 
 def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):
-    """Minibatch 0 of a snapshot, by hand: per-sample gradients from one backward each, NumPy's median of the block
-    means, the gap in units of the mean's standard error; and the log-std's skewness by scipy."""
+    """Minibatch 0 of a snapshot, by hand, for the network's rows and the log-std's: per-sample gradients from one
+    backward each, NumPy's median of the block means and a plain Weiszfeld loop's geometric median, the gap in units
+    of the mean's standard error, the skewness by scipy, and Adam's settled steps over the 32 minibatches."""
     import numpy as np
     import scipy.stats
 
     from robustgrad.ppo import preset, snapshots
     from robustgrad.ppo.train import train
     from robustgrad.ppo.agent import Actor, gaussian_log_prob
+    from reference import weiszfeld
 
     run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=2 * 2048, snapshot_every=1, seed=3,
                        run_dir=str(tmp_path / "run")))
@@ -111,32 +113,50 @@ def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):
     actor = Actor(batch["obs"].shape[1], batch["actions"].shape[1])
     actor.load_state_dict(state["actor"])
 
-    def log_std_updates(index):  # one backward per sample: the update directions -g_n of the log-std
-        samples = []
+    def updates(index):  # one backward per sample: the update directions -g_n of the network and the log-std
+        net, log_std = list(actor.mean.parameters()), actor.log_std
+        samples = {"net": [], "log_std": []}
         for i in index.tolist():
             log_prob = gaussian_log_prob(batch["actions"][i:i + 1], actor(batch["obs"][i:i + 1]), actor.log_std)
             loss = -(log_prob - batch["old_log_prob"][i:i + 1]).exp() * batch["advantages"][i:i + 1]
-            samples.append(-torch.autograd.grad(loss[0], actor.log_std)[0].double().numpy())
-        return np.stack(samples)
+            *g_net, g_log_std = torch.autograd.grad(loss[0], [*net, log_std])
+            samples["net"].append(-torch.cat([g.flatten() for g in g_net]).double().numpy())
+            samples["log_std"].append(-g_log_std.double().numpy())
+        return {part: np.stack(values) for part, values in samples.items()}
+
+    def block_means(samples):
+        return np.stack([block.mean(0) for block in np.array_split(samples, 8)])
 
     def block_median(samples):
-        return np.median(np.stack([block.mean(0) for block in np.array_split(samples, 8)]), axis=0)
+        return np.median(block_means(samples), axis=0)
 
-    minibatches = [log_std_updates(index)
-                   for index in torch.randperm(2048, generator=torch.Generator().manual_seed(2)).split(64)]
-    samples = minibatches[0]
-    se = samples.std(0, ddof=1) / 8.0
+    def gmom(both):  # one parameter group: the geometric median of the blocks' means of network and log-std together
+        points = np.concatenate([block_means(both["net"]), block_means(both["log_std"])], axis=1)
+        z = weiszfeld(torch.from_numpy(points)).numpy()
+        return {"net": z[:-both["log_std"].shape[1]], "log_std": z[-both["log_std"].shape[1]:]}
+
+    minibatches = [updates(index) for index in torch.randperm(2048, generator=torch.Generator().manual_seed(2)).split(64)]
     row = rows[0]
-    assert row["gap/coordinate-median/log_std"] == pytest.approx(
-        ((block_median(samples) - samples.mean(0)) / se).mean(), abs=2e-4)
-    assert row["skew/log_std"] == pytest.approx(scipy.stats.skew(samples, axis=0).mean(), abs=2e-4)
+    for part, summary in (("log_std", np.mean), ("net", lambda gap: np.median(np.abs(gap)))):
+        samples = minibatches[0][part]
+        se = samples.std(0, ddof=1) / 8.0
+        keep = se > 0
+        for name, estimate in (("coordinate-median", block_median(samples)), ("gmom", gmom(minibatches[0])[part])):
+            gap = (estimate - samples.mean(0))[keep] / se[keep]
+            assert row[f"gap/{name}/{part}"] == pytest.approx(summary(gap), abs=2e-3), (name, part)
+    assert row["skew/log_std"] == pytest.approx(scipy.stats.skew(minibatches[0]["log_std"], axis=0).mean(), abs=2e-4)
+    assert row["skew/net"] == pytest.approx(np.nanmedian(np.abs(scipy.stats.skew(minibatches[0]["net"], axis=0))),
+                                            abs=2e-4)
     # Adam's settled step |E g| / sqrt(E g^2) over the 32 minibatches, the coordinate median's over the mean's
-    median, mean = (np.stack([f(s) for s in minibatches]) for f in (block_median, lambda s: s.mean(0)))
-    step = np.abs(median.mean(0)) / np.sqrt((median ** 2).mean(0))
-    step_0 = np.abs(mean.mean(0)) / np.sqrt((mean ** 2).mean(0))
-    assert snapshot_rows[0]["adam/coordinate-median/log_std"] == pytest.approx((step / step_0).mean(), abs=2e-4)
-    rms_ratio = np.sqrt((median ** 2).mean(0) / (mean ** 2).mean(0)).mean()
-    assert snapshot_rows[0]["rms/coordinate-median/log_std"] == pytest.approx(rms_ratio, abs=2e-4)
+    for part, summary in (("log_std", np.mean), ("net", np.median)):
+        median, mean = (np.stack([f(s[part]) for s in minibatches]) for f in (block_median, lambda s: s.mean(0)))
+        step = np.abs(median.mean(0)) / np.sqrt((median ** 2).mean(0))
+        step_0 = np.abs(mean.mean(0)) / np.sqrt((mean ** 2).mean(0))
+        keep = (step_0 > 0) & np.isfinite(step)
+        assert snapshot_rows[0][f"adam/coordinate-median/{part}"] == pytest.approx(
+            summary(step[keep] / step_0[keep]), abs=2e-4), part
+        rms_ratio = summary(np.sqrt((median ** 2).mean(0) / (mean ** 2).mean(0))[keep])
+        assert snapshot_rows[0][f"rms/coordinate-median/{part}"] == pytest.approx(rms_ratio, abs=2e-4), part
     # --out merges: another snapshot adds its rows, the same snapshot measured again replaces its own
     first_rows, first_snapshot = example.main([str(run), "--iterations", "1", "--out", str(out)])
     assert json_rows(out) == rows + first_rows

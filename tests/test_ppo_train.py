@@ -288,6 +288,36 @@ def test_probe_records_the_app_e_protocol(tmp_path):
     assert {r["variant"] for r in rundir.read_jsonl(train(clipped) / rundir.TAILS)} == {"update"}
 
 
+@pytest.mark.parametrize("algo", ["ppo", "robust-ppo-noclip"])
+def test_a_resumed_annealed_run_keeps_the_uninterrupted_runs_lr_at_every_iteration(algo, tmp_path):
+    n = 4
+    args = tiny(algo, tmp_path / "run", total_steps=n * 128, anneal_lr=True, snapshot_every=1)
+    interrupted(args, after=2)
+    checkpoint = torch.load(tmp_path / "run" / rundir.CHECKPOINT, weights_only=True)
+    train(dataclasses.replace(args, resume=True))
+    resumed = metrics(tmp_path / "run")
+    reference = metrics(train(dataclasses.replace(args, run_dir=str(tmp_path / "ref"))))
+    by_hand = [args.learning_rate * (1 - (i - 1) / n) for i in range(1, n + 1)]
+    assert [r["learning_rate"] for r in resumed] == [r["learning_rate"] for r in reference] == pytest.approx(by_hand)
+    assert without_timings(resumed[:2]) == without_timings(reference[:2])
+    for iteration in (3, 4):  # every group of both optimizers at the iteration's lr, in the resumed run and the other
+        for name in ("actor_optimizer", "critic_optimizer"):
+            for run_dir in (tmp_path / "run", tmp_path / "ref"):
+                groups = outer(snapshots.load(run_dir, iteration)[name])["param_groups"]
+                assert [g["lr"] for g in groups] == pytest.approx([by_hand[iteration - 1]] * len(groups))
+    start = snapshots.load(tmp_path / "run", 3)  # the restored optimizer state itself, the lr aside
+    for name in ("actor_optimizer", "critic_optimizer"):
+        for state in (start[name], checkpoint[name]):
+            for group in outer(state)["param_groups"]:
+                del group["lr"]
+        assert equal_states(start[name], checkpoint[name]), name
+
+
+def outer(state):
+    """The torch optimizer's state dict within a RobustOptimizer's (or the plain one's itself)."""
+    return state.get("outer", state)
+
+
 def test_resume_refuses_a_different_config(tmp_path):
     train(tiny("ppo", tmp_path / "run"))
     with pytest.raises(rundir.RunDirError, match="seed=1"):

@@ -413,7 +413,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
             record = {
                 "iteration": iteration, "global_step": global_step, **episode_statistics(buf),
                 "wall_s": wall_s, "sps": args.steps_per_iteration / wall_s,
-                "approx_kl": float(approx_kl),
+                "approx_kl": float(approx_kl), "learning_rate": actor_opt.param_groups[0]["lr"],
                 "clip_fraction": float(torch.stack(clip_fractions).mean()) if clip_fractions else None,
                 "losses/policy_loss": float(torch.stack(policy_losses).mean()),
                 "losses/value_loss": float(torch.stack(value_losses).mean()),

@@ -30,7 +30,7 @@ from integrations.factory import (
 )
 from integrations.registry import (
     DM_CONTROL_PREFIX,
-    FAMILIES,
+    FAMILY_KEYS,
     MUJOCO_TASKS,
     UnknownEnvError,
     dm_control_tasks,
@@ -42,7 +42,7 @@ from integrations.wrappers import ClipObservation, IncrementalRunningMeanStd
 __all__ = [
     "ClipObservation",
     "DM_CONTROL_PREFIX",
-    "FAMILIES",
+    "FAMILY_KEYS",
     "IncrementalRunningMeanStd",
     "MUJOCO_TASKS",
     "UnknownEnvError",

@@ -19,9 +19,11 @@ from typing import Literal, Optional
 
 import gymnasium as gym
 
+from robustgrad.families import DM_CONTROL_PREFIX, FAMILIES, MUJOCO_TASKS
+
 __all__ = [
     "DM_CONTROL_PREFIX",
-    "FAMILIES",
+    "FAMILY_KEYS",
     "MUJOCO_TASKS",
     "UnknownEnvError",
     "dm_control_tasks",
@@ -29,24 +31,8 @@ __all__ = [
     "resolve_env_id",
 ]
 
-MUJOCO_TASKS: tuple[str, ...] = (
-    "HalfCheetah-v5",
-    "Hopper-v5",
-    "Walker2d-v5",
-    "Ant-v5",
-    "Humanoid-v5",
-    "Swimmer-v5",
-    "InvertedPendulum-v5",
-    "InvertedDoublePendulum-v5",
-    "Reacher-v5",
-)
-"""The Gymnasium MuJoCo v5 tasks of the paper's lineage (the paper ran their v2 versions)."""
-
-DM_CONTROL_PREFIX = "dm_control/"
-"""Namespace of the ids that Shimmy registers for dm-control."""
-
-FAMILIES: tuple[str, ...] = ("mujoco", "dm_control")
-"""The task families `list_envs` knows."""
+FAMILY_KEYS: tuple[str, ...] = tuple(FAMILIES)
+"""The task families `list_envs` knows (`robustgrad.families`)."""
 
 _MUJOCO_PY_VERSIONS = (2, 3)
 _MAX_MATCHES = 5
@@ -107,8 +93,8 @@ def list_envs(family: Optional[Literal["mujoco", "dm_control"]] = None) -> list[
         >>> list_envs("mujoco")[:2]
         ['HalfCheetah-v5', 'Hopper-v5']
     """
-    if family is not None and family not in FAMILIES:
-        raise ValueError(f"family must be one of {', '.join(FAMILIES)} or None, got {family!r}")
+    if family is not None and family not in FAMILY_KEYS:
+        raise ValueError(f"family must be one of {', '.join(FAMILY_KEYS)} or None, got {family!r}")
     ids: list[str] = []
     if family in (None, "mujoco"):
         ids += MUJOCO_TASKS

@@ -42,9 +42,8 @@ from stable_baselines3.common.type_aliases import RolloutBufferSamples
 from stable_baselines3.common.utils import explained_variance
 
 from robustgrad.gmom import RobustOptimizer
-from robustgrad.gmom.estimators import check_estimator
+from robustgrad.gmom.estimators import BLOCK, DEFAULT_CLIP_FACTOR, GMOM, OPTIONS, check_estimator
 from robustgrad.gmom.inner import InnerFactory
-from robustgrad.gmom.names import BLOCK_ESTIMATORS, DEFAULT_CLIP_FACTOR
 from robustgrad.probe import GradientTailProbe
 
 __all__ = ["GradientTailCallback", "LossTerms", "RobustPPO", "actor_critic_parameters", "loss_terms",
@@ -306,11 +305,12 @@ class RobustPPO(PPO):
             critic's large value gradients cannot outvote the actor's; `"all"`: one over all parameters.
         trim: `"trimmed-mean"`: block means dropped at each end.
         clip_factor: `"clipped-mean"`: the clip norm as a multiple of the median per-sample norm.
-        **kwargs: SB3's PPO's other keyword arguments, with SB3's defaults (`vf_coef=0.5`: see above).
+        **kwargs: the other estimators' options by name (`huber_k`; `robustgrad.gmom.estimators.OPTIONS`), and
+            SB3's PPO's other keyword arguments, with SB3's defaults (`vf_coef=0.5`: see above).
     """
 
     def __init__(self, policy: Any, env: Any, learning_rate: Any = 8e-5, *args: Any, gmom: bool = True,
-                 estimator: str = "gmom", num_blocks: int = 8,
+                 estimator: str = GMOM, num_blocks: int = 8,
                  inner: Optional[Union[type[torch.optim.Optimizer], InnerFactory]] = None, inner_lr: float = 1.0,
                  max_iter: int = 100, scope: Literal["group", "all"] = "group", trim: int = 1,
                  clip_factor: float = DEFAULT_CLIP_FACTOR, **kwargs: Any) -> None:
@@ -332,6 +332,7 @@ class RobustPPO(PPO):
         self.scope = scope
         self.trim = trim
         self.clip_factor = clip_factor
+        self.estimator_options = {name: kwargs.pop(name) for name in OPTIONS if name in kwargs}
         # SB3's PPO's arguments, positional as in SB3, with the clips off by default; no ratio or gradient-norm clip
         # is an infinite one, so that a stock PPO.load of the saved model, which clips with these values, continues
         # training without them (a clip at infinity changes nothing)
@@ -346,7 +347,7 @@ class RobustPPO(PPO):
         super()._setup_model()
         if not self.gmom:
             return
-        if self.estimator in BLOCK_ESTIMATORS:
+        if check_estimator(self.estimator).kind == BLOCK:
             rollout = self.n_steps * self.n_envs
             if self.batch_size < self.num_blocks:
                 raise ValueError(
@@ -371,7 +372,8 @@ class RobustPPO(PPO):
         inner = self.inner or functools.partial(torch.optim.SGD, lr=self.inner_lr)
         policy.optimizer = RobustOptimizer(outer, estimator=self.estimator, num_blocks=self.num_blocks, inner=inner,
                                            max_iter=self.max_iter, scope=self.scope, trim=self.trim,
-                                           clip_factor=self.clip_factor, modules=policy)
+                                           clip_factor=self.clip_factor, modules=policy,
+                                           **getattr(self, "estimator_options", {}))  # none in older zips
 
     def get_parameters(self) -> dict[str, dict]:
         """SB3's state dicts, the optimizer's as SB3's PPO writes it (class docstring)."""
@@ -469,7 +471,7 @@ def _as_sb3_state(optimizer: RobustOptimizer, params: list[torch.nn.Parameter], 
     order = [p for group in optimizer.param_groups for p in group["params"]]
     position = {id(p): i for i, p in enumerate(params)}
     groups = outer["param_groups"]
-    settings = {key: value for key, value in groups[0].items() if key not in ("params", "estimator")}
+    settings = {key: value for key, value in groups[0].items() if key not in ("params", "estimator", *OPTIONS)}
     return {
         "state": {position[id(order[i])]: value for i, value in outer["state"].items()},
         "param_groups": [{**settings, "params": list(range(len(params)))}],
@@ -492,7 +494,7 @@ def _from_sb3_state(optimizer: RobustOptimizer, state: dict[str, Any], params: l
     index, groups = 0, []
     saved: dict[int, Any] = {}
     for group, positions in zip(optimizer.param_groups, extra["groups"]):
-        groups.append({**settings, **{k: group[k] for k in ("estimator",) if k in group},
+        groups.append({**settings, **{k: group[k] for k in ("estimator", *OPTIONS) if k in group},
                        "params": list(range(index, index + len(positions)))})
         saved.update({index + k: state["state"][pos] for k, pos in enumerate(positions) if pos in state["state"]})
         index += len(positions)

@@ -8,7 +8,13 @@ PPO only when their names are used.
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the public names, for IDEs and type checkers (at run time they load on first use)
+    from robustgrad.advantages import AdvantageClipping, clip_advantages, gae
+    from robustgrad.gmom import GMOMOptimizer, RobustOptimizer
+    from robustgrad.median import geometric_median
+    from robustgrad.probe import GradientTailProbe, TailReport
 
 __version__ = "0.1.0"
 
@@ -23,7 +29,8 @@ _EXPORTS = {
     "gae": "robustgrad.advantages",
 }
 
-__all__ = sorted(_EXPORTS)
+__all__ = ["AdvantageClipping", "GMOMOptimizer", "GradientTailProbe", "RobustOptimizer", "TailReport", "clip_advantages",
+           "gae", "geometric_median"]
 
 
 def __getattr__(name: str) -> Any:

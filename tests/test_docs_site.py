@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CLASSES = ("robustgrad.gmom.optimizer.RobustOptimizer", "robustgrad.gmom.optimizer.GMOMOptimizer",
-           "robustgrad.probe.probe.GradientTailProbe", "robustgrad.advantages.AdvantageClipping",
+CLASSES = ("robustgrad.RobustOptimizer", "robustgrad.GMOMOptimizer", "robustgrad.GradientTailProbe",
+           "robustgrad.AdvantageClipping",
            "integrations.sb3.RobustPPO", "integrations.sb3.GradientTailCallback")
 
 
@@ -53,9 +53,10 @@ def test_every_public_class_shows_its_constructor_signature(site, path):
 def test_the_reference_shows_public_names_only_and_links_them(site):
     html = (site / "api" / "index.html").read_text(encoding="utf-8")
     ids = set(re.findall(r'id="([\w.]+)"', html))
-    for hidden in ("__getstate__", "middle", "check_trim", "clip_weights"):
+    for hidden in ("__getstate__", "_middle", "_check_trim", "_check_table", "_options"):
         assert not any(i.endswith(f".{hidden}") for i in ids), hidden
-    assert 'href="#robustgrad.gmom.optimizer.RobustOptimizer"' in html  # cross-references are links
+    assert 'href="#robustgrad.RobustOptimizer"' in html  # cross-references are links, to the public paths
+    assert 'id="robustgrad.gmom.estimators.huber_mean"' in html  # the table's functions are public
 
 
 def dom(site, page):

@@ -39,7 +39,7 @@ def labelled(fig):
     lambda runs: figures.fig1_onpolicy(runs, "alpha"),
     lambda runs: figures.fig1_onpolicy(runs, "gaussian_fraction"),
     figures.fig2_offpolicy,
-    lambda runs: figures.fig2_offpolicy(runs, estimator="gaussian_fraction"),
+    lambda runs: figures.fig2_offpolicy(runs, statistic="gaussian_fraction"),
     lambda runs: figures.fig3_ablations(runs, RANDOM),
     figures.fig4_heuristics,
     lambda runs: figures.fig5_rewards(runs, RANDOM),

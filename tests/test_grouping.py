@@ -105,8 +105,11 @@ def test_the_normalisers_reference_is_the_constant_lr_preset_ppo_run_alone(data,
 
 def test_each_tamed_row_is_its_own_runs_iqm(data, few_reps):  # noqa: F811
     rows, _ = cells(tamed.table_tamed(data))
-    present = [group for group in tamed.GROUPS if group in LABELS]
-    assert [row[1] for row in rows] == present
+    assert [row[1] for row in rows] == [  # the table's order of estimators, then the options
+        "ppo-noclip", ROBUST, f"{ROBUST} [gmom, log-std mean]", f"{ROBUST} [coordinate-median]",
+        f"{ROBUST} [trimmed-mean t=1]", f"{ROBUST} [trimmed-mean t=2]", f"{ROBUST} [clipped-mean c=1]",
+        f"{ROBUST} [clipped-mean c=2]", "ppo", "ppo-noclip (annealed lr)", f"{ROBUST} (annealed lr)",
+        "ppo (annealed lr)"]
     for row in rows:
         assert float(row[2].split()[0]) == pytest.approx(score(row[1]), abs=0.005)
         assert row[2].endswith("(1×1)")

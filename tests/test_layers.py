@@ -47,7 +47,12 @@ def test_no_import_cycle_between_library_modules():
     graph = {}
     for name, path in modules.items():
         edges = set()
-        for node in ast.walk(ast.parse(path.read_text())):
+        tree = ast.parse(path.read_text())
+        typing_only = {id(inner) for node in ast.walk(tree) if isinstance(node, ast.If)
+                       and ast.unparse(node.test) == "TYPE_CHECKING" for inner in ast.walk(node)}
+        for node in ast.walk(tree):
+            if id(node) in typing_only:  # `if TYPE_CHECKING:` imports never run
+                continue
             if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 targets = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
             elif isinstance(node, ast.Import):
@@ -76,3 +81,23 @@ def test_the_readme_is_a_landing_page():
 
     lines = (Path(__file__).resolve().parents[1] / "README.md").read_text().splitlines()
     assert len(lines) <= 250 and max(len(line) for line in lines) <= 400
+
+
+def test_the_package_faces_name_their_public_api_statically_and_load_it_lazily():
+    """`__all__`, the lazy loader's table and the `if TYPE_CHECKING:` imports (what IDEs and type checkers read)
+    name the same objects, each resolves to the object of its module, and importing the faces imports no torch."""
+    import ast
+    import importlib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    for face in ("robustgrad", "robustgrad.gmom"):
+        module = importlib.import_module(face)
+        tree = ast.parse((root / face.replace(".", "/") / "__init__.py").read_text())
+        checked = next(node for node in tree.body if isinstance(node, ast.If) and ast.unparse(node.test) == "TYPE_CHECKING")
+        static = {alias.name: node.module for node in checked.body for alias in node.names}
+        assert sorted(module.__all__) == sorted(module._EXPORTS) == sorted(static), face
+        for name in module.__all__:
+            assert getattr(module, name) is getattr(importlib.import_module(static[name]), name), (face, name)
+    out = run("import sys, robustgrad, robustgrad.gmom\nprint('torch' in sys.modules)")
+    assert out.stdout.strip() == "False", out.stderr

@@ -64,8 +64,9 @@ def test_presets_are_unchanged():
 
 @pytest.mark.parametrize("overrides,message", [
     (dict(aggregator="clipped-mean", max_grad_norm=0.5), "--aggregator clipped-mean replaces gradient clipping"),
-    (dict(aggregator="trimmed-mean", trim=4), r"--trim \(4\) must be >= 0 and below half of --gmom-blocks \(8\)"),
-    (dict(aggregator="clipped-mean", clip_factor=0.0), "--clip-factor must be positive, got 0.0"),
+    (dict(aggregator="trimmed-mean", trim=4), r"--trim 4 does not fit --aggregator trimmed-mean: trim must be an integer with 0 <= trim < num_blocks / 2 "
+                                              r"\(num_blocks=8: at most 3\), got 4"),
+    (dict(aggregator="clipped-mean", clip_factor=0.0), "--clip-factor 0.0 does not fit --aggregator clipped-mean: clip_factor must be a finite number > 0"),
     (dict(aggregator="mean", log_std_aggregator="mean"), "--log-std-aggregator mean sets the log-std apart"),
     (dict(aggregator="coordinate-median", gmom_blocks=128), r"--gmom-blocks \(128\) exceeds the minibatch size"),
 ])
@@ -77,7 +78,7 @@ def test_bad_combinations_are_refused_by_name(overrides, message):
 def test_help_lists_the_estimators_and_the_log_std_aggregator():
     out = subprocess.run([str(Path(sys.executable).parent / "robustgrad-ppo"), "--help"], capture_output=True,
                          text=True, timeout=60, env={"COLUMNS": "200", "PATH": ""}).stdout
-    assert "--aggregator {mean,gmom,coordinate-median,trimmed-mean,clipped-mean}" in out
+    assert "--aggregator {mean,gmom,coordinate-median,trimmed-mean,clipped-mean,huber}" in out
     assert "--log-std-aggregator {same,mean}" in out
     assert "--clip-factor" in out and "--trim" in out
 

@@ -12,7 +12,7 @@ from torch import nn
 
 from robustgrad import GMOMOptimizer, RobustOptimizer
 from robustgrad.gmom import ESTIMATORS, estimators
-from reference import weiszfeld
+from test_estimators import BLOCK_ORACLES, PER_SAMPLE_ORACLES, TOLERANCE
 
 
 class Actor(nn.Module):
@@ -50,21 +50,17 @@ def per_sample_grads(actor, batch, params):
     return np.stack(rows)
 
 
-def numpy_estimate(name, samples, b=8, trim=1, clip_factor=2.0):
-    """Oracle estimators on per-sample gradients ``[N, D]``: NumPy and scipy only."""
-    if name == "mean":
+def numpy_estimate(name, samples, b=8, **options):
+    """Oracle estimators on per-sample gradients ``[N, D]``: NumPy and scipy only (the table's oracles,
+    test_estimators.py, on the block means or the per-sample norms)."""
+    kind = ESTIMATORS[name].kind
+    if kind == "mean":
         return samples.mean(0)
-    if name == "clipped-mean":
-        norms = np.linalg.norm(samples, axis=1)
-        c = clip_factor * np.median(norms)
-        return (samples * np.minimum(1.0, c / norms)[:, None]).mean(0)
+    if kind == "per-sample":
+        weights = PER_SAMPLE_ORACLES[name](np.linalg.norm(samples, axis=1), **options)
+        return (samples * weights[:, None]).mean(0)
     blocks = np.stack([block.mean(0) for block in np.array_split(samples, b)])
-    if name == "coordinate-median":
-        return np.median(blocks, axis=0)
-    if name == "trimmed-mean":
-        return np.sort(blocks, axis=0)[trim:b - trim].mean(0)
-    assert name == "gmom"
-    return weiszfeld(torch.from_numpy(blocks)).numpy()
+    return BLOCK_ORACLES[name](blocks, **options)
 
 
 def stepped_grads(opt, actor, batch, params):
@@ -75,8 +71,9 @@ def stepped_grads(opt, actor, batch, params):
 
 
 def tolerance(name):
-    # the geometric median stops at float32 resolution (DEFAULT_TOL); the others are exact in float64
-    return dict(rtol=1e-5, atol=1e-7) if name == "gmom" else dict(rtol=1e-10, atol=1e-12)
+    # the geometric median stops at float32 resolution (DEFAULT_TOL), the Huber mean at 1e-7 scales; the others
+    # are exact in float64
+    return TOLERANCE.get(name, dict(rtol=1e-10, atol=1e-12))
 
 
 @pytest.mark.parametrize("name", ESTIMATORS)
@@ -223,7 +220,7 @@ def test_mean_and_clipped_mean_accept_fewer_samples_than_blocks():
 
 @pytest.mark.parametrize("kwargs,message", [
     (dict(estimator="median"), "estimator must be one of 'mean', 'gmom', 'coordinate-median', 'trimmed-mean', "
-                               "'clipped-mean', got 'median'"),
+                               "'clipped-mean', 'huber', got 'median'"),
     (dict(estimator="trimmed-mean", trim=4), r"trim must be an integer with 0 <= trim < num_blocks / 2 "
                                              r"\(num_blocks=8: at most 3\), got 4"),
     (dict(estimator="trimmed-mean", trim=-1), "trim must be an integer"),
@@ -265,6 +262,67 @@ def test_a_group_changed_to_another_estimator_takes_effect():
     got = stepped_grads(opt, actor, batch, params)
     np.testing.assert_allclose(got, numpy_estimate("coordinate-median", per_sample_grads(actor, batch, params)),
                                rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("name, options", [("trimmed-mean", {"trim": 2}), ("clipped-mean", {"clip_factor": 0.7}),
+                                           ("huber", {"huber_k": 0.8}), ("gmom", {"max_iter": 1})])
+def test_a_groups_own_options_are_read_at_every_step_like_its_lr(name, options):
+    """Per-group options: the group's key (set when built, or edited between steps as a scheduler would), else
+    the wrapper's default; each step against the oracle at the options it had."""
+    actor = Actor().double()
+    batch = make_batch(64)
+    net, log_std = list(actor.mean.parameters()), [actor.log_std]
+    groups = [{"params": net, **options}, {"params": log_std}]
+    opt = RobustOptimizer(torch.optim.SGD(groups, lr=0.0), estimator=name, num_blocks=8, max_iter=500)
+
+    def expect(params, **given):
+        if name == "gmom":  # a geometric median stopped after max_iter Weiszfeld steps: the library's own loop
+            blocks = torch.stack([b.mean(0) for b in torch.from_numpy(per_sample_grads(actor, batch, params))
+                                  .tensor_split(8)])
+            return estimators.geometric_median_of_means(blocks, **given).numpy()
+        return numpy_estimate(name, per_sample_grads(actor, batch, params), **given)
+
+    got = stepped_grads(opt, actor, batch, net + log_std)
+    split = sum(p.numel() for p in net)
+    np.testing.assert_allclose(got[:split], expect(net, **options), **tolerance(name))
+    np.testing.assert_allclose(got[split:], expect(log_std), **tolerance(name))
+    if name == "gmom":
+        full = expect(net, max_iter=500)
+        assert np.linalg.norm(got[:split] - full) > 1e-6 * np.linalg.norm(full)  # 1 iteration is not 500
+    else:
+        assert np.linalg.norm(got[:split] - expect(net)) > 1e-6 * np.linalg.norm(expect(net))  # the key mattered
+    edited = {key: value * 0.5 if isinstance(value, float) else 1 for key, value in options.items()}
+    opt.param_groups[0].update(edited)  # as an lr scheduler edits "lr"
+    got = stepped_grads(opt, actor, batch, net + log_std)
+    np.testing.assert_allclose(got[:split], expect(net, **edited), **tolerance(name))
+
+
+def test_group_options_round_trip_state_dict_and_old_copies_get_the_defaults():
+    actor = Actor().double()
+    groups = [{"params": list(actor.mean.parameters()), "trim": 2}, {"params": [actor.log_std]}]
+    opt = RobustOptimizer(torch.optim.Adam(groups, lr=1e-3), estimator="trimmed-mean", num_blocks=8, huber_k=2.0)
+    stepped_grads(opt, actor, make_batch(64), list(actor.parameters()))
+    fresh = RobustOptimizer(torch.optim.Adam([{"params": list(actor.mean.parameters())}, {"params": [actor.log_std]}],
+                                             lr=1e-3), estimator="trimmed-mean", num_blocks=8)
+    fresh.load_state_dict(opt.state_dict())
+    assert [g.get("trim") for g in fresh.param_groups] == [2, None]
+    assert copy.deepcopy(opt).estimator_options["huber_k"] == 2.0
+    old = opt.__getstate__()  # a copy pickled before estimator_options: its options as attributes
+    del old["estimator_options"]
+    old.update(max_iter=7, trim=3)
+    revived = RobustOptimizer.__new__(RobustOptimizer)
+    revived.__setstate__(old)
+    assert (revived.max_iter, revived.trim, revived.clip_factor, revived.estimator_options["huber_k"]) == (
+        7, 3, 2.0, estimators.HUBER_K)
+
+
+def test_a_bad_group_option_is_refused_naming_the_group_and_an_unknown_option_the_choices():
+    actor = Actor()
+    groups = [{"params": list(actor.mean.parameters())}, {"params": [actor.log_std], "trim": 9}]
+    with pytest.raises(ValueError, match=r"param group 1 \(trimmed-mean\): trim must be an integer"):
+        RobustOptimizer(torch.optim.SGD(groups, lr=0.1), estimator="trimmed-mean", num_blocks=8)
+    with pytest.raises(TypeError, match=r"unknown estimator options \['trimm'\]"):
+        RobustOptimizer(torch.optim.SGD(actor.parameters(), lr=0.1), trimm=2)
 
 
 def test_nonfinite_loss_raises_for_mean_even_with_skip_and_nothing_changes():

@@ -144,7 +144,8 @@ def test_the_tamed_table_gives_each_aggregators_iqm_improvements_action_std_and_
 
 def test_the_tamed_returns_table_gives_each_tasks_final_return_per_aggregator_in_the_section_order(data):
     table = tamed.table_tamed_returns(data)
-    groups = [group for group in tamed.GROUPS if group in BASE]
+    groups = ["ppo-noclip", "robust-ppo-noclip", MEDIAN, "ppo", "ppo-noclip (annealed lr)",
+              "robust-ppo-noclip (annealed lr)", "ppo (annealed lr)"]
     assert table.splitlines()[0] == "| " + " | ".join(["task", *groups]) + " |"
     rows = rows_of(table, key=1)
     assert list(rows) == [(env,) for env in TASKS]

@@ -10,8 +10,9 @@ import numpy as np
 from robustgrad.experiments import records, stats
 from robustgrad.experiments.records import Run
 from robustgrad.experiments.tables import (
-    ALGOS, FAMILIES, WINDOW, Runs, cell, cell_final, final_std, kl_summary, markdown_table, metric, shape, signed,
+    ALGOS, WINDOW, Runs, cell, cell_final, final_std, kl_summary, markdown_table, metric, shape, signed,
 )
+from robustgrad.families import TITLES
 
 __all__ = ["CLAIMS", "TABLES"]
 
@@ -235,11 +236,11 @@ def table_claims(data: Runs) -> str:
     rows = []
     for claim, quantity, group, value in CLAIMS:
         cells = []
-        for family in FAMILIES:
+        for family in TITLES:
             values = data.values(family, group, value)
             cells.append("n/a" if values is None else f"{signed(stats.family_mean(values))}{shape(values)}")
         rows.append([claim, quantity, group, *cells])
-    return markdown_table(["claim", "quantity", "algo", *FAMILIES.values()], rows)
+    return markdown_table(["claim", "quantity", "algo", *TITLES.values()], rows)
 
 
 TABLES: dict[str, Callable[[Runs], str]] = {

@@ -25,7 +25,7 @@ function               paper figure (records of tails.jsonl / metrics.jsonl it r
                        (advantages.jsonl's batch advantages at each probed iteration, binned)
 =====================  ===========================================================================
 
-`fig1_onpolicy` and `fig2_offpolicy` also take `estimator="alpha"` or
+`fig1_onpolicy` and `fig2_offpolicy` also take `statistic="alpha"` or
 `"gaussian_fraction"` (App. G): the probe computes those on the gradients only, so those variants
 draw the gradient curves without the scalar decompositions. Reference lines: Gaussian κ^¼ = 3^¼ ≈
 1.316, α = 2, Gaussian fraction 0.95 (the Anderson-Darling test's 5% level).
@@ -44,7 +44,7 @@ from robustgrad.experiments import stats
 from robustgrad.experiments.records import Run, load_runs, select, tail_mean
 
 __all__ = [
-    "ESTIMATORS",
+    "TAIL_STATISTICS",
     "GAUSSIAN_KURTOSIS",
     "advantage_histograms",
     "advantage_signs",
@@ -63,7 +63,7 @@ __all__ = [
 
 GAUSSIAN_KURTOSIS = 3.0 ** 0.25
 """κ^¼ of a Gaussian (≈ 1.316), the dotted reference line of the paper's kurtosis figures."""
-ESTIMATORS: dict[str, tuple[str, float]] = {
+TAIL_STATISTICS: dict[str, tuple[str, float]] = {
     "kurtosis": ("kurtosis κ^¼", GAUSSIAN_KURTOSIS),
     "alpha": ("alpha-index α", 2.0),
     "gaussian_fraction": ("Gaussian fraction", 0.95),
@@ -95,8 +95,8 @@ def _draw(ax: Any, curve: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]], l
     ax.fill_between(xs * xscale, mean - std, mean + std, color=line.get_color(), alpha=0.15)
 
 
-def _finish(ax: Any, title: str, xlabel: str, estimator: str = "kurtosis") -> None:
-    ylabel, reference = ESTIMATORS[estimator]
+def _finish(ax: Any, title: str, xlabel: str, statistic: str = "kurtosis") -> None:
+    ylabel, reference = TAIL_STATISTICS[statistic]
     ax.axhline(reference, linestyle=":", color="black", label=f"Gaussian ({reference:.3g})")
     ax.set_title(title, fontsize="medium")
     ax.set_xlabel(xlabel)
@@ -108,22 +108,22 @@ def _envs(runs: Sequence[Run]) -> str:
     return ", ".join(sorted({run.env for run in runs}))
 
 
-def fig1_onpolicy(runs: Sequence[Run], estimator: str = "kurtosis") -> Any:
+def fig1_onpolicy(runs: Sequence[Run], statistic: str = "kurtosis") -> Any:
     """Fig. 1: on-policy tail statistic vs iteration (module table)."""
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for algo, style in (("a2c", "--"), ("ppo", "-")):
         for network in ("actor", "critic"):
             records = select(runs, algo, phase="on-policy", network=network, variant="update")
-            _draw(axes[0], stats.mean_curve(records, "iteration", estimator), f"{algo.upper()} {network}", linestyle=style)
-    _finish(axes[0], "(a) A2C vs PPO", "iteration", estimator)
+            _draw(axes[0], stats.mean_curve(records, "iteration", statistic), f"{algo.upper()} {network}", linestyle=style)
+    _finish(axes[0], "(a) A2C vs PPO", "iteration", statistic)
     for ax, network, letter in ((axes[1], "actor", "b"), (axes[2], "critic", "c")):
         records = select(runs, "ppo", phase="on-policy", network=network, variant="update")
-        _draw(ax, stats.mean_curve(records, "iteration", estimator), network)
-        if estimator == "kurtosis":
+        _draw(ax, stats.mean_curve(records, "iteration", statistic), network)
+        if statistic == "kurtosis":
             _draw(ax, stats.mean_curve(records, "iteration", "advantage/kurtosis"), "advantages Â")
             _draw(ax, stats.mean_curve(records, "iteration", "advantage/grad_over_scalar_kurtosis"), f"{network}/Â")
-        _finish(ax, f"({letter}) PPO {network}", "iteration", estimator)
+        _finish(ax, f"({letter}) PPO {network}", "iteration", statistic)
     fig.suptitle(f"On-policy heavy-tailedness ({_envs(runs)})", fontsize="medium")
     fig.tight_layout()
     return fig
@@ -144,7 +144,7 @@ def _stages(records: Iterable[dict[str, Any]]) -> list[str]:
     return list(dict.fromkeys(name for *_, name in sorted(found)))
 
 
-def fig2_offpolicy(runs: Sequence[Run], group: str = "ppo-noclip", estimator: str = "kurtosis") -> Any:
+def fig2_offpolicy(runs: Sequence[Run], group: str = "ppo-noclip", statistic: str = "kurtosis") -> Any:
     """Fig. 2: off-policy statistic vs step within an iteration, a panel per stage (or probed iteration)."""
     plt = pyplot()
     records = select(runs, group, phase="off-policy", variant="update")
@@ -153,12 +153,12 @@ def fig2_offpolicy(runs: Sequence[Run], group: str = "ppo-noclip", estimator: st
     for ax, stage in zip(axes[0], stages):
         actor = [r for r in records if _stage(r) == stage and r["network"] == "actor"]
         critic = [r for r in records if _stage(r) == stage and r["network"] == "critic"]
-        _draw(ax, stats.mean_curve(actor, "step", estimator, SMOOTH_STEPS), "actor")
-        _draw(ax, stats.mean_curve(critic, "step", estimator, SMOOTH_STEPS), "critic")
-        if estimator == "kurtosis":
+        _draw(ax, stats.mean_curve(actor, "step", statistic, SMOOTH_STEPS), "actor")
+        _draw(ax, stats.mean_curve(critic, "step", statistic, SMOOTH_STEPS), "critic")
+        if statistic == "kurtosis":
             _draw(ax, stats.mean_curve(actor, "step", "ratio/kurtosis", SMOOTH_STEPS), "ratios ρ")
             _draw(ax, stats.mean_curve(actor, "step", "ratio/grad_over_scalar_kurtosis", SMOOTH_STEPS), "actor/ratio")
-        _finish(ax, f"{group}, {stage}", "off-policy step", estimator)
+        _finish(ax, f"{group}, {stage}", "off-policy step", statistic)
     fig.suptitle(f"Off-policy heavy-tailedness ({_envs(runs)}; {SMOOTH_STEPS}-step moving average)",
                  fontsize="medium")
     fig.tight_layout()
@@ -426,7 +426,7 @@ def write_figures(runs: Sequence[Run], out_dir: str | Path, random: Optional[dic
         ("fig1_onpolicy_alpha", lambda r: fig1_onpolicy(r, "alpha")),
         ("fig1_onpolicy_gaussian_fraction", lambda r: fig1_onpolicy(r, "gaussian_fraction")),
         ("fig2_offpolicy", fig2_offpolicy),
-        ("fig2_offpolicy_alpha", lambda r: fig2_offpolicy(r, estimator="alpha")),
+        ("fig2_offpolicy_alpha", lambda r: fig2_offpolicy(r, statistic="alpha")),
         ("fig4_heuristics", fig4_heuristics),
         ("fig_kl", kl_curves),
         ("fig_advantage_signs", advantage_signs),

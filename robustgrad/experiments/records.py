@@ -29,6 +29,7 @@ from typing import Any, Iterable, Optional, Sequence
 
 import numpy as np
 
+from robustgrad.gmom.estimators import label
 from robustgrad.ppo import rundir
 from robustgrad.ppo.config import PRESETS
 from robustgrad.ppo.rundir import OFFPOLICY, STAGES, carried_returns
@@ -232,13 +233,10 @@ class Run:
 
     @property
     def aggregator(self) -> str:
-        """The aggregator with its parameter (`clipped-mean c=2`, `trimmed-mean t=1`) and `, log-std mean`
-        when the log-std takes the mean (records written before these options existed: the defaults)."""
-        name = self.config.get("aggregator", PRESETS[self.config["algo"]].aggregator)
-        if name == "clipped-mean":
-            name = f"{name} c={self.config['clip_factor']:g}"
-        elif name == "trimmed-mean":
-            name = f"{name} t={self.config['trim']}"
+        """The aggregator with its options (`clipped-mean c=2`, `trimmed-mean t=1`: `estimators.label`) and
+        `, log-std mean` when the log-std takes the mean (records written before these options existed: the
+        defaults)."""
+        name = label(self.config.get("aggregator", PRESETS[self.config["algo"]].aggregator), self.config)
         return f"{name}, log-std mean" if self.config.get("log_std_aggregator", "same") == "mean" else name
 
     def returns(self) -> np.ndarray:

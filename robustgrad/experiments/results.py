@@ -21,7 +21,8 @@ from typing import Any, Callable, Optional, Sequence
 
 from robustgrad.experiments import claims, figures, paper, records, tamed, tables as run_tables
 from robustgrad.experiments.records import Run
-from robustgrad.experiments.tables import FAMILIES, Runs, family_of, load_rows
+from robustgrad.experiments.tables import Runs, load_rows
+from robustgrad.families import TITLES, family_of
 
 __all__ = ["ROW_FILES", "TABLES", "build", "load_store", "tables", "update_results"]
 
@@ -82,7 +83,7 @@ def build(store: str | Path, out_dir: str | Path, results: Optional[str | Path] 
     presets = [run for run in runs if not run.custom]  # the paper's variants, as their presets run them
     main = [run for run in presets if not run.config.get("anneal_lr")]
     written = []
-    for family in FAMILIES:
+    for family in TITLES:
         members = [run for run in main if family_of(run.env) == family]
         if members:
             written += figures.write_figures(members, out_dir, random, dpi=dpi, family=family)

@@ -27,9 +27,10 @@ import numpy as np
 
 from robustgrad.experiments import records, stats
 from robustgrad.experiments.records import Run
+from robustgrad.families import OTHER, TITLES, family_of
 
 __all__ = [
-    "ALGOS", "CLEANRL_V4", "FAMILIES", "SEED_RANGE", "TABLES", "WINDOW", "Runs", "cell", "cell_final", "family_of",
+    "ALGOS", "CLEANRL_V4", "SEED_RANGE", "TABLES", "WINDOW", "Runs", "cell", "cell_final",
     "final_std", "fmt", "kl_summary", "load_rows", "markdown_table", "median_kl", "metric", "shape", "signed", "spread",
     "window_median",
 ]
@@ -39,14 +40,9 @@ EARLY_STEP = 150_000
 WINDOW = 5
 """Probed iterations averaged at each end of training for the on-policy "a → b" figures."""
 ALGOS = ("ppo", "ppo-noclip", "robust-ppo-noclip", "a2c")
-FAMILIES = {"mujoco": "MuJoCo", "dm_control": "dm-control"}
 CLEANRL_V4 = {"HalfCheetah-v4": (1442.64, 46.03), "Walker2d-v4": (2287.95, 571.78), "Hopper-v4": (2382.86, 271.74)}
 """CleanRL's `ppo_continuous_action.py` at 1M steps on the v4 tasks, mean ± std over 3 seeds: its docs'
 benchmark table (docs.cleanrl.dev, rl-algorithms/ppo, "Experiment results", tag pr-424)."""
-
-
-def family_of(env: str) -> str:
-    return "dm_control" if env.startswith("dm_control/") else "mujoco"
 
 
 def fmt(estimate: Optional[stats.Estimate], digits: int = 2) -> str:
@@ -82,7 +78,8 @@ class Runs:
         return [group for group in groups if any(run.group == group and run.env in envs for run in self.runs)]
 
     def envs(self, family: Optional[str] = None) -> list[str]:
-        envs = sorted({run.env for run in self.main}, key=lambda env: (family_of(env) != "mujoco", env))
+        order = [*TITLES, OTHER]
+        envs = sorted({run.env for run in self.main}, key=lambda env: (order.index(family_of(env)), env))
         return [env for env in envs if family is None or family_of(env) == family]
 
     def score(self, run: Run, step: Optional[int] = None) -> float:
@@ -203,7 +200,7 @@ def table_normalised(data: Runs) -> str:
             scores = [s for s in (data.score(run) for run in data.of(env, algo)) if np.isfinite(s)]
             cells.append(f"{spread(scores)} ({len(scores)})" if scores else "n/a")
         rows.append([env, *cells])
-    for family, name in FAMILIES.items():
+    for family, name in TITLES.items():
         cells = []
         for algo in ALGOS:
             matrix = data.matrix(family, algo)
@@ -215,7 +212,7 @@ def table_normalised(data: Runs) -> str:
 def table_early(data: Runs) -> str:
     """IQM of the normalised score at 150k steps (early training) and at the end, per family."""
     rows = []
-    for family, name in FAMILIES.items():
+    for family, name in TITLES.items():
         for algo in ALGOS[:3]:
             early, final = data.matrix(family, algo, EARLY_STEP), data.matrix(family, algo)
             if final is not None:
@@ -228,7 +225,7 @@ def table_improvement(data: Runs) -> str:
     """Probability of improvement [95 % CI] per family."""
     pairs = (("robust-ppo-noclip", "ppo-noclip"), ("robust-ppo-noclip", "ppo"), ("ppo", "ppo-noclip"))
     rows = []
-    for family, name in FAMILIES.items():
+    for family, name in TITLES.items():
         for x, y in pairs:
             mx, my = data.matrix(family, x), data.matrix(family, y)
             if mx is not None and my is not None:

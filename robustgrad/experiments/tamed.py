@@ -24,24 +24,35 @@ import numpy as np
 
 from robustgrad.experiments import stats
 from robustgrad.experiments.records import Run
+from robustgrad.gmom.estimators import ESTIMATORS, GMOM
 from robustgrad.experiments.tables import (
-    FAMILIES, Runs, cell, cell_final, final_std, fmt, markdown_table, median_kl, metric, shape, window_median,
+    Runs, cell, cell_final, final_std, fmt, markdown_table, median_kl, metric, shape, window_median,
 )
+from robustgrad.families import TITLES
 
-__all__ = ["GROUPS", "KL_WINDOWS", "MECHANISM", "REPLAYS", "TABLES", "mechanism_figure"]
+__all__ = ["KL_WINDOWS", "MECHANISM", "REPLAYS", "ROBUST", "SCHEDULES", "TABLES", "groups", "mechanism_figure"]
 
-GROUPS = (
-    "ppo-noclip", "robust-ppo-noclip", "robust-ppo-noclip [gmom, log-std mean]",
-    "robust-ppo-noclip [coordinate-median]", "robust-ppo-noclip [trimmed-mean t=1]",
-    "robust-ppo-noclip [clipped-mean c=1]", "robust-ppo-noclip [clipped-mean c=2]", "ppo",
-    "ppo-noclip (annealed lr)", "robust-ppo-noclip (annealed lr)", "ppo (annealed lr)",
-)
-"""The rows of the section's tables, in order (those with no run are left out)."""
+ROBUST = "robust-ppo-noclip"
+SCHEDULES = ("ppo-noclip (annealed lr)", "robust-ppo-noclip (annealed lr)", "ppo (annealed lr)")
+"""The annealed-lr rows, after the constant-lr ones."""
+
+
+def groups(data: Runs) -> list[str]:
+    """The rows of the section's tables, in order: PPO-NoClip, Robust-PPO-NoClip, each other aggregator of
+    Robust-PPO-NoClip that has runs (at Table 1's settings; in the order of the estimators' table, then by
+    options), PPO, then `SCHEDULES`."""
+    names = list(ESTIMATORS)
+    variants = {run.group: (names.index(run.config["aggregator"]), run.aggregator) for run in data.runs
+                if run.config["algo"] == ROBUST and run.custom_aggregator and not run.custom_settings
+                and run.group == f"{ROBUST} [{run.aggregator}]"}
+    return ["ppo-noclip", ROBUST, *sorted(variants, key=variants.__getitem__), "ppo", *SCHEDULES]
+
+
 MECHANISM = "tamed/mechanism.json"
 """Where in the store the sample-by-sample rows are."""
 REPLAYS = "tamed/replay-states.json"
 """Where in the store the replays of "The step or the state?" are."""
-STAGES = ("first", "middle", "last")
+SNAPSHOT_STAGES = ("first", "middle", "last")
 STD = "policy/action_std"
 """The metric of the policy's action std (after each update)."""
 KL_WINDOWS = ((1, 16), (17, 64), (65, 192), (193, 488))
@@ -49,14 +60,14 @@ KL_WINDOWS = ((1, 16), (17, 64), (65, 192), (193, 488))
 
 
 def _present(data: Runs, family: Optional[str] = None) -> list[str]:
-    return data.present(GROUPS, data.envs(family))
+    return data.present(groups(data), data.envs(family))
 
 
 def table_tamed(data: Runs) -> str:
     """Per family and aggregator: IQM [CI] (runs × tasks), P(> PPO-NoClip) and P(> PPO) on the same lr schedule,
     final action std and median KL per iteration (mean over the runs of every task [CI] (runs))."""
     rows = []
-    for family, name in FAMILIES.items():
+    for family, name in TITLES.items():
         for group in _present(data, family):
             matrix = data.matrix(family, group)
             runs = [run for env in data.envs(family) for run in data.of(env, group)]
@@ -85,7 +96,7 @@ def table_tamed_kl(data: Runs) -> str:
     runs of every task [CI] (runs))."""
     rows = [[name, group, *(cell([run for env in data.envs(family) for run in data.of(env, group)],
                                  median_kl(first, last), 3) for first, last in KL_WINDOWS)]
-            for family, name in FAMILIES.items() for group in _present(data, family)]
+            for family, name in TITLES.items() for group in _present(data, family)]
     return markdown_table(["family", "aggregator", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)],
                           rows)
 
@@ -112,7 +123,7 @@ def table_tamed_kl_split(data: Runs) -> str:
     median action std after the update, and the rest (geometric means over the pairs (pairs)). With one σ in every
     action dimension KL(π₀ ‖ π) ≈ E‖Δμ‖² / 2σ²: the rest is then the ratio of the squared step of the action mean."""
     rows = []
-    for family, name in FAMILIES.items():
+    for family, name in TITLES.items():
         for group in _present(data, family):
             twin = "ppo-noclip (annealed lr)" if group.endswith(" (annealed lr)") else "ppo-noclip"
             if group == twin:
@@ -128,7 +139,7 @@ def table_tamed_kl_split(data: Runs) -> str:
 
 def _estimators(rows: Sequence[dict[str, Any]]) -> list[str]:
     return sorted({key.split("/")[1] for row in rows for key in row if key.startswith("gap/")},
-                  key=lambda name: (name.split()[0] != "gmom", name))
+                  key=lambda name: (name.split()[0] != GMOM, name))
 
 
 def _stage_of(rows: Sequence[dict[str, Any]]) -> Callable[[dict[str, Any]], str]:
@@ -137,7 +148,7 @@ def _stage_of(rows: Sequence[dict[str, Any]]) -> Callable[[dict[str, Any]], str]
     for row in rows:
         ranks.setdefault((row["env"], row["seed"]), []).append(row["iteration"])
     order = {key: sorted(set(values)) for key, values in ranks.items()}
-    return lambda row: STAGES[min(order[(row["env"], row["seed"])].index(row["iteration"]), 2)]
+    return lambda row: SNAPSHOT_STAGES[min(order[(row["env"], row["seed"])].index(row["iteration"]), 2)]
 
 
 def _median_iqr(values: Sequence[float]) -> str:
@@ -156,11 +167,11 @@ def table_tamed_mechanism(data: Runs) -> str:
     if not rows_in:
         return markdown_table(["estimator", "log-std gap (SE)"], [["n/a", "no tamed/mechanism.json in the store"]])
     stage = _stage_of(rows_in)
-    header = ["estimator", *(f"log-std, {s}" for s in STAGES), "log-std, all", "P(log-std gap < 0)",
+    header = ["estimator", *(f"log-std, {s}" for s in SNAPSHOT_STAGES), "log-std, all", "P(log-std gap < 0)",
               "log-std, abs. gap", "network, abs. gap"]
 
     def by_stage(key: str, size: Callable[[float], float] = float) -> list[str]:
-        return [*(_median_iqr([size(r[key]) for r in rows_in if stage(r) == s]) for s in STAGES),
+        return [*(_median_iqr([size(r[key]) for r in rows_in if stage(r) == s]) for s in SNAPSHOT_STAGES),
                 _median_iqr([size(r[key]) for r in rows_in])]
 
     network_skew = _median_iqr([r["skew/net"] for r in rows_in])

@@ -12,9 +12,11 @@ from torch import Tensor, nn
 from torch.optim import Optimizer
 
 from robustgrad._compat import hooked_step
-from robustgrad.gmom import estimators, routes
+from robustgrad.gmom import routes
+from robustgrad.gmom.estimators import (
+    BLOCK, DEFAULT_CLIP_FACTOR, GMOM, MEAN, OPTIONS, PER_SAMPLE, Spec, check_estimator,
+)
 from robustgrad.gmom.inner import InnerFactory, InnerOptimizers
-from robustgrad.gmom.names import BLOCK_ESTIMATORS, DEFAULT_CLIP_FACTOR, Estimator
 from robustgrad.gmom.routes import GMOMStepInfo, Pending
 from robustgrad.grad_sample import GroupGradients, SampleGroups, check_per_sample_loss
 
@@ -29,8 +31,11 @@ class RobustOptimizer(Optimizer):
     r"""A robust estimator of the minibatch gradient around any optimizer (Garg et al. 2021, Sec. 5).
 
     Each step turns a per-sample loss `[N]` into one gradient per parameter group, by that group's estimator
-    ([`robustgrad.gmom.estimators`][robustgrad.gmom.estimators]): the group's own `"estimator"` key, as `lr` is read from a group in
-    torch, else `estimator`. Then the wrapped optimizer $\mathcal{O}_G$ steps on it.
+    (the table [`ESTIMATORS`][robustgrad.gmom.estimators.ESTIMATORS]): the group's own `"estimator"` key, as `lr` is
+    read from a group in torch, else `estimator`; likewise each of the estimator's options (`trim`,
+    `clip_factor`, `max_iter`, `tol`, `huber_k`): the group's own key, else the wrapper's keyword argument. Both
+    are read at every step, so a scheduler or a hand edit of `param_groups` changes them. Then the wrapped
+    optimizer $\mathcal{O}_G$ steps on it.
 
     - `"mean"`: the minibatch mean $\frac1N\sum_n \nabla\ell_n$ (the reference).
     - The block estimators split the `N` samples into `b` contiguous blocks like `torch.tensor_split`
@@ -43,8 +48,9 @@ class RobustOptimizer(Optimizer):
         $$
 
         with agg the geometric median (`"gmom"`, Block-GMOM, Alg. 1; Weiszfeld, App. C), the coordinate-wise
-        median (`"coordinate-median"`; even `b`: the mean of the two middle values) or the coordinate-wise mean
-        after dropping the `trim` smallest and largest (`"trimmed-mean"`).
+        median (`"coordinate-median"`; even `b`: the mean of the two middle values), the coordinate-wise mean
+        after dropping the `trim` smallest and largest (`"trimmed-mean"`) or the coordinate-wise Huber
+        M-estimate (`"huber"`, bound `huber_k` robust scales).
     - `"clipped-mean"`: $\frac1N\sum_n g_n\min(1, c/\lVert g_n\rVert)$, $\lVert g_n\rVert$ the
       norm of sample `n`'s gradient over the group's parameters and `c = clip_factor` times the median of
       the `N` norms: the norms from one backward (`GroupGradients.per_sample_sq_norms`), the clipped mean from a second, weighted one.
@@ -85,7 +91,7 @@ class RobustOptimizer(Optimizer):
     Args:
         optimizer: the outer optimizer $\mathcal{O}_G$, already built on the parameters; a group's
             `"estimator"` key overrides `estimator` for that group.
-        estimator: one of [`ESTIMATORS`][robustgrad.gmom.estimators.ESTIMATORS].
+        estimator: a name of [`ESTIMATORS`][robustgrad.gmom.estimators.ESTIMATORS].
         num_blocks: `b`, the number of blocks of the block estimators (paper: 8).
         inner: class or factory of the per-block optimizer $\mathcal{O}_B$ (called with a
             list of parameter-group dicts), e.g. `functools.partial(torch.optim.SGD, lr=1.0)`;
@@ -95,6 +101,7 @@ class RobustOptimizer(Optimizer):
             `None` keeps [`geometric_median`][robustgrad.median.geometric_median]'s default.
         trim: `"trimmed-mean"`: block means dropped at each end (`0 <= trim < num_blocks / 2`).
         clip_factor: `"clipped-mean"`: the clip norm as a multiple of the median per-sample norm (> 0).
+        **options: the other estimators' options of [`OPTIONS`][robustgrad.gmom.estimators.OPTIONS] (`huber_k`).
         scope: `"gmom"`: one geometric median per parameter `"group"` (default; the paper's actor and
             critic as two groups or two wrappers), over `"all"` its groups' parameters, or per `"tensor"`.
         on_nonfinite: `"raise"` (default) stops before any parameter changes when the loss or a
@@ -122,7 +129,7 @@ class RobustOptimizer(Optimizer):
         self,
         optimizer: Optimizer,
         *,
-        estimator: Estimator = "gmom",
+        estimator: str = GMOM,
         num_blocks: int = 8,
         inner: Optional[Union[type[Optimizer], InnerFactory]] = None,
         max_iter: int = 100,
@@ -134,6 +141,7 @@ class RobustOptimizer(Optimizer):
         exact: bool = False,
         diagnostics: bool = False,
         modules: Optional[Union[nn.Module, Iterable[nn.Module]]] = None,
+        **options: Any,
     ) -> None:
         if not isinstance(optimizer, Optimizer) or isinstance(optimizer, RobustOptimizer):
             raise TypeError(
@@ -144,33 +152,34 @@ class RobustOptimizer(Optimizer):
             raise ValueError(f"num_blocks must be an integer >= 1, got {num_blocks!r}")
         if inner is not None and not callable(inner):
             raise TypeError(f"inner must be an optimizer class, a factory or None, got {inner!r}")
-        if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
-            raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-        if tol is not None and not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol >= 0):
-            raise ValueError(f"tol must be a finite number >= 0 or None, got {tol!r}")
+        unknown = sorted(set(options) - set(OPTIONS))
+        if unknown:
+            raise TypeError(f"unknown estimator options {unknown}; the estimators' options are {sorted(OPTIONS)}")
+        given = {"max_iter": max_iter, "tol": tol, "trim": trim, "clip_factor": clip_factor, **options}
+        for name, value in given.items():  # the defaults are checked where they are used (trim needs the blocks)
+            if value is not OPTIONS[name].default and value != OPTIONS[name].default:
+                OPTIONS[name].check(value, num_blocks)
         if scope not in _SCOPES:
             raise ValueError(f"scope must be one of {_SCOPES}, got {scope!r}")
         if on_nonfinite not in _ON_NONFINITE:
             raise ValueError(f"on_nonfinite must be one of {_ON_NONFINITE}, got {on_nonfinite!r}")
         self.optimizer = optimizer
-        self.estimator = estimators.check_estimator(estimator)
+        self.estimator = check_estimator(estimator).name
         self.num_blocks = num_blocks
         self.inner = inner
-        self.max_iter = max_iter
-        self.tol = tol
-        self.trim = trim
-        self.clip_factor = estimators.check_clip_factor(clip_factor)
+        self.estimator_options: dict[str, Any] = {**{k: o.default for k, o in OPTIONS.items()}, **given}
+        """Every estimator option's default for the groups (a group's own key overrides it)."""
         self.scope = scope
         self.on_nonfinite = on_nonfinite
         self.diagnostics = diagnostics
         self.last_step: Optional[list[GMOMStepInfo]] = None
         self._inner = InnerOptimizers(inner, num_blocks)
         self._pending: Optional[Pending] = None  # the block estimators' block gradients and their route
-        self._pending_direct: Optional[dict[Tensor, Tensor]] = None  # "mean" and "clipped-mean" groups' gradients
+        self._pending_direct: Optional[dict[Tensor, Tensor]] = None  # the mean and per-sample groups' gradients
         self._workspace: Optional[np.ndarray] = None  # the compiled route's block gradients, reused step to step
         self._exact = exact
         self._modules = modules
-        self._assignment: tuple[str, ...] = ()
+        self._assignment: tuple[Spec, ...] = ()
         self._engine: Optional[GroupGradients] = None  # the block estimators' parameters
         self._sample_engine: Optional[GroupGradients] = None  # the clipped-mean groups' parameters
         self._open_engines()
@@ -206,6 +215,11 @@ class RobustOptimizer(Optimizer):
         if not self._wrapping:
             self.optimizer.defaults = value
 
+    max_iter = property(lambda self: self.estimator_options["max_iter"], doc="The groups' default `max_iter`.")
+    tol = property(lambda self: self.estimator_options["tol"], doc="The groups' default `tol`.")
+    trim = property(lambda self: self.estimator_options["trim"], doc="The groups' default `trim`.")
+    clip_factor = property(lambda self: self.estimator_options["clip_factor"], doc="The groups' default `clip_factor`.")
+
     def __repr__(self) -> str:
         inner = getattr(self.inner, "__name__", repr(self.inner))
         return (
@@ -213,27 +227,33 @@ class RobustOptimizer(Optimizer):
             f"max_iter={self.max_iter}, scope={self.scope!r}, optimizer={self.optimizer!r})"
         )
 
-    def _params(self) -> list[Tensor]:
-        return [p for group in self.optimizer.param_groups for p in group["params"]]
-
-    def _estimators(self) -> tuple[str, ...]:
-        """Each parameter group's estimator: its own `"estimator"` key, else the default (checked)."""
-        names = tuple(
-            estimators.check_estimator(group.get("estimator", self.estimator), f"param group {i}'s 'estimator'")
+    def _estimators(self) -> tuple[Spec, ...]:
+        """Each parameter group's estimator: its own `"estimator"` key, else the default (checked, with its
+        options)."""
+        specs = tuple(
+            check_estimator(group.get("estimator", self.estimator), f"param group {i}'s 'estimator'")
             for i, group in enumerate(self.optimizer.param_groups)
         )
-        if "trimmed-mean" in names:
-            estimators.check_trim(self.trim, self.num_blocks)
-        return names
+        for i, (group, spec) in enumerate(zip(self.optimizer.param_groups, specs)):
+            try:
+                self._options(group, spec)
+            except ValueError as exc:
+                raise ValueError(f"param group {i} ({spec.name}): {exc}") from None
+        return specs
 
-    def _params_of(self, wanted: Iterable[str]) -> list[Tensor]:
-        """The parameters of the groups whose estimator is one of `wanted`."""
-        wanted = tuple(wanted)
-        return [p for g, name in zip(self.optimizer.param_groups, self._assignment) if name in wanted for p in g["params"]]
+    def _options(self, group: dict[str, Any], spec: Spec) -> dict[str, Any]:
+        """`spec`'s options for `group`: the group's own keys, else the wrapper's defaults (checked)."""
+        return {name: option.check(group.get(name, self.estimator_options[name]), self.num_blocks)
+                for name, option in spec.options.items()}
+
+    def _params_of(self, kind: str) -> list[Tensor]:
+        """The parameters of the groups whose estimator is of `kind`."""
+        return [p for g, spec in zip(self.optimizer.param_groups, self._assignment) if spec.kind == kind
+                for p in g["params"]]
 
     def _open_engines(self) -> None:
         """The engines of the groups' estimators, (re)built when that assignment changes: one over the block
-        estimators' parameters (block gradients), one over the `"clipped-mean"` groups' (per-sample norms)."""
+        estimators' parameters (block gradients), one over the per-sample estimators' (per-sample norms)."""
         assignment = self._estimators()
         if assignment == self._assignment:
             return
@@ -241,7 +261,7 @@ class RobustOptimizer(Optimizer):
             if engine is not None:
                 engine.close()
         self._assignment = assignment
-        block, clipped = self._params_of(BLOCK_ESTIMATORS), self._params_of(("clipped-mean",))
+        block, clipped = self._params_of(BLOCK), self._params_of(PER_SAMPLE)
         options = dict(exact=self._exact, modules=self._modules)
         self._engine = GroupGradients(block, **options) if block else None
         self._sample_engine = GroupGradients(clipped, **options) if clipped else None
@@ -292,31 +312,31 @@ class RobustOptimizer(Optimizer):
             self._pending_direct = {p: pending[p] + g if p in pending.keys() else g for p, g in direct.items()}
 
     def _direct_gradients(self, loss: Tensor) -> dict[Tensor, Tensor]:
-        """The `"mean"` and `"clipped-mean"` groups' gradients (the graph is kept for the block gradients)."""
-        mean = self._params_of(("mean",))
+        """The mean and per-sample estimators' gradients (the graph is kept for the block gradients)."""
+        mean = self._params_of(MEAN)
         grads = _grads(loss.mean(), mean) if mean else {}
-        for group, name in zip(self.optimizer.param_groups, self._assignment):
-            if name == "clipped-mean":
-                grads.update(self._clipped_mean(loss, group["params"]))
+        for group, spec in zip(self.optimizer.param_groups, self._assignment):
+            if spec.kind == PER_SAMPLE:
+                grads.update(self._weighted_mean(loss, group, spec))
         if grads and not routes.all_finite(grads):
+            names = sorted({spec.name for spec in self._assignment if spec.kind in (MEAN, PER_SAMPLE)})
             raise ValueError(
-                "the 'mean' or 'clipped-mean' gradient holds NaN/Inf; nothing was changed. Fix the loss (these "
-                "estimators have no blocks to leave out)"
+                f"the {' or '.join(map(repr, names))} gradient holds NaN/Inf; nothing was changed. Fix the loss "
+                "(these estimators have no blocks to leave out)"
             )
         return grads
 
-    def _clipped_mean(self, loss: Tensor, params: list[Tensor]) -> dict[Tensor, Tensor]:
-        """`"clipped-mean"` of one group from ONE backward (Opacus's ghost clipping): the per-sample norms over the
-        group's parameters, then only the weighted sum `sum_n w_n g_n / N` from the factors that backward left
-        (`GroupGradients.per_sample_sums`,
-        [`clip_weights`][robustgrad.gmom.estimators.clip_weights])."""
+    def _weighted_mean(self, loss: Tensor, group: dict[str, Any], spec: Spec) -> dict[Tensor, Tensor]:
+        """A per-sample estimator of one group from ONE backward (Opacus's ghost clipping): the per-sample norms
+        over the group's parameters, the estimator's weights of them, then only the weighted sum
+        `sum_n w_n g_n / N` from the factors that backward left (`GroupGradients.per_sample_sums`)."""
         sums = self._sample_engine.per_sample_sums(loss, retain_graph=True)
-        ids = {id(p) for p in params}
+        ids = {id(p) for p in group["params"]}
         reached = [p for p in sums.sq_norms if id(p) in ids]
         if not reached:
             return {}
         norms = torch.stack([sums.sq_norms[p] for p in reached]).sum(0).sqrt()
-        weights = estimators.clip_weights(norms, self.clip_factor) / loss.shape[0]
+        weights = spec.function(norms, **self._options(group, spec)) / loss.shape[0]
         return sums.weighted(weights, reached)
 
     def _block_gradients(self, loss: Tensor) -> None:
@@ -324,13 +344,14 @@ class RobustOptimizer(Optimizer):
         the route they take (`robustgrad.gmom.routes`)."""
         groups = SampleGroups(loss.shape[0], self.num_blocks)
         self._inner.build(self.optimizer.param_groups)
-        only_gmom = all(name == "gmom" for name in self._assignment if name in BLOCK_ESTIMATORS)
+        only_median = all(spec.geometric for spec in self._assignment if spec.kind == BLOCK)
         scales = self._inner.rescales(len(self.optimizer.param_groups))
-        if self._pending is None and only_gmom and scales is not None:
+        if self._pending is None and only_median and scales is not None:
             # a pure rescale per block (identity, plain SGD): the median needs only the blocks' Gram matrix
             grams = self._engine.group_grams(loss, groups)  # block gradients checked in step()
-            gmom_scales = {s for s, name in zip(scales, self._assignment) if name == "gmom"}
-            one_median = self.scope == "all" or (self.scope == "group" and self._assignment.count("gmom") == 1)
+            gmom_scales = {s for s, spec in zip(scales, self._assignment) if spec.geometric}
+            medians = sum(spec.geometric for spec in self._assignment)
+            one_median = self.scope == "all" or (self.scope == "group" and medians == 1)
             compiled = grams.packed is not None and one_median and len(gmom_scales) == 1
             self._pending = Pending("compiled" if compiled else "gram", grams, scales)
             return
@@ -400,16 +421,18 @@ class RobustOptimizer(Optimizer):
     def _aggregate(self, pending: Pending) -> dict[Tensor, Tensor]:
         """The block estimators' estimates: the route's function (`robustgrad.gmom.routes`) on the pending
         block gradients (the compiled route hands a block gradient with NaN/Inf to the gram route)."""
-        settings = routes.Median(self.max_iter, self.tol, self.num_blocks, self.trim, self.diagnostics)
+        settings = routes.Median(self.num_blocks, self.diagnostics)
         infos: list[GMOMStepInfo] = []
         estimates = None
         if pending.route == "compiled":
-            scale = next(s for s, name in zip(pending.scales, self._assignment) if name == "gmom")
-            estimates, infos, self._workspace = routes.compiled(pending.blocks, scale, settings, self._workspace)
+            scale = next(s for s, spec in zip(pending.scales, self._assignment) if spec.geometric)
+            (_, options, _), = self._units(pending.blocks.params)
+            estimates, infos, self._workspace = routes.compiled(pending.blocks, scale, options, settings,
+                                                                self._workspace)
         if estimates is None and pending.route != "dense":
             groups = self.optimizer.param_groups
             scale_of = {id(p): s for s, g in zip(pending.scales, groups) for p in g["params"]}
-            units = [unit for _, unit in self._units(pending.blocks.params)]
+            units = self._units(pending.blocks.params)
             estimates, infos = routes.gram(pending.blocks, units, scale_of, settings, self.on_nonfinite)
         elif estimates is None:
             keep = routes.kept_blocks(pending.blocks, self.on_nonfinite)
@@ -419,18 +442,24 @@ class RobustOptimizer(Optimizer):
         return estimates
 
     def _units(self, present: Iterable[Tensor]) -> list[routes.Unit]:
-        """The block estimators' units among `present`: the `"gmom"` groups' parameters, one unit per geometric
-        median (`scope`), then each coordinate-wise group."""
+        """The block estimators' units among `present`, each with its estimator and options: the geometric
+        median's groups' parameters, one unit per median (`scope`), then each coordinate-wise group."""
         present = set(id(p) for p in present)
-        groups = [(name, [p for p in g["params"] if id(p) in present])
-                  for g, name in zip(self.optimizer.param_groups, self._assignment) if name in BLOCK_ESTIMATORS]
-        gmom = [params for name, params in groups if name == "gmom"]
-        if self.scope == "all":
-            gmom = [[p for params in gmom for p in params]]
+        groups = [(spec, self._options(g, spec), [p for p in g["params"] if id(p) in present])
+                  for g, spec in zip(self.optimizer.param_groups, self._assignment) if spec.kind == BLOCK]
+        medians = [group for group in groups if group[0].geometric]
+        if self.scope == "all" and medians:
+            if any(options != medians[0][1] for _, options, _ in medians):
+                raise ValueError(
+                    f"scope='all' takes one geometric median over every group, but the groups' options differ "
+                    f"({[options for _, options, _ in medians]}): give them the same max_iter and tol, or use "
+                    f"scope='group'"
+                )
+            medians = [(medians[0][0], medians[0][1], [p for _, _, params in medians for p in params])]
         elif self.scope == "tensor":
-            gmom = [[p] for params in gmom for p in params]
-        units = [("gmom", unit) for unit in gmom] + [(name, params) for name, params in groups if name != "gmom"]
-        return [(name, unit) for name, unit in units if unit]
+            medians = [(spec, options, [p]) for spec, options, params in medians for p in params]
+        units = medians + [group for group in groups if not group[0].geometric]
+        return [unit for unit in units if unit[2]]
 
     def _write_grads(self, estimates: dict[Tensor, Tensor]) -> None:
         """The estimates into `p.grad`, added to what it holds (as `Tensor.backward` accumulates)."""
@@ -458,6 +487,10 @@ class RobustOptimizer(Optimizer):
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        # a copy from before `estimator_options` holds its options as attributes; options added since: defaults
+        given = {name: state.pop(name) for name in ("max_iter", "tol", "trim", "clip_factor") if name in state}
+        options = {**{k: o.default for k, o in OPTIONS.items()}, **given, **state.get("estimator_options", {})}
+        state["estimator_options"] = options
         self.__dict__.update(state)
         self._assignment, self._engine, self._sample_engine = (), None, None
         self._open_engines()
@@ -485,6 +518,7 @@ class RobustOptimizer(Optimizer):
         self._inner.check_states(state_dict["inner"], self.optimizer.param_groups)
         self.optimizer.load_state_dict(state_dict["outer"])
         self._inner.load_states(state_dict["inner"])
+
 
 def _grads(loss: Tensor, params: list[Tensor]) -> dict[Tensor, Tensor]:
     """`{p: d loss / d p}` for the trainable `params` that `loss` reaches (the graph is kept)."""
@@ -548,5 +582,5 @@ class GMOMOptimizer(RobustOptimizer):
         diagnostics: bool = False,
         modules: Optional[Union[nn.Module, Iterable[nn.Module]]] = None,
     ) -> None:
-        super().__init__(optimizer, estimator="gmom", num_blocks=num_blocks, inner=inner, max_iter=max_iter, tol=tol,
+        super().__init__(optimizer, estimator=GMOM, num_blocks=num_blocks, inner=inner, max_iter=max_iter, tol=tol,
                          scope=scope, on_nonfinite=on_nonfinite, exact=exact, diagnostics=diagnostics, modules=modules)

@@ -18,14 +18,14 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Literal, Optional, Union
+from typing import Any, Literal, Optional, Union
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from robustgrad._kernels import NOT_FINITE, block_median
-from robustgrad.gmom import estimators
+from robustgrad.gmom.estimators import Spec
 from robustgrad.grad_sample import GroupGrams
 from robustgrad.median import (
     DEFAULT_EPS,
@@ -36,12 +36,12 @@ from robustgrad.median import (
 )
 
 __all__ = ["GMOMStepInfo", "Median", "Pending", "Route", "Unit", "all_finite", "compiled", "dense",
-           "finite_blocks", "gram", "kept_blocks", "raise_nonfinite"]
+           "finite_blocks", "gram", "kept_blocks", "median_options", "raise_nonfinite"]
 
 Route = Literal["compiled", "gram", "dense"]
-Unit = tuple[str, list[Tensor]]
-"""An estimator and the parameters it aggregates together (one geometric median; the coordinate-wise estimators
-take each coordinate alone whatever the unit)."""
+Unit = tuple[Spec, dict[str, Any], list[Tensor]]
+"""A block estimator, its options, and the parameters it aggregates together (one geometric median; the
+coordinate-wise estimators take each coordinate alone whatever the unit)."""
 
 
 @dataclass(frozen=True)
@@ -70,18 +70,15 @@ class GMOMStepInfo:
 
 @dataclass(frozen=True)
 class Median:
-    """The settings every route needs: the geometric median's `max_iter` and `tol` (None: the median's
-    default), the number of blocks `b`, `trim` of the trimmed mean, and whether to record diagnostics."""
+    """The settings every route needs: the number of blocks `b` and whether to record diagnostics."""
 
-    max_iter: int
-    tol: Optional[float]
     num_blocks: int
-    trim: int
     diagnostics: bool
 
-    @property
-    def options(self) -> dict[str, float]:
-        return {} if self.tol is None else {"tol": self.tol}
+
+def median_options(options: dict[str, Any]) -> tuple[int, dict[str, float]]:
+    """A geometric median's `max_iter` and its `tol` as a keyword (none: the median's default)."""
+    return options["max_iter"], {} if options["tol"] is None else {"tol": options["tol"]}
 
 
 @dataclass
@@ -140,7 +137,7 @@ def kept_blocks(grads: dict[Tensor, Tensor], on_nonfinite: str) -> Optional[Tens
     return torch.nonzero(finite).flatten()
 
 
-def compiled(grams: GroupGrams, scale: float, median: Median,
+def compiled(grams: GroupGrams, scale: float, options: dict[str, Any], median: Median,
              workspace: Optional[np.ndarray]) -> tuple[Optional[dict[Tensor, Tensor]], list[GMOMStepInfo], np.ndarray]:
     """Alg. 1 lines 2–5 for Linear layers and broadcasts on the CPU, one median of every parameter: block
     gradients, Gram matrix, Weiszfeld and the combination in one compiled call (`robustgrad._kernels`).
@@ -153,9 +150,9 @@ def compiled(grams: GroupGrams, scale: float, median: Median,
     if workspace is None or workspace.shape != shape or workspace.dtype != dtype:
         workspace = np.empty(shape, dtype)
     out = np.empty(factors.width, dtype)
-    tol = DEFAULT_TOL if median.tol is None else float(median.tol)
+    tol = DEFAULT_TOL if options["tol"] is None else float(options["tol"])
     lam, iterations, converged, point, gram_matrix = block_median(
-        factors.acts, factors.deltas, factors.layers, groups.bounds(), _uniform(groups.num_groups), median.max_iter,
+        factors.acts, factors.deltas, factors.layers, groups.bounds(), _uniform(groups.num_groups), options["max_iter"],
         tol, DEFAULT_EPS, workspace, out,
     )
     if point == NOT_FINITE:
@@ -169,12 +166,12 @@ def compiled(grams: GroupGrams, scale: float, median: Median,
     return factors.split(out), infos, workspace
 
 
-def gram(grams: GroupGrams, units: list[list[Tensor]], scale_of: dict[int, float], median: Median,
+def gram(grams: GroupGrams, units: list[Unit], scale_of: dict[int, float], median: Median,
          on_nonfinite: str) -> tuple[dict[Tensor, Tensor], list[GMOMStepInfo]]:
     """Alg. 1 lines 3–5 for rescaling inner steps: Weiszfeld on each unit's Gram matrix of the blocks, then only
     the median's combination of the block gradients is formed (`scale_of`: each parameter's rescaling, by id)."""
     scales = {p: scale_of[id(p)] for p in grams.params}
-    unit_grams = [grams.gram(unit, scales).cpu().numpy() for unit in units]  # read on the host by the median
+    unit_grams = [grams.gram(unit, scales).cpu().numpy() for _, _, unit in units]  # read on the host by the median
     keep = None
     if not math.isfinite(sum(float(k.trace()) for k in unit_grams)):  # NaN/Inf in a block shows on the diagonal
         finite = np.logical_and.reduce([np.isfinite(k.diagonal()) for k in unit_grams])
@@ -186,9 +183,10 @@ def gram(grams: GroupGrams, units: list[list[Tensor]], scale_of: dict[int, float
     coefficients: dict[Tensor, Tensor] = {}
     infos: list[GMOMStepInfo] = []
     b = median.num_blocks
-    for unit, unit_gram in zip(units, unit_grams):
+    for (_, options, unit), unit_gram in zip(units, unit_grams):
         kept = unit_gram if keep is None else unit_gram[np.ix_(keep.numpy(), keep.numpy())]
-        info = geometric_median_weights(kept, max_iter=median.max_iter, **median.options)
+        max_iter, tol = median_options(options)
+        info = geometric_median_weights(kept, max_iter=max_iter, **tol)
         lam = info.weights if keep is None else torch.zeros(b, dtype=torch.float64).index_copy(0, keep, info.weights)
         scaled = {scale: lam if scale == 1.0 else lam * scale for scale in {scale_of[id(p)] for p in unit}}
         coefficients.update({p: scaled[scale_of[id(p)]] for p in unit})
@@ -199,32 +197,39 @@ def gram(grams: GroupGrams, units: list[list[Tensor]], scale_of: dict[int, float
 
 def dense(directions: dict[Tensor, Tensor], units: list[Unit], keep: Optional[Tensor],
           median: Median) -> tuple[dict[Tensor, Tensor], list[GMOMStepInfo]]:
-    """Alg. 1 line 5 and its coordinate-wise counterparts on formed block directions `{param: [b, *shape]}`
-    (`keep`: the blocks that enter, None for all): one estimate per unit."""
+    """Alg. 1 line 5 and the other block estimators on formed block directions `{param: [b, *shape]}`
+    (`keep`: the blocks that enter, None for all): one estimate per unit, by its estimator's function (the
+    geometric median with its diagnostics)."""
     estimates: dict[Tensor, Tensor] = {}
     infos: list[GMOMStepInfo] = []
     kept = median.num_blocks if keep is None else len(keep)
-    for name, unit in units:
+    for spec, options, unit in units:
         unit = [p for p in unit if p in directions.keys()]
         if not unit:
             continue
         points = torch.cat([directions[p].flatten(1) for p in unit], dim=1)
         if keep is not None:
             points = points[keep]
-        if name == "gmom":
-            estimate, info = geometric_median(points, max_iter=median.max_iter, **median.options, return_info=True)
+            _check_kept(spec, options, kept)
+        if spec.geometric:
+            max_iter, tol = median_options(options)
+            estimate, info = geometric_median(points, max_iter=max_iter, **tol, return_info=True)
             if median.diagnostics:
                 infos.append(_dense_info(points, estimate, info, keep, median.num_blocks))
-        elif name == "coordinate-median":
-            estimate = estimators.coordinate_median(points)
         else:
-            if 2 * median.trim >= kept:
-                raise ValueError(
-                    f"only {kept} finite block gradients are left, too few for trim={median.trim}; nothing was changed"
-                )
-            estimate = estimators.trimmed_mean(points, median.trim)
+            estimate = spec.function(points, **options)
         estimates.update({p: flat.view_as(p) for p, flat in zip(unit, estimate.split([p.numel() for p in unit]))})
     return estimates, infos
+
+
+def _check_kept(spec: Spec, options: dict[str, Any], kept: int) -> None:
+    """`ValueError` if the blocks left after dropping non-finite ones are too few for the estimator's options."""
+    for name, value in options.items():
+        try:
+            spec.options[name].check(value, kept)
+        except ValueError as exc:
+            raise ValueError(f"only {kept} finite block gradients are left, too few for {name}={value} ({exc}); "
+                             "nothing was changed") from None
 
 
 def _gram_info(gram_matrix: Tensor, info: GeometricMedianInfo, keep: Optional[Tensor], path: Route,

@@ -57,7 +57,7 @@ Private torch internals are used only through `robustgrad._compat`, each with a 
 """
 
 from robustgrad.grad_sample import conv, embedding, layer_norm, linear  # noqa: F401  (they register the rules)
-from robustgrad.grad_sample.engine import GroupGradients, Route
+from robustgrad.grad_sample.engine import GroupGradients, SampleRoute
 from robustgrad.grad_sample.grams import GroupGrams, LinearFactors, SampleSums
 from robustgrad.grad_sample.groups import SampleGroups, check_per_sample_loss
 from robustgrad.grad_sample.registry import (
@@ -76,7 +76,7 @@ __all__ = [
     "GroupGrams",
     "LinearFactors",
     "SampleSums",
-    "Route",
+    "SampleRoute",
     "register_per_sample_grad",
     "register_per_sample_sq_norm",
     "register_per_sample_gram",

@@ -22,9 +22,9 @@ from robustgrad.grad_sample.groups import NOT_ATTACHED, SampleGroups
 from robustgrad.grad_sample.hooks import Watch, close_engine, global_hook_installed, open_engine, release
 from robustgrad.grad_sample.registry import GRAD_SAMPLERS, GRAM_SAMPLERS, SQ_NORM_SAMPLERS
 
-__all__ = ["GroupGradients", "Route"]
+__all__ = ["GroupGradients", "SampleRoute"]
 
-Route = Literal["rule", "layer", "broadcast", "factors", "exact"]
+SampleRoute = Literal["rule", "layer", "broadcast", "factors", "exact"]
 Calls = list[tuple[Record, Tensor]]  # recorded layer calls and the gradients of their outputs
 Broadcasts = list[tuple[Broadcast, Tensor]]  # broadcasts and the gradients of the expanded tensors
 # (record, delta, single call with intact input) -> {param: result} without any per-group tensor, or None
@@ -87,7 +87,7 @@ class GroupGradients:
         self._owns: weakref.WeakKeyDictionary[nn.Module, tuple[Tensor, ...]] = weakref.WeakKeyDictionary()
         self._watch: Optional[Watch] = None
         self._packer = FactorPacker()
-        self._routes: list[tuple[Route, list[Tensor]]] = []
+        self._routes: list[tuple[SampleRoute, list[Tensor]]] = []
         if exact:
             return
         if modules is None:
@@ -98,7 +98,7 @@ class GroupGradients:
             weakref.finalize(self, self._watch.pause)
 
     @property
-    def last_routes(self) -> dict[Tensor, Route]:
+    def last_routes(self) -> dict[Tensor, SampleRoute]:
         """`{param: route}` of the last request (see the class doc), in tracking order."""
         table = {p: route for route, params in self._routes for p in params}
         return {p: table[p] for p in self.params if p in table.keys()}
@@ -122,15 +122,6 @@ class GroupGradients:
         close_engine(self)
         if self._watch is not None:
             self._watch.pause()
-
-    def track(self, params: Iterable[Tensor]) -> None:
-        """Add parameters (e.g. a new optimizer parameter group)."""
-        for p in params:
-            if id(p) not in self._ids:
-                self.params.append(p)
-                self._ids.add(id(p))
-        self._owns = weakref.WeakKeyDictionary()
-        self._packer = FactorPacker()
 
     def _owned_by(self, module: nn.Module) -> tuple[Tensor, ...]:
         """The tracked parameters a layer holds itself."""

@@ -18,6 +18,8 @@ import time
 from pathlib import Path
 from typing import Any, NoReturn, Optional
 
+from robustgrad.gmom.estimators import ESTIMATORS
+
 import tyro
 
 from robustgrad.ppo import rundir
@@ -161,7 +163,7 @@ def train_main(argv: Optional[list[str]] = None) -> None:
                   f"iterations): nothing to resume; give a larger --total-steps to continue it", flush=True)
             return
 
-        if args.aggregator == "gmom":
+        if ESTIMATORS[args.aggregator].geometric:
             _warm_up_kernels()
 
         run_dir = train(args, progress=_print_progress(args.total_steps // args.steps_per_iteration))

@@ -28,11 +28,12 @@ from typing import Annotated, Any, Literal, Optional, Union
 
 import tyro
 
-from robustgrad.gmom.names import BLOCK_ESTIMATORS, DEFAULT_CLIP_FACTOR, Estimator
+from robustgrad.gmom.estimators import BLOCK, DEFAULT_CLIP_FACTOR, ESTIMATORS, GMOM, MEAN, OPTIONS, REFERENCE, options_of
 
-__all__ = ["ALGOS", "PRESETS", "Args", "ConfigError", "preset", "validate"]
+__all__ = ["ALGOS", "PRESETS", "Args", "ConfigError", "estimator_options", "preset", "validate"]
 
 Algo = Literal["ppo", "ppo-noclip", "robust-ppo-noclip", "a2c", "ppo-advclip"]
+Aggregator = Literal[tuple(ESTIMATORS)]  # type: ignore[valid-type]  (the table's names: --aggregator's choices)
 
 _ITERATION_LIST = tyro.constructors.PrimitiveConstructorSpec(
     nargs=1,
@@ -126,8 +127,8 @@ class Args:
     """Anneal the learning rate linearly to 0 over the run, lr·(1 − (iteration − 1)/iterations), as the code base whose configuration Table 1 matches does (MadryLab/implementation-matters, src/MuJoCo.json; Table 1 does not say: off)."""
     max_grad_norm: Optional[float] = 0.5
     """Clip each network's gradient to this global L2 norm (None: no clipping)."""
-    aggregator: Estimator = "mean"
-    """The minibatch gradient, on actor and critic separately: mean; gmom (Block-GMOM, Sec. 5, Alg. 1); coordinate-median or trimmed-mean of the block means; clipped-mean (per-sample gradients clipped at clip-factor × their median norm)."""
+    aggregator: Aggregator = REFERENCE
+    """The minibatch gradient, on actor and critic separately (robustgrad.gmom.estimators.ESTIMATORS): mean; gmom (Block-GMOM, Sec. 5, Alg. 1); coordinate-median, trimmed-mean or huber (Huber M-estimate) of the block means; clipped-mean (per-sample gradients clipped at clip-factor × their median norm)."""
     log_std_aggregator: Literal["same", "mean"] = "same"
     """The actor's state-independent log-std: the same aggregator as its network, or the plain mean (its own parameter group)."""
     gmom_blocks: int = 8
@@ -147,7 +148,7 @@ _NOCLIP = dict(ratio_clip=None, value_clip=None, max_grad_norm=None, learning_ra
 PRESETS: dict[str, Args] = {
     "ppo": Args(algo="ppo"),
     "ppo-noclip": Args(algo="ppo-noclip", **_NOCLIP),
-    "robust-ppo-noclip": Args(algo="robust-ppo-noclip", aggregator="gmom", **_NOCLIP),
+    "robust-ppo-noclip": Args(algo="robust-ppo-noclip", aggregator=GMOM, **_NOCLIP),
     "a2c": Args(
         algo="a2c",
         policy_objective="log-prob",
@@ -177,6 +178,16 @@ def preset(algo: str, **overrides: Any) -> Args:
     if algo not in PRESETS:
         raise ConfigError(f"unknown algo {algo!r}; choose one of {', '.join(ALGOS)}")
     return dataclasses.replace(PRESETS[algo], **overrides)
+
+
+_FLAGS = {"max_iter": "gmom_max_iter"}
+"""The fields of `Args` of the estimators' options whose names differ from the option's."""
+
+
+def estimator_options(args: Args) -> dict[str, Any]:
+    """The estimators' options that `args` sets (an option without a field of its name keeps its default)."""
+    fields = {field.name for field in dataclasses.fields(Args)}
+    return {name: getattr(args, _FLAGS.get(name, name)) for name in OPTIONS if _FLAGS.get(name, name) in fields}
 
 
 def validate(args: Args) -> None:
@@ -212,17 +223,21 @@ def validate(args: Args) -> None:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive or None, got {value}")
     if args.policy_objective == "log-prob" and args.ratio_clip is not None:
         raise ConfigError("--ratio-clip needs --policy-objective ratio (the log-prob objective has no ratio)")
-    if args.aggregator != "mean" and args.max_grad_norm is not None:
+    kind = ESTIMATORS[args.aggregator].kind
+    if kind != MEAN and args.max_grad_norm is not None:
         raise ConfigError(f"--aggregator {args.aggregator} replaces gradient clipping: pass --max-grad-norm None")
-    if args.aggregator in BLOCK_ESTIMATORS:
+    if kind == BLOCK:
         minibatch = args.steps_per_iteration // args.num_minibatches
         if minibatch < args.gmom_blocks:
             raise ConfigError(f"--gmom-blocks ({args.gmom_blocks}) exceeds the minibatch size ({minibatch})")
-    if args.aggregator == "trimmed-mean" and not 0 <= 2 * args.trim < args.gmom_blocks:
-        raise ConfigError(f"--trim ({args.trim}) must be >= 0 and below half of --gmom-blocks ({args.gmom_blocks})")
-    if args.clip_factor <= 0:
-        raise ConfigError(f"--clip-factor must be positive, got {args.clip_factor}")
-    if args.log_std_aggregator == "mean" and args.aggregator == "mean":
+    given = estimator_options(args)
+    for name in ESTIMATORS[args.aggregator].options:
+        try:
+            options_of(args.aggregator, {name: given.get(name, OPTIONS[name].default)}, args.gmom_blocks)
+        except ValueError as exc:
+            flag = _FLAGS.get(name, name).replace("_", "-")
+            raise ConfigError(f"--{flag} {given.get(name)} does not fit --aggregator {args.aggregator}: {exc}") from None
+    if args.log_std_aggregator == "mean" and kind == MEAN:
         raise ConfigError("--log-std-aggregator mean sets the log-std apart from a robust --aggregator; with "
                           "--aggregator mean every parameter already takes the mean")
     if args.snapshot_every < 0:

@@ -39,10 +39,11 @@ from torch.utils.tensorboard import SummaryWriter
 import integrations
 from robustgrad.advantages import AdvantageClipping, gae
 from robustgrad.gmom import RobustOptimizer
+from robustgrad.gmom.estimators import REFERENCE
 from robustgrad.ppo import checkpoints, rundir, snapshots
 from robustgrad.ppo.agent import Actor, Critic, gaussian_entropy, gaussian_kl, gaussian_log_prob, numpy_mean
 from robustgrad.ppo.analysis import TailProtocol
-from robustgrad.ppo.config import Args, ConfigError, validate
+from robustgrad.ppo.config import Args, ConfigError, estimator_options, validate
 from robustgrad.ppo.losses import policy_loss, value_loss
 
 __all__ = [
@@ -82,19 +83,17 @@ def make_optimizer(args: Args, network: torch.nn.Module) -> torch.optim.Optimize
     """
     params: list[dict[str, Any]] = [{"params": list(network.parameters())}]
     if args.log_std_aggregator == "mean" and isinstance(network, Actor):
-        params = [{"params": list(network.mean.parameters())}, {"params": [network.log_std], "estimator": "mean"}]
+        params = [{"params": list(network.mean.parameters())}, {"params": [network.log_std], "estimator": REFERENCE}]
     adam = torch.optim.Adam(params, lr=args.learning_rate, eps=args.adam_eps, fused=True)
-    if args.aggregator == "mean":
+    if args.aggregator == REFERENCE:
         return adam
     return RobustOptimizer(
         adam,
         estimator=args.aggregator,
         num_blocks=args.gmom_blocks,
         inner=functools.partial(torch.optim.SGD, lr=args.gmom_inner_lr),
-        max_iter=args.gmom_max_iter,
-        trim=args.trim,
-        clip_factor=args.clip_factor,
         modules=network,
+        **estimator_options(args),
     )
 
 
@@ -103,7 +102,7 @@ def update(
 ) -> None:
     """One optimizer step on a per-sample loss `[N]`: the mean (+ grad-norm clip) or a robust estimate."""
     optimizer.zero_grad()
-    if args.aggregator != "mean":
+    if args.aggregator != REFERENCE:
         optimizer.backward(per_sample_loss)
     else:
         per_sample_loss.mean().backward()

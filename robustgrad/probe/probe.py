@@ -41,7 +41,7 @@ from robustgrad.probe.report import (
     MIN_GAUSSIAN_FRACTION,
     MIN_SAMPLES,
     TailReport,
-    gaussian_fraction,
+    fraction_from_gram,
     nonfinite,
     statistics,
 )
@@ -290,7 +290,7 @@ class GradientTailProbe:
                 coef = (max_grad_norm / (norms + _CLIP_EPS)).clamp(max=1.0)
                 norms = norms * coef
                 gram = None if gram is None else gram * coef[:, None] * coef[None, :]
-            fraction = gaussian_fraction(gram, self.n_directions, self.level, self._generator)
+            fraction = fraction_from_gram(gram, self.n_directions, self.level, self._generator)
             reports[name] = statistics(norms.detach(), values, fraction)
         if step is None:
             step = self.schedule.step if self.schedule.attached else self.log.measurements

@@ -13,7 +13,7 @@ from torch import Tensor
 from robustgrad import tails
 from robustgrad.tails import moments, tail_index
 
-__all__ = ["MIN_GAUSSIAN_FRACTION", "MIN_SAMPLES", "TailReport", "gaussian_fraction", "nonfinite", "statistics"]
+__all__ = ["MIN_GAUSSIAN_FRACTION", "MIN_SAMPLES", "TailReport", "fraction_from_gram", "nonfinite", "statistics"]
 
 MIN_SAMPLES = 4
 """Smallest batch the probe accepts, and smallest sign group that gets statistics: the alpha-index
@@ -151,7 +151,7 @@ def _alpha(norms: Tensor) -> Optional[float]:
     return None if alpha is None else _optional(float(alpha))
 
 
-def gaussian_fraction(gram: Optional[Tensor], n_directions: int, level: float,
+def fraction_from_gram(gram: Optional[Tensor], n_directions: int, level: float,
                        generator: Optional[torch.Generator]) -> Optional[float]:
     """[`tails.gaussian_fraction_gram`][robustgrad.tails.gaussianity.gaussian_fraction_gram] of the `[N, N]` Gram matrix; `None` when not requested,
     N < 8, or all per-sample gradients are identical (a constant Gram matrix)."""

@@ -78,7 +78,8 @@ def test_bad_combinations_are_refused_by_name(overrides, message):
 def test_help_lists_the_estimators_and_the_log_std_aggregator():
     out = subprocess.run([str(Path(sys.executable).parent / "robustgrad-ppo"), "--help"], capture_output=True,
                          text=True, timeout=60, env={"COLUMNS": "200", "PATH": ""}).stdout
-    assert "--aggregator {mean,gmom,coordinate-median,trimmed-mean,clipped-mean,huber}" in out
+    assert f"--aggregator {{{','.join(ESTIMATORS)}}}" in out and list(ESTIMATORS)[:5] == [
+        "mean", "gmom", "coordinate-median", "trimmed-mean", "clipped-mean"]
     assert "--log-std-aggregator {same,mean}" in out
     assert "--clip-factor" in out and "--trim" in out
 

@@ -219,8 +219,7 @@ def test_mean_and_clipped_mean_accept_fewer_samples_than_blocks():
 
 
 @pytest.mark.parametrize("kwargs,message", [
-    (dict(estimator="median"), "estimator must be one of 'mean', 'gmom', 'coordinate-median', 'trimmed-mean', "
-                               "'clipped-mean', 'huber', got 'median'"),
+    (dict(estimator="median"), f"estimator must be one of {', '.join(map(repr, ESTIMATORS))}, got 'median'"),
     (dict(estimator="trimmed-mean", trim=4), r"trim must be an integer with 0 <= trim < num_blocks / 2 "
                                              r"\(num_blocks=8: at most 3\), got 4"),
     (dict(estimator="trimmed-mean", trim=-1), "trim must be an integer"),

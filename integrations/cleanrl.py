@@ -32,8 +32,17 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-__all__ = ["CLEANRL_COMMIT", "GMOM_EDITS", "GYMNASIUM_1_EDITS", "NO_CLIP_EDITS", "PER_SAMPLE_EDITS", "PROBE_EDITS",
-           "PatchError", "main", "patch"]
+__all__ = [
+    "CLEANRL_COMMIT",
+    "GMOM_EDITS",
+    "GYMNASIUM_1_EDITS",
+    "NO_CLIP_EDITS",
+    "PER_SAMPLE_EDITS",
+    "PROBE_EDITS",
+    "PatchError",
+    "main",
+    "patch",
+]
 
 CLEANRL_COMMIT = "fe8d8a03c41a7ef5b523e2e354bd01c363e786bb"
 """The commit of CleanRL's `cleanrl/ppo_continuous_action.py` that the edits were written against and run on."""
@@ -42,110 +51,148 @@ Edit = tuple[str, str]  # (the exact text that occurs once in the file, what rep
 
 GYMNASIUM_1_EDITS: tuple[Edit, ...] = (
     # 1. a single env's TransformObservation takes the transformed observation space
-    ("env = gym.wrappers.TransformObservation(env, lambda obs: np.clip(obs, -10, 10))",
-     "env = gym.wrappers.TransformObservation(env, lambda obs: np.clip(obs, -10, 10), env.observation_space)"),
+    (
+        "env = gym.wrappers.TransformObservation(env, lambda obs: np.clip(obs, -10, 10))",
+        "env = gym.wrappers.TransformObservation(env, lambda obs: np.clip(obs, -10, 10), env.observation_space)",
+    ),
     # 2. the vector env resets an env in the step that ends its episode (1.x defaults to the next step)
-    ("        [make_env(args.env_id, i, args.capture_video, run_name, args.gamma) for i in range(args.num_envs)]\n    )",
-     "        [make_env(args.env_id, i, args.capture_video, run_name, args.gamma) for i in range(args.num_envs)],\n"
-     "        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,\n    )"),
+    (
+        "        [make_env(args.env_id, i, args.capture_video, run_name, args.gamma) for i in range(args.num_envs)]\n    )",
+        "        [make_env(args.env_id, i, args.capture_video, run_name, args.gamma) for i in range(args.num_envs)],\n"
+        "        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,\n    )",
+    ),
     # 3. the episode statistics of that mode: arrays under infos["final_info"], masked by "_episode"
-    ('''            if "final_info" in infos:
+    (
+        """            if "final_info" in infos:
                 for info in infos["final_info"]:
                     if info and "episode" in info:
                         print(f"global_step={global_step}, episodic_return={info['episode']['r']}")
                         writer.add_scalar("charts/episodic_return", info["episode"]["r"], global_step)
-                        writer.add_scalar("charts/episodic_length", info["episode"]["l"], global_step)''',
-     '''            if "final_info" in infos and "episode" in infos["final_info"]:
+                        writer.add_scalar("charts/episodic_length", info["episode"]["l"], global_step)""",
+        """            if "final_info" in infos and "episode" in infos["final_info"]:
                 episode = infos["final_info"]["episode"]
                 for i in np.flatnonzero(infos["final_info"]["_episode"]):
                     print(f"global_step={global_step}, episodic_return={episode['r'][i]}")
                     writer.add_scalar("charts/episodic_return", episode["r"][i], global_step)
-                    writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)'''),
+                    writer.add_scalar("charts/episodic_length", episode["l"][i], global_step)""",
+    ),
 )
 """The three edits CleanRL's file needs on Gymnasium 1.x (docs/cleanrl.md lists them)."""
 
 PER_SAMPLE_EDITS: tuple[Edit, ...] = (
-    ("                pg_loss = torch.max(pg_loss1, pg_loss2).mean()",
-     "                pg_per_sample = torch.max(pg_loss1, pg_loss2)\n"
-     "                pg_loss = pg_per_sample.mean()"),
-    ("                    v_loss = 0.5 * v_loss_max.mean()",
-     "                    v_per_sample = 0.5 * v_loss_max\n"
-     "                    v_loss = v_per_sample.mean()"),
-    ("                    v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean()",
-     "                    v_per_sample = 0.5 * (newvalue - b_returns[mb_inds]) ** 2\n"
-     "                    v_loss = v_per_sample.mean()"),
-    ("                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef",
-     "                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef\n"
-     "                per_sample_loss = pg_per_sample - args.ent_coef * entropy + v_per_sample * args.vf_coef"
-     "  # its mean is `loss`"),
+    (
+        "                pg_loss = torch.max(pg_loss1, pg_loss2).mean()",
+        "                pg_per_sample = torch.max(pg_loss1, pg_loss2)\n                pg_loss = pg_per_sample.mean()",
+    ),
+    (
+        "                    v_loss = 0.5 * v_loss_max.mean()",
+        "                    v_per_sample = 0.5 * v_loss_max\n                    v_loss = v_per_sample.mean()",
+    ),
+    (
+        "                    v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean()",
+        "                    v_per_sample = 0.5 * (newvalue - b_returns[mb_inds]) ** 2\n"
+        "                    v_loss = v_per_sample.mean()",
+    ),
+    (
+        "                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef",
+        "                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef\n"
+        "                per_sample_loss = pg_per_sample - args.ent_coef * entropy + v_per_sample * args.vf_coef"
+        "  # its mean is `loss`",
+    ),
 )
 """The minibatch loss kept per sample (`per_sample_loss`, whose mean is CleanRL's `loss`), in both value-loss
 branches."""
 
 PROBE_EDITS: tuple[Edit, ...] = (
-    ("    vf_coef: float = 0.5\n    \"\"\"coefficient of the value function\"\"\"\n",
-     "    vf_coef: float = 0.5\n    \"\"\"coefficient of the value function\"\"\"\n"
-     "    probe_every: int = 10\n"
-     "    \"\"\"the probe measures the first minibatch of iterations 1, 1 + probe_every, ... (App. E: 10)\"\"\"\n"),
-    ("    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)\n",
-     "    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)\n"
-     "    from robustgrad import GradientTailProbe\n\n"
-     "    probe = GradientTailProbe({\"actor\": [*agent.actor_mean.parameters(), agent.actor_logstd],\n"
-     "                               \"critic\": agent.critic})\n"),
-    ("                optimizer.zero_grad()\n                loss.backward()",
-     "                if (iteration - 1) % args.probe_every == 0 and epoch == 0 and start == 0:  # App. E\n"
-     "                    reports = probe.measure(per_sample_loss, scalars={\"advantage\": mb_advantages})\n"
-     "                    for network, report in reports.items():\n"
-     "                        for key, value in report.to_dict().items():\n"
-     "                            writer.add_scalar(f\"tails/{network}/{key}\", value, global_step)\n"
-     "                optimizer.zero_grad()\n                loss.backward()"),
+    (
+        '    vf_coef: float = 0.5\n    """coefficient of the value function"""\n',
+        '    vf_coef: float = 0.5\n    """coefficient of the value function"""\n'
+        "    probe_every: int = 10\n"
+        '    """the probe measures the first minibatch of iterations 1, 1 + probe_every, ... (App. E: 10)"""\n',
+    ),
+    (
+        "    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)\n",
+        "    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)\n"
+        "    from robustgrad import GradientTailProbe\n\n"
+        '    probe = GradientTailProbe({"actor": [*agent.actor_mean.parameters(), agent.actor_logstd],\n'
+        '                               "critic": agent.critic})\n',
+    ),
+    (
+        "                optimizer.zero_grad()\n                loss.backward()",
+        "                if (iteration - 1) % args.probe_every == 0 and epoch == 0 and start == 0:  # App. E\n"
+        '                    reports = probe.measure(per_sample_loss, scalars={"advantage": mb_advantages})\n'
+        "                    for network, report in reports.items():\n"
+        "                        for key, value in report.to_dict().items():\n"
+        '                            writer.add_scalar(f"tails/{network}/{key}", value, global_step)\n'
+        "                optimizer.zero_grad()\n                loss.backward()",
+    ),
 )
 """The probe (`--probe`)."""
 
 GMOM_EDITS: tuple[Edit, ...] = (
-    ("    vf_coef: float = 0.5\n    \"\"\"coefficient of the value function\"\"\"\n",
-     "    vf_coef: float = 0.5\n    \"\"\"coefficient of the value function\"\"\"\n"
-     "    gmom_blocks: int = 8\n"
-     "    \"\"\"the number of blocks of Block-GMOM (Sec. 5, Table 1: 8); a minibatch needs at least that many\"\"\"\n"),
-    ("    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)\n",
-     "    import functools\n\n"
-     "    from robustgrad import GMOMOptimizer\n\n"
-     "    optimizer = GMOMOptimizer(  # Block-GMOM (Sec. 5, Alg. 1): a median of the actor's and one of the critic's\n"
-     "        optim.Adam([{\"params\": [*agent.actor_mean.parameters(), agent.actor_logstd]},\n"
-     "                    {\"params\": agent.critic.parameters()}], lr=args.learning_rate, eps=1e-5),\n"
-     "        num_blocks=args.gmom_blocks, inner=functools.partial(optim.SGD, lr=1.0), modules=agent,\n"
-     "    )\n"
-     "\n"
-     "    def clip_grad_norm(*_):  # CleanRL's gradient-norm clip, on the median, before Adam's step\n"
-     "        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)\n\n"
-     "    optimizer.optimizer.register_step_pre_hook(clip_grad_norm)\n"),
-    ("            optimizer.param_groups[0][\"lr\"] = lrnow",
-     "            for group in optimizer.param_groups:  # every group: actor and critic\n"
-     "                group[\"lr\"] = lrnow"),
-    ("                optimizer.zero_grad()\n"
-     "                loss.backward()\n"
-     "                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)\n"
-     "                optimizer.step()",
-     "                optimizer.zero_grad()\n"
-     "                optimizer.backward(per_sample_loss)  # 8 block-mean gradients from one backward\n"
-     "                optimizer.step()  # per-block SGD -> geometric median per group -> grad-norm clip -> Adam"),
+    (
+        '    vf_coef: float = 0.5\n    """coefficient of the value function"""\n',
+        '    vf_coef: float = 0.5\n    """coefficient of the value function"""\n'
+        "    gmom_blocks: int = 8\n"
+        '    """the number of blocks of Block-GMOM (Sec. 5, Table 1: 8); a minibatch needs at least that many"""\n',
+    ),
+    (
+        "    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)\n",
+        "    import functools\n\n"
+        "    from robustgrad import GMOMOptimizer\n\n"
+        "    optimizer = GMOMOptimizer(  # Block-GMOM (Sec. 5, Alg. 1): a median of the actor's and one of the critic's\n"
+        '        optim.Adam([{"params": [*agent.actor_mean.parameters(), agent.actor_logstd]},\n'
+        '                    {"params": agent.critic.parameters()}], lr=args.learning_rate, eps=1e-5),\n'
+        "        num_blocks=args.gmom_blocks, inner=functools.partial(optim.SGD, lr=1.0), modules=agent,\n"
+        "    )\n"
+        "\n"
+        "    def clip_grad_norm(*_):  # CleanRL's gradient-norm clip, on the median, before Adam's step\n"
+        "        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)\n\n"
+        "    optimizer.optimizer.register_step_pre_hook(clip_grad_norm)\n",
+    ),
+    (
+        '            optimizer.param_groups[0]["lr"] = lrnow',
+        "            for group in optimizer.param_groups:  # every group: actor and critic\n"
+        '                group["lr"] = lrnow',
+    ),
+    (
+        "                optimizer.zero_grad()\n"
+        "                loss.backward()\n"
+        "                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)\n"
+        "                optimizer.step()",
+        "                optimizer.zero_grad()\n"
+        "                optimizer.backward(per_sample_loss)  # 8 block-mean gradients from one backward\n"
+        "                optimizer.step()  # per-block SGD -> geometric median per group -> grad-norm clip -> Adam",
+    ),
 )
 """Block-GMOM with PPO's clips kept (`--gmom`)."""
 
 NO_CLIP_EDITS: tuple[Edit, ...] = (
-    ("    learning_rate: float = 3e-4\n    \"\"\"the learning rate of the optimizer\"\"\"\n",
-     "    learning_rate: float = 8e-5\n    \"\"\"the learning rate of the optimizer (Robust-PPO-NoClip: Table 1's 8e-5)\"\"\"\n"),
-    ("    clip_coef: float = 0.2\n    \"\"\"the surrogate clipping coefficient\"\"\"\n",
-     "    clip_coef: float = 0.2\n    \"\"\"the value clip's range with --clip-vloss (Robust-PPO-NoClip clips no ratio)\"\"\"\n"),
+    (
+        '    learning_rate: float = 3e-4\n    """the learning rate of the optimizer"""\n',
+        '    learning_rate: float = 8e-5\n    """the learning rate of the optimizer (Robust-PPO-NoClip: Table 1\'s 8e-5)"""\n',
+    ),
+    (
+        '    clip_coef: float = 0.2\n    """the surrogate clipping coefficient"""\n',
+        '    clip_coef: float = 0.2\n    """the value clip\'s range with --clip-vloss (Robust-PPO-NoClip clips no ratio)"""\n',
+    ),
     ("    clip_vloss: bool = True\n", "    clip_vloss: bool = False  # Robust-PPO-NoClip: no value clip (Eq. 3)\n"),
-    ("    max_grad_norm: float = 0.5\n    \"\"\"the maximum norm for the gradient clipping\"\"\"\n", ""),
-    ("                pg_per_sample = torch.max(pg_loss1, pg_loss2)", "                pg_per_sample = pg_loss1  # no ratio clip"),
-    ("\n"
-     "    def clip_grad_norm(*_):  # CleanRL's gradient-norm clip, on the median, before Adam's step\n"
-     "        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)\n\n"
-     "    optimizer.optimizer.register_step_pre_hook(clip_grad_norm)\n", ""),
-    ("                optimizer.step()  # per-block SGD -> geometric median per group -> grad-norm clip -> Adam",
-     "                optimizer.step()  # per-block SGD -> geometric median per group -> Adam"),
+    ('    max_grad_norm: float = 0.5\n    """the maximum norm for the gradient clipping"""\n', ""),
+    (
+        "                pg_per_sample = torch.max(pg_loss1, pg_loss2)",
+        "                pg_per_sample = pg_loss1  # no ratio clip",
+    ),
+    (
+        "\n"
+        "    def clip_grad_norm(*_):  # CleanRL's gradient-norm clip, on the median, before Adam's step\n"
+        "        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)\n\n"
+        "    optimizer.optimizer.register_step_pre_hook(clip_grad_norm)\n",
+        "",
+    ),
+    (
+        "                optimizer.step()  # per-block SGD -> geometric median per group -> grad-norm clip -> Adam",
+        "                optimizer.step()  # per-block SGD -> geometric median per group -> Adam",
+    ),
 )
 """Robust-PPO-NoClip (`--gmom --no-clip`): no ratio clip, no gradient-norm clip (its `--max-grad-norm` is gone),
 no value clip by default (`--clip-vloss` brings it back), and Table 1's learning rate 8e-5 by default."""
@@ -173,8 +220,10 @@ def patch(source: str, *, probe: bool = False, gmom: bool = False, no_clip: bool
     if no_clip:
         edits += NO_CLIP_EDITS
     if "from robustgrad import" in source:
-        raise PatchError("the file is already patched (it imports robustgrad): patch a fresh copy of CleanRL's "
-                         "ppo_continuous_action.py")
+        raise PatchError(
+            "the file is already patched (it imports robustgrad): patch a fresh copy of CleanRL's "
+            "ppo_continuous_action.py"
+        )
     for old, new in edits:
         count = source.count(old)
         if count != 1:
@@ -215,8 +264,11 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         source = options.file.read_text(encoding="utf-8")
         patched = patch(source, probe=options.probe, gmom=options.gmom, no_clip=options.no_clip)
     except UnicodeDecodeError as exc:
-        print(f"python -m integrations.cleanrl: error: {options.file} is not UTF-8 text (byte {exc.object[exc.start]:#04x} "
-              f"at offset {exc.start}): give a copy of CleanRL's ppo_continuous_action.py", file=sys.stderr)
+        print(
+            f"python -m integrations.cleanrl: error: {options.file} is not UTF-8 text (byte {exc.object[exc.start]:#04x} "
+            f"at offset {exc.start}): give a copy of CleanRL's ppo_continuous_action.py",
+            file=sys.stderr,
+        )
         sys.exit(2)
     except (OSError, PatchError) as exc:
         print(f"python -m integrations.cleanrl: error: {exc}", file=sys.stderr)

@@ -200,9 +200,7 @@ def make_env(
     return env
 
 
-def make_vector_env(
-    env_id: str, num_envs: int, seed: Optional[int] = None, **options: Any
-) -> gym.vector.SyncVectorEnv:
+def make_vector_env(env_id: str, num_envs: int, seed: Optional[int] = None, **options: Any) -> gym.vector.SyncVectorEnv:
     """`num_envs` copies of `make_env` (copy `i` seeded `seed + i`) in a `SyncVectorEnv`.
 
     Autoreset mode is `SAME_STEP` (module docstring). `options` are `make_env`'s.
@@ -220,8 +218,7 @@ def make_vector_env(
         raise ValueError(f"num_envs must be at least 1, got {num_envs}")
     resolve_env_id(env_id)
     env_fns = [
-        functools.partial(make_env, env_id, None if seed is None else seed + i, **options)
-        for i in range(num_envs)
+        functools.partial(make_env, env_id, None if seed is None else seed + i, **options) for i in range(num_envs)
     ]
     envs = gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     if seed is not None:
@@ -246,8 +243,9 @@ def _rms_state(rms: Any) -> dict[str, Any]:
 def _restore_rms(rms: Any, saved: dict[str, Any], key: str) -> None:
     mean, var = np.array(saved["mean"]), np.array(saved["var"])
     if mean.shape != np.shape(rms.mean) or var.shape != np.shape(rms.var):
-        raise ValueError(f"saved {key} has shape {mean.shape}, the environment's {np.shape(rms.mean)}: "
-                         "statistics of another task?")
+        raise ValueError(
+            f"saved {key} has shape {mean.shape}, the environment's {np.shape(rms.mean)}: statistics of another task?"
+        )
     rms.mean, rms.var, rms.count = mean, var, float(saved["count"])
 
 
@@ -255,8 +253,10 @@ def _check_matches(state: dict[str, Any], key: str, wrapper: Any, option: str) -
     if (key in state) != (wrapper is not None):
         saved = "hold" if key in state else "lack"
         built = "without" if wrapper is None else "with"
-        raise ValueError(f"the saved normalisation statistics {saved} {key}, the environment was made {built} "
-                         f"{option}: make it with the run's options")
+        raise ValueError(
+            f"the saved normalisation statistics {saved} {key}, the environment was made {built} "
+            f"{option}: make it with the run's options"
+        )
 
 
 def get_normalization(env: gym.Env) -> dict[str, Any]:

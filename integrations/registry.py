@@ -38,8 +38,10 @@ _MUJOCO_PY_VERSIONS = (2, 3)
 _MAX_MATCHES = 5
 _MATCH_CUTOFF = 0.6
 _INSTALL_DM_CONTROL = "pip install 'dm-control==1.0.52' 'shimmy>=2,<3' (not Shimmy's gym-v21/v26 extras)"
-_LIST_HINT = ("list the MuJoCo and dm-control tasks with `robustgrad-ppo --list-envs` "
-              "(any other registered Gymnasium id works too)")
+_LIST_HINT = (
+    "list the MuJoCo and dm-control tasks with `robustgrad-ppo --list-envs` "
+    "(any other registered Gymnasium id works too)"
+)
 
 
 class UnknownEnvError(ValueError):
@@ -54,8 +56,11 @@ def _import_shimmy() -> None:
         UnknownEnvError: Shimmy or dm-control is not installed (the message says how to install them).
     """
     try:
+        # shimmy first: with neither installed, the message names shimmy
+        # isort: off
         import shimmy  # noqa: F401  (registers the dm_control/ ids on import)
         import dm_control.suite  # noqa: F401  (Shimmy registers nothing without it)
+        # isort: on
     except ImportError as exc:
         raise UnknownEnvError(
             f"dm-control tasks need the optional packages dm-control and shimmy ({exc}); {_INSTALL_DM_CONTROL}"
@@ -149,7 +154,7 @@ def resolve_env_id(env_id: str) -> str:
     if spec is not None and _is_mujoco_py_placeholder(spec):
         raise UnknownEnvError(
             f"{env_id!r} is a mujoco-py version (the paper ran v2), which Gymnasium no longer ships; "
-            f"use {spec.name}-v5 (docs/guide/ppo.md, \"MuJoCo versions\", lists how v5 differs from v2)"
+            f'use {spec.name}-v5 (docs/guide/ppo.md, "MuJoCo versions", lists how v5 differs from v2)'
         )
     if spec is not None:
         return env_id

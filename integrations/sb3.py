@@ -19,18 +19,16 @@ Training does not change: the probe reads no global RNG and writes no `.grad`.
 
 from __future__ import annotations
 
+import functools
 import inspect
 import json
 import math
 from pathlib import Path
-from typing import Any, NamedTuple, Optional, Union
+from typing import Any, Literal, NamedTuple, Optional, Union
 
 import gymnasium as gym
 import numpy as np
 import torch
-import functools
-from typing import Literal
-
 import torch.nn.functional as F
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import BaseBuffer, RolloutBuffer
@@ -46,8 +44,14 @@ from robustgrad.gmom.estimators import BLOCK, DEFAULT_CLIP_FACTOR, GMOM, OPTIONS
 from robustgrad.gmom.inner import InnerFactory
 from robustgrad.probe import GradientTailProbe
 
-__all__ = ["GradientTailCallback", "LossTerms", "RobustPPO", "actor_critic_parameters", "loss_terms",
-           "rollout_minibatch"]
+__all__ = [
+    "GradientTailCallback",
+    "LossTerms",
+    "RobustPPO",
+    "actor_critic_parameters",
+    "loss_terms",
+    "rollout_minibatch",
+]
 
 
 class LossTerms(NamedTuple):
@@ -70,6 +74,7 @@ def actor_critic_parameters(policy: ActorCriticPolicy) -> dict[str, list[torch.n
     """The policy's parameters as `actor` (its features extractor when not shared, `mlp_extractor.policy_net`,
     `action_net`, `log_std`), `critic` (likewise for the value function) and, when the features extractor is
     shared and has parameters, `shared`."""
+
     def params(*modules: Optional[torch.nn.Module]) -> list[torch.nn.Parameter]:
         return [p for module in modules if module is not None for p in module.parameters()]
 
@@ -95,13 +100,18 @@ def rollout_minibatch(buffer: RolloutBuffer, size: int, rng: np.random.Generator
         return buffer.to_torch((array if buffer.generator_ready else BaseBuffer.swap_and_flatten(array))[indices])
 
     return RolloutBufferSamples(
-        flat("observations"), flat("actions"), flat("values").flatten(), flat("log_probs").flatten(),
-        flat("advantages").flatten(), flat("returns").flatten(),
+        flat("observations"),
+        flat("actions"),
+        flat("values").flatten(),
+        flat("log_probs").flatten(),
+        flat("advantages").flatten(),
+        flat("returns").flatten(),
     )
 
 
-def loss_terms(model: OnPolicyAlgorithm, data: RolloutBufferSamples, clip_range: Optional[float],
-               clip_range_vf: Optional[float]) -> LossTerms:
+def loss_terms(
+    model: OnPolicyAlgorithm, data: RolloutBufferSamples, clip_range: Optional[float], clip_range_vf: Optional[float]
+) -> LossTerms:
     """SB3's PPO loss terms per sample on `data` (a `RolloutBufferSamples`), with the policy as it is."""
     actions = data.actions
     if isinstance(model.action_space, gym.spaces.Discrete):
@@ -162,8 +172,15 @@ class GradientTailCallback(BaseCallback):
         >>> model.learn(50_000, callback=GradientTailCallback(every=5, jsonl="tails.jsonl"))  # doctest: +SKIP
     """
 
-    def __init__(self, every: int = 10, batch_size: int = 64, jsonl: Optional[Union[str, Path]] = None,
-                 n_directions: int = 100, seed: int = 0, verbose: int = 0) -> None:
+    def __init__(
+        self,
+        every: int = 10,
+        batch_size: int = 64,
+        jsonl: Optional[Union[str, Path]] = None,
+        n_directions: int = 100,
+        seed: int = 0,
+        verbose: int = 0,
+    ) -> None:
         super().__init__(verbose)
         if isinstance(every, bool) or not isinstance(every, int) or every < 1:
             raise ValueError(f"every must be an integer >= 1 (rollouts between measurements), got {every!r}")
@@ -222,8 +239,9 @@ class GradientTailCallback(BaseCallback):
         clip = None if clip_range is None else float(clip_range(progress))
         clip_vf_schedule = getattr(model, "clip_range_vf", None)
         clip_vf = None if clip_vf_schedule is None else float(clip_vf_schedule(progress))
-        probe = GradientTailProbe(actor_critic_parameters(model.policy), n_directions=self.n_directions,
-                                  seed=self.seed + self._rollouts)
+        probe = GradientTailProbe(
+            actor_critic_parameters(model.policy), n_directions=self.n_directions, seed=self.seed + self._rollouts
+        )
         try:
             terms = loss_terms(model, data, clip, clip_vf)
             scalars = {"advantage": terms.advantages}
@@ -234,8 +252,13 @@ class GradientTailCallback(BaseCallback):
             probe.close()
         values = {}
         for network, report in reports.items():
-            record = {"timesteps": self.num_timesteps, "rollout": self._rollouts, "phase": phase,
-                      "network": network, **report.to_dict()}
+            record = {
+                "timesteps": self.num_timesteps,
+                "rollout": self._rollouts,
+                "phase": phase,
+                "network": network,
+                **report.to_dict(),
+            }
             self.history.append(record)
             values.update({f"tails/{phase}/{network}/{key}": value for key, value in report.to_dict().items()})
             if self.jsonl is not None:
@@ -252,7 +275,8 @@ class GradientTailCallback(BaseCallback):
 
 
 _PPO_ARGUMENTS = inspect.signature(PPO.__init__).replace(
-    parameters=list(inspect.signature(PPO.__init__).parameters.values())[1:])
+    parameters=list(inspect.signature(PPO.__init__).parameters.values())[1:]
+)
 """SB3's PPO's constructor arguments in its order (`self` left out), to bind RobustPPO's as SB3 binds them."""
 
 
@@ -309,18 +333,34 @@ class RobustPPO(PPO):
             SB3's PPO's other keyword arguments, with SB3's defaults (`vf_coef=0.5`: see above).
     """
 
-    def __init__(self, policy: Any, env: Any, learning_rate: Any = 8e-5, *args: Any, gmom: bool = True,
-                 estimator: str = GMOM, num_blocks: int = 8,
-                 inner: Optional[Union[type[torch.optim.Optimizer], InnerFactory]] = None, inner_lr: float = 1.0,
-                 max_iter: int = 100, scope: Literal["group", "all"] = "group", trim: int = 1,
-                 clip_factor: float = DEFAULT_CLIP_FACTOR, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        policy: Any,
+        env: Any,
+        learning_rate: Any = 8e-5,
+        *args: Any,
+        gmom: bool = True,
+        estimator: str = GMOM,
+        num_blocks: int = 8,
+        inner: Optional[Union[type[torch.optim.Optimizer], InnerFactory]] = None,
+        inner_lr: float = 1.0,
+        max_iter: int = 100,
+        scope: Literal["group", "all"] = "group",
+        trim: int = 1,
+        clip_factor: float = DEFAULT_CLIP_FACTOR,
+        **kwargs: Any,
+    ) -> None:
         if scope not in ("group", "all"):
             raise ValueError(f"scope must be 'group' (separate actor and critic medians) or 'all', got {scope!r}")
         check_estimator(estimator)
-        if isinstance(inner_lr, bool) or not isinstance(inner_lr, (int, float)) or not (
-                math.isfinite(inner_lr) and inner_lr > 0):
-            raise ValueError(f"inner_lr must be a finite number > 0 (the per-block SGD's learning rate), got "
-                             f"{inner_lr!r}")
+        if (
+            isinstance(inner_lr, bool)
+            or not isinstance(inner_lr, (int, float))
+            or not (math.isfinite(inner_lr) and inner_lr > 0)
+        ):
+            raise ValueError(
+                f"inner_lr must be a finite number > 0 (the per-block SGD's learning rate), got {inner_lr!r}"
+            )
         if inner is not None and inner_lr != 1.0:
             raise ValueError("inner_lr sets the default per-block SGD; with inner=..., give the lr in the factory")
         self.gmom = gmom
@@ -364,27 +404,39 @@ class RobustPPO(PPO):
                 )
         policy = self.policy
         groups = actor_critic_parameters(policy) if self.scope == "group" else {"all": list(policy.parameters())}
-        outer = policy.optimizer_class([{"params": params} for params in groups.values()],
-                                       lr=self.lr_schedule(1), **policy.optimizer_kwargs)
+        outer = policy.optimizer_class(
+            [{"params": params} for params in groups.values()], lr=self.lr_schedule(1), **policy.optimizer_kwargs
+        )
         if math.isfinite(self.max_grad_norm):  # SB3's clip, on the estimate the outer optimizer is about to apply
-            outer.register_step_pre_hook(functools.partial(_clip_grad_norm, list(policy.parameters()),
-                                                           self.max_grad_norm))
+            outer.register_step_pre_hook(
+                functools.partial(_clip_grad_norm, list(policy.parameters()), self.max_grad_norm)
+            )
         inner = self.inner or functools.partial(torch.optim.SGD, lr=self.inner_lr)
-        policy.optimizer = RobustOptimizer(outer, estimator=self.estimator, num_blocks=self.num_blocks, inner=inner,
-                                           max_iter=self.max_iter, scope=self.scope, trim=self.trim,
-                                           clip_factor=self.clip_factor, modules=policy,
-                                           **getattr(self, "estimator_options", {}))  # none in older zips
+        policy.optimizer = RobustOptimizer(
+            outer,
+            estimator=self.estimator,
+            num_blocks=self.num_blocks,
+            inner=inner,
+            max_iter=self.max_iter,
+            scope=self.scope,
+            trim=self.trim,
+            clip_factor=self.clip_factor,
+            modules=policy,
+            **getattr(self, "estimator_options", {}),
+        )  # none in older zips
 
     def get_parameters(self) -> dict[str, dict]:
         """SB3's state dicts, the optimizer's as SB3's PPO writes it (class docstring)."""
         params = super().get_parameters()
         if self.gmom:
-            params["policy.optimizer"] = _as_sb3_state(self.policy.optimizer, list(self.policy.parameters()),
-                                                       params["policy.optimizer"])
+            params["policy.optimizer"] = _as_sb3_state(
+                self.policy.optimizer, list(self.policy.parameters()), params["policy.optimizer"]
+            )
         return params
 
-    def set_parameters(self, load_path_or_dict: Union[str, dict], exact_match: bool = True,
-                       device: Union[torch.device, str] = "auto") -> None:
+    def set_parameters(
+        self, load_path_or_dict: Union[str, dict], exact_match: bool = True, device: Union[torch.device, str] = "auto"
+    ) -> None:
         """SB3's `set_parameters`, reading the optimizer's state as [`get_parameters`][integrations.sb3.RobustPPO.get_parameters] writes it (or as a
         robust optimizer's own `state_dict`)."""
         params = load_path_or_dict
@@ -392,8 +444,10 @@ class RobustPPO(PPO):
             _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
         state = params.get("policy.optimizer")
         if self.gmom and state is not None and "outer" not in state:
-            params = {**params, "policy.optimizer": _from_sb3_state(self.policy.optimizer, state,
-                                                                    list(self.policy.parameters()))}
+            params = {
+                **params,
+                "policy.optimizer": _from_sb3_state(self.policy.optimizer, state, list(self.policy.parameters())),
+            }
         super().set_parameters(params, exact_match=exact_match, device=device)
 
     def train(self) -> None:
@@ -404,8 +458,12 @@ class RobustPPO(PPO):
         clip = float(self.clip_range(progress))
         clip = None if clip == float("inf") else clip
         clip_vf = None if self.clip_range_vf is None else float(self.clip_range_vf(progress))
-        logs: dict[str, list[float]] = {"entropy_loss": [], "policy_gradient_loss": [], "value_loss": [],
-                                        "clip_fraction": []}
+        logs: dict[str, list[float]] = {
+            "entropy_loss": [],
+            "policy_gradient_loss": [],
+            "value_loss": [],
+            "clip_fraction": [],
+        }
         for _ in range(self.n_epochs):
             kls: list[float] = []
             stop = False
@@ -413,8 +471,11 @@ class RobustPPO(PPO):
                 terms = loss_terms(self, data, clip, clip_vf)
                 policy_loss, entropy_loss, value_loss = terms.policy.mean(), terms.entropy.mean(), terms.value.mean()
                 loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
-                for key, value in (("policy_gradient_loss", policy_loss), ("entropy_loss", entropy_loss),
-                                   ("value_loss", value_loss)):
+                for key, value in (
+                    ("policy_gradient_loss", policy_loss),
+                    ("entropy_loss", entropy_loss),
+                    ("value_loss", value_loss),
+                ):
                     logs[key].append(value.item())
                 if clip is not None:
                     logs["clip_fraction"].append(torch.mean((torch.abs(terms.ratio - 1) > clip).float()).item())
@@ -440,8 +501,14 @@ class RobustPPO(PPO):
                 torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
         optimizer.step()
 
-    def _log(self, logs: dict[str, list[float]], kls: list[float], loss: torch.Tensor, clip: Optional[float],
-             clip_vf: Optional[float]) -> None:
+    def _log(
+        self,
+        logs: dict[str, list[float]],
+        kls: list[float],
+        loss: torch.Tensor,
+        clip: Optional[float],
+        clip_vf: Optional[float],
+    ) -> None:
         """SB3's PPO training logs."""
         buffer = self.rollout_buffer
         for key, values in logs.items():
@@ -449,8 +516,9 @@ class RobustPPO(PPO):
                 self.logger.record(f"train/{key}", np.mean(values))
         self.logger.record("train/approx_kl", np.mean(kls))
         self.logger.record("train/loss", loss.item())
-        self.logger.record("train/explained_variance",
-                           explained_variance(buffer.values.flatten(), buffer.returns.flatten()))
+        self.logger.record(
+            "train/explained_variance", explained_variance(buffer.values.flatten(), buffer.returns.flatten())
+        )
         if hasattr(self.policy, "log_std"):
             self.logger.record("train/std", torch.exp(self.policy.log_std).mean().item())
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
@@ -475,8 +543,11 @@ def _as_sb3_state(optimizer: RobustOptimizer, params: list[torch.nn.Parameter], 
     return {
         "state": {position[id(order[i])]: value for i, value in outer["state"].items()},
         "param_groups": [{**settings, "params": list(range(len(params)))}],
-        "robustgrad": {"inner": state["inner"], "num_blocks": state["num_blocks"],
-                       "groups": [[position[id(p)] for p in group["params"]] for group in optimizer.param_groups]},
+        "robustgrad": {
+            "inner": state["inner"],
+            "num_blocks": state["num_blocks"],
+            "groups": [[position[id(p)] for p in group["params"]] for group in optimizer.param_groups],
+        },
     }
 
 
@@ -488,15 +559,26 @@ def _from_sb3_state(optimizer: RobustOptimizer, state: dict[str, Any], params: l
     extra = state.get("robustgrad")
     if extra is None:
         position = {id(p): i for i, p in enumerate(params)}
-        extra = {"inner": optimizer.state_dict()["inner"], "num_blocks": optimizer.num_blocks,
-                 "groups": [[position[id(p)] for p in group["params"]] for group in optimizer.param_groups]}
+        extra = {
+            "inner": optimizer.state_dict()["inner"],
+            "num_blocks": optimizer.num_blocks,
+            "groups": [[position[id(p)] for p in group["params"]] for group in optimizer.param_groups],
+        }
     settings = {key: value for key, value in state["param_groups"][0].items() if key != "params"}
     index, groups = 0, []
     saved: dict[int, Any] = {}
     for group, positions in zip(optimizer.param_groups, extra["groups"]):
-        groups.append({**settings, **{k: group[k] for k in ("estimator", *OPTIONS) if k in group},
-                       "params": list(range(index, index + len(positions)))})
+        groups.append(
+            {
+                **settings,
+                **{k: group[k] for k in ("estimator", *OPTIONS) if k in group},
+                "params": list(range(index, index + len(positions))),
+            }
+        )
         saved.update({index + k: state["state"][pos] for k, pos in enumerate(positions) if pos in state["state"]})
         index += len(positions)
-    return {"outer": {"state": saved, "param_groups": groups}, "inner": extra["inner"],
-            "num_blocks": extra["num_blocks"]}
+    return {
+        "outer": {"state": saved, "param_groups": groups},
+        "inner": extra["inner"],
+        "num_blocks": extra["num_blocks"],
+    }

@@ -29,8 +29,16 @@ _EXPORTS = {
     "gae": "robustgrad.advantages",
 }
 
-__all__ = ["AdvantageClipping", "GMOMOptimizer", "GradientTailProbe", "RobustOptimizer", "TailReport", "clip_advantages",
-           "gae", "geometric_median"]
+__all__ = [
+    "AdvantageClipping",
+    "GMOMOptimizer",
+    "GradientTailProbe",
+    "RobustOptimizer",
+    "TailReport",
+    "clip_advantages",
+    "gae",
+    "geometric_median",
+]
 
 
 def __getattr__(name: str) -> Any:

@@ -82,7 +82,8 @@ class Features:
     def missing(self) -> list[str]:
         """The private names this torch lacks (or whose behaviour differs)."""
         return [
-            name for name, ok in (
+            name
+            for name, ok in (
                 ("torch.autograd.graph._engine_run_backward", self.engine_backward is not None),
                 ("the saved tensors of AddmmBackward0/MmBackward0", self.saved_linear_inputs),
                 ("ExpandBackward0._saved_self_sym_sizes", self.saved_expand_sizes),
@@ -91,7 +92,8 @@ class Features:
                 ("nn.Module._parameters", self.parameter_dicts),
                 ("torch.nn.modules.batchnorm._BatchNorm", self.batch_norm_base is not None),
                 ("the optimizer's private step-hook machinery", self.step_hooks is not None),
-            ) if not ok
+            )
+            if not ok
         ]
 
 
@@ -139,8 +141,13 @@ def _engine_backward() -> Optional[Callable[..., tuple[Optional[Tensor], ...]]]:
     weights = torch.tensor([0.5, 2.0])
     edge = get_gradient_edge(hidden)
     fast = _engine_run_backward(
-        (loss,), grad_tensors=(weights,), keep_graph=True, create_graph=False, inputs=(edge,),
-        allow_unreachable=True, accumulate_grad=False,
+        (loss,),
+        grad_tensors=(weights,),
+        keep_graph=True,
+        create_graph=False,
+        inputs=(edge,),
+        allow_unreachable=True,
+        accumulate_grad=False,
     )
     public = torch.autograd.grad(loss, (edge,), weights, retain_graph=True, allow_unused=True)
     return _engine_run_backward if torch.equal(fast[0], public[0]) and x.grad is None else None
@@ -207,8 +214,13 @@ def grad_to(loss: Tensor, weights: Tensor, edges: list[GradientEdge]) -> tuple[O
     if engine is None:
         return torch.autograd.grad(loss, edges, weights, retain_graph=True, allow_unused=True)
     return engine(
-        (loss,), grad_tensors=(weights,), keep_graph=True, create_graph=False, inputs=tuple(edges),
-        allow_unreachable=True, accumulate_grad=False,
+        (loss,),
+        grad_tensors=(weights,),
+        keep_graph=True,
+        create_graph=False,
+        inputs=tuple(edges),
+        allow_unreachable=True,
+        accumulate_grad=False,
     )
 
 

@@ -304,14 +304,14 @@ def _block_gradients(acts, deltas, layers, bounds, blocks):
     n = bounds[-1]
     for layer in range(layers.shape[0]):
         acts_offset, inputs, deltas_offset, outputs, bias, column = layers[layer]
-        a = acts[acts_offset:acts_offset + n * inputs].reshape(n, inputs)
-        d = deltas[deltas_offset:deltas_offset + n * outputs].reshape(n, outputs)
+        a = acts[acts_offset : acts_offset + n * inputs].reshape(n, inputs)
+        d = deltas[deltas_offset : deltas_offset + n * outputs].reshape(n, outputs)
         for g in range(len(bounds) - 1):
             lo, hi = bounds[g], bounds[g + 1]
             if inputs:
-                np.dot(d[lo:hi].T, a[lo:hi], blocks[g, column:column + outputs * inputs].reshape(outputs, inputs))
+                np.dot(d[lo:hi].T, a[lo:hi], blocks[g, column : column + outputs * inputs].reshape(outputs, inputs))
             if bias:
-                blocks[g, column + outputs * inputs:column + outputs * (inputs + 1)] = d[lo:hi].sum(axis=0)
+                blocks[g, column + outputs * inputs : column + outputs * (inputs + 1)] = d[lo:hi].sum(axis=0)
 
 
 def warm_up() -> None:

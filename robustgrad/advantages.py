@@ -320,8 +320,7 @@ def _clip(adv: Tensor, lower: Bound, upper: Bound) -> tuple[Tensor, Optional[flo
     hi = _auto_threshold(adv, "upper") if upper == "auto" else (None if upper is None else float(upper))
     if lo is not None and hi is not None and lo > hi:
         raise ValueError(
-            f"lower must not exceed upper, got lower={lo} and upper={hi} "
-            f"(from lower={lower!r}, upper={upper!r})"
+            f"lower must not exceed upper, got lower={lo} and upper={hi} (from lower={lower!r}, upper={upper!r})"
         )
     if lo is None and hi is None:
         return adv.clone(), None, None

@@ -12,8 +12,15 @@ from dataclasses import dataclass
 __all__ = ["DM_CONTROL_PREFIX", "FAMILIES", "MUJOCO_TASKS", "OTHER", "TITLES", "Family", "family_of"]
 
 MUJOCO_TASKS: tuple[str, ...] = (
-    "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5", "Swimmer-v5", "InvertedPendulum-v5",
-    "InvertedDoublePendulum-v5", "Reacher-v5",
+    "HalfCheetah-v5",
+    "Hopper-v5",
+    "Walker2d-v5",
+    "Ant-v5",
+    "Humanoid-v5",
+    "Swimmer-v5",
+    "InvertedPendulum-v5",
+    "InvertedDoublePendulum-v5",
+    "Reacher-v5",
 )
 """The Gymnasium MuJoCo v5 tasks of the paper's lineage (the paper ran their v2 versions)."""
 DM_CONTROL_PREFIX = "dm_control/"

@@ -286,8 +286,13 @@ def geometric_median(
     gram, centred_dot_mean, mean_sq = summary[:b, :b], summary[:b, b], summary[b, b]
 
     lam, iterations, converged, point = _kernels.centred_median(
-        np.ascontiguousarray(gram), np.ascontiguousarray(centred_dot_mean), float(mean_sq), a.numpy(), max_iter,
-        float(tol), float(eps),
+        np.ascontiguousarray(gram),
+        np.ascontiguousarray(centred_dot_mean),
+        float(mean_sq),
+        a.numpy(),
+        max_iter,
+        float(tol),
+        float(eps),
     )
 
     with torch.no_grad():
@@ -343,7 +348,11 @@ def geometric_median_weights(
         >>> (info.weights @ points).round(decimals=6)  # the median: the unit vectors to the points sum to 0 there
         tensor([1., 1.], dtype=torch.float64)
     """
-    k = gram.detach().to("cpu", torch.float64).numpy() if isinstance(gram, torch.Tensor) else np.asarray(gram, np.float64)
+    k = (
+        gram.detach().to("cpu", torch.float64).numpy()
+        if isinstance(gram, torch.Tensor)
+        else np.asarray(gram, np.float64)
+    )
     if k.ndim != 2 or k.shape[0] != k.shape[1] or k.shape[0] == 0:
         raise ValueError(f"gram must be a non-empty square (b, b) matrix, got shape {k.shape}")
     _check_max_iter(max_iter)

@@ -22,12 +22,19 @@ def _paper_main(argv: list[str]) -> None:
     parser = argparse.ArgumentParser(prog="robustgrad-plot paper", description=help_text(_paper_main.__doc__))
     parser.add_argument("run_dirs", nargs="+", help="run directories written by robustgrad-ppo or robustgrad-sweep")
     parser.add_argument("--out", required=True, help="directory for the PNG files")
-    parser.add_argument("--random-returns", default=None,
-                        help="JSON {env: random-agent return} (robustgrad-plot random-returns): adds Fig. 3 and Fig. 5")
+    parser.add_argument(
+        "--random-returns",
+        default=None,
+        help="JSON {env: random-agent return} (robustgrad-plot random-returns): adds Fig. 3 and Fig. 5",
+    )
     parser.add_argument("--summary", default=None, help="also write the RESULTS.md numbers as JSON to this file")
     parser.add_argument("--dpi", type=int, default=80, help="PNG resolution (default 80)")
-    parser.add_argument("--family", default=None, metavar="NAME",
-                        help="one set of figures over all the runs (mean over tasks), named fig_*_NAME.png")
+    parser.add_argument(
+        "--family",
+        default=None,
+        metavar="NAME",
+        help="one set of figures over all the runs (mean over tasks), named fig_*_NAME.png",
+    )
     options = parser.parse_args(argv)
     from robustgrad.experiments import figures, records
 
@@ -47,8 +54,11 @@ def _results_main(argv: list[str]) -> None:
     parser = argparse.ArgumentParser(prog="robustgrad-plot results", description=help_text(_results_main.__doc__))
     parser.add_argument("store", help="results store (docs/results): *.json.gz records and random_returns.json")
     parser.add_argument("--out", required=True, help="directory for the PNG files")
-    parser.add_argument("--results", default=None,
-                        help="Markdown file whose <!-- begin NAME --> ... <!-- end NAME --> tables are rewritten")
+    parser.add_argument(
+        "--results",
+        default=None,
+        help="Markdown file whose <!-- begin NAME --> ... <!-- end NAME --> tables are rewritten",
+    )
     parser.add_argument("--dpi", type=int, default=110, help="PNG resolution (default 110)")
     options = parser.parse_args(argv)
     from robustgrad.experiments import results
@@ -59,8 +69,9 @@ def _results_main(argv: list[str]) -> None:
 
 def _random_returns_main(argv: list[str]) -> None:
     """`robustgrad-plot random-returns --envs ENV... --out FILE`: random-agent returns for normalised rewards."""
-    parser = argparse.ArgumentParser(prog="robustgrad-plot random-returns",
-                                     description=help_text(_random_returns_main.__doc__))
+    parser = argparse.ArgumentParser(
+        prog="robustgrad-plot random-returns", description=help_text(_random_returns_main.__doc__)
+    )
     parser.add_argument("--envs", nargs="+", required=True, help="environment ids")
     parser.add_argument("--episodes", type=int, default=10, help="episodes per env (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the envs and the actions (default 0)")
@@ -84,9 +95,11 @@ def plot_main(argv: Optional[list[str]] = None) -> None:
     `robustgrad-plot random-returns --envs ENV... --out FILE` (random-agent returns).
     """
     argv = sys.argv[1:] if argv is None else argv
-    commands = {"paper": ("robustgrad-plot paper", _paper_main),
-                "results": ("robustgrad-plot results", _results_main),
-                "random-returns": ("robustgrad-plot random-returns", _random_returns_main)}
+    commands = {
+        "paper": ("robustgrad-plot paper", _paper_main),
+        "results": ("robustgrad-plot results", _results_main),
+        "random-returns": ("robustgrad-plot random-returns", _random_returns_main),
+    }
     if argv and argv[0] in commands:
         prog, command = commands[argv[0]]
         try:

@@ -39,9 +39,9 @@ from typing import Any, Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
-from robustgrad.ppo import rundir
 from robustgrad.experiments import stats
 from robustgrad.experiments.records import Run, load_runs, select, tail_mean
+from robustgrad.ppo import rundir
 
 __all__ = [
     "TAIL_STATISTICS",
@@ -61,7 +61,7 @@ __all__ = [
     "write_figures",
 ]
 
-GAUSSIAN_KURTOSIS = 3.0 ** 0.25
+GAUSSIAN_KURTOSIS = 3.0**0.25
 """κ^¼ of a Gaussian (≈ 1.316), the dotted reference line of the paper's kurtosis figures."""
 TAIL_STATISTICS: dict[str, tuple[str, float]] = {
     "kurtosis": ("kurtosis κ^¼", GAUSSIAN_KURTOSIS),
@@ -86,12 +86,13 @@ def pyplot() -> Any:
     return plt
 
 
-def _draw(ax: Any, curve: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]], label: str,
-          xscale: float = 1.0, **style: Any) -> None:
+def _draw(
+    ax: Any, curve: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]], label: str, xscale: float = 1.0, **style: Any
+) -> None:
     if curve is None:
         return
     xs, mean, std = curve
-    line, = ax.plot(xs * xscale, mean, label=label, **style)
+    (line,) = ax.plot(xs * xscale, mean, label=label, **style)
     ax.fill_between(xs * xscale, mean - std, mean + std, color=line.get_color(), alpha=0.15)
 
 
@@ -115,7 +116,9 @@ def fig1_onpolicy(runs: Sequence[Run], statistic: str = "kurtosis") -> Any:
     for algo, style in (("a2c", "--"), ("ppo", "-")):
         for network in ("actor", "critic"):
             records = select(runs, algo, phase="on-policy", network=network, variant="update")
-            _draw(axes[0], stats.mean_curve(records, "iteration", statistic), f"{algo.upper()} {network}", linestyle=style)
+            _draw(
+                axes[0], stats.mean_curve(records, "iteration", statistic), f"{algo.upper()} {network}", linestyle=style
+            )
     _finish(axes[0], "(a) A2C vs PPO", "iteration", statistic)
     for ax, network, letter in ((axes[1], "actor", "b"), (axes[2], "critic", "c")):
         records = select(runs, "ppo", phase="on-policy", network=network, variant="update")
@@ -139,8 +142,9 @@ def _stage(record: dict[str, Any]) -> str:
 
 def _stages(records: Iterable[dict[str, Any]]) -> list[str]:
     """The stages present: init, half, max first, then probed iterations in order."""
-    found = {(_STAGE_ORDER.get(r.get("stage"), 3), r["iteration"] if "stage" not in r else 0, _stage(r))
-             for r in records}
+    found = {
+        (_STAGE_ORDER.get(r.get("stage"), 3), r["iteration"] if "stage" not in r else 0, _stage(r)) for r in records
+    }
     return list(dict.fromkeys(name for *_, name in sorted(found)))
 
 
@@ -159,8 +163,7 @@ def fig2_offpolicy(runs: Sequence[Run], group: str = "ppo-noclip", statistic: st
             _draw(ax, stats.mean_curve(actor, "step", "ratio/kurtosis", SMOOTH_STEPS), "ratios ρ")
             _draw(ax, stats.mean_curve(actor, "step", "ratio/grad_over_scalar_kurtosis", SMOOTH_STEPS), "actor/ratio")
         _finish(ax, f"{group}, {stage}", "off-policy step", statistic)
-    fig.suptitle(f"Off-policy heavy-tailedness ({_envs(runs)}; {SMOOTH_STEPS}-step moving average)",
-                 fontsize="medium")
+    fig.suptitle(f"Off-policy heavy-tailedness ({_envs(runs)}; {SMOOTH_STEPS}-step moving average)", fontsize="medium")
     fig.tight_layout()
     return fig
 
@@ -173,13 +176,14 @@ def fig3_ablations(runs: Sequence[Run], random: dict[str, float]) -> Any:
         records = select(runs, group, phase="on-policy", network="actor", variant="update")
         _draw(axes[0], stats.mean_curve(records, "iteration", "advantage/kurtosis"), f"{group} advantages")
     _finish(axes[0], "(a) advantage clipping", "iteration")
-    noclip = sorted({run.group for run in runs if run.config["algo"] == "ppo-noclip"},
-                    key=lambda g: (len(g), g))
+    noclip = sorted({run.group for run in runs if run.config["algo"] == "ppo-noclip"}, key=lambda g: (len(g), g))
     for group in noclip:
         records = select(runs, group, phase="off-policy", network="actor", variant="update")
         minibatches = next(run.config["num_minibatches"] for run in runs if run.group == group)
         pooled = [{**r, "_run": (r["_run"], _stage(r))} for r in records]  # stages averaged like runs
-        _draw(axes[1], stats.mean_curve(pooled, "step", "ratio/kurtosis", SMOOTH_STEPS), group, xscale=1.0 / minibatches)
+        _draw(
+            axes[1], stats.mean_curve(pooled, "step", "ratio/kurtosis", SMOOTH_STEPS), group, xscale=1.0 / minibatches
+        )
     _finish(axes[1], "(b) PPO-NoClip ratios", "off-policy epochs (steps / minibatches per epoch)")
     normalised = stats.normalised_returns(runs, random)
     groups = [g for g in ("ppo-advclip", *noclip) if any(run.group == g for run in runs)]
@@ -203,7 +207,11 @@ def fig4_heuristics(runs: Sequence[Run], group: str = "ppo-noclip") -> Any:
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for ax, network, clip in ((axes[0], "actor", "ratio-clip"), (axes[1], "critic", "value-clip")):
-        for variant, label in (("update", group), (clip, f"{network}-clip"), (f"{clip}+grad-clip", f"{network}-gradclip")):
+        for variant, label in (
+            ("update", group),
+            (clip, f"{network}-clip"),
+            (f"{clip}+grad-clip", f"{network}-gradclip"),
+        ):
             records = select(runs, group, phase="off-policy", network=network, variant=variant)
             pooled = [{**r, "_run": (r["_run"], _stage(r))} for r in records]
             _draw(ax, stats.mean_curve(pooled, "step", "kurtosis", SMOOTH_STEPS), label)
@@ -213,8 +221,9 @@ def fig4_heuristics(runs: Sequence[Run], group: str = "ppo-noclip") -> Any:
     return fig
 
 
-def fig5_rewards(runs: Sequence[Run], random: dict[str, float],
-                 groups: Sequence[str] = ("ppo", "ppo-noclip", "robust-ppo-noclip")) -> Any:
+def fig5_rewards(
+    runs: Sequence[Run], random: dict[str, float], groups: Sequence[str] = ("ppo", "ppo-noclip", "robust-ppo-noclip")
+) -> Any:
     """Fig. 5: normalised reward vs environment steps, mean over runs (envs and seeds)."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -227,7 +236,7 @@ def fig5_rewards(runs: Sequence[Run], random: dict[str, float],
         steps = np.array([r["global_step"] for r in runs[members[0]].metrics[:length]], dtype=float)
         stacked = np.stack([normalised[i][:length] for i in members])
         mean, std = stats.nan_mean_std(stacked)
-        line, = ax.plot(steps, mean, label=f"{group} (n={len(members)})")
+        (line,) = ax.plot(steps, mean, label=f"{group} (n={len(members)})")
         ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.15)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("(R − R_random) / (R_PPO,max − R_random)")
@@ -246,18 +255,22 @@ def kl_curves(runs: Sequence[Run]) -> Any:
     cols = len(envs) if len(envs) <= 3 else 2
     rows = -(-len(envs) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.8 * rows), squeeze=False)
-    for ax in axes.flat[len(envs):]:
+    for ax in axes.flat[len(envs) :]:
         ax.remove()
     for ax, env in zip(axes.flat, envs):
         mine = [run for run in runs if run.env == env]
         for group in sorted({run.group for run in mine}):
-            records = [{"_run": i, "iteration": m["iteration"], "log_kl": np.log10(m["approx_kl"])}
-                       for i, run in enumerate(mine) if run.group == group for m in run.metrics
-                       if isinstance(m.get("approx_kl"), (int, float)) and m["approx_kl"] > 0]
+            records = [
+                {"_run": i, "iteration": m["iteration"], "log_kl": np.log10(m["approx_kl"])}
+                for i, run in enumerate(mine)
+                if run.group == group
+                for m in run.metrics
+                if isinstance(m.get("approx_kl"), (int, float)) and m["approx_kl"] > 0
+            ]
             curve = stats.mean_curve(records, "iteration", "log_kl", smooth=KL_SMOOTH)
             if curve is not None:
                 xs, mean, std = curve
-                line, = ax.plot(xs, 10 ** mean, label=group)
+                (line,) = ax.plot(xs, 10**mean, label=group)
                 ax.fill_between(xs, 10 ** (mean - std), 10 ** (mean + std), color=line.get_color(), alpha=0.15)
         ax.set_yscale("log")
         ax.set_xlabel("iteration")
@@ -275,9 +288,15 @@ def advantage_signs(runs: Sequence[Run], group: str = "ppo") -> Any:
     for ax, network in zip(axes, ("actor", "critic")):
         records = select(runs, group, phase="on-policy", network=network, variant="update")
         for sign, style in (("neg", "-"), ("pos", "--")):
-            _draw(ax, stats.mean_curve(records, "iteration", f"advantage/{sign}/kurtosis"), f"Â {sign}", linestyle=style)
-            _draw(ax, stats.mean_curve(records, "iteration", f"advantage/{sign}/grad_kurtosis"), f"{network} | Â {sign}",
-                  linestyle=style)
+            _draw(
+                ax, stats.mean_curve(records, "iteration", f"advantage/{sign}/kurtosis"), f"Â {sign}", linestyle=style
+            )
+            _draw(
+                ax,
+                stats.mean_curve(records, "iteration", f"advantage/{sign}/grad_kurtosis"),
+                f"{network} | Â {sign}",
+                linestyle=style,
+            )
         _finish(ax, f"{group} {network}: split by the sign of Â", "iteration")
     fig.suptitle(f"Advantages by sign ({_envs(runs)})", fontsize="medium")
     fig.tight_layout()
@@ -322,8 +341,9 @@ def random_returns(env_id: str, episodes: int = 10, seed: int = 0) -> float:
     """Mean undiscounted return of uniformly random actions over `episodes` episodes (raw rewards)."""
     import integrations
 
-    env = integrations.make_env(integrations.resolve_env_id(env_id), seed=seed, normalize_obs=False,
-                                normalize_reward=False)
+    env = integrations.make_env(
+        integrations.resolve_env_id(env_id), seed=seed, normalize_obs=False, normalize_reward=False
+    )
     env.action_space.seed(seed)
     totals = []
     try:
@@ -366,26 +386,43 @@ def summarise(runs: Sequence[Run], random: dict[str, float]) -> dict[str, Any]:
             entry["normalised_final"] = [float(np.nanmean(norm)), float(np.nanstd(norm))]
         for network in ("actor", "critic"):
             records = select(subset, phase="on-policy", network=network, variant="update")
-            for key in ("kurtosis", "alpha", "gaussian_fraction", "advantage/kurtosis",
-                        "advantage/grad_over_scalar_kurtosis", "advantage/neg/kurtosis", "advantage/pos/kurtosis",
-                        "advantage/neg/grad_kurtosis", "advantage/pos/grad_kurtosis"):
+            for key in (
+                "kurtosis",
+                "alpha",
+                "gaussian_fraction",
+                "advantage/kurtosis",
+                "advantage/grad_over_scalar_kurtosis",
+                "advantage/neg/kurtosis",
+                "advantage/pos/kurtosis",
+                "advantage/neg/grad_kurtosis",
+                "advantage/pos/grad_kurtosis",
+            ):
                 curve = stats.mean_curve(records, "iteration", key)
                 if curve is not None:
                     entry[f"on/{network}/{key}"] = [_window(curve[1], True, 2), _window(curve[1], False, 2)]
         off = select(subset, phase="off-policy")
         for stage in _stages(off):
-            for network, key in (("actor", "kurtosis"), ("actor", "ratio/kurtosis"),
-                                 ("actor", "ratio/grad_over_scalar_kurtosis"), ("critic", "kurtosis")):
-                records = [r for r in off if _stage(r) == stage and r["network"] == network
-                           and r["variant"] == "update"]
+            for network, key in (
+                ("actor", "kurtosis"),
+                ("actor", "ratio/kurtosis"),
+                ("actor", "ratio/grad_over_scalar_kurtosis"),
+                ("critic", "kurtosis"),
+            ):
+                records = [
+                    r for r in off if _stage(r) == stage and r["network"] == network and r["variant"] == "update"
+                ]
                 curve = stats.mean_curve(records, "step", key)
                 if curve is not None:
-                    entry[f"off/{stage}/{network}/{key}"] = [_window(curve[1], True, 32),
-                                                             _window(curve[1], False, 32)]
+                    entry[f"off/{stage}/{network}/{key}"] = [_window(curve[1], True, 32), _window(curve[1], False, 32)]
         for variant in sorted({r["variant"] for r in off}):
             for network in ("actor", "critic"):
-                values = [r["kurtosis"] for r in off if r["variant"] == variant and r["network"] == network
-                          and isinstance(r.get("kurtosis"), (int, float))]
+                values = [
+                    r["kurtosis"]
+                    for r in off
+                    if r["variant"] == variant
+                    and r["network"] == network
+                    and isinstance(r.get("kurtosis"), (int, float))
+                ]
                 if values:
                     entry[f"heuristics/{network}/{variant}"] = float(np.mean(values))
         kl = [m["approx_kl"] for run in subset for m in run.metrics if m.get("approx_kl") is not None]
@@ -401,8 +438,13 @@ def save(fig: Any, path: Path, dpi: int) -> Path:
     return path
 
 
-def write_figures(runs: Sequence[Run], out_dir: str | Path, random: Optional[dict[str, float]] = None,
-                  dpi: int = 80, family: Optional[str] = None) -> list[Path]:
+def write_figures(
+    runs: Sequence[Run],
+    out_dir: str | Path,
+    random: Optional[dict[str, float]] = None,
+    dpi: int = 80,
+    family: Optional[str] = None,
+) -> list[Path]:
     """Write every figure as `fig_<name>_<env>.png` for `runs` into `out_dir`; return the paths.
 
     With `family`, one set of figures over all the runs instead (the paper's mean over a family's tasks; each
@@ -435,19 +477,30 @@ def write_figures(runs: Sequence[Run], out_dir: str | Path, random: Optional[dic
         figures.append(("fig5_rewards", lambda r: fig5_rewards(r, random)))
         if any(run.group == "ppo-advclip" or run.group.endswith(" epochs)") for run in runs):
             figures.append(("fig3_ablations", lambda r: fig3_ablations(r, random)))
-    sets = {family: list(runs)} if family else {env: [run for run in runs if run.env == env]
-                                                      for env in sorted({run.env for run in runs})}
+    sets = (
+        {family: list(runs)}
+        if family
+        else {env: [run for run in runs if run.env == env] for env in sorted({run.env for run in runs})}
+    )
     paths = []
     for label, mine in sets.items():
-        histograms = [("fig_advantage_hist", advantage_histograms)] if any(
-            run.advantages["iterations"] for run in mine if run.group == "ppo") else []
+        histograms = (
+            [("fig_advantage_hist", advantage_histograms)]
+            if any(run.advantages["iterations"] for run in mine if run.group == "ppo")
+            else []
+        )
         for name, draw in figures + histograms:
             paths.append(save(draw(mine), out_dir / f"{name}_{label.replace('/', '-')}.png", dpi))
     return paths
 
 
-def paper_figures(run_dirs: Iterable[str | Path], out_dir: str | Path, random: Optional[dict[str, float]] = None,
-                  dpi: int = 80, family: Optional[str] = None) -> list[Path]:
+def paper_figures(
+    run_dirs: Iterable[str | Path],
+    out_dir: str | Path,
+    random: Optional[dict[str, float]] = None,
+    dpi: int = 80,
+    family: Optional[str] = None,
+) -> list[Path]:
     """`write_figures` of the runs in `run_dirs`.
 
     Raises:

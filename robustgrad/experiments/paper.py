@@ -31,15 +31,17 @@ from robustgrad.experiments.tamed import KL_WINDOWS
 
 __all__ = ["ADAM_EPS", "LRS", "READINGS", "SCOPES", "TABLES", "lr_group"]
 
-READINGS = ("ppo", "ppo-noclip", "robust-ppo-noclip", "robust-ppo-noclip (inner lr 8e-05)",
-            "ppo-noclip (Adam ε 0.125)")
+READINGS = ("ppo", "ppo-noclip", "robust-ppo-noclip", "robust-ppo-noclip (inner lr 8e-05)", "ppo-noclip (Adam ε 0.125)")
 """The constant-lr groups of the section: PPO and PPO-NoClip, Robust-PPO-NoClip with the block SGD's lr 1 (the
 preset) and 8e-5 (the model's lr), and the control (the same ε on the plain mean)."""
 ANNEALED = tuple(f"{group} (annealed lr)" for group in READINGS)
 LRS = (2.5e-5, 5e-5, 8e-5)
 """The screened learning rates (8e-5: Table 1's, the presets' own runs)."""
-SCOPES = (("MuJoCo", "mujoco", ()), ("MuJoCo without Hopper", "mujoco", ("Hopper-v5",)),
-          ("dm-control", "dm_control", ()))
+SCOPES = (
+    ("MuJoCo", "mujoco", ()),
+    ("MuJoCo without Hopper", "mujoco", ("Hopper-v5",)),
+    ("dm-control", "dm_control", ()),
+)
 """The family rows: name, family, tasks left out (Hopper is the paper's own exception to C6, App. H)."""
 ADAM_EPS = "paper/adam-eps.json"
 """Where in the store the Adam-ε rows are."""
@@ -64,10 +66,13 @@ def table_paper_kl(data: Runs) -> str:
         envs = data.envs(family)
         for group in data.present(READINGS, envs):
             runs = _runs(data, envs, group)
-            rows.append([name, group, *(cell(runs, median_kl(first, last), 3) for first, last in KL_WINDOWS),
-                         final_std(runs)])
-    return markdown_table(["family", "reading", *(f"KL, iterations {first}–{last}" for first, last in KL_WINDOWS),
-                           "final action std"], rows)
+            rows.append(
+                [name, group, *(cell(runs, median_kl(first, last), 3) for first, last in KL_WINDOWS), final_std(runs)]
+            )
+    return markdown_table(
+        ["family", "reading", *(f"KL, iterations {first}–{last}" for first, last in KL_WINDOWS), "final action std"],
+        rows,
+    )
 
 
 def table_paper_family(data: Runs) -> str:
@@ -77,14 +82,20 @@ def table_paper_family(data: Runs) -> str:
     for name, family, left_out in SCOPES:
         envs = [env for env in data.envs(family) if env not in left_out]
         for groups, schedule in ((READINGS, ""), (ANNEALED, " (annealed lr)")):
-            references = {reference: data.matrix(family, reference + schedule, envs=envs)
-                          for reference in ("ppo-noclip", "ppo")}
+            references = {
+                reference: data.matrix(family, reference + schedule, envs=envs) for reference in ("ppo-noclip", "ppo")
+            }
             for group in data.present(groups, envs):
                 scores = data.matrix(family, group, envs=envs)
                 iqm = "n/a" if scores is None else f"{fmt(stats.iqm(scores))}{shape(scores)}"
-                better = [fmt(None if scores is None or other is None or group == reference + schedule
-                              else stats.probability_of_improvement(scores, other))
-                          for reference, other in references.items()]
+                better = [
+                    fmt(
+                        None
+                        if scores is None or other is None or group == reference + schedule
+                        else stats.probability_of_improvement(scores, other)
+                    )
+                    for reference, other in references.items()
+                ]
                 rows.append([name, schedule.strip(" ()") or "constant", group, iqm, *better])
     return markdown_table(["family", "lr", "reading", "IQM [CI]", "P(> PPO-NoClip)", "P(> PPO)"], rows)
 
@@ -102,8 +113,11 @@ def _screened(data: Runs) -> list[str]:
 
 def _best(data: Runs, env: str, algo: str) -> Optional[tuple[float, float]]:
     """(lr, mean final return) of `algo`'s best lr on `env` among those with runs (None: no run)."""
-    means = {lr: np.nanmean([run.final_return() for run in data.of(env, lr_group(algo, lr))])
-             for lr in LRS if data.of(env, lr_group(algo, lr))}
+    means = {
+        lr: np.nanmean([run.final_return() for run in data.of(env, lr_group(algo, lr))])
+        for lr in LRS
+        if data.of(env, lr_group(algo, lr))
+    }
     if not means:
         return None
     lr = max(means, key=means.__getitem__)
@@ -117,16 +131,37 @@ def table_paper_lr(data: Runs) -> str:
     for env in _screened(data):
         best = {algo: _best(data, env, algo) for algo in ("ppo-noclip", "robust-ppo-noclip")}
         for algo, top in best.items():
-            rows.append([env, algo, *(cell_final(data.of(env, lr_group(algo, lr))) for lr in LRS),
-                         "n/a" if top is None else f"{top[0]:g} ({top[1]:.0f})"])
+            rows.append(
+                [
+                    env,
+                    algo,
+                    *(cell_final(data.of(env, lr_group(algo, lr))) for lr in LRS),
+                    "n/a" if top is None else f"{top[0]:g} ({top[1]:.0f})",
+                ]
+            )
         robust, noclip = best["robust-ppo-noclip"], best["ppo-noclip"]
         wins.append(robust is not None and noclip is not None and robust[1] > noclip[1])
     if rows:
         verdict = "yes: both best lrs go to all five tasks" if all(wins) else "no: the screening stops here"
-        rows.append(["every screened task", "Robust at its best > PPO-NoClip at its best?", "", "", "",
-                     f"{verdict} ({sum(wins)} of {len(wins)})"])
-    return markdown_table(["task", "algo", *(f"lr {lr:g}" + (" (Table 1)" if lr == LRS[-1] else "") for lr in LRS),
-                           "best lr (mean final return)"], rows)
+        rows.append(
+            [
+                "every screened task",
+                "Robust at its best > PPO-NoClip at its best?",
+                "",
+                "",
+                "",
+                f"{verdict} ({sum(wins)} of {len(wins)})",
+            ]
+        )
+    return markdown_table(
+        [
+            "task",
+            "algo",
+            *(f"lr {lr:g}" + (" (Table 1)" if lr == LRS[-1] else "") for lr in LRS),
+            "best lr (mean final return)",
+        ],
+        rows,
+    )
 
 
 def table_paper_adam_eps(data: Runs) -> str:
@@ -145,15 +180,20 @@ def table_paper_adam_eps(data: Runs) -> str:
             for row in mine:
                 if first <= row["iteration"] <= last:
                     per_run.setdefault((row["env"], row["seed"]), []).append(row["below"])
-            cells.append(f"{np.mean([np.mean(v) for v in per_run.values()]):.2f} ({len(per_run)})" if per_run
-                         else "n/a")
+            cells.append(
+                f"{np.mean([np.mean(v) for v in per_run.values()]):.2f} ({len(per_run)})" if per_run else "n/a"
+            )
         rows.append([group, network, layer, *cells])
-    return markdown_table(["reading", "network", "layer", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)],
-                          rows)
+    return markdown_table(
+        ["reading", "network", "layer", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)], rows
+    )
 
 
 TABLES: dict[str, Callable[[Runs], str]] = {
-    "paper-returns": table_paper_returns, "paper-kl": table_paper_kl, "paper-family": table_paper_family,
-    "paper-lr": table_paper_lr, "paper-adam-eps": table_paper_adam_eps,
+    "paper-returns": table_paper_returns,
+    "paper-kl": table_paper_kl,
+    "paper-family": table_paper_family,
+    "paper-lr": table_paper_lr,
+    "paper-adam-eps": table_paper_adam_eps,
 }
 """The section's tables, by block name."""

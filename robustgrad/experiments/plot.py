@@ -27,6 +27,7 @@ from robustgrad.experiments.records import Run, load_runs
 
 __all__ = ["GAUSSIAN_KURTOSIS", "plot_runs"]
 
+
 def _kl(run: Run) -> np.ndarray:
     return np.array([record.get("approx_kl", np.nan) for record in run.metrics], dtype=float)
 
@@ -36,7 +37,7 @@ def _band(ax: Any, x: np.ndarray, series: list[np.ndarray], label: str) -> None:
     length = min(len(s) for s in series)
     stacked = np.stack([s[:length] for s in series])
     mean, std = stats.nan_mean_std(stacked)
-    line, = ax.plot(x[:length], mean, label=f"{label} (n={len(series)})")
+    (line,) = ax.plot(x[:length], mean, label=f"{label} (n={len(series)})")
     ax.fill_between(x[:length], mean - std, mean + std, color=line.get_color(), alpha=0.2)
 
 
@@ -45,8 +46,12 @@ def _safe(name: str) -> str:
 
 
 def _kurtosis_keys(records: Iterable[dict[str, Any]]) -> list[str]:
-    keys = {key for record in records for key, value in record.items()
-            if "kurtosis" in key and isinstance(value, (int, float))}
+    keys = {
+        key
+        for record in records
+        for key, value in record.items()
+        if "kurtosis" in key and isinstance(value, (int, float))
+    }
     return sorted(keys)
 
 
@@ -66,7 +71,7 @@ def _kurtosis_figure(plt: Any, records: list[dict[str, Any]], x_key: str, title:
             xs = np.array(sorted(by_x))
             mean = np.array([np.mean(by_x[x]) for x in xs])
             std = np.array([np.std(by_x[x]) for x in xs])
-            line, = ax.plot(xs, mean, label=key)
+            (line,) = ax.plot(xs, mean, label=key)
             ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=0.15)
         ax.axhline(GAUSSIAN_KURTOSIS, linestyle=":", color="black", label="Gaussian (3^¼)")
         ax.set_title(f"{title}: {network}")
@@ -97,8 +102,10 @@ def plot_runs(run_dirs: Iterable[str | Path], out_dir: str | Path) -> list[Path]
         raise ValueError("give at least one run directory")
     if not any(run.metrics for run in runs):
         listed = ", ".join(str(run.source) for run in runs)
-        raise ValueError(f"no finished iteration to plot in {listed} (metrics.jsonl is empty: the run has not "
-                         f"finished its first iteration)")
+        raise ValueError(
+            f"no finished iteration to plot in {listed} (metrics.jsonl is empty: the run has not "
+            f"finished its first iteration)"
+        )
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"--out {out_dir} is a file: give a directory for the PNG files")
@@ -108,8 +115,7 @@ def plot_runs(run_dirs: Iterable[str | Path], out_dir: str | Path) -> list[Path]
         groups[run.env][run.group].append(run)
     paths: list[Path] = []
     for env, by_algo in sorted(groups.items()):
-        for series_of, ylabel, filename in ((Run.returns, "episodic return", "reward"),
-                                            (_kl, "mean KL(π₀ ‖ π)", "kl")):
+        for series_of, ylabel, filename in ((Run.returns, "episodic return", "reward"), (_kl, "mean KL(π₀ ‖ π)", "kl")):
             fig, ax = plt.subplots(figsize=(6, 4))
             for algo, members in sorted(by_algo.items()):
                 usable = [run for run in members if run.metrics]
@@ -137,7 +143,12 @@ def plot_runs(run_dirs: Iterable[str | Path], out_dir: str | Path) -> list[Path]
             off_policy = [record for record in tails if record.get("phase") == "off-policy"]
             for iteration in sorted({record["iteration"] for record in off_policy}):
                 path = out_dir / f"kurtosis_offpolicy_{_safe(env)}_{algo}_it{iteration}.png"
-                _kurtosis_figure(plt, [record for record in off_policy if record["iteration"] == iteration],
-                                 "step", f"{env} {algo} iteration {iteration}", path)
+                _kurtosis_figure(
+                    plt,
+                    [record for record in off_policy if record["iteration"] == iteration],
+                    "step",
+                    f"{env} {algo} iteration {iteration}",
+                    path,
+                )
                 paths.append(path)
     return paths

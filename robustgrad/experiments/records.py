@@ -22,9 +22,9 @@ import json
 import math
 import platform
 import subprocess
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
-from dataclasses import dataclass
 from typing import Any, Iterable, Optional, Sequence
 
 import numpy as np
@@ -35,17 +35,44 @@ from robustgrad.ppo.config import PRESETS
 from robustgrad.ppo.rundir import OFFPOLICY, STAGES, carried_returns
 
 __all__ = [
-    "DIGITS", "FINAL", "HISTOGRAM_EDGES", "OFFPOLICY_KEYS", "RECORD_FORMAT", "SETTINGS", "Run", "StoreError",
-    "advantage_histograms", "carried_returns", "export_run", "final_return", "load_records", "load_runs",
-    "read_record", "record_path", "select", "tail_mean",
+    "DIGITS",
+    "FINAL",
+    "HISTOGRAM_EDGES",
+    "OFFPOLICY_KEYS",
+    "RECORD_FORMAT",
+    "SETTINGS",
+    "Run",
+    "StoreError",
+    "advantage_histograms",
+    "carried_returns",
+    "export_run",
+    "final_return",
+    "load_records",
+    "load_runs",
+    "read_record",
+    "record_path",
+    "select",
+    "tail_mean",
 ]
 
 RECORD_FORMAT = 1
 DIGITS = 5
 """Significant digits kept of every float."""
 OFFPOLICY_KEYS = (
-    "stage", "iteration", "phase", "step", "network", "variant", "n", "kurtosis", "alpha", "gaussian_fraction",
-    "ratio/kurtosis", "ratio/grad_over_scalar_kurtosis", "advantage/kurtosis", "advantage/grad_over_scalar_kurtosis",
+    "stage",
+    "iteration",
+    "phase",
+    "step",
+    "network",
+    "variant",
+    "n",
+    "kurtosis",
+    "alpha",
+    "gaussian_fraction",
+    "ratio/kurtosis",
+    "ratio/grad_over_scalar_kurtosis",
+    "advantage/kurtosis",
+    "advantage/grad_over_scalar_kurtosis",
 )
 """The fields of the off-policy reports a record keeps (the figures' and tables'); on-policy ones keep all."""
 HISTOGRAM_EDGES = np.linspace(-12.0, 4.0, 65)
@@ -90,15 +117,23 @@ def advantage_histograms(records: list[dict[str, Any]]) -> dict[str, Any]:
         for sign, out in ((adv < 0, neg), (adv > 0, pos)):
             logs = np.clip(np.log(np.abs(adv[sign])), HISTOGRAM_EDGES[0], HISTOGRAM_EDGES[-1])
             out.append(np.histogram(logs, HISTOGRAM_EDGES)[0].tolist())
-    return {"edges": HISTOGRAM_EDGES.tolist(), "iterations": [record["iteration"] for record in records],
-            "neg": neg, "pos": pos}
+    return {
+        "edges": HISTOGRAM_EDGES.tolist(),
+        "iterations": [record["iteration"] for record in records],
+        "neg": neg,
+        "pos": pos,
+    }
 
 
 def _code() -> dict[str, Any]:
     """The commit of this checkout (None outside git) and the versions that ran."""
     try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
-                                text=True, timeout=10).stdout.strip() or None
+        commit = (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=10
+            ).stdout.strip()
+            or None
+        )
     except (OSError, subprocess.SubprocessError):
         commit = None
     versions = {}
@@ -216,15 +251,19 @@ class Run:
     def custom_aggregator(self) -> bool:
         """Whether the run's aggregator is not its preset's (another estimator, or the log-std on the mean)."""
         preset = PRESETS[self.config["algo"]].aggregator
-        return (self.config.get("aggregator", preset) != preset
-                or self.config.get("log_std_aggregator", "same") != "same")
+        return (
+            self.config.get("aggregator", preset) != preset or self.config.get("log_std_aggregator", "same") != "same"
+        )
 
     @property
     def custom_settings(self) -> list[str]:
         """The optimiser's settings of `SETTINGS` that differ from the run's preset, as `"label value"`."""
         preset = PRESETS[self.config["algo"]]
-        return [f"{label} {self.config[key]:g}" for key, label in SETTINGS.items()
-                if self.config.get(key, getattr(preset, key)) != getattr(preset, key)]
+        return [
+            f"{label} {self.config[key]:g}"
+            for key, label in SETTINGS.items()
+            if self.config.get(key, getattr(preset, key)) != getattr(preset, key)
+        ]
 
     @property
     def custom(self) -> bool:
@@ -251,8 +290,11 @@ class Run:
 
 def _by_stage(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     """One record per stage: a record that serves several (`"half+max"`) is repeated for each."""
-    return [{**record, "stage": stage} if "stage" in record else record
-            for record in records for stage in record.get("stage", "").split("+")]
+    return [
+        {**record, "stage": stage} if "stage" in record else record
+        for record in records
+        for stage in record.get("stage", "").split("+")
+    ]
 
 
 def load_runs(run_dirs: Iterable[str | Path]) -> list[Run]:
@@ -260,8 +302,15 @@ def load_runs(run_dirs: Iterable[str | Path]) -> list[Run]:
     runs = []
     for run_dir in map(Path, run_dirs):
         tails = rundir.read_jsonl(run_dir / rundir.TAILS) + _by_stage(rundir.read_jsonl(run_dir / OFFPOLICY))
-        runs.append(Run(run_dir, rundir.read_config(run_dir), rundir.read_jsonl(run_dir / rundir.METRICS), tails,
-                        advantage_histograms(rundir.read_jsonl(run_dir / rundir.ADVANTAGES))))
+        runs.append(
+            Run(
+                run_dir,
+                rundir.read_config(run_dir),
+                rundir.read_jsonl(run_dir / rundir.METRICS),
+                tails,
+                advantage_histograms(rundir.read_jsonl(run_dir / rundir.ADVANTAGES)),
+            )
+        )
     return runs
 
 
@@ -270,8 +319,15 @@ def load_records(paths: Iterable[str | Path]) -> list[Run]:
     runs = []
     for path in map(Path, paths):
         record = read_record(path)
-        runs.append(Run(path, record["config"], record["metrics"], record["tails"] + _by_stage(record["offpolicy"]),
-                        record["advantage_histograms"]))
+        runs.append(
+            Run(
+                path,
+                record["config"],
+                record["metrics"],
+                record["tails"] + _by_stage(record["offpolicy"]),
+                record["advantage_histograms"],
+            )
+        )
     return runs
 
 

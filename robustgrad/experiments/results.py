@@ -19,7 +19,8 @@ import re
 from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
-from robustgrad.experiments import claims, figures, paper, records, tamed, tables as run_tables
+from robustgrad.experiments import claims, figures, paper, records, tamed
+from robustgrad.experiments import tables as run_tables
 from robustgrad.experiments.records import Run
 from robustgrad.experiments.tables import Runs, load_rows
 from robustgrad.families import TITLES, family_of
@@ -40,8 +41,9 @@ ROW_FILES = (tamed.MECHANISM, tamed.REPLAYS, paper.ADAM_EPS)
 """The store's files of rows (outputs of the examples that measure snapshots) that tables read."""
 
 
-def tables(runs: Sequence[Run], random: dict[str, float],
-           rows: Optional[dict[str, Sequence[dict[str, Any]]]] = None) -> dict[str, str]:
+def tables(
+    runs: Sequence[Run], random: dict[str, float], rows: Optional[dict[str, Sequence[dict[str, Any]]]] = None
+) -> dict[str, str]:
     """Every table of `TABLES` as Markdown (`rows`: the store's `ROW_FILES`, name → rows)."""
     data = Runs(runs, random, rows)
     return {name: make(data) for name, make in TABLES.items()}
@@ -93,8 +95,9 @@ def build(store: str | Path, out_dir: str | Path, results: Optional[str | Path] 
         written.append(figures.save(figures.kl_curves(members), out_dir / "fig_kl_annealed_lr.png", dpi))
     rows = {name: load_rows(store, name) for name in ROW_FILES}
     if rows[tamed.MECHANISM]:
-        written.append(figures.save(tamed.mechanism_figure(rows[tamed.MECHANISM]), out_dir / "fig_tamed_mechanism.png",
-                                    dpi))
+        written.append(
+            figures.save(tamed.mechanism_figure(rows[tamed.MECHANISM]), out_dir / "fig_tamed_mechanism.png", dpi)
+        )
     if results is not None:
         update_results(results, tables(runs, random, rows))
         written.append(Path(results))

@@ -35,8 +35,17 @@ if TYPE_CHECKING:
     from robustgrad.experiments.records import Run
 
 __all__ = [
-    "CONFIDENCE", "REPS", "Estimate", "family_mean", "improvement", "iqm", "mean_curve", "nan_mean_std",
-    "normalised_returns", "probability_of_improvement", "task_mean",
+    "CONFIDENCE",
+    "REPS",
+    "Estimate",
+    "family_mean",
+    "improvement",
+    "iqm",
+    "mean_curve",
+    "nan_mean_std",
+    "normalised_returns",
+    "probability_of_improvement",
+    "task_mean",
 ]
 
 REPS = 10_000
@@ -64,7 +73,9 @@ def _rliable() -> tuple[Any, Any]:
     try:
         from rliable import library, metrics
     except ImportError as exc:
-        raise ImportError(f"the run statistics need rliable ({exc}): install the checkout's analysis extra, pip install -e '.[analysis]' in it") from None
+        raise ImportError(
+            f"the run statistics need rliable ({exc}): install the checkout's analysis extra, pip install -e '.[analysis]' in it"
+        ) from None
     return library, metrics
 
 
@@ -88,8 +99,10 @@ def _tasks(scores: Any, name: str) -> list[np.ndarray]:
         return list(_matrix(scores, name).T)
     columns = [np.asarray(values, dtype=np.float64) for values in scores.values()]
     if not columns or any(column.ndim != 1 or column.size < 1 for column in columns):
-        raise ValueError(f"{name} must map each task to a 1-D sequence of at least one run score, "
-                         f"got {dict(zip(scores, (np.shape(c) for c in columns)))}")
+        raise ValueError(
+            f"{name} must map each task to a 1-D sequence of at least one run score, "
+            f"got {dict(zip(scores, (np.shape(c) for c in columns)))}"
+        )
     for column in columns:
         _check_finite(column, name)
     return columns
@@ -110,22 +123,31 @@ def _estimate(data: Any, func: Callable[..., float], reps: Optional[int], seed: 
         with warnings.catch_warnings():  # arch >= 7 deprecates the random_state keyword that rliable passes
             warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
             points, intervals = library.get_interval_estimates(
-                {"x": data}, lambda *s: np.array([func(*s)]), reps=reps or REPS, confidence_interval_size=CONFIDENCE,
-                random_state=np.random.RandomState(seed))
+                {"x": data},
+                lambda *s: np.array([func(*s)]),
+                reps=reps or REPS,
+                confidence_interval_size=CONFIDENCE,
+                random_state=np.random.RandomState(seed),
+            )
     finally:
         np.random.set_state(state)
     return Estimate(float(points["x"][0]), float(intervals["x"][0, 0]), float(intervals["x"][1, 0]))
 
 
-def _ragged_estimate(groups: Sequence[list[np.ndarray]], statistic: Callable[..., np.ndarray],
-                     reps: Optional[int], seed: int) -> Estimate:
+def _ragged_estimate(
+    groups: Sequence[list[np.ndarray]], statistic: Callable[..., np.ndarray], reps: Optional[int], seed: int
+) -> Estimate:
     """The stratified bootstrap of rliable for tasks with different run counts: each task's runs (of each group)
     resampled with replacement, as many as it has, `reps` times; `statistic` takes per group a list of
     `[replicates, runs]` arrays, one per task, and returns one value per replicate; percentile interval."""
     rng = np.random.default_rng(seed)
     point = statistic(*([column[None, :] for column in columns] for columns in groups))
-    draws = statistic(*([column[rng.integers(0, len(column), (reps or REPS, len(column)))] for column in columns]
-                        for columns in groups))
+    draws = statistic(
+        *(
+            [column[rng.integers(0, len(column), (reps or REPS, len(column)))] for column in columns]
+            for columns in groups
+        )
+    )
     tail = 50 * (1 - CONFIDENCE)
     low, high = np.percentile(draws, [tail, 100 - tail])
     return Estimate(float(point[0]), float(low), float(high))
@@ -175,8 +197,7 @@ def iqm(scores: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
     if _balanced(columns):
         _, metrics = _rliable()
         return _estimate(np.stack(columns, axis=1), metrics.aggregate_iqm, reps, seed)
-    return _ragged_estimate([columns], _pooled(lambda pooled: scipy.stats.trim_mean(pooled, 0.25, axis=-1)),
-                            reps, seed)
+    return _ragged_estimate([columns], _pooled(lambda pooled: scipy.stats.trim_mean(pooled, 0.25, axis=-1)), reps, seed)
 
 
 def probability_of_improvement(scores_x: Any, scores_y: Any, *, reps: Optional[int] = None, seed: int = 0) -> Estimate:
@@ -191,12 +212,13 @@ def probability_of_improvement(scores_x: Any, scores_y: Any, *, reps: Optional[i
     if len(x) != len(y):
         raise ValueError(f"scores_x and scores_y must cover the same tasks, got {len(x)} and {len(y)} columns")
     if isinstance(scores_x, Mapping) and isinstance(scores_y, Mapping) and list(scores_x) != list(scores_y):
-        raise ValueError(f"scores_x and scores_y must cover the same tasks in the same order, got {list(scores_x)} "
-                         f"and {list(scores_y)}")
+        raise ValueError(
+            f"scores_x and scores_y must cover the same tasks in the same order, got {list(scores_x)} "
+            f"and {list(scores_y)}"
+        )
     if _balanced(x, y):
         return _estimate([np.stack(x, axis=1), np.stack(y, axis=1)], improvement, reps, seed)
-    return _ragged_estimate([x, y], lambda xs, ys: np.mean([_wins(a, b) for a, b in zip(xs, ys)], axis=0),
-                            reps, seed)
+    return _ragged_estimate([x, y], lambda xs, ys: np.mean([_wins(a, b) for a, b in zip(xs, ys)], axis=0), reps, seed)
 
 
 def improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
@@ -212,8 +234,9 @@ def _wins(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return (a > b).mean(axis=(-2, -1)) + 0.5 * (a == b).mean(axis=(-2, -1))
 
 
-def mean_curve(records: Sequence[dict[str, Any]], x_key: str, key: str,
-           smooth: int = 1) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def mean_curve(
+    records: Sequence[dict[str, Any]], x_key: str, key: str, smooth: int = 1
+) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(x, mean, std) of `key` over the runs: each run's value per x, then mean and std across runs; with
     `smooth`, each run's moving average over that many x first (over all its x if it has fewer)."""
     per_run: dict[int, dict[int, float]] = defaultdict(dict)
@@ -233,7 +256,7 @@ def mean_curve(records: Sequence[dict[str, Any]], x_key: str, key: str,
         kernel = np.ones(smooth) / smooth
         table = np.stack([np.convolve(np.nan_to_num(r, nan=np.nanmean(r)), kernel, mode="valid") for r in table])
         stride = max(1, smooth // 8)  # neighbours of a moving average are alike: keep every stride-th point
-        xs, table = xs[smooth - 1::stride], table[:, ::stride]
+        xs, table = xs[smooth - 1 :: stride], table[:, ::stride]
     return (xs, *nan_mean_std(table))
 
 
@@ -264,5 +287,8 @@ def normalised_returns(runs: Sequence["Run"], random: dict[str, float]) -> dict[
             length = min(len(c) for c in curves)
             with _empty_slices_quiet():
                 ppo_max[env] = float(np.nanmax(np.nanmean(np.stack([c[:length] for c in curves]), axis=0)))
-    return {i: (run.returns() - random[run.env]) / (ppo_max[run.env] - random[run.env])
-            for i, run in enumerate(runs) if run.env in ppo_max and run.metrics}
+    return {
+        i: (run.returns() - random[run.env]) / (ppo_max[run.env] - random[run.env])
+        for i, run in enumerate(runs)
+        if run.env in ppo_max and run.metrics
+    }

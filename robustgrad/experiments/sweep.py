@@ -115,8 +115,7 @@ class GridPoint:
 
     def argv(self, run_dir: Path) -> list[str]:
         """The `robustgrad-ppo` command line of this point (always with `--resume`)."""
-        argv = ["--env", self.env, "--algo", self.algo, "--seed", str(self.seed),
-                "--run-dir", str(run_dir), "--resume"]
+        argv = ["--env", self.env, "--algo", self.algo, "--seed", str(self.seed), "--run-dir", str(run_dir), "--resume"]
         for name, tokens in self.fields:
             argv += [_flag(name, tokens), *_values(name, tokens)]
         return argv
@@ -223,8 +222,12 @@ def _split_fields(tokens: Sequence[str]) -> dict[str, list[tuple[str, ...]]]:
     return fields
 
 
-def expand_grid(envs: Sequence[str], algos: Sequence[str], seeds: Sequence[int],
-                fields: Optional[dict[str, list[tuple[str, ...]]]] = None) -> list[GridPoint]:
+def expand_grid(
+    envs: Sequence[str],
+    algos: Sequence[str],
+    seeds: Sequence[int],
+    fields: Optional[dict[str, list[tuple[str, ...]]]] = None,
+) -> list[GridPoint]:
     """The product of the axes, env-major then algo, swept fields, seed (a stable order).
 
     Examples:
@@ -247,8 +250,10 @@ def expand_grid(envs: Sequence[str], algos: Sequence[str], seeds: Sequence[int],
     swept = tuple(name for name, values in fields.items() if len(values) > 1)
     names = list(fields)
     combos = list(itertools.product(*(fields[name] for name in names)))
-    return [GridPoint(env, algo, int(seed), tuple(zip(names, combo)), swept)
-            for seed, env, algo, combo in itertools.product(seeds, envs, algos, combos)]
+    return [
+        GridPoint(env, algo, int(seed), tuple(zip(names, combo)), swept)
+        for seed, env, algo, combo in itertools.product(seeds, envs, algos, combos)
+    ]
 
 
 def parse_sweep_args(argv: Sequence[str]) -> SweepSpec:
@@ -263,12 +268,21 @@ def parse_sweep_args(argv: Sequence[str]) -> SweepSpec:
     parser.add_argument("--seeds", nargs="+", type=int, default=[1], help="seeds (default 1)")
     parser.add_argument("--out", required=True, help="directory that holds one run directory per grid point")
     parser.add_argument("--backend", choices=("local", "ray"), default="local", help="local process pool or Ray")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                        help="local backend: parallel runs (default: the number of cores)")
-    parser.add_argument("--address", default=None, help="ray backend: address of a running cluster (default: start one)")
-    parser.add_argument("--dry-run", action="store_true", help="list the grid points and their directories, run nothing")
-    parser.add_argument("--store", default=None,
-                        help="results store: skip points recorded there, record each run that finishes")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="local backend: parallel runs (default: the number of cores)",
+    )
+    parser.add_argument(
+        "--address", default=None, help="ray backend: address of a running cluster (default: start one)"
+    )
+    parser.add_argument(
+        "--dry-run", action="store_true", help="list the grid points and their directories, run nothing"
+    )
+    parser.add_argument(
+        "--store", default=None, help="results store: skip points recorded there, record each run that finishes"
+    )
     known, rest = parser.parse_known_args(list(argv))
     if known.workers < 1:
         raise SweepError(f"--workers must be positive, got {known.workers}")
@@ -323,8 +337,9 @@ def run_point(point: GridPoint, out: str, store: Optional[str] = None) -> RunRes
         record = None if store is None else records.record_path(store, point.name)
         if record is not None and record.exists():
             metrics = records.read_record(record)["metrics"]
-            return RunResult(point.name, "skipped", metrics[-1]["iteration"], _final_return(metrics),
-                             time.perf_counter() - start)
+            return RunResult(
+                point.name, "skipped", metrics[-1]["iteration"], _final_return(metrics), time.perf_counter() - start
+            )
         torch.set_num_threads(1)
         args = parse_train_args(point.argv(run_dir))
         status = "skipped"
@@ -335,8 +350,9 @@ def run_point(point: GridPoint, out: str, store: Optional[str] = None) -> RunRes
             if args.snapshot_every:
                 offpolicy.measure_stages(run_dir)
             records.export_run(run_dir, record)
-        return RunResult(point.name, status, _checkpoint_iteration(run_dir), final_return(run_dir),
-                         time.perf_counter() - start)
+        return RunResult(
+            point.name, status, _checkpoint_iteration(run_dir), final_return(run_dir), time.perf_counter() - start
+        )
     except (Exception, SystemExit) as exc:  # isolate the run (SystemExit: tyro rejecting a value)
         last = traceback.format_exception_only(type(exc), exc)[-1].strip()
         return RunResult(point.name, "failed", 0, None, time.perf_counter() - start, " ".join(last.split()))
@@ -361,13 +377,19 @@ def _check_points(points: Iterable[GridPoint], out: Path) -> None:
 # ------------------------------------------------------------------------------------------------
 
 
-def _local(points: list[GridPoint], out: Path, store: Optional[str], workers: int,
-           on_result: Callable[[GridPoint, RunResult], None]) -> list[RunResult]:
+def _local(
+    points: list[GridPoint],
+    out: Path,
+    store: Optional[str],
+    workers: int,
+    on_result: Callable[[GridPoint, RunResult], None],
+) -> list[RunResult]:
     results: dict[int, RunResult] = {}
     context = get_context("spawn")  # a fresh interpreter per worker: no inherited torch threads or env state
     with ProcessPoolExecutor(max_workers=min(workers, len(points)), mp_context=context) as pool:
-        futures: dict[Future, int] = {pool.submit(run_point, point, str(out), store): i
-                                      for i, point in enumerate(points)}
+        futures: dict[Future, int] = {
+            pool.submit(run_point, point, str(out), store): i for i, point in enumerate(points)
+        }
         for future in as_completed(futures):
             i = futures[future]
             try:
@@ -378,12 +400,19 @@ def _local(points: list[GridPoint], out: Path, store: Optional[str], workers: in
     return [results[i] for i in range(len(points))]
 
 
-def _ray(points: list[GridPoint], out: Path, store: Optional[str], address: Optional[str],
-         on_result: Callable[[GridPoint, RunResult], None]) -> list[RunResult]:
+def _ray(
+    points: list[GridPoint],
+    out: Path,
+    store: Optional[str],
+    address: Optional[str],
+    on_result: Callable[[GridPoint, RunResult], None],
+) -> list[RunResult]:
     try:
         import ray
     except ImportError:
-        raise SweepError("--backend ray needs Ray: install the checkout's ray extra, pip install -e '.[ray]' in it") from None
+        raise SweepError(
+            "--backend ray needs Ray: install the checkout's ray extra, pip install -e '.[ray]' in it"
+        ) from None
     started = not ray.is_initialized()
     if started:
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
@@ -406,9 +435,16 @@ def _ray(points: list[GridPoint], out: Path, store: Optional[str], address: Opti
     return [results[i] for i in range(len(points))]
 
 
-def run_sweep(points: list[GridPoint], out: str | Path, *, backend: str = "local", workers: int = 1,
-              address: Optional[str] = None, store: Optional[str | Path] = None,
-              on_result: Optional[Callable[[GridPoint, RunResult], None]] = None) -> list[RunResult]:
+def run_sweep(
+    points: list[GridPoint],
+    out: str | Path,
+    *,
+    backend: str = "local",
+    workers: int = 1,
+    address: Optional[str] = None,
+    store: Optional[str | Path] = None,
+    on_result: Optional[Callable[[GridPoint, RunResult], None]] = None,
+) -> list[RunResult]:
     """Run every point (module docstring) and return their results in grid order.
 
     Raises:
@@ -458,14 +494,29 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
 
         def report(point: GridPoint, result: RunResult) -> None:
             done[0] += 1
-            detail = f"error: {result.error}" if result.status == "failed" else (
-                f"{result.iterations} iterations, final return "
-                + ("n/a" if result.final_return is None else f"{result.final_return:.1f}"))
-            print(f"[{done[0]:>{len(str(total))}}/{total}] {result.status:<8} {point.name} "
-                  f"({result.wall_s:.0f} s) {detail}", flush=True)
+            detail = (
+                f"error: {result.error}"
+                if result.status == "failed"
+                else (
+                    f"{result.iterations} iterations, final return "
+                    + ("n/a" if result.final_return is None else f"{result.final_return:.1f}")
+                )
+            )
+            print(
+                f"[{done[0]:>{len(str(total))}}/{total}] {result.status:<8} {point.name} "
+                f"({result.wall_s:.0f} s) {detail}",
+                flush=True,
+            )
 
-        results = run_sweep(spec.points, spec.out, backend=spec.backend, workers=spec.workers,
-                            address=spec.address, store=spec.store, on_result=report)
+        results = run_sweep(
+            spec.points,
+            spec.out,
+            backend=spec.backend,
+            workers=spec.workers,
+            address=spec.address,
+            store=spec.store,
+            on_result=report,
+        )
     except SweepError as exc:
         print(f"robustgrad-sweep: error: {exc}", file=sys.stderr)
         sys.exit(2)

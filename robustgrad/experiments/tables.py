@@ -30,8 +30,24 @@ from robustgrad.experiments.records import Run
 from robustgrad.families import OTHER, TITLES, family_of
 
 __all__ = [
-    "ALGOS", "CLEANRL_V4", "SEED_RANGE", "TABLES", "WINDOW", "Runs", "cell", "cell_final",
-    "final_std", "fmt", "kl_summary", "load_rows", "markdown_table", "median_kl", "metric", "shape", "signed", "spread",
+    "ALGOS",
+    "CLEANRL_V4",
+    "SEED_RANGE",
+    "TABLES",
+    "WINDOW",
+    "Runs",
+    "cell",
+    "cell_final",
+    "final_std",
+    "fmt",
+    "kl_summary",
+    "load_rows",
+    "markdown_table",
+    "median_kl",
+    "metric",
+    "shape",
+    "signed",
+    "spread",
     "window_median",
 ]
 
@@ -61,8 +77,12 @@ class Runs:
     """The store's runs, indexed the ways the tables need them, and the store's other rows the tables read
     (`rows`: file in the store → its rows, `load_rows`; a file the store lacks has none)."""
 
-    def __init__(self, runs: Sequence[Run], random: dict[str, float],
-                 rows: Optional[Mapping[str, Sequence[dict[str, Any]]]] = None) -> None:
+    def __init__(
+        self,
+        runs: Sequence[Run],
+        random: dict[str, float],
+        rows: Optional[Mapping[str, Sequence[dict[str, Any]]]] = None,
+    ) -> None:
         self.runs = list(runs)
         self.random = random
         self.rows = {name: list(values) for name, values in (rows or {}).items()}
@@ -91,13 +111,15 @@ class Runs:
             curve = curve[: step // run.config["steps_per_iteration"]]
         return records.tail_mean(curve)
 
-    def matrix(self, family: str, group: str, step: Optional[int] = None,
-               envs: Optional[Sequence[str]] = None) -> Optional[dict[str, np.ndarray]]:
+    def matrix(
+        self, family: str, group: str, step: Optional[int] = None, envs: Optional[Sequence[str]] = None
+    ) -> Optional[dict[str, np.ndarray]]:
         """Normalised scores, task → runs, of `group` on the family's tasks (see `values`)."""
         return self.values(family, group, lambda run: self.score(run, step), envs)
 
-    def values(self, family: str, group: str, value: Callable[[Run], float],
-               envs: Optional[Sequence[str]] = None) -> Optional[dict[str, np.ndarray]]:
+    def values(
+        self, family: str, group: str, value: Callable[[Run], float], envs: Optional[Sequence[str]] = None
+    ) -> Optional[dict[str, np.ndarray]]:
         """`value` of each run of `group` with a finite one, task → runs in seed order, on the family's tasks
         (or on `envs`): every run, however many each task has; None if a task has none."""
         scores = {}
@@ -158,16 +180,23 @@ def _compute(data: Runs) -> dict[tuple[str, str], tuple[int, int, float]]:
     keyed = defaultdict(list)
     for run in data.runs:
         keyed[(run.source.parent.name, run.group)].append(run)
-    return {key: (len(members), sum(run.metrics[-1]["global_step"] for run in members if run.metrics),
-                  sum(sum(m.get("wall_s") or 0.0 for m in run.metrics) for run in members) / 3600)
-            for key, members in sorted(keyed.items())}
+    return {
+        key: (
+            len(members),
+            sum(run.metrics[-1]["global_step"] for run in members if run.metrics),
+            sum(sum(m.get("wall_s") or 0.0 for m in run.metrics) for run in members) / 3600,
+        )
+        for key, members in sorted(keyed.items())
+    }
 
 
 def table_compute(data: Runs) -> str:
     """Runs, environment steps and compute per sweep and algo (one core per run)."""
     compute = _compute(data)
-    rows = [[sweep, group, str(runs), f"{steps / 1e6:.1f}M", f"{hours:.1f}"]
-            for (sweep, group), (runs, steps, hours) in compute.items()]
+    rows = [
+        [sweep, group, str(runs), f"{steps / 1e6:.1f}M", f"{hours:.1f}"]
+        for (sweep, group), (runs, steps, hours) in compute.items()
+    ]
     rows.append(["all", "", str(len(data.runs)), "", f"**{sum(h for _, _, h in compute.values()):.1f}**"])
     return markdown_table(["sweep", "algo", "runs", "env steps", "core-hours"], rows)
 
@@ -181,8 +210,10 @@ def table_status(data: Runs) -> str:
     steps = sum(steps for _, steps, _ in compute.values())
     hours = sum(hours for _, _, hours in compute.values())
     listed = ", ".join(f"{sweep} {runs}" for sweep, runs in sweeps.items())
-    return (f"**The store holds {len(data.runs)} runs** ({steps / 1e6:.0f}M environment steps, {hours:.1f} core-hours, "
-            f"table \"compute\"; by sweep: {listed}), and every table below is generated from them.")
+    return (
+        f"**The store holds {len(data.runs)} runs** ({steps / 1e6:.0f}M environment steps, {hours:.1f} core-hours, "
+        f'table "compute"; by sweep: {listed}), and every table below is generated from them.'
+    )
 
 
 def table_final_returns(data: Runs) -> str:
@@ -252,8 +283,7 @@ def table_stages(data: Runs) -> str:
             keyed[(run.env, run.group)].append((run.config["seed"], dict(stages)))
     rows = []
     for (env, group), members in sorted(keyed.items()):
-        cells = [f"s{seed}: {stages.get('half', '–')} / {stages.get('max', '–')}"
-                 for seed, stages in sorted(members)]
+        cells = [f"s{seed}: {stages.get('half', '–')} / {stages.get('max', '–')}" for seed, stages in sorted(members)]
         rows.append([env, group, ", ".join(cells)])
     return markdown_table(["task", "algo", "half / max iteration per seed"], rows)
 
@@ -265,7 +295,7 @@ def metric(run: Run, key: str, reduce: Callable[[np.ndarray], float]) -> float:
 
 def final_std(runs: Sequence[Run]) -> str:
     """The policy's action std, mean of the FINAL iterations: mean over runs [range or CI] (runs)."""
-    return cell(runs, lambda run: metric(run, "policy/action_std", lambda v: np.nanmean(v[-records.FINAL:])), 2)
+    return cell(runs, lambda run: metric(run, "policy/action_std", lambda v: np.nanmean(v[-records.FINAL :])), 2)
 
 
 def window_median(run: Run, key: str, first: int, last: int) -> float:
@@ -289,8 +319,12 @@ def kl_summary(runs: Sequence[Run]) -> tuple[str, str, str, str]:
     length = min(len(c) for c in curves)
     mean_curve = np.nanmean(np.stack([c[:length] for c in curves]), axis=0)
     smooth = np.convolve(mean_curve, np.ones(records.FINAL) / records.FINAL, "valid")
-    return (spread([np.nanmean(c) for c in curves], 3), f"{halves[0]:.3f} / {halves[1]:.3f}",
-            f"{max(np.nanmax(c) for c in curves):.2f}", f"{(np.argmax(smooth) + records.FINAL / 2) / length:.2f}")
+    return (
+        spread([np.nanmean(c) for c in curves], 3),
+        f"{halves[0]:.3f} / {halves[1]:.3f}",
+        f"{max(np.nanmax(c) for c in curves):.2f}",
+        f"{(np.argmax(smooth) + records.FINAL / 2) / length:.2f}",
+    )
 
 
 def signed(estimate: stats.Estimate) -> str:
@@ -298,7 +332,13 @@ def signed(estimate: stats.Estimate) -> str:
 
 
 TABLES: dict[str, Callable[[Runs], str]] = {
-    "status": table_status, "compute": table_compute, "final-returns": table_final_returns, "normalised": table_normalised,
-    "early": table_early, "improvement": table_improvement, "baseline": table_baseline, "stages": table_stages,
+    "status": table_status,
+    "compute": table_compute,
+    "final-returns": table_final_returns,
+    "normalised": table_normalised,
+    "early": table_early,
+    "improvement": table_improvement,
+    "baseline": table_baseline,
+    "stages": table_stages,
 }
 """The tables of the runs as a whole, by block name."""

@@ -24,11 +24,20 @@ import numpy as np
 
 from robustgrad.experiments import stats
 from robustgrad.experiments.records import Run
-from robustgrad.gmom.estimators import ESTIMATORS, GMOM
 from robustgrad.experiments.tables import (
-    Runs, cell, cell_final, final_std, fmt, markdown_table, median_kl, metric, shape, window_median,
+    Runs,
+    cell,
+    cell_final,
+    final_std,
+    fmt,
+    markdown_table,
+    median_kl,
+    metric,
+    shape,
+    window_median,
 )
 from robustgrad.families import TITLES
+from robustgrad.gmom.estimators import ESTIMATORS, GMOM
 
 __all__ = ["KL_WINDOWS", "MECHANISM", "REPLAYS", "ROBUST", "SCHEDULES", "TABLES", "groups", "mechanism_figure"]
 
@@ -42,9 +51,14 @@ def groups(data: Runs) -> list[str]:
     Robust-PPO-NoClip that has runs (at Table 1's settings; in the order of the estimators' table, then by
     options), PPO, then `SCHEDULES`."""
     names = list(ESTIMATORS)
-    variants = {run.group: (names.index(run.config["aggregator"]), run.aggregator) for run in data.runs
-                if run.config["algo"] == ROBUST and run.custom_aggregator and not run.custom_settings
-                and run.group == f"{ROBUST} [{run.aggregator}]"}
+    variants = {
+        run.group: (names.index(run.config["aggregator"]), run.aggregator)
+        for run in data.runs
+        if run.config["algo"] == ROBUST
+        and run.custom_aggregator
+        and not run.custom_settings
+        and run.group == f"{ROBUST} [{run.aggregator}]"
+    }
     return ["ppo-noclip", ROBUST, *sorted(variants, key=variants.__getitem__), "ppo", *SCHEDULES]
 
 
@@ -75,13 +89,36 @@ def table_tamed(data: Runs) -> str:
             better = []
             for reference in (f"ppo-noclip{schedule}", f"ppo{schedule}"):  # on the same lr schedule
                 other = data.matrix(family, reference)
-                better.append(fmt(None if matrix is None or other is None or group == reference
-                                  else stats.probability_of_improvement(matrix, other)))
+                better.append(
+                    fmt(
+                        None
+                        if matrix is None or other is None or group == reference
+                        else stats.probability_of_improvement(matrix, other)
+                    )
+                )
             iqm = "n/a" if matrix is None else f"{fmt(stats.iqm(matrix))}{shape(matrix)}"
-            rows.append([name, group, iqm, *better,
-                         final_std(runs), cell(runs, lambda run: metric(run, "approx_kl", np.nanmedian), 3)])
-    return markdown_table(["family", "aggregator", "IQM [CI]", "P(> PPO-NoClip)", "P(> PPO)", "final action std",
-                           "median KL per iteration"], rows)
+            rows.append(
+                [
+                    name,
+                    group,
+                    iqm,
+                    *better,
+                    final_std(runs),
+                    cell(runs, lambda run: metric(run, "approx_kl", np.nanmedian), 3),
+                ]
+            )
+    return markdown_table(
+        [
+            "family",
+            "aggregator",
+            "IQM [CI]",
+            "P(> PPO-NoClip)",
+            "P(> PPO)",
+            "final action std",
+            "median KL per iteration",
+        ],
+        rows,
+    )
 
 
 def table_tamed_returns(data: Runs) -> str:
@@ -94,11 +131,19 @@ def table_tamed_returns(data: Runs) -> str:
 def table_tamed_kl(data: Runs) -> str:
     """Per family and aggregator: in each window of `KL_WINDOWS`, the median KL per iteration (mean over the
     runs of every task [CI] (runs))."""
-    rows = [[name, group, *(cell([run for env in data.envs(family) for run in data.of(env, group)],
-                                 median_kl(first, last), 3) for first, last in KL_WINDOWS)]
-            for family, name in TITLES.items() for group in _present(data, family)]
-    return markdown_table(["family", "aggregator", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)],
-                          rows)
+    rows = [
+        [
+            name,
+            group,
+            *(
+                cell([run for env in data.envs(family) for run in data.of(env, group)], median_kl(first, last), 3)
+                for first, last in KL_WINDOWS
+            ),
+        ]
+        for family, name in TITLES.items()
+        for group in _present(data, family)
+    ]
+    return markdown_table(["family", "aggregator", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)], rows)
 
 
 def _kl_split(pairs: Sequence[tuple[Run, Run]], first: int, last: int) -> str:
@@ -130,16 +175,21 @@ def table_tamed_kl_split(data: Runs) -> str:
                 continue
             envs = data.envs(family)
             twins = {(run.env, run.config["seed"]): run for env in envs for run in data.of(env, twin)}
-            pairs = [(run, twins[(run.env, run.config["seed"])]) for env in envs for run in data.of(env, group)
-                     if (run.env, run.config["seed"]) in twins]
+            pairs = [
+                (run, twins[(run.env, run.config["seed"])])
+                for env in envs
+                for run in data.of(env, group)
+                if (run.env, run.config["seed"]) in twins
+            ]
             rows.append([name, group, *(_kl_split(pairs, first, last) for first, last in KL_WINDOWS)])
-    return markdown_table(["family", "aggregator", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)],
-                          rows)
+    return markdown_table(["family", "aggregator", *(f"iterations {first}–{last}" for first, last in KL_WINDOWS)], rows)
 
 
 def _estimators(rows: Sequence[dict[str, Any]]) -> list[str]:
-    return sorted({key.split("/")[1] for row in rows for key in row if key.startswith("gap/")},
-                  key=lambda name: (name.split()[0] != GMOM, name))
+    return sorted(
+        {key.split("/")[1] for row in rows for key in row if key.startswith("gap/")},
+        key=lambda name: (name.split()[0] != GMOM, name),
+    )
 
 
 def _stage_of(rows: Sequence[dict[str, Any]]) -> Callable[[dict[str, Any]], str]:
@@ -167,20 +217,37 @@ def table_tamed_mechanism(data: Runs) -> str:
     if not rows_in:
         return markdown_table(["estimator", "log-std gap (SE)"], [["n/a", "no tamed/mechanism.json in the store"]])
     stage = _stage_of(rows_in)
-    header = ["estimator", *(f"log-std, {s}" for s in SNAPSHOT_STAGES), "log-std, all", "P(log-std gap < 0)",
-              "log-std, abs. gap", "network, abs. gap"]
+    header = [
+        "estimator",
+        *(f"log-std, {s}" for s in SNAPSHOT_STAGES),
+        "log-std, all",
+        "P(log-std gap < 0)",
+        "log-std, abs. gap",
+        "network, abs. gap",
+    ]
 
     def by_stage(key: str, size: Callable[[float], float] = float) -> list[str]:
-        return [*(_median_iqr([size(r[key]) for r in rows_in if stage(r) == s]) for s in SNAPSHOT_STAGES),
-                _median_iqr([size(r[key]) for r in rows_in])]
+        return [
+            *(_median_iqr([size(r[key]) for r in rows_in if stage(r) == s]) for s in SNAPSHOT_STAGES),
+            _median_iqr([size(r[key]) for r in rows_in]),
+        ]
 
     network_skew = _median_iqr([r["skew/net"] for r in rows_in])
-    rows = [["skewness of the per-sample updates", *by_stage("skew/log_std"), "", "", network_skew],
-            ["abs. skewness of the per-sample updates", *by_stage("skew/log_std", abs), "", "", network_skew]]
+    rows = [
+        ["skewness of the per-sample updates", *by_stage("skew/log_std"), "", "", network_skew],
+        ["abs. skewness of the per-sample updates", *by_stage("skew/log_std", abs), "", "", network_skew],
+    ]
     for name in _estimators(rows_in):
         gaps = [r[f"gap/{name}/log_std"] for r in rows_in]
-        rows.append([name, *by_stage(f"gap/{name}/log_std"), f"{np.mean(np.array(gaps) < 0):.2f}",
-                     _median_iqr(np.abs(gaps)), _median_iqr([r[f"gap/{name}/net"] for r in rows_in])])
+        rows.append(
+            [
+                name,
+                *by_stage(f"gap/{name}/log_std"),
+                f"{np.mean(np.array(gaps) < 0):.2f}",
+                _median_iqr(np.abs(gaps)),
+                _median_iqr([r[f"gap/{name}/net"] for r in rows_in]),
+            ]
+        )
     return markdown_table(header, rows)
 
 
@@ -192,8 +259,18 @@ def table_tamed_replay(data: Runs) -> str:
     E‖Δμ‖² / ‖Δθ‖², and the mean squared Jacobian E‖∂μ/∂θ‖²_F; Block-GMOM's replayed KL from the robust state
     against the mean's; and PPO-NoClip's replay against its run's logged KL (a fresh Adam in every replay)."""
     rows_in = data.rows.get(REPLAYS, [])
-    header = ["task", "iteration", "KL", "σ's part", "action-mean step", "parameter step", "sensitivity", "Jacobian",
-              "Block-GMOM ÷ mean (robust state)", "NoClip replay ÷ logged"]
+    header = [
+        "task",
+        "iteration",
+        "KL",
+        "σ's part",
+        "action-mean step",
+        "parameter step",
+        "sensitivity",
+        "Jacobian",
+        "Block-GMOM ÷ mean (robust state)",
+        "NoClip replay ÷ logged",
+    ]
     runs = {(row["run"], row["iteration"]): row for row in rows_in}
     rows = []
     for run, iteration in sorted(runs, key=lambda key: (key[0].split("__")[0], key[1])):
@@ -207,10 +284,25 @@ def table_tamed_replay(data: Runs) -> str:
             return twin[key] / noclip[key]
 
         step = ratio("mean_step/mean")
-        rows.append([env, str(iteration), *(f"{value:.2f}" for value in (
-            ratio("kl/mean"), (noclip["action_std"] / twin["action_std"]) ** 2, step, ratio("param_step/mean"),
-            step / ratio("param_step/mean"), ratio("jacobian"), twin["kl/gmom"] / twin["kl/mean"],
-            noclip["kl/mean"] / noclip["logged_kl"]))])
+        rows.append(
+            [
+                env,
+                str(iteration),
+                *(
+                    f"{value:.2f}"
+                    for value in (
+                        ratio("kl/mean"),
+                        (noclip["action_std"] / twin["action_std"]) ** 2,
+                        step,
+                        ratio("param_step/mean"),
+                        step / ratio("param_step/mean"),
+                        ratio("jacobian"),
+                        twin["kl/gmom"] / twin["kl/mean"],
+                        noclip["kl/mean"] / noclip["logged_kl"],
+                    )
+                ),
+            ]
+        )
     if not rows:
         return markdown_table(["task", "replays"], [["n/a", f"no {REPLAYS} in the store"]])
     return markdown_table(header, rows)
@@ -222,8 +314,10 @@ def mechanism_figure(rows: Sequence[dict[str, Any]]) -> Any:
 
     names = _estimators(rows)
     fig, axes = pyplot().subplots(1, 2, figsize=(11, 3.8))
-    for ax, part, title in ((axes[0], "log_std", "log-std: estimator − mean (SE), < 0 lowers σ"),
-                            (axes[1], "net", "network weights: median |estimator − mean| (SE)")):
+    for ax, part, title in (
+        (axes[0], "log_std", "log-std: estimator − mean (SE), < 0 lowers σ"),
+        (axes[1], "net", "network weights: median |estimator − mean| (SE)"),
+    ):
         ax.boxplot([[r[f"gap/{name}/{part}"] for r in rows] for name in names], showfliers=False)
         ax.set_xticks(range(1, len(names) + 1), names, rotation=20, fontsize="small")
         ax.axhline(0.0, color="black", linewidth=0.8, linestyle=":")
@@ -234,7 +328,11 @@ def mechanism_figure(rows: Sequence[dict[str, Any]]) -> Any:
 
 
 TABLES: dict[str, Callable[[Runs], str]] = {
-    "tamed": table_tamed, "tamed-returns": table_tamed_returns, "tamed-kl": table_tamed_kl,
-    "tamed-kl-split": table_tamed_kl_split, "tamed-mechanism": table_tamed_mechanism, "tamed-replay": table_tamed_replay,
+    "tamed": table_tamed,
+    "tamed-returns": table_tamed_returns,
+    "tamed-kl": table_tamed_kl,
+    "tamed-kl-split": table_tamed_kl_split,
+    "tamed-mechanism": table_tamed_mechanism,
+    "tamed-replay": table_tamed_replay,
 }
 """The section's tables, by block name."""

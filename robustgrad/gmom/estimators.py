@@ -34,9 +34,26 @@ if TYPE_CHECKING:
     from torch import Tensor
 
 __all__ = [
-    "BLOCK", "DEFAULT_CLIP_FACTOR", "ESTIMATORS", "GMOM", "HUBER_K", "Kind", "MEAN", "OPTIONS", "Option",
-    "PER_SAMPLE", "REFERENCE", "Spec", "check_estimator", "clip_weights", "coordinate_median", "geometric_median_of_means", "huber_mean",
-    "label", "options_of", "trimmed_mean",
+    "BLOCK",
+    "DEFAULT_CLIP_FACTOR",
+    "ESTIMATORS",
+    "GMOM",
+    "HUBER_K",
+    "Kind",
+    "MEAN",
+    "OPTIONS",
+    "Option",
+    "PER_SAMPLE",
+    "REFERENCE",
+    "Spec",
+    "check_estimator",
+    "clip_weights",
+    "coordinate_median",
+    "geometric_median_of_means",
+    "huber_mean",
+    "label",
+    "options_of",
+    "trimmed_mean",
 ]
 
 Kind = Literal["mean", "block", "per-sample"]
@@ -81,7 +98,7 @@ class Spec:
 def _middle(x: Tensor) -> Tensor:
     """The median along dim 0 of `x` `[n, ...]`; even `n`: the mean of the two middle values."""
     n = x.shape[0]
-    return x.sort(dim=0).values[(n - 1) // 2:n // 2 + 1].mean(0)
+    return x.sort(dim=0).values[(n - 1) // 2 : n // 2 + 1].mean(0)
 
 
 def geometric_median_of_means(blocks: Tensor, max_iter: int = 100, tol: Optional[float] = None) -> Tensor:
@@ -120,7 +137,7 @@ def trimmed_mean(blocks: Tensor, trim: int = 1) -> Tensor:
     """
     b = blocks.shape[0]
     _check_trim(trim, b)
-    return blocks.sort(dim=0).values[trim:b - trim].mean(0)
+    return blocks.sort(dim=0).values[trim : b - trim].mean(0)
 
 
 def huber_mean(blocks: Tensor, huber_k: float = HUBER_K) -> Tensor:
@@ -194,25 +211,51 @@ def _iterations(value: object, num_blocks: int) -> int:
 
 
 def _tolerance(value: object, num_blocks: int) -> Optional[float]:
-    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
-                              or not (math.isfinite(value) and value >= 0)):
+    if value is not None and (
+        isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0)
+    ):
         raise ValueError(f"tol must be a finite number >= 0 or None, got {value!r}")
     return None if value is None else float(value)
 
 
 _MAX_ITER = Option(100, _iterations)
-ESTIMATORS: dict[str, Spec] = {spec.name: spec for spec in (
-    Spec("mean", MEAN, None),
-    Spec("gmom", BLOCK, geometric_median_of_means, {"max_iter": _MAX_ITER, "tol": Option(None, _tolerance)},
-         geometric=True),
-    Spec("coordinate-median", BLOCK, coordinate_median),
-    Spec("trimmed-mean", BLOCK, trimmed_mean, {"trim": Option(1, _check_trim, "t")}),
-    Spec("clipped-mean", PER_SAMPLE, clip_weights, {"clip_factor": Option(
-        DEFAULT_CLIP_FACTOR, _positive("clip_factor", "the clip norm is clip_factor times the median per-sample norm"),
-        "c")}),
-    Spec("huber", BLOCK, huber_mean, {"huber_k": Option(
-        HUBER_K, _positive("huber_k", "the Huber bound in units of the block means' normalised MAD"), "k")}),
-)}
+ESTIMATORS: dict[str, Spec] = {
+    spec.name: spec
+    for spec in (
+        Spec("mean", MEAN, None),
+        Spec(
+            "gmom",
+            BLOCK,
+            geometric_median_of_means,
+            {"max_iter": _MAX_ITER, "tol": Option(None, _tolerance)},
+            geometric=True,
+        ),
+        Spec("coordinate-median", BLOCK, coordinate_median),
+        Spec("trimmed-mean", BLOCK, trimmed_mean, {"trim": Option(1, _check_trim, "t")}),
+        Spec(
+            "clipped-mean",
+            PER_SAMPLE,
+            clip_weights,
+            {
+                "clip_factor": Option(
+                    DEFAULT_CLIP_FACTOR,
+                    _positive("clip_factor", "the clip norm is clip_factor times the median per-sample norm"),
+                    "c",
+                )
+            },
+        ),
+        Spec(
+            "huber",
+            BLOCK,
+            huber_mean,
+            {
+                "huber_k": Option(
+                    HUBER_K, _positive("huber_k", "the Huber bound in units of the block means' normalised MAD"), "k"
+                )
+            },
+        ),
+    )
+}
 """The estimators, by name."""
 REFERENCE, GMOM = "mean", "gmom"
 """The plain mean's name (PPO's estimator) and Block-GMOM's (the paper's, Sec. 5)."""
@@ -256,6 +299,7 @@ def label(name: str, given: Mapping[str, Any]) -> str:
     """The record label of estimator `name` with the options in `given`: `"trimmed-mean t=1"`,
     `"clipped-mean c=2"`, `"gmom"` (options without a letter are not printed; missing ones: the defaults)."""
     spec = check_estimator(name)
-    shown = [f"{option.letter}={given.get(key, option.default):g}" for key, option in spec.options.items()
-             if option.letter]
+    shown = [
+        f"{option.letter}={given.get(key, option.default):g}" for key, option in spec.options.items() if option.letter
+    ]
     return " ".join([name, *shown])

@@ -71,8 +71,9 @@ class InnerOptimizers:
             lrs = current
         return lrs
 
-    def directions(self, grads: dict[Tensor, Tensor], keep: Optional[Tensor],
-                   param_groups: list[dict[str, Any]]) -> dict[Tensor, Tensor]:
+    def directions(
+        self, grads: dict[Tensor, Tensor], keep: Optional[Tensor], param_groups: list[dict[str, Any]]
+    ) -> dict[Tensor, Tensor]:
         """Alg. 1 line 3: block `i`'s direction is `O_B^(i)`'s update of its gradient `grads[p][i]` (the blocks
         in `keep` only, None for all; the others' directions are zero and their inner optimizers do not step)."""
         lrs = self.rescales(len(param_groups))

@@ -14,7 +14,14 @@ from torch.optim import Optimizer
 from robustgrad._compat import hooked_step
 from robustgrad.gmom import routes
 from robustgrad.gmom.estimators import (
-    BLOCK, DEFAULT_CLIP_FACTOR, GMOM, MEAN, OPTIONS, PER_SAMPLE, Spec, check_estimator,
+    BLOCK,
+    DEFAULT_CLIP_FACTOR,
+    GMOM,
+    MEAN,
+    OPTIONS,
+    PER_SAMPLE,
+    Spec,
+    check_estimator,
 )
 from robustgrad.gmom.inner import InnerFactory, InnerOptimizers
 from robustgrad.gmom.routes import GMOMStepInfo, Pending
@@ -243,13 +250,19 @@ class RobustOptimizer(Optimizer):
 
     def _options(self, group: dict[str, Any], spec: Spec) -> dict[str, Any]:
         """`spec`'s options for `group`: the group's own keys, else the wrapper's defaults (checked)."""
-        return {name: option.check(group.get(name, self.estimator_options[name]), self.num_blocks)
-                for name, option in spec.options.items()}
+        return {
+            name: option.check(group.get(name, self.estimator_options[name]), self.num_blocks)
+            for name, option in spec.options.items()
+        }
 
     def _params_of(self, kind: str) -> list[Tensor]:
         """The parameters of the groups whose estimator is of `kind`."""
-        return [p for g, spec in zip(self.optimizer.param_groups, self._assignment) if spec.kind == kind
-                for p in g["params"]]
+        return [
+            p
+            for g, spec in zip(self.optimizer.param_groups, self._assignment)
+            if spec.kind == kind
+            for p in g["params"]
+        ]
 
     def _open_engines(self) -> None:
         """The engines of the groups' estimators, (re)built when that assignment changes: one over the block
@@ -426,9 +439,10 @@ class RobustOptimizer(Optimizer):
         estimates = None
         if pending.route == "compiled":
             scale = next(s for s, spec in zip(pending.scales, self._assignment) if spec.geometric)
-            (_, options, _), = self._units(pending.blocks.params)
-            estimates, infos, self._workspace = routes.compiled(pending.blocks, scale, options, settings,
-                                                                self._workspace)
+            ((_, options, _),) = self._units(pending.blocks.params)
+            estimates, infos, self._workspace = routes.compiled(
+                pending.blocks, scale, options, settings, self._workspace
+            )
         if estimates is None and pending.route != "dense":
             groups = self.optimizer.param_groups
             scale_of = {id(p): s for s, g in zip(pending.scales, groups) for p in g["params"]}
@@ -445,8 +459,11 @@ class RobustOptimizer(Optimizer):
         """The block estimators' units among `present`, each with its estimator and options: the geometric
         median's groups' parameters, one unit per median (`scope`), then each coordinate-wise group."""
         present = set(id(p) for p in present)
-        groups = [(spec, self._options(g, spec), [p for p in g["params"] if id(p) in present])
-                  for g, spec in zip(self.optimizer.param_groups, self._assignment) if spec.kind == BLOCK]
+        groups = [
+            (spec, self._options(g, spec), [p for p in g["params"] if id(p) in present])
+            for g, spec in zip(self.optimizer.param_groups, self._assignment)
+            if spec.kind == BLOCK
+        ]
         medians = [group for group in groups if group[0].geometric]
         if self.scope == "all" and medians:
             if any(options != medians[0][1] for _, options, _ in medians):
@@ -582,5 +599,16 @@ class GMOMOptimizer(RobustOptimizer):
         diagnostics: bool = False,
         modules: Optional[Union[nn.Module, Iterable[nn.Module]]] = None,
     ) -> None:
-        super().__init__(optimizer, estimator=GMOM, num_blocks=num_blocks, inner=inner, max_iter=max_iter, tol=tol,
-                         scope=scope, on_nonfinite=on_nonfinite, exact=exact, diagnostics=diagnostics, modules=modules)
+        super().__init__(
+            optimizer,
+            estimator=GMOM,
+            num_blocks=num_blocks,
+            inner=inner,
+            max_iter=max_iter,
+            tol=tol,
+            scope=scope,
+            on_nonfinite=on_nonfinite,
+            exact=exact,
+            diagnostics=diagnostics,
+            modules=modules,
+        )

@@ -35,8 +35,21 @@ from robustgrad.median import (
     geometric_median_weights,
 )
 
-__all__ = ["GMOMStepInfo", "Median", "Pending", "Route", "Unit", "all_finite", "compiled", "dense",
-           "finite_blocks", "gram", "kept_blocks", "median_options", "raise_nonfinite"]
+__all__ = [
+    "GMOMStepInfo",
+    "Median",
+    "Pending",
+    "Route",
+    "Unit",
+    "all_finite",
+    "compiled",
+    "dense",
+    "finite_blocks",
+    "gram",
+    "kept_blocks",
+    "median_options",
+    "raise_nonfinite",
+]
 
 Route = Literal["compiled", "gram", "dense"]
 Unit = tuple[Spec, dict[str, Any], list[Tensor]]
@@ -137,8 +150,9 @@ def kept_blocks(grads: dict[Tensor, Tensor], on_nonfinite: str) -> Optional[Tens
     return torch.nonzero(finite).flatten()
 
 
-def compiled(grams: GroupGrams, scale: float, options: dict[str, Any], median: Median,
-             workspace: Optional[np.ndarray]) -> tuple[Optional[dict[Tensor, Tensor]], list[GMOMStepInfo], np.ndarray]:
+def compiled(
+    grams: GroupGrams, scale: float, options: dict[str, Any], median: Median, workspace: Optional[np.ndarray]
+) -> tuple[Optional[dict[Tensor, Tensor]], list[GMOMStepInfo], np.ndarray]:
     """Alg. 1 lines 2–5 for Linear layers and broadcasts on the CPU, one median of every parameter: block
     gradients, Gram matrix, Weiszfeld and the combination in one compiled call (`robustgrad._kernels`).
 
@@ -152,8 +166,16 @@ def compiled(grams: GroupGrams, scale: float, options: dict[str, Any], median: M
     out = np.empty(factors.width, dtype)
     tol = DEFAULT_TOL if options["tol"] is None else float(options["tol"])
     lam, iterations, converged, point, gram_matrix = block_median(
-        factors.acts, factors.deltas, factors.layers, groups.bounds(), _uniform(groups.num_groups), options["max_iter"],
-        tol, DEFAULT_EPS, workspace, out,
+        factors.acts,
+        factors.deltas,
+        factors.layers,
+        groups.bounds(),
+        _uniform(groups.num_groups),
+        options["max_iter"],
+        tol,
+        DEFAULT_EPS,
+        workspace,
+        out,
     )
     if point == NOT_FINITE:
         return None, [], workspace
@@ -166,8 +188,9 @@ def compiled(grams: GroupGrams, scale: float, options: dict[str, Any], median: M
     return factors.split(out), infos, workspace
 
 
-def gram(grams: GroupGrams, units: list[Unit], scale_of: dict[int, float], median: Median,
-         on_nonfinite: str) -> tuple[dict[Tensor, Tensor], list[GMOMStepInfo]]:
+def gram(
+    grams: GroupGrams, units: list[Unit], scale_of: dict[int, float], median: Median, on_nonfinite: str
+) -> tuple[dict[Tensor, Tensor], list[GMOMStepInfo]]:
     """Alg. 1 lines 3–5 for rescaling inner steps: Weiszfeld on each unit's Gram matrix of the blocks, then only
     the median's combination of the block gradients is formed (`scale_of`: each parameter's rescaling, by id)."""
     scales = {p: scale_of[id(p)] for p in grams.params}
@@ -195,8 +218,9 @@ def gram(grams: GroupGrams, units: list[Unit], scale_of: dict[int, float], media
     return grams.combine(coefficients), infos
 
 
-def dense(directions: dict[Tensor, Tensor], units: list[Unit], keep: Optional[Tensor],
-          median: Median) -> tuple[dict[Tensor, Tensor], list[GMOMStepInfo]]:
+def dense(
+    directions: dict[Tensor, Tensor], units: list[Unit], keep: Optional[Tensor], median: Median
+) -> tuple[dict[Tensor, Tensor], list[GMOMStepInfo]]:
     """Alg. 1 line 5 and the other block estimators on formed block directions `{param: [b, *shape]}`
     (`keep`: the blocks that enter, None for all): one estimate per unit, by its estimator's function (the
     geometric median with its diagnostics)."""
@@ -228,12 +252,14 @@ def _check_kept(spec: Spec, options: dict[str, Any], kept: int) -> None:
         try:
             spec.options[name].check(value, kept)
         except ValueError as exc:
-            raise ValueError(f"only {kept} finite block gradients are left, too few for {name}={value} ({exc}); "
-                             "nothing was changed") from None
+            raise ValueError(
+                f"only {kept} finite block gradients are left, too few for {name}={value} ({exc}); nothing was changed"
+            ) from None
 
 
-def _gram_info(gram_matrix: Tensor, info: GeometricMedianInfo, keep: Optional[Tensor], path: Route,
-               b: int) -> GMOMStepInfo:
+def _gram_info(
+    gram_matrix: Tensor, info: GeometricMedianInfo, keep: Optional[Tensor], path: Route, b: int
+) -> GMOMStepInfo:
     lam = info.weights.to(gram_matrix.device)
     offset = torch.full_like(lam, 1.0 / len(lam)) - lam  # mean minus median, as weights of the blocks
     distance = (offset @ gram_matrix @ offset).clamp_min(0).sqrt()
@@ -245,12 +271,14 @@ def _gram_info(gram_matrix: Tensor, info: GeometricMedianInfo, keep: Optional[Te
     return GMOMStepInfo(norms, weights, int(info.iterations), bool(info.converged), distance, path)
 
 
-def _dense_info(points: Tensor, estimate: Tensor, info: GeometricMedianInfo, keep: Optional[Tensor],
-                b: int) -> GMOMStepInfo:
+def _dense_info(
+    points: Tensor, estimate: Tensor, info: GeometricMedianInfo, keep: Optional[Tensor], b: int
+) -> GMOMStepInfo:
     norms = points.norm(dim=1)
     weights = info.weights.to(points.dtype)
     if keep is not None:
         norms = points.new_full((b,), float("nan")).index_copy(0, keep, norms)
         weights = points.new_zeros(b).index_copy(0, keep, weights)
-    return GMOMStepInfo(norms, weights, int(info.iterations), bool(info.converged),
-                        (points.mean(0) - estimate).norm(), "dense")
+    return GMOMStepInfo(
+        norms, weights, int(info.iterations), bool(info.converged), (points.mean(0) - estimate).norm(), "dense"
+    )

@@ -153,8 +153,11 @@ class GroupGradients:
             if params and alone and samples:
                 calls.append((edge, r))
         broadcasts = [
-            (edge, b) for edge, b in graph.broadcasts
-            if id(b.param) in self._ids and id(b.param) not in called and id(b.param) not in graph.direct
+            (edge, b)
+            for edge, b in graph.broadcasts
+            if id(b.param) in self._ids
+            and id(b.param) not in called
+            and id(b.param) not in graph.direct
             and b.param.requires_grad
         ]
         edges = [edge for edge, _ in calls] + [edge for edge, _ in broadcasts]
@@ -162,13 +165,20 @@ class GroupGradients:
             return [], []
         weights = torch.ones_like(loss) if groups.singletons else groups.sample_weights(loss)
         deltas = _compat.grad_to(loss, weights, edges)
-        pairs = [r.unflattened(d) if r.flat else (r, d) for (_, r), d in zip(calls, deltas)
-                 if d is not None and d.shape[:1] == (n,)]
+        pairs = [
+            r.unflattened(d) if r.flat else (r, d)
+            for (_, r), d in zip(calls, deltas)
+            if d is not None and d.shape[:1] == (n,)
+        ]
         records = [r.in_common_dtype(d) for r, d in filter(None, pairs)]  # a flat call that did not match: exact
-        return records, [(b, d) for (_, b), d in zip(broadcasts, deltas[len(calls):]) if d is not None]
+        return records, [(b, d) for (_, b), d in zip(broadcasts, deltas[len(calls) :]) if d is not None]
 
     def _pipeline(
-        self, loss: Tensor, groups: SampleGroups, backprops: tuple[Calls, Broadcasts], shortcut: Optional[Shortcut],
+        self,
+        loss: Tensor,
+        groups: SampleGroups,
+        backprops: tuple[Calls, Broadcasts],
+        shortcut: Optional[Shortcut],
         retain_graph: bool,
     ) -> tuple[dict[Tensor, Tensor], list[tuple[Record, Tensor, list[Tensor]]], dict[Tensor, Tensor]]:
         """The one pipeline of every request: per recorded call, `shortcut` where it applies, else the layer's
@@ -199,8 +209,12 @@ class GroupGradients:
         formed = {**layers, **broadcast}
         exact = self._exact_gradients(loss, self._remaining(reduced, formed), groups, retain_graph)
         formed.update(exact)
-        self._routes = [("exact", list(exact)), ("broadcast", list(broadcast)), ("layer", list(layers)),
-                        ("rule", list(reduced))]  # later routes win: the table is built only when asked for
+        self._routes = [
+            ("exact", list(exact)),
+            ("broadcast", list(broadcast)),
+            ("layer", list(layers)),
+            ("rule", list(reduced)),
+        ]  # later routes win: the table is built only when asked for
         if not reduced and not formed:
             raise ValueError(NOT_ATTACHED)
         return reduced, taken, formed
@@ -213,7 +227,11 @@ class GroupGradients:
         if not params:
             return {}
         grads = torch.autograd.grad(
-            loss, params, grad_outputs=groups.mean_matrix(loss), is_grads_batched=True, allow_unused=True,
+            loss,
+            params,
+            grad_outputs=groups.mean_matrix(loss),
+            is_grads_batched=True,
+            allow_unused=True,
             retain_graph=retain_graph,
         )
         return {p: g for p, g in zip(params, grads) if g is not None}
@@ -226,7 +244,9 @@ class GroupGradients:
     def _in_order(self, result: dict[Tensor, Tensor]) -> dict[Tensor, Tensor]:
         return {p: result[p] for p in self.params if p in result.keys()}
 
-    def group_gradients(self, loss: Tensor, groups: SampleGroups, *, retain_graph: bool = False) -> dict[Tensor, Tensor]:
+    def group_gradients(
+        self, loss: Tensor, groups: SampleGroups, *, retain_graph: bool = False
+    ) -> dict[Tensor, Tensor]:
         """Gradients of the group-mean losses `(1/|B_g|) sum_{n in B_g} l_n`.
 
         Args:
@@ -386,8 +406,9 @@ def _grams(g: Tensor) -> Tensor:
     return g @ g.T
 
 
-def formed_gradients(pairs: Calls, broadcasts: Broadcasts, groups: SampleGroups,
-                     ids: frozenset[int]) -> dict[Tensor, Tensor]:
+def formed_gradients(
+    pairs: Calls, broadcasts: Broadcasts, groups: SampleGroups, ids: frozenset[int]
+) -> dict[Tensor, Tensor]:
     """Group gradients by the layer rules and the broadcast path (of the parameters with `ids`)."""
     return {**layer_gradients(pairs, groups, ids), **broadcast_gradients(broadcasts, groups)}
 

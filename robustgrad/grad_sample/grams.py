@@ -91,8 +91,11 @@ class GroupGrams:
         def scale(p: Tensor) -> float:
             return 1.0 if scale_of is None else scale_of[id(p)]
 
-        factored = [self._per_sample[id(p)] if scale(p) == 1.0 else scale(p) ** 2 * self._per_sample[id(p)]
-                    for p in params if id(p) in self._per_sample]
+        factored = [
+            self._per_sample[id(p)] if scale(p) == 1.0 else scale(p) ** 2 * self._per_sample[id(p)]
+            for p in params
+            if id(p) in self._per_sample
+        ]
         total = _block_sums(torch.stack(factored).sum(0), self.groups) if factored else None
         for start, stop, run in self._runs(params, scale):
             k = _row_gram(self._flat[:, start:stop])
@@ -161,8 +164,12 @@ class SampleSums:
         sq_norms: `{param: [N]}`, in tracking order.
     """
 
-    def __init__(self, sq_norms: dict[Tensor, Tensor], factored: list[tuple[Record, Tensor, list[Tensor]]],
-                 formed: dict[Tensor, Tensor]) -> None:
+    def __init__(
+        self,
+        sq_norms: dict[Tensor, Tensor],
+        factored: list[tuple[Record, Tensor, list[Tensor]]],
+        formed: dict[Tensor, Tensor],
+    ) -> None:
         self.sq_norms = sq_norms
         self._factored = factored
         self._formed = formed
@@ -270,7 +277,9 @@ class FactorPacker:
         self._linears: weakref.WeakKeyDictionary[nn.Module, Optional[tuple[Tensor, ...]]] = weakref.WeakKeyDictionary()
         self._layout: Optional[FactorLayout] = None  # of the last LinearFactors
 
-    def _linear_params(self, module: nn.Module, owned: Callable[[], tuple[Tensor, ...]]) -> Optional[tuple[Tensor, ...]]:
+    def _linear_params(
+        self, module: nn.Module, owned: Callable[[], tuple[Tensor, ...]]
+    ) -> Optional[tuple[Tensor, ...]]:
         """`(weight, bias)` or `(weight,)` of an `nn.Linear` whose parameters are all tracked (`owned()`: those
         it holds), else None."""
         params = self._linears.get(module, False)
@@ -281,8 +290,12 @@ class FactorPacker:
         return params
 
     def pack(
-        self, pairs: list[tuple[Record, Tensor]], broadcasts: list[tuple[Broadcast, Tensor]], groups: SampleGroups,
-        tracked: list[Tensor], owned_by: Callable[[nn.Module], tuple[Tensor, ...]],
+        self,
+        pairs: list[tuple[Record, Tensor]],
+        broadcasts: list[tuple[Broadcast, Tensor]],
+        groups: SampleGroups,
+        tracked: list[Tensor],
+        owned_by: Callable[[nn.Module], tuple[Tensor, ...]],
     ) -> Optional[LinearFactors]:
         """`pairs` and `broadcasts` side by side on the CPU, if they are all there is of the `tracked`
         parameters: single calls of Linear layers on `[N, in]` inputs, with every parameter tracked, and broadcast

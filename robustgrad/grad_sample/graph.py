@@ -86,7 +86,9 @@ def record_call(module: nn.Module, inputs: tuple, output: object) -> None:
     if inputs and isinstance(inputs[0], Tensor):
         sources = tuple(get_gradient_edge(x).node for x in inputs if isinstance(x, Tensor) and x.requires_grad)
         a = _compat.recorded(inputs[0])
-        output.grad_fn.metadata.setdefault(RECORDS, {})[output.output_nr] = Record(module, a, _compat.version(a), sources)
+        output.grad_fn.metadata.setdefault(RECORDS, {})[output.output_nr] = Record(
+            module, a, _compat.version(a), sources
+        )
 
 
 def watched(module: nn.Module) -> bool:
@@ -99,20 +101,71 @@ def watched(module: nn.Module) -> bool:
 _ELEMENTWISE = frozenset(
     f"{name}Backward{k}"
     for name in (
-        "Exp", "Exp2", "Expm1", "Log", "Log2", "Log10", "Log1p", "Sqrt", "Rsqrt", "Reciprocal", "Neg", "Abs",
-        "Tanh", "Sigmoid", "Softplus", "Elu", "Sin", "Cos", "Clamp", "ClampMin", "ClampMax",
-        "Mul", "Div", "Add", "Sub", "Rsub", "Pow", "Clone", "ToCopy",
+        "Exp",
+        "Exp2",
+        "Expm1",
+        "Log",
+        "Log2",
+        "Log10",
+        "Log1p",
+        "Sqrt",
+        "Rsqrt",
+        "Reciprocal",
+        "Neg",
+        "Abs",
+        "Tanh",
+        "Sigmoid",
+        "Softplus",
+        "Elu",
+        "Sin",
+        "Cos",
+        "Clamp",
+        "ClampMin",
+        "ClampMax",
+        "Mul",
+        "Div",
+        "Add",
+        "Sub",
+        "Rsub",
+        "Pow",
+        "Clone",
+        "ToCopy",
     )
     for k in (0, 1)
 )
 # The subset whose output always has the input's shape (no tensor operand that could enlarge it): the chain of a
 # parameter that meets the batch through a product (SB3's ``ones_like(mean) * log_std.exp()``).
 _SHAPE_PRESERVING = frozenset(
-    {f"{name}Backward0" for name in (
-        "Exp", "Exp2", "Expm1", "Log", "Log2", "Log10", "Log1p", "Sqrt", "Rsqrt", "Reciprocal", "Neg", "Abs",
-        "Tanh", "Sigmoid", "Softplus", "Elu", "Sin", "Cos", "Clamp", "ClampMin", "ClampMax", "Pow", "Clone",
-        "ToCopy",
-    )} | {f"{name}Backward1" for name in ("Mul", "Div", "Add", "Sub", "Rsub")}  # with a Python number
+    {
+        f"{name}Backward0"
+        for name in (
+            "Exp",
+            "Exp2",
+            "Expm1",
+            "Log",
+            "Log2",
+            "Log10",
+            "Log1p",
+            "Sqrt",
+            "Rsqrt",
+            "Reciprocal",
+            "Neg",
+            "Abs",
+            "Tanh",
+            "Sigmoid",
+            "Softplus",
+            "Elu",
+            "Sin",
+            "Cos",
+            "Clamp",
+            "ClampMin",
+            "ClampMax",
+            "Pow",
+            "Clone",
+            "ToCopy",
+        )
+    }
+    | {f"{name}Backward1" for name in ("Mul", "Div", "Add", "Sub", "Rsub")}  # with a Python number
 )
 _KINDS: dict[tuple[type, frozenset[str]], bool] = {}
 
@@ -176,8 +229,13 @@ def _linear_node_types() -> tuple[type, type, type, type, type]:
     `UnsafeViewBackward0` that shape F.linear's output back on a sequence input (with and without bias)."""
     x, w, b = torch.zeros(1, 1), torch.zeros(1, 1, requires_grad=True), torch.zeros(1, requires_grad=True)
     sequence = torch.zeros(1, 2, 1)
-    return (type(F.linear(x, w, b).grad_fn), type(F.linear(x, w).grad_fn), type(w.t().grad_fn),
-            type(F.linear(sequence, w, b).grad_fn), type(F.linear(sequence, w).grad_fn))
+    return (
+        type(F.linear(x, w, b).grad_fn),
+        type(F.linear(x, w).grad_fn),
+        type(w.t().grad_fn),
+        type(F.linear(sequence, w, b).grad_fn),
+        type(F.linear(sequence, w).grad_fn),
+    )
 
 
 @functools.cache
@@ -219,8 +277,13 @@ def _linear_call(
     return Record(layer, *saved, (children[-2][0],))
 
 
-def _sequence_linear_call(view: Node, linears: dict[int, tuple[nn.Linear, Optional[Tensor]]], seen: set[Node],
-                          inner: dict[Node, list[int]], graph: Graph) -> Optional[Record]:
+def _sequence_linear_call(
+    view: Node,
+    linears: dict[int, tuple[nn.Linear, Optional[Tensor]]],
+    seen: set[Node],
+    inner: dict[Node, list[int]],
+    graph: Graph,
+) -> Optional[Record]:
     """The flat record of a watched `nn.Linear`'s call on a sequence input `[N, T, in]`, read through the view
     that shapes F.linear's `[N·T, out]` matmul back to `[N, T, out]` (the gradient is taken at the view, so its
     samples are on dim 0). Should that matmul be met again in the walk (its result used outside the view), the
@@ -341,8 +404,13 @@ def walk(
                 graph.direct.update(inner.get(child, ()))  # a matmul of a sequence call used elsewhere too
                 continue
             seen.add(child)
-            broadcast = (_as_broadcast(child) if kind is expand_type
-                         else _as_product_broadcast(child) if kind is product_type else None)
+            broadcast = (
+                _as_broadcast(child)
+                if kind is expand_type
+                else _as_product_broadcast(child)
+                if kind is product_type
+                else None
+            )
             if broadcast is None:
                 stack.append(child)
             else:

@@ -92,7 +92,9 @@ def _mean_matrix(n: int, g: int, dtype: torch.dtype, device: torch.device) -> Te
 
 @functools.lru_cache(maxsize=64)
 def _group_index(n: int, g: int, device: torch.device) -> Tensor:
-    return torch.repeat_interleave(torch.arange(g, device=device), torch.tensor(SampleGroups(n, g).sizes, device=device))
+    return torch.repeat_interleave(
+        torch.arange(g, device=device), torch.tensor(SampleGroups(n, g).sizes, device=device)
+    )
 
 
 @functools.lru_cache(maxsize=64)

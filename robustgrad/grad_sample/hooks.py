@@ -14,11 +14,11 @@ from robustgrad import _compat
 from robustgrad.grad_sample.graph import record_call, watched
 
 
-
 class Recorder(Protocol):
     """What the hooks need of an engine (`GroupGradients`): whether it records."""
 
     recording: bool
+
 
 __all__ = ["open_engine", "close_engine", "release", "global_hook_installed", "Watch"]
 

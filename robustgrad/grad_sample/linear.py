@@ -10,7 +10,11 @@ from torch import Tensor, nn
 
 from robustgrad import _compat
 from robustgrad.grad_sample.groups import SampleGroups
-from robustgrad.grad_sample.registry import register_per_sample_gram, register_per_sample_grad, register_per_sample_sq_norm
+from robustgrad.grad_sample.registry import (
+    register_per_sample_grad,
+    register_per_sample_gram,
+    register_per_sample_sq_norm,
+)
 
 
 @register_per_sample_grad(nn.Linear)

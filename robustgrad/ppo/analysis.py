@@ -67,8 +67,9 @@ class TailProtocol:
         """Start `iteration`: on-policy reports are due every `probe_every`-th iteration with `--probe`,
         off-policy ones at `--probe-offpolicy-at` (or as given)."""
         self.iteration = iteration
-        self.on_policy_due = (self.args.probe and (iteration - 1) % self.args.probe_every == 0
-                              if on_policy is None else on_policy)
+        self.on_policy_due = (
+            self.args.probe and (iteration - 1) % self.args.probe_every == 0 if on_policy is None else on_policy
+        )
         self.off_policy_due = iteration in self.args.probe_offpolicy_at if off_policy is None else off_policy
         self._records = []
 
@@ -76,16 +77,23 @@ class TailProtocol:
         """The on-policy reports, before the first critic step (`first`: the indices of epoch 0's first
         minibatch; `batch`: the iteration's `Batch`)."""
         if epoch == 0 and self.on_policy_due:
-            self._records += self.on_policy(self.iteration, batch.obs[first], batch.actions[first],
-                                            batch.old_log_prob[first], batch.advantages[first], batch.values[first],
-                                            batch.returns[first])
+            self._records += self.on_policy(
+                self.iteration,
+                batch.obs[first],
+                batch.actions[first],
+                batch.old_log_prob[first],
+                batch.advantages[first],
+                batch.values[first],
+                batch.returns[first],
+            )
 
     def before_critic_step(self, step: int, obs: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor) -> None:
         if self.off_policy_due:
             self._records += self.critic_step(self.iteration, step, obs, old_values, returns)
 
-    def before_actor_step(self, step: int, obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor,
-                          advantages: torch.Tensor) -> None:
+    def before_actor_step(
+        self, step: int, obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor
+    ) -> None:
         if self.off_policy_due:
             self._records += self.actor_step(self.iteration, step, obs, actions, old_log_prob, advantages)
 
@@ -114,16 +122,28 @@ class TailProtocol:
                 probe.close()
         self._actor_probe = self._critic_probe = None
 
-    def _reports(self, probe: GradientTailProbe, network: str, where: tuple[int, str, int],
-                 update_loss: Callable[[], torch.Tensor], heuristic: Optional[tuple[str, Callable[[], torch.Tensor]]],
-                 scalars: dict[str, torch.Tensor]) -> list[dict[str, Any]]:
+    def _reports(
+        self,
+        probe: GradientTailProbe,
+        network: str,
+        where: tuple[int, str, int],
+        update_loss: Callable[[], torch.Tensor],
+        heuristic: Optional[tuple[str, Callable[[], torch.Tensor]]],
+        scalars: dict[str, torch.Tensor],
+    ) -> list[dict[str, Any]]:
         """Report of the update loss; with `heuristic = (name, loss)`, also of that clipped loss, then of it
         with each sample's gradient clipped to PPO's norm (the probe's `max_grad_norm`)."""
         iteration, phase, step = where
 
         def record(report: Any, variant: str) -> dict[str, Any]:
-            return {"iteration": iteration, "phase": phase, "step": step, "network": network, "variant": variant,
-                    **report.to_dict()}
+            return {
+                "iteration": iteration,
+                "phase": phase,
+                "step": step,
+                "network": network,
+                "variant": variant,
+                **report.to_dict(),
+            }
 
         records = [record(probe.measure(update_loss(), scalars=scalars), "update")]
         if heuristic is not None:
@@ -134,8 +154,14 @@ class TailProtocol:
             records.append(record(report, f"{name}+grad-clip"))
         return records
 
-    def _actor_reports(self, where: tuple[int, str, int], obs: torch.Tensor, actions: torch.Tensor,
-                       old_log_prob: torch.Tensor, advantages: torch.Tensor) -> list[dict[str, Any]]:
+    def _actor_reports(
+        self,
+        where: tuple[int, str, int],
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        old_log_prob: torch.Tensor,
+        advantages: torch.Tensor,
+    ) -> list[dict[str, Any]]:
         actor_probe, _ = self._probes()
 
         def log_prob() -> torch.Tensor:
@@ -144,8 +170,9 @@ class TailProtocol:
         def update_loss() -> torch.Tensor:
             means = self.actor(obs)
             entropy = gaussian_entropy(self.actor.log_std.expand_as(means))
-            return policy_loss(self.args, gaussian_log_prob(actions, means, self.actor.log_std), old_log_prob,
-                               advantages, entropy)[0]
+            return policy_loss(
+                self.args, gaussian_log_prob(actions, means, self.actor.log_std), old_log_prob, advantages, entropy
+            )[0]
 
         def ratio_clipped_loss() -> torch.Tensor:  # Eq. 2
             ratio = torch.exp(log_prob() - old_log_prob)
@@ -156,8 +183,9 @@ class TailProtocol:
             scalars = {"advantage": advantages, "ratio": torch.exp(log_prob() - old_log_prob)}
         return self._reports(actor_probe, "actor", where, update_loss, heuristic, scalars)
 
-    def _critic_reports(self, where: tuple[int, str, int], obs: torch.Tensor, old_values: torch.Tensor,
-                        returns: torch.Tensor) -> list[dict[str, Any]]:
+    def _critic_reports(
+        self, where: tuple[int, str, int], obs: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor
+    ) -> list[dict[str, Any]]:
         """The critic's scalar is the raw advantage R̂ - V_old (GAE, not normalised): its per-sample gradient
         is 2c (V - R̂) ∇V, which on-policy is -2c Â ∇V, so critic/Â is the norm of ∇V (Sec. 3)."""
         _, critic_probe = self._probes()
@@ -172,21 +200,38 @@ class TailProtocol:
         heuristic = ("value-clip", value_clipped_loss) if self.progressive and where[1] == "off-policy" else None
         return self._reports(critic_probe, "critic", where, update_loss, heuristic, {"advantage": returns - old_values})
 
-    def on_policy(self, iteration: int, obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor,
-                  advantages: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor) -> list[dict[str, Any]]:
+    def on_policy(
+        self,
+        iteration: int,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        old_log_prob: torch.Tensor,
+        advantages: torch.Tensor,
+        old_values: torch.Tensor,
+        returns: torch.Tensor,
+    ) -> list[dict[str, Any]]:
         """Actor and critic reports on one minibatch before the iteration's first update (then `release`)."""
         where = (iteration, "on-policy", 0)
-        records = (self._actor_reports(where, obs, actions, old_log_prob, advantages)
-                   + self._critic_reports(where, obs, old_values, returns))
+        records = self._actor_reports(where, obs, actions, old_log_prob, advantages) + self._critic_reports(
+            where, obs, old_values, returns
+        )
         self.release()
         return records
 
-    def actor_step(self, iteration: int, step: int, obs: torch.Tensor, actions: torch.Tensor,
-                   old_log_prob: torch.Tensor, advantages: torch.Tensor) -> list[dict[str, Any]]:
+    def actor_step(
+        self,
+        iteration: int,
+        step: int,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        old_log_prob: torch.Tensor,
+        advantages: torch.Tensor,
+    ) -> list[dict[str, Any]]:
         """Actor reports before policy-phase step `step` (off-policy; `release` after the iteration)."""
         return self._actor_reports((iteration, "off-policy", step), obs, actions, old_log_prob, advantages)
 
-    def critic_step(self, iteration: int, step: int, obs: torch.Tensor, old_values: torch.Tensor,
-                    returns: torch.Tensor) -> list[dict[str, Any]]:
+    def critic_step(
+        self, iteration: int, step: int, obs: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor
+    ) -> list[dict[str, Any]]:
         """Critic reports before value-phase step `step` (off-policy; `release` after the iteration)."""
         return self._critic_reports((iteration, "off-policy", step), obs, old_values, returns)

@@ -18,15 +18,34 @@ from robustgrad.ppo.config import Args
 from robustgrad.ppo.rundir import atomic_write, config_to_dict
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "CHECKPOINT_KEYS", "CheckpointError", "load_checkpoint", "restore_run_state", "rng_state",
-    "run_state", "save_checkpoint", "set_rng_state", "to_arrays", "to_tensors",
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_KEYS",
+    "CheckpointError",
+    "load_checkpoint",
+    "restore_run_state",
+    "rng_state",
+    "run_state",
+    "save_checkpoint",
+    "set_rng_state",
+    "to_arrays",
+    "to_tensors",
 ]
 
 CHECKPOINT_FORMAT = 1
 """Version of the checkpoint layout (`checkpoint["format"]`)."""
 CHECKPOINT_KEYS = frozenset(
-    {"format", "iteration", "global_step", "config", "actor", "critic", "actor_optimizer",
-     "critic_optimizer", "normalization", "rng"}
+    {
+        "format",
+        "iteration",
+        "global_step",
+        "config",
+        "actor",
+        "critic",
+        "actor_optimizer",
+        "critic_optimizer",
+        "normalization",
+        "rng",
+    }
 )
 
 
@@ -67,8 +86,13 @@ def rng_state() -> dict[str, Any]:
     kind, keys, pos, has_gauss, cached = np.random.get_state()
     return {
         "torch": torch.get_rng_state(),
-        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "numpy": {
+            "kind": kind,
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
         "python": random.getstate(),
     }
 
@@ -77,13 +101,26 @@ def set_rng_state(state: dict[str, Any]) -> None:
     """Restore `rng_state`'s output."""
     torch.set_rng_state(state["torch"])
     numpy_state = state["numpy"]
-    np.random.set_state((numpy_state["kind"], numpy_state["keys"].numpy().astype(np.uint32), numpy_state["pos"],
-                         numpy_state["has_gauss"], numpy_state["cached_gaussian"]))
+    np.random.set_state(
+        (
+            numpy_state["kind"],
+            numpy_state["keys"].numpy().astype(np.uint32),
+            numpy_state["pos"],
+            numpy_state["has_gauss"],
+            numpy_state["cached_gaussian"],
+        )
+    )
     random.setstate(state["python"])
 
 
-def run_state(args: Args, iteration: int, global_step: int, networks: dict[str, torch.nn.Module],
-              optimizers: dict[str, torch.optim.Optimizer], envs: Any) -> dict[str, Any]:
+def run_state(
+    args: Args,
+    iteration: int,
+    global_step: int,
+    networks: dict[str, torch.nn.Module],
+    optimizers: dict[str, torch.optim.Optimizer],
+    envs: Any,
+) -> dict[str, Any]:
     """The checkpoint after `iteration`: networks, optimizers (GMOM's inner state included), the envs'
     normalisation statistics, the RNG states and the progress (`networks`: `actor`, `critic`;
     `optimizers`: `actor_optimizer`, `critic_optimizer`)."""
@@ -99,8 +136,12 @@ def run_state(args: Args, iteration: int, global_step: int, networks: dict[str, 
     }
 
 
-def restore_run_state(checkpoint: dict[str, Any], networks: dict[str, torch.nn.Module],
-                      optimizers: dict[str, torch.optim.Optimizer], envs: Any) -> tuple[int, int]:
+def restore_run_state(
+    checkpoint: dict[str, Any],
+    networks: dict[str, torch.nn.Module],
+    optimizers: dict[str, torch.optim.Optimizer],
+    envs: Any,
+) -> tuple[int, int]:
     """Load `run_state`'s checkpoint into the run's objects; returns its `(iteration, global_step)`."""
     for name, module in {**networks, **optimizers}.items():
         module.load_state_dict(checkpoint[name])

@@ -9,8 +9,8 @@ corrupt checkpoint, ...) ends with a one-line `<prog>: error: ...` on stderr and
 from __future__ import annotations
 
 import argparse
-import errno
 import dataclasses
+import errno
 import json
 import sys
 import threading
@@ -18,10 +18,9 @@ import time
 from pathlib import Path
 from typing import Any, NoReturn, Optional
 
-from robustgrad.gmom.estimators import ESTIMATORS
-
 import tyro
 
+from robustgrad.gmom.estimators import ESTIMATORS
 from robustgrad.ppo import rundir
 from robustgrad.ppo.config import ALGOS, Args, ConfigError, preset
 
@@ -112,7 +111,8 @@ def _warm_up_kernels() -> None:
     from robustgrad import _kernels
 
     notice = threading.Timer(
-        COMPILE_NOTICE_S, lambda: print("compiling the geometric-median kernels (numba, once per installation, ~20 s)", flush=True)
+        COMPILE_NOTICE_S,
+        lambda: print("compiling the geometric-median kernels (numba, once per installation, ~20 s)", flush=True),
     )
     notice.start()
     try:
@@ -127,8 +127,9 @@ def _check_resumable(run_dir: Path) -> None:
     or continue each point, through `parse_train_args`, and is not affected)."""
     if not (run_dir / rundir.CONFIG).exists():
         state = "does not exist" if not run_dir.exists() else "holds no run"
-        raise rundir.RunDirError(f"--resume: {run_dir} {state}; give the --run-dir of an existing run, or drop "
-                                 f"--resume to start a new one")
+        raise rundir.RunDirError(
+            f"--resume: {run_dir} {state}; give the --run-dir of an existing run, or drop --resume to start a new one"
+        )
 
 
 def _finished(args: Args) -> bool:
@@ -159,8 +160,11 @@ def train_main(argv: Optional[list[str]] = None) -> None:
         from robustgrad.ppo.train import train
 
         if args.resume and _finished(args):
-            print(f"{rundir.resolve_run_dir(args)} is already complete ({args.total_steps // args.steps_per_iteration} "
-                  f"iterations): nothing to resume; give a larger --total-steps to continue it", flush=True)
+            print(
+                f"{rundir.resolve_run_dir(args)} is already complete ({args.total_steps // args.steps_per_iteration} "
+                f"iterations): nothing to resume; give a larger --total-steps to continue it",
+                flush=True,
+            )
             return
 
         if ESTIMATORS[args.aggregator].geometric:
@@ -172,8 +176,11 @@ def train_main(argv: Optional[list[str]] = None) -> None:
     except OSError as exc:
         if exc.errno not in _WRITE_ERRORS:
             raise
-        fail("robustgrad-ppo", f"cannot write {exc.filename or 'the run directory'}: {exc.strerror}. The last "
-                                f"checkpoint is intact: free space (or fix the permissions) and rerun with --resume")
+        fail(
+            "robustgrad-ppo",
+            f"cannot write {exc.filename or 'the run directory'}: {exc.strerror}. The last "
+            f"checkpoint is intact: free space (or fix the permissions) and rerun with --resume",
+        )
     print(f"run directory: {run_dir}", flush=True)
 
 
@@ -204,8 +211,9 @@ def offpolicy_main(argv: Optional[list[str]] = None) -> None:
     written to RUN_DIR/offpolicy.jsonl; prints the stages."""
     parser = argparse.ArgumentParser(prog="robustgrad-offpolicy", description=help_text(offpolicy_main.__doc__))
     parser.add_argument("run_dir", help="run directory trained with --snapshot-every P")
-    parser.add_argument("--iteration", type=int, nargs="+", default=None,
-                        help="probe these snapshot iterations instead of the stages")
+    parser.add_argument(
+        "--iteration", type=int, nargs="+", default=None, help="probe these snapshot iterations instead of the stages"
+    )
     options = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
         import torch

@@ -28,7 +28,16 @@ from typing import Annotated, Any, Literal, Optional, Union
 
 import tyro
 
-from robustgrad.gmom.estimators import BLOCK, DEFAULT_CLIP_FACTOR, ESTIMATORS, GMOM, MEAN, OPTIONS, REFERENCE, options_of
+from robustgrad.gmom.estimators import (
+    BLOCK,
+    DEFAULT_CLIP_FACTOR,
+    ESTIMATORS,
+    GMOM,
+    MEAN,
+    OPTIONS,
+    REFERENCE,
+    options_of,
+)
 
 __all__ = ["ALGOS", "PRESETS", "Args", "ConfigError", "estimator_options", "preset", "validate"]
 
@@ -194,9 +203,21 @@ def validate(args: Args) -> None:
     """Raise `ConfigError` (one line, naming the option and its value) for a configuration that cannot run."""
     if args.algo not in PRESETS:
         raise ConfigError(f"unknown algo {args.algo!r}; choose one of {', '.join(ALGOS)}")
-    positive = ("total_steps", "steps_per_iteration", "num_envs", "num_minibatches", "torch_threads",
-                "probe_every", "value_epochs", "policy_epochs", "learning_rate", "adam_eps",
-                "gmom_blocks", "gmom_max_iter", "gmom_inner_lr")
+    positive = (
+        "total_steps",
+        "steps_per_iteration",
+        "num_envs",
+        "num_minibatches",
+        "torch_threads",
+        "probe_every",
+        "value_epochs",
+        "policy_epochs",
+        "learning_rate",
+        "adam_eps",
+        "gmom_blocks",
+        "gmom_max_iter",
+        "gmom_inner_lr",
+    )
     for name in positive:
         value = getattr(args, name)
         if value <= 0:
@@ -236,10 +257,14 @@ def validate(args: Args) -> None:
             options_of(args.aggregator, {name: given.get(name, OPTIONS[name].default)}, args.gmom_blocks)
         except ValueError as exc:
             flag = _FLAGS.get(name, name).replace("_", "-")
-            raise ConfigError(f"--{flag} {given.get(name)} does not fit --aggregator {args.aggregator}: {exc}") from None
+            raise ConfigError(
+                f"--{flag} {given.get(name)} does not fit --aggregator {args.aggregator}: {exc}"
+            ) from None
     if args.log_std_aggregator == "mean" and kind == MEAN:
-        raise ConfigError("--log-std-aggregator mean sets the log-std apart from a robust --aggregator; with "
-                          "--aggregator mean every parameter already takes the mean")
+        raise ConfigError(
+            "--log-std-aggregator mean sets the log-std apart from a robust --aggregator; with "
+            "--aggregator mean every parameter already takes the mean"
+        )
     if args.snapshot_every < 0:
         raise ConfigError(f"--snapshot-every must be 0 (no snapshots) or positive, got {args.snapshot_every}")
     if any(iteration < 1 for iteration in args.probe_offpolicy_at):

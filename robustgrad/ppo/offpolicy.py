@@ -28,9 +28,9 @@ import numpy as np
 import torch
 
 from robustgrad.ppo import rundir, snapshots
-from robustgrad.ppo.rundir import OFFPOLICY
 from robustgrad.ppo.agent import Actor, Critic
 from robustgrad.ppo.analysis import TailProtocol
+from robustgrad.ppo.rundir import OFFPOLICY
 from robustgrad.ppo.train import Batch, make_optimizer, policy_phase, value_phase
 
 __all__ = ["SMOOTH", "measure_stages", "replay", "stages"]

@@ -28,8 +28,9 @@ DIRECTORY = "snapshots"
 SNAPSHOT_FORMAT = 1
 """Version of the snapshot layout (`snapshot["format"]`)."""
 BATCH_FIELDS = ("obs", "actions", "old_log_prob", "advantages", "values", "returns")
-_KEYS = frozenset({"format", "iteration", "config", "actor", "critic", "actor_optimizer", "critic_optimizer",
-                   "torch_rng", "batch"})
+_KEYS = frozenset(
+    {"format", "iteration", "config", "actor", "critic", "actor_optimizer", "critic_optimizer", "torch_rng", "batch"}
+)
 
 
 class SnapshotError(ValueError):
@@ -49,22 +50,33 @@ def iterations(run_dir: Path) -> list[int]:
     return sorted(int(file.stem.split("_")[1]) for file in directory.glob("iteration_*.pt"))
 
 
-def save(run_dir: Path, iteration: int, args: Args, actor: torch.nn.Module, critic: torch.nn.Module,
-         actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer, batch: Any) -> Path:
+def save(
+    run_dir: Path,
+    iteration: int,
+    args: Args,
+    actor: torch.nn.Module,
+    critic: torch.nn.Module,
+    actor_opt: torch.optim.Optimizer,
+    critic_opt: torch.optim.Optimizer,
+    batch: Any,
+) -> Path:
     """Write the snapshot of `iteration` (atomically) with torch's RNG state as it is now; returns its path."""
     target = path(run_dir, iteration)
     target.parent.mkdir(exist_ok=True)
-    checkpoints.save_checkpoint(target, {
-        "format": SNAPSHOT_FORMAT,
-        "iteration": iteration,
-        "config": rundir.config_to_dict(args),
-        "actor": actor.state_dict(),
-        "critic": critic.state_dict(),
-        "actor_optimizer": actor_opt.state_dict(),
-        "critic_optimizer": critic_opt.state_dict(),
-        "torch_rng": torch.get_rng_state(),
-        "batch": {name: getattr(batch, name) for name in BATCH_FIELDS},
-    })
+    checkpoints.save_checkpoint(
+        target,
+        {
+            "format": SNAPSHOT_FORMAT,
+            "iteration": iteration,
+            "config": rundir.config_to_dict(args),
+            "actor": actor.state_dict(),
+            "critic": critic.state_dict(),
+            "actor_optimizer": actor_opt.state_dict(),
+            "critic_optimizer": critic_opt.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "batch": {name: getattr(batch, name) for name in BATCH_FIELDS},
+        },
+    )
     return target
 
 

@@ -47,8 +47,17 @@ from robustgrad.ppo.config import Args, ConfigError, estimator_options, validate
 from robustgrad.ppo.losses import policy_loss, value_loss
 
 __all__ = [
-    "Batch", "Rollout", "anneal_learning_rate", "bootstrap_values", "collect_rollout", "make_batch", "minibatches",
-    "policy_phase", "resume_seed", "train", "value_phase",
+    "Batch",
+    "Rollout",
+    "anneal_learning_rate",
+    "bootstrap_values",
+    "collect_rollout",
+    "make_batch",
+    "minibatches",
+    "policy_phase",
+    "resume_seed",
+    "train",
+    "value_phase",
 ]
 
 ADV_NORM_EPS = 1e-8
@@ -118,7 +127,7 @@ def minibatches(
     shuffled = [tensor[permutation] for tensor in tensors]
     size = permutation.shape[0] // num_minibatches
     for k in range(num_minibatches):
-        yield tuple(tensor[k * size:(k + 1) * size] for tensor in shuffled)
+        yield tuple(tensor[k * size : (k + 1) * size] for tensor in shuffled)
 
 
 def resume_seed(seed: int, iteration: int) -> int:
@@ -227,8 +236,14 @@ class Batch:
     returns: torch.Tensor
 
 
-def make_batch(args: Args, actor: Actor, critic: Critic, buf: Rollout, next_obs: np.ndarray,
-               advantage_clipping: Optional[AdvantageClipping]) -> tuple[Batch, torch.Tensor]:
+def make_batch(
+    args: Args,
+    actor: Actor,
+    critic: Critic,
+    buf: Rollout,
+    next_obs: np.ndarray,
+    advantage_clipping: Optional[AdvantageClipping],
+) -> tuple[Batch, torch.Tensor]:
     """Step 2: values, GAE advantages (optionally clipped, Sec. 4.1), value targets and log π₀ of the rollout;
     returns the batch and π₀'s means `[N, act_dim]` (for the KL of step 6)."""
     num_steps, num_envs, obs_dim = buf.obs.shape
@@ -245,8 +260,9 @@ def make_batch(args: Args, actor: Actor, critic: Critic, buf: Rollout, next_obs:
     advantages = gae(rewards, values, next_values, terminated, truncated, gamma=args.gamma, lam=args.gae_lambda)
     b_returns = (advantages + values).reshape(batch_size)
     if advantage_clipping is not None:
-        advantages = advantage_clipping(rewards, values, next_values, terminated, truncated,
-                                        gamma=args.gamma, lam=args.gae_lambda)
+        advantages = advantage_clipping(
+            rewards, values, next_values, terminated, truncated, gamma=args.gamma, lam=args.gae_lambda
+        )
     b_advantages = advantages.reshape(batch_size)
     if args.norm_adv:
         b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + ADV_NORM_EPS)
@@ -254,8 +270,9 @@ def make_batch(args: Args, actor: Actor, critic: Critic, buf: Rollout, next_obs:
     return batch, b_means
 
 
-def anneal_learning_rate(args: Args, optimizers: Iterable[torch.optim.Optimizer], iteration: int,
-                         num_iterations: int) -> None:
+def anneal_learning_rate(
+    args: Args, optimizers: Iterable[torch.optim.Optimizer], iteration: int, num_iterations: int
+) -> None:
     """`--anneal-lr`: lr·(1 − (iteration − 1)/iterations) in every parameter group, set before the rollout."""
     lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
     for optimizer in optimizers:
@@ -263,8 +280,9 @@ def anneal_learning_rate(args: Args, optimizers: Iterable[torch.optim.Optimizer]
             group["lr"] = lr
 
 
-def value_phase(args: Args, critic: Critic, optimizer: torch.optim.Optimizer, batch: Batch,
-                prober: TailProtocol) -> list[torch.Tensor]:
+def value_phase(
+    args: Args, critic: Critic, optimizer: torch.optim.Optimizer, batch: Batch, prober: TailProtocol
+) -> list[torch.Tensor]:
     """Steps 3 and 4: `value_epochs × num_minibatches` critic steps, Eq. 3 (or Eq. 4 with value clipping).
 
     The prober's hooks run before epoch 0 (the on-policy probe, App. E: the first minibatch, both networks still
@@ -287,8 +305,9 @@ def value_phase(args: Args, critic: Critic, optimizer: torch.optim.Optimizer, ba
     return losses
 
 
-def policy_phase(args: Args, actor: Actor, optimizer: torch.optim.Optimizer, batch: Batch,
-                 prober: TailProtocol) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+def policy_phase(
+    args: Args, actor: Actor, optimizer: torch.optim.Optimizer, batch: Batch, prober: TailProtocol
+) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     """Step 5: `policy_epochs × num_minibatches` actor steps, Eq. 1, Eq. 2 or the A2C objective.
 
     The prober's hook runs before every step (the off-policy probe, App. E, when due). Returns the steps' mean
@@ -300,15 +319,18 @@ def policy_phase(args: Args, actor: Actor, optimizer: torch.optim.Optimizer, bat
     for epoch in range(args.policy_epochs):
         permutation = torch.randperm(batch.obs.shape[0])
         for k, (mb_obs, mb_actions, mb_old_log_prob, mb_advantages) in enumerate(
-            minibatches(permutation, args.num_minibatches, batch.obs, batch.actions, batch.old_log_prob,
-                        batch.advantages)
+            minibatches(
+                permutation, args.num_minibatches, batch.obs, batch.actions, batch.old_log_prob, batch.advantages
+            )
         ):
-            prober.before_actor_step(epoch * args.num_minibatches + k, mb_obs, mb_actions, mb_old_log_prob,
-                                     mb_advantages)
+            prober.before_actor_step(
+                epoch * args.num_minibatches + k, mb_obs, mb_actions, mb_old_log_prob, mb_advantages
+            )
             means = actor(mb_obs)
             log_prob = gaussian_log_prob(mb_actions, means, actor.log_std)
-            loss, ratio = policy_loss(args, log_prob, mb_old_log_prob, mb_advantages,
-                                      gaussian_entropy(actor.log_std.expand_as(means)))
+            loss, ratio = policy_loss(
+                args, log_prob, mb_old_log_prob, mb_advantages, gaussian_entropy(actor.log_std.expand_as(means))
+            )
             update(args, optimizer, params, loss)
             losses.append(loss.detach().mean())
             if args.ratio_clip is not None:
@@ -359,8 +381,10 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     actor, critic = Actor(obs_dim, act_dim), Critic(obs_dim)
     actor_opt, critic_opt = make_optimizer(args, actor), make_optimizer(args, critic)
-    networks, optimizers = {"actor": actor, "critic": critic}, {"actor_optimizer": actor_opt,
-                                                                  "critic_optimizer": critic_opt}
+    networks, optimizers = (
+        {"actor": actor, "critic": critic},
+        {"actor_optimizer": actor_opt, "critic_optimizer": critic_opt},
+    )
     advantage_clipping = None
     if args.adv_clip_lower is not None:
         advantage_clipping = AdvantageClipping(gae, lower=args.adv_clip_lower)
@@ -410,9 +434,13 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
             # ---- 7. log, checkpoint ----
             wall_s = time.perf_counter() - start
             record = {
-                "iteration": iteration, "global_step": global_step, **episode_statistics(buf),
-                "wall_s": wall_s, "sps": args.steps_per_iteration / wall_s,
-                "approx_kl": float(approx_kl), "learning_rate": actor_opt.param_groups[0]["lr"],
+                "iteration": iteration,
+                "global_step": global_step,
+                **episode_statistics(buf),
+                "wall_s": wall_s,
+                "sps": args.steps_per_iteration / wall_s,
+                "approx_kl": float(approx_kl),
+                "learning_rate": actor_opt.param_groups[0]["lr"],
                 "clip_fraction": float(torch.stack(clip_fractions).mean()) if clip_fractions else None,
                 "losses/policy_loss": float(torch.stack(policy_losses).mean()),
                 "losses/value_loss": float(torch.stack(value_losses).mean()),
@@ -426,8 +454,10 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
                 record["advantages/clip_lower"] = advantage_clipping.last_lower
                 record["advantages/clip_fraction"] = advantage_clipping.last_clip_fraction
             log_iteration(run_dir, writer, record, tails, batch.advantages if prober.on_policy_due else None)
-            checkpoints.save_checkpoint(run_dir / rundir.CHECKPOINT,
-                                   checkpoints.run_state(args, iteration, global_step, networks, optimizers, envs))
+            checkpoints.save_checkpoint(
+                run_dir / rundir.CHECKPOINT,
+                checkpoints.run_state(args, iteration, global_step, networks, optimizers, envs),
+            )
             if progress is not None:
                 progress(record)
     finally:
@@ -441,8 +471,10 @@ def make_envs(args: Args, env_id: str) -> gym.vector.VectorEnv:
     envs = integrations.make_vector_env(env_id, args.num_envs, args.seed, **env_options(args))
     if not isinstance(envs.single_action_space, gym.spaces.Box):
         envs.close()
-        raise ConfigError(f"{args.env} has a {type(envs.single_action_space).__name__} action space; "
-                          "the Gaussian policy needs a continuous (Box) one")
+        raise ConfigError(
+            f"{args.env} has a {type(envs.single_action_space).__name__} action space; "
+            "the Gaussian policy needs a continuous (Box) one"
+        )
     return envs
 
 
@@ -456,15 +488,22 @@ def episode_statistics(buf: Rollout) -> dict[str, Any]:
     }
 
 
-def log_iteration(run_dir: Path, writer: SummaryWriter, record: dict[str, Any], tails: list[dict[str, Any]],
-                  advantages: Optional[torch.Tensor]) -> None:
+def log_iteration(
+    run_dir: Path,
+    writer: SummaryWriter,
+    record: dict[str, Any],
+    tails: list[dict[str, Any]],
+    advantages: Optional[torch.Tensor],
+) -> None:
     """Step 7's logs: the metrics line, the tail records, at probed iterations the batch's (normalised)
     advantages (App. G: histograms of log|Â| by sign), and TensorBoard scalars."""
     rundir.append_jsonl(run_dir / rundir.METRICS, [record])
     rundir.append_jsonl(run_dir / rundir.TAILS, tails)
     if advantages is not None:
-        rundir.append_jsonl(run_dir / rundir.ADVANTAGES, [
-            {"iteration": record["iteration"], "advantages": [round(a, 4) for a in advantages.tolist()]}])
+        rundir.append_jsonl(
+            run_dir / rundir.ADVANTAGES,
+            [{"iteration": record["iteration"], "advantages": [round(a, 4) for a in advantages.tolist()]}],
+        )
     for key, value in record.items():
         if value is not None and key != "iteration":
             writer.add_scalar(key if "/" in key else f"charts/{key}", value, record["global_step"])

@@ -55,8 +55,6 @@ ParamSource = Union[nn.Module, Tensor, Iterable[Tensor]]
 ModelSpec = Union[ParamSource, Mapping[str, ParamSource]]
 
 
-
-
 class GradientTailProbe:
     r"""Per-sample gradients of a model and their heavy-tail statistics (Garg et al. 2021, Sec. 3, App. B, D, F).
 
@@ -165,8 +163,9 @@ class GradientTailProbe:
         self.log = ProbeLog(writer, tag_prefix)
         sources = list(model.values()) if isinstance(model, Mapping) else [model]
         modules = sources if all(isinstance(m, nn.Module) for m in sources) else None  # else a global hook
-        self._engine = GroupGradients([p for params in self.groups.values() for p in params], exact=exact,
-                                      modules=modules)
+        self._engine = GroupGradients(
+            [p for params in self.groups.values() for p in params], exact=exact, modules=modules
+        )
         self._generator = None if seed is None else torch.Generator().manual_seed(seed)
         self.schedule = Schedule(self._set_recording)
 
@@ -261,8 +260,10 @@ class GradientTailProbe:
         values = {k: v.to(loss.device) for k, v in self._check_scalars(scalars, n).items()}
         record_tags = check_tags(tags)
         if max_grad_norm is not None and not (
-            isinstance(max_grad_norm, (int, float)) and not isinstance(max_grad_norm, bool)
-            and math.isfinite(max_grad_norm) and max_grad_norm > 0
+            isinstance(max_grad_norm, (int, float))
+            and not isinstance(max_grad_norm, bool)
+            and math.isfinite(max_grad_norm)
+            and max_grad_norm > 0
         ):
             raise ValueError(f"max_grad_norm must be a finite number > 0 or None, got {max_grad_norm!r}")
         full = self.full if full is None else full

@@ -107,8 +107,6 @@ class TailReport:
         )
 
 
-
-
 def _masked_kurtoses(x: Tensor, mask: Tensor) -> Tensor:
     r"""$\kappa^{1/4}$ (Sec. 2.1) of the masked entries of every column, in one vectorised pass.
 
@@ -147,12 +145,15 @@ def _is_prime(n: int) -> bool:
 def _alpha(norms: Tensor) -> Optional[float]:
     """Alpha-index (App. B) of finite float64 norms, `None` if they are constant; a prime N drops the last sample."""
     g = norms[:-1] if _is_prime(norms.shape[0]) else norms
-    alpha = tail_index.raw_alpha_index(g, tail_index.largest_divisor_up_to_sqrt(g.shape[0]), 0, "median")  # None: constant
+    alpha = tail_index.raw_alpha_index(
+        g, tail_index.largest_divisor_up_to_sqrt(g.shape[0]), 0, "median"
+    )  # None: constant
     return None if alpha is None else _optional(float(alpha))
 
 
-def fraction_from_gram(gram: Optional[Tensor], n_directions: int, level: float,
-                       generator: Optional[torch.Generator]) -> Optional[float]:
+def fraction_from_gram(
+    gram: Optional[Tensor], n_directions: int, level: float, generator: Optional[torch.Generator]
+) -> Optional[float]:
     """[`tails.gaussian_fraction_gram`][robustgrad.tails.gaussianity.gaussian_fraction_gram] of the `[N, N]` Gram matrix; `None` when not requested,
     N < 8, or all per-sample gradients are identical (a constant Gram matrix)."""
     if gram is None or gram.shape[0] < MIN_GAUSSIAN_FRACTION:

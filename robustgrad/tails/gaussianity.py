@@ -9,7 +9,18 @@ from typing import Optional
 import numpy as np
 import torch
 
-from robustgrad.tails._inputs import ArrayLike, _AD_ASYMPTOTIC_CRITICAL, _DIRECT_LOG_NDTR_MAX_N, _MIN_N_ANDERSON_DARLING, _as_float64, _check_int, _check_sample_size, _normalize_dim, _raise_if_constant, _unit_scale
+from robustgrad.tails._inputs import (
+    _AD_ASYMPTOTIC_CRITICAL,
+    _DIRECT_LOG_NDTR_MAX_N,
+    _MIN_N_ANDERSON_DARLING,
+    ArrayLike,
+    _as_float64,
+    _check_int,
+    _check_sample_size,
+    _normalize_dim,
+    _raise_if_constant,
+    _unit_scale,
+)
 
 
 def _anderson_darling(x: torch.Tensor, dim: int, fn: str) -> torch.Tensor:
@@ -197,8 +208,6 @@ def gaussian_fraction(
     x = _unit_scale(x)  # one overall factor keeps the projections proportional (A^2 is scale-free), avoids overflow
     projections = (x - x.mean(0, keepdim=True)) @ directions  # [N, M]
     return float((_anderson_darling(projections, 0, fn) < critical).double().mean())
-
-
 
 
 def gaussian_fraction_gram(

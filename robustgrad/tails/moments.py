@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import torch
 
-from robustgrad.tails._inputs import ArrayLike, _MIN_N_KURTOSIS, _as_float64, _check_not_constant, _check_sample_size, _normalize_dim, _unit_scale
+from robustgrad.tails._inputs import (
+    _MIN_N_KURTOSIS,
+    ArrayLike,
+    _as_float64,
+    _check_not_constant,
+    _check_sample_size,
+    _normalize_dim,
+    _unit_scale,
+)
 
 
 def kurtosis(x: ArrayLike, dim: int = 0, root: bool = True) -> torch.Tensor:

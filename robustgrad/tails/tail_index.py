@@ -7,7 +7,18 @@ from typing import Literal, Optional
 
 import torch
 
-from robustgrad.tails._inputs import ArrayLike, _CENTERS, _MIN_N_ALPHA_INDEX, _MIN_N_HILL, _as_float64, _check_int, _check_not_constant, _check_sample_size, _normalize_dim, _unit_scale
+from robustgrad.tails._inputs import (
+    _CENTERS,
+    _MIN_N_ALPHA_INDEX,
+    _MIN_N_HILL,
+    ArrayLike,
+    _as_float64,
+    _check_int,
+    _check_not_constant,
+    _check_sample_size,
+    _normalize_dim,
+    _unit_scale,
+)
 
 
 def largest_divisor_up_to_sqrt(n: int) -> int:
@@ -117,7 +128,9 @@ def alpha_index(
     return alpha
 
 
-def raw_alpha_index(x: torch.Tensor, k1: int, dim: int, center: Literal["median", "mean", None]) -> Optional[torch.Tensor]:
+def raw_alpha_index(
+    x: torch.Tensor, k1: int, dim: int, center: Literal["median", "mean", None]
+) -> Optional[torch.Tensor]:
     """[`alpha_index`][robustgrad.tails.tail_index.alpha_index] of a sample already validated (float64, finite, `k1` divides N); `None` when
     every block sum is exactly zero (as for a constant sample)."""
     n = x.shape[dim]
@@ -134,8 +147,6 @@ def raw_alpha_index(x: torch.Tensor, k1: int, dim: int, center: Literal["median"
     if not bool(count_y.all()):
         return None
     return math.log(k1) / (mean_log_y - mean_log_x)
-
-
 
 
 def hill(x: ArrayLike, k: Optional[int] = None, dim: int = 0) -> torch.Tensor:

@@ -12,12 +12,13 @@ wrongly. Every patched file gets `GYMNASIUM_1_EDITS` (the three changes that Cle
 Gymnasium 1.x) and keeps the update *per sample* before its means (`PER_SAMPLE_EDITS`, which also makes
 `--no-clip-vloss` work: the per-sample value loss of both branches). Then:
 
-- `--probe`: a [`GradientTailProbe`][robustgrad.probe.probe.GradientTailProbe] of actor and critic, measured on the first minibatch of the
-  first epoch of iterations 1, 11, 21, ... (App. E; `--probe-every`), before the step (its statistics to
-  TensorBoard, `tails/`);
-- `--gmom`: the optimizer becomes a [`GMOMOptimizer`][robustgrad.gmom.optimizer.GMOMOptimizer] (actor and critic in their own groups: two
-  medians; per-block SGD with lr 1, Adam outside), every group's lr annealed (CleanRL sets group 0's only), and the
-  step takes the per-sample loss; CleanRL's gradient-norm clip stays, on the median, before Adam's step;
+- `--probe`: a [`GradientTailProbe`][robustgrad.probe.probe.GradientTailProbe] of actor and critic, measured on the
+  first minibatch of the first epoch of iterations 1, 11, 21, ... (App. E; `--probe-every`), before the step (its
+  statistics to TensorBoard, `tails/`);
+- `--gmom`: the optimizer becomes a [`GMOMOptimizer`][robustgrad.gmom.optimizer.GMOMOptimizer] (actor and critic in
+  their own groups: two medians; per-block SGD with lr 1, Adam outside), every group's lr annealed (CleanRL sets group
+  0's only), and the step takes the per-sample loss; CleanRL's gradient-norm clip stays, on the median, before Adam's
+  step;
 - `--no-clip` (with `--gmom`): Robust-PPO-NoClip (Sec. 5): no ratio clip, no value clip, no gradient-norm clip,
   and Table 1's learning rate 8e-5, as the patched script's defaults (its `--help` says so).
 
@@ -57,7 +58,8 @@ GYMNASIUM_1_EDITS: tuple[Edit, ...] = (
     ),
     # 2. the vector env resets an env in the step that ends its episode (1.x defaults to the next step)
     (
-        "        [make_env(args.env_id, i, args.capture_video, run_name, args.gamma) for i in range(args.num_envs)]\n    )",
+        "        [make_env(args.env_id, i, args.capture_video, run_name, args.gamma) for i in range(args.num_envs)]\n"
+        "    )",
         "        [make_env(args.env_id, i, args.capture_video, run_name, args.gamma) for i in range(args.num_envs)],\n"
         "        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,\n    )",
     ),
@@ -140,7 +142,8 @@ GMOM_EDITS: tuple[Edit, ...] = (
         "    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)\n",
         "    import functools\n\n"
         "    from robustgrad import GMOMOptimizer\n\n"
-        "    optimizer = GMOMOptimizer(  # Block-GMOM (Sec. 5, Alg. 1): a median of the actor's and one of the critic's\n"
+        "    optimizer = GMOMOptimizer(  # Block-GMOM (Sec. 5, Alg. 1): "
+        "a median of the actor's and one of the critic's\n"
         '        optim.Adam([{"params": [*agent.actor_mean.parameters(), agent.actor_logstd]},\n'
         '                    {"params": agent.critic.parameters()}], lr=args.learning_rate, eps=1e-5),\n'
         "        num_blocks=args.gmom_blocks, inner=functools.partial(optim.SGD, lr=1.0), modules=agent,\n"
@@ -170,11 +173,13 @@ GMOM_EDITS: tuple[Edit, ...] = (
 NO_CLIP_EDITS: tuple[Edit, ...] = (
     (
         '    learning_rate: float = 3e-4\n    """the learning rate of the optimizer"""\n',
-        '    learning_rate: float = 8e-5\n    """the learning rate of the optimizer (Robust-PPO-NoClip: Table 1\'s 8e-5)"""\n',
+        "    learning_rate: float = 8e-5\n"
+        '    """the learning rate of the optimizer (Robust-PPO-NoClip: Table 1\'s 8e-5)"""\n',
     ),
     (
         '    clip_coef: float = 0.2\n    """the surrogate clipping coefficient"""\n',
-        '    clip_coef: float = 0.2\n    """the value clip\'s range with --clip-vloss (Robust-PPO-NoClip clips no ratio)"""\n',
+        "    clip_coef: float = 0.2\n"
+        '    """the value clip\'s range with --clip-vloss (Robust-PPO-NoClip clips no ratio)"""\n',
     ),
     ("    clip_vloss: bool = True\n", "    clip_vloss: bool = False  # Robust-PPO-NoClip: no value clip (Eq. 3)\n"),
     ('    max_grad_norm: float = 0.5\n    """the maximum norm for the gradient clipping"""\n', ""),
@@ -265,7 +270,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         patched = patch(source, probe=options.probe, gmom=options.gmom, no_clip=options.no_clip)
     except UnicodeDecodeError as exc:
         print(
-            f"python -m integrations.cleanrl: error: {options.file} is not UTF-8 text (byte {exc.object[exc.start]:#04x} "
+            f"python -m integrations.cleanrl: error: {options.file} is not UTF-8 text "
+            f"(byte {exc.object[exc.start]:#04x} "
             f"at offset {exc.start}): give a copy of CleanRL's ppo_continuous_action.py",
             file=sys.stderr,
         )

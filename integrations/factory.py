@@ -37,7 +37,7 @@ from __future__ import annotations
 import functools
 import logging
 import warnings
-from typing import Any, Optional
+from typing import Any, Optional, cast
 
 import gymnasium as gym
 import numpy as np
@@ -187,7 +187,8 @@ def make_env(
         if obs_clip is not None:
             env = ClipObservation(env, obs_clip)
     elif env.observation_space.dtype != np.float32:
-        env = TransformObservation(env, _to_float32, _float32_box(env.observation_space))
+        box = cast(gym.spaces.Box, env.observation_space)  # a Box: flattened above otherwise
+        env = TransformObservation(env, _to_float32, _float32_box(box))
     if normalize_reward:
         reward_normalizer = NormalizeReward(env, gamma=gamma)
         reward_normalizer.return_rms = IncrementalRunningMeanStd.from_stats(reward_normalizer.return_rms)

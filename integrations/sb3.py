@@ -3,18 +3,18 @@
 Needs the checkout's `sb3` extra (`pip install -e ".[sb3]"` in it: `stable-baselines3>=2.4`, which runs on
 Gymnasium 1.x).
 
-[`GradientTailCallback`][integrations.sb3.GradientTailCallback] measures, every `every` rollouts, the per-sample gradients of SB3's own loss terms on
-a minibatch of the rollout just collected (the policy-gradient term `-min(Â ρ, Â clip(ρ))` and the entropy term
-for the actor, the value term for the critic), twice: with the policy that collected it (on-policy, ρ = 1; the
-advantage `Â`, normalised as SB3 does, as scalar) and, after SB3's `train()`, with the trained policy
-(off-policy; `Â` and the ratio `ρ` as scalars), each split by sign. The statistics go to SB3's logger for its
-next dump (`tails/on-policy/actor/kurtosis`, ...: its CSV and TensorBoard show them) and optionally to a JSONL
+[`GradientTailCallback`][integrations.sb3.GradientTailCallback] measures, every `every` rollouts, the per-sample
+gradients of SB3's own loss terms on a minibatch of the rollout just collected (the policy-gradient term
+`-min(Â ρ, Â clip(ρ))` and the entropy term for the actor, the value term for the critic), twice: with the policy that
+collected it (on-policy, ρ = 1; the advantage `Â`, normalised as SB3 does, as scalar) and, after SB3's `train()`, with
+the trained policy (off-policy; `Â` and the ratio `ρ` as scalars), each split by sign. The statistics go to SB3's logger
+for its next dump (`tails/on-policy/actor/kurtosis`, ...: its CSV and TensorBoard show them) and optionally to a JSONL
 file.
 Training does not change: the probe reads no global RNG and writes no `.grad`.
 
-[`RobustPPO`][integrations.sb3.RobustPPO] is SB3's PPO with each minibatch step aggregated by Block-GMOM (Sec. 5, Alg. 1) through
-[`GMOMOptimizer`][robustgrad.gmom.optimizer.GMOMOptimizer], on the per-sample loss whose mean is SB3's loss; SB3's clips are off by default
-(Robust-PPO-NoClip) and come back with its own arguments. Everything else is SB3's.
+[`RobustPPO`][integrations.sb3.RobustPPO] is SB3's PPO with each minibatch step aggregated by Block-GMOM (Sec. 5,
+Alg. 1) through [`GMOMOptimizer`][robustgrad.gmom.optimizer.GMOMOptimizer], on the per-sample loss whose mean is SB3's
+loss; SB3's clips are off by default (Robust-PPO-NoClip) and come back with its own arguments. Everything else is SB3's.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import inspect
 import json
 import math
 from pathlib import Path
-from typing import Any, Literal, NamedTuple, Optional, Union
+from typing import Any, Callable, Literal, NamedTuple, Optional, Union, cast
 
 import gymnasium as gym
 import numpy as np
@@ -42,7 +42,7 @@ from stable_baselines3.common.utils import explained_variance
 from robustgrad.gmom import RobustOptimizer
 from robustgrad.gmom.estimators import BLOCK, DEFAULT_CLIP_FACTOR, GMOM, OPTIONS, check_estimator
 from robustgrad.gmom.inner import InnerFactory
-from robustgrad.probe import GradientTailProbe
+from robustgrad.probe import GradientTailProbe, TailReport
 
 __all__ = [
     "GradientTailCallback",
@@ -218,7 +218,8 @@ class GradientTailCallback(BaseCallback):
     def _on_rollout_end(self) -> None:
         self._rollouts += 1
         if (self._rollouts - 1) % self.every == 0:
-            self._pending = rollout_minibatch(self.model.rollout_buffer, self.batch_size, self._rng)
+            model = cast(OnPolicyAlgorithm, self.model)  # _init_callback checked it
+            self._pending = rollout_minibatch(model.rollout_buffer, self.batch_size, self._rng)
             self._measure(self._pending, "on-policy")
 
     def _on_rollout_start(self) -> None:  # after the previous rollout's train()
@@ -233,7 +234,7 @@ class GradientTailCallback(BaseCallback):
             self._measure(data, "off-policy")
 
     def _measure(self, data: RolloutBufferSamples, phase: str) -> None:
-        model = self.model
+        model = cast(OnPolicyAlgorithm, self.model)  # _init_callback checked it
         progress = model._current_progress_remaining
         clip_range = getattr(model, "clip_range", None)
         clip = None if clip_range is None else float(clip_range(progress))
@@ -251,7 +252,7 @@ class GradientTailCallback(BaseCallback):
         finally:
             probe.close()
         values = {}
-        for network, report in reports.items():
+        for network, report in cast(dict[str, TailReport], reports).items():  # a probe of a mapping: a dict
             record = {
                 "timesteps": self.num_timesteps,
                 "rollout": self._rollouts,
@@ -284,11 +285,11 @@ class RobustPPO(PPO):
     """SB3's PPO with a robust estimator in place of the minibatch mean (Garg et al. 2021, Sec. 5: Robust-PPO-NoClip).
 
     Each minibatch step hands the per-sample loss `policy + ent_coef * entropy + vf_coef * value` (whose mean is
-    SB3's loss) to a [`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer] around the policy's own optimizer: by default Block-GMOM
-    (`num_blocks` block means, plain SGD per block, the geometric median, then SB3's Adam). The paper drops PPO's
-    three clips for it, so `clip_range`, `clip_range_vf` and `max_grad_norm` default to None (off), and the
-    learning rate defaults to Table 1's 8e-5 (SB3's 3e-4 is PPO's, with its clips); pass SB3's values to turn them
-    back on (the gradient-norm clip then clips the estimate). `gmom=False` is SB3's PPO with those clips optional.
+    SB3's loss) to a [`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer] around the policy's own optimizer:
+    by default Block-GMOM (`num_blocks` block means, plain SGD per block, the geometric median, then SB3's Adam). The
+    paper drops PPO's three clips for it, so `clip_range`, `clip_range_vf` and `max_grad_norm` default to None (off),
+    and the learning rate defaults to Table 1's 8e-5 (SB3's 3e-4 is PPO's, with its clips); pass SB3's values to turn
+    them back on (the gradient-norm clip then clips the estimate). `gmom=False` is SB3's PPO with those clips optional.
     Other arguments are SB3's PPO's, in its order (`RobustPPO("MlpPolicy", env, 1e-4, 2048)` binds as SB3's PPO
     does), and keep SB3's defaults, `vf_coef=0.5` among them: Table 1's 2.0 is for separate actor and critic
     optimizers, and with SB3's separate actor and critic networks under one Adam the coefficient only scales the
@@ -404,7 +405,8 @@ class RobustPPO(PPO):
                 )
         policy = self.policy
         groups = actor_critic_parameters(policy) if self.scope == "group" else {"all": list(policy.parameters())}
-        outer = policy.optimizer_class(
+        # SB3 types optimizer_class as type[Optimizer], whose base __init__ has no lr; its subclasses take one
+        outer = policy.optimizer_class(  # type: ignore[call-arg]
             [{"params": params} for params in groups.values()], lr=self.lr_schedule(1), **policy.optimizer_kwargs
         )
         if math.isfinite(self.max_grad_norm):  # SB3's clip, on the estimate the outer optimizer is about to apply
@@ -429,24 +431,30 @@ class RobustPPO(PPO):
         """SB3's state dicts, the optimizer's as SB3's PPO writes it (class docstring)."""
         params = super().get_parameters()
         if self.gmom:
+            optimizer = cast(RobustOptimizer, self.policy.optimizer)  # _setup_model's, with gmom
             params["policy.optimizer"] = _as_sb3_state(
-                self.policy.optimizer, list(self.policy.parameters()), params["policy.optimizer"]
+                optimizer, list(self.policy.parameters()), params["policy.optimizer"]
             )
         return params
 
     def set_parameters(
         self, load_path_or_dict: Union[str, dict], exact_match: bool = True, device: Union[torch.device, str] = "auto"
     ) -> None:
-        """SB3's `set_parameters`, reading the optimizer's state as [`get_parameters`][integrations.sb3.RobustPPO.get_parameters] writes it (or as a
-        robust optimizer's own `state_dict`)."""
+        """SB3's `set_parameters`, reading the optimizer's state as
+        [`get_parameters`][integrations.sb3.RobustPPO.get_parameters] writes it (or as a robust optimizer's own
+        `state_dict`)."""
         params = load_path_or_dict
         if not isinstance(params, dict):
-            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+            _, params, _ = load_from_zip_file(params, device=device, load_data=False)
         state = params.get("policy.optimizer")
         if self.gmom and state is not None and "outer" not in state:
+            optimizer = cast(RobustOptimizer, self.policy.optimizer)  # _setup_model's, with gmom
             params = {
                 **params,
-                "policy.optimizer": _from_sb3_state(self.policy.optimizer, state, list(self.policy.parameters())),
+                # SB3 types the loaded state dicts as tensors; the optimizer's is a dict
+                "policy.optimizer": _from_sb3_state(
+                    optimizer, cast(dict[str, Any], state), list(self.policy.parameters())
+                ),
             }
         super().set_parameters(params, exact_match=exact_match, device=device)
 
@@ -455,9 +463,12 @@ class RobustPPO(PPO):
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         progress = self._current_progress_remaining
-        clip = float(self.clip_range(progress))
+        # SB3 types the clip ranges as floats or schedules: _setup_model made them schedules
+        clip_range = cast(Callable[[float], float], self.clip_range)
+        clip_range_vf = cast(Optional[Callable[[float], float]], self.clip_range_vf)
+        clip: Optional[float] = float(clip_range(progress))
         clip = None if clip == float("inf") else clip
-        clip_vf = None if self.clip_range_vf is None else float(self.clip_range_vf(progress))
+        clip_vf = None if clip_range_vf is None else float(clip_range_vf(progress))
         logs: dict[str, list[float]] = {
             "entropy_loss": [],
             "policy_gradient_loss": [],
@@ -465,7 +476,7 @@ class RobustPPO(PPO):
             "clip_fraction": [],
         }
         for _ in range(self.n_epochs):
-            kls: list[float] = []
+            kls: list[np.ndarray] = []  # 0-d arrays, as SB3's PPO keeps them
             stop = False
             for data in self.rollout_buffer.get(self.batch_size):
                 terms = loss_terms(self, data, clip, clip_vf)
@@ -494,7 +505,7 @@ class RobustPPO(PPO):
         optimizer = self.policy.optimizer
         optimizer.zero_grad()
         if self.gmom:
-            optimizer.backward(terms.total(self.ent_coef, self.vf_coef))
+            cast(RobustOptimizer, optimizer).backward(terms.total(self.ent_coef, self.vf_coef))
         else:
             loss.backward()
             if math.isfinite(self.max_grad_norm):
@@ -504,7 +515,7 @@ class RobustPPO(PPO):
     def _log(
         self,
         logs: dict[str, list[float]],
-        kls: list[float],
+        kls: list[np.ndarray],
         loss: torch.Tensor,
         clip: Optional[float],
         clip_vf: Optional[float],

@@ -2,12 +2,12 @@
 
 Three pieces:
 
-- [`gae`][robustgrad.advantages.gae] computes GAE(γ, λ) advantages over a time-major rollout, bootstrapping at truncations and
-  not at terminations.
-- [`clip_advantages`][robustgrad.advantages.clip_advantages] clamps advantages to fixed bounds or to a robust automatic threshold
-  (`auto_threshold`).
-- [`AdvantageClipping`][robustgrad.advantages.AdvantageClipping] wraps any advantage estimator and clips what it returns. That is its
-  only job.
+- [`gae`][robustgrad.advantages.gae] computes GAE(γ, λ) advantages over a time-major rollout, bootstrapping at
+  truncations and not at terminations.
+- [`clip_advantages`][robustgrad.advantages.clip_advantages] clamps advantages to fixed bounds or to a robust automatic
+  threshold (`auto_threshold`).
+- [`AdvantageClipping`][robustgrad.advantages.AdvantageClipping] wraps any advantage estimator and clips what it
+  returns. That is its only job.
 
 The paper finds that on-policy heavy tails in PPO's gradients come from the advantages, mostly
 from the negative ones (Sec. 3, App. G). Clipping the negative advantages at a threshold tuned
@@ -167,7 +167,7 @@ def gae(
 def _check_unit_interval(name: str, x: Any) -> None:
     if isinstance(x, bool) or not isinstance(x, numbers.Real):
         raise TypeError(f"{name} must be a real number in [0, 1], got {x!r} of type {type(x).__name__}")
-    if not 0.0 <= x <= 1.0:
+    if not 0.0 <= x <= 1.0:  # type: ignore[operator]  # typeshed's numbers.Real lacks float's reflected <=
         raise ValueError(f"{name} must be in [0, 1], got {x}")
 
 
@@ -356,7 +356,8 @@ def _check_advantages(adv: Any) -> None:
 
 
 class AdvantageClipping:
-    """Wraps an advantage estimator and clamps what it returns, like [`clip_advantages`][robustgrad.advantages.clip_advantages].
+    """Wraps an advantage estimator and clamps what it returns, like
+    [`clip_advantages`][robustgrad.advantages.clip_advantages].
 
     The wrapper has one job, clipping. It calls `estimator(*args, **kwargs)` unchanged and
     clamps the result. With the default `lower="auto"` it follows the paper's recipe (Sec. 4.1),

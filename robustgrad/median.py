@@ -5,9 +5,9 @@ Two functions compute it:
 
 * `weiszfeld` is the textbook loop on the full `D`-dimensional vectors, a fixed number of iterations.
   It is the reference that the fast path is tested against, and the benchmark baseline.
-* [`geometric_median`][robustgrad.median.geometric_median] iterates in the (at most `b - 1`)-dimensional span of the centred points, whose
-  coordinates follow from their `b x b` Gram matrix. After one `O(b^2 D)` pass, each iteration costs
-  `O(b^3)`, however large `D` is. Each iteration takes Newton's step on the objective when that lowers it,
+* [`geometric_median`][robustgrad.median.geometric_median] iterates in the (at most `b - 1`)-dimensional span of the
+  centred points, whose coordinates follow from their `b x b` Gram matrix. After one `O(b^2 D)` pass, each iteration
+  costs `O(b^3)`, however large `D` is. Each iteration takes Newton's step on the objective when that lowers it,
   else Weiszfeld's step, so it converges quadratically where Weiszfeld crawls; it stops when the step gets
   small. Medians at data points get the optimality test of Vardi & Zhang (2000), first at the most
   central data point, later wherever Newton's step fails or an iterate lands on one: they come back exactly.
@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from numbers import Integral, Real
-from typing import Literal, NamedTuple, overload
+from typing import Literal, NamedTuple, TypedDict, overload
 
 import numpy as np
 import torch
@@ -37,6 +37,12 @@ Weights = torch.Tensor | Sequence[float] | np.ndarray
 DEFAULT_TOL = 1e-7
 #: Distances below ``eps * s`` count as zero, where ``s = max_i ||x_i - mean||`` is the spread of the points.
 DEFAULT_EPS = 1e-7
+
+
+class Tolerance(TypedDict, total=False):
+    """The keyword `tol` of the medians as a caller passes it on: given, or left out for the default."""
+
+    tol: float
 
 
 class GeometricMedianInfo(NamedTuple):
@@ -64,8 +70,8 @@ def weiszfeld(
 ) -> torch.Tensor:
     r"""Weiszfeld's algorithm as printed: `max_iter` steps on the full vectors, with no early stop.
 
-    The reference implementation (and benchmark baseline) for [`geometric_median`][robustgrad.median.geometric_median]. It starts at the
-    weighted mean and repeats
+    The reference implementation (and benchmark baseline) for [`geometric_median`][robustgrad.median.geometric_median].
+    It starts at the weighted mean and repeats
 
     $$
     d_j = \max(\lVert \mu - \mu_j \rVert_2,\ \epsilon s), \qquad
@@ -75,8 +81,9 @@ def weiszfeld(
     where $\mu_j$ are the `points`, $w_j$ the `weights` and
     $s = \max_j \lVert \mu_j - \bar\mu \rVert_2$ the spread around the weighted mean $\bar\mu$.
     Distances are floored at $\epsilon s$, so an iterate on a data point gives no division by zero.
-    Near a point that is not the median, the floor slows the iteration down; [`geometric_median`][robustgrad.median.geometric_median]
-    handles that case properly. Each iteration costs `O(b D)` and runs in the input dtype.
+    Near a point that is not the median, the floor slows the iteration down;
+    [`geometric_median`][robustgrad.median.geometric_median] handles that case properly. Each iteration costs `O(b D)`
+    and runs in the input dtype.
 
     Args:
         points: `(b, D)` tensor, or `(b, *shape)`, or a list/tuple of `b` tensors of the same shape.
@@ -330,7 +337,8 @@ def geometric_median_weights(
         gram: `(b, b)` symmetric positive semi-definite Gram matrix (any device; read once on the host).
         weights: Optional `(b,)` non-negative point weights, not all zero.
         max_iter: iterations at most.
-        tol: Relative step-size tolerance (the stopping rule of [`geometric_median`][robustgrad.median.geometric_median]).
+        tol: Relative step-size tolerance (the stopping rule of
+            [`geometric_median`][robustgrad.median.geometric_median]).
         eps: Relative distance floor, in (0, 1).
 
     Returns:

@@ -36,7 +36,7 @@ def _onpolicy_curve(runs: Sequence[Run], network: str, key: str) -> Optional[np.
 
 
 def _onpolicy(runs: Sequence[Run], network: str, key: str) -> str:
-    """ "a → b": the on-policy statistic's mean over runs, first WINDOW probes → last WINDOW probes."""
+    """The on-policy statistic's mean over runs as "a → b": first WINDOW probes → last WINDOW probes."""
     curve = _onpolicy_curve(runs, network, key)
     if curve is None:
         return "n/a"

@@ -132,7 +132,7 @@ def fig1_onpolicy(runs: Sequence[Run], statistic: str = "kurtosis") -> Any:
     return fig
 
 
-_STAGE_ORDER = {"init": 0, "half": 1, "max": 2}
+_STAGE_ORDER: dict[Optional[str], int] = {"init": 0, "half": 1, "max": 2}
 
 
 def _stage(record: dict[str, Any]) -> str:
@@ -360,7 +360,7 @@ def random_returns(env_id: str, episodes: int = 10, seed: int = 0) -> float:
     return float(np.mean(totals))
 
 
-def _window(values: Sequence[float], first: bool, size: int) -> float:
+def _window(values: Sequence[float] | np.ndarray, first: bool, size: int) -> float:
     chosen = values[:size] if first else values[-size:]
     return float(np.mean(chosen)) if len(chosen) else float("nan")
 

@@ -111,7 +111,8 @@ def _rows(columns: dict[str, list[Any]]) -> list[dict[str, Any]]:
 
 def advantage_histograms(records: list[dict[str, Any]]) -> dict[str, Any]:
     """Counts of log|Â| by sign over `HISTOGRAM_EDGES`, per record of advantages.jsonl (App. G)."""
-    neg, pos = [], []
+    neg: list[list[int]] = []
+    pos: list[list[int]] = []
     for record in records:
         adv = np.asarray(record["advantages"], dtype=np.float64)
         for sign, out in ((adv < 0, neg), (adv > 0, pos)):
@@ -136,7 +137,7 @@ def _code() -> dict[str, Any]:
         )
     except (OSError, subprocess.SubprocessError):
         commit = None
-    versions = {}
+    versions: dict[str, Optional[str]] = {}
     for package in _PACKAGES:
         try:
             versions[package.replace("-", "_")] = metadata.version(package)
@@ -199,7 +200,7 @@ FINAL = 10
 iterations (`final_return`); a final score likewise of its normalised curve."""
 
 
-def tail_mean(values: Sequence[float], last: int = FINAL) -> float:
+def tail_mean(values: Sequence[float] | np.ndarray, last: int = FINAL) -> float:
     """The mean of the finite values among the last `last` (NaN if none is finite)."""
     tail = np.asarray(values, dtype=np.float64)[-last:]
     return float(np.nanmean(tail)) if np.isfinite(tail).any() else float("nan")
@@ -267,7 +268,8 @@ class Run:
 
     @property
     def custom(self) -> bool:
-        """Whether the run departs from its preset's aggregator or optimiser settings (Table 1 as the preset sets it)."""
+        """Whether the run departs from its preset's aggregator or optimiser settings (Table 1 as the preset sets
+        it)."""
         return self.custom_aggregator or bool(self.custom_settings)
 
     @property

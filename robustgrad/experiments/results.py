@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 from robustgrad.experiments import claims, figures, paper, records, tamed
 from robustgrad.experiments import tables as run_tables
@@ -42,7 +42,7 @@ ROW_FILES = (tamed.MECHANISM, tamed.REPLAYS, paper.ADAM_EPS)
 
 
 def tables(
-    runs: Sequence[Run], random: dict[str, float], rows: Optional[dict[str, Sequence[dict[str, Any]]]] = None
+    runs: Sequence[Run], random: dict[str, float], rows: Optional[Mapping[str, Sequence[dict[str, Any]]]] = None
 ) -> dict[str, str]:
     """Every table of `TABLES` as Markdown (`rows`: the store's `ROW_FILES`, name → rows)."""
     data = Runs(runs, random, rows)

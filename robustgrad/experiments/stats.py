@@ -74,7 +74,8 @@ def _rliable() -> tuple[Any, Any]:
         from rliable import library, metrics
     except ImportError as exc:
         raise ImportError(
-            f"the run statistics need rliable ({exc}): install the checkout's analysis extra, pip install -e '.[analysis]' in it"
+            f"the run statistics need rliable ({exc}): install the checkout's analysis extra, "
+            "pip install -e '.[analysis]' in it"
         ) from None
     return library, metrics
 
@@ -254,7 +255,9 @@ def mean_curve(
     smooth = min(smooth, len(xs))  # a run shorter than the window: one point, the mean of all it has
     if smooth > 1:
         kernel = np.ones(smooth) / smooth
-        table = np.stack([np.convolve(np.nan_to_num(r, nan=np.nanmean(r)), kernel, mode="valid") for r in table])
+        # numpy's stubs type nanmean's float64 as a `floating`, not the float that nan= takes
+        filled = [np.nan_to_num(r, nan=np.nanmean(r)) for r in table]  # type: ignore[call-overload]
+        table = np.stack([np.convolve(r, kernel, mode="valid") for r in filled])
         stride = max(1, smooth // 8)  # neighbours of a moving average are alike: keep every stride-th point
         xs, table = xs[smooth - 1 :: stride], table[:, ::stride]
     return (xs, *nan_mean_std(table))

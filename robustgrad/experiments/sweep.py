@@ -418,7 +418,8 @@ def _ray(
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(run_point)
-        refs = {task.remote(point, str(out.resolve()), store): i for i, point in enumerate(points)}
+        # ray's stubs count only run_point's first parameter (the others have defaults)
+        refs = {task.remote(point, str(out.resolve()), store): i for i, point in enumerate(points)}  # type: ignore[call-arg]
         results: dict[int, RunResult] = {}
         pending = list(refs)
         while pending:

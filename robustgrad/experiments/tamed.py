@@ -1,6 +1,6 @@
-"""docs/RESULTS.md's "Which aggregator tames PPO-NoClip": the robust estimators of [`robustgrad.RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer]
-at 1M steps against the plain mean, and the mechanism sample by sample (conventions:
-`tables`).
+"""docs/RESULTS.md's "Which aggregator tames PPO-NoClip": the robust estimators of
+[`robustgrad.RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer] at 1M steps against the plain mean, and the
+mechanism sample by sample (conventions: `tables`).
 
 - `tamed`: per family and aggregator, the IQM of the normalised final score, P(> PPO-NoClip), P(> PPO) (each
   with its stratified-bootstrap CI), the final action std and the median KL per iteration;
@@ -201,7 +201,7 @@ def _stage_of(rows: Sequence[dict[str, Any]]) -> Callable[[dict[str, Any]], str]
     return lambda row: SNAPSHOT_STAGES[min(order[(row["env"], row["seed"])].index(row["iteration"]), 2)]
 
 
-def _median_iqr(values: Sequence[float]) -> str:
+def _median_iqr(values: Sequence[float] | np.ndarray) -> str:
     if not len(values):
         return "n/a"
     low, mid, high = np.percentile(values, [25, 50, 75])

@@ -6,8 +6,8 @@
   function per route (compiled, gram, dense);
 - `inner`: the per-block inner optimizers (Alg. 1, line 3);
 - `optimizer`: [`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer], one estimator per parameter group, and
-  [`GMOMOptimizer`][robustgrad.gmom.optimizer.GMOMOptimizer], its Block-GMOM preset (Alg. 1): the torch API and state; it gathers tensors and writes
-  `p.grad`.
+  [`GMOMOptimizer`][robustgrad.gmom.optimizer.GMOMOptimizer], its Block-GMOM preset (Alg. 1): the torch API and state;
+  it gathers tensors and writes `p.grad`.
 
 The classes load lazily: importing `robustgrad.gmom.estimators` imports no torch.
 """

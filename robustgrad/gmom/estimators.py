@@ -33,6 +33,8 @@ from typing import TYPE_CHECKING, Any, Callable, Literal, Mapping, Optional, get
 if TYPE_CHECKING:
     from torch import Tensor
 
+    from robustgrad.median import Tolerance
+
 __all__ = [
     "BLOCK",
     "DEFAULT_CLIP_FACTOR",
@@ -111,7 +113,8 @@ def geometric_median_of_means(blocks: Tensor, max_iter: int = 100, tol: Optional
     """
     from robustgrad.median import geometric_median
 
-    return geometric_median(blocks, max_iter=max_iter, **({} if tol is None else {"tol": tol}))
+    tolerance: Tolerance = {} if tol is None else {"tol": tol}
+    return geometric_median(blocks, max_iter=max_iter, **tolerance)
 
 
 def coordinate_median(blocks: Tensor) -> Tensor:

@@ -6,7 +6,7 @@ so that its update (sign removed) is the block's direction and the model is neve
 
 from __future__ import annotations
 
-from typing import Any, Callable, Optional, Union
+from typing import Any, Callable, Optional, Union, cast
 
 import torch
 from torch import Tensor
@@ -42,8 +42,10 @@ class InnerOptimizers:
         """Build the inner optimizers on the groups' stand-ins, once."""
         if self.factory is None or self.optimizers:
             return
+        # a class (torch.optim.SGD) is called like a factory: its arguments after the groups have defaults
+        factory = cast(InnerFactory, self.factory)
         for i in range(self.num_blocks):
-            inner = self.factory([{"params": [self.stand_in(p, i) for p in g["params"]]} for g in param_groups])
+            inner = factory([{"params": [self.stand_in(p, i) for p in g["params"]]} for g in param_groups])
             if not isinstance(inner, Optimizer):
                 raise TypeError(f"inner must build a torch.optim.Optimizer, got {type(inner).__name__}")
             self.optimizers.append(inner)

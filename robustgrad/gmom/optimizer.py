@@ -4,7 +4,8 @@ wrapper of any torch optimizer; GMOMOptimizer is its Block-GMOM preset."""
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Iterable, Literal, Optional, Union
+from collections import defaultdict
+from typing import Any, Callable, Iterable, Literal, Optional, Union, cast
 
 import numpy as np
 import torch
@@ -25,7 +26,7 @@ from robustgrad.gmom.estimators import (
 )
 from robustgrad.gmom.inner import InnerFactory, InnerOptimizers
 from robustgrad.gmom.routes import GMOMStepInfo, Pending
-from robustgrad.grad_sample import GroupGradients, SampleGroups, check_per_sample_loss
+from robustgrad.grad_sample import GroupGradients, GroupGrams, SampleGroups, check_per_sample_loss
 
 __all__ = ["GMOMOptimizer", "GMOMStepInfo", "RobustOptimizer"]
 
@@ -37,12 +38,11 @@ _ON_NONFINITE = ("raise", "skip")
 class RobustOptimizer(Optimizer):
     r"""A robust estimator of the minibatch gradient around any optimizer (Garg et al. 2021, Sec. 5).
 
-    Each step turns a per-sample loss `[N]` into one gradient per parameter group, by that group's estimator
-    (the table [`ESTIMATORS`][robustgrad.gmom.estimators.ESTIMATORS]): the group's own `"estimator"` key, as `lr` is
-    read from a group in torch, else `estimator`; likewise each of the estimator's options (`trim`,
-    `clip_factor`, `max_iter`, `tol`, `huber_k`): the group's own key, else the wrapper's keyword argument. Both
-    are read at every step, so a scheduler or a hand edit of `param_groups` changes them. Then the wrapped
-    optimizer $\mathcal{O}_G$ steps on it.
+    Each step turns a per-sample loss `[N]` into one gradient per parameter group, by that group's estimator (the table
+    [`ESTIMATORS`][robustgrad.gmom.estimators.ESTIMATORS]): the group's own `"estimator"` key, as `lr` is read from a
+    group in torch, else `estimator`; likewise each of the estimator's options (`trim`, `clip_factor`, `max_iter`,
+    `tol`, `huber_k`): the group's own key, else the wrapper's keyword argument. Both are read at every step, so a
+    scheduler or a hand edit of `param_groups` changes them. Then the wrapped optimizer $\mathcal{O}_G$ steps on it.
 
     - `"mean"`: the minibatch mean $\frac1N\sum_n \nabla\ell_n$ (the reference).
     - The block estimators split the `N` samples into `b` contiguous blocks like `torch.tensor_split`
@@ -58,51 +58,47 @@ class RobustOptimizer(Optimizer):
         median (`"coordinate-median"`; even `b`: the mean of the two middle values), the coordinate-wise mean
         after dropping the `trim` smallest and largest (`"trimmed-mean"`) or the coordinate-wise Huber
         M-estimate (`"huber"`, bound `huber_k` robust scales).
-    - `"clipped-mean"`: $\frac1N\sum_n g_n\min(1, c/\lVert g_n\rVert)$, $\lVert g_n\rVert$ the
-      norm of sample `n`'s gradient over the group's parameters and `c = clip_factor` times the median of
-      the `N` norms: the norms from one backward (`GroupGradients.per_sample_sq_norms`), the clipped mean from a second, weighted one.
+    - `"clipped-mean"`: $\frac1N\sum_n g_n\min(1, c/\lVert g_n\rVert)$, $\lVert g_n\rVert$ the norm of sample `n`'s
+      gradient over the group's parameters and `c = clip_factor` times the median of the `N` norms: the norms from one
+      backward (`GroupGradients.per_sample_sq_norms`), the clipped mean from a second, weighted one.
 
     `backward(per_sample_loss)` computes these gradients (the block gradients from one forward graph and one
     backward, see `robustgrad.grad_sample`); `step()` runs **inner updates** -> **aggregation** -> **write
     p.grad** -> **outer step**.
 
-    The wrapper is a genuine `torch.optim.Optimizer`: `param_groups`, `state` and
-    `defaults` are the wrapped optimizer's own objects, so lr schedulers and step hooks work on it.
+    The wrapper is a genuine `torch.optim.Optimizer`: `param_groups`, `state` and `defaults` are the wrapped optimizer's
+    own objects, so lr schedulers and step hooks work on it.
 
-    Inner optimizers see zero-valued stand-ins for the parameters, so their update (minus sign removed) is the
-    block's direction and the model is never touched by them; weight decay in an inner optimizer therefore has no
-    effect. Identity and plain SGD (no momentum, no weight decay) only rescale, and every block estimator commutes
-    with a positive rescaling: then no inner step runs. For `"gmom"` the median iteration then runs on the
-    blocks' `b x b` Gram matrix, which one backward gives layer by layer (from per-sample factors for wide
-    layers, whose block gradients are never formed), and only the median's combination of the blocks is built
-    (`group_grams`). On the CPU, when the loss reaches only Linear
-    layers and broadcast parameters (an MLP policy and its log-std) and one median covers them all, block
-    gradients, Gram matrix, median and combination run in one compiled call (`robustgrad._kernels`; numba
-    compiles it once per installation, ~20 s, then loads it in ~1 s).
+    Inner optimizers see zero-valued stand-ins for the parameters, so their update (minus sign removed) is the block's
+    direction and the model is never touched by them; weight decay in an inner optimizer therefore has no effect.
+    Identity and plain SGD (no momentum, no weight decay) only rescale, and every block estimator commutes with a
+    positive rescaling: then no inner step runs. For `"gmom"` the median iteration then runs on the blocks' `b x b` Gram
+    matrix, which one backward gives layer by layer (from per-sample factors for wide layers, whose block gradients are
+    never formed), and only the median's combination of the blocks is built (`group_grams`). On the CPU, when the loss
+    reaches only Linear layers and broadcast parameters (an MLP policy and its log-std) and one median covers them all,
+    block gradients, Gram matrix, median and combination run in one compiled call (`robustgrad._kernels`; numba compiles
+    it once per installation, ~20 s, then loads it in ~1 s).
 
-    **The inner lr is Adam's ε in disguise.** With `inner=SGD(lr=k)` every block direction is `k` times the
-    block mean, so the estimate is `k` times the estimate at `lr=1`. Adam ignores the scale of its gradient
-    except through ε, exactly: $\mathrm{Adam}(k g, \varepsilon) = \mathrm{Adam}(g, \varepsilon / k)$. An
-    inner `SGD(lr=k)` under `Adam(eps=ε)` therefore takes the steps of an inner `SGD(lr=1)` under
-    `Adam(eps=ε / k)`: at `k = 8e-5` (the paper's model lr) and torch's `ε = 1e-5`, ε acts as 0.125 on the
-    raw gradient and damps every coordinate whose gradient's RMS is below it. The paper (Sec. 5) gives no lr for
-    its block SGD; docs/RESULTS.md, "Which Robust-PPO-NoClip the paper ran", runs both readings and the control
-    with that ε on the plain mean.
+    **The inner lr is Adam's ε in disguise.** With `inner=SGD(lr=k)` every block direction is `k` times the block mean,
+    so the estimate is `k` times the estimate at `lr=1`. Adam ignores the scale of its gradient except through ε,
+    exactly: $\mathrm{Adam}(k g, \varepsilon) = \mathrm{Adam}(g, \varepsilon / k)$. An inner `SGD(lr=k)` under
+    `Adam(eps=ε)` therefore takes the steps of an inner `SGD(lr=1)` under `Adam(eps=ε / k)`: at `k = 8e-5` (the paper's
+    model lr) and torch's `ε = 1e-5`, ε acts as 0.125 on the raw gradient and damps every coordinate whose gradient's
+    RMS is below it. The paper (Sec. 5) gives no lr for its block SGD; docs/RESULTS.md, "Which Robust-PPO-NoClip the
+    paper ran", runs both readings and the control with that ε on the plain mean.
 
-    Gradients accumulate as with `Tensor.backward`: `step()` *adds* the estimate to whatever `p.grad` holds
-    (an L2 term or an auxiliary loss backpropagated before or after `backward`), so call `zero_grad()` before
-    each `backward` as usual. `state_dict()` holds `{"outer": ..., "inner": [per block], "num_blocks": b}`;
-    `copy.deepcopy` and `pickle` work as for the wrapped optimizer (between `backward` and `step` they
-    raise: the pending gradients are not copied).
+    Gradients accumulate as with `Tensor.backward`: `step()` *adds* the estimate to whatever `p.grad` holds (an L2 term
+    or an auxiliary loss backpropagated before or after `backward`), so call `zero_grad()` before each `backward` as
+    usual. `state_dict()` holds `{"outer": ..., "inner": [per block], "num_blocks": b}`; `copy.deepcopy` and `pickle`
+    work as for the wrapped optimizer (between `backward` and `step` they raise: the pending gradients are not copied).
 
     Args:
         optimizer: the outer optimizer $\mathcal{O}_G$, already built on the parameters; a group's
             `"estimator"` key overrides `estimator` for that group.
         estimator: a name of [`ESTIMATORS`][robustgrad.gmom.estimators.ESTIMATORS].
         num_blocks: `b`, the number of blocks of the block estimators (paper: 8).
-        inner: class or factory of the per-block optimizer $\mathcal{O}_B$ (called with a
-            list of parameter-group dicts), e.g. `functools.partial(torch.optim.SGD, lr=1.0)`;
-            `None` is the identity.
+        inner: class or factory of the per-block optimizer $\mathcal{O}_B$ (called with a list of parameter-group
+            dicts), e.g. `functools.partial(torch.optim.SGD, lr=1.0)`; `None` is the identity.
         max_iter: geometric-median iterations at most (paper: 100 Weiszfeld iterations).
         tol: the median iteration stops when a step is below `tol` relative to the iterate;
             `None` keeps [`geometric_median`][robustgrad.median.geometric_median]'s default.
@@ -115,9 +111,9 @@ class RobustOptimizer(Optimizer):
             gradient holds NaN/Inf; `"skip"` drops such blocks from a block estimator (and their
             inner optimizers do not step), raising only when every block is bad (or, for the coordinate-wise
             estimators, when too few are left); `"mean"` and `"clipped-mean"` raise in either mode.
-        exact: compute block gradients and per-sample norms with batched autograd only (for models that
-            mix samples).
-        diagnostics: record [`GMOMStepInfo`][robustgrad.gmom.routes.GMOMStepInfo] of every geometric median in `last_step` after `step()`.
+        exact: compute block gradients and per-sample norms with batched autograd only (for models that mix samples).
+        diagnostics: record [`GMOMStepInfo`][robustgrad.gmom.routes.GMOMStepInfo] of every geometric median in
+            `last_step` after `step()`.
         modules: the model (or models) whose parameters the optimizer holds. Given, only their layers
             are watched in forwards; by default one global module forward hook watches every module
             call in the process (also in no-grad rollouts, where it costs ~2 µs per call).
@@ -196,7 +192,7 @@ class RobustOptimizer(Optimizer):
 
     # The wrapped optimizer's objects, aliased (schedulers read and write them through the wrapper).
     @property
-    def param_groups(self) -> list[dict[str, Any]]:  # type: ignore[override]
+    def param_groups(self) -> list[dict[str, Any]]:
         return self.optimizer.param_groups
 
     @param_groups.setter
@@ -205,16 +201,16 @@ class RobustOptimizer(Optimizer):
             self.optimizer.param_groups = value
 
     @property
-    def state(self) -> dict:  # type: ignore[override]
+    def state(self) -> defaultdict[Tensor, Any]:
         return self.optimizer.state
 
     @state.setter
-    def state(self, value: dict) -> None:
+    def state(self, value: defaultdict[Tensor, Any]) -> None:
         if not self._wrapping:
             self.optimizer.state = value
 
     @property
-    def defaults(self) -> dict[str, Any]:  # type: ignore[override]
+    def defaults(self) -> dict[str, Any]:
         return self.optimizer.defaults
 
     @defaults.setter
@@ -235,8 +231,7 @@ class RobustOptimizer(Optimizer):
         )
 
     def _estimators(self) -> tuple[Spec, ...]:
-        """Each parameter group's estimator: its own `"estimator"` key, else the default (checked, with its
-        options)."""
+        """Each parameter group's estimator: its own `"estimator"` key, else the default (checked, with its options)."""
         specs = tuple(
             check_estimator(group.get("estimator", self.estimator), f"param group {i}'s 'estimator'")
             for i, group in enumerate(self.optimizer.param_groups)
@@ -257,12 +252,8 @@ class RobustOptimizer(Optimizer):
 
     def _params_of(self, kind: str) -> list[Tensor]:
         """The parameters of the groups whose estimator is of `kind`."""
-        return [
-            p
-            for g, spec in zip(self.optimizer.param_groups, self._assignment)
-            if spec.kind == kind
-            for p in g["params"]
-        ]
+        groups = zip(self.optimizer.param_groups, self._assignment)
+        return [p for g, spec in groups if spec.kind == kind for p in g["params"]]
 
     def _open_engines(self) -> None:
         """The engines of the groups' estimators, (re)built when that assignment changes: one over the block
@@ -275,7 +266,7 @@ class RobustOptimizer(Optimizer):
                 engine.close()
         self._assignment = assignment
         block, clipped = self._params_of(BLOCK), self._params_of(PER_SAMPLE)
-        options = dict(exact=self._exact, modules=self._modules)
+        options: dict[str, Any] = dict(exact=self._exact, modules=self._modules)
         self._engine = GroupGradients(block, **options) if block else None
         self._sample_engine = GroupGradients(clipped, **options) if clipped else None
 
@@ -294,19 +285,17 @@ class RobustOptimizer(Optimizer):
         self._pending = None
         self._pending_direct = None
 
-    # ------------------------------------------------------------------------------------------
-    # Stage 1: block gradients, mean and clipped-mean gradients
-    # ------------------------------------------------------------------------------------------
+    # -- Stage 1: block gradients, mean and clipped-mean gradients -----------------------------------------------------
 
     def backward(self, per_sample_loss: Tensor) -> None:
-        """The gradients of a per-sample loss `[N]` that [`step`][robustgrad.gmom.optimizer.RobustOptimizer.step] aggregates; accumulates like
-        `Tensor.backward`.
+        """The gradients of a per-sample loss `[N]` that [`step`][robustgrad.gmom.optimizer.RobustOptimizer.step]
+        aggregates; accumulates like `Tensor.backward`.
 
-        `"mean"` and `"clipped-mean"` groups get their gradients here; the block estimators their block
-        gradients (Alg. 1, lines 1–2). With `"gmom"` alone and a rescaling inner step (identity, plain SGD)
-        the block gradients are kept in factored form (`group_grams`)
-        and checked for NaN/Inf by [`step`][robustgrad.gmom.optimizer.RobustOptimizer.step], before any parameter changes; otherwise they are formed and
-        checked here.
+        `"mean"` and `"clipped-mean"` groups get their gradients here; the block estimators their block gradients
+        (Alg. 1, lines 1–2). With `"gmom"` alone and a rescaling inner step (identity, plain SGD) the block gradients
+        are kept in factored form (`group_grams`) and checked for NaN/Inf by
+        [`step`][robustgrad.gmom.optimizer.RobustOptimizer.step], before any parameter changes; otherwise they are
+        formed and checked here.
 
         Raises:
             TypeError: if the loss is not a tensor.
@@ -343,32 +332,34 @@ class RobustOptimizer(Optimizer):
         """A per-sample estimator of one group from ONE backward (Opacus's ghost clipping): the per-sample norms
         over the group's parameters, the estimator's weights of them, then only the weighted sum
         `sum_n w_n g_n / N` from the factors that backward left (`GroupGradients.per_sample_sums`)."""
-        sums = self._sample_engine.per_sample_sums(loss, retain_graph=True)
+        engine = cast(GroupGradients, self._sample_engine)  # a per-sample group: _open_engines built it
+        sums = engine.per_sample_sums(loss, retain_graph=True)
         ids = {id(p) for p in group["params"]}
         reached = [p for p in sums.sq_norms if id(p) in ids]
         if not reached:
             return {}
         norms = torch.stack([sums.sq_norms[p] for p in reached]).sum(0).sqrt()
-        weights = spec.function(norms, **self._options(group, spec)) / loss.shape[0]
+        weights = cast(Callable[..., Tensor], spec.function)(norms, **self._options(group, spec)) / loss.shape[0]
         return sums.weighted(weights, reached)
 
     def _block_gradients(self, loss: Tensor) -> None:
-        """Alg. 1, lines 1–2: the block gradients of the block estimators' parameters, pending for [`step`][robustgrad.gmom.optimizer.RobustOptimizer.step] with
-        the route they take (`robustgrad.gmom.routes`)."""
+        """Alg. 1, lines 1–2: the block gradients of the block estimators' parameters, pending for
+        [`step`][robustgrad.gmom.optimizer.RobustOptimizer.step] with the route they take (`robustgrad.gmom.routes`)."""
         groups = SampleGroups(loss.shape[0], self.num_blocks)
         self._inner.build(self.optimizer.param_groups)
         only_median = all(spec.geometric for spec in self._assignment if spec.kind == BLOCK)
         scales = self._inner.rescales(len(self.optimizer.param_groups))
+        engine = cast(GroupGradients, self._engine)  # a block group: _open_engines built it
         if self._pending is None and only_median and scales is not None:
             # a pure rescale per block (identity, plain SGD): the median needs only the blocks' Gram matrix
-            grams = self._engine.group_grams(loss, groups)  # block gradients checked in step()
+            grams = engine.group_grams(loss, groups)  # block gradients checked in step()
             gmom_scales = {s for s, spec in zip(scales, self._assignment) if spec.geometric}
             medians = sum(spec.geometric for spec in self._assignment)
             one_median = self.scope == "all" or (self.scope == "group" and medians == 1)
             compiled = grams.packed is not None and one_median and len(gmom_scales) == 1
             self._pending = Pending("compiled" if compiled else "gram", grams, scales)
             return
-        grads = self._engine.group_gradients(loss, groups)
+        grads = engine.group_gradients(loss, groups)
         if self.on_nonfinite == "raise" and not routes.all_finite(grads):
             routes.raise_nonfinite(routes.finite_blocks(grads))
         if self._pending is None:
@@ -397,9 +388,7 @@ class RobustOptimizer(Optimizer):
         """No NaN/Inf in the loss: its sum first (one cheap op), element by element only if that overflows or is NaN."""
         return math.isfinite(loss.detach().sum().item()) or bool(torch.isfinite(loss).all())
 
-    # ------------------------------------------------------------------------------------------
-    # step: inner updates -> geometric median -> write p.grad -> outer step
-    # ------------------------------------------------------------------------------------------
+    # -- step: inner updates -> geometric median -> write p.grad -> outer step -----------------------------------------
 
     @hooked_step
     def step(self, closure: Optional[Callable[[], Tensor]] = None) -> Optional[Tensor]:  # type: ignore[override]
@@ -438,19 +427,20 @@ class RobustOptimizer(Optimizer):
         infos: list[GMOMStepInfo] = []
         estimates = None
         if pending.route == "compiled":
+            grams = cast(GroupGrams, pending.blocks)  # the "compiled" and "gram" routes hold GroupGrams
             scale = next(s for s, spec in zip(pending.scales, self._assignment) if spec.geometric)
-            ((_, options, _),) = self._units(pending.blocks.params)
-            estimates, infos, self._workspace = routes.compiled(
-                pending.blocks, scale, options, settings, self._workspace
-            )
+            ((_, options, _),) = self._units(grams.params)
+            estimates, infos, self._workspace = routes.compiled(grams, scale, options, settings, self._workspace)
         if estimates is None and pending.route != "dense":
+            grams = cast(GroupGrams, pending.blocks)
             groups = self.optimizer.param_groups
             scale_of = {id(p): s for s, g in zip(pending.scales, groups) for p in g["params"]}
-            units = self._units(pending.blocks.params)
-            estimates, infos = routes.gram(pending.blocks, units, scale_of, settings, self.on_nonfinite)
+            units = self._units(grams.params)
+            estimates, infos = routes.gram(grams, units, scale_of, settings, self.on_nonfinite)
         elif estimates is None:
-            keep = routes.kept_blocks(pending.blocks, self.on_nonfinite)
-            directions = self._inner.directions(pending.blocks, keep, self.optimizer.param_groups)
+            blocks = cast("dict[Tensor, Tensor]", pending.blocks)  # the "dense" route: formed block gradients
+            keep = routes.kept_blocks(blocks, self.on_nonfinite)
+            directions = self._inner.directions(blocks, keep, self.optimizer.param_groups)
             estimates, infos = routes.dense(directions, self._units(directions.keys()), keep, settings)
         self.last_step = infos if self.diagnostics else None
         return estimates
@@ -458,9 +448,9 @@ class RobustOptimizer(Optimizer):
     def _units(self, present: Iterable[Tensor]) -> list[routes.Unit]:
         """The block estimators' units among `present`, each with its estimator and options: the geometric
         median's groups' parameters, one unit per median (`scope`), then each coordinate-wise group."""
-        present = set(id(p) for p in present)
+        ids = set(id(p) for p in present)
         groups = [
-            (spec, self._options(g, spec), [p for p in g["params"] if id(p) in present])
+            (spec, self._options(g, spec), [p for p in g["params"] if id(p) in ids])
             for g, spec in zip(self.optimizer.param_groups, self._assignment)
             if spec.kind == BLOCK
         ]
@@ -487,9 +477,7 @@ class RobustOptimizer(Optimizer):
             else:
                 p.grad.add_(estimate)
 
-    # ------------------------------------------------------------------------------------------
-    # Checkpoints and copies
-    # ------------------------------------------------------------------------------------------
+    # -- Checkpoints and copies ----------------------------------------------------------------------------------------
 
     def __getstate__(self) -> dict[str, Any]:
         # everything but the engines (hooks and weak references: rebuilt by __setstate__), for deepcopy and pickle
@@ -514,14 +502,11 @@ class RobustOptimizer(Optimizer):
 
     def state_dict(self) -> dict[str, Any]:  # type: ignore[override]
         """`{"outer": wrapped state_dict, "inner": [inner state_dict per block], "num_blocks": b}`."""
-        return {
-            "outer": self.optimizer.state_dict(),
-            "inner": self._inner.state_dicts(),
-            "num_blocks": self.num_blocks,
-        }
+        return {"outer": self.optimizer.state_dict(), "inner": self._inner.state_dicts(), "num_blocks": self.num_blocks}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:  # type: ignore[override]
-        """Restore the outer and every inner optimizer from [`state_dict`][robustgrad.gmom.optimizer.RobustOptimizer.state_dict]'s output."""
+        """Restore the outer and every inner optimizer from
+        [`state_dict`][robustgrad.gmom.optimizer.RobustOptimizer.state_dict]'s output."""
         if not isinstance(state_dict, dict) or not {"outer", "inner", "num_blocks"} <= state_dict.keys():
             raise ValueError(
                 f"not a {type(self).__name__} state_dict (expected keys 'outer', 'inner', 'num_blocks'); to load a "
@@ -545,13 +530,13 @@ def _grads(loss: Tensor, params: list[Tensor]) -> dict[Tensor, Tensor]:
 
 
 class GMOMOptimizer(RobustOptimizer):
-    r"""Block-GMOM around any optimizer (Garg et al. 2021, Sec. 5, Alg. 1): [`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer] with
-    `estimator="gmom"` (a group's own `"estimator"` key still overrides it), the same numbers.
+    r"""Block-GMOM around any optimizer (Garg et al. 2021, Sec. 5, Alg. 1):
+    [`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer] with `estimator="gmom"` (a group's own `"estimator"`
+    key still overrides it), the same numbers.
 
-    Each step splits the per-sample loss of a batch into `b` contiguous blocks and, per block
-    $B_i$, takes the gradient of the block-mean loss through that block's own inner optimizer
-    $\mathcal{O}_B^{(i)}$; the geometric median of the `b` results (Weiszfeld, App. C) is
-    the gradient handed to the wrapped optimizer $\mathcal{O}_G$:
+    Each step splits the per-sample loss of a batch into `b` contiguous blocks and, per block $B_i$, takes the gradient
+    of the block-mean loss through that block's own inner optimizer $\mathcal{O}_B^{(i)}$; the geometric median of the
+    `b` results (Weiszfeld, App. C) is the gradient handed to the wrapped optimizer $\mathcal{O}_G$:
 
     $$
     \hat\mu_i = \mathcal{O}_B^{(i)}\Big(\tfrac{1}{|B_i|}\sum_{x_j \in B_i} \nabla_\theta \ell(f_\theta, x_j)\Big),

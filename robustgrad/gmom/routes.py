@@ -10,7 +10,8 @@ r"""From the pending block gradients to the block estimators' estimates: one pur
 - `dense`: formed block directions `[b, *shape]` (a stateful inner optimizer, a coordinate-wise estimator,
   or blocks dropped by `on_nonfinite="skip"`).
 
-Each returns `{param: estimate}` and the [`GMOMStepInfo`][robustgrad.gmom.routes.GMOMStepInfo] of its geometric medians (empty unless asked).
+Each returns `{param: estimate}` and the [`GMOMStepInfo`][robustgrad.gmom.routes.GMOMStepInfo] of its geometric medians
+(empty unless asked).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Any, Literal, Optional, Union
+from typing import Any, Callable, Literal, Optional, Union, cast
 
 import numpy as np
 import torch
@@ -26,11 +27,12 @@ from torch import Tensor
 
 from robustgrad._kernels import NOT_FINITE, block_median
 from robustgrad.gmom.estimators import Spec
-from robustgrad.grad_sample import GroupGrams
+from robustgrad.grad_sample import GroupGrams, LinearFactors
 from robustgrad.median import (
     DEFAULT_EPS,
     DEFAULT_TOL,
     GeometricMedianInfo,
+    Tolerance,
     geometric_median,
     geometric_median_weights,
 )
@@ -89,14 +91,15 @@ class Median:
     diagnostics: bool
 
 
-def median_options(options: dict[str, Any]) -> tuple[int, dict[str, float]]:
+def median_options(options: dict[str, Any]) -> tuple[int, Tolerance]:
     """A geometric median's `max_iter` and its `tol` as a keyword (none: the median's default)."""
     return options["max_iter"], {} if options["tol"] is None else {"tol": options["tol"]}
 
 
 @dataclass
 class Pending:
-    """The block gradients [`backward`][robustgrad.gmom.optimizer.RobustOptimizer.backward] left for `step`, and their route.
+    """The block gradients [`backward`][robustgrad.gmom.optimizer.RobustOptimizer.backward] left for `step`, and their
+    route.
 
     Attributes:
         route: the route chosen for them.
@@ -159,7 +162,7 @@ def compiled(
     Returns the estimates (None, with nothing changed, if a block gradient holds NaN/Inf: the `gram` route
     then deals with it), the diagnostics, and the workspace for the block gradients (`workspace` reused if it
     fits: the caller keeps it from step to step)."""
-    factors, groups = grams.packed, grams.groups
+    factors, groups = cast(LinearFactors, grams.packed), grams.groups  # the compiled route: packed factors
     shape, dtype = (groups.num_groups, factors.width), factors.deltas.dtype
     if workspace is None or workspace.shape != shape or workspace.dtype != dtype:
         workspace = np.empty(shape, dtype)
@@ -241,7 +244,7 @@ def dense(
             if median.diagnostics:
                 infos.append(_dense_info(points, estimate, info, keep, median.num_blocks))
         else:
-            estimate = spec.function(points, **options)
+            estimate = cast(Callable[..., Tensor], spec.function)(points, **options)  # a block estimator's
         estimates.update({p: flat.view_as(p) for p, flat in zip(unit, estimate.split([p.numel() for p in unit]))})
     return estimates, infos
 
@@ -265,7 +268,7 @@ def _gram_info(
     distance = (offset @ gram_matrix @ offset).clamp_min(0).sqrt()
     norms, weights = gram_matrix.diagonal().clamp_min(0).sqrt(), lam
     if keep is not None:
-        like = dict(dtype=gram_matrix.dtype, device=gram_matrix.device)
+        like: dict[str, Any] = dict(dtype=gram_matrix.dtype, device=gram_matrix.device)
         norms = torch.full((b,), float("nan"), **like).index_copy(0, keep, norms)
         weights = torch.zeros(b, **like).index_copy(0, keep, weights)
     return GMOMStepInfo(norms, weights, int(info.iterations), bool(info.converged), distance, path)

@@ -13,9 +13,7 @@ from robustgrad.grad_sample.registry import register_per_sample_grad
 
 
 @register_per_sample_grad(nn.Conv2d)
-def _conv2d_grads(
-    layer: nn.Conv2d, a: Tensor, delta: Tensor, groups: SampleGroups
-) -> Optional[dict[nn.Parameter, Tensor]]:
+def _conv2d_grads(layer: nn.Conv2d, a: Tensor, delta: Tensor, groups: SampleGroups) -> Optional[dict[Tensor, Tensor]]:
     if layer.groups != 1 or layer.padding_mode != "zeros" or isinstance(layer.padding, str) or a.dim() != 4:
         return None
     # conv as a matmul over unfolded patches: grad_W(g) = sum_{n in g, l} delta_{n,l} patch_{n,l}^T

@@ -14,7 +14,7 @@ from robustgrad.grad_sample.registry import register_per_sample_grad
 @register_per_sample_grad(nn.Embedding)
 def _embedding_grads(
     layer: nn.Embedding, ids: Tensor, delta: Tensor, groups: SampleGroups
-) -> Optional[dict[nn.Parameter, Tensor]]:
+) -> Optional[dict[Tensor, Tensor]]:
     if layer.sparse or layer.scale_grad_by_freq or layer.max_norm is not None:
         return None
     # grad of row v for group g = sum of delta over the positions of group g that look up v

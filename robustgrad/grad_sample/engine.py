@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 import weakref
-from typing import Callable, Iterable, Literal, Optional, Union
+from typing import Callable, Iterable, Literal, Optional, Union, cast
 
 import torch
 from torch import Tensor, nn
@@ -435,10 +435,11 @@ def layer_gradients(pairs: Calls, groups: SampleGroups, ids: Iterable[int]) -> d
     for records in by_module.values():
         module = records[0][0].module
         rule = GRAD_SAMPLERS[type(module)]
-        calls = [rule(module, r.activations, delta, groups) if r.intact() else None for r, delta in records]
-        if any(grads is None for grads in calls):
+        formed = [rule(module, r.activations, delta, groups) if r.intact() else None for r, delta in records]
+        calls = [grads for grads in formed if grads is not None]
+        if len(calls) < len(formed):
             continue
         for p, g in calls[0].items():
-            if id(p) in ids and p.requires_grad:
-                result[p] = g if len(calls) == 1 else sum(grads[p] for grads in calls)
+            if id(p) in ids and p.requires_grad:  # sum's start 0 added to a tensor is a tensor
+                result[p] = g if len(calls) == 1 else cast(Tensor, sum(grads[p] for grads in calls))
     return result

@@ -6,7 +6,7 @@ from __future__ import annotations
 import weakref
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Callable, Iterable, Optional, Union
+from typing import Callable, Iterable, Literal, Optional, Union, cast
 
 import numpy as np
 import torch
@@ -62,8 +62,9 @@ class GroupGrams:
         return flat, columns
 
     @property
-    def _flat(self) -> Optional[Tensor]:
-        return self._formed[0]
+    def _flat(self) -> Tensor:
+        """The formed group gradients `[G, D]`, read only for parameters with columns (so never None there)."""
+        return cast(Tensor, self._formed[0])
 
     @property
     def _columns(self) -> dict[int, tuple[int, int]]:
@@ -101,7 +102,7 @@ class GroupGrams:
             k = _row_gram(self._flat[:, start:stop])
             k = k if scale(run[0]) == 1.0 else scale(run[0]) ** 2 * k
             total = k if total is None else total + k
-        return total
+        return cast(Tensor, total)  # the units asked for hold parameters the loss reaches: something was summed
 
     def combine(self, coefficients: dict[Tensor, Tensor]) -> dict[Tensor, Tensor]:
         """`{param: sum_g c_g grad_g}` for `{param: c [G]}` (parameters sharing one `c` tensor share
@@ -126,7 +127,8 @@ class GroupGrams:
                 scaled = delta * weights
                 if skips:
                     scaled = torch.where(weights != 0, scaled, 0.0)
-                grads = GRAD_SAMPLERS[type(record.module)](record.module, record.activations, scaled, everything)
+                rule = GRAD_SAMPLERS[type(record.module)]  # a shortcut's layer (Linear): its rule gives gradients
+                grads = cast(dict[Tensor, Tensor], rule(record.module, record.activations, scaled, everything))
                 result.update({p: grads[p][0] for p in same})
         wanted = [p for p in self.params if id(p) in coefficient_of]
         for start, stop, run in self._runs(wanted, lambda p: id(coefficient_of[id(p)])):  # one product per run
@@ -183,7 +185,8 @@ class SampleSums:
             mine = [p for p in taken if id(p) in wanted]
             if mine:
                 w = weights.to(delta.device, delta.dtype).view(-1, *([1] * (delta.dim() - 1)))
-                grads = GRAD_SAMPLERS[type(record.module)](record.module, record.activations, delta * w, everything)
+                rule = GRAD_SAMPLERS[type(record.module)]  # a shortcut's layer (Linear): its rule gives gradients
+                grads = cast(dict[Tensor, Tensor], rule(record.module, record.activations, delta * w, everything))
                 result.update({p: grads[p][0] for p in mine})
         for p, per_sample in self._formed.items():
             if id(p) in wanted:
@@ -282,11 +285,11 @@ class FactorPacker:
     ) -> Optional[tuple[Tensor, ...]]:
         """`(weight, bias)` or `(weight,)` of an `nn.Linear` whose parameters are all tracked (`owned()`: those
         it holds), else None."""
-        params = self._linears.get(module, False)
+        params: Union[tuple[Tensor, ...], None, Literal[False]] = self._linears.get(module, False)
         if params is False:
-            owned = owned()
-            linear = type(module) is nn.Linear and len(owned) == len(list(module.parameters(recurse=False)))
-            params = self._linears[module] = owned if linear else None
+            held = owned()
+            linear = type(module) is nn.Linear and len(held) == len(list(module.parameters(recurse=False)))
+            params = self._linears[module] = held if linear else None
         return params
 
     def pack(
@@ -318,7 +321,8 @@ class FactorPacker:
         key += [id(p) for p, _ in summed.values()]
         layout = self._layout
         if layout is None or layout.key != key:
-            linears = [self._linears[record.module] for record, _ in pairs]
+            # every pair's layer is a Linear with its parameters (checked above): no None among them
+            linears = cast(list[tuple[Tensor, ...]], [self._linears[record.module] for record, _ in pairs])
             layout = self._layout = FactorLayout.of(key, linears, [p for p, _ in summed.values()], groups)
         if not layout.packable or any(p.requires_grad and id(p) not in layout.covered for p in tracked):
             return None

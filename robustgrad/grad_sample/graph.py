@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any, Optional, Sequence, cast
 
 import torch
 import torch.nn.functional as F
@@ -81,14 +81,13 @@ def record_call(module: nn.Module, inputs: tuple, output: object) -> None:
         return
     if type(module) not in GRAD_SAMPLERS:
         if module.training:
-            output.grad_fn.metadata[MIXES] = True
+            output.grad_fn.metadata[MIXES] = True  # type: ignore[index]  # torch types Node.metadata as a method
         return
     if inputs and isinstance(inputs[0], Tensor):
         sources = tuple(get_gradient_edge(x).node for x in inputs if isinstance(x, Tensor) and x.requires_grad)
         a = _compat.recorded(inputs[0])
-        output.grad_fn.metadata.setdefault(RECORDS, {})[output.output_nr] = Record(
-            module, a, _compat.version(a), sources
-        )
+        metadata: dict[str, Any] = output.grad_fn.metadata  # type: ignore[assignment]  # a property, not a method
+        metadata.setdefault(RECORDS, {})[output.output_nr] = Record(module, a, _compat.version(a), sources)
 
 
 def watched(module: nn.Module) -> bool:
@@ -218,7 +217,7 @@ class Broadcast:
 def _node_types() -> tuple[type, type, type]:
     """The classes of autograd's `ExpandBackward0`, `AccumulateGrad` (leaf) and `MulBackward0` nodes."""
     leaf = torch.zeros(1, requires_grad=True)
-    expand = leaf.expand(2).grad_fn
+    expand = cast(Node, leaf.expand(2).grad_fn)  # an expand of a leaf that requires grad has a node
     return type(expand), type(expand.next_functions[0][0]), type((torch.ones(2) * leaf).grad_fn)
 
 
@@ -247,13 +246,13 @@ def _cast_node_type() -> type:
 def _leaf_variable(node: Optional[Node]) -> Optional[Tensor]:
     """The leaf tensor of an `AccumulateGrad` node, also seen through one cast (autocast); None otherwise."""
     variable = getattr(node, "variable", None)
-    if variable is None and type(node) is _cast_node_type():
+    if variable is None and node is not None and type(node) is _cast_node_type():
         return getattr(node.next_functions[0][0], "variable", None)
     return variable
 
 
 def _linear_call(
-    node: Node, children: tuple[tuple[Optional[Node], int], ...], linears: dict[int, tuple[nn.Linear, Optional[Tensor]]]
+    node: Node, children: Sequence[tuple[Optional[Node], int]], linears: dict[int, tuple[nn.Linear, Optional[Tensor]]]
 ) -> Optional[Record]:
     """The record of a watched `nn.Linear`'s call on a 2-D input, read off its `addmm`/`mm` node (whose
     `next_functions` are `children`): the input that the node saved for the weight's gradient (no forward hook
@@ -261,7 +260,7 @@ def _linear_call(
     outside its layer)."""
     addmm, _, transpose_type, _, _ = _linear_node_types()
     transpose = children[-1][0]
-    if type(transpose) is not transpose_type:
+    if transpose is None or type(transpose) is not transpose_type:
         return None
     watched = linears.get(id(_leaf_variable(transpose.next_functions[0][0])))
     if watched is None:
@@ -289,7 +288,7 @@ def _sequence_linear_call(
     samples are on dim 0). Should that matmul be met again in the walk (its result used outside the view), the
     layer's parameters count as used elsewhere: the exact path."""
     matmul = view.next_functions[0][0]
-    if type(matmul) not in _linear_node_types()[:2]:
+    if matmul is None or type(matmul) not in _linear_node_types()[:2]:
         return None
     call = _linear_call(matmul, matmul.next_functions, linears)
     if call is None:
@@ -309,7 +308,7 @@ def _leaf_below(node: Optional[Node], kinds: frozenset[str]) -> Optional[Node]:
     while node is not None and type(node) is not leaf_type:
         if not _one_of(node, kinds):
             return None
-        inputs = node.next_functions
+        inputs: Sequence[tuple[Optional[Node], int]] = node.next_functions
         if len(inputs) != 1:  # an operand that needs no gradient is a None edge
             inputs = [edge for edge in inputs if edge[0] is not None]
             if len(inputs) != 1:
@@ -324,11 +323,11 @@ def _as_broadcast(expand: Node) -> Optional[Broadcast]:
     node = _leaf_below(edge[0], _ELEMENTWISE)
     if node is None:
         return None
-    param = node.variable
+    param = node.variable  # type: ignore[attr-defined]  # an AccumulateGrad node: torch's Node type lacks it
     # elementwise ops only broadcast: an expand input of the parameter's shape means no constant enlarged it
     if _compat.expand_input_shape(expand) != tuple(param.shape) or param.dim() == 0:
         return None
-    return Broadcast(param, None if edge[0] is node else GradientEdge(*edge))
+    return Broadcast(param, None if edge[0] is node else GradientEdge(*cast(tuple[Node, int], edge)))  # node found
 
 
 def _as_product_broadcast(product: Node) -> Optional[Broadcast]:
@@ -342,11 +341,12 @@ def _as_product_broadcast(product: Node) -> Optional[Broadcast]:
     node = _leaf_below(edges[side][0], _SHAPE_PRESERVING)
     if node is None:
         return None
-    param = node.variable
+    param = node.variable  # type: ignore[attr-defined]  # an AccumulateGrad node: torch's Node type lacks it
     factor = _compat.product_factor(product, side)
     if factor is None or param.dim() == 0:
         return None
-    return Broadcast(param, None if edges[side][0] is node else GradientEdge(*edges[side]), factor.detach())
+    chain = None if edges[side][0] is node else GradientEdge(*cast(tuple[Node, int], edges[side]))  # node found
+    return Broadcast(param, chain, factor.detach())
 
 
 @dataclass
@@ -368,6 +368,7 @@ def walk(
     between are the layer's own, and a parameter of it met anywhere else is another use. Unhooked, no metadata is
     read: reading it creates a dict on each node."""
     expand_type, leaf_type, product_type = _node_types()
+    linears = linears or {}  # an empty table reads no Linear call, as None does
     linear_types = _linear_node_types()[:2] if linears else ()
     view_types = _linear_node_types()[3:] if linears else ()
     graph = Graph([], [], set(), False)
@@ -377,7 +378,8 @@ def walk(
         node = stack.pop()
         kind = type(node)
         records = None
-        if hooked and (metadata := node.metadata):
+        children: Sequence[tuple[Optional[Node], int]]
+        if hooked and (metadata := cast("dict[str, Any]", node.metadata)):  # torch types this dict as a method
             records = metadata.get(RECORDS)
             graph.mixes |= MIXES in metadata
         if records:
@@ -398,7 +400,7 @@ def walk(
                 continue
             kind = type(child)
             if kind is leaf_type:
-                graph.direct.add(id(child.variable))
+                graph.direct.add(id(child.variable))  # type: ignore[union-attr]  # AccumulateGrad's leaf
                 continue
             if child in seen:
                 graph.direct.update(inner.get(child, ()))  # a matmul of a sequence call used elsewhere too

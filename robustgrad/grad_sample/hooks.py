@@ -90,7 +90,9 @@ class Watch:
         layers = {id(m): m for root in roots for m in root.modules() if watched(m)}.values()
         # their calls are read off the graph; a weight or bias replaced later is not found there: the exact path
         read_off = _compat.reads_linear_inputs()
-        self.linears = {id(m.weight): (m, m.bias) for m in layers if read_off and type(m) is nn.Linear}
+        self.linears: dict[int, tuple[nn.Linear, Optional[torch.Tensor]]] = {
+            id(m.weight): (m, m.bias) for m in layers if read_off and type(m) is nn.Linear
+        }
         self._layers = [m for m in layers if not (read_off and type(m) is nn.Linear)]
         self._roots = roots if self._layers else []
         self._attached: list[torch.utils.hooks.RemovableHandle] = []

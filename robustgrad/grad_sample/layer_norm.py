@@ -14,7 +14,7 @@ from robustgrad.grad_sample.registry import register_per_sample_grad
 @register_per_sample_grad(nn.LayerNorm)
 def _layer_norm_grads(
     layer: nn.LayerNorm, a: Tensor, delta: Tensor, groups: SampleGroups
-) -> Optional[dict[nn.Parameter, Tensor]]:
+) -> Optional[dict[Tensor, Tensor]]:
     if layer.weight is None:
         return None
     # grad_gamma = sum delta * x_hat, grad_beta = sum delta, over everything but the normalised dims
@@ -22,7 +22,7 @@ def _layer_norm_grads(
     shape = layer.normalized_shape
     d_g = groups.stack(delta.reshape(delta.shape[0], -1, *shape)).flatten(1, 2)
     x_g = groups.stack(x_hat.reshape(x_hat.shape[0], -1, *shape)).flatten(1, 2)
-    grads = {layer.weight: (d_g * x_g).sum(1)}
+    grads: dict[Tensor, Tensor] = {layer.weight: (d_g * x_g).sum(1)}
     if layer.bias is not None:
         grads[layer.bias] = d_g.sum(1)
     return grads

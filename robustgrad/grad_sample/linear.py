@@ -3,7 +3,7 @@ per-sample tensor: `|delta_n a_n^T|^2 = |a_n|^2 |delta_n|^2`)."""
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, cast
 
 import torch
 from torch import Tensor, nn
@@ -18,7 +18,7 @@ from robustgrad.grad_sample.registry import (
 
 
 @register_per_sample_grad(nn.Linear)
-def _linear_grads(layer: nn.Linear, a: Tensor, delta: Tensor, groups: SampleGroups) -> dict[nn.Parameter, Tensor]:
+def _linear_grads(layer: nn.Linear, a: Tensor, delta: Tensor, groups: SampleGroups) -> dict[Tensor, Tensor]:
     # grad_W(group g) = sum_{n in g} delta_n^T a_n: one bmm over groups (one matmul for a single group)
     weight, bias = _weight_and_bias(layer)
     if groups.num_groups == 1:
@@ -39,7 +39,7 @@ def _linear_grads(layer: nn.Linear, a: Tensor, delta: Tensor, groups: SampleGrou
 
 
 @register_per_sample_sq_norm(nn.Linear)
-def _linear_sq_norms(layer: nn.Linear, a: Tensor, delta: Tensor) -> dict[nn.Parameter, Tensor]:
+def _linear_sq_norms(layer: nn.Linear, a: Tensor, delta: Tensor) -> dict[Tensor, Tensor]:
     weight, bias = _weight_and_bias(layer)
     if a.dim() == 2:  # |delta_n a_n^T|_F^2 = |a_n|^2 |delta_n|^2
         d_sq = torch.linalg.vecdot(delta, delta)
@@ -56,7 +56,7 @@ def _linear_sq_norms(layer: nn.Linear, a: Tensor, delta: Tensor) -> dict[nn.Para
 
 
 @register_per_sample_gram(nn.Linear)
-def _linear_grams(layer: nn.Linear, a: Tensor, delta: Tensor) -> Optional[dict[nn.Parameter, Tensor]]:
+def _linear_grams(layer: nn.Linear, a: Tensor, delta: Tensor) -> Optional[dict[Tensor, Tensor]]:
     if a.dim() != 2:  # sequences: per-sample gradients are the cheaper way to the Gram matrix
         return None
     # <delta_n a_n^T, delta_m a_m^T>_F = (delta_n . delta_m)(a_n . a_m)
@@ -68,9 +68,10 @@ def _linear_grams(layer: nn.Linear, a: Tensor, delta: Tensor) -> Optional[dict[n
     return grams
 
 
-def _weight_and_bias(layer: nn.Linear) -> tuple[nn.Parameter, Optional[nn.Parameter]]:
+def _weight_and_bias(layer: nn.Linear) -> tuple[Tensor, Optional[Tensor]]:
     """The layer's parameters, read without `nn.Module.__getattr__` (the hot path: see `robustgrad._compat`)."""
-    return _compat.own_parameter(layer, "weight"), _compat.own_parameter(layer, "bias")
+    weight = cast(Tensor, _compat.own_parameter(layer, "weight"))  # a Linear always holds its weight
+    return weight, _compat.own_parameter(layer, "bias")
 
 
 def _flat_batch(x: Tensor, features: int) -> Tensor:

@@ -15,7 +15,7 @@ weights taken once per iteration, a fifth of the cost of a torch forward for one
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Callable, Iterable, cast
 
 import numpy as np
 import torch
@@ -55,7 +55,8 @@ def _linear_layers(mlp: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
     kinds = [type(layer) for layer in mlp]
     if kinds[1::2] != [nn.Tanh] * (len(mlp) // 2) or any(kind is not nn.Linear for kind in kinds[::2]):
         raise TypeError(f"expected Linear layers with Tanh between them, got {[kind.__name__ for kind in kinds]}")
-    return [(layer.weight.detach().numpy().T.copy(), layer.bias.detach().numpy().copy()) for layer in mlp[::2]]
+    linears = cast(Iterable[nn.Linear], mlp[::2])  # a slice of a Sequential is a Sequential: the Linear layers
+    return [(layer.weight.detach().numpy().T.copy(), layer.bias.detach().numpy().copy()) for layer in linears]
 
 
 def numpy_mean(actor: "Actor") -> Callable[[np.ndarray], np.ndarray]:

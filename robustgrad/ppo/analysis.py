@@ -23,7 +23,7 @@ for the progressive analysis), then the probe's `TailReport.to_dict()` fields.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, cast
 
 import torch
 
@@ -176,7 +176,7 @@ class TailProtocol:
 
         def ratio_clipped_loss() -> torch.Tensor:  # Eq. 2
             ratio = torch.exp(log_prob() - old_log_prob)
-            return clipped_surrogate_loss(ratio, advantages, self.heuristics.ratio_clip)
+            return clipped_surrogate_loss(ratio, advantages, cast(float, self.heuristics.ratio_clip))  # ppo's: 0.2
 
         heuristic = ("ratio-clip", ratio_clipped_loss) if self.progressive and where[1] == "off-policy" else None
         with torch.no_grad():
@@ -195,7 +195,8 @@ class TailProtocol:
 
         def value_clipped_loss() -> torch.Tensor:  # Eq. 4, with the run's value-loss coefficient
             values = self.critic(obs)
-            return self.args.value_coef * clipped_value_loss(values, old_values, returns, self.heuristics.value_clip)
+            value_clip = cast(float, self.heuristics.value_clip)  # the ppo preset's: 0.2
+            return self.args.value_coef * clipped_value_loss(values, old_values, returns, value_clip)
 
         heuristic = ("value-clip", value_clipped_loss) if self.progressive and where[1] == "off-policy" else None
         return self._reports(critic_probe, "critic", where, update_loss, heuristic, {"advantage": returns - old_values})

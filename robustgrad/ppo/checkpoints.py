@@ -8,7 +8,7 @@ import pickle
 import random
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -83,7 +83,9 @@ def load_checkpoint(path: Path) -> dict[str, Any] | None:
 
 def rng_state() -> dict[str, Any]:
     """torch, numpy and Python RNG states, as tensors and primitives."""
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    # the legacy tuple: numpy's global generator is an MT19937 (a dict only for other bit generators)
+    state = cast(tuple[str, np.ndarray, int, int, float], np.random.get_state())
+    kind, keys, pos, has_gauss, cached = state
     return {
         "torch": torch.get_rng_state(),
         "numpy": {
@@ -143,7 +145,8 @@ def restore_run_state(
     envs: Any,
 ) -> tuple[int, int]:
     """Load `run_state`'s checkpoint into the run's objects; returns its `(iteration, global_step)`."""
-    for name, module in {**networks, **optimizers}.items():
+    stateful: dict[str, torch.nn.Module | torch.optim.Optimizer] = {**networks, **optimizers}
+    for name, module in stateful.items():
         module.load_state_dict(checkpoint[name])
     for env, state in zip(envs.envs, checkpoint["normalization"]):
         integrations.set_normalization(env, to_arrays(state))

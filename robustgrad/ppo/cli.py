@@ -200,7 +200,7 @@ def eval_main(argv: Optional[list[str]] = None) -> None:
             seed=options.seed,
             progress=lambda i, ret, length: print(f"episode {i + 1}: return {ret:.1f}, length {length}", flush=True),
         )
-    except (*_user_errors(), ValueError) as exc:
+    except _user_errors() + (ValueError,) as exc:
         fail("robustgrad-eval", exc)
     print(json.dumps(result), flush=True)
 
@@ -224,7 +224,7 @@ def offpolicy_main(argv: Optional[list[str]] = None) -> None:
         torch.set_num_threads(config.torch_threads)
         chosen = None if options.iteration is None else {f"iteration-{k}": k for k in options.iteration}
         chosen = offpolicy.measure_stages(options.run_dir, chosen)
-    except (*_user_errors(), snapshots.SnapshotError) as exc:
+    except _user_errors() + (snapshots.SnapshotError,) as exc:
         fail("robustgrad-offpolicy", exc)
     for name, iteration in chosen.items():
         print(f"{name}: iteration {iteration}", flush=True)

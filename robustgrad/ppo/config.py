@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal, Optional, Union
+from typing import Annotated, Any, Literal, Optional, TypeAlias, Union
 
 import tyro
 
@@ -42,7 +42,8 @@ from robustgrad.gmom.estimators import (
 __all__ = ["ALGOS", "PRESETS", "Args", "ConfigError", "estimator_options", "preset", "validate"]
 
 Algo = Literal["ppo", "ppo-noclip", "robust-ppo-noclip", "a2c", "ppo-advclip"]
-Aggregator = Literal[tuple(ESTIMATORS)]  # type: ignore[valid-type]  (the table's names: --aggregator's choices)
+# the table's names, --aggregator's choices: tyro reads this Literal at run time; mypy cannot see its values
+Aggregator: TypeAlias = Literal[tuple(ESTIMATORS)]  # type: ignore[valid-type]  # built from the table at run time
 
 _ITERATION_LIST = tyro.constructors.PrimitiveConstructorSpec(
     nargs=1,
@@ -53,6 +54,7 @@ _ITERATION_LIST = tyro.constructors.PrimitiveConstructorSpec(
 )
 
 
+# The fields' docstrings are --help's text, which tyro prints with their line breaks: each stays one line (noqa: E501).
 @dataclass
 class Args:
     """Train the reference PPO (Garg et al., ICML 2021) on a Gymnasium task. `robustgrad-ppo --list-envs` lists the
@@ -60,7 +62,7 @@ class Args:
 
     # --- the run ---
     env: str = "HalfCheetah-v5"
-    """Environment id: a Gymnasium MuJoCo task, a dm-control suite task dm_control/<domain>-<task>-v0, or any registered Gymnasium id (`--list-envs` lists the first two)."""
+    """Environment id: a Gymnasium MuJoCo task, a dm-control suite task dm_control/<domain>-<task>-v0, or any registered Gymnasium id (`--list-envs` lists the first two)."""  # noqa: E501
     algo: Algo = "ppo"
     """Preset: ppo, ppo-noclip, robust-ppo-noclip, a2c or ppo-advclip (sets the defaults below)."""
     total_steps: int = 1_000_000
@@ -70,7 +72,7 @@ class Args:
     run_dir: Optional[str] = None
     """Run directory (config, metrics, checkpoint, TensorBoard); default runs/<env>__<algo>__<seed>."""
     resume: bool = False
-    """Continue the run in run-dir from its checkpoint (a run-dir that holds no run is an error; a finished run says so and exits 0)."""
+    """Continue the run in run-dir from its checkpoint (a run-dir that holds no run is an error; a finished run says so and exits 0)."""  # noqa: E501
     torch_threads: int = 1
     """torch.set_num_threads: one thread is fastest for these small networks."""
 
@@ -82,7 +84,7 @@ class Args:
     probe_offpolicy_at: Annotated[tuple[int, ...], _ITERATION_LIST] = ()
     """Iterations at which every value and policy step records a tail report (App. E off-policy protocol)."""
     snapshot_every: int = 0
-    """Keep the state at the start of the update of iterations 1, 1 + snapshot-every, ... (networks, optimizers, RNG, batch) in snapshots/, so that robustgrad-offpolicy can run the off-policy protocol on stages chosen after the run (0: none)."""
+    """Keep the state at the start of the update of iterations 1, 1 + snapshot-every, ... (networks, optimizers, RNG, batch) in snapshots/, so that robustgrad-offpolicy can run the off-policy protocol on stages chosen after the run (0: none)."""  # noqa: E501
 
     # --- rollout ---
     num_envs: int = 1
@@ -133,13 +135,13 @@ class Args:
     policy_epochs: int = 10
     """Epochs of the policy phase (actor steps) per iteration; 20 or 30 for the off-policy ablation (Sec. 4.2)."""
     anneal_lr: bool = False
-    """Anneal the learning rate linearly to 0 over the run, lr·(1 − (iteration − 1)/iterations), as the code base whose configuration Table 1 matches does (MadryLab/implementation-matters, src/MuJoCo.json; Table 1 does not say: off)."""
+    """Anneal the learning rate linearly to 0 over the run, lr·(1 − (iteration − 1)/iterations), as the code base whose configuration Table 1 matches does (MadryLab/implementation-matters, src/MuJoCo.json; Table 1 does not say: off)."""  # noqa: E501
     max_grad_norm: Optional[float] = 0.5
     """Clip each network's gradient to this global L2 norm (None: no clipping)."""
     aggregator: Aggregator = REFERENCE
-    """The minibatch gradient, on actor and critic separately (robustgrad.gmom.estimators.ESTIMATORS): mean; gmom (Block-GMOM, Sec. 5, Alg. 1); coordinate-median, trimmed-mean or huber (Huber M-estimate) of the block means; clipped-mean (per-sample gradients clipped at clip-factor × their median norm)."""
+    """The minibatch gradient, on actor and critic separately (robustgrad.gmom.estimators.ESTIMATORS): mean; gmom (Block-GMOM, Sec. 5, Alg. 1); coordinate-median, trimmed-mean or huber (Huber M-estimate) of the block means; clipped-mean (per-sample gradients clipped at clip-factor × their median norm)."""  # noqa: E501
     log_std_aggregator: Literal["same", "mean"] = "same"
-    """The actor's state-independent log-std: the same aggregator as its network, or the plain mean (its own parameter group)."""
+    """The actor's state-independent log-std: the same aggregator as its network, or the plain mean (its own parameter group)."""  # noqa: E501
     gmom_blocks: int = 8
     """Number of blocks b of the block aggregators (gmom, coordinate-median, trimmed-mean)."""
     gmom_max_iter: int = 100
@@ -152,7 +154,7 @@ class Args:
     """clipped-mean: the clip norm as a multiple of the minibatch's median per-sample gradient norm."""
 
 
-_NOCLIP = dict(ratio_clip=None, value_clip=None, max_grad_norm=None, learning_rate=8e-5)
+_NOCLIP: dict[str, Any] = dict(ratio_clip=None, value_clip=None, max_grad_norm=None, learning_rate=8e-5)
 
 PRESETS: dict[str, Args] = {
     "ppo": Args(algo="ppo"),

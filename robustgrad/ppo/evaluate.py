@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import TYPE_CHECKING, Any, Callable, Optional, cast
 
 import numpy as np
 import torch
@@ -12,6 +12,9 @@ import integrations
 from robustgrad.ppo import checkpoints, rundir
 from robustgrad.ppo.agent import Actor
 from robustgrad.ppo.train import env_options
+
+if TYPE_CHECKING:
+    import gymnasium as gym
 
 __all__ = ["evaluate"]
 
@@ -52,7 +55,8 @@ def evaluate(
     env = integrations.make_env(args.env, seed=args.seed if seed is None else seed, **env_options(args))
     integrations.set_normalization(env, checkpoints.to_arrays(checkpoint["normalization"][0]))
     integrations.freeze_normalization(env)
-    actor = Actor(env.observation_space.shape[0], env.action_space.shape[0])
+    obs_space, act_space = cast("gym.spaces.Box", env.observation_space), cast("gym.spaces.Box", env.action_space)
+    actor = Actor(obs_space.shape[0], act_space.shape[0])  # Box spaces, as in training
     actor.load_state_dict(checkpoint["actor"])
     returns: list[float] = []
     try:

@@ -24,7 +24,7 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -217,7 +217,7 @@ def truncate_jsonl(path: Path, last_iteration: int) -> None:
         write_jsonl(path, [record for record in read_jsonl(path) if record.get("iteration", 0) <= last_iteration])
 
 
-def carried_returns(metrics: list[dict[str, Any]]) -> np.ndarray:
+def carried_returns(metrics: Sequence[dict[str, Any]]) -> np.ndarray:
     """The `episodic_return` of each metrics row, the last one carried forward over iterations that finished no
     episode (NaN before the first): the one definition of a run's per-iteration return."""
     out, last = np.full(len(metrics), np.nan), np.nan

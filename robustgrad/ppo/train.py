@@ -29,7 +29,7 @@ import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Optional
+from typing import Any, Callable, Iterable, Iterator, Optional, cast
 
 import gymnasium as gym
 import numpy as np
@@ -112,7 +112,7 @@ def update(
     """One optimizer step on a per-sample loss `[N]`: the mean (+ grad-norm clip) or a robust estimate."""
     optimizer.zero_grad()
     if args.aggregator != REFERENCE:
-        optimizer.backward(per_sample_loss)
+        cast(RobustOptimizer, optimizer).backward(per_sample_loss)  # make_optimizer's for a robust aggregator
     else:
         per_sample_loss.mean().backward()
         if args.max_grad_norm is not None:
@@ -378,7 +378,12 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     envs = make_envs(args, env_id)
-    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    # Box spaces: the factory flattens observations, and the trainer takes continuous actions
+    obs_space, act_space = (
+        cast(gym.spaces.Box, envs.single_observation_space),
+        cast(gym.spaces.Box, envs.single_action_space),
+    )
+    obs_dim, act_dim = obs_space.shape[0], act_space.shape[0]
     actor, critic = Actor(obs_dim, act_dim), Critic(obs_dim)
     actor_opt, critic_opt = make_optimizer(args, actor), make_optimizer(args, critic)
     networks, optimizers = (

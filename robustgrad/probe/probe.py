@@ -10,16 +10,16 @@ and the advantages split by sign (App. F, "Trends with advantages").
 Appendix letters follow the paper's source order (A background, B estimators, C GMOM, D setup,
 E KL, F advantages, G other estimators).
 
-[`GradientTailProbe`][robustgrad.probe.probe.GradientTailProbe] measures a per-sample loss `[N]` of any model with the shared engine of
-`robustgrad.grad_sample` (one backward for the norms of Linear/Conv/LayerNorm/Embedding layers and of
+[`GradientTailProbe`][robustgrad.probe.probe.GradientTailProbe] measures a per-sample loss `[N]` of any model with the
+shared engine of `robustgrad.grad_sample` (one backward for the norms of Linear/Conv/LayerNorm/Embedding layers and of
 a bare log-std `nn.Parameter` broadcast by an expand, batched autograd for everything else) and returns a
-[`TailReport`][robustgrad.probe.report.TailReport]. It never writes `.grad`, parameters, optimizer state or the train/eval mode
-("both networks frozen", App. D), and leaves the graph intact for the caller's own backward.
+[`TailReport`][robustgrad.probe.report.TailReport]. It never writes `.grad`, parameters, optimizer state or the
+train/eval mode ("both networks frozen", App. D), and leaves the graph intact for the caller's own backward.
 
-Hook style: [`GradientTailProbe.attach`][robustgrad.probe.probe.GradientTailProbe.attach] counts optimizer steps (or model forwards) and
-[`GradientTailProbe.observe`][robustgrad.probe.probe.GradientTailProbe.observe] measures every `every`-th one (`schedule`), keeping
-[`history`][robustgrad.probe.probe.GradientTailProbe.history], JSON lines ([`to_jsonl`][robustgrad.probe.probe.GradientTailProbe.to_jsonl]) and TensorBoard scalars
-(`log`).
+Hook style: [`GradientTailProbe.attach`][robustgrad.probe.probe.GradientTailProbe.attach] counts optimizer steps (or
+model forwards) and [`GradientTailProbe.observe`][robustgrad.probe.probe.GradientTailProbe.observe] measures every
+`every`-th one (`schedule`), keeping [`history`][robustgrad.probe.probe.GradientTailProbe.history], JSON lines
+([`to_jsonl`][robustgrad.probe.probe.GradientTailProbe.to_jsonl]) and TensorBoard scalars (`log`).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import pathlib
 from collections.abc import Iterable, Mapping
-from typing import Any, Optional, Union
+from typing import Any, Optional, Union, cast
 
 import numpy as np
 import torch
@@ -61,17 +61,17 @@ class GradientTailProbe:
     `measure(per_sample_loss)` takes the loss of each of N samples (not reduced) and computes the
     per-sample gradients $g_i = \nabla_\theta \ell_i$ of every parameter of the model,
     including bare `nn.Parameter`s such as a state-independent log-std, then a
-    [`TailReport`][robustgrad.probe.report.TailReport] per parameter group. Norms come from ONE backward for Linear layers
-    ($\|g_i\|^2 = \|a_i\|^2\|\delta_i\|^2$, no per-sample tensors); the full report also
+    [`TailReport`][robustgrad.probe.report.TailReport] per parameter group. Norms come from ONE backward for Linear
+    layers ($\|g_i\|^2 = \|a_i\|^2\|\delta_i\|^2$, no per-sample tensors); the full report also
     projects $g_i - \bar g$ on `n_directions` random Gaussian directions (App. D: 100) for
     the Gaussian fraction.
 
     Projections without directions: for $u \sim \mathcal N(0, I_D)$ the projections
     $(g_i \cdot u)_i$ are $\mathcal N(0, K)$ with $K = G G^\top$ the `[N, N]` Gram
-    matrix of the per-sample gradients, so [`robustgrad.tails.gaussian_fraction_gram`][robustgrad.tails.gaussianity.gaussian_fraction_gram] draws M of
-    them exactly in distribution from K alone. For a Linear layer
-    $K = (\Delta\Delta^\top) \odot (A A^\top)$ comes from the same backward as the norms:
-    the full report costs $O(N^2 (d_\mathrm{in} + d_\mathrm{out}))$ per layer and
+    matrix of the per-sample gradients, so
+    [`robustgrad.tails.gaussian_fraction_gram`][robustgrad.tails.gaussianity.gaussian_fraction_gram] draws M of them
+    exactly in distribution from K alone. For a Linear layer $K = (\Delta\Delta^\top) \odot (A A^\top)$ comes from the
+    same backward as the norms: the full report costs $O(N^2 (d_\mathrm{in} + d_\mathrm{out}))$ per layer and
     $O(N^3 + N^2 M)$ for the projections, not $O(N D M)$, and never holds a per-sample
     gradient of a Linear layer. Memory: $O(N^2)$ per parameter (plus the per-sample gradients
     of parameters without a layer rule, e.g. a log-std). Fresh directions are drawn at every report
@@ -95,8 +95,8 @@ class GradientTailProbe:
         level: significance level of each Anderson-Darling test: 0.15, 0.10, 0.05, 0.025 or 0.01.
         seed: seed of the probe's generator for the random directions; `None` uses torch's
             global RNG.
-        full: default of [`measure`][robustgrad.probe.probe.GradientTailProbe.measure]'s `full`: also the projections and Gaussian fraction
-            (`True`), or norm statistics only (`False`, cheaper).
+        full: default of [`measure`][robustgrad.probe.probe.GradientTailProbe.measure]'s `full`: also the projections
+            and Gaussian fraction (`True`), or norm statistics only (`False`, cheaper).
         exact: batched autograd for every parameter (the general path; for models that mix samples
             in ways the engine cannot detect).
         writer: a `torch.utils.tensorboard.SummaryWriter` (anything with `add_scalar`); every
@@ -162,14 +162,15 @@ class GradientTailProbe:
         self.full = full
         self.log = ProbeLog(writer, tag_prefix)
         sources = list(model.values()) if isinstance(model, Mapping) else [model]
-        modules = sources if all(isinstance(m, nn.Module) for m in sources) else None  # else a global hook
+        # all modules, else a global hook (mypy does not narrow through all())
+        modules = cast(list[nn.Module], sources) if all(isinstance(m, nn.Module) for m in sources) else None
         self._engine = GroupGradients(
             [p for params in self.groups.values() for p in params], exact=exact, modules=modules
         )
         self._generator = None if seed is None else torch.Generator().manual_seed(seed)
         self.schedule = Schedule(self._set_recording)
 
-    # -- construction ---------------------------------------------------------------------------------------------------
+    # -- construction --------------------------------------------------------------------------------------------------
 
     @staticmethod
     def _params_of(source: ParamSource, where: str) -> list[Tensor]:
@@ -217,7 +218,7 @@ class GradientTailProbe:
             groups[name] = params
         return groups
 
-    # -- measuring ------------------------------------------------------------------------------------------------------
+    # -- measuring -----------------------------------------------------------------------------------------------------
 
     def measure(
         self,
@@ -229,7 +230,8 @@ class GradientTailProbe:
         max_grad_norm: Optional[float] = None,
         step: Optional[int] = None,
     ) -> Union[TailReport, dict[str, TailReport]]:
-        r"""Tail report of the per-sample gradients of `per_sample_loss`, appended to [`history`][robustgrad.probe.probe.GradientTailProbe.history].
+        r"""Tail report of the per-sample gradients of `per_sample_loss`, appended to
+        [`history`][robustgrad.probe.probe.GradientTailProbe.history].
 
         Args:
             per_sample_loss: `[N]`, one loss per sample (the mean of it is what training minimises),
@@ -241,12 +243,12 @@ class GradientTailProbe:
             full: override the probe's `full` for this call.
             max_grad_norm: clip each sample's gradient to this L2 norm per group first (what a
                 per-sample loop with `torch.nn.utils.clip_grad_norm_` gives; Sec. 4.3's "-gradclip").
-            step: the record's step; default: optimizer steps (or forwards) counted by [`attach`][robustgrad.probe.probe.GradientTailProbe.attach],
-                else the number of measurements so far.
+            step: the record's step; default: optimizer steps (or forwards) counted by
+                [`attach`][robustgrad.probe.probe.GradientTailProbe.attach], else the number of measurements so far.
 
         Returns:
-            A [`TailReport`][robustgrad.probe.report.TailReport], or `{group: TailReport}` for a probe built on a mapping (groups the
-            loss does not reach are left out).
+            A [`TailReport`][robustgrad.probe.report.TailReport], or `{group: TailReport}` for a probe built on a
+            mapping (groups the loss does not reach are left out).
 
         Raises:
             RuntimeError: the loss's graph was already freed by a backward.
@@ -343,7 +345,7 @@ class GradientTailProbe:
                 "(e.g. sqrt or log at 0 inside the loss): fix the loss before measuring it"
             )
 
-    # -- the log (history, JSON lines, TensorBoard) and the schedule (attach, observe) -----------------------------------
+    # -- the log (history, JSON lines, TensorBoard) and the schedule (attach, observe) ---------------------------------
 
     @property
     def history(self) -> list[dict[str, Any]]:
@@ -355,7 +357,8 @@ class GradientTailProbe:
         return self.log.writer
 
     def to_jsonl(self, path: Union[str, pathlib.Path]) -> pathlib.Path:
-        """Write [`history`][robustgrad.probe.probe.GradientTailProbe.history], one JSON object per line (overwrites `path`); returns the path."""
+        """Write [`history`][robustgrad.probe.probe.GradientTailProbe.history], one JSON object per line (overwrites
+        `path`); returns the path."""
         return self.log.to_jsonl(path)
 
     @property
@@ -365,7 +368,8 @@ class GradientTailProbe:
 
     @property
     def due(self) -> bool:
-        """Whether [`observe`][robustgrad.probe.probe.GradientTailProbe.observe] measures now: always when detached, else every `every`-th step."""
+        """Whether [`observe`][robustgrad.probe.probe.GradientTailProbe.observe] measures now: always when detached,
+        else every `every`-th step."""
         return self.schedule.due
 
     @property
@@ -378,12 +382,14 @@ class GradientTailProbe:
         return self.schedule.step
 
     def attach(self, target: Union[Optimizer, nn.Module], every: int = 10) -> ProbeHandle:
-        """Count steps and let [`observe`][robustgrad.probe.probe.GradientTailProbe.observe] measure every `every`-th one (App. D: every 10th iteration).
+        """Count steps and let [`observe`][robustgrad.probe.probe.GradientTailProbe.observe] measure every `every`-th
+        one (App. D: every 10th iteration).
 
         With an optimizer, a step is one `optimizer.step()`; with a module, one forward of it in
         grad mode. Steps count from 0 at `attach` and step 0 is measured. Between measured steps
         the forwards are not recorded (no per-layer hook), so probing costs nothing there (a direct
-        [`measure`][robustgrad.probe.probe.GradientTailProbe.measure] on such a step still works, through batched autograd).
+        [`measure`][robustgrad.probe.probe.GradientTailProbe.measure] on such a step still works, through batched
+        autograd).
 
         Typical loop (one extra line, `observe`)::
 
@@ -400,7 +406,8 @@ class GradientTailProbe:
             every: measure every `every`-th step (>= 1).
 
         Returns:
-            A `ProbeHandle`; `handle.remove()` or [`detach`][robustgrad.probe.probe.GradientTailProbe.detach] stops counting.
+            A `ProbeHandle`; `handle.remove()` or [`detach`][robustgrad.probe.probe.GradientTailProbe.detach] stops
+            counting.
 
         Raises:
             RuntimeError: already attached.
@@ -410,7 +417,8 @@ class GradientTailProbe:
         return ProbeHandle(self.schedule)
 
     def detach(self) -> None:
-        """Stop counting steps; [`observe`][robustgrad.probe.probe.GradientTailProbe.observe] then measures on every call. No-op if not attached."""
+        """Stop counting steps; [`observe`][robustgrad.probe.probe.GradientTailProbe.observe] then measures on every
+        call. No-op if not attached."""
         self.schedule.detach()
 
     def _set_recording(self, on: bool) -> None:
@@ -419,12 +427,14 @@ class GradientTailProbe:
     def observe(
         self, per_sample_loss: Tensor, scalars: Optional[Mapping[str, Any]] = None, **options: Any
     ) -> Optional[Union[TailReport, dict[str, TailReport]]]:
-        """[`measure`][robustgrad.probe.probe.GradientTailProbe.measure] if [`due`][robustgrad.probe.probe.GradientTailProbe.due], else nothing; the one line a training loop adds.
+        """[`measure`][robustgrad.probe.probe.GradientTailProbe.measure] if
+        [`due`][robustgrad.probe.probe.GradientTailProbe.due], else nothing; the one line a training loop adds.
 
         Args:
             per_sample_loss: as in [`measure`][robustgrad.probe.probe.GradientTailProbe.measure].
             scalars: as in [`measure`][robustgrad.probe.probe.GradientTailProbe.measure].
-            **options: `tags`, `full`, `max_grad_norm`, `step` of [`measure`][robustgrad.probe.probe.GradientTailProbe.measure].
+            **options: `tags`, `full`, `max_grad_norm`, `step` of
+                [`measure`][robustgrad.probe.probe.GradientTailProbe.measure].
 
         Returns:
             The report(s) when measured, else `None`.

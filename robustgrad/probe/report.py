@@ -1,5 +1,5 @@
-"""What the probe measures: [`TailReport`][robustgrad.probe.report.TailReport], and the statistics of per-sample gradient norms it holds (pure
-functions of tensors; [`robustgrad.tails`][robustgrad.tails] does the estimating)."""
+"""What the probe measures: [`TailReport`][robustgrad.probe.report.TailReport], and the statistics of per-sample
+gradient norms it holds (pure functions of tensors; [`robustgrad.tails`][robustgrad.tails] does the estimating)."""
 
 from __future__ import annotations
 
@@ -37,13 +37,14 @@ class TailReport:
         kurtosis: $\kappa^{1/4}$ of `grad_norms` (Sec. 2.1: $\kappa = m_4/m_2^2$;
             Gaussian 1.316), [`robustgrad.tails.kurtosis`][robustgrad.tails.moments.kurtosis].
         alpha: alpha-index of `grad_norms` (App. B, Mohammadi et al. 2015; Gaussian 2, Cauchy 1),
-            [`robustgrad.tails.alpha_index`][robustgrad.tails.tail_index.alpha_index]. For a prime N the last sample is left out (the
-            estimator needs N = K1·K2). `None` (like every statistic) when undefined, e.g.
+            [`robustgrad.tails.alpha_index`][robustgrad.tails.tail_index.alpha_index]. For a prime N the last sample is
+            left out (the estimator needs N = K1·K2). `None` (like every statistic) when undefined, e.g.
             constant norms, or infinite (norms that are almost all equal).
         gaussian_fraction: fraction of `n_directions` random projections of the gradient noise
             $g_i - \bar g$ accepted as Gaussian by Anderson-Darling (App. B, Panigrahi et al.
-            2019): [`robustgrad.tails.gaussian_fraction_gram`][robustgrad.tails.gaussianity.gaussian_fraction_gram] of the per-sample gradients' Gram
-            matrix, the same test as [`robustgrad.tails.gaussian_fraction`][robustgrad.tails.gaussianity.gaussian_fraction] on the gradients
+            2019): [`robustgrad.tails.gaussian_fraction_gram`][robustgrad.tails.gaussianity.gaussian_fraction_gram] of
+            the per-sample gradients' Gram matrix, the same test as
+            [`robustgrad.tails.gaussian_fraction`][robustgrad.tails.gaussianity.gaussian_fraction] on the gradients
             themselves (see `GradientTailProbe`); `None` for norm-only reports.
         scalars: per named scalar $c_i$ (e.g. advantages $\hat A_i$, ratios
             $\rho_i$): `"kurtosis"` (of $c_i$), `"grad_over_scalar_kurtosis"` (of
@@ -154,8 +155,8 @@ def _alpha(norms: Tensor) -> Optional[float]:
 def fraction_from_gram(
     gram: Optional[Tensor], n_directions: int, level: float, generator: Optional[torch.Generator]
 ) -> Optional[float]:
-    """[`tails.gaussian_fraction_gram`][robustgrad.tails.gaussianity.gaussian_fraction_gram] of the `[N, N]` Gram matrix; `None` when not requested,
-    N < 8, or all per-sample gradients are identical (a constant Gram matrix)."""
+    """[`tails.gaussian_fraction_gram`][robustgrad.tails.gaussianity.gaussian_fraction_gram] of the `[N, N]` Gram
+    matrix; `None` when not requested, N < 8, or all per-sample gradients are identical (a constant Gram matrix)."""
     if gram is None or gram.shape[0] < MIN_GAUSSIAN_FRACTION:
         return None
     k = gram.detach().double()
@@ -200,7 +201,8 @@ def _scalar_statistics(g: Tensor, scalars: dict[str, Tensor]) -> dict[str, dict[
 
 
 def statistics(norms: Tensor, scalars: dict[str, Tensor], gaussian_fraction: Optional[float]) -> TailReport:
-    """The [`TailReport`][robustgrad.probe.report.TailReport] of one group from its norms `[N]`, scalars `name -> [N]` and Gaussian fraction."""
+    """The [`TailReport`][robustgrad.probe.report.TailReport] of one group from its norms `[N]`, scalars `name -> [N]`
+    and Gaussian fraction."""
     g = norms.double()
     return TailReport(
         grad_norms=norms,

@@ -1,4 +1,5 @@
-"""Input checks and sample-size limits shared by the tail statistics (the conventions of [`robustgrad.tails`][robustgrad.tails])."""
+"""Input checks and sample-size limits shared by the tail statistics (the conventions of
+[`robustgrad.tails`][robustgrad.tails])."""
 
 from __future__ import annotations
 

@@ -216,20 +216,22 @@ def gaussian_fraction_gram(
     level: float = 0.05,
     generator: Optional[torch.Generator] = None,
 ) -> float:
-    r"""[`gaussian_fraction`][robustgrad.tails.gaussianity.gaussian_fraction] from the `N x N` Gram matrix of the samples, with no `D`-sized draw.
+    r"""[`gaussian_fraction`][robustgrad.tails.gaussianity.gaussian_fraction] from the `N x N` Gram matrix of the
+    samples, with no `D`-sized draw.
 
     For a Gaussian direction $u \sim \mathcal N(0, I_D)$ the projections of the centred samples
     $C = G - \bar G$ are $Cu \sim \mathcal N(0, CC^\top)$. So drawing
     $L z$ with $LL^\top = CC^\top = HKH$ ($K = GG^\top$, $H = I - \tfrac{1}{N}\mathbf 1\mathbf 1^\top$)
     and $z \sim \mathcal N(0, I_N)$ gives projections with exactly the law of Panigrahi et al.'s
     test (App. B) — the same test, at `O(N^3 + N^2 M)` instead of `O(NDM)` once `K` is known.
-    [`GradientTailProbe`][robustgrad.probe.probe.GradientTailProbe] gets `K` of per-sample gradients layer by layer without
-    forming them.
+    [`GradientTailProbe`][robustgrad.probe.probe.GradientTailProbe] gets `K` of per-sample gradients layer by layer
+    without forming them.
 
     Args:
       gram: `[N, N]` symmetric positive semi-definite matrix `K = G G^T` of the (uncentred) samples.
       n_directions: number of random directions M.
-      level: significance level of each test (as [`anderson_darling_critical`][robustgrad.tails.gaussianity.anderson_darling_critical]).
+      level: significance level of each test (as
+          [`anderson_darling_critical`][robustgrad.tails.gaussianity.anderson_darling_critical]).
       generator: `torch.Generator` for the draws (on `gram`'s device, or `None`).
 
     Returns:

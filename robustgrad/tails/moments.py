@@ -61,7 +61,8 @@ def kurtosis(x: ArrayLike, dim: int = 0, root: bool = True) -> torch.Tensor:
 
 
 def raw_kurtosis(x: torch.Tensor, dim: int, root: bool) -> torch.Tensor:
-    """[`kurtosis`][robustgrad.tails.moments.kurtosis] of a sample already validated (float64, finite, N >= 2); NaN where it is constant."""
+    """[`kurtosis`][robustgrad.tails.moments.kurtosis] of a sample already validated (float64, finite, N >= 2); NaN
+    where it is constant."""
     # Sec. 2.1 / App. B (kurtosis): kappa = m4 / m2^2, on rescaled values (kappa is scale-free), so that 4th powers
     # neither overflow (huge values) nor underflow (tiny ones).
     u = _unit_scale(x, dim)

@@ -22,7 +22,8 @@ from robustgrad.tails._inputs import (
 
 
 def largest_divisor_up_to_sqrt(n: int) -> int:
-    """The largest divisor of `n` not above √n: the default block size K1 of [`alpha_index`][robustgrad.tails.tail_index.alpha_index]."""
+    """The largest divisor of `n` not above √n: the default block size K1 of
+    [`alpha_index`][robustgrad.tails.tail_index.alpha_index]."""
     return max(d for d in range(1, math.isqrt(n) + 1) if n % d == 0)
 
 
@@ -131,8 +132,8 @@ def alpha_index(
 def raw_alpha_index(
     x: torch.Tensor, k1: int, dim: int, center: Literal["median", "mean", None]
 ) -> Optional[torch.Tensor]:
-    """[`alpha_index`][robustgrad.tails.tail_index.alpha_index] of a sample already validated (float64, finite, `k1` divides N); `None` when
-    every block sum is exactly zero (as for a constant sample)."""
+    """[`alpha_index`][robustgrad.tails.tail_index.alpha_index] of a sample already validated (float64, finite, `k1`
+    divides N); `None` when every block sum is exactly zero (as for a constant sample)."""
     n = x.shape[dim]
     samples = _unit_scale(x.movedim(dim, -1), -1)  # the estimate is scale-free; this avoids overflow in the sums
     if center == "median":

@@ -28,6 +28,7 @@ SPECS = [  # algo, overrides, the row label by hand
     (ROBUST, {"aggregator": "clipped-mean", "clip_factor": 2.0}, f"{ROBUST} [clipped-mean c=2]"),
     (ROBUST, {"aggregator": "trimmed-mean", "trim": 1}, f"{ROBUST} [trimmed-mean t=1]"),
     (ROBUST, {"aggregator": "trimmed-mean", "trim": 2}, f"{ROBUST} [trimmed-mean t=2]"),
+    (ROBUST, {"aggregator": "huber"}, f"{ROBUST} [huber k=1.345]"),
     ("ppo", {"anneal_lr": True}, "ppo (annealed lr)"),
     ("ppo-noclip", {"anneal_lr": True}, "ppo-noclip (annealed lr)"),
     (ROBUST, {"anneal_lr": True}, f"{ROBUST} (annealed lr)"),
@@ -89,7 +90,7 @@ def test_a_record_written_before_an_option_existed_groups_with_its_preset(tmp_pa
 
 def test_only_the_preset_settings_are_the_presets_runs(runs):
     assert [run.group for run in runs if run.custom] == [label for label in LABELS if label in CUSTOM]
-    assert len(CUSTOM) == 11  # 6 aggregators, 2 inner lrs, 1 ε, 2 lrs
+    assert len(CUSTOM) == 12  # 7 aggregators, 2 inner lrs, 1 ε, 2 lrs
 
 
 def test_the_final_returns_table_takes_each_algos_preset_run_alone(data):
@@ -108,7 +109,7 @@ def test_each_tamed_row_is_its_own_runs_iqm(data, few_reps):  # noqa: F811
     assert [row[1] for row in rows] == [  # the table's order of estimators, then the options
         "ppo-noclip", ROBUST, f"{ROBUST} [gmom, log-std mean]", f"{ROBUST} [coordinate-median]",
         f"{ROBUST} [trimmed-mean t=1]", f"{ROBUST} [trimmed-mean t=2]", f"{ROBUST} [clipped-mean c=1]",
-        f"{ROBUST} [clipped-mean c=2]", "ppo", "ppo-noclip (annealed lr)", f"{ROBUST} (annealed lr)",
+        f"{ROBUST} [clipped-mean c=2]", f"{ROBUST} [huber k=1.345]", "ppo", "ppo-noclip (annealed lr)", f"{ROBUST} (annealed lr)",
         "ppo (annealed lr)"]
     for row in rows:
         assert float(row[2].split()[0]) == pytest.approx(score(row[1]), abs=0.005)

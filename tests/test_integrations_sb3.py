@@ -526,6 +526,20 @@ def test_robust_ppo_takes_the_other_estimators(estimator):
     assert all(not torch.equal(p, q) for p, q in zip(model.policy.parameters(), before))
 
 
+def test_robust_ppo_takes_any_option_of_the_estimators_table_by_name_and_keeps_it_through_save_and_load(tmp_path):
+    from integrations.sb3 import RobustPPO
+
+    model = _robust(estimator="huber", huber_k=0.9, n_epochs=1)
+    assert model.policy.optimizer.estimator == "huber"
+    assert model.policy.optimizer.estimator_options["huber_k"] == 0.9
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(128)
+    assert all(not torch.equal(p, q) for p, q in zip(model.policy.parameters(), before))
+    model.save(tmp_path / "huber.zip")
+    loaded = RobustPPO.load(tmp_path / "huber.zip", device="cpu")
+    assert (loaded.policy.optimizer.estimator, loaded.policy.optimizer.estimator_options["huber_k"]) == ("huber", 0.9)
+
+
 def test_robust_ppo_without_gmom_is_sb3s_ppo_on_discrete_actions():
     """CartPole's actions are indices (SB3 stores them as floats [N, 1]; the loss needs them long and flat), and
     its categorical policy has no log-std: no ``train/std`` in the logs, as in SB3's."""

@@ -37,6 +37,7 @@ SPECS = [  # algo, overrides, the row label by hand
     ("ppo-noclip", {"adam_eps": 0.125}, "ppo-noclip (Adam ε 0.125)"),
     ("ppo-noclip", {"learning_rate": 2.5e-5}, "ppo-noclip (lr 2.5e-05)"),
     (ROBUST, {"learning_rate": 5e-5}, f"{ROBUST} (lr 5e-05)"),
+    (ROBUST, {"learning_rate": 5e-5, "gmom_inner_lr": 8e-5}, f"{ROBUST} (lr 5e-05, inner lr 8e-05)"),  # SETTINGS' order
     ("ppo-noclip", {"policy_epochs": 20}, "ppo-noclip (20 epochs)"),
 ]
 LABELS = [label for _, _, label in SPECS]
@@ -90,7 +91,7 @@ def test_a_record_written_before_an_option_existed_groups_with_its_preset(tmp_pa
 
 def test_only_the_preset_settings_are_the_presets_runs(runs):
     assert [run.group for run in runs if run.custom] == [label for label in LABELS if label in CUSTOM]
-    assert len(CUSTOM) == 12  # 7 aggregators, 2 inner lrs, 1 ε, 2 lrs
+    assert len(CUSTOM) == 13  # 7 aggregators, 2 inner lrs, 1 ε, 2 lrs, 1 lr with an inner lr
 
 
 def test_the_final_returns_table_takes_each_algos_preset_run_alone(data):

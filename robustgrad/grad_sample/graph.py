@@ -95,76 +95,20 @@ def watched(module: nn.Module) -> bool:
     return type(module) in GRAD_SAMPLERS or _compat.is_batch_norm(module)
 
 
+# Elementwise functions of one tensor (their output has their input's shape), and those of two (a tensor operand could
+# enlarge the output; with a Python number, `...Backward1`, they act on one tensor).
+_UNARY = tuple(
+    "Exp Exp2 Expm1 Log Log2 Log10 Log1p Sqrt Rsqrt Reciprocal Neg Abs Tanh Sigmoid Softplus Elu Sin Cos Clamp "
+    "ClampMin ClampMax Pow Clone ToCopy".split()
+)
+_BINARY = ("Mul", "Div", "Add", "Sub", "Rsub")
 # Autograd nodes of elementwise ops with one differentiable input: when the output has the input's
 # shape, their Jacobian is diagonal (a bare parameter may pass through them before its expand).
-_ELEMENTWISE = frozenset(
-    f"{name}Backward{k}"
-    for name in (
-        "Exp",
-        "Exp2",
-        "Expm1",
-        "Log",
-        "Log2",
-        "Log10",
-        "Log1p",
-        "Sqrt",
-        "Rsqrt",
-        "Reciprocal",
-        "Neg",
-        "Abs",
-        "Tanh",
-        "Sigmoid",
-        "Softplus",
-        "Elu",
-        "Sin",
-        "Cos",
-        "Clamp",
-        "ClampMin",
-        "ClampMax",
-        "Mul",
-        "Div",
-        "Add",
-        "Sub",
-        "Rsub",
-        "Pow",
-        "Clone",
-        "ToCopy",
-    )
-    for k in (0, 1)
-)
+_ELEMENTWISE = frozenset(f"{name}Backward{k}" for name in _UNARY + _BINARY for k in (0, 1))
 # The subset whose output always has the input's shape (no tensor operand that could enlarge it): the chain of a
 # parameter that meets the batch through a product (SB3's ``ones_like(mean) * log_std.exp()``).
 _SHAPE_PRESERVING = frozenset(
-    {
-        f"{name}Backward0"
-        for name in (
-            "Exp",
-            "Exp2",
-            "Expm1",
-            "Log",
-            "Log2",
-            "Log10",
-            "Log1p",
-            "Sqrt",
-            "Rsqrt",
-            "Reciprocal",
-            "Neg",
-            "Abs",
-            "Tanh",
-            "Sigmoid",
-            "Softplus",
-            "Elu",
-            "Sin",
-            "Cos",
-            "Clamp",
-            "ClampMin",
-            "ClampMax",
-            "Pow",
-            "Clone",
-            "ToCopy",
-        )
-    }
-    | {f"{name}Backward1" for name in ("Mul", "Div", "Add", "Sub", "Rsub")}  # with a Python number
+    {f"{name}Backward0" for name in _UNARY} | {f"{name}Backward1" for name in _BINARY}  # Backward1: with a number
 )
 _KINDS: dict[tuple[type, frozenset[str]], bool] = {}
 

@@ -1,69 +1,111 @@
-"""The PPO's rollout per step vs the same vector env stepped alone (1 env, 1 torch thread).
+"""The PPO's rollout per step vs the bare task's step (1 env, 1 torch thread).
 
-    MUJOCO_GL=disable .venv/bin/python -m pytest benchmarks/test_bench_rollout.py --benchmark-only -q
+    MUJOCO_GL=disable .venv/bin/python -m pytest benchmarks/test_bench_rollout.py --benchmark-only -q -s
 
-Group ``rollout <env>``: one iteration of the ``ppo`` preset's rollout (2048 steps, resets included).
-``baseline_env_alone`` steps the factory's vector env and wrappers, built exactly as the PPO builds them
-(``make_vector_env`` with the run's options), with a fixed array of actions; ``collect_rollout`` is the
-PPO's rollout on the same kind of env: policy means, noise, storage, episode bookkeeping. Target: a ratio
-≤ 1.5 (the conftest prints it).
+Group ``rollout <env>``, one iteration of the ``ppo`` preset's rollout (2048 steps, resets included) in three costs:
+``baseline_bare_env`` steps the task itself (``gym.make(env).unwrapped``: no wrappers, no time limit) with a fixed
+array of actions; ``env_stack`` steps the PPO's vector env alone (``train.make_envs``: the wrappers, the
+normalisation, ``SyncVectorEnv``); ``collect_rollout`` is the PPO's rollout on that env: policy means, noise,
+storage, episode bookkeeping. ``test_rollout_interleaved`` times the rollout against the bare step in alternating
+blocks of 256 steps (thread CPU time, so a busy machine moves both alike). Target: rollout ≤ 2.5× the bare step.
 """
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
 import integrations
-from common import mean_seconds
+from common import interleaved_benchmark, mean_seconds, size
 from robustgrad.ppo import preset
 from robustgrad.ppo.agent import Actor
-from robustgrad.ppo.train import Rollout, collect_rollout, env_options
+from robustgrad.ppo.train import Rollout, collect_rollout, make_envs
 
 ENVS = ["HalfCheetah-v5", "dm_control/cheetah-run-v0"]
 ROUNDS = 10
+BLOCK = 256
 
 
-def _envs(env_id: str):
+def _bare(env_id: str, steps: int):
+    """The bare task, reset with seed 1, and a function stepping it through `steps` fixed actions."""
+    env = gym.make(integrations.resolve_env_id(env_id)).unwrapped
+    env.reset(seed=1)
+    actions = np.random.default_rng(0).uniform(-1.0, 1.0, size=(steps, *env.action_space.shape)).astype(np.float32)
+
+    def run() -> None:
+        for action in actions:
+            if env.step(action)[2]:
+                env.reset()
+
+    return env, run
+
+
+def _rollout(env_id: str, steps: int):
+    """The PPO's vector env and actor, and a function collecting a rollout of `steps` steps."""
     args = preset("ppo", env=env_id)
-    envs = integrations.make_vector_env(integrations.resolve_env_id(env_id), args.num_envs, args.seed,
-                                        **env_options(args))
-    obs, _ = envs.reset(seed=args.seed)
-    return args, envs, obs
+    envs = make_envs(args, integrations.resolve_env_id(env_id))
+    state = {"obs": envs.reset(seed=args.seed)[0]}
+    torch.manual_seed(args.seed)
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    actor, buf = Actor(obs_dim, act_dim), Rollout(steps, args.num_envs, obs_dim, act_dim)
+
+    def run() -> None:
+        state["obs"] = collect_rollout(envs, actor, state["obs"], buf)
+
+    return envs, run
+
+
+def _per_step(benchmark, steps: int) -> None:
+    if mean_seconds(benchmark) is not None:
+        benchmark.extra_info["us_per_step"] = 1e6 * mean_seconds(benchmark) / steps
 
 
 @pytest.mark.parametrize("env_id", ENVS)
-def test_rollout_baseline_env_alone(benchmark, env_id):
-    args, envs, _ = _envs(env_id)
-    actions = np.random.default_rng(0).uniform(-1.0, 1.0, size=(args.steps_per_iteration, *envs.action_space.shape))
-    actions = actions.astype(np.float32)
+def test_rollout_baseline_bare_env(benchmark, env_id):
+    steps = size(2048, 8)
+    env, run = _bare(env_id, steps)
+    benchmark.group = f"rollout {env_id}"
+    benchmark.pedantic(run, rounds=size(ROUNDS, 1), iterations=1, warmup_rounds=1)
+    _per_step(benchmark, steps)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ENVS)
+def test_rollout_env_stack(benchmark, env_id):
+    steps = size(2048, 8)
+    args = preset("ppo", env=env_id)
+    envs = make_envs(args, integrations.resolve_env_id(env_id))
+    envs.reset(seed=args.seed)
+    actions = np.random.default_rng(0).uniform(-1.0, 1.0, size=(steps, *envs.action_space.shape)).astype(np.float32)
 
     def run() -> None:
         for action in actions:
             envs.step(action)
 
     benchmark.group = f"rollout {env_id}"
-    benchmark.pedantic(run, rounds=ROUNDS, iterations=1, warmup_rounds=1)
-    if mean_seconds(benchmark) is not None:
-        benchmark.extra_info["us_per_step"] = 1e6 * mean_seconds(benchmark) / args.steps_per_iteration
+    benchmark.pedantic(run, rounds=size(ROUNDS, 1), iterations=1, warmup_rounds=1)
+    _per_step(benchmark, steps)
     envs.close()
 
 
 @pytest.mark.parametrize("env_id", ENVS)
 def test_rollout_collect_rollout(benchmark, env_id):
-    args, envs, obs = _envs(env_id)
-    torch.manual_seed(args.seed)
-    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-    actor = Actor(obs_dim, act_dim)
-    buf = Rollout(args.steps_per_iteration, args.num_envs, obs_dim, act_dim)
-    state = {"obs": obs}
-
-    def run() -> None:
-        state["obs"] = collect_rollout(envs, actor, state["obs"], buf)
-
+    steps = size(2048, 8)
+    envs, run = _rollout(env_id, steps)
     benchmark.group = f"rollout {env_id}"
-    benchmark.pedantic(run, rounds=ROUNDS, iterations=1, warmup_rounds=1)
-    if mean_seconds(benchmark) is not None:
-        benchmark.extra_info["us_per_step"] = 1e6 * mean_seconds(benchmark) / args.steps_per_iteration
+    benchmark.pedantic(run, rounds=size(ROUNDS, 1), iterations=1, warmup_rounds=1)
+    _per_step(benchmark, steps)
+    envs.close()
+
+
+@pytest.mark.parametrize("env_id", ENVS)
+def test_rollout_interleaved(benchmark, env_id):
+    steps = size(BLOCK, 8)
+    env, bare = _bare(env_id, steps)
+    envs, rollout = _rollout(env_id, steps)
+    benchmark.group = f"rollout {env_id}"
+    interleaved_benchmark(benchmark, rollout, bare, f"rollout / bare step, {env_id}", warmup=size(4, 1))
+    env.close()
     envs.close()

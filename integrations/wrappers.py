@@ -48,7 +48,7 @@ class ClipObservation(TransformObservation, gym.utils.RecordConstructorArgs):
         TransformObservation.__init__(
             self,
             env,
-            lambda observation: np.clip(observation, lower, upper),
+            lambda observation: np.minimum(np.maximum(observation, lower), upper),  # np.clip's result, 2x faster
             gym.spaces.Box(low, high, shape=space.shape, dtype=space.dtype),
         )
 
@@ -58,9 +58,10 @@ class IncrementalRunningMeanStd(RunningMeanStd):
 
     A single env's `NormalizeObservation` and `NormalizeReward` update their statistics with a batch
     of one sample per step, for which `np.mean` and `np.var` over the batch are the sample and
-    zeros: this update skips them and applies Gymnasium's own moment update (`update_from_moments`),
-    saving ~30 µs per env step of the two wrappers (about half their cost; HalfCheetah-v5's physics
-    step is ~40 µs). The attributes (`mean`, `var`, `count`) and their dtypes are the stock ones.
+    zeros: this update skips them and the moment update's exact steps (multiplying by the count 1, adding
+    the zero variance), five array operations instead of ~15 for the two wrappers' ~40 µs (on a machine where
+    HalfCheetah-v5's physics step is ~75 µs). The attributes (`mean`, `var`, `count`) and their dtypes are the
+    stock ones.
 
     Examples:
         >>> import numpy as np
@@ -76,8 +77,13 @@ class IncrementalRunningMeanStd(RunningMeanStd):
         if np.shape(x)[0] != 1:
             super().update(x)
             return
-        sample = x[0]
-        self.update_from_moments(sample, np.zeros_like(sample), 1)
+        # Gymnasium's update_mean_var_count_from_moments at batch mean x[0], batch var 0, batch count 1, in its order;
+        # only its exact steps are left out (× 1, + 0 · 1).
+        delta = x[0] - self.mean
+        total = self.count + 1
+        self.mean = self.mean + delta / total
+        self.var = (self.var * self.count + np.square(delta) * self.count / total) / total
+        self.count = total
 
     @classmethod
     def from_stats(cls, rms: RunningMeanStd) -> IncrementalRunningMeanStd:

@@ -9,7 +9,8 @@ import torch
 import integrations
 from robustgrad import gae
 from robustgrad.ppo.agent import Actor, numpy_mean
-from robustgrad.ppo.train import Rollout, bootstrap_values, collect_rollout, episode_statistics
+from robustgrad.ppo import preset
+from robustgrad.ppo.train import Rollout, bootstrap_values, collect_rollout, env_options, episode_statistics
 
 SCRIPTED_ID = "RobustgradTest/Scripted-v0"
 # (length, how it ends) of consecutive episodes; the last one is still running when the rollout stops.
@@ -161,3 +162,33 @@ def test_the_rollout_buffer_is_time_major_float32_with_boolean_endings():
     assert buf.rewards.dtype == np.float32 and buf.terminated.dtype == buf.truncated.dtype == np.bool_
     assert not buf.rewards.any() and not buf.terminated.any() and not buf.truncated.any()
     assert buf.final_obs == [] and buf.episode_returns == [] and buf.episode_lengths == []
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "Reacher-v5"])  # episodes that terminate; 50-step time limits
+def test_the_rollout_steps_its_copies_as_the_stock_sync_vector_env_does(env_id):
+    # the reference: Gymnasium's SyncVectorEnv (autoreset SAME_STEP) stepped with the rollout's own actions
+    steps, options = 300, env_options(preset("ppo"))
+    ours, stock = (integrations.make_vector_env(env_id, 2, seed=3, **options) for _ in range(2))
+    obs, stock_obs = ours.reset(seed=3)[0], stock.reset(seed=3)[0]
+    torch.manual_seed(0)
+    obs_dim, act_dim = obs.shape[1], ours.single_action_space.shape[0]
+    buf = Rollout(steps, 2, obs_dim, act_dim)
+    next_obs = collect_rollout(ours, Actor(obs_dim, act_dim), obs, buf)
+    final_obs, returns, lengths = [], [], []
+    for t in range(steps):
+        np.testing.assert_array_equal(buf.obs[t].numpy(), stock_obs)
+        stock_obs, reward, terminated, truncated, infos = stock.step(buf.actions[t].numpy())
+        np.testing.assert_array_equal(buf.rewards[t], reward.astype(np.float32))
+        np.testing.assert_array_equal(buf.terminated[t], terminated)
+        np.testing.assert_array_equal(buf.truncated[t], truncated)
+        for i in np.flatnonzero(infos.get("_final_obs", [])):
+            if truncated[i] and not terminated[i]:
+                final_obs.append((t, int(i), infos["final_obs"][i]))
+            returns.append(float(infos["final_info"]["episode"]["r"][i]))
+            lengths.append(int(infos["final_info"]["episode"]["l"][i]))
+    np.testing.assert_array_equal(next_obs, stock_obs)
+    assert buf.episode_returns == returns and buf.episode_lengths == lengths and len(returns) >= 4
+    assert [(t, i) for t, i, _ in buf.final_obs] == [(t, i) for t, i, _ in final_obs]
+    for (_, _, ours_final), (_, _, stock_final) in zip(buf.final_obs, final_obs):
+        np.testing.assert_array_equal(ours_final, stock_final)
+    assert buf.terminated.any() if env_id == "Hopper-v5" else len(final_obs) >= 4

@@ -21,7 +21,16 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["Actor", "Critic", "gaussian_entropy", "gaussian_kl", "gaussian_log_prob", "layer_init", "numpy_mean"]
+__all__ = [
+    "Actor",
+    "Critic",
+    "gaussian_entropy",
+    "gaussian_kl",
+    "gaussian_log_prob",
+    "layer_init",
+    "linear_views",
+    "numpy_mean",
+]
 
 HIDDEN_GAIN = math.sqrt(2.0)
 """Orthogonal-init gain of the tanh hidden layers."""
@@ -50,13 +59,14 @@ def _mlp(in_dim: int, out_dim: int, hidden: int, head_gain: float) -> nn.Sequent
     )
 
 
-def _linear_layers(mlp: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
-    """`(Wᵀ, b)` copies of the Linear layers of an `_mlp` (its other layers are its tanh)."""
+def linear_views(mlp: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
+    """NumPy views `(W, b)` of the Linear layers of an `_mlp` (its other layers are its tanh), `W` as `[out, in]`:
+    they share the parameters' memory, so writes through them are torch's parameters' values."""
     kinds = [type(layer) for layer in mlp]
     if kinds[1::2] != [nn.Tanh] * (len(mlp) // 2) or any(kind is not nn.Linear for kind in kinds[::2]):
         raise TypeError(f"expected Linear layers with Tanh between them, got {[kind.__name__ for kind in kinds]}")
     linears = cast(Iterable[nn.Linear], mlp[::2])  # a slice of a Sequential is a Sequential: the Linear layers
-    return [(layer.weight.detach().numpy().T.copy(), layer.bias.detach().numpy().copy()) for layer in linears]
+    return [(layer.weight.detach().numpy(), layer.bias.detach().numpy()) for layer in linears]
 
 
 def numpy_mean(actor: "Actor") -> Callable[[np.ndarray], np.ndarray]:
@@ -65,12 +75,12 @@ def numpy_mean(actor: "Actor") -> Callable[[np.ndarray], np.ndarray]:
     The weights are copied now: later updates of the actor do not reach the function (the rollout's
     sampling policy π₀ is frozen). float32 in, float32 out; equal to `actor(obs)` up to rounding.
     """
-    *hidden, (w_out, b_out) = _linear_layers(actor.mean)
+    *hidden, (w_out, b_out) = [(w.T.copy(), b.copy()) for w, b in linear_views(actor.mean)]
 
     def mean(obs: np.ndarray) -> np.ndarray:
         for w, b in hidden:
-            obs = np.tanh(obs @ w + b)
-        return obs @ w_out + b_out
+            obs = np.tanh(np.dot(obs, w) + b)  # np.dot: ~1 µs less than `@` per product on one observation
+        return np.dot(obs, w_out) + b_out
 
     return mean
 

@@ -136,6 +136,8 @@ class Args:
     """Epochs of the policy phase (actor steps) per iteration; 20 or 30 for the off-policy ablation (Sec. 4.2)."""
     anneal_lr: bool = False
     """Anneal the learning rate linearly to 0 over the run, lr·(1 − (iteration − 1)/iterations), as the code base whose configuration Table 1 matches does (MadryLab/implementation-matters, src/MuJoCo.json; Table 1 does not say: off)."""  # noqa: E501
+    explicit_update: bool = True
+    """With --aggregator mean, each minibatch step runs in NumPy with its gradients written out (robustgrad.ppo.explicit: the same numbers as autograd's to float rounding, ~5x faster on these networks); --no-explicit-update runs torch autograd's step (debugging)."""  # noqa: E501
     max_grad_norm: Optional[float] = 0.5
     """Clip each network's gradient to this global L2 norm (None: no clipping)."""
     aggregator: Aggregator = REFERENCE

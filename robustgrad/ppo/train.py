@@ -19,7 +19,8 @@ One iteration:
 
 Each network has its own optimizer; each step turns a per-sample loss `[64]` into an update
 through `update`: the mean (optionally with gradient-norm clipping) or a robust estimator (Block-GMOM
-or another of [`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer]'s).
+or another of [`RobustOptimizer`][robustgrad.gmom.optimizer.RobustOptimizer]'s). The plain mean's step is
+written out in NumPy (explicit.py: the same numbers, without autograd's per-operator overhead).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Optional, cast
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Optional, cast
 
 import gymnasium as gym
 import numpy as np
@@ -38,20 +39,24 @@ from torch.utils.tensorboard import SummaryWriter
 
 import integrations
 from robustgrad.advantages import AdvantageClipping, gae
-from robustgrad.gmom import RobustOptimizer
 from robustgrad.gmom.estimators import REFERENCE
-from robustgrad.ppo import checkpoints, rundir, snapshots
+from robustgrad.ppo import checkpoints, explicit, rundir, snapshots
 from robustgrad.ppo.agent import Actor, Critic, gaussian_entropy, gaussian_kl, gaussian_log_prob, numpy_mean
 from robustgrad.ppo.analysis import TailProtocol
 from robustgrad.ppo.config import Args, ConfigError, estimator_options, validate
 from robustgrad.ppo.losses import policy_loss, value_loss
 
+if TYPE_CHECKING:
+    from robustgrad.gmom import RobustOptimizer
+
 __all__ = [
     "Batch",
     "Rollout",
+    "actor_step",
     "anneal_learning_rate",
     "bootstrap_values",
     "collect_rollout",
+    "critic_step",
     "make_batch",
     "minibatches",
     "policy_phase",
@@ -96,6 +101,8 @@ def make_optimizer(args: Args, network: torch.nn.Module) -> torch.optim.Optimize
     adam = torch.optim.Adam(params, lr=args.learning_rate, eps=args.adam_eps, fused=True)
     if args.aggregator == REFERENCE:
         return adam
+    from robustgrad.gmom import RobustOptimizer  # here: the estimators' engine costs ~0.6 s to import
+
     return RobustOptimizer(
         adam,
         estimator=args.aggregator,
@@ -112,7 +119,7 @@ def update(
     """One optimizer step on a per-sample loss `[N]`: the mean (+ grad-norm clip) or a robust estimate."""
     optimizer.zero_grad()
     if args.aggregator != REFERENCE:
-        cast(RobustOptimizer, optimizer).backward(per_sample_loss)  # make_optimizer's for a robust aggregator
+        cast("RobustOptimizer", optimizer).backward(per_sample_loss)  # make_optimizer's for a robust aggregator
     else:
         per_sample_loss.mean().backward()
         if args.max_grad_norm is not None:
@@ -163,7 +170,7 @@ class Rollout:
         self.episode_lengths: list[int] = []
 
 
-def collect_rollout(envs: gym.vector.VectorEnv, actor: Actor, obs: np.ndarray, buf: Rollout) -> np.ndarray:
+def collect_rollout(envs: gym.vector.SyncVectorEnv, actor: Actor, obs: np.ndarray, buf: Rollout) -> np.ndarray:
     """Fill `buf` with `T` steps of the sampling policy from observation `obs`; return the next observation.
 
     π₀ is frozen for the whole rollout, so it runs without torch: the means come from
@@ -171,6 +178,10 @@ def collect_rollout(envs: gym.vector.VectorEnv, actor: Actor, obs: np.ndarray, b
     steps is one `torch.randn` draw at the start (torch's RNG, so the run stays reproducible from its
     seed and checkpoint). The log-probabilities of the actions are computed afterwards on the whole
     batch, by the torch actor.
+
+    The copies `envs.envs` are stepped here, as `SyncVectorEnv.step` steps them in autoreset mode `SAME_STEP` (an
+    episode's last observation kept, the copy reset at once), without its batching of every info key of every step
+    into arrays (~30% of the rollout's time besides the physics): the rollout reads only the episode statistics.
     """
     buf.final_obs.clear()
     buf.episode_returns.clear()
@@ -179,20 +190,18 @@ def collect_rollout(envs: gym.vector.VectorEnv, actor: Actor, obs: np.ndarray, b
     noise = (torch.randn(buf.actions.shape) * torch.exp(actor.log_std.detach())).numpy()
     observations, actions = buf.obs.numpy(), buf.actions.numpy()
     for t in range(observations.shape[0]):
-        action = mean(obs) + noise[t]
         observations[t] = obs
-        actions[t] = action
-        obs, reward, terminated, truncated, infos = envs.step(action)
-        buf.rewards[t] = reward
-        buf.terminated[t] = terminated
-        buf.truncated[t] = truncated
-        if "final_obs" in infos:
-            episode = infos["final_info"]["episode"]
-            for i in np.flatnonzero(infos["_final_obs"]):
-                if truncated[i] and not terminated[i]:
-                    buf.final_obs.append((t, int(i), infos["final_obs"][i]))
-                buf.episode_returns.append(float(episode["r"][i]))
-                buf.episode_lengths.append(int(episode["l"][i]))
+        actions[t] = mean(obs) + noise[t]
+        obs = np.empty_like(obs)
+        for i, env in enumerate(envs.envs):
+            obs[i], reward, terminated, truncated, info = env.step(actions[t, i])
+            buf.rewards[t, i], buf.terminated[t, i], buf.truncated[t, i] = reward, terminated, truncated
+            if terminated or truncated:
+                if truncated and not terminated:
+                    buf.final_obs.append((t, i, obs[i].copy()))
+                buf.episode_returns.append(float(info["episode"]["r"]))
+                buf.episode_lengths.append(int(info["episode"]["l"]))
+                obs[i], _ = env.reset()
     return obs
 
 
@@ -280,18 +289,57 @@ def anneal_learning_rate(
             group["lr"] = lr
 
 
+def critic_step(args: Args, critic: Critic, optimizer: torch.optim.Optimizer) -> explicit.ValueStep:
+    """Step 4's minibatch step `(obs, old values, targets) → mean loss`: Eq. 3 or Eq. 4 and an update, written out
+    in NumPy where `explicit.supports` it (the plain mean), else through autograd and `update`."""
+    if explicit.supports(args, optimizer):
+        return explicit.value_step(args, critic, optimizer)
+    params = list(critic.parameters())
+
+    def step(obs: torch.Tensor, old_values: torch.Tensor, targets: torch.Tensor) -> float:
+        loss = value_loss(args, critic(obs), old_values, targets)
+        update(args, optimizer, params, loss)
+        return float(loss.detach().mean())
+
+    return step
+
+
+def actor_step(args: Args, actor: Actor, optimizer: torch.optim.Optimizer) -> explicit.PolicyStep:
+    """Step 5's minibatch step `(obs, actions, old log-probs, advantages) → (mean loss, ratio-clip fraction or None)`:
+    Eq. 1, Eq. 2 or the A2C objective and an update, written out in NumPy where `explicit.supports` it, else
+    through autograd and `update`."""
+    if explicit.supports(args, optimizer):
+        return explicit.policy_step(args, actor, optimizer)
+    params = list(actor.parameters())
+
+    def step(
+        obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor
+    ) -> tuple[float, Optional[float]]:
+        means = actor(obs)
+        log_prob = gaussian_log_prob(actions, means, actor.log_std)
+        loss, ratio = policy_loss(
+            args, log_prob, old_log_prob, advantages, gaussian_entropy(actor.log_std.expand_as(means))
+        )
+        update(args, optimizer, params, loss)
+        if args.ratio_clip is None:
+            return float(loss.detach().mean()), None
+        return float(loss.detach().mean()), float(((ratio.detach() - 1.0).abs() > args.ratio_clip).float().mean())
+
+    return step
+
+
 def value_phase(
     args: Args, critic: Critic, optimizer: torch.optim.Optimizer, batch: Batch, prober: TailProtocol
-) -> list[torch.Tensor]:
+) -> list[float]:
     """Steps 3 and 4: `value_epochs × num_minibatches` critic steps, Eq. 3 (or Eq. 4 with value clipping).
 
     The prober's hooks run before epoch 0 (the on-policy probe, App. E: the first minibatch, both networks still
     frozen) and before every step (the off-policy probe); they measure only when due. Returns the steps' mean
     losses.
     """
-    params = list(critic.parameters())
+    step = critic_step(args, critic, optimizer)
     size = batch.obs.shape[0] // args.num_minibatches
-    losses: list[torch.Tensor] = []
+    losses: list[float] = []
     for epoch in range(args.value_epochs):
         permutation = torch.randperm(batch.obs.shape[0])
         prober.before_value_epoch(epoch, permutation[:size], batch)
@@ -299,23 +347,21 @@ def value_phase(
             minibatches(permutation, args.num_minibatches, batch.obs, batch.values, batch.returns)
         ):
             prober.before_critic_step(epoch * args.num_minibatches + k, mb_obs, mb_values, mb_returns)
-            loss = value_loss(args, critic(mb_obs), mb_values, mb_returns)
-            update(args, optimizer, params, loss)
-            losses.append(loss.detach().mean())
+            losses.append(step(mb_obs, mb_values, mb_returns))
     return losses
 
 
 def policy_phase(
     args: Args, actor: Actor, optimizer: torch.optim.Optimizer, batch: Batch, prober: TailProtocol
-) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+) -> tuple[list[float], list[float]]:
     """Step 5: `policy_epochs × num_minibatches` actor steps, Eq. 1, Eq. 2 or the A2C objective.
 
     The prober's hook runs before every step (the off-policy probe, App. E, when due). Returns the steps' mean
     losses and their ratio-clip fractions (PPO only).
     """
-    params = list(actor.parameters())
-    losses: list[torch.Tensor] = []
-    clip_fractions: list[torch.Tensor] = []
+    step = actor_step(args, actor, optimizer)
+    losses: list[float] = []
+    clip_fractions: list[float] = []
     for epoch in range(args.policy_epochs):
         permutation = torch.randperm(batch.obs.shape[0])
         for k, (mb_obs, mb_actions, mb_old_log_prob, mb_advantages) in enumerate(
@@ -326,15 +372,10 @@ def policy_phase(
             prober.before_actor_step(
                 epoch * args.num_minibatches + k, mb_obs, mb_actions, mb_old_log_prob, mb_advantages
             )
-            means = actor(mb_obs)
-            log_prob = gaussian_log_prob(mb_actions, means, actor.log_std)
-            loss, ratio = policy_loss(
-                args, log_prob, mb_old_log_prob, mb_advantages, gaussian_entropy(actor.log_std.expand_as(means))
-            )
-            update(args, optimizer, params, loss)
-            losses.append(loss.detach().mean())
-            if args.ratio_clip is not None:
-                clip_fractions.append(((ratio.detach() - 1.0).abs() > args.ratio_clip).float().mean())
+            loss, clip_fraction = step(mb_obs, mb_actions, mb_old_log_prob, mb_advantages)
+            losses.append(loss)
+            if clip_fraction is not None:
+                clip_fractions.append(clip_fraction)
     return losses, clip_fractions
 
 
@@ -446,9 +487,9 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
                 "sps": args.steps_per_iteration / wall_s,
                 "approx_kl": float(approx_kl),
                 "learning_rate": actor_opt.param_groups[0]["lr"],
-                "clip_fraction": float(torch.stack(clip_fractions).mean()) if clip_fractions else None,
-                "losses/policy_loss": float(torch.stack(policy_losses).mean()),
-                "losses/value_loss": float(torch.stack(value_losses).mean()),
+                "clip_fraction": float(np.mean(clip_fractions)) if clip_fractions else None,
+                "losses/policy_loss": float(np.mean(policy_losses)),
+                "losses/value_loss": float(np.mean(value_losses)),
                 "losses/entropy": float(gaussian_entropy(actor.log_std.detach())),
                 "losses/explained_variance": float(explained_variance),
                 "policy/action_std": float(torch.exp(actor.log_std.detach()).mean()),
@@ -471,7 +512,7 @@ def train(args: Args, *, progress: Optional[Callable[[dict[str, Any]], None]] = 
     return run_dir
 
 
-def make_envs(args: Args, env_id: str) -> gym.vector.VectorEnv:
+def make_envs(args: Args, env_id: str) -> gym.vector.SyncVectorEnv:
     """The run's vector env (integrations.make_vector_env); ConfigError unless its actions are continuous."""
     envs = integrations.make_vector_env(env_id, args.num_envs, args.seed, **env_options(args))
     if not isinstance(envs.single_action_space, gym.spaces.Box):

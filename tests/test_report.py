@@ -79,6 +79,12 @@ def test_final_returns_and_compute_follow_the_records(results_store):
     assert float(ppo_cell.split()[0]) == pytest.approx(1500, abs=2) and ppo_cell.strip().endswith("(2)")
     # every synthetic iteration took 2 s: 18 runs × 12 iterations × 2 s
     assert f"**{18 * ITERATIONS * 2 / 3600:.1f}**" in generated["compute"]
+    # the plain mean's runs (their configs hold explicit_update, as runs made since that path do) apart from the
+    # robust ones; a 2048-step iteration of 2 s costs 2 / 60 / 0.002048 = 16 core-minutes per 1M steps
+    compute_rows = {line.split("|")[2].strip(): line.split("|")[3:] for line in generated["compute"].splitlines()
+                    if line.startswith("| main |")}
+    assert compute_rows["ppo"][0].strip() == "written out" and compute_rows["robust-ppo-noclip"][0].strip() == "autograd"
+    assert compute_rows["ppo"][3].strip() == f"{2 / 60 / 2048e-6:.0f}"
     assert "P(robust-ppo-noclip > ppo)" in generated["improvement"]
     stages = next(line for line in generated["stages"].splitlines() if "Hopper-v5 | ppo-noclip |" in line)
     assert "s1: 10 / 10" in stages  # half and max share iteration 10 in the synthetic records

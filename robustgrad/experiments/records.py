@@ -29,7 +29,7 @@ from typing import Any, Iterable, Optional, Sequence
 
 import numpy as np
 
-from robustgrad.gmom.estimators import label
+from robustgrad.gmom.estimators import REFERENCE, label
 from robustgrad.ppo import rundir
 from robustgrad.ppo.config import PRESETS
 from robustgrad.ppo.rundir import OFFPOLICY, STAGES, carried_returns
@@ -279,6 +279,13 @@ class Run:
         defaults)."""
         name = label(self.config.get("aggregator", PRESETS[self.config["algo"]].aggregator), self.config)
         return f"{name}, log-std mean" if self.config.get("log_std_aggregator", "same") == "mean" else name
+
+    @property
+    def update_step(self) -> str:
+        """How the run's minibatch steps were computed: `"written out"` (`robustgrad.ppo.explicit`: the plain mean,
+        in runs recorded since that path) or `"autograd"` (every robust estimator, and every earlier run)."""
+        plain = self.config.get("aggregator", PRESETS[self.config["algo"]].aggregator) == REFERENCE
+        return "written out" if plain and self.config.get("explicit_update", False) else "autograd"
 
     def returns(self) -> np.ndarray:
         """Episodic return per iteration, carried forward over iterations that finished no episode."""

@@ -175,11 +175,11 @@ def cell_final(runs: Sequence[Run], step: Optional[int] = None, digits: int = 0)
     return cell(runs, lambda run: run.final_return(step), digits)
 
 
-def _compute(data: Runs) -> dict[tuple[str, str], tuple[int, int, float]]:
-    """Per (sweep, group): runs, environment steps and core-hours (one core per run)."""
+def _compute(data: Runs) -> dict[tuple[str, str, str], tuple[int, int, float]]:
+    """Per (sweep, group, update step): runs, environment steps and core-hours (one core per run)."""
     keyed = defaultdict(list)
     for run in data.runs:
-        keyed[(run.source.parent.name, run.group)].append(run)
+        keyed[(run.source.parent.name, run.group, run.update_step)].append(run)
     return {
         key: (
             len(members),
@@ -191,21 +191,22 @@ def _compute(data: Runs) -> dict[tuple[str, str], tuple[int, int, float]]:
 
 
 def table_compute(data: Runs) -> str:
-    """Runs, environment steps and compute per sweep and algo (one core per run)."""
+    """Runs, environment steps and compute per sweep, algo and update step (`Run.update_step`), and the cost of 1M
+    steps (one core per run)."""
     compute = _compute(data)
     rows = [
-        [sweep, group, str(runs), f"{steps / 1e6:.1f}M", f"{hours:.1f}"]
-        for (sweep, group), (runs, steps, hours) in compute.items()
+        [sweep, group, step, str(runs), f"{steps / 1e6:.1f}M", f"{60 * hours / (steps / 1e6):.0f}" if steps else "n/a", f"{hours:.1f}"]
+        for (sweep, group, step), (runs, steps, hours) in compute.items()
     ]
-    rows.append(["all", "", str(len(data.runs)), "", f"**{sum(h for _, _, h in compute.values()):.1f}**"])
-    return markdown_table(["sweep", "algo", "runs", "env steps", "core-hours"], rows)
+    rows.append(["all", "", "", str(len(data.runs)), "", "", f"**{sum(h for _, _, h in compute.values()):.1f}**"])
+    return markdown_table(["sweep", "algo", "update step", "runs", "env steps", "core-min per 1M", "core-hours"], rows)
 
 
 def table_status(data: Runs) -> str:
     """The report's status line: the store's runs and core-hours (table "compute"), per sweep."""
     compute = _compute(data)
     sweeps: dict[str, int] = defaultdict(int)
-    for (sweep, _), (runs, _, _) in compute.items():
+    for (sweep, _, _), (runs, _, _) in compute.items():
         sweeps[sweep] += runs
     steps = sum(steps for _, steps, _ in compute.values())
     hours = sum(hours for _, _, hours in compute.values())

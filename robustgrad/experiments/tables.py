@@ -195,7 +195,15 @@ def table_compute(data: Runs) -> str:
     steps (one core per run)."""
     compute = _compute(data)
     rows = [
-        [sweep, group, step, str(runs), f"{steps / 1e6:.1f}M", f"{60 * hours / (steps / 1e6):.0f}" if steps else "n/a", f"{hours:.1f}"]
+        [
+            sweep,
+            group,
+            step,
+            str(runs),
+            f"{steps / 1e6:.1f}M",
+            f"{60 * hours / (steps / 1e6):.0f}" if steps else "n/a",
+            f"{hours:.1f}",
+        ]
         for (sweep, group, step), (runs, steps, hours) in compute.items()
     ]
     rows.append(["all", "", "", str(len(data.runs)), "", "", f"**{sum(h for _, _, h in compute.values()):.1f}**"])

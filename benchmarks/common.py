@@ -67,12 +67,12 @@ def interleaved_ratios(candidate: Callable[[], object], baseline: Callable[[], o
 
 
 def interleaved_benchmark(benchmark, candidate: Callable[[], object], baseline: Callable[[], object],
-                          label: str, warmup: int = 30) -> dict[str, float]:
-    """:func:`interleaved_ratios` as one pytest-benchmark round, after ``warmup`` calls of each; the ratios go to
-    ``extra_info`` and are printed with ``label``."""
+                          label: str, warmup: int = 30, **blocks: int) -> dict[str, float]:
+    """:func:`interleaved_ratios` (``blocks``: its ``blocks``, ``calls``, ``skip``) as one pytest-benchmark round,
+    after ``warmup`` calls of each; the ratios go to ``extra_info`` and are printed with ``label``."""
     for _ in range(size(warmup, 1)):
         candidate(), baseline()
-    ratios = benchmark.pedantic(interleaved_ratios, args=(candidate, baseline), rounds=1, iterations=1)
+    ratios = benchmark.pedantic(interleaved_ratios, args=(candidate, baseline), kwargs=blocks, rounds=1, iterations=1)
     benchmark.extra_info.update(ratios)
     print(f"\n{label}, interleaved: {ratios}")
     return ratios

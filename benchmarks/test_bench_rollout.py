@@ -7,7 +7,7 @@ Group ``rollout <env>``, one iteration of the ``ppo`` preset's rollout (2048 ste
 array of actions; ``env_stack`` steps the PPO's vector env alone (``train.make_envs``: the wrappers, the
 normalisation, ``SyncVectorEnv``); ``collect_rollout`` is the PPO's rollout on that env: policy means, noise,
 storage, episode bookkeeping. ``test_rollout_interleaved`` times the rollout against the bare step in alternating
-blocks of 256 steps (thread CPU time, so a busy machine moves both alike). Target: rollout ≤ 2.5× the bare step.
+blocks of 8 × 256 steps (thread CPU time, so a busy machine moves both alike). Target: rollout ≤ 2.5× the bare step.
 """
 
 from __future__ import annotations
@@ -57,24 +57,8 @@ def _rollout(env_id: str, steps: int):
     return envs, run
 
 
-def _per_step(benchmark, steps: int) -> None:
-    if mean_seconds(benchmark) is not None:
-        benchmark.extra_info["us_per_step"] = 1e6 * mean_seconds(benchmark) / steps
-
-
-@pytest.mark.parametrize("env_id", ENVS)
-def test_rollout_baseline_bare_env(benchmark, env_id):
-    steps = size(2048, 8)
-    env, run = _bare(env_id, steps)
-    benchmark.group = f"rollout {env_id}"
-    benchmark.pedantic(run, rounds=size(ROUNDS, 1), iterations=1, warmup_rounds=1)
-    _per_step(benchmark, steps)
-    env.close()
-
-
-@pytest.mark.parametrize("env_id", ENVS)
-def test_rollout_env_stack(benchmark, env_id):
-    steps = size(2048, 8)
+def _stack(env_id: str, steps: int):
+    """The PPO's vector env alone, and a function stepping it through `steps` fixed actions."""
     args = preset("ppo", env=env_id)
     envs = make_envs(args, integrations.resolve_env_id(env_id))
     envs.reset(seed=args.seed)
@@ -84,20 +68,33 @@ def test_rollout_env_stack(benchmark, env_id):
         for action in actions:
             envs.step(action)
 
+    return envs, run
+
+
+def _time_rounds(benchmark, env_id: str, make) -> None:
+    """Time ROUNDS rounds of one 2048-step iteration of `make(env_id, steps)`'s function, then close its env."""
+    steps = size(2048, 8)
+    env, run = make(env_id, steps)
     benchmark.group = f"rollout {env_id}"
     benchmark.pedantic(run, rounds=size(ROUNDS, 1), iterations=1, warmup_rounds=1)
-    _per_step(benchmark, steps)
-    envs.close()
+    if mean_seconds(benchmark) is not None:
+        benchmark.extra_info["us_per_step"] = 1e6 * mean_seconds(benchmark) / steps
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ENVS)
+def test_rollout_baseline_bare_env(benchmark, env_id):
+    _time_rounds(benchmark, env_id, _bare)
+
+
+@pytest.mark.parametrize("env_id", ENVS)
+def test_rollout_env_stack(benchmark, env_id):
+    _time_rounds(benchmark, env_id, _stack)
 
 
 @pytest.mark.parametrize("env_id", ENVS)
 def test_rollout_collect_rollout(benchmark, env_id):
-    steps = size(2048, 8)
-    envs, run = _rollout(env_id, steps)
-    benchmark.group = f"rollout {env_id}"
-    benchmark.pedantic(run, rounds=size(ROUNDS, 1), iterations=1, warmup_rounds=1)
-    _per_step(benchmark, steps)
-    envs.close()
+    _time_rounds(benchmark, env_id, _rollout)
 
 
 @pytest.mark.parametrize("env_id", ENVS)
@@ -105,7 +102,8 @@ def test_rollout_interleaved(benchmark, env_id):
     steps = size(BLOCK, 8)
     env, bare = _bare(env_id, steps)
     envs, rollout = _rollout(env_id, steps)
-    benchmark.group = f"rollout {env_id}"
-    interleaved_benchmark(benchmark, rollout, bare, f"rollout / bare step, {env_id}", warmup=size(4, 1))
+    benchmark.group = f"rollout {env_id} interleaved"
+    interleaved_benchmark(benchmark, rollout, bare, f"rollout / bare step, {env_id}", warmup=size(4, 1),
+                          blocks=10, calls=8, skip=1)
     env.close()
     envs.close()

@@ -29,7 +29,17 @@ from robustgrad.gmom.estimators import REFERENCE
 from robustgrad.ppo.agent import Actor, Critic, linear_views
 from robustgrad.ppo.config import Args
 
-__all__ = ["policy_step", "supports", "value_step"]
+__all__ = [
+    "Adam",
+    "backward",
+    "clip_grad_norm",
+    "forward",
+    "policy_step",
+    "supports",
+    "surrogate_grad",
+    "value_grad",
+    "value_step",
+]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 CLIP_NORM_EPS = 1e-6
@@ -89,12 +99,14 @@ def _min_share(first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, np.nd
     return to_first, 1.0 - to_first
 
 
-def surrogate_grad(args: Args, log_prob: np.ndarray, old_log_prob: np.ndarray, advantages: np.ndarray):
+def surrogate_grad(
+    args: Args, log_prob: np.ndarray, old_log_prob: np.ndarray, advantages: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
     """Per-sample losses `[N]`, dℓ/d log π `[N]` and the ratios (None for A2C) of Eq. 1, Eq. 2 or the A2C objective."""
     if args.policy_objective == "log-prob":  # App. A: ℓ = −log π · Â
         return -(log_prob * advantages), -advantages, None
     ratio = np.exp(log_prob - old_log_prob)
-    if args.ratio_clip is None:  # Eq. 1: ℓ = −ρ Â, dℓ/dρ = −Â
+    if args.ratio_clip is None:  # Eq. 1: ℓ = −ρ Â, dℓ/d log π = −Â ρ
         return -(ratio * advantages), -advantages * ratio, ratio
     low, high = 1.0 - args.ratio_clip, 1.0 + args.ratio_clip  # Eq. 2: ℓ = −min(ρ Â, clip(ρ) Â)
     unclipped, clipped = ratio * advantages, np.clip(ratio, low, high) * advantages
@@ -103,7 +115,9 @@ def surrogate_grad(args: Args, log_prob: np.ndarray, old_log_prob: np.ndarray, a
     return -np.minimum(unclipped, clipped), -advantages * (to_unclipped + to_clipped * inside) * ratio, ratio
 
 
-def value_grad(args: Args, values: np.ndarray, old_values: np.ndarray, targets: np.ndarray):
+def value_grad(
+    args: Args, values: np.ndarray, old_values: np.ndarray, targets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-sample losses `[N]` and dℓ/dV `[N]` of Eq. 3, or of Eq. 4 with `args.value_clip`, times c."""
     error = values - targets
     if args.value_clip is None:  # Eq. 3: ℓ = c (V − V_trg)²
@@ -184,10 +198,12 @@ def policy_step(args: Args, actor: Actor, optimizer: torch.optim.Optimizer) -> P
     (None without a ratio clip))."""
     layers = linear_views(actor.mean)
     log_std = actor.log_std.detach().numpy()
-    params = [*actor.mean.parameters(), actor.log_std]  # W1, b1, W2, b2, W3, b3: the gradients' order
+    params = [*actor.mean.parameters(), actor.log_std]  # W1, b1, …, b3, then log σ: the gradients' order
     adam = Adam(optimizer, params)
 
-    def step(obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor):
+    def step(
+        obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor
+    ) -> tuple[float, Optional[float]]:
         activations = forward(layers, obs.numpy())
         inv_std = np.exp(-log_std)
         z = (actions.numpy() - activations[-1]) * inv_std
@@ -196,7 +212,8 @@ def policy_step(args: Args, actor: Actor, optimizer: torch.optim.Optimizer) -> P
         entropy = (log_std + np.float32(0.5 + _LOG_SQRT_2PI)).sum()
         weight = (d_log_prob / len(losses))[:, None]
         grads = backward(layers, activations, weight * z * inv_std)  # d log π/dμ = z/σ
-        grads.append((weight * (z * z - 1.0)).sum(0) - np.float32(args.ent_coef))  # d log π/d log σ = z² − 1
+        # d log π/d log σ = z² − 1; the bonus −κ H reaches the log-std only (dH/d log σ = 1)
+        grads.append((weight * (z * z - 1.0)).sum(0) - np.float32(args.ent_coef))
         grad = np.concatenate([g.ravel() for g in grads])
         clip_grad_norm(grad, args.max_grad_norm)
         adam.step(grad)

@@ -167,10 +167,21 @@ def test_a_file_that_drifted_from_cleanrls_is_refused_with_the_line():
 
     drifted = SHAPE.read_text().replace("optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)",
                                         "optimizer = optim.AdamW(agent.parameters())")
-    with pytest.raises(PatchError, match=r"0 copies of the line 'optimizer = optim.Adam\(agent.parameters\(\)"):
+    with pytest.raises(PatchError, match=r"^the file has 0 copies of the line 'optimizer = optim.Adam\(agent.parameters\(\)"
+                       r".* where the recipe expects one: it differs from CleanRL's ppo_continuous_action.py at "
+                       r"fe8d8a0; apply docs/cleanrl.md's changes by hand$"):
         patch(drifted, gmom=True)
-    with pytest.raises(PatchError, match="pass it with --gmom"):
+    with pytest.raises(PatchError, match=r"^--no-clip removes PPO's clips for Block-GMOM \(Robust-PPO-NoClip\): "
+                       r"pass it with --gmom$"):
         patch(SHAPE.read_text(), no_clip=True)
+
+
+def test_the_probe_is_patched_in_only_when_asked_for():
+    from integrations.cleanrl import patch
+
+    for flags in ({}, {"gmom": True}, {"gmom": True, "no_clip": True}):
+        assert "GradientTailProbe" not in patch(SHAPE.read_text(), **flags)
+        assert "GradientTailProbe" in patch(SHAPE.read_text(), probe=True, **flags)
 
 
 def test_the_patched_scripts_options_say_what_they_do(tmp_path):
@@ -200,7 +211,8 @@ def test_the_patched_scripts_options_say_what_they_do(tmp_path):
 def test_the_patcher_refuses_a_patched_file_and_a_file_that_is_not_utf8(tmp_path):
     from integrations.cleanrl import PatchError, patch
 
-    with pytest.raises(PatchError, match="already patched"):
+    with pytest.raises(PatchError, match=r"^the file is already patched \(it imports robustgrad\): patch a fresh copy "
+                       r"of CleanRL's ppo_continuous_action.py$"):
         patch(patch(SHAPE.read_text(), probe=True), gmom=True)
     binary = tmp_path / "ppo_continuous_action.py"
     binary.write_bytes(SHAPE.read_bytes().replace(b"import json", b"import json  # \xff\xfe"))

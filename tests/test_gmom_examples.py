@@ -169,7 +169,7 @@ def json_rows(path):
     return json.loads(path.read_text())["rows"]
 
 
-def test_adam_eps_share_counts_the_coordinates_whose_rms_gradient_is_below_eps(tmp_path):
+def test_adam_eps_share_counts_the_coordinates_whose_rms_gradient_is_below_eps(tmp_path, capsys):
     """Adam stepped t times on a constant gradient g has v̂ = g² exactly, so √v̂ < ε is |g| < ε, known per
     coordinate; then a real run's snapshots through the example's command line, merged into an existing file."""
     from robustgrad.ppo import preset, snapshots
@@ -213,3 +213,46 @@ def test_adam_eps_share_counts_the_coordinates_whose_rms_gradient_is_below_eps(t
     [row] = [r for r in rows if r["group"].startswith("ppo-noclip") and r["iteration"] == 3 and r["layer"] == "value.0"]
     assert (row["coordinates"], row["below"]) == (by_hand[1], pytest.approx(by_hand[0] / by_hand[1], abs=1e-5))
     assert len(json.loads(out.read_text())["rows"]) == len(rows) + 1  # the other run's row is kept
+    written = [row for row in json_rows(out) if row["env"] == "Hopper-v5"]
+    key = lambda row: (row["group"], row["iteration"], row["network"], row["layer"])  # noqa: E731
+    assert sorted(written, key=key) == sorted(
+        ({k: round(v, 5) if isinstance(v, float) else v for k, v in row.items()} for row in rows), key=key)
+    nested = tmp_path / "a" / "b" / "adam-eps.json"  # a first run into a file and folders not there yet
+    capsys.readouterr()
+    assert example.main([str(run) for run in runs] + ["--out", str(nested)]) == rows
+    assert capsys.readouterr().out == f"{len(rows)} rows in {nested} ({len(rows)} measured now)\n"
+    assert sorted(json_rows(nested), key=key) == sorted(written, key=key)
+    with pytest.raises(SystemExit):
+        example.main([str(runs[0])])  # --out is required
+
+
+def test_adam_eps_share_counts_a_parameter_stepped_once_and_skips_only_those_not_stepped():
+    from robustgrad.ppo.agent import Actor
+
+    example = load("adam_eps_share")
+    actor = Actor(3, 2)
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-3, eps=0.125)
+    for name, p in actor.named_parameters():  # one step, the log-std (the first parameter) without a gradient
+        p.grad = None if name == "log_std" else torch.linspace(-0.3, 0.3, p.numel()).reshape(p.shape)
+    opt.step()
+    share = example.eps_share(opt.state_dict(), [name for name, _ in actor.named_parameters()])
+    assert set(share) == {"mean.0", "mean.2", "mean.4"}
+    for layer in share:
+        g = torch.cat([torch.linspace(-0.3, 0.3, p.numel()) for name, p in actor.named_parameters()
+                       if name.startswith(layer + ".")])
+        assert share[layer] == (int((g.abs() < 0.125).sum()), g.numel())
+
+
+@pytest.mark.parametrize("name", ["adam_eps_share", "estimators_on_snapshots"])
+def test_the_examples_help_says_what_each_argument_is(name, capsys):
+    example = load(name)
+    with pytest.raises(SystemExit):
+        example.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert " ".join(example.__doc__.splitlines()[0].split()) in text
+    helps = {"adam_eps_share": ["runs trained with --snapshot-every", "JSON file of the rows (merged into if it exists)"],
+             "estimators_on_snapshots": ["PPO-NoClip run directories with snapshots",
+                                         "snapshots to measure (default: the first, middle and last)",
+                                         "write the rows here (JSON; merged into an existing file)"]}
+    for help_text in helps[name]:
+        assert help_text in text

@@ -108,6 +108,12 @@ def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):
     rows, snapshot_rows = example.main([str(run), "--iterations", "2", "--out", str(out)])
     assert len(rows) == 32 and json_rows(out) == rows
     assert len(snapshot_rows) == 1 and json.loads(out.read_text())["snapshots"] == snapshot_rows
+    assert [row["minibatch"] for row in rows] == list(range(32))
+    assert all(value == round(value, 4) for row in rows for value in row.values() if isinstance(value, float))
+    both, _ = example.main([str(run)])  # by default the first, middle and last snapshots: here iterations 1 and 2
+    assert len(both) == 64 and both[32:] == rows
+    for part in ("net", "log_std"):  # each estimator with its own options (the clip factors differ)
+        assert any(row[f"gap/clipped-mean c=1/{part}"] != row[f"gap/clipped-mean c=2/{part}"] for row in rows)
     state = snapshots.load(run, 2)
     batch = state["batch"]
     actor = Actor(batch["obs"].shape[1], batch["actions"].shape[1])

@@ -58,7 +58,7 @@ def test_aggregator_replay_reproduces_the_runs_first_iteration(tmp_path):
     from robustgrad.ppo import preset, rundir, snapshots
     from robustgrad.ppo.train import train
 
-    run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=2 * 2048, snapshot_every=1, seed=3,
+    run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=3 * 2048, snapshot_every=1, seed=3,
                        run_dir=str(tmp_path / "run")))
     recorded = rundir.read_jsonl(run / rundir.METRICS)[0]["approx_kl"]
     out = tmp_path / "replay.json"
@@ -101,17 +101,20 @@ def test_estimators_on_snapshots_match_a_loop_of_per_sample_backwards(tmp_path):
     from robustgrad.ppo.agent import Actor, gaussian_log_prob
     from reference import weiszfeld
 
-    run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=2 * 2048, snapshot_every=1, seed=3,
+    run = train(preset("ppo-noclip", env="Hopper-v5", total_steps=3 * 2048, snapshot_every=1, seed=3,
                        run_dir=str(tmp_path / "run")))
     out = tmp_path / "mechanism.json"
     example = load("estimators_on_snapshots")
     rows, snapshot_rows = example.main([str(run), "--iterations", "2", "--out", str(out)])
     assert len(rows) == 32 and json_rows(out) == rows
     assert len(snapshot_rows) == 1 and json.loads(out.read_text())["snapshots"] == snapshot_rows
+    assert json.loads(out.read_text())["format"] == 1
     assert [row["minibatch"] for row in rows] == list(range(32))
     assert all(value == round(value, 4) for row in rows for value in row.values() if isinstance(value, float))
-    both, _ = example.main([str(run)])  # by default the first, middle and last snapshots: here iterations 1 and 2
-    assert len(both) == 64 and both[32:] == rows
+    nested = tmp_path / "a" / "b" / "mechanism.json"  # by default the first, middle and last snapshots: 1, 2 and 3
+    every, _ = example.main([str(run), "--out", str(nested)])
+    assert len(every) == 96 and every[32:64] == rows and [row["iteration"] for row in every[::32]] == [1, 2, 3]
+    assert json_rows(nested) == every
     for part in ("net", "log_std"):  # each estimator with its own options (the clip factors differ)
         assert any(row[f"gap/clipped-mean c=1/{part}"] != row[f"gap/clipped-mean c=2/{part}"] for row in rows)
     state = snapshots.load(run, 2)

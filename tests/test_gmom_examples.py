@@ -265,3 +265,23 @@ def test_the_examples_help_says_what_each_argument_is(name, capsys):
                                          "write the rows here (JSON; merged into an existing file)"]}
     for help_text in helps[name]:
         assert help_text in text
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered in divide")  # the mean's 0/0 at coordinate 0, left out
+def test_adam_steps_leave_out_the_coordinates_where_the_means_step_is_zero_or_undefined():
+    # coordinate 0: the mean's estimates always 0 (rms 0: 0/0); coordinate 1: +1, -1 (rms 1, mean 0: step 0);
+    # coordinate 2: the one kept, the estimator's step and rms by hand
+    import numpy as np
+
+    example = load("estimators_on_snapshots")
+    mean = [np.array([0.0, 1.0, 2.0]), np.array([0.0, -1.0, 4.0])]
+    other = [np.array([5.0, 3.0, 1.0]), np.array([5.0, 3.0, 3.0])]
+    estimates = {name: {"net": other, "log_std": other} for name in example.ESTIMATES}
+    estimates["mean"] = {"net": mean, "log_std": mean}
+    out = example.adam_steps(estimates)
+    step_0, rms_0 = 3.0 / np.sqrt(10.0), np.sqrt(10.0)  # coordinate 2 of the mean: |E g| / √E g², √E g²
+    step, rms = 2.0 / np.sqrt(5.0), np.sqrt(5.0)
+    for name in example.ESTIMATES:
+        for part in ("net", "log_std"):
+            assert out[f"adam/{name}/{part}"] == pytest.approx(step / step_0)
+            assert out[f"rms/{name}/{part}"] == pytest.approx(rms / rms_0)

@@ -257,14 +257,14 @@ def test_the_examples_help_says_what_each_argument_is(name, capsys):
     example = load(name)
     with pytest.raises(SystemExit):
         example.main(["--help"])
-    text = " ".join(capsys.readouterr().out.split())
-    assert " ".join(example.__doc__.splitlines()[0].split()) in text
+    text = f' {" ".join(capsys.readouterr().out.split())} '  # each help a whole run of words, not a part of one
+    assert f' {" ".join(example.__doc__.splitlines()[0].split())} ' in text
     helps = {"adam_eps_share": ["runs trained with --snapshot-every", "JSON file of the rows (merged into if it exists)"],
              "estimators_on_snapshots": ["PPO-NoClip run directories with snapshots",
                                          "snapshots to measure (default: the first, middle and last)",
                                          "write the rows here (JSON; merged into an existing file)"]}
     for help_text in helps[name]:
-        assert help_text in text
+        assert f" {help_text} " in text
 
 
 @pytest.mark.filterwarnings("ignore:invalid value encountered in divide")  # the mean's 0/0 at coordinate 0, left out

@@ -39,7 +39,8 @@ ACTOR_HEAD_GAIN = 0.01
 CRITIC_HEAD_GAIN = 1.0
 """Orthogonal-init gain of the critic's output layer."""
 
-_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+"""½ log 2π, the Gaussian log-density's constant (the written-out step, explicit.py, shares it)."""
 
 
 def layer_init(layer: nn.Linear, gain: float = HIDDEN_GAIN) -> nn.Linear:
@@ -131,7 +132,7 @@ def gaussian_log_prob(action: torch.Tensor, mean: torch.Tensor, log_std: torch.T
     """
     log_std = log_std.expand_as(mean)  # one expand: per-sample log-std gradients from one backward (grad_sample)
     z = (action - mean) * torch.exp(-log_std)
-    return -(0.5 * z.square() + log_std + _LOG_SQRT_2PI).sum(-1)
+    return -(0.5 * z.square() + log_std + LOG_SQRT_2PI).sum(-1)
 
 
 def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
@@ -141,7 +142,7 @@ def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
     H = \sum_j \big(\log \sigma_j + \tfrac12 + \tfrac12 \log 2\pi\big)
     $$
     """
-    return (log_std + 0.5 + _LOG_SQRT_2PI).sum(-1)
+    return (log_std + 0.5 + LOG_SQRT_2PI).sum(-1)
 
 
 def gaussian_kl(

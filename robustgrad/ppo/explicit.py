@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from robustgrad.gmom.estimators import REFERENCE
-from robustgrad.ppo.agent import Actor, Critic, linear_views
+from robustgrad.ppo.agent import LOG_SQRT_2PI, Actor, Critic, linear_views
 from robustgrad.ppo.config import Args
 
 __all__ = [
@@ -41,7 +41,6 @@ __all__ = [
     "value_step",
 ]
 
-_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 CLIP_NORM_EPS = 1e-6
 """Added to the total norm in `torch.nn.utils.clip_grad_norm_`'s clip coefficient."""
 
@@ -207,9 +206,9 @@ def policy_step(args: Args, actor: Actor, optimizer: torch.optim.Optimizer) -> P
         activations = forward(layers, obs.numpy())
         inv_std = np.exp(-log_std)
         z = (actions.numpy() - activations[-1]) * inv_std
-        log_prob = -(0.5 * z * z + log_std + np.float32(_LOG_SQRT_2PI)).sum(-1)  # Gaussian log-density
+        log_prob = -(0.5 * z * z + log_std + np.float32(LOG_SQRT_2PI)).sum(-1)  # Gaussian log-density
         losses, d_log_prob, ratio = surrogate_grad(args, log_prob, old_log_prob.numpy(), advantages.numpy())
-        entropy = (log_std + np.float32(0.5 + _LOG_SQRT_2PI)).sum()
+        entropy = (log_std + np.float32(0.5 + LOG_SQRT_2PI)).sum()
         weight = (d_log_prob / len(losses))[:, None]
         grads = backward(layers, activations, weight * z * inv_std)  # d log π/dμ = z/σ
         # d log π/d log σ = z² − 1; the bonus −κ H reaches the log-std only (dH/d log σ = 1)

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The runs of docs/RESULTS.md's "Which Robust-PPO-NoClip the paper ran": 58 runs of 1,000,000 steps (Table 1 settings
+# The runs of docs/RESULTS.md's "Which Robust-PPO-NoClip the paper ran": 62 runs of 1,000,000 steps (Table 1 settings
 # unless stated), each recorded in the results store as it finishes. Two lanes of one worker each run side by side
 # (two cores); resumable like scripts/tamed.sh (a run the store records is never run again, an interrupted one
-# continues from its checkpoint); a sweep with a failed run is reported and the lane goes on. ~20 core-hours.
+# continues from its checkpoint); a sweep with a failed run is reported and the lane goes on. ~22 core-hours.
 # OUT=DIR the run directories, STORE=DIR the store; LANE=a or LANE=b runs one lane only (in the foreground).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,6 +32,15 @@ lane_a() {
   on_five_tasks inner-lr --algos robust-ppo-noclip --gmom-inner-lr 8e-5
   # (b) the control: the same damping, Adam(g, eps = 1e-5 / 8e-5), on the plain mean
   on_five_tasks adam-eps --algos ppo-noclip --adam-eps 0.125
+  # (e) where (a) beats PPO-NoClip at the constant lr (the rule of RESULTS.md's section: its mean final return above
+  #     PPO-NoClip's by more than half the larger of the two seed ranges; decided on (a)'s 13 runs, table
+  #     "paper-returns"): (a) and (b) again with the lr annealed, as the paper's code base does. dm-control
+  #     cheetah-run only (+15 > 9); Walker2d's +6 is a tie, the other three tasks are below
+  local task=dm_control/cheetah-run-v0
+  sweep --envs "$task" --algos robust-ppo-noclip --gmom-inner-lr 8e-5 --anneal-lr --snapshot-every 8 --seeds 1 2 \
+      --out "$OUT/inner-lr-anneal" --store "$STORE/paper/inner-lr-anneal"
+  sweep --envs "$task" --algos ppo-noclip --adam-eps 0.125 --anneal-lr --snapshot-every 8 --seeds 1 2 \
+      --out "$OUT/adam-eps-anneal" --store "$STORE/paper/adam-eps-anneal"
 }
 
 lane_b() {

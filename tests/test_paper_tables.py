@@ -33,6 +33,7 @@ GROUPS = [
 LEVEL = {group: 300 + 37 * k for k, (_, _, group, _) in enumerate(GROUPS)}
 LEVEL["ppo"] = 900
 LEVEL["robust-ppo-noclip (lr 5e-05)"] = 2000  # the robust best on HalfCheetah (Walker2d: see final_return)
+LEVEL[INNER] = 450  # (a) beats PPO-NoClip by the rule on Walker2d (3 seeds) alone
 
 
 def final_return(env, group, seed):
@@ -90,13 +91,50 @@ def test_every_reading_is_a_group_of_its_own(data):
 
 def test_the_returns_table_gives_each_readings_mean_final_return_by_hand(data):
     table = paper.table_paper_returns(data)
-    assert table.splitlines()[0] == f"| task | ppo | ppo-noclip | robust-ppo-noclip | {INNER} | {EPS} |"
-    rows = rows_of(table, 1)
-    assert list(rows) == [(env,) for env in ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", TASKS[3])]
-    for (env,), cells in rows.items():
+    assert table.splitlines()[0] == (f"| task | lr | ppo | ppo-noclip | robust-ppo-noclip | {INNER} | {EPS} "
+                                     "| (a) beats PPO-NoClip? (difference vs bar) |")
+    rows = rows_of(table, 2)
+    assert list(rows) == [(env, lr) for env in ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")
+                          for lr in ("constant", "annealed")] + [(TASKS[3], "constant")]
+    for (env, lr), cells in rows.items():
+        suffix = " (annealed lr)" if lr == "annealed" else ""
         for group, cell in zip(paper.READINGS, cells):
-            returns = [final_return(env, group, s) for s in seeds(env, group)]
-            assert value(cell) == pytest.approx(np.mean(returns), abs=0.5) and cell.endswith(f"({len(returns)})")
+            returns = [final_return(env, group + suffix, s) for s in seeds(env, group + suffix)]
+            if returns:
+                assert value(cell) == pytest.approx(np.mean(returns), abs=0.5) and cell.endswith(f"({len(returns)})")
+            else:
+                assert cell == "n/a"
+    assert rows[("Hopper-v5", "annealed")][3] == f"{final_return('Hopper-v5', INNER + ' (annealed lr)', 4):.0f} (1)"
+
+
+def test_the_returns_table_applies_the_annealing_rule_by_hand(data):
+    rows = rows_of(paper.table_paper_returns(data), 2)
+    verdicts = {}
+    for env in TASKS:
+        inner = [final_return(env, INNER, s) for s in seeds(env, INNER)]
+        noclip = [final_return(env, "ppo-noclip", s) for s in seeds(env, "ppo-noclip")]
+        difference = sum(inner) / len(inner) - sum(noclip) / len(noclip)
+        bar = max(max(inner) - min(inner), max(noclip) - min(noclip)) / 2
+        verdicts[env] = rows[(env, "constant")][-1]
+        assert verdicts[env] == f"{'yes' if difference > bar else 'no'} ({difference:+.0f} vs {bar:.0f})"
+        if env in MUJOCO:
+            assert rows[(env, "annealed")][-1] == ""
+    assert [v.split()[0] for v in verdicts.values()] == ["no", "no", "yes", "no"]
+
+
+def test_the_annealing_rule_needs_more_than_half_the_larger_seed_range():
+    assert paper.beats([214.3, 225.6], [214.3, 196.5]) == (True, pytest.approx(14.55), pytest.approx(8.9))
+    assert paper.beats([3.0, 5.0], [1.0, 2.0]) == (True, 2.5, 1.0)
+    assert paper.beats([2.0, 4.0], [1.0, 1.0]) == (True, 2.0, 1.0)  # the larger range is (a)'s
+    assert paper.beats([1.0, 5.0], [0.0, 2.0]) == (False, 2.0, 2.0)  # at the bar: not above it
+    assert paper.beats([1.0, 2.0], [3.0, 3.0]) == (False, -1.5, 0.5)
+    assert paper.beats([1.0, 2.0, 10.0], [1.0]) == (False, pytest.approx(13 / 3 - 1), 4.5)
+
+
+def test_a_task_without_both_groups_has_no_verdict(data):
+    no_inner = [run for run in data.runs if not (run.env == "Hopper-v5" and run.group == INNER)]
+    rows = rows_of(paper.table_paper_returns(tables.Runs(no_inner, RANDOMS)), 2)
+    assert rows[("Hopper-v5", "constant")][3] == "n/a" and rows[("Hopper-v5", "constant")][-1] == "n/a"
 
 
 def test_the_kl_table_gives_each_readings_window_medians_and_final_std_by_hand(data):

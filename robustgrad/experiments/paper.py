@@ -6,7 +6,9 @@ the model's lr 8e-5, Adam sees 8e-5 × the median, and since Adam(k·g, ε) = Ad
 The control puts that ε on the plain mean. The paper also tuned the lr per method (Table 1's caption): the
 screening runs both unclipped variants at 2.5e-5 and 5e-5 besides Table 1's 8e-5.
 
-- `paper-returns`: the final return per task and reading, beside PPO and PPO-NoClip;
+- `paper-returns`: the final return per task, lr schedule and reading, beside PPO and PPO-NoClip, and on each task
+  whether reading (a) beats PPO-NoClip at the constant lr (`beats`: the rule that sends (a) and its control to the
+  annealed schedule there);
 - `paper-kl`: per family and reading, the median KL per iteration in each window of
   `KL_WINDOWS` and the final action std;
 - `paper-family`: per family (MuJoCo also without Hopper, the paper's stated exception) and reading, at each lr
@@ -29,7 +31,7 @@ from robustgrad.experiments.records import Run
 from robustgrad.experiments.tables import Runs, cell, cell_final, final_std, fmt, markdown_table, median_kl, shape
 from robustgrad.experiments.tamed import KL_WINDOWS
 
-__all__ = ["ADAM_EPS", "LRS", "READINGS", "SCOPES", "TABLES", "lr_group"]
+__all__ = ["ADAM_EPS", "LRS", "READINGS", "SCOPES", "TABLES", "beats", "lr_group"]
 
 READINGS = ("ppo", "ppo-noclip", "robust-ppo-noclip", "robust-ppo-noclip (inner lr 8e-05)", "ppo-noclip (Adam ε 0.125)")
 """The constant-lr groups of the section: PPO and PPO-NoClip, Robust-PPO-NoClip with the block SGD's lr 1 (the
@@ -51,11 +53,33 @@ def _runs(data: Runs, envs: Sequence[str], group: str) -> list[Run]:
     return [run for env in envs for run in data.of(env, group)]
 
 
+def beats(reading: Sequence[float], noclip: Sequence[float]) -> tuple[bool, float, float]:
+    """The rule that sends (a) to the annealed schedule on a task, fixed before (b) finished: (a)'s mean final
+    return above PPO-NoClip's by more than half the larger of the two seed ranges. (verdict, difference, bar)."""
+    difference = float(np.mean(reading) - np.mean(noclip))
+    bar = max(np.ptp(reading), np.ptp(noclip)) / 2
+    return difference > bar, difference, float(bar)
+
+
+def _beats_cell(data: Runs, env: str) -> str:
+    reading, noclip = ([run.final_return() for run in data.of(env, group)] for group in (READINGS[3], "ppo-noclip"))
+    if not reading or not noclip:
+        return "n/a"
+    verdict, difference, bar = beats(reading, noclip)
+    return f"{'yes' if verdict else 'no'} ({difference:+.0f} vs {bar:.0f})"
+
+
 def table_paper_returns(data: Runs) -> str:
-    """Final return per task and reading: mean [range or CI] (runs)."""
+    """Final return per task, lr schedule and reading: mean [range or CI] (runs); on the constant rows, whether
+    reading (a) beats PPO-NoClip by `beats` (difference of the means vs the bar)."""
     groups = data.present(READINGS, data.envs())
-    rows = [[env, *(cell_final(data.of(env, group)) for group in groups)] for env in data.envs()]
-    return markdown_table(["task", *groups], rows)
+    rows = []
+    for env in data.envs():
+        rows.append([env, "constant", *(cell_final(data.of(env, group)) for group in groups), _beats_cell(data, env)])
+        if data.present(ANNEALED, [env]):
+            annealed = [cell_final(data.of(env, f"{group} (annealed lr)")) for group in groups]
+            rows.append([env, "annealed", *annealed, ""])
+    return markdown_table(["task", "lr", *groups, "(a) beats PPO-NoClip? (difference vs bar)"], rows)
 
 
 def table_paper_kl(data: Runs) -> str:

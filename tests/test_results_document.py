@@ -20,12 +20,14 @@ def test_the_status_line_counts_the_runs_and_core_hours_of_the_compute_table():
                           BLOCKS["status"])
     assert status, BLOCKS["status"]
     runs, hours, sweeps = int(status[1]), status[2], status[3]
-    total = re.search(r"^\| all \|  \| (\d+) \|  \| \*\*([\d.]+)\*\* \|$", BLOCKS["compute"], re.M)
-    assert (runs, hours) == (int(total[1]), total[2])
+    lines = BLOCKS["compute"].splitlines()
+    header = [cell.strip() for cell in lines[0].split("|")[1:-1]]
+    rows = [dict(zip(header, (cell.strip() for cell in line.split("|")[1:-1]))) for line in lines[2:]]
+    total = rows.pop()
+    assert total["sweep"] == "all" and (runs, hours) == (int(total["runs"]), total["core-hours"].strip("*"))
     per_sweep = {}
-    for line in BLOCKS["compute"].splitlines()[2:-1]:
-        sweep, _, count = (cell.strip() for cell in line.split("|")[1:4])
-        per_sweep[sweep] = per_sweep.get(sweep, 0) + int(count)
+    for row in rows:
+        per_sweep[row["sweep"]] = per_sweep.get(row["sweep"], 0) + int(row["runs"])
     assert sweeps == ", ".join(f"{sweep} {count}" for sweep, count in per_sweep.items())
     assert sum(per_sweep.values()) == runs
 

@@ -141,3 +141,21 @@ def test_the_sweeps_summary_and_results_md_give_the_same_final_return(tmp_path):
     row = next(line for line in tables.table_final_returns(tables.Runs([run], {})).splitlines()
                if line.startswith("| Hopper-v5"))
     assert row.split("|")[2].split()[0] == f"{by_hand:.0f}"
+
+
+@pytest.mark.parametrize("algo, field, value, group", [
+    ("robust-ppo-noclip", "gmom_inner_lr", "8e-5", "robust-ppo-noclip (inner lr 8e-05)"),
+    ("ppo-noclip", "adam_eps", "0.125", "ppo-noclip (Adam ε 0.125)"),
+])
+def test_a_stored_record_carries_the_block_sgds_lr_and_adams_eps(tmp_path, algo, field, value, group):
+    """The two settings the readings of Alg. 1 differ by reach every record (both keys, the run's values) and
+    the record's group."""
+    from robustgrad.experiments import records
+
+    fields = (*tiny_point(total=256).fields, (field, (value,)))
+    result = run_point(GridPoint("InvertedPendulum-v5", algo, 1, fields), str(tmp_path / "runs"), str(tmp_path / "store"))
+    assert result.status == "finished", result.error
+    stored = records.read_record(records.record_path(tmp_path / "store", result.name))
+    defaults = {"gmom_inner_lr": 1.0, "adam_eps": 1e-5}
+    assert {key: stored["config"][key] for key in defaults} == {**defaults, field: float(value)}
+    assert records.load_records([records.record_path(tmp_path / "store", result.name)])[0].group == group

@@ -29,6 +29,8 @@ GROUPS = [
       for algo in ("ppo", "ppo-noclip", "robust-ppo-noclip")),
     ("robust-ppo-noclip", {**ANNEALED, "gmom_inner_lr": 8e-5}, f"{INNER} (annealed lr)",
      {"Walker2d-v5": (1, 2, 3), "HalfCheetah-v5": (1,), "Hopper-v5": (4,)}),
+    ("ppo-noclip", {**ANNEALED, "adam_eps": 0.125}, f"{EPS} (annealed lr)",
+     {"Walker2d-v5": (1, 2), "Hopper-v5": (2,), "HalfCheetah-v5": (3,)}),
 ]
 LEVEL = {group: 300 + 37 * k for k, (_, _, group, _) in enumerate(GROUPS)}
 LEVEL["ppo"] = 900
@@ -155,9 +157,10 @@ def test_the_kl_table_gives_each_readings_window_medians_and_final_std_by_hand(d
 
 def test_the_family_table_uses_every_run_with_and_without_hopper_on_each_schedule(data):
     table = paper.table_paper_family(data)
-    assert table.splitlines()[0] == "| family | lr | reading | IQM [CI] | P(> PPO-NoClip) | P(> PPO) |"
+    assert table.splitlines()[0] == ("| family | lr | reading | IQM [CI] | P(> PPO-NoClip) | P(> PPO) "
+                                     "| P(> its ε control) |")
     rows = rows_of(table, 3)
-    annealed = [f"{group} (annealed lr)" for group in ("ppo", "ppo-noclip", "robust-ppo-noclip", INNER)]
+    annealed = [f"{group} (annealed lr)" for group in paper.READINGS]
     assert list(rows) == [
         *((scope, lr, group) for scope in ("MuJoCo", "MuJoCo without Hopper")
           for lr, groups in (("constant", paper.READINGS), ("annealed lr", annealed)) for group in groups),
@@ -169,7 +172,7 @@ def test_the_family_table_uses_every_run_with_and_without_hopper_on_each_schedul
     def better(x, y):
         return np.mean([np.mean([(a > b) + 0.5 * (a == b) for a in xs for b in ys]) for xs, ys in zip(x, y)])
 
-    for (scope, lr, group), (iqm, over_noclip, over_ppo) in rows.items():
+    for (scope, lr, group), (iqm, over_noclip, over_ppo, over_control) in rows.items():
         envs = {"MuJoCo": MUJOCO, "MuJoCo without Hopper": ("HalfCheetah-v5", "Walker2d-v5"),
                 "dm-control": TASKS[3:]}[scope]
         mine = columns(group, envs)
@@ -183,6 +186,10 @@ def test_the_family_table_uses_every_run_with_and_without_hopper_on_each_schedul
                 assert cell == "n/a"
             else:
                 assert value(cell) == pytest.approx(better(mine, columns(reference, envs)), abs=5e-3)
+        if group.startswith(INNER):  # (a) against (b), the same ε on the plain mean, on the same schedule
+            assert value(over_control) == pytest.approx(better(mine, columns(EPS + suffix, envs)), abs=5e-3)
+        else:
+            assert over_control == "n/a"
     # the annealed inner-lr reading has Walker2d 3 runs, HalfCheetah 1 and Hopper 1: every one of them counts
     assert rows[("MuJoCo", "annealed lr", f"{INNER} (annealed lr)")][0].endswith("(1+1+3)")
     assert rows[("MuJoCo without Hopper", "annealed lr", f"{INNER} (annealed lr)")][0].endswith("(1+3)")

@@ -12,7 +12,8 @@ screening runs both unclipped variants at 2.5e-5 and 5e-5 besides Table 1's 8e-5
 - `paper-kl`: per family and reading, the median KL per iteration in each window of
   `KL_WINDOWS` and the final action std;
 - `paper-family`: per family (MuJoCo also without Hopper, the paper's stated exception) and reading, at each lr
-  schedule, the IQM and P(> PPO-NoClip), P(> PPO) on the same schedule, over every run of every task;
+  schedule, the IQM and P(> PPO-NoClip), P(> PPO) on the same schedule, and for reading (a) P(> its ε control
+  (b)), over every run of every task;
 - `paper-lr`: the lr screening, final return per task, algo and lr, each algo's best lr, and whether
   Robust-PPO-NoClip at its best beats PPO-NoClip at its best on every screened task (the rule that sends both best
   lrs to all five tasks);
@@ -37,6 +38,9 @@ READINGS = ("ppo", "ppo-noclip", "robust-ppo-noclip", "robust-ppo-noclip (inner 
 """The constant-lr groups of the section: PPO and PPO-NoClip, Robust-PPO-NoClip with the block SGD's lr 1 (the
 preset) and 8e-5 (the model's lr), and the control (the same ε on the plain mean)."""
 ANNEALED = tuple(f"{group} (annealed lr)" for group in READINGS)
+CONTROL = {READINGS[3]: READINGS[4], ANNEALED[3]: ANNEALED[4]}
+"""Reading (a) against its control (b) on the same schedule: the median with Adam's damping against the damping
+alone (P(> its ε control) answers "the median or the ε?")."""
 LRS = (2.5e-5, 5e-5, 8e-5)
 """The screened learning rates (8e-5: Table 1's, the presets' own runs)."""
 SCOPES = (
@@ -99,29 +103,29 @@ def table_paper_kl(data: Runs) -> str:
     )
 
 
+def _over(data: Runs, family: str, envs: Sequence[str], group: str, reference: Optional[str]) -> str:
+    """P(`group` > `reference`) [CI] over the runs of `envs`; n/a without runs of both, or against itself."""
+    scores = data.matrix(family, group, envs=envs)
+    other = None if reference in (None, group) else data.matrix(family, reference, envs=envs)
+    return fmt(None if scores is None or other is None else stats.probability_of_improvement(scores, other))
+
+
 def table_paper_family(data: Runs) -> str:
     """Per family scope, lr schedule and reading: IQM [CI] (runs), P(> PPO-NoClip) and P(> PPO) on the same schedule
-    [CI], over every run of every task of the scope."""
+    [CI], and for reading (a) P(> its ε control (b)) [CI], over every run of every task of the scope."""
     rows = []
     for name, family, left_out in SCOPES:
         envs = [env for env in data.envs(family) if env not in left_out]
         for groups, schedule in ((READINGS, ""), (ANNEALED, " (annealed lr)")):
-            references = {
-                reference: data.matrix(family, reference + schedule, envs=envs) for reference in ("ppo-noclip", "ppo")
-            }
             for group in data.present(groups, envs):
                 scores = data.matrix(family, group, envs=envs)
                 iqm = "n/a" if scores is None else f"{fmt(stats.iqm(scores))}{shape(scores)}"
-                better = [
-                    fmt(
-                        None
-                        if scores is None or other is None or group == reference + schedule
-                        else stats.probability_of_improvement(scores, other)
-                    )
-                    for reference, other in references.items()
-                ]
+                references = ("ppo-noclip" + schedule, "ppo" + schedule, CONTROL.get(group))
+                better = [_over(data, family, envs, group, reference) for reference in references]
                 rows.append([name, schedule.strip(" ()") or "constant", group, iqm, *better])
-    return markdown_table(["family", "lr", "reading", "IQM [CI]", "P(> PPO-NoClip)", "P(> PPO)"], rows)
+    return markdown_table(
+        ["family", "lr", "reading", "IQM [CI]", "P(> PPO-NoClip)", "P(> PPO)", "P(> its ε control)"], rows
+    )
 
 
 def lr_group(algo: str, lr: float) -> str:

@@ -41,6 +41,16 @@ lane_a() {
       --out "$OUT/inner-lr-anneal" --store "$STORE/paper/inner-lr-anneal"
   sweep --envs "$task" --algos ppo-noclip --adam-eps 0.125 --anneal-lr --snapshot-every 8 --seeds 1 2 \
       --out "$OUT/adam-eps-anneal" --store "$STORE/paper/adam-eps-anneal"
+  # (c)'s Walker2d seed 2 (below): lane b has the longer queue; disjoint points keep the lanes from running one twice
+  screen_lr Walker2d-v5 2
+}
+
+screen_lr() {
+  # (c) the paper's lr grid (Table 1's caption), screened below Table 1's 8e-5: screen_lr TASK SEED...
+  local task=$1
+  shift
+  sweep --envs "$task" --algos ppo-noclip robust-ppo-noclip --learning-rate 2.5e-5 5e-5 --seeds "$@" \
+      --out "$OUT/lr" --store "$STORE/paper/lr"
 }
 
 lane_b() {
@@ -49,9 +59,8 @@ lane_b() {
       --out "$OUT/anneal" --store "$STORE/anneal"
   sweep --envs HalfCheetah-v5 --algos ppo-noclip robust-ppo-noclip --anneal-lr --seeds 4 5 \
       --out "$OUT/anneal" --store "$STORE/anneal"
-  # (c) the paper's lr grid (Table 1's caption), screened below Table 1's 8e-5 on two tasks
-  sweep --envs HalfCheetah-v5 Walker2d-v5 --algos ppo-noclip robust-ppo-noclip --learning-rate 2.5e-5 5e-5 \
-      --seeds 1 2 --out "$OUT/lr" --store "$STORE/paper/lr"
+  screen_lr HalfCheetah-v5 1 2
+  screen_lr Walker2d-v5 1
 }
 
 case "${LANE:-both}" in

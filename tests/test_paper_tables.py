@@ -78,6 +78,16 @@ def score(env, group, seed):
     return (final_return(env, group, seed) - RANDOMS[env]) / (ppo - RANDOMS[env])
 
 
+def columns(group, envs):
+    return [[score(env, group, s) for s in seeds(env, group)] for env in envs]
+
+
+def better(x, y):
+    """rliable's probability of improvement by hand: per task, P(x > y) over every pair of runs (ties ½), then the
+    mean over tasks."""
+    return np.mean([np.mean([(a > b) + 0.5 * (a == b) for a in xs for b in ys]) for xs, ys in zip(x, y)])
+
+
 def rows_of(table, key):
     return {tuple(c.strip() for c in line.split("|")[1:key + 1]): [c.strip() for c in line.split("|")[key + 1:-1]]
             for line in table.splitlines()[2:]}
@@ -157,8 +167,7 @@ def test_the_kl_table_gives_each_readings_window_medians_and_final_std_by_hand(d
 
 def test_the_family_table_uses_every_run_with_and_without_hopper_on_each_schedule(data):
     table = paper.table_paper_family(data)
-    assert table.splitlines()[0] == ("| family | lr | reading | IQM [CI] | P(> PPO-NoClip) | P(> PPO) "
-                                     "| P(> its ε control) |")
+    assert table.splitlines()[0] == "| family | lr | reading | IQM [CI] | P(> PPO-NoClip) | P(> PPO) |"
     rows = rows_of(table, 3)
     annealed = [f"{group} (annealed lr)" for group in paper.READINGS]
     assert list(rows) == [
@@ -166,13 +175,7 @@ def test_the_family_table_uses_every_run_with_and_without_hopper_on_each_schedul
           for lr, groups in (("constant", paper.READINGS), ("annealed lr", annealed)) for group in groups),
         *(("dm-control", "constant", group) for group in paper.READINGS)]
 
-    def columns(group, envs):
-        return [[score(env, group, s) for s in seeds(env, group)] for env in envs]
-
-    def better(x, y):
-        return np.mean([np.mean([(a > b) + 0.5 * (a == b) for a in xs for b in ys]) for xs, ys in zip(x, y)])
-
-    for (scope, lr, group), (iqm, over_noclip, over_ppo, over_control) in rows.items():
+    for (scope, lr, group), (iqm, over_noclip, over_ppo) in rows.items():
         envs = {"MuJoCo": MUJOCO, "MuJoCo without Hopper": ("HalfCheetah-v5", "Walker2d-v5"),
                 "dm-control": TASKS[3:]}[scope]
         mine = columns(group, envs)
@@ -186,13 +189,37 @@ def test_the_family_table_uses_every_run_with_and_without_hopper_on_each_schedul
                 assert cell == "n/a"
             else:
                 assert value(cell) == pytest.approx(better(mine, columns(reference, envs)), abs=5e-3)
-        if group.startswith(INNER):  # (a) against (b), the same ε on the plain mean, on the same schedule
-            assert value(over_control) == pytest.approx(better(mine, columns(EPS + suffix, envs)), abs=5e-3)
-        else:
-            assert over_control == "n/a"
     # the annealed inner-lr reading has Walker2d 3 runs, HalfCheetah 1 and Hopper 1: every one of them counts
     assert rows[("MuJoCo", "annealed lr", f"{INNER} (annealed lr)")][0].endswith("(1+1+3)")
     assert rows[("MuJoCo without Hopper", "annealed lr", f"{INNER} (annealed lr)")][0].endswith("(1+3)")
+
+
+def test_the_pairs_table_answers_each_question_by_hand_on_each_scope_and_schedule(data):
+    table = paper.table_paper_pairs(data)
+    assert table.splitlines()[0] == "| question | first | second | family | lr | P(first > second) |"
+    rows = rows_of(table, 5)
+    scopes = {"MuJoCo": MUJOCO, "MuJoCo without Hopper": ("HalfCheetah-v5", "Walker2d-v5"), "dm-control": TASKS[3:]}
+    expected = [(question, first, second, scope, lr) for question, first, second in paper.PAIRS
+                for scope in scopes for lr in (("constant",) if scope == "dm-control" else ("constant", "annealed lr"))]
+    assert list(rows) == expected
+    assert [q for q, *_ in paper.PAIRS] == ["which reading of the block SGD's lr", "the median or the ε", "the ε alone"]
+    assert [pair[1:] for pair in paper.PAIRS] == [(INNER, "robust-ppo-noclip"), (INNER, EPS), (EPS, "ppo-noclip")]
+    for (question, first, second, scope, lr), (cell,) in rows.items():
+        suffix = " (annealed lr)" if lr == "annealed lr" else ""
+        by_hand = better(columns(first + suffix, scopes[scope]), columns(second + suffix, scopes[scope]))
+        assert value(cell) == pytest.approx(by_hand, abs=5e-3 + 1e-9), (question, scope, lr)  # 2 decimals
+    assert 0 < value(rows[(*expected[5][:3], "dm-control", "constant")][0]) < 1  # (a) vs (b): a genuine mix
+
+
+def test_a_pair_without_runs_of_both_on_every_task_is_na(data):
+    no_eps_hopper = [run for run in data.runs if not (run.env == "Hopper-v5" and run.group.startswith(EPS))]
+    rows = rows_of(paper.table_paper_pairs(tables.Runs(no_eps_hopper, RANDOMS)), 5)
+    assert rows[("the median or the ε", INNER, EPS, "MuJoCo", "constant")] == ["n/a"]
+    assert value(rows[("the median or the ε", INNER, EPS, "MuJoCo without Hopper", "constant")][0]) > 0
+    # a question keeps its row while only one side has runs: "not yet", not left out
+    no_annealed_inner = [run for run in data.runs if run.group != f"{INNER} (annealed lr)"]
+    rows = rows_of(paper.table_paper_pairs(tables.Runs(no_annealed_inner, RANDOMS)), 5)
+    assert rows[("which reading of the block SGD's lr", INNER, "robust-ppo-noclip", "MuJoCo", "annealed lr")] == ["n/a"]
 
 
 def test_the_lr_table_picks_each_algos_best_lr_and_says_whether_robust_wins_everywhere(data):

@@ -12,8 +12,9 @@ screening runs both unclipped variants at 2.5e-5 and 5e-5 besides Table 1's 8e-5
 - `paper-kl`: per family and reading, the median KL per iteration in each window of
   `KL_WINDOWS` and the final action std;
 - `paper-family`: per family (MuJoCo also without Hopper, the paper's stated exception) and reading, at each lr
-  schedule, the IQM and P(> PPO-NoClip), P(> PPO) on the same schedule, and for reading (a) P(> its ε control
-  (b)), over every run of every task;
+  schedule, the IQM and P(> PPO-NoClip), P(> PPO) on the same schedule, over every run of every task;
+- `paper-pairs`: the questions of `PAIRS` (which reading, the median or the ε, the ε alone) as probabilities of
+  improvement per family scope and schedule;
 - `paper-lr`: the lr screening, final return per task, algo and lr, each algo's best lr, and whether
   Robust-PPO-NoClip at its best beats PPO-NoClip at its best on every screened task (the rule that sends both best
   lrs to all five tasks);
@@ -32,15 +33,20 @@ from robustgrad.experiments.records import Run
 from robustgrad.experiments.tables import Runs, cell, cell_final, final_std, fmt, markdown_table, median_kl, shape
 from robustgrad.experiments.tamed import KL_WINDOWS
 
-__all__ = ["ADAM_EPS", "LRS", "READINGS", "SCOPES", "TABLES", "beats", "lr_group"]
+__all__ = ["ADAM_EPS", "LRS", "PAIRS", "READINGS", "SCOPES", "TABLES", "beats", "lr_group"]
 
 READINGS = ("ppo", "ppo-noclip", "robust-ppo-noclip", "robust-ppo-noclip (inner lr 8e-05)", "ppo-noclip (Adam ε 0.125)")
 """The constant-lr groups of the section: PPO and PPO-NoClip, Robust-PPO-NoClip with the block SGD's lr 1 (the
 preset) and 8e-5 (the model's lr), and the control (the same ε on the plain mean)."""
 ANNEALED = tuple(f"{group} (annealed lr)" for group in READINGS)
-CONTROL = {READINGS[3]: READINGS[4], ANNEALED[3]: ANNEALED[4]}
-"""Reading (a) against its control (b) on the same schedule: the median with Adam's damping against the damping
-alone (P(> its ε control) answers "the median or the ε?")."""
+PAIRS = (
+    ("which reading of the block SGD's lr", READINGS[3], READINGS[2]),
+    ("the median or the ε", READINGS[3], READINGS[4]),
+    ("the ε alone", READINGS[4], READINGS[1]),
+)
+"""The questions the readings answer, as (question, first, second): P(first > second) on the same schedule. (a)
+against the preset's reading; (a) against its control (b), the median with Adam's damping against the damping
+alone; (b) against PPO-NoClip, the damping alone against none."""
 LRS = (2.5e-5, 5e-5, 8e-5)
 """The screened learning rates (8e-5: Table 1's, the presets' own runs)."""
 SCOPES = (
@@ -112,7 +118,7 @@ def _over(data: Runs, family: str, envs: Sequence[str], group: str, reference: O
 
 def table_paper_family(data: Runs) -> str:
     """Per family scope, lr schedule and reading: IQM [CI] (runs), P(> PPO-NoClip) and P(> PPO) on the same schedule
-    [CI], and for reading (a) P(> its ε control (b)) [CI], over every run of every task of the scope."""
+    [CI], over every run of every task of the scope."""
     rows = []
     for name, family, left_out in SCOPES:
         envs = [env for env in data.envs(family) if env not in left_out]
@@ -120,12 +126,23 @@ def table_paper_family(data: Runs) -> str:
             for group in data.present(groups, envs):
                 scores = data.matrix(family, group, envs=envs)
                 iqm = "n/a" if scores is None else f"{fmt(stats.iqm(scores))}{shape(scores)}"
-                references = ("ppo-noclip" + schedule, "ppo" + schedule, CONTROL.get(group))
-                better = [_over(data, family, envs, group, reference) for reference in references]
+                better = [_over(data, family, envs, group, reference + schedule) for reference in ("ppo-noclip", "ppo")]
                 rows.append([name, schedule.strip(" ()") or "constant", group, iqm, *better])
-    return markdown_table(
-        ["family", "lr", "reading", "IQM [CI]", "P(> PPO-NoClip)", "P(> PPO)", "P(> its ε control)"], rows
-    )
+    return markdown_table(["family", "lr", "reading", "IQM [CI]", "P(> PPO-NoClip)", "P(> PPO)"], rows)
+
+
+def table_paper_pairs(data: Runs) -> str:
+    """Per question of `PAIRS`, family scope and lr schedule with runs of either group: P(first > second) [CI] over
+    every run of every task of the scope (n/a until both have runs on every task)."""
+    rows = []
+    for question, first, second in PAIRS:
+        for name, family, left_out in SCOPES:
+            envs = [env for env in data.envs(family) if env not in left_out]
+            for schedule in ("", " (annealed lr)"):
+                if data.present([first + schedule, second + schedule], envs):
+                    p = _over(data, family, envs, first + schedule, second + schedule)
+                    rows.append([question, first, second, name, schedule.strip(" ()") or "constant", p])
+    return markdown_table(["question", "first", "second", "family", "lr", "P(first > second)"], rows)
 
 
 def lr_group(algo: str, lr: float) -> str:
@@ -221,6 +238,7 @@ TABLES: dict[str, Callable[[Runs], str]] = {
     "paper-returns": table_paper_returns,
     "paper-kl": table_paper_kl,
     "paper-family": table_paper_family,
+    "paper-pairs": table_paper_pairs,
     "paper-lr": table_paper_lr,
     "paper-adam-eps": table_paper_adam_eps,
 }

@@ -2,6 +2,8 @@
 of every reading (the block SGD's lr, Adam's ε, the screened lrs, the annealed schedule), with tasks whose run
 counts differ (every run must count) and Hopper (the rows without it must leave exactly its runs out)."""
 
+import copy
+
 import numpy as np
 import pytest
 import scipy.stats
@@ -247,14 +249,36 @@ def test_the_lr_table_picks_each_algos_best_lr_and_says_whether_robust_wins_ever
 
 
 def test_the_lr_verdict_is_yes_only_when_robust_wins_on_every_task(data):
-    halfcheetah = [run for run in data.runs if run.env != "Walker2d-v5"]
-    table = paper.table_paper_lr(tables.Runs(halfcheetah, RANDOMS))
-    assert table.splitlines()[-1].endswith("| yes: both best lrs go to all five tasks (1 of 1) |")
-    unscreened = [run for run in data.runs if not (run.env == "Walker2d-v5" and run.group.startswith("robust"))]
-    rows = rows_of(paper.table_paper_lr(tables.Runs(unscreened, RANDOMS)), 2)
+    runs = [run for run in data.runs if not (run.env == "Walker2d-v5" and run.group.startswith("robust"))]
+    rows = rows_of(paper.table_paper_lr(tables.Runs(runs, RANDOMS)), 2)
     assert rows[("Walker2d-v5", "robust-ppo-noclip")] == ["n/a"] * 4  # no run: no best, and no win
     assert rows[("every screened task", "Robust at its best > PPO-NoClip at its best?")][-1] == (
-        "no: the screening stops here (1 of 2)")
+        "pending: 12 of 16 screening runs")
+    # Walker2d's robust runs moved up to beat PPO-NoClip's best there too: a win on both tasks
+    for run in data.runs:
+        if run.env == "Walker2d-v5" and run.group.startswith("robust"):
+            run = copy.deepcopy(run)
+            for m in run.metrics:
+                m["episodic_return"] *= 100
+            runs.append(run)
+    table = paper.table_paper_lr(tables.Runs(runs, RANDOMS))
+    assert table.splitlines()[-1].endswith("| yes: both best lrs go to all five tasks (2 of 2) |")
+
+
+def test_the_lr_verdict_waits_for_every_screening_run(data):
+    table = paper.table_paper_lr(tables.Runs([], RANDOMS))
+    rows = rows_of(table, 2)
+    assert list(rows)[:-1] == [(env, algo) for env in paper.SCREENED for algo in paper.SCREENED_ALGOS]
+    assert rows[("every screened task", "Robust at its best > PPO-NoClip at its best?")][-1] == (
+        "pending: 0 of 16 screening runs")
+    # a third seed of one cell does not stand in for a missing seed of another
+    extra = copy.deepcopy(next(run for run in data.runs if run.group == "ppo-noclip (lr 5e-05)"))
+    extra.config["seed"] = 3
+    missing = next(run for run in data.runs if run.group == "ppo-noclip (lr 2.5e-05)" and run.env == "Walker2d-v5")
+    runs = [run for run in data.runs if run is not missing] + [extra]
+    rows = rows_of(paper.table_paper_lr(tables.Runs(runs, RANDOMS)), 2)
+    assert rows[("every screened task", "Robust at its best > PPO-NoClip at its best?")][-1] == (
+        "pending: 15 of 16 screening runs")
 
 
 def test_the_adam_eps_table_averages_each_runs_snapshots_per_window_by_hand():

@@ -33,7 +33,19 @@ from robustgrad.experiments.records import Run
 from robustgrad.experiments.tables import Runs, cell, cell_final, final_std, fmt, markdown_table, median_kl, shape
 from robustgrad.experiments.tamed import KL_WINDOWS
 
-__all__ = ["ADAM_EPS", "LRS", "PAIRS", "READINGS", "SCOPES", "TABLES", "beats", "lr_group"]
+__all__ = [
+    "ADAM_EPS",
+    "LRS",
+    "PAIRS",
+    "READINGS",
+    "SCOPES",
+    "SCREENED",
+    "SCREENED_ALGOS",
+    "SCREEN_SEEDS",
+    "TABLES",
+    "beats",
+    "lr_group",
+]
 
 READINGS = ("ppo", "ppo-noclip", "robust-ppo-noclip", "robust-ppo-noclip (inner lr 8e-05)", "ppo-noclip (Adam ε 0.125)")
 """The constant-lr groups of the section: PPO and PPO-NoClip, Robust-PPO-NoClip with the block SGD's lr 1 (the
@@ -49,6 +61,11 @@ against the preset's reading; (a) against its control (b), the median with Adam'
 alone; (b) against PPO-NoClip, the damping alone against none."""
 LRS = (2.5e-5, 5e-5, 8e-5)
 """The screened learning rates (8e-5: Table 1's, the presets' own runs)."""
+SCREENED = ("HalfCheetah-v5", "Walker2d-v5")
+SCREENED_ALGOS = ("ppo-noclip", "robust-ppo-noclip")
+SCREEN_SEEDS = 2
+"""The lr screening (scripts/paper.sh, (c)): these tasks and algos, each screened lr with this many seeds; its verdict
+waits for all of them."""
 SCOPES = (
     ("MuJoCo", "mujoco", ()),
     ("MuJoCo without Hopper", "mujoco", ("Hopper-v5",)),
@@ -150,10 +167,14 @@ def lr_group(algo: str, lr: float) -> str:
     return algo if lr == LRS[-1] else f"{algo} (lr {lr:g})"
 
 
-def _screened(data: Runs) -> list[str]:
-    """The tasks of the lr screening (those with a run at a screened lr)."""
-    groups = {lr_group(algo, lr) for algo in ("ppo-noclip", "robust-ppo-noclip") for lr in LRS[:-1]}
-    return [env for env in data.envs() if any(run.group in groups and run.env == env for run in data.runs)]
+def _screening_runs(data: Runs) -> int:
+    """The screening's runs so far, each (task, algo, screened lr) counted up to `SCREEN_SEEDS`."""
+    return sum(
+        min(len(data.of(env, lr_group(algo, lr))), SCREEN_SEEDS)
+        for env in SCREENED
+        for algo in SCREENED_ALGOS
+        for lr in LRS[:-1]
+    )
 
 
 def _best(data: Runs, env: str, algo: str) -> Optional[tuple[float, float]]:
@@ -171,10 +192,11 @@ def _best(data: Runs, env: str, algo: str) -> Optional[tuple[float, float]]:
 
 def table_paper_lr(data: Runs) -> str:
     """The lr screening: final return per task, algo and lr (mean [CI] (runs)), each algo's best lr; the last row:
-    whether Robust-PPO-NoClip at its best lr beats PPO-NoClip at its best on every screened task."""
+    whether Robust-PPO-NoClip at its best lr beats PPO-NoClip at its best on every screened task, once every
+    screening run is in (before: how many are)."""
     rows, wins = [], []
-    for env in _screened(data):
-        best = {algo: _best(data, env, algo) for algo in ("ppo-noclip", "robust-ppo-noclip")}
+    for env in SCREENED:
+        best = {algo: _best(data, env, algo) for algo in SCREENED_ALGOS}
         for algo, top in best.items():
             rows.append(
                 [
@@ -186,18 +208,13 @@ def table_paper_lr(data: Runs) -> str:
             )
         robust, noclip = best["robust-ppo-noclip"], best["ppo-noclip"]
         wins.append(robust is not None and noclip is not None and robust[1] > noclip[1])
-    if rows:
+    done, planned = _screening_runs(data), len(SCREENED) * len(SCREENED_ALGOS) * (len(LRS) - 1) * SCREEN_SEEDS
+    if done < planned:
+        verdict = f"pending: {done} of {planned} screening runs"
+    else:
         verdict = "yes: both best lrs go to all five tasks" if all(wins) else "no: the screening stops here"
-        rows.append(
-            [
-                "every screened task",
-                "Robust at its best > PPO-NoClip at its best?",
-                "",
-                "",
-                "",
-                f"{verdict} ({sum(wins)} of {len(wins)})",
-            ]
-        )
+        verdict += f" ({sum(wins)} of {len(wins)})"
+    rows.append(["every screened task", "Robust at its best > PPO-NoClip at its best?", "", "", "", verdict])
     return markdown_table(
         [
             "task",

@@ -126,10 +126,10 @@ def table_paper_kl(data: Runs) -> str:
     )
 
 
-def _over(data: Runs, family: str, envs: Sequence[str], group: str, reference: Optional[str]) -> str:
+def _over(data: Runs, family: str, envs: Sequence[str], group: str, reference: str) -> str:
     """P(`group` > `reference`) [CI] over the runs of `envs`; n/a without runs of both, or against itself."""
     scores = data.matrix(family, group, envs=envs)
-    other = None if reference in (None, group) else data.matrix(family, reference, envs=envs)
+    other = None if reference == group else data.matrix(family, reference, envs=envs)
     return fmt(None if scores is None or other is None else stats.probability_of_improvement(scores, other))
 
 

@@ -13,7 +13,7 @@ from robustgrad.experiments import paper, records, results, tables, tamed
 from synthetic import fake_run
 from test_report import few_reps  # noqa: F401  (200 bootstrap replications)
 
-ENV = "Hopper-v5"
+ENV = "Walker2d-v5"  # a task of the lr screening (paper.SCREENED)
 RANDOM = {ENV: 20.0}
 ROBUST = "robust-ppo-noclip"
 SPECS = [  # algo, overrides, the row label by hand
@@ -119,8 +119,12 @@ def test_each_tamed_row_is_its_own_runs_iqm(data, few_reps):  # noqa: F811
 
 def test_each_reading_of_the_paper_tables_is_its_own_run(data, few_reps):  # noqa: F811
     rows, header = cells(paper.table_paper_returns(data))
-    assert header[1:] == list(paper.READINGS)
-    assert rows == [[ENV, *(f"{RETURN[group]:.0f} (1)" for group in paper.READINGS)]]
+    assert header[2:-1] == list(paper.READINGS)
+    verdict, difference, bar = paper.beats([RETURN[paper.READINGS[3]]], [RETURN["ppo-noclip"]])
+    assert rows == [
+        [ENV, "constant", *(f"{RETURN[group]:.0f} (1)" for group in paper.READINGS),
+         f"{'yes' if verdict else 'no'} ({difference:+.0f} vs {bar:.0f})"],
+        [ENV, "annealed", *(f"{RETURN[group]:.0f} (1)" if group in LABELS else "n/a" for group in paper.ANNEALED), ""]]
     rows, _ = cells(paper.table_paper_family(data))
     iqms = {(row[1], row[2]): row[3] for row in rows if row[0] == "MuJoCo"}
     expected = {("constant", group) for group in paper.READINGS} | {

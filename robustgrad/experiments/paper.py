@@ -126,6 +126,11 @@ def table_paper_kl(data: Runs) -> str:
     )
 
 
+def _scope(data: Runs, family: str, left_out: Sequence[str]) -> list[str]:
+    """The tasks of a family scope of `SCOPES`."""
+    return [env for env in data.envs(family) if env not in left_out]
+
+
 def _over(data: Runs, family: str, envs: Sequence[str], group: str, reference: str) -> str:
     """P(`group` > `reference`) [CI] over the runs of `envs`; n/a without runs of both, or against itself."""
     scores = data.matrix(family, group, envs=envs)
@@ -138,7 +143,7 @@ def table_paper_family(data: Runs) -> str:
     [CI], over every run of every task of the scope."""
     rows = []
     for name, family, left_out in SCOPES:
-        envs = [env for env in data.envs(family) if env not in left_out]
+        envs = _scope(data, family, left_out)
         for groups, schedule in ((READINGS, ""), (ANNEALED, " (annealed lr)")):
             for group in data.present(groups, envs):
                 scores = data.matrix(family, group, envs=envs)
@@ -154,7 +159,7 @@ def table_paper_pairs(data: Runs) -> str:
     rows = []
     for question, first, second in PAIRS:
         for name, family, left_out in SCOPES:
-            envs = [env for env in data.envs(family) if env not in left_out]
+            envs = _scope(data, family, left_out)
             for schedule in ("", " (annealed lr)"):
                 if data.present([first + schedule, second + schedule], envs):
                     p = _over(data, family, envs, first + schedule, second + schedule)

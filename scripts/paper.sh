@@ -35,7 +35,7 @@ lane_a() {
   # (e) where (a) beats PPO-NoClip at the constant lr (the rule of RESULTS.md's section: its mean final return above
   #     PPO-NoClip's by more than half the larger of the two seed ranges; decided on (a)'s 13 runs, table
   #     "paper-returns"): (a) and (b) again with the lr annealed, as the paper's code base does. dm-control
-  #     cheetah-run only (+15 > 9); Walker2d's +6 is a tie, the other three tasks are below
+  #     cheetah-run only (+15 > 9); Walker2d's +7 is a tie, the other three tasks are below
   local task=dm_control/cheetah-run-v0
   sweep --envs "$task" --algos robust-ppo-noclip --gmom-inner-lr 8e-5 --anneal-lr --snapshot-every 8 --seeds 1 2 \
       --out "$OUT/inner-lr-anneal" --store "$STORE/paper/inner-lr-anneal"

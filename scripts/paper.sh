@@ -11,6 +11,7 @@ OUT=${OUT:-runs/paper}
 STORE=${STORE:-docs/results}
 MUJOCO=(Hopper-v5 HalfCheetah-v5 Walker2d-v5)
 DM_CONTROL=(dm_control/cheetah-run-v0 dm_control/walker-walk-v0)
+ANNEALED_TASK=dm_control/cheetah-run-v0
 mkdir -p "$(dirname "$OUT")"
 
 sweep() {
@@ -32,17 +33,14 @@ lane_a() {
   on_five_tasks inner-lr --algos robust-ppo-noclip --gmom-inner-lr 8e-5
   # (b) the control: the same damping, Adam(g, eps = 1e-5 / 8e-5), on the plain mean
   on_five_tasks adam-eps --algos ppo-noclip --adam-eps 0.125
+  # (c)'s Walker2d seed 2 (below) before (e): the screening decides whether more runs follow, (e) decides nothing
+  screen_lr Walker2d-v5 2
   # (e) where (a) beats PPO-NoClip at the constant lr (the rule of RESULTS.md's section: its mean final return above
   #     PPO-NoClip's by more than half the larger of the two seed ranges; decided on (a)'s 13 runs, table
   #     "paper-returns"): (a) and (b) again with the lr annealed, as the paper's code base does. dm-control
-  #     cheetah-run only (+15 > 9); Walker2d's +7 is a tie, the other three tasks are below
-  local task=dm_control/cheetah-run-v0
-  sweep --envs "$task" --algos robust-ppo-noclip --gmom-inner-lr 8e-5 --anneal-lr --snapshot-every 8 --seeds 1 2 \
-      --out "$OUT/inner-lr-anneal" --store "$STORE/paper/inner-lr-anneal"
-  sweep --envs "$task" --algos ppo-noclip --adam-eps 0.125 --anneal-lr --snapshot-every 8 --seeds 1 2 \
-      --out "$OUT/adam-eps-anneal" --store "$STORE/paper/adam-eps-anneal"
-  # (c)'s Walker2d seed 2 (below): lane b has the longer queue; disjoint points keep the lanes from running one twice
-  screen_lr Walker2d-v5 2
+  #     cheetah-run only (+15 > 9); Walker2d's +7 is a tie, the other three tasks are below. (a) here, (b) in lane b
+  sweep --envs "$ANNEALED_TASK" --algos robust-ppo-noclip --gmom-inner-lr 8e-5 --anneal-lr --snapshot-every 8 \
+      --seeds 1 2 --out "$OUT/inner-lr-anneal" --store "$STORE/paper/inner-lr-anneal"
 }
 
 screen_lr() {
@@ -61,6 +59,9 @@ lane_b() {
       --out "$OUT/anneal" --store "$STORE/anneal"
   screen_lr HalfCheetah-v5 1 2
   screen_lr Walker2d-v5 1
+  # (e)'s control (b), annealed (lane a has the longer queue; disjoint points keep the lanes from running one twice)
+  sweep --envs "$ANNEALED_TASK" --algos ppo-noclip --adam-eps 0.125 --anneal-lr --snapshot-every 8 --seeds 1 2 \
+      --out "$OUT/adam-eps-anneal" --store "$STORE/paper/adam-eps-anneal"
 }
 
 case "${LANE:-both}" in

@@ -229,8 +229,10 @@ def test_the_lr_table_picks_each_algos_best_lr_and_says_whether_robust_wins_ever
     assert table.splitlines()[0] == ("| task | algo | lr 2.5e-05 | lr 5e-05 | lr 8e-05 (Table 1) "
                                      "| best lr (mean final return) |")
     rows = rows_of(table, 2)
-    assert list(rows)[:-1] == [(env, algo) for env in ("HalfCheetah-v5", "Walker2d-v5")
-                               for algo in ("ppo-noclip", "robust-ppo-noclip")]
+    assert list(rows)[:-1] == [*((env, algo) for env in ("HalfCheetah-v5", "Walker2d-v5")
+                                 for algo in ("ppo-noclip", "robust-ppo-noclip")),
+                               *(("screened tasks (mean normalised score)", algo)
+                                 for algo in ("ppo-noclip", "robust-ppo-noclip"))]
     wins = []
     for env in ("HalfCheetah-v5", "Walker2d-v5"):
         best = {}
@@ -262,13 +264,74 @@ def test_the_lr_verdict_is_yes_only_when_robust_wins_on_every_task(data):
                 m["episodic_return"] *= 100
             runs.append(run)
     table = paper.table_paper_lr(tables.Runs(runs, RANDOMS))
-    assert table.splitlines()[-1].endswith("| yes: both best lrs go to all five tasks (2 of 2) |")
+    assert table.splitlines()[-1].endswith(
+        "| yes: ppo-noclip at lr 5e-05, robust-ppo-noclip at lr 5e-05 go to all five tasks (2 of 2) |")
+
+
+def screened_means(runs, algo):
+    """lr → the mean over the screened tasks of each task's mean normalised final score of algo's runs, by hand
+    (every synthetic run returns one value throughout, and PPO's, so its best seed-averaged return is its mean)."""
+    def normalised(run):
+        ppo = np.mean([final_return(run.env, "ppo", s) for s in seeds(run.env, "ppo")])
+        return (run.metrics[-1]["episodic_return"] - RANDOMS[run.env]) / (ppo - RANDOMS[run.env])
+
+    means = {}
+    for lr in paper.LRS:
+        group = paper.lr_group(algo, lr)
+        per_task = [[r for r in runs if r.env == env and r.group == group] for env in ("HalfCheetah-v5", "Walker2d-v5")]
+        if all(per_task):
+            means[lr] = np.mean([np.mean([normalised(r) for r in task]) for task in per_task])
+    return means
+
+
+def test_each_algo_goes_to_five_tasks_at_its_best_mean_normalised_score_over_the_screened_tasks(data):
+    rows = rows_of(paper.table_paper_lr(data), 2)
+    for algo in ("ppo-noclip", "robust-ppo-noclip"):
+        means = screened_means(data.runs, algo)
+        assert list(means) == [2.5e-5, 5e-5, 8e-5]
+        cells = rows[("screened tasks (mean normalised score)", algo)]
+        assert [value(c) for c in cells[:3]] == pytest.approx(list(means.values()), abs=5e-3)
+        assert cells[3] == f"{max(means, key=means.get):g}" == f"{paper.five_task_lr(data, algo):g}"
+
+
+def test_the_five_task_lr_weighs_the_tasks_by_normalised_score_not_raw_return(data):
+    # PPO-NoClip's lr 2.5e-5 raised on HalfCheetah (its best lr there), 5e-5 on Walker2d (its best there): the summed
+    # raw returns favour 5e-5 (Walker2d's returns are larger), the normalised scores 2.5e-5
+    lift = {("HalfCheetah-v5", "ppo-noclip (lr 2.5e-05)"): 1.6, ("Walker2d-v5", "ppo-noclip (lr 5e-05)"): 1.25}
+    runs = []
+    for run in data.runs:
+        if (run.env, run.group) in lift:
+            run = copy.deepcopy(run)
+            for m in run.metrics:
+                m["episodic_return"] *= lift[(run.env, run.group)]
+        runs.append(run)
+    lifted = tables.Runs(runs, RANDOMS)
+    rows = rows_of(paper.table_paper_lr(lifted), 2)
+    assert rows[("HalfCheetah-v5", "ppo-noclip")][3].startswith("2.5e-05 ")
+    assert rows[("Walker2d-v5", "ppo-noclip")][3].startswith("5e-05 ")
+    raw = {lr: sum(np.mean([r.metrics[-1]["episodic_return"] for r in runs if r.env == env
+                            and r.group == paper.lr_group("ppo-noclip", lr)]) for env in paper.SCREENED)
+           for lr in paper.LRS}
+    assert max(raw, key=raw.get) == 5e-5
+    means = screened_means(runs, "ppo-noclip")
+    assert max(means, key=means.get) == 2.5e-5 == paper.five_task_lr(lifted, "ppo-noclip")
+    assert rows[("screened tasks (mean normalised score)", "ppo-noclip")][3] == "2.5e-05"
+
+
+def test_an_lr_without_runs_on_every_screened_task_is_no_five_task_lr(data):
+    runs = [run for run in data.runs if not (run.env == "Walker2d-v5" and run.group == "robust-ppo-noclip (lr 5e-05)")]
+    rows = rows_of(paper.table_paper_lr(tables.Runs(runs, RANDOMS)), 2)
+    cells = rows[("screened tasks (mean normalised score)", "robust-ppo-noclip")]
+    assert cells[1] == "n/a" and cells[3] == "2.5e-05"  # 5e-5, HalfCheetah's best by far, has no Walker2d run
+    assert paper.five_task_lr(tables.Runs([], RANDOMS), "ppo-noclip") is None
 
 
 def test_the_lr_verdict_waits_for_every_screening_run(data):
     table = paper.table_paper_lr(tables.Runs([], RANDOMS))
     rows = rows_of(table, 2)
-    assert list(rows)[:-1] == [(env, algo) for env in paper.SCREENED for algo in paper.SCREENED_ALGOS]
+    assert list(rows)[:-1] == [*((env, algo) for env in paper.SCREENED for algo in paper.SCREENED_ALGOS),
+                               *(("screened tasks (mean normalised score)", algo) for algo in paper.SCREENED_ALGOS)]
+    assert rows[("screened tasks (mean normalised score)", "ppo-noclip")] == ["n/a"] * 4
     assert rows[("every screened task", "Robust at its best > PPO-NoClip at its best?")][-1] == (
         "pending: 0 of 16 screening runs")
     # a third seed of one cell does not stand in for a missing seed of another

@@ -16,8 +16,8 @@ screening runs both unclipped variants at 2.5e-5 and 5e-5 besides Table 1's 8e-5
 - `paper-pairs`: the questions of `PAIRS` (which reading, the median or the ε, the ε alone) as probabilities of
   improvement per family scope and schedule;
 - `paper-lr`: the lr screening, final return per task, algo and lr, each algo's best lr, and whether
-  Robust-PPO-NoClip at its best beats PPO-NoClip at its best on every screened task (the rule that sends both best
-  lrs to all five tasks);
+  Robust-PPO-NoClip at its best beats PPO-NoClip at its best on every screened task (the rule that sends both
+  algos to all five tasks, each at the one lr of `five_task_lr`);
 - `paper-adam-eps`: from `paper/adam-eps.json` (`examples/adam_eps_share.py` on the readings' snapshots): the
   share of Adam's coordinates with √v̂ < ε, per layer, in each window of training.
 """
@@ -44,6 +44,7 @@ __all__ = [
     "SCREEN_SEEDS",
     "TABLES",
     "beats",
+    "five_task_lr",
     "lr_group",
 ]
 
@@ -195,8 +196,28 @@ def _best(data: Runs, env: str, algo: str) -> Optional[tuple[float, float]]:
     return lr, float(means[lr])
 
 
+def _screened_scores(data: Runs, algo: str) -> dict[float, float]:
+    """lr → `algo`'s mean normalised final score over the screened tasks (each task's mean over its runs, then the
+    mean over the tasks), for the lrs with runs on every screened task."""
+    means = {}
+    for lr in LRS:
+        per_task = [[data.score(run) for run in data.of(env, lr_group(algo, lr))] for env in SCREENED]
+        if all(per_task):
+            means[lr] = float(np.mean([np.nanmean(scores) for scores in per_task]))
+    return means
+
+
+def five_task_lr(data: Runs, algo: str) -> Optional[float]:
+    """The one lr `algo` takes to all five tasks if the screening says so (fixed before it finished): the paper
+    holds each method's lr fixed across tasks (Sec. 5), so the lr of the highest `_screened_scores`. None: no lr
+    has runs on every screened task."""
+    means = _screened_scores(data, algo)
+    return max(means, key=means.__getitem__) if means else None
+
+
 def table_paper_lr(data: Runs) -> str:
-    """The lr screening: final return per task, algo and lr (mean [CI] (runs)), each algo's best lr; the last row:
+    """The lr screening: final return per task, algo and lr (mean [CI] (runs)), each algo's best lr per task; per
+    algo over the screened tasks, the mean normalised final score per lr and the lr of `five_task_lr`; the last row:
     whether Robust-PPO-NoClip at its best lr beats PPO-NoClip at its best on every screened task, once every
     screening run is in (before: how many are)."""
     rows, wins = [], []
@@ -213,12 +234,19 @@ def table_paper_lr(data: Runs) -> str:
             )
         robust, noclip = best["robust-ppo-noclip"], best["ppo-noclip"]
         wins.append(robust is not None and noclip is not None and robust[1] > noclip[1])
+    chosen = {algo: five_task_lr(data, algo) for algo in SCREENED_ALGOS}
+    for algo, top in chosen.items():
+        means = _screened_scores(data, algo)
+        cells = [f"{means[lr]:.2f}" if lr in means else "n/a" for lr in LRS]
+        rows.append(["screened tasks (mean normalised score)", algo, *cells, "n/a" if top is None else f"{top:g}"])
     done, planned = _screening_runs(data), len(SCREENED) * len(SCREENED_ALGOS) * (len(LRS) - 1) * SCREEN_SEEDS
     if done < planned:
         verdict = f"pending: {done} of {planned} screening runs"
+    elif all(wins):
+        verdict = "yes: " + ", ".join(f"{algo} at lr {chosen[algo]:g}" for algo in SCREENED_ALGOS)
+        verdict += f" go to all five tasks ({sum(wins)} of {len(wins)})"
     else:
-        verdict = "yes: both best lrs go to all five tasks" if all(wins) else "no: the screening stops here"
-        verdict += f" ({sum(wins)} of {len(wins)})"
+        verdict = f"no: the screening stops here ({sum(wins)} of {len(wins)})"
     rows.append(["every screened task", "Robust at its best > PPO-NoClip at its best?", "", "", "", verdict])
     return markdown_table(
         [

@@ -235,10 +235,10 @@ def table_paper_lr(data: Runs) -> str:
         robust, noclip = best["robust-ppo-noclip"], best["ppo-noclip"]
         wins.append(robust is not None and noclip is not None and robust[1] > noclip[1])
     chosen = {algo: five_task_lr(data, algo) for algo in SCREENED_ALGOS}
-    for algo, top in chosen.items():
+    for algo, five in chosen.items():
         means = _screened_scores(data, algo)
         cells = [f"{means[lr]:.2f}" if lr in means else "n/a" for lr in LRS]
-        rows.append(["screened tasks (mean normalised score)", algo, *cells, "n/a" if top is None else f"{top:g}"])
+        rows.append(["screened tasks (mean normalised score)", algo, *cells, "n/a" if five is None else f"{five:g}"])
     done, planned = _screening_runs(data), len(SCREENED) * len(SCREENED_ALGOS) * (len(LRS) - 1) * SCREEN_SEEDS
     if done < planned:
         verdict = f"pending: {done} of {planned} screening runs"

@@ -12,6 +12,7 @@ STORE=${STORE:-docs/results}
 MUJOCO=(Hopper-v5 HalfCheetah-v5 Walker2d-v5)
 DM_CONTROL=(dm_control/cheetah-run-v0 dm_control/walker-walk-v0)
 ANNEALED_TASK=dm_control/cheetah-run-v0
+SCREENED_ALGOS="ppo-noclip robust-ppo-noclip"
 mkdir -p "$(dirname "$OUT")"
 
 sweep() {
@@ -33,8 +34,9 @@ lane_a() {
   on_five_tasks inner-lr --algos robust-ppo-noclip --gmom-inner-lr 8e-5
   # (b) the control: the same damping, Adam(g, eps = 1e-5 / 8e-5), on the plain mean
   on_five_tasks adam-eps --algos ppo-noclip --adam-eps 0.125
-  # (c)'s Walker2d seed 2 (below) before (e): the screening decides whether more runs follow, (e) decides nothing
-  screen_lr Walker2d-v5 2
+  # (c)'s Walker2d seed 2 of PPO-NoClip (below) before (e): the screening decides whether more runs follow, (e)
+  # decides nothing; lane b runs Robust-PPO-NoClip's (disjoint points keep the lanes from running one twice)
+  screen_lr Walker2d-v5 ppo-noclip 2
   # (e) where (a) beats PPO-NoClip at the constant lr (the rule of RESULTS.md's section: its mean final return above
   #     PPO-NoClip's by more than half the larger of the two seed ranges; decided on (a)'s 13 runs, table
   #     "paper-returns"): (a) and (b) again with the lr annealed, as the paper's code base does. dm-control
@@ -44,11 +46,10 @@ lane_a() {
 }
 
 screen_lr() {
-  # (c) the paper's lr grid (Table 1's caption), screened below Table 1's 8e-5: screen_lr TASK SEED...
-  local task=$1
-  shift
-  sweep --envs "$task" --algos ppo-noclip robust-ppo-noclip --learning-rate 2.5e-5 5e-5 --seeds "$@" \
-      --out "$OUT/lr" --store "$STORE/paper/lr"
+  # (c) the paper's lr grid (Table 1's caption), screened below Table 1's 8e-5: screen_lr TASK "ALGO..." SEED...
+  local task=$1 algos=$2
+  shift 2
+  sweep --envs "$task" --algos $algos --learning-rate 2.5e-5 5e-5 --seeds "$@" --out "$OUT/lr" --store "$STORE/paper/lr"
 }
 
 lane_b() {
@@ -57,9 +58,10 @@ lane_b() {
       --out "$OUT/anneal" --store "$STORE/anneal"
   sweep --envs HalfCheetah-v5 --algos ppo-noclip robust-ppo-noclip --anneal-lr --seeds 4 5 \
       --out "$OUT/anneal" --store "$STORE/anneal"
-  screen_lr HalfCheetah-v5 1 2
-  screen_lr Walker2d-v5 1
-  # (e)'s control (b), annealed (lane a has the longer queue; disjoint points keep the lanes from running one twice)
+  screen_lr HalfCheetah-v5 "$SCREENED_ALGOS" 1 2
+  screen_lr Walker2d-v5 "$SCREENED_ALGOS" 1
+  screen_lr Walker2d-v5 robust-ppo-noclip 2
+  # (e)'s control (b), annealed (lane a runs (e)'s (a))
   sweep --envs "$ANNEALED_TASK" --algos ppo-noclip --adam-eps 0.125 --anneal-lr --snapshot-every 8 --seeds 1 2 \
       --out "$OUT/adam-eps-anneal" --store "$STORE/paper/adam-eps-anneal"
 }

@@ -344,6 +344,73 @@ def test_the_lr_verdict_waits_for_every_screening_run(data):
         "pending: 15 of 16 screening runs")
 
 
+PRESET_ROWS = (("(a) beats the preset's reading on MuJoCo: P((a) > preset), CI above ½",),
+               ("the preset's reading at its best lr above (a) on every screened task (mean final return)",),
+               ("`robust-ppo-noclip`'s block SGD lr",))
+
+
+def scaled(data, factor, where):
+    """data's runs, those `where(run)` picks with every return times `factor`."""
+    runs = []
+    for run in data.runs:
+        if where(run):
+            run = copy.deepcopy(run)
+            for m in run.metrics:
+                m["episodic_return"] *= factor
+        runs.append(run)
+    return tables.Runs(runs, RANDOMS)
+
+
+def test_the_preset_takes_the_model_lr_when_a_beats_it_and_the_screening_does_not_say_otherwise(data):
+    table = paper.table_paper_preset(data)
+    assert table.splitlines()[0] == "| condition | value | holds |"
+    rows = rows_of(table, 1)
+    assert tuple(rows) == PRESET_ROWS
+    p, holds = rows[PRESET_ROWS[0]]
+    assert value(p) == pytest.approx(better(columns(INNER, MUJOCO), columns("robust-ppo-noclip", MUJOCO)), abs=5e-3)
+    assert p == rows_of(paper.table_paper_pairs(data), 5)[
+        ("which reading of the block SGD's lr", INNER, "robust-ppo-noclip", "MuJoCo", "constant")][0]
+    low = float(p.split("[")[1].split(",")[0])
+    assert low > 0.5 and holds == "yes"
+    # the preset's reading at its best lr against (a)'s mean, by hand: above on HalfCheetah (lr 5e-5), below on Walker2d
+    compared, holds = rows[PRESET_ROWS[1]]
+    parts = []
+    for env in ("HalfCheetah-v5", "Walker2d-v5"):
+        means = {lr: np.mean([final_return(env, paper.lr_group("robust-ppo-noclip", lr), s) for s in (1, 2)])
+                 for lr in paper.LRS}
+        lr = max(means, key=means.get)
+        parts.append(f"{env}: {lr:g} {means[lr]:.0f} vs {np.mean([final_return(env, INNER, s) for s in seeds(env, INNER)]):.0f}")
+    assert compared == ", ".join(parts) and holds == "no"
+    assert rows[PRESET_ROWS[2]] == ["", "the model's lr (reading (a))"]
+    # against (a)'s mean, not its best or worst seed: Walker2d's preset best lifted to 1697, above (a)'s lowest seed
+    # there (1620), below its mean (1890)
+    between = scaled(data, 2.65, lambda run: run.env == "Walker2d-v5" and run.group.startswith("robust-ppo-noclip (lr"))
+    rows = rows_of(paper.table_paper_preset(between), 1)
+    assert "Walker2d-v5: 5e-05 1697 vs 1890" in rows[PRESET_ROWS[1]][0] and rows[PRESET_ROWS[1]][1] == "no"
+
+
+def test_the_preset_keeps_lr_1_when_the_screening_puts_it_above_a_everywhere_or_a_does_not_beat_it(data):
+    lifted = scaled(data, 100, lambda run: run.env == "Walker2d-v5" and run.group.startswith("robust-ppo-noclip (lr"))
+    rows = rows_of(paper.table_paper_preset(lifted), 1)
+    assert rows[PRESET_ROWS[0]][1] == "yes" and rows[PRESET_ROWS[1]][1] == "yes"
+    assert rows[PRESET_ROWS[2]] == ["", "lr 1 (the preset's reading stays)"]
+    # (a) brought down to the preset's level on HalfCheetah and Hopper: its CI no longer clears ½
+    level = scaled(data, 0.86, lambda run: run.group == INNER and run.env != "Walker2d-v5")
+    rows = rows_of(paper.table_paper_preset(level), 1)
+    assert float(rows[PRESET_ROWS[0]][0].split("[")[1].split(",")[0]) <= 0.5
+    assert rows[PRESET_ROWS[0]][1] == "no" and rows[PRESET_ROWS[1]][1] == "no"
+    assert rows[PRESET_ROWS[2]] == ["", "lr 1 (the preset's reading stays)"]
+
+
+def test_the_preset_rule_waits_for_the_screening_and_for_both_readings(data):
+    missing = next(run for run in data.runs if run.group == "robust-ppo-noclip (lr 5e-05)")
+    rows = rows_of(paper.table_paper_preset(tables.Runs([r for r in data.runs if r is not missing], RANDOMS)), 1)
+    assert rows[PRESET_ROWS[1]][1] == "pending: 15 of 16 screening runs" and rows[PRESET_ROWS[2]] == ["", "pending"]
+    rows = rows_of(paper.table_paper_preset(tables.Runs([r for r in data.runs if r.group != INNER], RANDOMS)), 1)
+    assert rows[PRESET_ROWS[0]] == ["n/a", "n/a"] and rows[PRESET_ROWS[2]] == ["", "pending"]
+    assert rows[PRESET_ROWS[1]][0] == "n/a"  # no (a) runs to compare with
+
+
 def test_the_adam_eps_table_averages_each_runs_snapshots_per_window_by_hand():
     rows_in = [{"env": env, "group": EPS, "seed": seed, "iteration": it, "network": "actor", "layer": "log_std",
                 "coordinates": 6, "below": below}

@@ -18,6 +18,7 @@ screening runs both unclipped variants at 2.5e-5 and 5e-5 besides Table 1's 8e-5
 - `paper-lr`: the lr screening, final return per task, algo and lr, each algo's best lr, and whether
   Robust-PPO-NoClip at its best beats PPO-NoClip at its best on every screened task (the rule that sends both
   algos to all five tasks, each at the one lr of `five_task_lr`);
+- `paper-preset`: the rule that decides the preset's block SGD lr, its two conditions and the choice;
 - `paper-adam-eps`: from `paper/adam-eps.json` (`examples/adam_eps_share.py` on the readings' snapshots): the
   share of Adam's coordinates with √v̂ < ε, per layer, in each window of training.
 """
@@ -41,6 +42,7 @@ __all__ = [
     "SCOPES",
     "SCREENED",
     "SCREENED_ALGOS",
+    "SCREEN_RUNS",
     "SCREEN_SEEDS",
     "TABLES",
     "beats",
@@ -67,6 +69,7 @@ SCREENED_ALGOS = ("ppo-noclip", "robust-ppo-noclip")
 SCREEN_SEEDS = 2
 """The lr screening (scripts/paper.sh, (c)): these tasks and algos, each screened lr with this many seeds; its verdict
 waits for all of them."""
+SCREEN_RUNS = len(SCREENED) * len(SCREENED_ALGOS) * (len(LRS) - 1) * SCREEN_SEEDS
 SCOPES = (
     ("MuJoCo", "mujoco", ()),
     ("MuJoCo without Hopper", "mujoco", ("Hopper-v5",)),
@@ -239,9 +242,9 @@ def table_paper_lr(data: Runs) -> str:
         means = _screened_scores(data, algo)
         cells = [f"{means[lr]:.2f}" if lr in means else "n/a" for lr in LRS]
         rows.append(["screened tasks (mean normalised score)", algo, *cells, "n/a" if five is None else f"{five:g}"])
-    done, planned = _screening_runs(data), len(SCREENED) * len(SCREENED_ALGOS) * (len(LRS) - 1) * SCREEN_SEEDS
-    if done < planned:
-        verdict = f"pending: {done} of {planned} screening runs"
+    done = _screening_runs(data)
+    if done < SCREEN_RUNS:
+        verdict = f"pending: {done} of {SCREEN_RUNS} screening runs"
     elif all(wins):
         verdict = "yes: " + ", ".join(f"{algo} at lr {chosen[algo]:g}" for algo in SCREENED_ALGOS)
         verdict += f" go to all five tasks ({sum(wins)} of {len(wins)})"
@@ -257,6 +260,48 @@ def table_paper_lr(data: Runs) -> str:
         ],
         rows,
     )
+
+
+def table_paper_preset(data: Runs) -> str:
+    """The preset's block SGD lr by the section's rule, fixed before (b) and (c) finished: the model's lr (reading
+    (a)) if (a) beats the preset's reading on MuJoCo (P((a) > preset) with its 95 % CI above ½) and the screening
+    does not put the preset's reading at its best lr above (a) on every screened task (mean final returns); else lr
+    1. Pending until both sides have MuJoCo runs and every screening run is in."""
+    reading, preset = READINGS[3], READINGS[2]
+    envs = data.envs("mujoco")
+    scores, other = data.matrix("mujoco", reading, envs=envs), data.matrix("mujoco", preset, envs=envs)
+    p = None if scores is None or other is None else stats.probability_of_improvement(scores, other)
+    beaten = None if p is None else p.low > 0.5
+    pairs = {
+        env: (_best(data, env, "robust-ppo-noclip"), [run.final_return() for run in data.of(env, reading)])
+        for env in SCREENED
+    }
+    above = [top is not None and bool(ours) and top[1] > np.mean(ours) for top, ours in pairs.values()]
+    compared = ", ".join(
+        f"{env}: {top[0]:g} {top[1]:.0f} vs {np.mean(ours):.0f}"
+        for env, (top, ours) in pairs.items()
+        if top is not None and ours
+    )
+    done = _screening_runs(data)
+    if beaten is None or done < SCREEN_RUNS:
+        choice = "pending"
+    else:
+        choice = "the model's lr (reading (a))" if beaten and not all(above) else "lr 1 (the preset's reading stays)"
+    yes = {True: "yes", False: "no"}
+    rows = [
+        [
+            "(a) beats the preset's reading on MuJoCo: P((a) > preset), CI above ½",
+            fmt(p),
+            "n/a" if beaten is None else yes[beaten],
+        ],
+        [
+            "the preset's reading at its best lr above (a) on every screened task (mean final return)",
+            compared or "n/a",
+            yes[all(above)] if done == SCREEN_RUNS else f"pending: {done} of {SCREEN_RUNS} screening runs",
+        ],
+        ["`robust-ppo-noclip`'s block SGD lr", "", choice],
+    ]
+    return markdown_table(["condition", "value", "holds"], rows)
 
 
 def table_paper_adam_eps(data: Runs) -> str:
@@ -290,6 +335,7 @@ TABLES: dict[str, Callable[[Runs], str]] = {
     "paper-family": table_paper_family,
     "paper-pairs": table_paper_pairs,
     "paper-lr": table_paper_lr,
+    "paper-preset": table_paper_preset,
     "paper-adam-eps": table_paper_adam_eps,
 }
 """The section's tables, by block name."""

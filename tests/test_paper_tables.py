@@ -124,16 +124,21 @@ def test_the_returns_table_gives_each_readings_mean_final_return_by_hand(data):
 def test_the_returns_table_applies_the_annealing_rule_by_hand(data):
     rows = rows_of(paper.table_paper_returns(data), 2)
     verdicts = {}
-    for env in TASKS:
-        inner = [final_return(env, INNER, s) for s in seeds(env, INNER)]
-        noclip = [final_return(env, "ppo-noclip", s) for s in seeds(env, "ppo-noclip")]
+    for env, lr in rows:
+        suffix = " (annealed lr)" if lr == "annealed" else ""
+        inner = [final_return(env, INNER + suffix, s) for s in seeds(env, INNER + suffix)]
+        noclip = [final_return(env, "ppo-noclip" + suffix, s) for s in seeds(env, "ppo-noclip" + suffix)]
         difference = sum(inner) / len(inner) - sum(noclip) / len(noclip)
         bar = max(max(inner) - min(inner), max(noclip) - min(noclip)) / 2
-        verdicts[env] = rows[(env, "constant")][-1]
-        assert verdicts[env] == f"{'yes' if difference > bar else 'no'} ({difference:+.0f} vs {bar:.0f})"
-        if env in MUJOCO:
-            assert rows[(env, "annealed")][-1] == ""
-    assert [v.split()[0] for v in verdicts.values()] == ["no", "no", "yes", "no"]
+        verdicts[(env, lr)] = rows[(env, lr)][-1]
+        assert verdicts[(env, lr)] == f"{'yes' if difference > bar else 'no'} ({difference:+.0f} vs {bar:.0f})"
+    assert [verdicts[(env, "constant")].split()[0] for env in TASKS] == ["no", "no", "yes", "no"]
+    # annealed: (a)'s one HalfCheetah and Hopper run against PPO-NoClip's two, its three Walker2d runs
+    assert [verdicts[(env, "annealed")].split()[0] for env in MUJOCO] == ["no", "yes", "yes"]
+    # a task where (a) did not run annealed has no annealed verdict
+    runs = [run for run in data.runs if not (run.group == INNER + " (annealed lr)" and run.env == "Hopper-v5")]
+    rows = rows_of(paper.table_paper_returns(tables.Runs(runs, RANDOMS)), 2)
+    assert rows[("Hopper-v5", "annealed")][-1] == "" and rows[("Walker2d-v5", "annealed")][-1] != ""
 
 
 def test_the_annealing_rule_needs_more_than_half_the_larger_seed_range():

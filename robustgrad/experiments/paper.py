@@ -92,8 +92,9 @@ def beats(reading: Sequence[float], noclip: Sequence[float]) -> tuple[bool, floa
     return difference > bar, difference, float(bar)
 
 
-def _beats_cell(data: Runs, env: str) -> str:
-    reading, noclip = ([run.final_return() for run in data.of(env, group)] for group in (READINGS[3], "ppo-noclip"))
+def _beats_cell(data: Runs, env: str, schedule: str = "") -> str:
+    groups = (READINGS[3] + schedule, "ppo-noclip" + schedule)
+    reading, noclip = ([run.final_return() for run in data.of(env, group)] for group in groups)
     if not reading or not noclip:
         return "n/a"
     verdict, difference, bar = beats(reading, noclip)
@@ -101,15 +102,17 @@ def _beats_cell(data: Runs, env: str) -> str:
 
 
 def table_paper_returns(data: Runs) -> str:
-    """Final return per task, lr schedule and reading: mean [range or CI] (runs); on the constant rows, whether
-    reading (a) beats PPO-NoClip by `beats` (difference of the means vs the bar)."""
+    """Final return per task, lr schedule and reading: mean [range or CI] (runs); whether reading (a) beats
+    PPO-NoClip by `beats` (difference of the means vs the bar) on the constant rows, and on the annealed rows of the
+    tasks where (a) ran annealed (the rule's consequence: does the lead survive the paper's schedule?)."""
     groups = data.present(READINGS, data.envs())
     rows = []
     for env in data.envs():
         rows.append([env, "constant", *(cell_final(data.of(env, group)) for group in groups), _beats_cell(data, env)])
         if data.present(ANNEALED, [env]):
             annealed = [cell_final(data.of(env, f"{group} (annealed lr)")) for group in groups]
-            rows.append([env, "annealed", *annealed, ""])
+            ran = data.of(env, f"{READINGS[3]} (annealed lr)")
+            rows.append([env, "annealed", *annealed, _beats_cell(data, env, " (annealed lr)") if ran else ""])
     return markdown_table(["task", "lr", *groups, "(a) beats PPO-NoClip? (difference vs bar)"], rows)
 
 

@@ -120,11 +120,14 @@ def test_each_tamed_row_is_its_own_runs_iqm(data, few_reps):  # noqa: F811
 def test_each_reading_of_the_paper_tables_is_its_own_run(data, few_reps):  # noqa: F811
     rows, header = cells(paper.table_paper_returns(data))
     assert header[2:-1] == list(paper.READINGS)
-    verdict, difference, bar = paper.beats([RETURN[paper.READINGS[3]]], [RETURN["ppo-noclip"]])
+    verdicts = []
+    for schedule in ("", " (annealed lr)"):  # (a) runs annealed here too: its annealed row has the rule's verdict
+        verdict, difference, bar = paper.beats([RETURN[paper.READINGS[3] + schedule]], [RETURN["ppo-noclip" + schedule]])
+        verdicts.append(f"{'yes' if verdict else 'no'} ({difference:+.0f} vs {bar:.0f})")
     assert rows == [
-        [ENV, "constant", *(f"{RETURN[group]:.0f} (1)" for group in paper.READINGS),
-         f"{'yes' if verdict else 'no'} ({difference:+.0f} vs {bar:.0f})"],
-        [ENV, "annealed", *(f"{RETURN[group]:.0f} (1)" if group in LABELS else "n/a" for group in paper.ANNEALED), ""]]
+        [ENV, "constant", *(f"{RETURN[group]:.0f} (1)" for group in paper.READINGS), verdicts[0]],
+        [ENV, "annealed", *(f"{RETURN[group]:.0f} (1)" if group in LABELS else "n/a" for group in paper.ANNEALED),
+         verdicts[1]]]
     rows, _ = cells(paper.table_paper_family(data))
     iqms = {(row[1], row[2]): row[3] for row in rows if row[0] == "MuJoCo"}
     expected = {("constant", group) for group in paper.READINGS} | {

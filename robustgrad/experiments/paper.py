@@ -138,11 +138,16 @@ def _scope(data: Runs, family: str, left_out: Sequence[str]) -> list[str]:
     return [env for env in data.envs(family) if env not in left_out]
 
 
-def _over(data: Runs, family: str, envs: Sequence[str], group: str, reference: str) -> str:
-    """P(`group` > `reference`) [CI] over the runs of `envs`; n/a without runs of both, or against itself."""
+def _improvement(data: Runs, family: str, envs: Sequence[str], group: str, reference: str) -> Optional[stats.Estimate]:
+    """P(`group` > `reference`) with its CI over the runs of `envs`; None without runs of both, or against itself."""
     scores = data.matrix(family, group, envs=envs)
     other = None if reference == group else data.matrix(family, reference, envs=envs)
-    return fmt(None if scores is None or other is None else stats.probability_of_improvement(scores, other))
+    return None if scores is None or other is None else stats.probability_of_improvement(scores, other)
+
+
+def _over(data: Runs, family: str, envs: Sequence[str], group: str, reference: str) -> str:
+    """`_improvement` as a cell: P [CI], or n/a."""
+    return fmt(_improvement(data, family, envs, group, reference))
 
 
 def table_paper_family(data: Runs) -> str:
@@ -271,9 +276,7 @@ def table_paper_preset(data: Runs) -> str:
     does not put the preset's reading at its best lr above (a) on every screened task (mean final returns); else lr
     1. Pending until both sides have MuJoCo runs and every screening run is in."""
     reading, preset = READINGS[3], READINGS[2]
-    envs = data.envs("mujoco")
-    scores, other = data.matrix("mujoco", reading, envs=envs), data.matrix("mujoco", preset, envs=envs)
-    p = None if scores is None or other is None else stats.probability_of_improvement(scores, other)
+    p = _improvement(data, "mujoco", data.envs("mujoco"), reading, preset)
     beaten = None if p is None else p.low > 0.5
     pairs = {
         env: (_best(data, env, "robust-ppo-noclip"), [run.final_return() for run in data.of(env, reading)])
